@@ -1,0 +1,1 @@
+"""lidpm datasets: formats, geometry ops, sensors, store, metrics."""

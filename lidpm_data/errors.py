@@ -1,0 +1,22 @@
+"""The one error type for bad input.
+
+Every reader and writer raises :class:`DataError` for input it cannot accept. The message always
+names the file (or folder) and the problem, so the command line can print it as one line and exit 2.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+
+class LidpmError(Exception):
+    """Base class of the errors lidpm reports to users (the CLI prints them and exits 2)."""
+
+
+class DataError(LidpmError, ValueError):
+    """Input that lidpm cannot use: names ``path`` and ``problem``."""
+
+    def __init__(self, path: str | Path | None, problem: str):
+        self.path = None if path is None else Path(path)
+        self.problem = problem
+        super().__init__(f"{self.path}: {problem}" if self.path is not None else problem)

@@ -1,0 +1,159 @@
+"""Lidar beam patterns: a typed sensor spec and the registry of known sensors.
+
+Elevation tables are in degrees, positive up, sorted top to bottom (row 0 = highest beam). Ring ids
+written to output files follow the nuScenes convention, ring 0 = lowest beam (see :meth:`Sensor.ring_of_row`).
+Sources: ros-drivers/velodyne calibration files and a measured nuScenes sweep (shared/docs/sensors.md).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from .errors import DataError
+
+# HDL-64E stand-in: ros-drivers/velodyne 64e_utexas.yaml, vert_correction in degrees, sorted.
+_HDL64E = [
+    2.021, 1.680, 1.339, 0.999, 0.658, 0.318, -0.022, -0.362,
+    -0.702, -1.042, -1.382, -1.722, -2.061, -2.401, -2.741, -3.080,
+    -3.420, -3.759, -4.099, -4.439, -4.778, -5.118, -5.458, -5.798,
+    -6.138, -6.478, -6.818, -7.158, -7.499, -7.839, -8.180, -8.521,
+    -8.950, -9.464, -9.977, -10.490, -11.002, -11.514, -12.025, -12.536,
+    -13.047, -13.557, -14.067, -14.577, -15.087, -15.596, -16.106, -16.615,
+    -17.125, -17.634, -18.144, -18.558, -19.163, -19.673, -20.183, -20.693,
+    -21.204, -21.715, -22.226, -22.738, -23.250, -23.763, -24.276, -24.711,
+]
+# VLP-32C (VeloView-VLP-32C.yaml), listed bottom to top in the source.
+_VLP32C_BOTTOM_UP = [
+    -25, -15.639, -11.31, -8.843, -7.254, -6.148, -5.333, -4.667,
+    -4, -3.667, -3.333, -3, -2.667, -2.333, -2, -1.667,
+    -1.333, -1, -0.667, -0.333, 0, 0.333, 0.667, 1,
+    1.333, 1.667, 2.333, 3.333, 4.667, 7, 10.333, 15,
+]
+
+
+class Sensor(BaseModel):
+    """A spinning lidar: beam elevations, azimuth resolution and range limits."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    name: str
+    elevation_deg: tuple[float, ...] = Field(description="beam elevations, degrees, top to bottom")
+    n_azimuth: int = Field(2048, gt=0, description="columns (firings) per revolution")
+    min_range: float = Field(0.9, ge=0, description="metres")
+    max_range: float = Field(120.0, gt=0, description="metres")
+    mount_height: float = Field(1.73, description="sensor height above the road, metres")
+    azimuth_offset_deg: tuple[float, ...] | None = Field(None, description="optional per-beam azimuth offsets")
+    description: str = ""
+
+    @model_validator(mode="after")
+    def _check(self) -> Sensor:
+        el = np.asarray(self.elevation_deg)
+        if len(el) == 0:
+            raise ValueError("elevation_deg is empty")
+        if np.any(np.diff(el) >= 0):
+            raise ValueError("elevation_deg must be strictly decreasing (top to bottom)")
+        if self.max_range <= self.min_range:
+            raise ValueError("max_range must exceed min_range")
+        if self.azimuth_offset_deg is not None and len(self.azimuth_offset_deg) != len(el):
+            raise ValueError("azimuth_offset_deg needs one value per beam")
+        return self
+
+    @property
+    def n_beams(self) -> int:
+        return len(self.elevation_deg)
+
+    def elevations_rad(self) -> np.ndarray:
+        return np.deg2rad(np.asarray(self.elevation_deg, dtype=np.float64))
+
+    def azimuths_rad(self) -> np.ndarray:
+        """Column azimuths, radians, starting at +pi and turning clockwise seen from above (as KITTI)."""
+        return np.pi - 2.0 * np.pi * (np.arange(self.n_azimuth) + 0.5) / self.n_azimuth
+
+    def ring_of_row(self, row: np.ndarray) -> np.ndarray:
+        """Ring id (0 = lowest beam) of a row index (0 = highest beam)."""
+        return (self.n_beams - 1 - np.asarray(row)).astype(np.int32)
+
+    def ray_directions(self) -> np.ndarray:
+        """Unit directions (n_beams, n_azimuth, 3) in the sensor frame (x forward, y left, z up)."""
+        el = self.elevations_rad()[:, None]
+        az = self.azimuths_rad()[None, :]
+        if self.azimuth_offset_deg is not None:
+            az = az + np.deg2rad(np.asarray(self.azimuth_offset_deg))[:, None]
+        c = np.cos(el)
+        return np.stack(np.broadcast_arrays(c * np.cos(az), c * np.sin(az), np.sin(el)), axis=-1)
+
+
+def _uniform(top: float, bottom: float, n: int) -> tuple[float, ...]:
+    return tuple(float(v) for v in np.linspace(top, bottom, n))
+
+
+def _builtin() -> dict[str, Sensor]:
+    hdl32 = _uniform(10.67, -30.67, 32)
+    sensors = [
+        Sensor(name="hdl64e", elevation_deg=tuple(_HDL64E), n_azimuth=2048, max_range=120.0,
+               description="Velodyne HDL-64E (KITTI), 64e_utexas calibration as stand-in"),
+        Sensor(name="hdl32e", elevation_deg=hdl32, n_azimuth=1084, max_range=100.0, mount_height=1.84,
+               description="Velodyne HDL-32E (nuScenes LIDAR_TOP), 32db.yaml, 1084 firings/rev"),
+        Sensor(name="vlp16", elevation_deg=_uniform(15.0, -15.0, 16), n_azimuth=1800, max_range=100.0,
+               description="Velodyne VLP-16 (VLP16db.yaml), 0.2 deg azimuth"),
+        Sensor(name="vlp32c", elevation_deg=tuple(float(v) for v in reversed(_VLP32C_BOTTOM_UP)),
+               n_azimuth=1800, max_range=200.0, description="Velodyne VLP-32C (VeloView-VLP-32C.yaml)"),
+        Sensor(name="os1-64", elevation_deg=_uniform(16.367, -17.188, 64), n_azimuth=1024, max_range=120.0,
+               description="Ouster OS1-64, uniform approximation of one unit's altitude table"),
+        Sensor(name="os1-128", elevation_deg=_uniform(22.5, -22.5, 128), n_azimuth=1024, max_range=120.0,
+               description="Ouster OS1-128 rev6/7, uniform over the 45 deg datasheet span"),
+        Sensor(name="kitti64-32", elevation_deg=tuple(_HDL64E[::2]), n_azimuth=2048, max_range=120.0,
+               description="KITTI HDL-64E with every second beam kept (the 64 -> 32 row subsampling)"),
+    ]
+    return {s.name: s for s in sensors}
+
+
+SENSORS: dict[str, Sensor] = _builtin()
+ALIASES: dict[str, str] = {"64beam": "hdl64e", "32beam": "hdl32e", "16beam": "vlp16"}
+
+
+def sensor_names() -> list[str]:
+    return sorted(SENSORS) + sorted(ALIASES)
+
+
+def get_sensor(name_or_path: str | Path) -> Sensor:
+    """A registered sensor by name or alias, or a custom sensor from a ``.yaml``/``.json`` file."""
+    key = str(name_or_path)
+    if key.lower() in ALIASES:
+        key = ALIASES[key.lower()]
+    if key.lower() in SENSORS:
+        return SENSORS[key.lower()]
+    path = Path(key)
+    if path.suffix.lower() in {".yaml", ".yml", ".json"}:
+        return load_sensor_file(path)
+    raise DataError(None, f"unknown sensor {key!r}; valid: {', '.join(sensor_names())} or a .yaml/.json file")
+
+
+def load_sensor_file(path: Path) -> Sensor:
+    """Read a custom sensor: the fields of :class:`Sensor`; ``fov_up``/``fov_down``/``n_beams`` may
+    replace ``elevation_deg`` for uniform spacing."""
+    if not path.is_file():
+        raise DataError(path, "sensor file does not exist")
+    try:
+        if path.suffix.lower() == ".json":
+            data = json.loads(path.read_text())
+        else:
+            import yaml
+
+            data = yaml.safe_load(path.read_text())
+    except Exception as exc:  # noqa: BLE001 - any parse failure is a bad file
+        raise DataError(path, f"cannot parse sensor file: {exc}") from None
+    if not isinstance(data, dict):
+        raise DataError(path, "sensor file must hold a mapping of sensor fields")
+    if "elevation_deg" not in data and {"fov_up", "fov_down", "n_beams"} <= set(data):
+        data["elevation_deg"] = _uniform(float(data.pop("fov_up")), float(data.pop("fov_down")),
+                                         int(data.pop("n_beams")))
+    data.setdefault("name", path.stem)
+    try:
+        return Sensor(**data)
+    except Exception as exc:  # pydantic ValidationError
+        raise DataError(path, f"invalid sensor spec: {exc}") from None

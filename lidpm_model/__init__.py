@@ -1,0 +1,1 @@
+"""lidpm model: sparse convolution, network, diffusion, samplers, training."""

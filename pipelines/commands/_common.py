@@ -1,0 +1,43 @@
+"""Helpers shared by the commands: one-line red errors with exit status 2, consoles, option parsing."""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Callable
+from typing import TypeVar
+
+import typer
+from rich.console import Console
+
+F = TypeVar("F", bound=Callable)
+
+console = Console()
+err_console = Console(stderr=True)
+
+
+def user_errors(fn: F) -> F:
+    """Decorate a command so bad input (any :class:`LidpmError`) prints one red line and exits 2."""
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        from lidpm_data.errors import LidpmError
+
+        try:
+            return fn(*args, **kwargs)
+        except LidpmError as exc:
+            lines = str(exc).splitlines() or [type(exc).__name__]
+            err_console.print(f"[bold red]error:[/] {lines[0]}", markup=True, highlight=False, soft_wrap=True)
+            for extra in lines[1:]:  # e.g. the expected dataset tree
+                err_console.print(extra, markup=False, highlight=False, soft_wrap=True)
+            raise typer.Exit(2) from None
+
+    return wrapper  # type: ignore[return-value]
+
+
+def parse_sequences(text: str | None) -> list[str] | None:
+    """'00,08' -> ['00', '08']; 'all' or None -> None (every sequence)."""
+    if text is None or text.strip().lower() == "all":
+        return None
+    from lidpm_data.kitti import normalize_sequence_id
+
+    return [normalize_sequence_id(s) for s in text.split(",") if s.strip()]
