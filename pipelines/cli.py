@@ -12,7 +12,7 @@ import typer
 
 from . import __version__
 
-COMMANDS = ["sensors"]
+COMMANDS = ["check", "sensors"]
 
 app = typer.Typer(
     name="lidpm-data",
