@@ -1,0 +1,149 @@
+"""Samplers for LiDPM completion: DDPM ancestral and DPM-Solver++ (diffusers), started at an intermediate step.
+
+Both follow k-diffusion's shape — a pure function taking a noise predictor, the start cloud and a per-step
+``callback`` — and leave the schedule to small functions. The predictor ``eps_fn(x_t, t)`` receives the
+current points ``[B, N, 3]`` and the integer training timestep ``t`` and returns ε̂ of the same shape; classifier-
+free guidance lives in the predictor (:func:`guided`), so the samplers never call the network twice.
+
+LiDPM's two inference scripts, re-implemented from their description (reference.md §4.6):
+
+* :func:`sample_ddpm` — x_{t0-1} = q(x_init, t0-1) on the training schedule, then all t0 ancestral steps with
+  σ_t² = β_t (fewer steps need the solver; LiDPM issue #6).
+* :func:`sample_dpm_solver` — diffusers' ``DPMSolverMultistepScheduler`` (sde-dpmsolver++, order 2) rebuilt on the
+  *truncated* schedule linspace(β_start, β_{t0}, t0), ``set_timesteps(steps)`` → 299, 284, …, 15 for t0 = 300 and
+  20 steps; the scheduler's integer t goes to the network unchanged.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import torch
+
+EpsFn = Callable[[torch.Tensor, int], torch.Tensor]
+StepCallback = Callable[[dict], None]
+
+
+@dataclass(frozen=True)
+class NoiseSchedule:
+    """The training schedule: linear β from ``beta_start`` to ``beta_end`` over ``num_steps`` steps."""
+
+    beta_start: float = 3.5e-5
+    beta_end: float = 0.007
+    num_steps: int = 1000
+
+    def betas(self) -> torch.Tensor:
+        return torch.linspace(self.beta_start, self.beta_end, self.num_steps, dtype=torch.float64)
+
+    def alphas_cumprod(self) -> torch.Tensor:
+        return torch.cumprod(1.0 - self.betas(), dim=0)
+
+
+def cfg_combine(eps_cond: torch.Tensor, eps_uncond: torch.Tensor, guidance: float) -> torch.Tensor:
+    """Classifier-free guidance: ε = ε_u + γ·(ε_c − ε_u). γ = 0 is unconditional, γ = 1 purely conditional."""
+    return eps_uncond + guidance * (eps_cond - eps_uncond)
+
+
+def guided(eps_pair_fn: Callable[[torch.Tensor, int], tuple[torch.Tensor, torch.Tensor]], guidance: float) -> EpsFn:
+    """Wrap a predictor returning (ε_cond, ε_uncond) from one batched pass into a guided ε predictor."""
+
+    def eps_fn(x: torch.Tensor, t: int) -> torch.Tensor:
+        eps_c, eps_u = eps_pair_fn(x, t)
+        return cfg_combine(eps_c, eps_u, guidance)
+
+    return eps_fn
+
+
+def _noise_like(x: torch.Tensor, generator: torch.Generator | None) -> torch.Tensor:
+    return torch.randn(x.shape, generator=generator, device=x.device, dtype=x.dtype)
+
+
+def _check_start(x_init: torch.Tensor, t0: int, schedule: NoiseSchedule) -> None:
+    if x_init.ndim != 3 or x_init.shape[-1] != 3:
+        raise ValueError(f"x_init must be [B, N, 3], got {tuple(x_init.shape)}")
+    if not 1 <= t0 <= schedule.num_steps:
+        raise ValueError(f"t0 must be in 1..{schedule.num_steps}, got {t0}")
+
+
+@torch.no_grad()
+def sample_ddpm(
+    eps_fn: EpsFn,
+    x_init: torch.Tensor,
+    t0: int = 300,
+    schedule: NoiseSchedule = NoiseSchedule(),
+    generator: torch.Generator | None = None,
+    callback: StepCallback | None = None,
+) -> torch.Tensor:
+    """DDPM ancestral sampling from q(x_init, t0−1): t = t0−1 … 0, x ← (x − β_t/√(1−ᾱ_t)·ε̂)/√α_t + √β_t·z."""
+    _check_start(x_init, t0, schedule)
+    betas = schedule.betas()
+    abar = schedule.alphas_cumprod()
+    t_start = t0 - 1
+    x = math.sqrt(abar[t_start]) * x_init + math.sqrt(1 - abar[t_start]) * _noise_like(x_init, generator)
+    for i, t in enumerate(range(t_start, -1, -1)):
+        eps = eps_fn(x, t)
+        beta, a_bar = float(betas[t]), float(abar[t])
+        x0_pred = (x - math.sqrt(1 - a_bar) * eps) / math.sqrt(a_bar)
+        x = (x - beta / math.sqrt(1 - a_bar) * eps) / math.sqrt(1 - beta)
+        if t > 0:
+            x = x + math.sqrt(beta) * _noise_like(x, generator)
+        if callback is not None:
+            callback({"i": i, "t": t, "x": x, "x0_pred": x0_pred, "n_steps": t0})
+    return x
+
+
+def dpm_solver_scheduler(t0: int = 300, steps: int = 20, schedule: NoiseSchedule = NoiseSchedule()):
+    """LiDPM's DPM-Solver++: the scheduler rebuilt on the truncated schedule linspace(β_start, β_{t0}, t0)."""
+    from diffusers import DPMSolverMultistepScheduler
+
+    if not 1 <= steps <= t0:
+        raise ValueError(f"steps must be in 1..t0={t0}, got {steps}")
+    betas = schedule.betas().float()
+    beta_end = float(betas[min(t0, schedule.num_steps - 1)])
+    sched = DPMSolverMultistepScheduler(
+        num_train_timesteps=t0,
+        beta_start=schedule.beta_start,
+        beta_end=beta_end,
+        beta_schedule="linear",
+        algorithm_type="sde-dpmsolver++",
+        solver_order=2,
+        prediction_type="epsilon",
+    )
+    sched.set_timesteps(steps)
+    return sched
+
+
+def dpm_solver_timesteps(t0: int = 300, steps: int = 20) -> list[int]:
+    return [int(t) for t in dpm_solver_scheduler(t0, steps).timesteps]
+
+
+@torch.no_grad()
+def sample_dpm_solver(
+    eps_fn: EpsFn,
+    x_init: torch.Tensor,
+    t0: int = 300,
+    steps: int = 20,
+    schedule: NoiseSchedule = NoiseSchedule(),
+    generator: torch.Generator | None = None,
+    callback: StepCallback | None = None,
+) -> torch.Tensor:
+    """DPM-Solver++ (SDE, order 2) from q'(x_init, t0−1) on the truncated schedule, ``steps`` network calls."""
+    _check_start(x_init, t0, schedule)
+    sched = dpm_solver_scheduler(t0, steps, schedule)
+    timesteps = [int(t) for t in sched.timesteps]
+    noise = _noise_like(x_init, generator)
+    x = sched.add_noise(x_init, noise, torch.tensor([timesteps[0]]))
+    abar = sched.alphas_cumprod.to(torch.float64)
+    for i, t in enumerate(timesteps):
+        eps = eps_fn(x, t)
+        a_bar = float(abar[t])
+        x0_pred = (x - math.sqrt(1 - a_bar) * eps) / math.sqrt(a_bar)
+        x = sched.step(eps, t, x, generator=generator).prev_sample
+        if callback is not None:
+            callback({"i": i, "t": t, "x": x, "x0_pred": x0_pred, "n_steps": len(timesteps)})
+    return x
+
+
+SAMPLERS = {"dpm-solver": sample_dpm_solver, "ddpm": sample_ddpm}

@@ -1,0 +1,93 @@
+"""Samplers: LiDPM's DPM-Solver timesteps, oracle recovery of x0, the CFG combination, seeding."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from lidpm_model.samplers import (
+    NoiseSchedule,
+    cfg_combine,
+    dpm_solver_scheduler,
+    dpm_solver_timesteps,
+    guided,
+    sample_ddpm,
+    sample_dpm_solver,
+)
+
+LIDPM_TIMESTEPS = [299, 284, 269, 254, 239, 224, 209, 194, 179, 164, 150, 135, 120, 105, 90, 75, 60, 45, 30, 15]
+
+
+def test_lidpm_dpm_solver_timesteps_and_schedule():
+    assert dpm_solver_timesteps(300, 20) == LIDPM_TIMESTEPS
+    sched = dpm_solver_scheduler(300, 20)
+    assert math.isclose(sched.config.beta_end, 0.0021265916, rel_tol=1e-6)
+    assert abs(float(sched.alphas_cumprod[299]) - 0.72291) < 5e-5
+    abar = NoiseSchedule().alphas_cumprod()
+    assert abs(float(abar[299]) - 0.72367) < 5e-5 and abs(float(abar[999]) - 0.02943) < 5e-5
+
+
+def _oracle(x0: torch.Tensor, abar: torch.Tensor):
+    def eps_fn(x, t):
+        a = float(abar[t])
+        return (x - math.sqrt(a) * x0) / math.sqrt(1 - a)
+
+    return eps_fn
+
+
+def test_perfect_predictor_recovers_x0_dpm_solver():
+    x0 = torch.randn(2, 500, 3, dtype=torch.float64) * 10
+    x_init = x0 + 0.3 * torch.randn_like(x0)
+    abar = dpm_solver_scheduler(300, 20).alphas_cumprod.double()
+    seen = []
+    out = sample_dpm_solver(_oracle(x0, abar), x_init, 300, 20, generator=torch.Generator().manual_seed(0),
+                            callback=lambda d: seen.append(d["t"]))
+    assert seen == LIDPM_TIMESTEPS
+    assert torch.allclose(out, x0, atol=1e-4)
+
+
+def test_perfect_predictor_recovers_x0_ddpm():
+    x0 = torch.randn(1, 400, 3, dtype=torch.float64) * 10
+    abar = NoiseSchedule().alphas_cumprod()
+    steps = []
+    out = sample_ddpm(_oracle(x0, abar), x0.clone(), 300, generator=torch.Generator().manual_seed(1),
+                      callback=lambda d: steps.append(d["t"]))
+    assert steps == list(range(299, -1, -1))
+    # the ancestral noise is re-absorbed by the oracle; what is left is the last step's sub-mm residue
+    assert (out - x0).abs().max() < 1e-6
+
+
+def test_cfg_combination():
+    eps_c, eps_u = torch.randn(4, 3), torch.randn(4, 3)
+    assert torch.allclose(cfg_combine(eps_c, eps_u, 6.0), eps_u + 6.0 * (eps_c - eps_u))
+    assert torch.equal(cfg_combine(eps_c, eps_u, 0.0), eps_u)
+    assert torch.allclose(cfg_combine(eps_c, eps_u, 1.0), eps_c)
+    fn = guided(lambda x, t: (x * 2, x), 6.0)
+    x = torch.ones(1, 2, 3)
+    assert torch.allclose(fn(x, 5), x + 6.0 * x)
+
+
+@pytest.mark.parametrize("sampler", ["dpm", "ddpm"])
+def test_deterministic_per_seed(sampler):
+    x_init = torch.randn(1, 300, 3)
+
+    def eps_fn(x, t):
+        return 0.1 * x
+
+    def run(seed):
+        g = torch.Generator().manual_seed(seed)
+        if sampler == "dpm":
+            return sample_dpm_solver(eps_fn, x_init, 300, 20, generator=g)
+        return sample_ddpm(eps_fn, x_init, 50, generator=g)
+
+    assert torch.equal(run(3), run(3))
+    assert not torch.equal(run(3), run(4))
+
+
+def test_bad_arguments():
+    with pytest.raises(ValueError, match="t0"):
+        sample_ddpm(lambda x, t: x, torch.zeros(1, 5, 3), t0=0)
+    with pytest.raises(ValueError, match="B, N, 3"):
+        sample_dpm_solver(lambda x, t: x, torch.zeros(5, 3))
