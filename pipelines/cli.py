@@ -12,7 +12,7 @@ import typer
 
 from . import __version__
 
-COMMANDS = ["check", "sensors"]
+COMMANDS = ["check", "sensors", "synth"]
 
 app = typer.Typer(
     name="lidpm-data",
