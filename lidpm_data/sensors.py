@@ -26,6 +26,22 @@ _HDL64E = [
     -17.125, -17.634, -18.144, -18.558, -19.163, -19.673, -20.183, -20.693,
     -21.204, -21.715, -22.226, -22.738, -23.250, -23.763, -24.276, -24.711,
 ]
+# HDL-32E (32db.yaml), uniform 4/3 deg step, to two decimals as in sensors.md 3.2.
+_HDL32E = [
+    10.67, 9.33, 8.00, 6.67, 5.33, 4.00, 2.67, 1.33,
+    0.00, -1.33, -2.67, -4.00, -5.33, -6.67, -8.00, -9.33,
+    -10.67, -12.00, -13.33, -14.67, -16.00, -17.33, -18.67, -20.00,
+    -21.33, -22.67, -24.00, -25.33, -26.67, -28.00, -29.33, -30.67,
+]
+# nuScenes LIDAR_TOP: per-ring median elevation measured on a real sweep, ring 0 (lowest) to 31.
+_NUSCENES_BOTTOM_UP = [
+    -30.60, -29.31, -28.02, -26.68, -25.33, -24.02, -22.70, -21.37,
+    -20.04, -18.70, -17.36, -16.03, -14.69, -13.34, -12.02, -10.69,
+    -9.35, -8.01, -6.67, -5.34, -4.01, -2.68, -1.35, -0.02,
+    1.31, 2.64, 3.97, 5.30, 6.63, 7.96, 9.28, 10.60,
+]
+# VLP-16 (VLP16db.yaml).
+_VLP16 = [15, 13, 11, 9, 7, 5, 3, 1, -1, -3, -5, -7, -9, -11, -13, -15]
 # VLP-32C (VeloView-VLP-32C.yaml), listed bottom to top in the source.
 _VLP32C_BOTTOM_UP = [
     -25, -15.639, -11.31, -8.843, -7.254, -6.148, -5.333, -4.667,
@@ -47,6 +63,11 @@ class Sensor(BaseModel):
     max_range: float = Field(120.0, gt=0, description="metres")
     mount_height: float = Field(1.73, description="sensor height above the road, metres")
     azimuth_offset_deg: tuple[float, ...] | None = Field(None, description="optional per-beam azimuth offsets")
+    mount_offset: tuple[float, float, float] = Field(
+        (0.0, 0.0, 0.0),
+        description="where resampling places this sensor: x, y, z of its origin in the source sensor's frame, "
+        "metres (axes stay parallel to the source's); (0, 0, 0) = the source's own origin",
+    )
     description: str = ""
 
     @model_validator(mode="after")
@@ -66,8 +87,42 @@ class Sensor(BaseModel):
     def n_beams(self) -> int:
         return len(self.elevation_deg)
 
+    @property
+    def azimuth_step_deg(self) -> float:
+        return 360.0 / self.n_azimuth
+
     def elevations_rad(self) -> np.ndarray:
         return np.deg2rad(np.asarray(self.elevation_deg, dtype=np.float64))
+
+    def half_gaps_rad(self) -> tuple[np.ndarray, np.ndarray]:
+        """Per row, half the gap to the beam above and to the beam below (radians). The outermost beams
+        mirror their inner gap, so a point at most half a gap outside the field of view still has a row."""
+        el = self.elevations_rad()
+        if len(el) == 1:
+            half = np.full(1, np.deg2rad(1.0))
+            return half, half
+        gap = -np.diff(el) / 2.0  # gap between row i and i+1
+        above = np.concatenate([gap[:1], gap])
+        below = np.concatenate([gap, gap[-1:]])
+        return above, below
+
+    def nearest_row(self, elevation_rad: np.ndarray) -> np.ndarray:
+        """Row of the beam nearest to each elevation (radians); -1 where the nearest beam is further than half
+        the local beam gap (only possible above the top or below the bottom beam). Computes in the input's
+        float precision (float32 input stays float32, for speed)."""
+        e = np.asarray(elevation_rad)
+        dt = e.dtype if e.dtype in (np.float32, np.float64) else np.float64
+        asc = self.elevations_rad()[::-1]  # ascending
+        above, below = self.half_gaps_rad()
+        mid = ((asc[1:] + asc[:-1]) / 2.0).astype(dt)
+        row = (self.n_beams - 1 - np.searchsorted(mid, e.astype(dt, copy=False))).astype(np.int64)
+        top, bottom = asc[-1] + above[0], asc[0] - below[-1]
+        row[(e > top) | (e < bottom)] = -1
+        return row
+
+    def row_of_ring(self, ring: np.ndarray) -> np.ndarray:
+        """Row index (0 = highest beam) of a ring id (0 = lowest beam)."""
+        return (self.n_beams - 1 - np.asarray(ring)).astype(np.int64)
 
     def azimuths_rad(self) -> np.ndarray:
         """Column azimuths, radians, starting at +pi and turning clockwise seen from above (as KITTI)."""
@@ -92,13 +147,15 @@ def _uniform(top: float, bottom: float, n: int) -> tuple[float, ...]:
 
 
 def _builtin() -> dict[str, Sensor]:
-    hdl32 = _uniform(10.67, -30.67, 32)
     sensors = [
         Sensor(name="hdl64e", elevation_deg=tuple(_HDL64E), n_azimuth=2048, max_range=120.0,
                description="Velodyne HDL-64E (KITTI), 64e_utexas calibration as stand-in"),
-        Sensor(name="hdl32e", elevation_deg=hdl32, n_azimuth=1084, max_range=100.0, mount_height=1.84,
+        Sensor(name="hdl32e", elevation_deg=tuple(_HDL32E), n_azimuth=1084, max_range=100.0, mount_height=1.84,
                description="Velodyne HDL-32E (nuScenes LIDAR_TOP), 32db.yaml, 1084 firings/rev"),
-        Sensor(name="vlp16", elevation_deg=_uniform(15.0, -15.0, 16), n_azimuth=1800, max_range=100.0,
+        Sensor(name="nuscenes-top", elevation_deg=tuple(reversed(_NUSCENES_BOTTOM_UP)), n_azimuth=1084,
+               max_range=100.0, mount_height=1.84,
+               description="nuScenes LIDAR_TOP (HDL-32E), per-ring medians measured on a real sweep"),
+        Sensor(name="vlp16", elevation_deg=tuple(float(v) for v in _VLP16), n_azimuth=1800, max_range=100.0,
                description="Velodyne VLP-16 (VLP16db.yaml), 0.2 deg azimuth"),
         Sensor(name="vlp32c", elevation_deg=tuple(float(v) for v in reversed(_VLP32C_BOTTOM_UP)),
                n_azimuth=1800, max_range=200.0, description="Velodyne VLP-32C (VeloView-VLP-32C.yaml)"),
@@ -108,12 +165,16 @@ def _builtin() -> dict[str, Sensor]:
                description="Ouster OS1-128 rev6/7, uniform over the 45 deg datasheet span"),
         Sensor(name="kitti64-32", elevation_deg=tuple(_HDL64E[::2]), n_azimuth=2048, max_range=120.0,
                description="KITTI HDL-64E with every second beam kept (the 64 -> 32 row subsampling)"),
+        Sensor(name="carla-default", elevation_deg=_uniform(10.0, -30.0, 32), n_azimuth=175, min_range=0.0,
+               max_range=10.0, description="CARLA sensor.lidar.ray_cast defaults (32 uniform beams, 10 m)"),
     ]
     return {s.name: s for s in sensors}
 
 
 SENSORS: dict[str, Sensor] = _builtin()
-ALIASES: dict[str, str] = {"64beam": "hdl64e", "32beam": "hdl32e", "16beam": "vlp16"}
+ALIASES: dict[str, str] = {
+    "64beam": "hdl64e", "32beam": "hdl32e", "16beam": "vlp16", "kitti64->32": "kitti64-32", "nuscenes": "nuscenes-top",
+}
 
 
 def sensor_names() -> list[str]:

@@ -18,6 +18,7 @@ def register(app: typer.Typer) -> None:
         [bold green]Examples:[/]
           $ lidpm-data sensors
           $ lidpm-data sensors 32beam
+          $ lidpm-data sensors my_lidar.yaml
         """
         from rich.table import Table
 
@@ -27,11 +28,15 @@ def register(app: typer.Typer) -> None:
             s = get_sensor(show)
             console.print_json(s.model_dump_json())
             return
-        table = Table(title="sensors")
-        for col in ("name", "aliases", "beams", "elevation top..bottom (deg)", "azimuth steps", "range (m)", "about"):
+        table = Table(title="sensors (custom: a .yaml/.json file with these fields; see `lidpm-data sensors NAME`)")
+        cols = ("name", "aliases", "beams", "elevation top..bottom (deg)", "mean gap (deg)", "azimuth steps",
+                "range (m)", "mount (m)", "about")
+        for col in cols:
             table.add_column(col)
         for name, s in SENSORS.items():
             aliases = ", ".join(a for a, t in ALIASES.items() if t == name)
+            gap = (s.elevation_deg[0] - s.elevation_deg[-1]) / max(s.n_beams - 1, 1)
             table.add_row(name, aliases, str(s.n_beams), f"{s.elevation_deg[0]:+.2f} .. {s.elevation_deg[-1]:+.2f}",
-                          str(s.n_azimuth), f"{s.min_range:g}-{s.max_range:g}", s.description)
+                          f"{gap:.3f}", f"{s.n_azimuth} ({s.azimuth_step_deg:.3f} deg)",
+                          f"{s.min_range:g}-{s.max_range:g}", f"{s.mount_height:g}", s.description)
         console.print(table)
