@@ -14,3 +14,13 @@ def shared_data() -> Path:
     if not SHARED_DATA.is_dir():
         pytest.skip("../shared/data is not present")
     return SHARED_DATA
+
+
+@pytest.fixture(scope="session")
+def synth_world(tmp_path_factory) -> Path:
+    """A small synthetic SemanticKITTI root (sequence 00, 8 scans, 512 columns); see lidpm_data.synth.
+    Read-only for tests: use ``synth_world / "sequences" / "00"`` and ``load_truth`` on it."""
+    from lidpm_data.synth import SynthConfig, generate_world
+
+    return generate_world(tmp_path_factory.mktemp("synth_world"),
+                          SynthConfig(sequences=["00"], n_scans=8, n_azimuth=512, seed=0))
