@@ -466,8 +466,12 @@ def ground_truth_for_scan(map_points: np.ndarray, pose: np.ndarray, raw_scan_xyz
     return local[viewpoint_mask(scan, local)]
 
 
+def crop_prediction(pred: np.ndarray, max_range: float = MAX_RANGE) -> np.ndarray:
+    """A prediction as float64 (N, 3) (as LiDiff reads its .ply files), cropped to ``d < max_range``."""
+    return crop_range(_xyz(pred, "pred"), max_range)
+
+
 def protocol_pair(map_points: np.ndarray, pose: np.ndarray, raw_scan_xyz: np.ndarray, pred: np.ndarray,
                   max_range: float = MAX_RANGE) -> tuple[np.ndarray, np.ndarray]:
     """``(prediction cropped to d < max_range, GT)`` for one scan, both float64 (N, 3) in the scan frame."""
-    pred64 = _xyz(pred, "pred")
-    return crop_range(pred64, max_range), ground_truth_for_scan(map_points, pose, raw_scan_xyz, max_range)
+    return crop_prediction(pred, max_range), ground_truth_for_scan(map_points, pose, raw_scan_xyz, max_range)

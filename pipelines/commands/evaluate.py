@@ -1,0 +1,155 @@
+"""``lidpm-data evaluate``: LiDiff's completion metrics for two point clouds, or a report for a run in a store."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import typer
+
+from ._common import console, user_errors
+
+
+def _read_points(path: Path, max_range: float | None):
+    from lidpm_data.errors import DataError
+    from lidpm_data.metrics import crop_prediction
+    from lidpm_data.pointio import read_cloud
+
+    xyz = read_cloud(path).xyz
+    if max_range is not None:
+        xyz = crop_prediction(xyz, max_range)
+    if len(xyz) == 0:
+        where = f" within {max_range:g} m" if max_range is not None else ""
+        raise DataError(path, f"no points{where}; the metrics need a non-empty cloud")
+    return xyz
+
+
+def _evaluate_files(pred: Path, gt: Path, max_range: float | None, as_json: bool) -> None:
+    from rich.table import Table
+
+    from lidpm_data.metrics import evaluate_pair
+    from pipelines.report import format_value, jsonable, metric_unit
+
+    p, g = _read_points(pred, max_range), _read_points(gt, max_range)
+    result = evaluate_pair(p, g)
+    if as_json:
+        typer.echo(json.dumps(jsonable(result), allow_nan=False))
+        return
+    table = Table(title=f"{pred.name} vs {gt.name}  ({len(p):,} vs {len(g):,} points)")
+    for col in ("metric", "value", "unit"):
+        table.add_column(col)
+    for k, v in result.items():
+        table.add_row(k, format_value(k, v), metric_unit(k))
+    console.print(table)
+
+
+def _evaluate_store(store: Path, run: str, baselines: list[str], out: Path | None, max_range: float,
+                    max_images: int, n_scans: int | None, as_json: bool) -> None:
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+    from rich.table import Table
+
+    from lidpm_data.errors import DataError
+    from pipelines import __version__
+    from pipelines.report import (
+        MODEL,
+        EvaluateConfig,
+        atomic_dir,
+        comparison_rows,
+        jsonable,
+        pick_image_scans,
+        run_evaluation,
+        store_cases,
+        write_report,
+    )
+
+    try:
+        from lidpm_data.store import open_store
+    except ImportError:
+        raise DataError(store, "this lidpm build cannot read stores (lidpm_data.store is missing)") from None
+    st = open_store(store)
+    keys = list(st.run_keys(run))
+    if not keys:
+        raise DataError(store, f"run {run!r} holds no completed scans")
+    if n_scans is not None:
+        keys = keys[:n_scans]
+    out = Path(out) if out is not None else Path(f"eval_{run}")
+    methods = [MODEL, *baselines]
+    config = EvaluateConfig(version=__version__, store=str(store), run=run, baselines=baselines,
+                            max_range=max_range, max_images=max_images)
+    picks = pick_image_scans(len(keys), max_images)
+    columns = (TextColumn("scoring"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn())
+    with Progress(*columns, console=console, transient=True) as progress, atomic_dir(out) as tmp:
+        task = progress.add_task("scans", total=len(keys))
+        ev = run_evaluation(store_cases(st, run, keys, baselines, max_range), methods, tmp / "images", picks,
+                            on_scan=lambda _i, _r: progress.advance(task))
+        write_report(ev, tmp, config)
+    summary = ev.summary()
+    if as_json:
+        typer.echo(json.dumps(jsonable(summary), allow_nan=False))
+        return
+    header = ["metric", "unit", *methods] + ([f"{methods[0]} - {methods[1]}", "better"] if len(methods) > 1 else [])
+    table = Table(title=f"run {run}: {len(keys)} scans")
+    for col in header:
+        table.add_column(col)
+    for row in comparison_rows(summary):
+        table.add_row(*row)
+    console.print(table)
+    console.print(f"[green]report[/]: {out / 'report.md'} (also scans.csv, dataset.csv, metrics.json, "
+                  f"summary.png, images/)")
+
+
+def register(app: typer.Typer) -> None:
+    @app.command("evaluate")
+    @user_errors
+    def evaluate_cmd(
+        source: Path = typer.Argument(..., help="A predicted point cloud (.ply/.pcd/.bin/.npy), or a lidpm store "
+                                                "together with --run."),
+        gt: Path = typer.Argument(None, help="[Optional] the ground-truth point cloud (file mode)."),
+        run: str = typer.Option(None, "--run", "-r", help="[Optional] store mode: the completion run to score."),
+        baseline: list[str] = typer.Option([], "--baseline", "-b",
+                                           help="[Optional] store mode: also score a baseline; 'input' = the 18K "
+                                                "input scan repeated 10x."),
+        out: Path = typer.Option(None, "--out", "-o", help="[Optional] store mode: report folder "
+                                                           "(default ./eval_<run>; replaced when it exists)."),
+        as_json: bool = typer.Option(False, "--json", help="Print one JSON object instead of a table."),
+        max_range: float = typer.Option(None, "--max-range", min=0.0,
+                                        help="[Optional] crop to points closer than this (m). File mode: no crop "
+                                             "unless given; store mode: 50 (the protocol)."),
+        images: int = typer.Option(50, "--images", help="Store mode: BEV pictures for at most this many scans, "
+                                                        "evenly spaced (0 none, -1 all).",
+                                   rich_help_panel="Additional Options"),
+        n_scans: int = typer.Option(None, "--n-scans", "-n", min=1, help="[Optional] store mode: only the first N "
+                                                                          "scans of the run.",
+                                    rich_help_panel="Additional Options"),
+    ) -> None:
+        """Score a completion with LiDiff's metrics (after its IoU fix): Chamfer distance, JSD 3D and BEV, voxel
+        IoU at 0.5/0.2/0.1 m, precision/recall/F-score (AUC over 5-10 cm).
+
+        File mode compares PRED with GT as given (scan frame, metres). Store mode applies LiDiff's protocol to every
+        scan of a run (GT cut from the sequence map) and writes a report: report.md, scans.csv, dataset.csv,
+        metrics.json, summary.png and BEV pictures. IoU is a fraction in JSON/CSV and x100 in tables.
+
+        [bold green]Examples:[/]
+          $ lidpm-data evaluate completed/000123.ply gt/000123.ply
+          $ lidpm-data evaluate pred.npy gt.npy --json
+          $ lidpm-data evaluate kitti.zarr --run lidpm_tiny --baseline input --out reports/tiny
+        """
+        if run is None:
+            if gt is None:
+                raise typer.BadParameter("give PRED and GT point-cloud files, or a store with --run NAME",
+                                         param_hint="'GT'")
+            if baseline or out is not None or n_scans is not None:
+                raise typer.BadParameter("--baseline, --out and --n-scans need store mode (--run NAME)")
+            _evaluate_files(source, gt, max_range, as_json)
+            return
+        if gt is not None:
+            raise typer.BadParameter("store mode (--run) takes one path, the store", param_hint="'GT'")
+        from pipelines.report import BASELINES
+
+        unknown = [b for b in baseline if b not in BASELINES]
+        if unknown:
+            raise typer.BadParameter(f"unknown baseline {', '.join(unknown)}; choose from: {', '.join(BASELINES)}",
+                                     param_hint="'--baseline'")
+        baselines = list(dict.fromkeys(baseline))
+        _evaluate_store(source, run, baselines, out, 50.0 if max_range is None else max_range, images, n_scans,
+                        as_json)

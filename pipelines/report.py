@@ -1,0 +1,434 @@
+"""Evaluation reports of a completion run: per-scan and dataset metrics as markdown, CSV and JSON, with pictures.
+
+The numbers come from :mod:`lidpm_data.metrics`; this module iterates scans, accumulates, draws and writes:
+
+- :class:`ScanCase` — one scan to score: its GT and one prediction per method (``model``, baselines such as
+  ``input``), already put through the protocol (see :func:`store_cases` for a store).
+- :func:`run_evaluation` — scores every case (every method against the same GT), draws the BEV pictures of the
+  chosen scans, returns an :class:`Evaluation`.
+- :func:`write_report` — ``report.md``, ``scans.csv``, ``dataset.csv``, ``metrics.json``, ``summary.png`` and
+  ``config.json`` in a folder; :func:`atomic_dir` makes the folder appear only when everything is written.
+
+Matplotlib runs through the Agg canvas (no pyplot, no display) and is imported inside the drawing functions.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import json
+import math
+import os
+import shutil
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
+from dataclasses import dataclass, field
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict
+
+from lidpm_data import metrics as M
+
+MODEL = "model"
+"""Method name of the completion run in every table."""
+BASELINES = ("input",)
+"""Known baselines. ``input``: the 18K conditioning scan repeated K = 10 times, scored like the model."""
+K_DUPLICATION = 10
+"""LiDiff/LiDPM repeat the 18K scan 10 times to build the 180K start cloud."""
+
+LOWER_IS_BETTER = {"cd", "jsd_3d", "jsd_bev"}
+TITLES = {"cd": "CD", "jsd_3d": "JSD 3D", "jsd_bev": "JSD BEV", "iou_0.5": "IoU 0.5", "iou_0.2": "IoU 0.2",
+          "iou_0.1": "IoU 0.1", "precision": "Precision", "recall": "Recall", "fscore": "F-score"}
+MAX_MARKDOWN_ROWS = 500
+"""Beyond this many per-scan rows the markdown report points to ``scans.csv``."""
+
+
+class EvaluateConfig(BaseModel):
+    """What an evaluation report was made from; saved as ``config.json`` beside the report."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    kind: Literal["lidpm-evaluate"] = "lidpm-evaluate"
+    version: str
+    store: str
+    run: str
+    baselines: list[str] = []
+    max_range: float = M.MAX_RANGE
+    max_images: int = 50
+    n_scans: int = 0
+    created: str = ""
+
+
+def format_value(key: str, value: float | None) -> str:
+    """Human formatting of one metric; IoU is shown x100 like the papers."""
+    if value is None or not np.isfinite(value):
+        return "nan"
+    if key.startswith("iou_"):
+        return f"{100 * value:.2f}"
+    if key in ("precision", "recall", "fscore"):
+        return f"{value:.2f}"
+    return f"{value:.4f}"
+
+
+def metric_unit(key: str) -> str:
+    if key.startswith("iou_"):
+        return "% (fraction x100)"
+    return {"cd": "m", "jsd_3d": "JS distance", "jsd_bev": "JS distance"}.get(key, "%")
+
+
+def better(key: str, a: float, b: float) -> bool:
+    """Whether value ``a`` is strictly better than ``b`` for metric ``key``."""
+    if not (np.isfinite(a) and np.isfinite(b)):
+        return False
+    return a < b if key in LOWER_IS_BETTER else a > b
+
+
+def jsonable(obj: Any) -> Any:
+    """Plain JSON types; non-finite floats become null (strict JSON)."""
+    if isinstance(obj, Mapping):
+        return {str(k): jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [jsonable(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return jsonable(obj.tolist())
+    if isinstance(obj, (np.integer,)):
+        return int(obj)
+    if isinstance(obj, (float, np.floating)):
+        return float(obj) if math.isfinite(obj) else None
+    return obj
+
+
+# ------------------------------------------------------------------------------------------------------ scoring
+
+
+@dataclass
+class ScanCase:
+    """One scan to score: GT and predictions (method -> (N, 3)) in the scan frame, after the protocol."""
+
+    seq: str
+    index: int
+    gt: np.ndarray
+    predictions: dict[str, np.ndarray]
+
+    @property
+    def name(self) -> str:
+        return f"{self.seq}/{self.index:06d}"
+
+
+@dataclass
+class ScanRecord:
+    seq: str
+    index: int
+    results: dict[str, M.ScanMetrics]
+    image: str | None = None  # path relative to the report folder
+
+
+@dataclass
+class Evaluation:
+    """Per-scan records and one accumulator per method."""
+
+    methods: list[str]
+    records: list[ScanRecord] = field(default_factory=list)
+    accumulators: dict[str, M.MetricsAccumulator] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        for m in self.methods:
+            self.accumulators.setdefault(m, M.MetricsAccumulator())
+
+    def summary(self) -> dict[str, dict]:
+        return {m: self.accumulators[m].summary() for m in self.methods}
+
+
+def pick_image_scans(n_scans: int, max_images: int) -> set[int]:
+    """Positions of the scans that get pictures: all if ``max_images < 0`` or ``>= n_scans``, else evenly spaced."""
+    if max_images == 0 or n_scans == 0:
+        return set()
+    if max_images < 0 or max_images >= n_scans:
+        return set(range(n_scans))
+    return {int(i) for i in np.unique(np.linspace(0, n_scans - 1, max_images).round().astype(int))}
+
+
+def run_evaluation(cases: Iterable[ScanCase], methods: Sequence[str], image_dir: Path | None = None,
+                   image_scans: set[int] | None = None,
+                   on_scan: Callable[[int, ScanRecord], None] | None = None) -> Evaluation:
+    """Score every case with every method; draw ``image_dir/<seq>_<index>.png`` for positions in ``image_scans``."""
+    ev = Evaluation(list(methods))
+    for pos, case in enumerate(cases):
+        missing = [m for m in ev.methods if m not in case.predictions]
+        if missing:
+            raise ValueError(f"scan {case.name}: no prediction for {', '.join(missing)}")
+        results = {m: ev.accumulators[m].update(case.predictions[m], case.gt) for m in ev.methods}
+        rec = ScanRecord(case.seq, case.index, results)
+        if image_dir is not None and image_scans is not None and pos in image_scans:
+            image_dir.mkdir(parents=True, exist_ok=True)
+            path = image_dir / f"{case.seq}_{case.index:06d}.png"
+            draw_scan(case, results, path)
+            rec.image = f"{image_dir.name}/{path.name}"
+        ev.records.append(rec)
+        if on_scan is not None:
+            on_scan(pos, rec)
+    return ev
+
+
+def store_cases(st: Any, run: str, keys: Sequence[tuple[str, int]], baselines: Sequence[str] = (),
+                max_range: float = M.MAX_RANGE) -> Iterator[ScanCase]:
+    """Cases of a completion run in a store, under LiDiff's protocol.
+
+    ``st`` needs ``read_map(seq) -> (points, labels)``, ``pose(seq, i) -> 4x4``, ``read_raw(seq, i) -> ((N, 4),
+    labels)``, ``read_run(run, seq, i) -> (K, 3)`` and, for the ``input`` baseline, ``read_samples(seq, i)['scan']``.
+    GT per scan: :func:`lidpm_data.metrics.ground_truth_for_scan`; every prediction cropped to ``d < max_range``.
+    The sequence map is read once per sequence.
+    """
+    unknown = sorted(set(baselines) - set(BASELINES))
+    if unknown:
+        raise ValueError(f"unknown baseline(s) {', '.join(unknown)}; known: {', '.join(BASELINES)}")
+    cur_seq, cur_map = None, None
+    for seq, i in keys:
+        if seq != cur_seq:
+            cur_seq, cur_map = seq, np.asarray(st.read_map(seq)[0])
+        raw, _ = st.read_raw(seq, i)
+        gt = M.ground_truth_for_scan(cur_map, st.pose(seq, i), np.asarray(raw)[:, :3], max_range)
+        preds = {MODEL: M.crop_prediction(st.read_run(run, seq, i), max_range)}
+        if "input" in baselines:
+            scan = np.asarray(st.read_samples(seq, i)["scan"])[:, :3]
+            preds["input"] = M.crop_prediction(np.tile(scan, (K_DUPLICATION, 1)), max_range)
+        yield ScanCase(seq, int(i), gt, preds)
+
+
+# ------------------------------------------------------------------------------------------------------ drawing
+
+
+def _bev_counts(points: np.ndarray) -> np.ndarray:
+    """(200, 200) occupied 0.5 m voxels per column (the BEV-JSD histogram), indexed [ix, iy]."""
+    return M.SparseHistogram.of(points, M.JSD_VOXEL).bev().to_dense(bev=True)
+
+
+def draw_scan(case: ScanCase, results: Mapping[str, M.ScanMetrics], path: Path, dpi: int = 80) -> Path:
+    """One PNG: GT BEV, then per method its prediction BEV and an error map (TP grey, FP red, FN blue)."""
+    from matplotlib.colors import LogNorm
+    from matplotlib.figure import Figure
+
+    R = M.MAX_RANGE
+    extent = (-R, R, -R, R)
+    gt_bev = _bev_counts(case.gt)
+    vmax = max(1.0, float(gt_bev.max()))
+    panels = [("GT", gt_bev, None)]
+    for m, r in results.items():
+        bev = _bev_counts(case.predictions[m])
+        vmax = max(vmax, float(bev.max()))
+        panels.append((f"{m}: prediction", bev, None))
+        g, p = gt_bev > 0, bev > 0
+        err = np.ones((*g.shape, 3))
+        err[g & p] = (0.6, 0.6, 0.6)
+        err[~g & p] = (0.85, 0.1, 0.1)
+        err[g & ~p] = (0.1, 0.3, 0.9)
+        met = r.metrics()
+        panels.append((f"{m}: error  CD {format_value('cd', met['cd'])} m, "
+                       f"IoU0.5 {format_value('iou_0.5', met['iou_0.5'])}%", None, err))
+    fig = Figure(figsize=(3.6 * len(panels), 3.9))
+    axes = fig.subplots(1, len(panels), squeeze=False)[0]
+    norm = LogNorm(vmin=1, vmax=vmax)
+    for ax, (title, counts, rgb) in zip(axes, panels, strict=True):
+        if rgb is None:
+            img = np.ma.masked_equal(counts.T, 0)
+            ax.imshow(img, origin="lower", extent=extent, cmap="viridis", norm=norm, interpolation="nearest")
+        else:
+            ax.imshow(np.transpose(rgb, (1, 0, 2)), origin="lower", extent=extent, interpolation="nearest")
+        ax.plot(0, 0, marker="^", color="k", markersize=4)
+        ax.set_title(title, fontsize=8)
+        ax.set_xlabel("x (m)", fontsize=7)
+        ax.tick_params(labelsize=6)
+    axes[0].set_ylabel("y (m)", fontsize=7)
+    fig.suptitle(f"scan {case.name}: occupied 0.5 m voxels per column (BEV)", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=dpi)
+    return path
+
+
+def draw_summary(ev: Evaluation, path: Path, dpi: int = 90) -> Path:
+    """Dataset bars per method, per-scan Chamfer distance and the mean precision / recall / F-score curves."""
+    from matplotlib.figure import Figure
+
+    summ = ev.summary()
+    fig = Figure(figsize=(12, 8))
+    (a1, a2), (a3, a4) = fig.subplots(2, 2)
+    width = 0.8 / max(1, len(ev.methods))
+    pct_keys = ["iou_0.5", "iou_0.2", "iou_0.1", "precision", "recall", "fscore"]
+    low_keys = ["cd", "jsd_3d", "jsd_bev"]
+    for j, m in enumerate(ev.methods):
+        s = summ[m]
+        vals = [100 * s[k] if k.startswith("iou_") else s[k] for k in pct_keys]
+        a1.bar(np.arange(len(pct_keys)) + j * width, np.nan_to_num(vals), width, label=m)
+        a2.bar(np.arange(len(low_keys)) + j * width, np.nan_to_num([s[k] for k in low_keys]), width, label=m)
+        cds = [r.results[m].cd for r in ev.records]
+        a3.plot(np.arange(len(cds)), cds, marker="." if len(cds) < 50 else None, lw=1, label=m)
+        curves = ev.accumulators[m].mean_curves()
+        for c, style, name in zip(curves, ("-", "--", ":"), ("P", "R", "F"), strict=True):
+            a4.plot(M.PR_THRESHOLDS * 100, c, style, label=f"{m} {name}")
+    a1.set_xticks(np.arange(len(pct_keys)) + width * (len(ev.methods) - 1) / 2, [TITLES[k] for k in pct_keys])
+    a1.set_ylabel("% (higher is better)")
+    a1.set_title("IoU (global over scans) and P/R/F (Simpson AUC)")
+    a2.set_xticks(np.arange(len(low_keys)) + width * (len(ev.methods) - 1) / 2,
+                  ["CD (m)", "JSD 3D", "JSD BEV"])
+    a2.set_title("lower is better")
+    a3.set_xlabel("scan (position in run)")
+    a3.set_ylabel("Chamfer distance (m)")
+    a3.set_title("per-scan Chamfer distance")
+    a4.set_xlabel("threshold tau (cm)")
+    a4.set_ylabel("%")
+    a4.set_title("precision / recall / F-score, mean over scans")
+    for ax in (a1, a2, a3, a4):
+        ax.legend(fontsize=7)
+        ax.grid(alpha=0.3)
+    fig.suptitle(f"{len(ev.records)} scans", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=dpi)
+    return path
+
+
+# ------------------------------------------------------------------------------------------------------ writing
+
+
+@contextlib.contextmanager
+def atomic_dir(out: Path) -> Iterator[Path]:
+    """Yield a temporary sibling folder; on success it replaces ``out`` (nothing half-written is left behind)."""
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(f".{out.name}.partial{os.getpid()}")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir()
+    try:
+        yield tmp
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    old = out.with_name(f".{out.name}.old{os.getpid()}")
+    if out.exists():
+        os.replace(out, old)
+    os.replace(tmp, out)
+    shutil.rmtree(old, ignore_errors=True)
+
+
+def _scan_rows(ev: Evaluation) -> list[dict[str, Any]]:
+    rows = []
+    for rec in ev.records:
+        for m, r in rec.results.items():
+            rows.append({"seq": rec.seq, "index": rec.index, "method": m, **r.row()})
+    return rows
+
+
+def _write_csv(path: Path, rows: list[dict[str, Any]]) -> None:
+    fields: list[str] = []
+    for row in rows:
+        fields += [k for k in row if k not in fields]
+    with open(path, "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=fields)
+        w.writeheader()
+        for row in rows:
+            w.writerow({k: (repr(float(v)) if isinstance(v, (float, np.floating)) else v) for k, v in row.items()})
+
+
+def comparison_rows(summary: Mapping[str, Mapping[str, float]]) -> list[list[str]]:
+    """Rows ``[metric, unit, value per method..., (delta, better)]``; the delta is model minus first baseline."""
+    methods = list(summary)
+    rows = []
+    for k in M.METRIC_KEYS:
+        row = [TITLES[k], metric_unit(k), *(format_value(k, summary[m][k]) for m in methods)]
+        if len(methods) > 1:
+            a, b = float(summary[methods[0]][k]), float(summary[methods[1]][k])
+            scale = 100 if k.startswith("iou_") else 1
+            row.append(f"{scale * (a - b):+.4g}" if np.isfinite(a - b) else "nan")
+            row.append(methods[0] if better(k, a, b) else methods[1] if better(k, b, a) else "tie")
+        rows.append(row)
+    return rows
+
+
+def _md_table(header: list[str], rows: list[list[str]]) -> str:
+    lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
+    lines += ["| " + " | ".join(r) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def write_report(ev: Evaluation, out_dir: Path, config: EvaluateConfig) -> dict[str, Path]:
+    """Write the report files into ``out_dir``; returns their paths by kind."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    summ = ev.summary()
+    config = config.model_copy(update={"n_scans": len(ev.records),
+                                       "created": config.created or datetime.now(timezone.utc).isoformat()})
+    paths = {k: out_dir / n for k, n in (("markdown", "report.md"), ("scans_csv", "scans.csv"),
+                                         ("dataset_csv", "dataset.csv"), ("json", "metrics.json"),
+                                         ("summary_png", "summary.png"), ("config", "config.json"))}
+    paths["config"].write_text(config.model_dump_json(indent=2) + "\n")
+    scan_rows = _scan_rows(ev)
+    _write_csv(paths["scans_csv"], scan_rows)
+    ds_rows = []
+    for m, s in summ.items():
+        row = {"method": m, **{k: v for k, v in s.items() if k != "counts"}}
+        for v, c in s["counts"].items():
+            row.update({f"tp_{v}": c["tp"], f"fp_{v}": c["fp"], f"fn_{v}": c["fn"]})
+        ds_rows.append(row)
+    _write_csv(paths["dataset_csv"], ds_rows)
+    doc = {"run": config.run, "config": config.model_dump(), "metric_keys": list(M.METRIC_KEYS),
+           "units": {k: metric_unit(k) if not k.startswith("iou_") else "fraction" for k in M.METRIC_KEYS},
+           "dataset": summ,
+           "scans": [{"seq": r.seq, "index": r.index, "image": r.image,
+                      **{m: res.row() for m, res in r.results.items()}} for r in ev.records]}
+    paths["json"].write_text(json.dumps(jsonable(doc), indent=1, allow_nan=False) + "\n")
+    draw_summary(ev, paths["summary_png"])
+    paths["markdown"].write_text(_markdown(ev, summ, config))
+    return paths
+
+
+def _markdown(ev: Evaluation, summ: Mapping[str, Mapping], config: EvaluateConfig) -> str:
+    methods = ev.methods
+    header = ["metric", "unit", *methods]
+    if len(methods) > 1:
+        header += [f"{methods[0]} - {methods[1]}", "better"]
+    parts = [
+        f"# Evaluation of run `{config.run}`",
+        "",
+        f"- store: `{config.store}`",
+        f"- scans: {len(ev.records)}; methods: {', '.join(methods)}; lidpm {config.version}; {config.created}",
+        f"- protocol (LiDiff `eval_path.py`): GT = map within {config.max_range:g} m of the pose, in the scan frame, "
+        f"{M.GT_Z_MIN:g} < z < {M.GT_Z_MAX:g}, inside the {M.VIEWPOINT_VOXEL:g} m viewpoint voxels of the raw "
+        f"scan (d < {config.max_range:g}); predictions cropped to d < {config.max_range:g} m.",
+    ]
+    if "input" in methods:
+        parts.append(f"- baseline `input`: the 18K conditioning scan repeated {K_DUPLICATION}x, scored the same way "
+                     "(duplicates change none of the metrics; it is what the model starts from).")
+    parts += [
+        "- CD: mean over scans (std below); JSD: mean over scans of the JS distance (natural log) of 0.5 m "
+        "histograms; IoU: global TP/(TP+FP+FN) over all scans (shown x100); P/R/F: Simpson AUC over "
+        "tau = 5..10 cm of the curves averaged over scans.",
+        "",
+        "## Dataset metrics",
+        "",
+        _md_table(header, comparison_rows(summ)),
+        "",
+        "CD std (m): " + ", ".join(f"{m} {format_value('cd', summ[m]['cd_std'])}" for m in methods)
+        + "; scans with undefined CD/JSD/P/R/F (empty prediction or GT): "
+        + ", ".join(f"{m} {summ[m]['n_undefined']}" for m in methods),
+        "",
+        "![summary](summary.png)",
+        "",
+        "## Per-scan metrics",
+        "",
+    ]
+    rows = []
+    for rec in ev.records[:MAX_MARKDOWN_ROWS]:
+        for m, r in rec.results.items():
+            met = r.metrics()
+            rows.append([rec.seq, f"{rec.index:06d}", m, str(r.n_pred), str(r.n_gt),
+                         *(format_value(k, met[k]) for k in M.METRIC_KEYS)])
+    parts.append(_md_table(["seq", "scan", "method", "points", "GT points", *(TITLES[k] for k in M.METRIC_KEYS)],
+                           rows))
+    if len(ev.records) > MAX_MARKDOWN_ROWS:
+        parts.append(f"\n(first {MAX_MARKDOWN_ROWS} of {len(ev.records)} scans; all of them in `scans.csv`)")
+    imaged = [r for r in ev.records if r.image]
+    if imaged:
+        parts += ["", "## Pictures (BEV: GT, prediction, error per method; grey TP, red FP, blue FN)", ""]
+        parts += [f"### {r.seq}/{r.index:06d}\n\n![{r.seq}/{r.index:06d}]({r.image})\n" for r in imaged]
+    return "\n".join(parts) + "\n"

@@ -1,0 +1,240 @@
+"""``lidpm-data evaluate``: file mode (--json keys and values, bad input), the report writer and the store wiring."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from lidpm_data import metrics as M
+from lidpm_data.pointio import write_cloud
+from pipelines import report as R
+from pipelines.cli import app
+
+runner = CliRunner()
+
+
+def scene(rng: np.random.Generator, n: int) -> np.ndarray:
+    """A street-like cloud: a ground plane and two walls, within 45 m."""
+    g = np.c_[rng.uniform(-45, 45, (n, 2)), rng.normal(-1.7, 0.02, n)]
+    w1 = np.c_[rng.uniform(-45, 45, n // 3), np.full(n // 3, 8.0), rng.uniform(-1.7, 3, n // 3)]
+    w2 = np.c_[rng.uniform(-45, 45, n // 3), np.full(n // 3, -9.0), rng.uniform(-1.7, 3, n // 3)]
+    return np.concatenate([g, w1, w2]).astype(np.float32)
+
+
+@pytest.fixture
+def clouds(tmp_path):
+    rng = np.random.default_rng(7)
+    gt = scene(rng, 6000)
+    pred = gt[::2] + rng.normal(0, 0.04, (len(gt[::2]), 3)).astype(np.float32)
+    write_cloud(tmp_path / "gt.ply", gt)
+    np.save(tmp_path / "pred.npy", pred)
+    return tmp_path / "pred.npy", tmp_path / "gt.ply", pred, gt
+
+
+def test_help_lists_evaluate():
+    res = runner.invoke(app, ["evaluate", "--help"])
+    assert res.exit_code == 0
+    assert "Examples" in res.output and "--baseline" in res.output
+
+
+def test_json_keys_and_values(clouds):
+    pred_path, gt_path, pred, gt = clouds
+    res = runner.invoke(app, ["evaluate", str(pred_path), str(gt_path), "--json"])
+    assert res.exit_code == 0, res.output
+    out = json.loads(res.stdout)
+    assert list(out) == list(M.METRIC_KEYS)
+    ref = M.evaluate_pair(pred, gt)  # the .ply stores float32 like the array
+    for k in M.METRIC_KEYS:
+        assert out[k] == pytest.approx(ref[k], rel=1e-12), k
+    assert 0 < out["cd"] < 0.5 and 0 < out["iou_0.5"] < 1 and 0 < out["fscore"] < 100
+
+
+def test_identical_files_json(clouds):
+    _, gt_path, _, _ = clouds
+    out = json.loads(runner.invoke(app, ["evaluate", str(gt_path), str(gt_path), "--json"]).stdout)
+    assert out["cd"] == 0.0 and out["jsd_3d"] == pytest.approx(0, abs=1e-7)
+    assert out["iou_0.1"] == pytest.approx(1.0) and out["fscore"] == pytest.approx(100.0)
+
+
+def test_table_output(clouds):
+    pred_path, gt_path, _, _ = clouds
+    res = runner.invoke(app, ["evaluate", str(pred_path), str(gt_path)])
+    assert res.exit_code == 0, res.output
+    for k in M.METRIC_KEYS:
+        assert k in res.output
+
+
+def test_max_range_crop(clouds, tmp_path):
+    pred_path, gt_path, pred, gt = clouds
+    res = runner.invoke(app, ["evaluate", str(pred_path), str(gt_path), "--json", "--max-range", "20"])
+    out = json.loads(res.stdout)
+    ref = M.evaluate_pair(M.crop_prediction(pred, 20), M.crop_prediction(gt, 20))
+    assert out["cd"] == pytest.approx(ref["cd"], rel=1e-12)
+
+
+@pytest.mark.parametrize("bad", ["missing.ply", "broken.npy", "empty.npy", "wrong.txt"])
+def test_bad_input_exits_2_naming_the_file(clouds, tmp_path, bad):
+    _, gt_path, _, _ = clouds
+    if bad == "broken.npy":
+        (tmp_path / bad).write_bytes(b"not a numpy file")
+    if bad == "empty.npy":
+        np.save(tmp_path / bad, np.zeros((0, 3), np.float32))
+    if bad == "wrong.txt":
+        (tmp_path / bad).write_text("1 2 3\n")
+    res = runner.invoke(app, ["evaluate", str(tmp_path / bad), str(gt_path)])
+    assert res.exit_code == 2
+    assert bad in res.output and "Traceback" not in res.output
+
+
+def test_needs_gt_or_run(clouds):
+    pred_path, gt_path, _, _ = clouds
+    assert runner.invoke(app, ["evaluate", str(pred_path)]).exit_code == 2
+    res = runner.invoke(app, ["evaluate", str(pred_path), str(gt_path), "--baseline", "input"])
+    assert res.exit_code == 2
+
+
+# -------------------------------------------------------------------------------------------- report writer
+
+
+def fake_cases(rng: np.random.Generator, n: int) -> list[R.ScanCase]:
+    cases = []
+    for i in range(n):
+        gt = scene(rng, 3000).astype(np.float64)
+        model = gt[::2] + rng.normal(0, 0.05, (len(gt[::2]), 3))
+        scan = gt[rng.choice(len(gt), 300, replace=False)]
+        cases.append(R.ScanCase("08", i * 10, gt, {R.MODEL: model, "input": np.tile(scan, (10, 1))}))
+    return cases
+
+
+def is_png(path) -> bool:
+    data = path.read_bytes()
+    return len(data) > 1000 and data[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_report_writer_files(tmp_path):
+    rng = np.random.default_rng(3)
+    cases = fake_cases(rng, 3)
+    out = tmp_path / "report"
+    config = R.EvaluateConfig(version="test", store="fake", run="tiny", baselines=["input"], max_images=2)
+    with R.atomic_dir(out) as tmp:
+        ev = R.run_evaluation(cases, [R.MODEL, "input"], tmp / "images", R.pick_image_scans(3, 2))
+        paths = R.write_report(ev, tmp, config)
+        assert not out.exists()  # nothing visible before the end
+    assert out.is_dir() and not any(p.name.startswith(".") for p in tmp_path.iterdir())
+    for name in ("report.md", "scans.csv", "dataset.csv", "metrics.json", "summary.png", "config.json"):
+        assert (out / name).is_file(), name
+    assert {p.name for p in paths.values()} >= {"report.md", "summary.png"}
+    images = sorted((out / "images").glob("*.png"))
+    assert [p.name for p in images] == ["08_000000.png", "08_000020.png"]
+    assert all(is_png(p) for p in [*images, out / "summary.png"])
+    md = (out / "report.md").read_text()
+    assert "| CD |" in md and "input" in md and "images/08_000000.png" in md and "summary.png" in md
+    doc = json.loads((out / "metrics.json").read_text())
+    assert set(doc["dataset"]) == {"model", "input"} and len(doc["scans"]) == 3
+    # dataset numbers equal an accumulator fed the same pairs; per-scan rows equal evaluate_pair
+    acc = M.MetricsAccumulator()
+    for c in cases:
+        acc.update(c.predictions["model"], c.gt)
+    ref = acc.summary()
+    for k in M.METRIC_KEYS:
+        assert doc["dataset"]["model"][k] == pytest.approx(ref[k], rel=1e-12)
+    with open(out / "scans.csv") as fh:
+        rows = list(csv.DictReader(fh))
+    assert len(rows) == 6 and {r["method"] for r in rows} == {"model", "input"}
+    row = next(r for r in rows if r["method"] == "input" and r["index"] == "10")
+    m = M.evaluate_pair(cases[1].predictions["input"], cases[1].gt)
+    assert float(row["cd"]) == pytest.approx(m["cd"], rel=1e-12)
+    assert float(row["iou_0.2"]) == pytest.approx(m["iou_0.2"], rel=1e-12)
+    assert json.loads((out / "config.json").read_text())["n_scans"] == 3
+    # the model (dense, accurate) beats the sparse input on CD and IoU here, and the table says so
+    assert doc["dataset"]["model"]["cd"] < doc["dataset"]["input"]["cd"]
+    assert "| IoU 0.5 |" in md
+
+
+def test_atomic_dir_leaves_nothing_on_error(tmp_path):
+    out = tmp_path / "r"
+    with pytest.raises(RuntimeError), R.atomic_dir(out) as tmp:
+        (tmp / "x").write_text("1")
+        raise RuntimeError("boom")
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_pick_image_scans():
+    assert R.pick_image_scans(10, 0) == set()
+    assert R.pick_image_scans(10, -1) == set(range(10))
+    assert R.pick_image_scans(3, 50) == {0, 1, 2}
+    assert R.pick_image_scans(101, 5) == {0, 25, 50, 75, 100}
+
+
+# ----------------------------------------------------------------------------------------------- store wiring
+
+
+class FakeStore:
+    """The store API the evaluate command uses, built from arrays (one sequence, world = scan frame + offset)."""
+
+    def __init__(self, rng: np.random.Generator, n: int = 2):
+        self.offset = np.array([100.0, 20.0, 0.0])
+        self.gts = [scene(rng, 4000) for _ in range(n)]
+        self.map = np.concatenate(self.gts) + self.offset.astype(np.float32)
+        self.runs = {"tiny": [g[::3] + rng.normal(0, 0.05, (len(g[::3]), 3)).astype(np.float32) for g in self.gts]}
+
+    def run_keys(self, name):
+        return [("00", i) for i in range(len(self.runs.get(name, [])))]
+
+    def read_run(self, name, seq, i):
+        return self.runs[name][i]
+
+    def read_map(self, seq):
+        return self.map, np.zeros(len(self.map), np.uint32)
+
+    def pose(self, seq, i):
+        p = np.eye(4)
+        p[:3, 3] = self.offset
+        return p
+
+    def read_raw(self, seq, i):
+        xyz = self.gts[i][::5]
+        return np.c_[xyz, np.ones(len(xyz), np.float32)], np.zeros(len(xyz), np.uint32)
+
+    def read_samples(self, seq, i):
+        return {"scan": self.gts[i][::20]}
+
+
+def test_store_cases_follow_the_protocol():
+    st = FakeStore(np.random.default_rng(5))
+    cases = list(R.store_cases(st, "tiny", st.run_keys("tiny"), ["input"]))
+    assert [(c.seq, c.index) for c in cases] == [("00", 0), ("00", 1)]
+    for i, c in enumerate(cases):
+        raw = st.read_raw("00", i)[0][:, :3]
+        gt = M.ground_truth_for_scan(st.map, st.pose("00", i), raw)
+        np.testing.assert_array_equal(c.gt, gt)
+        np.testing.assert_array_equal(c.predictions["model"], M.crop_prediction(st.runs["tiny"][i]))
+        assert len(c.predictions["input"]) == 10 * len(M.crop_prediction(st.read_samples("00", i)["scan"]))
+    with pytest.raises(ValueError, match="unknown baseline"):
+        next(R.store_cases(st, "tiny", st.run_keys("tiny"), ["nonsense"]))
+
+
+def test_store_mode_cli(tmp_path, monkeypatch):
+    """The command end to end on the fake store (open_store patched in, whether or not lidpm_data.store exists)."""
+    import sys
+    import types
+
+    st = FakeStore(np.random.default_rng(6))
+    fake_mod = types.ModuleType("lidpm_data.store")
+    fake_mod.open_store = lambda path: st
+    monkeypatch.setitem(sys.modules, "lidpm_data.store", fake_mod)
+    out = tmp_path / "rep"
+    res = runner.invoke(app, ["evaluate", str(tmp_path / "store.zarr"), "--run", "tiny", "--baseline", "input",
+                              "--out", str(out), "--json"])
+    assert res.exit_code == 0, res.output
+    summ = json.loads(res.stdout)
+    assert set(summ) == {"model", "input"} and summ["model"]["n_scans"] == 2
+    assert is_png(out / "summary.png") and len(list((out / "images").glob("*.png"))) == 2
+    res = runner.invoke(app, ["evaluate", str(tmp_path / "store.zarr"), "--run", "nope"])
+    assert res.exit_code == 2 and "nope" in res.output
+    res = runner.invoke(app, ["evaluate", str(tmp_path / "store.zarr"), "--run", "tiny", "--baseline", "gt"])
+    assert res.exit_code == 2
