@@ -214,7 +214,7 @@ def _parked_cars(path, s_lo, s_hi, z_road, rng) -> tuple[list[LabelledMesh], int
     for side in (-1, 1):
         s = s_lo + rng.uniform(2, 6)
         while s < s_hi - 6:
-            if rng.random() < 0.3:  # an empty slot
+            if rng.random() < 0.4:  # an empty slot
                 s += rng.uniform(5, 9)
                 continue
             inst += 1
