@@ -134,13 +134,10 @@ def test_contains_moving_points_inside_their_boxes(seq, truth):
 
 
 def test_static_mesh_clear_of_moving_boxes(truth):
-    v, t = truth.vertices, truth.triangles
-    rng = np.random.default_rng(0)
-    area = 0.5 * np.linalg.norm(np.cross(v[t[:, 1]] - v[t[:, 0]], v[t[:, 2]] - v[t[:, 0]]), axis=1)
-    face = rng.choice(len(t), size=200_000, p=area / area.sum())
-    u = rng.random((len(face), 2))
-    u = np.where(u.sum(1, keepdims=True) > 1, 1 - u, u)
-    pts = v[t[face, 0]] + u[:, :1] * (v[t[face, 1]] - v[t[face, 0]]) + u[:, 1:] * (v[t[face, 2]] - v[t[face, 0]])
+    pts, lab = truth.sample_static(200_000)
+    assert set(np.unique(lab).tolist()) == STATIC_IDS
+    d, _ = _mesh_distance(truth.vertices, truth.triangles, pts)
+    assert np.quantile(d, 0.999) < 1e-4 and d.max() < 0.01  # on the mesh (open3d's float32 closest point)
     from scipy.spatial import cKDTree
 
     tree = cKDTree(pts)

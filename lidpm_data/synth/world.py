@@ -173,6 +173,18 @@ class SynthTruth:
         i = self._check(scan_index)
         return [t for t in self.tracks if t.present(i)]
 
+    def sample_static(self, n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+        """``n`` points drawn uniformly by area on the static mesh: (n, 3) world xyz and raw semantic ids."""
+        v, t = self.vertices, self.triangles
+        a, b, c = v[t[:, 0]], v[t[:, 1]], v[t[:, 2]]
+        area = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
+        rng = np.random.default_rng(seed)
+        face = rng.choice(len(t), size=int(n), p=area / area.sum())
+        u = rng.random((int(n), 2))
+        u = np.where(u.sum(axis=1, keepdims=True) > 1, 1 - u, u)
+        xyz = a[face] + u[:, :1] * (b[face] - a[face]) + u[:, 1:] * (c[face] - a[face])
+        return xyz, self.face_labels[face]
+
     def mesh_at(self, scan_index: int, with_instances: bool = False):
         """(vertices, triangles, face_labels[, face_instances]): the static mesh plus the moving objects
         placed where they are at that scan's time."""
