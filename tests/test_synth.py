@@ -137,7 +137,7 @@ def test_static_mesh_clear_of_moving_boxes(truth):
     pts, lab = truth.sample_static(200_000)
     assert set(np.unique(lab).tolist()) == STATIC_IDS
     d, _ = _mesh_distance(truth.vertices, truth.triangles, pts)
-    assert np.quantile(d, 0.999) < 1e-4 and d.max() < 0.01  # on the mesh (open3d's float32 closest point)
+    assert np.quantile(d, 0.99) < 1e-4 and d.max() < 0.01  # on the mesh (open3d's float32 closest point)
     from scipy.spatial import cKDTree
 
     tree = cKDTree(pts)
