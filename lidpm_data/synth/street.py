@@ -130,7 +130,7 @@ def _poles_and_signs(path, s_lo, s_hi, z_walk, rng, occupied) -> list[LabelledMe
             if _free(occupied[side], s, 3.0):
                 top = rng.uniform(2.6, 3.0)
                 v, t = cylinder(0.04, -0.3, top, n=8)
-                size = rng.uniform(0.5, 0.75)
+                size = rng.uniform(0.45, 0.6)
                 pv, pt = box([-0.015, -size / 2, top - size], [0.015, size / 2, top])
                 pv[:, 0] += 0.06 * side  # the plate in front of the pole, towards the traffic it faces
                 sign = LabelledMesh.concat([LabelledMesh.of(v, t, POLE), LabelledMesh.of(pv, pt, SIGN)])
@@ -199,7 +199,7 @@ def _lots(path, side, s_lo, s_hi, z_walk, dl, rng) -> list[LabelledMesh]:
                     parts.append(_place(path, tree(rng, rng.uniform(0.9, 1.4)), st, dt, z_walk - 0.05))
                 for _ in range(rng.integers(0, 4)):  # bushes
                     st = rng.uniform(s0 + 1, s1 - 1)
-                    dt = edge + side * rng.uniform(1.5, 6.0)
+                    dt = edge + side * rng.uniform(2.5, 6.0)  # bushes reach 2.3 m
                     r = rng.uniform(0.4, 1.1)
                     bv, bt = ellipsoid((r * rng.uniform(1, 1.8), r, r * 0.7), n_lat=5, n_lon=10, rng=rng,
                                        bumpiness=0.15)
