@@ -213,21 +213,62 @@ def iou_counts(pred: np.ndarray, gt: np.ndarray, voxel_size: float) -> IoUCounts
 # ---------------------------------------------------------------------------------------------------------------
 
 
-def nn_distances(src: np.ndarray, dst: np.ndarray, workers: int = -1) -> np.ndarray:
-    """Euclidean distance from every point of ``src`` to its nearest point of ``dst`` (inf if ``dst`` is empty).
-
-    Same values as open3d ``src_pcd.compute_point_cloud_distance(dst_pcd)``.
-    """
+def _tree(points: np.ndarray):
     from scipy.spatial import cKDTree
 
-    src = _xyz(src, "src")
-    dst = _xyz(dst, "dst")
-    if len(dst) == 0:
+    # unbalanced, non-compact trees build faster; the search stays exact (eps=0)
+    return cKDTree(points, balanced_tree=False, compact_nodes=False)
+
+
+def _query(tree, n_dst: int, src: np.ndarray, workers: int) -> np.ndarray:
+    if n_dst == 0:
         return np.full(len(src), np.inf)
     if len(src) == 0:
         return np.zeros(0)
-    d, _ = cKDTree(dst).query(src, k=1, workers=workers)
+    d, _ = tree.query(src, k=1, workers=workers)
     return np.asarray(d, dtype=np.float64)
+
+
+def nn_distances(src: np.ndarray, dst: np.ndarray, workers: int = -1) -> np.ndarray:
+    """Euclidean distance from every point of ``src`` to its nearest point of ``dst`` (inf if ``dst`` is empty).
+
+    Exact search with ``scipy.spatial.cKDTree``; the same values as open3d
+    ``src_pcd.compute_point_cloud_distance(dst_pcd)``.
+    """
+    src = _xyz(src, "src")
+    dst = _xyz(dst, "dst")
+    return _query(_tree(dst) if len(dst) else None, len(dst), src, workers)
+
+
+class PreparedCloud:
+    """A cloud with its KD-tree and sorted unique voxel keys (and counts), computed once on first use.
+
+    Pass one as ``gt`` to :func:`scan_metrics` to score several predictions (model, baselines) against the same
+    GT without rebuilding its tree and keys.
+    """
+
+    def __init__(self, points: np.ndarray, name: str = "points"):
+        self.xyz = _xyz(points, name)
+        self._tree = None
+        self._keys: dict[float, tuple[np.ndarray, np.ndarray]] = {}
+
+    def __len__(self) -> int:
+        return len(self.xyz)
+
+    def distances_from(self, src: np.ndarray, workers: int = -1) -> np.ndarray:
+        """NN distance from every ``src`` point to this cloud."""
+        if self._tree is None and len(self.xyz):
+            self._tree = _tree(self.xyz)
+        return _query(self._tree, len(self.xyz), src, workers)
+
+    def keys(self, voxel_size: float) -> tuple[np.ndarray, np.ndarray]:
+        if voxel_size not in self._keys:
+            k, c = np.unique(voxel_keys(self.xyz, voxel_size), return_counts=True)
+            self._keys[voxel_size] = (k, c.astype(np.int64))
+        return self._keys[voxel_size]
+
+    def histogram(self, voxel_size: float = JSD_VOXEL) -> SparseHistogram:
+        return SparseHistogram(*self.keys(voxel_size), grid_bins(voxel_size)[0])
 
 
 def chamfer_from_distances(d_pred_to_gt: np.ndarray, d_gt_to_pred: np.ndarray) -> float:
@@ -245,7 +286,9 @@ def _share_below(d: np.ndarray, thresholds: np.ndarray) -> np.ndarray:
     """``100 / len(d) * count(d < t)`` for every threshold (LiDiff's arithmetic order); NaN if ``d`` is empty."""
     if len(d) == 0:
         return np.full(len(thresholds), np.nan)
-    below = np.searchsorted(np.sort(d), thresholds, side="left")
+    lo, hi = thresholds.min(), thresholds.max()
+    band = np.sort(d[(d >= lo) & (d < hi)])  # only distances between the thresholds need ordering
+    below = np.count_nonzero(d < lo) + np.searchsorted(band, thresholds, side="left")
     return 100 / len(d) * below
 
 
@@ -302,26 +345,19 @@ class ScanMetrics:
         return out
 
 
-def scan_metrics(pred: np.ndarray, gt: np.ndarray, voxel_sizes: Sequence[float] = IOU_VOXEL_SIZES,
-                 thresholds: np.ndarray = PR_THRESHOLDS, workers: int = -1) -> ScanMetrics:
-    """Measure one prediction against its GT (both (N, 3), scan frame, metres)."""
-    pred = _xyz(pred, "pred")
-    gt = _xyz(gt, "gt")
-    d_pg = nn_distances(pred, gt, workers)
-    d_gp = nn_distances(gt, pred, workers)
-    counts: dict[float, IoUCounts] = {}
-    hist_gt = hist_pred = None
-    for v in voxel_sizes:
-        kg, cg = np.unique(voxel_keys(gt, v), return_counts=True)
-        kp, cp = np.unique(voxel_keys(pred, v), return_counts=True)
-        counts[v] = iou_counts_of_keys(kg, kp)
-        if v == JSD_VOXEL:  # reuse the 0.5 m keys for the JSD histograms
-            n = grid_bins(v)[0]
-            hist_gt, hist_pred = SparseHistogram(kg, cg, n), SparseHistogram(kp, cp, n)
-    if hist_gt is None:
-        hist_gt, hist_pred = SparseHistogram.of(gt, JSD_VOXEL), SparseHistogram.of(pred, JSD_VOXEL)
+def scan_metrics(pred: np.ndarray | PreparedCloud, gt: np.ndarray | PreparedCloud,
+                 voxel_sizes: Sequence[float] = IOU_VOXEL_SIZES, thresholds: np.ndarray = PR_THRESHOLDS,
+                 workers: int = -1) -> ScanMetrics:
+    """Measure one prediction against its GT (both (N, 3), scan frame, metres; either may be a
+    :class:`PreparedCloud` to reuse its tree and keys)."""
+    p = pred if isinstance(pred, PreparedCloud) else PreparedCloud(pred, "pred")
+    g = gt if isinstance(gt, PreparedCloud) else PreparedCloud(gt, "gt")
+    d_pg = g.distances_from(p.xyz, workers)
+    d_gp = p.distances_from(g.xyz, workers)
+    counts = {v: iou_counts_of_keys(g.keys(v)[0], p.keys(v)[0]) for v in voxel_sizes}
+    hist_gt, hist_pred = g.histogram(JSD_VOXEL), p.histogram(JSD_VOXEL)
     return ScanMetrics(
-        n_pred=len(pred), n_gt=len(gt),
+        n_pred=len(p), n_gt=len(g),
         cd=chamfer_from_distances(d_pg, d_gp),
         jsd_3d=jsd_of_histograms(hist_gt, hist_pred),
         jsd_bev=jsd_of_histograms(hist_gt.bev(), hist_pred.bev()),
@@ -357,7 +393,7 @@ class MetricsAccumulator:
     def __len__(self) -> int:
         return len(self.scans)
 
-    def update(self, pred: np.ndarray, gt: np.ndarray) -> ScanMetrics:
+    def update(self, pred: np.ndarray | PreparedCloud, gt: np.ndarray | PreparedCloud) -> ScanMetrics:
         """Measure one scan, add it, and return its :class:`ScanMetrics`."""
         return self.add(scan_metrics(pred, gt, self.voxel_sizes, self.thresholds))
 

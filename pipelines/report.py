@@ -159,7 +159,8 @@ def run_evaluation(cases: Iterable[ScanCase], methods: Sequence[str], image_dir:
         missing = [m for m in ev.methods if m not in case.predictions]
         if missing:
             raise ValueError(f"scan {case.name}: no prediction for {', '.join(missing)}")
-        results = {m: ev.accumulators[m].update(case.predictions[m], case.gt) for m in ev.methods}
+        gt = M.PreparedCloud(case.gt, f"GT of {case.name}")  # tree and voxel keys shared by every method
+        results = {m: ev.accumulators[m].update(case.predictions[m], gt) for m in ev.methods}
         rec = ScanRecord(case.seq, case.index, results)
         if image_dir is not None and image_scans is not None and pos in image_scans:
             image_dir.mkdir(parents=True, exist_ok=True)
@@ -227,7 +228,7 @@ def draw_scan(case: ScanCase, results: Mapping[str, M.ScanMetrics], path: Path, 
         met = r.metrics()
         panels.append((f"{m}: error  CD {format_value('cd', met['cd'])} m, "
                        f"IoU0.5 {format_value('iou_0.5', met['iou_0.5'])}%", None, err))
-    fig = Figure(figsize=(3.6 * len(panels), 3.9))
+    fig = Figure(figsize=(3.6 * len(panels), 4.1))
     axes = fig.subplots(1, len(panels), squeeze=False)[0]
     norm = LogNorm(vmin=1, vmax=vmax)
     for ax, (title, counts, rgb) in zip(axes, panels, strict=True):
@@ -260,13 +261,15 @@ def draw_summary(ev: Evaluation, path: Path, dpi: int = 90) -> Path:
     for j, m in enumerate(ev.methods):
         s = summ[m]
         vals = [100 * s[k] if k.startswith("iou_") else s[k] for k in pct_keys]
-        a1.bar(np.arange(len(pct_keys)) + j * width, np.nan_to_num(vals), width, label=m)
-        a2.bar(np.arange(len(low_keys)) + j * width, np.nan_to_num([s[k] for k in low_keys]), width, label=m)
+        color = f"C{j}"
+        a1.bar(np.arange(len(pct_keys)) + j * width, np.nan_to_num(vals), width, label=m, color=color)
+        a2.bar(np.arange(len(low_keys)) + j * width, np.nan_to_num([s[k] for k in low_keys]), width, label=m,
+               color=color)
         cds = [r.results[m].cd for r in ev.records]
-        a3.plot(np.arange(len(cds)), cds, marker="." if len(cds) < 50 else None, lw=1, label=m)
+        a3.plot(np.arange(len(cds)), cds, marker="." if len(cds) < 50 else None, lw=1, label=m, color=color)
         curves = ev.accumulators[m].mean_curves()
         for c, style, name in zip(curves, ("-", "--", ":"), ("P", "R", "F"), strict=True):
-            a4.plot(M.PR_THRESHOLDS * 100, c, style, label=f"{m} {name}")
+            a4.plot(M.PR_THRESHOLDS * 100, c, style, label=f"{m} {name}", color=color)
     a1.set_xticks(np.arange(len(pct_keys)) + width * (len(ev.methods) - 1) / 2, [TITLES[k] for k in pct_keys])
     a1.set_ylabel("% (higher is better)")
     a1.set_title("IoU (global over scans) and P/R/F (Simpson AUC)")

@@ -322,3 +322,11 @@ def test_ground_truth_protocol_equals_lidiff_steps(rng):
     pc, gt2 = M.protocol_pair(world, pose, raw, pred)
     np.testing.assert_array_equal(gt2, ref)
     np.testing.assert_array_equal(pc, pred.astype(np.float64)[np.linalg.norm(pred.astype(np.float64), axis=1) < 50])
+
+
+def test_prepared_gt_gives_the_same_numbers(rng):
+    gt = edge_cloud(rng, 4000)
+    prepared = M.PreparedCloud(gt)
+    for k in range(2):  # the second prediction reuses the tree and keys built for the first
+        pred = gt[k::2] + rng.normal(0, 0.1, (len(gt[k::2]), 3))
+        assert M.scan_metrics(pred, prepared).metrics() == M.scan_metrics(pred, gt).metrics()
