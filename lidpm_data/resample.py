@@ -1,0 +1,427 @@
+"""Resimulating a point cloud as another lidar would have seen it (pure functions, numpy + open3d).
+
+Two methods (shared/docs/sensors.md §4):
+
+* :func:`zbuffer` (default) projects the points into the target sensor's range image. Each point lands in its
+  nearest cell (nearest beam within half the local beam gap, the azimuth bin holding it) and, when
+  ``surfel_radius > 0``, in every other cell whose ray passes through the disk of that radius around it (angular
+  radius ``atan(surfel_radius / range)``, capped at :data:`MAX_FOOTPRINT_DEG`). Each cell keeps its nearest point.
+* :func:`raycast` reconstructs a mesh from the points (open3d ball pivoting or Poisson, normals oriented toward
+  the source sensor), casts the target sensor's rays against it (:mod:`lidpm_data.raycast`) and drops hits
+  further from every input point than ``max_hit_distance + max_hit_distance_per_m * range`` (Poisson closes
+  holes with surfaces the input never showed).
+
+:func:`cast_mesh` casts against a given mesh (the exact geometry of a synthetic world: the true new-sensor scan).
+
+Conventions, for every method:
+
+* Geometry: the new sensor sits at ``origin`` given in the source cloud's frame, axes parallel to the source's
+  (``origin=None``: the sensor's own ``mount_offset``, (0, 0, 0) for every built-in sensor = the source's sensor
+  origin). Output points are in the **new sensor's frame** (source frame shifted by ``-origin``).
+* Every output point lies exactly on one of the new sensor's rays: ``xyz = range * direction(row, col)``, the
+  direction being the beam's table elevation and the column's centre azimuth (plus the beam's azimuth offset).
+  For the z-buffer the range is the winning point's own range, so a point keeps its distance and moves at most
+  half a beam gap vertically and half an azimuth step sideways (a fronto-parallel surfel model). Outputs are
+  thereby at most one per (row, column) cell and exactly on their ring's elevation.
+* ``ring`` is 0 for the lowest beam (nuScenes convention); ``row`` 0 is the highest beam.
+* Intensity is the winning (z-buffer) or nearest (raycast) source point's, 0 when the source has none; labels
+  are carried the same way when the source has them.
+* Ray drop: each ray of the range image is dropped with probability ``ray_drop``, drawn per cell from
+  ``numpy.random.default_rng(seed)``, so one seed drops the same rays whatever the method.
+"""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from .errors import DataError
+from .sensors import Sensor
+
+#: The largest angular radius a surfel may cover (degrees), so points right next to the sensor stay cheap.
+MAX_FOOTPRINT_DEG = 3.0
+BPA_RADII = (1.0, 2.0, 4.0)
+_NO_WINNER = np.iinfo(np.int64).max
+
+
+class ResampleConfig(BaseModel):
+    """Settings of one resimulation (saved beside every output)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    method: Literal["zbuffer", "raycast"] = Field("zbuffer", description="range-image z-buffer or mesh ray casting")
+    surfel_radius: float = Field(
+        0.05, ge=0, description="zbuffer: radius (m) of the disk each point covers; 0 = plain point projection"
+    )
+    ray_drop: float = Field(0.0, ge=0, lt=1, description="probability that a ray returns nothing")
+    seed: int = Field(0, description="seed of the ray drop")
+    mount_offset: tuple[float, float, float] | None = Field(
+        None, description="new sensor origin in the source frame (m); None = the sensor's mount_offset"
+    )
+    mesh: Literal["ball_pivoting", "poisson"] = Field("ball_pivoting", description="raycast: surface reconstruction")
+    voxel_size: float = Field(0.2, gt=0, description="raycast: voxel downsampling before meshing (m)")
+    poisson_depth: int = Field(9, ge=5, le=12, description="raycast: Poisson octree depth")
+    max_hit_distance: float = Field(0.3, gt=0, description="raycast: drop hits further than this from any input (m)")
+    max_hit_distance_per_m: float = Field(
+        0.01, ge=0, description="raycast: extra allowed hit distance per metre of range"
+    )
+
+
+@dataclass
+class ResampleResult:
+    """One resimulated scan, in the new sensor's frame. One point per hit (row, col) cell."""
+
+    xyz: np.ndarray  # (K, 3) float32
+    intensity: np.ndarray  # (K,) float32, 0 where the source had none
+    ring: np.ndarray  # (K,) int32, 0 = lowest beam
+    row: np.ndarray  # (K,) int32, 0 = highest beam
+    col: np.ndarray  # (K,) int32
+    label: np.ndarray | None  # (K,) uint32, when the source had labels
+    source_index: np.ndarray  # (K,) int64: the source point (zbuffer winner / nearest to the hit); -1 for meshes
+    origin: np.ndarray  # (3,) float64, the new sensor's origin in the source frame
+    sensor: Sensor
+    method: str
+
+    def __len__(self) -> int:
+        return len(self.xyz)
+
+    @property
+    def range(self) -> np.ndarray:
+        return np.linalg.norm(self.xyz.astype(np.float64), axis=1)
+
+    def as_kitti(self) -> np.ndarray:
+        """float32 K x 4: x, y, z, intensity."""
+        return np.concatenate([self.xyz, self.intensity[:, None]], axis=1).astype(np.float32)
+
+    def as_cloud(self):
+        from .pointio import Cloud
+
+        return Cloud(self.xyz, self.intensity, self.ring, self.label)
+
+    def points_in_source_frame(self) -> np.ndarray:
+        return (self.xyz.astype(np.float64) + self.origin).astype(np.float32)
+
+
+# ----------------------------------------------------------------------------- shared helpers
+@functools.lru_cache(maxsize=16)
+def _directions(sensor: Sensor) -> np.ndarray:
+    d = sensor.ray_directions().reshape(-1, 3)
+    d.flags.writeable = False
+    return d
+
+
+class _SortedCounter:
+    """Exact ``searchsorted`` of many queries into a few sorted values through a bin lookup: one gather and
+    two compares per query (numpy's binary search is several times slower for 10^5 queries)."""
+
+    def __init__(self, values: np.ndarray):
+        v = np.asarray(values, dtype=np.float64)
+        gap = float(np.diff(v).min()) if len(v) > 1 else 1.0
+        self.width = min(1e-3, gap / 2.0)
+        self.lo = float(v[0]) - 2.0 * self.width
+        self.n = int(np.ceil((v[-1] - self.lo) / self.width)) + 3
+        self.v = v
+        if self.n > 4_000_000:  # pathological custom table: plain binary search
+            self.lut_lt = self.lut_le = None
+            return
+        edges = self.lo + self.width * np.arange(self.n)
+        self.lut_lt = np.searchsorted(v, edges, side="left")
+        self.lut_le = np.searchsorted(v, edges, side="right")
+        self.above = np.append(v, np.inf)  # above[c] = v[c]
+        self.below = np.insert(v, 0, -np.inf)  # below[c] = v[c - 1]
+
+    def _bin(self, x: np.ndarray) -> np.ndarray:
+        return np.clip(((x - self.lo) * (1.0 / self.width)).astype(np.int64), 0, self.n - 1)
+
+    def count_lt(self, x: np.ndarray) -> np.ndarray:
+        """Number of values < x (``searchsorted(v, x, 'left')``)."""
+        if self.lut_lt is None:
+            return np.searchsorted(self.v, x, side="left")
+        c = self.lut_lt[self._bin(x)]
+        return c + (self.above[c] < x) - (self.below[c] >= x)
+
+    def count_le(self, x: np.ndarray) -> np.ndarray:
+        """Number of values <= x (``searchsorted(v, x, 'right')``)."""
+        if self.lut_le is None:
+            return np.searchsorted(self.v, x, side="right")
+        c = self.lut_le[self._bin(x)]
+        return c + (self.above[c] <= x) - (self.below[c] > x)
+
+
+@functools.lru_cache(maxsize=16)
+def _row_lookup(sensor: Sensor) -> tuple[_SortedCounter, _SortedCounter | None, float, float]:
+    """Counters over the ascending beam elevations and their midpoints, and the field-of-view limits
+    (top and bottom beam plus half their outer gap), all in radians."""
+    asc = sensor.elevations_rad()[::-1]
+    above, below = sensor.half_gaps_rad()
+    mids = _SortedCounter((asc[1:] + asc[:-1]) / 2.0) if len(asc) > 1 else None
+    return _SortedCounter(asc), mids, float(asc[-1] + above[0]), float(asc[0] - below[-1])
+
+
+def _nearest_rows(sensor: Sensor, e: np.ndarray) -> np.ndarray:
+    """:meth:`Sensor.nearest_row` through the lookup (same result, several times faster)."""
+    _, mids, top, bottom = _row_lookup(sensor)
+    below_mid = np.zeros(len(e), np.int64) if mids is None else mids.count_lt(e)
+    row = sensor.n_beams - 1 - below_mid
+    row[(e > top) | (e < bottom)] = -1
+    return row
+
+
+def _origin(sensor: Sensor, origin) -> np.ndarray:
+    o = np.asarray(sensor.mount_offset if origin is None else origin, dtype=np.float64).reshape(-1)
+    if o.shape != (3,) or not np.isfinite(o).all():
+        raise DataError(None, f"mount offset must be three finite numbers x, y, z; got {origin!r}")
+    return o
+
+
+def _check_inputs(xyz: np.ndarray, intensity, labels) -> np.ndarray:
+    xyz = np.asarray(xyz)
+    if xyz.ndim != 2 or xyz.shape[1] != 3:
+        raise DataError(None, f"points must be N x 3, got shape {xyz.shape}")
+    n = len(xyz)
+    for name, arr in (("intensity", intensity), ("labels", labels)):
+        if arr is not None and len(arr) != n:
+            raise DataError(None, f"{len(arr)} {name} for {n} points")
+    return xyz
+
+
+def _drop_mask(sensor: Sensor, cell: np.ndarray, ray_drop: float, seed: int) -> np.ndarray:
+    """True for the cells whose ray survives the Bernoulli drop (drawn over the whole range image)."""
+    if not 0.0 <= ray_drop < 1.0:
+        raise DataError(None, f"ray drop probability must be in [0, 1), got {ray_drop}")
+    if ray_drop == 0.0:
+        return np.ones(len(cell), bool)
+    u = np.random.default_rng(seed).random(sensor.n_beams * sensor.n_azimuth)
+    return u[cell] >= ray_drop
+
+
+def _expand(counts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """For counts c_i: parent index i repeated c_i times and the position 0..c_i-1 within each run."""
+    counts = counts.astype(np.int64)
+    parent = np.repeat(np.arange(len(counts)), counts)
+    starts = np.cumsum(counts) - counts
+    pos = np.arange(len(parent), dtype=np.int64) - starts[parent]
+    return parent, pos
+
+
+def _result(sensor, origin, method, cell, rng, intensity, labels, src, ray_drop, seed) -> ResampleResult:
+    keep = _drop_mask(sensor, cell, ray_drop, seed)
+    cell, rng = cell[keep], rng[keep]
+    src = src[keep]
+    w = sensor.n_azimuth
+    row = (cell // w).astype(np.int32)
+    xyz = (_directions(sensor)[cell] * rng[:, None]).astype(np.float32)
+    inten = np.zeros(len(cell), np.float32) if intensity is None else np.asarray(intensity, np.float32)[keep]
+    lab = None if labels is None else np.asarray(labels, np.uint32)[keep]
+    return ResampleResult(
+        xyz=xyz, intensity=inten, ring=sensor.ring_of_row(row), row=row, col=(cell % w).astype(np.int32),
+        label=lab, source_index=src.astype(np.int64), origin=origin, sensor=sensor, method=method,
+    )
+
+
+# ----------------------------------------------------------------------------- z-buffer
+def zbuffer(
+    xyz: np.ndarray,
+    sensor: Sensor,
+    *,
+    surfel_radius: float = 0.05,
+    origin=None,
+    intensity: np.ndarray | None = None,
+    labels: np.ndarray | None = None,
+    ray_drop: float = 0.0,
+    seed: int = 0,
+    prefer_footprint: bool = True,
+) -> ResampleResult:
+    """Project points into ``sensor``'s range image with surfel splatting; the nearest point wins each cell."""
+    xyz = _check_inputs(xyz, intensity, labels)
+    if surfel_radius < 0:
+        raise DataError(None, f"surfel radius must be >= 0, got {surfel_radius}")
+    o = _origin(sensor, origin)
+    h, w = sensor.n_beams, sensor.n_azimuth
+    f32 = np.float32  # angles in float32 (1e-7 rad) halve the memory traffic; ranges of winners in float64
+    p = np.asarray(xyz, dtype=f32) - o.astype(f32)
+    r = np.sqrt(np.einsum("ij,ij->i", p, p))
+    e = np.arctan2(p[:, 2], np.hypot(p[:, 0], p[:, 1]))
+    az = np.arctan2(p[:, 1], p[:, 0])
+    with np.errstate(divide="ignore"):
+        a = np.minimum(np.arctan(f32(surfel_radius) / r), f32(np.deg2rad(MAX_FOOTPRINT_DEG)))
+    in_range = (r >= sensor.min_range) & (r <= sensor.max_range) & (r > 0)
+
+    # rows: the nearest beam (within half a gap) united with every beam inside the footprint [e - a, e + a]
+    el = sensor.elevations_rad().astype(f32)
+    beams = _row_lookup(sensor)[0]
+    near = _nearest_rows(sensor, e)
+    r0 = h - beams.count_le(e + a)  # first row (highest beam) inside
+    r1 = h - 1 - beams.count_lt(e - a)  # last row inside
+    empty = r0 > r1
+    has = near >= 0
+    r0 = np.where(empty, near, np.where(has, np.minimum(r0, near), r0))
+    r1 = np.where(empty, near, np.where(has, np.maximum(r1, near), r1))
+    nrows = np.where((empty & ~has) | ~in_range, 0, r1 - r0 + 1)
+    pe, k = _expand(nrows)  # one entry per (point, row)
+    row = r0[pe] + k
+    is_near = row == near[pe]
+
+    # columns of each (point, row): the chord of the footprint disk along that beam, plus the point's own bin
+    e_pe, a_pe = e[pe], a[pe]
+    de = el[row] - e_pe
+    chord = np.sqrt(np.maximum(a_pe * a_pe - de * de, 0)) / np.maximum(np.cos(e_pe), f32(0.05))
+    scale = f32(w / (2.0 * np.pi))
+    az_row = az[pe]
+    if sensor.azimuth_offset_deg is not None:
+        az_row = az_row - np.deg2rad(np.asarray(sensor.azimuth_offset_deg)).astype(f32)[row]
+    u = (f32(np.pi) - az_row) * scale - f32(0.5)  # column coordinate, column c centred at u = c
+    half = chord * scale
+    cn = np.floor(u + f32(0.5)).astype(np.int64)
+    f0 = np.ceil(u - half).astype(np.int64)  # columns whose ray crosses the disk: f0..f1
+    f1 = np.floor(u + half).astype(np.int64)
+    c0 = np.where(is_near, np.minimum(f0, cn), f0)
+    c1 = np.where(is_near, np.maximum(f1, cn), f1)
+    ncols = np.clip(c1 - c0 + 1, 0, w)
+    pc, kc = _expand(ncols)
+    cu = c0[pc] + kc
+    col = cu % w
+    cell = row[pc] * w + col
+    point = pe[pc]
+
+    # nearest per cell: key = [fallback flag | float32 range bits (monotonic for positive floats) | point]
+    key = (r.view(np.int32).astype(np.int64)[point] << 31) | point
+    if prefer_footprint:
+        covered = (np.abs(de) <= a_pe)[pc] & (cu >= f0[pc]) & (cu <= f1[pc])
+        key |= (~covered).astype(np.int64) << 62
+    best = np.full(h * w, _NO_WINNER, dtype=np.int64)
+    np.minimum.at(best, cell, key)
+    cells = np.nonzero(best != _NO_WINNER)[0]
+    winner = best[cells] & 0x7FFFFFFF
+    rng = np.linalg.norm(np.asarray(xyz)[winner].astype(np.float64) - o, axis=1)
+    inten = None if intensity is None else np.asarray(intensity)[winner]
+    lab = None if labels is None else np.asarray(labels)[winner]
+    return _result(sensor, o, "zbuffer", cells, rng, inten, lab, winner, ray_drop, seed)
+
+
+# ----------------------------------------------------------------------------- ray casting
+def reconstruct_mesh(
+    xyz: np.ndarray,
+    *,
+    method: Literal["ball_pivoting", "poisson"] = "ball_pivoting",
+    voxel_size: float = 0.2,
+    viewpoint=(0.0, 0.0, 0.0),
+    poisson_depth: int = 9,
+) -> tuple[np.ndarray, np.ndarray]:
+    """A triangle mesh (vertices float64 (V, 3), triangles int (F, 3)) through the points, after voxel
+    downsampling; normals are estimated and oriented toward ``viewpoint`` (the source sensor)."""
+    import open3d as o3d
+
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(xyz, dtype=np.float64)))
+    pcd = pcd.voxel_down_sample(voxel_size)
+    if len(pcd.points) < 4:
+        return np.zeros((0, 3)), np.zeros((0, 3), np.int64)
+    pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=4.0 * voxel_size, max_nn=24))
+    pcd.orient_normals_towards_camera_location(np.asarray(viewpoint, dtype=np.float64))
+    if method == "poisson":
+        mesh, _ = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(pcd, depth=poisson_depth)
+    elif method == "ball_pivoting":
+        radii = o3d.utility.DoubleVector([voxel_size * f for f in BPA_RADII])
+        mesh = o3d.geometry.TriangleMesh.create_from_point_cloud_ball_pivoting(pcd, radii)
+    else:
+        raise DataError(None, f"unknown mesh method {method!r}; valid: ball_pivoting, poisson")
+    return np.asarray(mesh.vertices), np.asarray(mesh.triangles)
+
+
+def _translation(o: np.ndarray) -> np.ndarray:
+    pose = np.eye(4)
+    pose[:3, 3] = o
+    return pose
+
+
+def cast_mesh(
+    vertices: np.ndarray,
+    triangles: np.ndarray,
+    sensor: Sensor,
+    *,
+    pose: np.ndarray | None = None,
+    face_labels: np.ndarray | None = None,
+    ray_drop: float = 0.0,
+    seed: int = 0,
+) -> ResampleResult:
+    """Scan a mesh with ``sensor`` at ``pose`` (4 x 4, sensor to mesh frame; identity when None). Labels come
+    from the hit triangles. With an exact synthetic mesh this is the true new-sensor scan. ``origin`` of the
+    result is the pose's translation; the points are in the sensor frame (``row``/``col`` index its rays)."""
+    from .raycast import cast_sensor, make_scene
+
+    pose = np.eye(4) if pose is None else np.asarray(pose, dtype=np.float64)
+    if len(triangles) == 0:
+        hits_cell = np.zeros(0, np.int64)
+        return _result(sensor, pose[:3, 3].copy(), "mesh", hits_cell, np.zeros(0), None,
+                       None if face_labels is None else np.zeros(0, np.uint32), hits_cell, ray_drop, seed)
+    hits = cast_sensor(make_scene(vertices, triangles), sensor, pose)
+    cell = hits.row.astype(np.int64) * sensor.n_azimuth + hits.col
+    lab = None if face_labels is None else np.asarray(face_labels)[hits.triangle]
+    return _result(sensor, pose[:3, 3].copy(), "mesh", cell, hits.range, None, lab,
+                   np.full(len(cell), -1, np.int64), ray_drop, seed)
+
+
+def raycast(
+    xyz: np.ndarray,
+    sensor: Sensor,
+    *,
+    origin=None,
+    intensity: np.ndarray | None = None,
+    labels: np.ndarray | None = None,
+    mesh: Literal["ball_pivoting", "poisson"] = "ball_pivoting",
+    voxel_size: float = 0.2,
+    poisson_depth: int = 9,
+    max_hit_distance: float = 0.3,
+    max_hit_distance_per_m: float = 0.01,
+    ray_drop: float = 0.0,
+    seed: int = 0,
+) -> ResampleResult:
+    """Mesh the points, cast ``sensor``'s rays from ``origin`` and keep hits close to the input points."""
+    from scipy.spatial import cKDTree
+
+    from .raycast import cast_sensor, make_scene
+
+    xyz = _check_inputs(xyz, intensity, labels)
+    o = _origin(sensor, origin)
+    pts = xyz.astype(np.float64)
+    # only what the new sensor can reach matters (plus a margin for triangles crossing the limit)
+    near = np.nonzero(np.linalg.norm(pts - o, axis=1) <= sensor.max_range + 2.0 * voxel_size)[0]
+    verts, tris = reconstruct_mesh(pts[near], method=mesh, voxel_size=voxel_size, viewpoint=(0.0, 0.0, 0.0),
+                                   poisson_depth=poisson_depth)
+    empty = np.zeros(0, np.int64)
+    if len(tris) == 0:
+        return _result(sensor, o, "raycast", empty, np.zeros(0), None if intensity is None else np.zeros(0),
+                       None if labels is None else np.zeros(0, np.uint32), empty, ray_drop, seed)
+    hits = cast_sensor(make_scene(verts, tris), sensor, _translation(o))
+    dist, nn = cKDTree(pts[near]).query(hits.xyz + o, k=1, workers=-1)
+    ok = dist <= max_hit_distance + max_hit_distance_per_m * hits.range
+    src = near[nn[ok]]
+    cell = hits.row[ok].astype(np.int64) * sensor.n_azimuth + hits.col[ok]
+    inten = None if intensity is None else np.asarray(intensity)[src]
+    lab = None if labels is None else np.asarray(labels)[src]
+    return _result(sensor, o, "raycast", cell, hits.range[ok], inten, lab, src, ray_drop, seed)
+
+
+# ----------------------------------------------------------------------------- dispatch
+def resample(
+    xyz: np.ndarray,
+    sensor: Sensor,
+    config: ResampleConfig | None = None,
+    *,
+    intensity: np.ndarray | None = None,
+    labels: np.ndarray | None = None,
+    seed: int | None = None,
+) -> ResampleResult:
+    """Resimulate with the method and settings of ``config``; ``seed`` overrides ``config.seed`` (per scan)."""
+    cfg = config or ResampleConfig()
+    seed = cfg.seed if seed is None else seed
+    if cfg.method == "zbuffer":
+        return zbuffer(xyz, sensor, surfel_radius=cfg.surfel_radius, origin=cfg.mount_offset, intensity=intensity,
+                       labels=labels, ray_drop=cfg.ray_drop, seed=seed)
+    return raycast(xyz, sensor, origin=cfg.mount_offset, intensity=intensity, labels=labels, mesh=cfg.mesh,
+                   voxel_size=cfg.voxel_size, poisson_depth=cfg.poisson_depth, max_hit_distance=cfg.max_hit_distance,
+                   max_hit_distance_per_m=cfg.max_hit_distance_per_m, ray_drop=cfg.ray_drop, seed=seed)

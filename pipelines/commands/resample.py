@@ -1,0 +1,108 @@
+"""``lidpm-data resample``: re-simulate clouds or a SemanticKITTI tree with another lidar's beam pattern."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+from ._common import console, parse_sequences, user_errors
+
+
+def _offset(text: str | None) -> tuple[float, float, float] | None:
+    if text is None:
+        return None
+    from lidpm_data.errors import DataError
+
+    parts = [p for p in text.replace(" ", "").split(",") if p]
+    try:
+        vals = tuple(float(p) for p in parts)
+    except ValueError:
+        vals = ()
+    if len(vals) != 3:
+        raise DataError(None, f"--mount-offset: expected three numbers X,Y,Z in metres, got {text!r}")
+    return vals  # type: ignore[return-value]
+
+
+def register(app: typer.Typer) -> None:
+    @app.command("resample")
+    @user_errors
+    def resample_cmd(
+        input: Path = typer.Argument(..., help="A point-cloud file (.bin/.pcd.bin/.ply/.pcd/.npy), a folder of "
+                                               "them, or a SemanticKITTI root / sequence folder."),
+        sensor: str = typer.Option(..., "--sensor", help="Target sensor: a name or alias from `lidpm-data sensors` "
+                                                         "or a .yaml/.json sensor file."),
+        out: Path = typer.Option(..., "--out", "-o", help="Output root; scans go to OUT/sequences/SS/velodyne."),
+        method: str = typer.Option("zbuffer", "--method", help="zbuffer (range-image splatting, fast) or raycast "
+                                                               "(mesh the points, cast the rays)."),
+        surfel_radius: float = typer.Option(0.05, "--surfel-radius", min=0.0,
+                                            help="zbuffer: radius (m) of the disk each point covers; 0 = plain "
+                                                 "projection."),
+        ray_drop: float = typer.Option(0.0, "--ray-drop", min=0.0, max=0.999,
+                                       help="[Optional] probability that a ray returns nothing."),
+        seed: int = typer.Option(0, "--seed", help="Seed of the ray drop (combined with sequence and scan index)."),
+        mount_offset: str = typer.Option(None, "--mount-offset",
+                                         help="[Optional] X,Y,Z of the new sensor in the source sensor frame (m); "
+                                              "default: the sensor's mount_offset (0,0,0 = the source origin)."),
+        sequences: str = typer.Option("all", "--sequences", "-s", help="SemanticKITTI input: comma-separated ids, "
+                                                                        "or 'all'."),
+        mesh: str = typer.Option("ball_pivoting", "--mesh", rich_help_panel="Raycast options",
+                                 help="Surface reconstruction: ball_pivoting or poisson (fills holes; better "
+                                      "for sparse raw scans)."),
+        voxel_size: float = typer.Option(0.2, "--voxel-size", min=0.01, rich_help_panel="Raycast options",
+                                         help="Voxel downsampling before meshing (m)."),
+        max_hit_distance: float = typer.Option(0.3, "--max-hit-distance", min=0.01, rich_help_panel="Raycast options",
+                                               help="Drop hits further than this (+1 cm per metre of range) from "
+                                                    "every input point (m)."),
+        overwrite: bool = typer.Option(False, "--overwrite", help="Replace existing OUT/sequences/SS folders."),
+    ) -> None:
+        """Re-simulate point clouds as another lidar would see them and write a SemanticKITTI tree
+        (velodyne/*.bin with x, y, z, intensity; labels/*.label when the input has labels; poses when it has
+        poses). The new sensor sits at the source's sensor origin unless --mount-offset moves it; points are
+        written in the new sensor's frame, one per (beam, azimuth) cell, exactly on the beam's elevation.
+
+        [bold green]Examples:[/]
+          $ lidpm-data resample scan.ply --sensor 32beam --out resampled
+          $ lidpm-data resample ~/data/SemanticKITTI --sequences 08 --sensor kitti64-32 --out kitti32
+          $ lidpm-data resample completed/ --sensor vlp16 --method raycast --out vlp16
+          $ lidpm-data resample scan.bin --sensor my_lidar.yaml --mount-offset 0,0,0.3 --ray-drop 0.1 --out o
+        """
+        from pydantic import ValidationError
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+        from rich.table import Table
+
+        from lidpm_data.errors import DataError
+        from lidpm_data.resample import ResampleConfig
+        from lidpm_data.sensors import get_sensor
+        from pipelines.resampling import plan_inputs, resample_to_kitti
+
+        target = get_sensor(sensor)
+        try:
+            cfg = ResampleConfig(method=method, surfel_radius=surfel_radius, ray_drop=ray_drop, seed=seed,
+                                 mount_offset=_offset(mount_offset), mesh=mesh, voxel_size=voxel_size,
+                                 max_hit_distance=max_hit_distance)
+        except ValidationError as exc:
+            err = exc.errors()[0]
+            where = "--" + str(err["loc"][0]).replace("_", "-") if err.get("loc") else "options"
+            raise DataError(None, f"{where}: {err['msg']}") from None
+        plans = plan_inputs(input, parse_sequences(sequences))
+        total = sum(len(p.scans) for p in plans)
+        with Progress(TextColumn("sequence {task.fields[seq]}"), BarColumn(), MofNCompleteColumn(),
+                      TextColumn("scans"), TimeRemainingColumn(), console=console, transient=True) as bar:
+            task = bar.add_task("resample", total=total, seq=plans[0].sequence if plans else "-")
+
+            def step(seq: str, done: int, _total: int) -> None:
+                bar.update(task, completed=done, seq=seq)
+
+            summary = resample_to_kitti(input, plans, out, target, cfg, progress=step, overwrite=overwrite)
+        table = Table(title=f"{out} ({target.name}, {cfg.method})")
+        for col in ("sequence", "scans", "points", "points/scan", "rings hit", "labels"):
+            table.add_column(col)
+        for seq, info in summary.sequences.items():
+            per = info["points"] / max(info["scans"], 1)
+            hit = sum(1 for c in info["rings"] if c > 0)
+            table.add_row(seq, str(info["scans"]), f"{info['points']:,}", f"{per:,.0f}", f"{hit}/{target.n_beams}",
+                          "yes" if info["labels"] else "no")
+        console.print(table)
+        rate = summary.n_scans / summary.seconds if summary.seconds > 0 else float("inf")
+        console.print(f"[green]ok[/]: {summary.n_scans} scan(s) in {summary.seconds:.1f} s ({rate:.1f} scans/s)")

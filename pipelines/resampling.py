@@ -1,0 +1,231 @@
+"""Resample whole inputs with a new beam pattern and write a SemanticKITTI tree.
+
+Inputs (:func:`plan_inputs`): one point-cloud file, a folder of point-cloud files (both become sequence ``00``)
+or a SemanticKITTI tree / sequence folder. Each scan goes through :func:`lidpm_data.resample.resample`; the
+result is written by :func:`resample_to_kitti` as::
+
+    OUT/sequences/SS/velodyne/NNNNNN.bin    float32 x, y, z, intensity (new sensor frame)
+    OUT/sequences/SS/labels/NNNNNN.label    when the source has labels (carried from the source points)
+    OUT/sequences/SS/poses.txt, calib.txt   when the source has poses: the new sensor's poses
+    OUT/sequences/SS/sources.txt            for file / folder inputs: output scan id <TAB> source file
+    OUT/sequences/SS/resample.json          the settings, the sensor spec and the input
+
+Ring ids are not a column of KITTI ``.bin`` files; every point lies exactly on its beam's elevation, so
+``sensor.nearest_row(elevation)`` gives it back. Each sequence is written to a temporary folder and renamed
+into place: a failing scan leaves nothing behind.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import shutil
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from lidpm_data import kitti
+from lidpm_data.errors import DataError
+from lidpm_data.pointio import SUFFIXES, cloud_format, read_cloud
+from lidpm_data.resample import ResampleConfig, resample
+from lidpm_data.sensors import Sensor
+
+from . import __version__
+
+Loaded = tuple[np.ndarray, np.ndarray | None, np.ndarray | None]  # xyz, intensity, labels
+Progress = Callable[[str, int, int], None]  # (sequence, scans done overall, scans total)
+
+
+@dataclass
+class ScanRef:
+    scan_id: str  # output file stem (six digits)
+    source: Path  # the file the scan comes from (for messages and sources.txt)
+    load: Callable[[], Loaded]
+
+
+@dataclass
+class SequencePlan:
+    sequence: str
+    scans: list[ScanRef]
+    poses: np.ndarray | None = None  # (S, 4, 4) lidar frame, one per scan
+    tr: np.ndarray | None = None  # velodyne -> camera, when the source had calib.txt
+    from_files: bool = False  # file / folder input: write sources.txt
+
+
+@dataclass
+class ResampleSummary:
+    sequences: dict[str, dict] = field(default_factory=dict)  # seq -> {scans, points, rings (per-ring counts)}
+    seconds: float = 0.0
+
+    @property
+    def n_scans(self) -> int:
+        return sum(v["scans"] for v in self.sequences.values())
+
+
+# ----------------------------------------------------------------------------- inputs
+def _cloud_loader(path: Path) -> Callable[[], Loaded]:
+    def load() -> Loaded:
+        c = read_cloud(path)
+        return c.xyz, c.intensity, c.label
+
+    return load
+
+
+def _kitti_loader(seq: kitti.Sequence, i: int) -> Callable[[], Loaded]:
+    def load() -> Loaded:
+        pts, lab = seq.read(i)
+        return pts[:, :3], pts[:, 3], lab
+
+    return load
+
+
+def _is_cloud_file(p: Path) -> bool:
+    name = p.name.lower()
+    return p.is_file() and not name.startswith(".") and any(name.endswith(s) for s in SUFFIXES)
+
+
+def _natural_key(p: Path) -> list:
+    return [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", p.name)]
+
+
+def _file_ids(files: list[Path]) -> list[str]:
+    """Six-digit scan ids: the files' own numbers when every stem is a distinct number, else 0, 1, 2, ..."""
+    stems = [f.name.split(".")[0] for f in files]
+    if all(s.isdigit() for s in stems) and len({int(s) for s in stems}) == len(stems):
+        return [f"{int(s):06d}" for s in stems]
+    return [f"{i:06d}" for i in range(len(files))]
+
+
+def plan_inputs(path: str | Path, sequences: list[str] | None = None) -> list[SequencePlan]:
+    """What to resample: a cloud file, a folder of cloud files or a SemanticKITTI tree (``sequences`` picks
+    sequences of a tree)."""
+    path = Path(path)
+    if not path.exists():
+        raise DataError(path, "does not exist (expected a point-cloud file, a folder of them or a SemanticKITTI tree)")
+    if path.is_file():
+        cloud_format(path)  # raises for unknown suffixes
+        return [SequencePlan("00", [ScanRef(_file_ids([path])[0], path, _cloud_loader(path))], from_files=True)]
+    if any((path / d).is_dir() for d in ("sequences", "dataset/sequences", "velodyne")):
+        seqs = kitti.list_sequences(path)
+        if sequences is not None:
+            missing = sorted(set(sequences) - set(seqs))
+            if missing:
+                raise DataError(path, f"no sequence {', '.join(missing)} (found: {', '.join(seqs)})")
+            seqs = [s for s in seqs if s in sequences]
+        plans = []
+        for s in seqs:
+            seq = kitti.open_sequence(path, s)
+            refs = [ScanRef(seq.scan_ids[i], seq.scan_path(i), _kitti_loader(seq, i)) for i in range(len(seq))]
+            plans.append(SequencePlan(s, refs, seq.poses, seq.tr))
+        return plans
+    files = sorted((p for p in path.iterdir() if _is_cloud_file(p)), key=_natural_key)
+    if not files:
+        raise DataError(path, f"no point-cloud files ({', '.join(SUFFIXES)}) and no SemanticKITTI tree here\n"
+                              f"{kitti.EXPECTED_TREE}")
+    refs = [ScanRef(i, f, _cloud_loader(f)) for i, f in zip(_file_ids(files), files, strict=True)]
+    return [SequencePlan("00", refs, from_files=True)]
+
+
+# ----------------------------------------------------------------------------- output
+def scan_seed(seed: int, sequence: str, index: int) -> int:
+    """The ray-drop seed of one scan: a function of the run's seed, the sequence and the scan index."""
+    return int(np.random.SeedSequence([int(seed), int(sequence), int(index)]).generate_state(1)[0])
+
+
+def _check_out(out: Path, plans: list[SequencePlan], source: Path, overwrite: bool) -> None:
+    if out.exists() and not out.is_dir():
+        raise DataError(out, "exists and is not a folder")
+    src = source.resolve()
+    src_root = src if src.is_dir() else src.parent
+    for plan in plans:
+        target = (out / "sequences" / plan.sequence).resolve()
+        for ref in plan.scans[:1]:
+            if ref.source.resolve().is_relative_to(target):
+                raise DataError(out, "would overwrite the input; write the resampled tree somewhere else")
+        if target == src_root or src_root.is_relative_to(target):
+            raise DataError(out, "would overwrite the input; write the resampled tree somewhere else")
+        if target.exists() and not overwrite:
+            raise DataError(target, "exists; pass --overwrite to replace it")
+
+
+def resample_to_kitti(
+    source: str | Path,
+    plans: list[SequencePlan],
+    out: str | Path,
+    sensor: Sensor,
+    config: ResampleConfig,
+    progress: Progress | None = None,
+    overwrite: bool = False,
+) -> ResampleSummary:
+    """Resample every scan of ``plans`` and write ``out/sequences/SS`` (see the module docstring)."""
+    out = Path(out)
+    _check_out(out, plans, Path(source), overwrite)
+    total = sum(len(p.scans) for p in plans)
+    summary = ResampleSummary()
+    t0 = time.perf_counter()
+    done = 0
+    out.mkdir(parents=True, exist_ok=True)
+    tmp_root = out / f".resample-tmp{os.getpid()}"
+    if tmp_root.exists():
+        shutil.rmtree(tmp_root)
+    try:
+        for plan in plans:
+            folder = tmp_root / plan.sequence
+            rings = np.zeros(sensor.n_beams, np.int64)
+            n_points = 0
+            labelled: list[bool] = []
+            sources = []
+            origin = None
+            for i, ref in enumerate(plan.scans):
+                xyz, inten, lab = ref.load()
+                try:
+                    res = resample(xyz, sensor, config, intensity=inten, labels=lab,
+                                   seed=scan_seed(config.seed, plan.sequence, i))
+                except DataError as exc:
+                    raise DataError(ref.source, exc.problem) from None
+                origin = res.origin
+                kitti.write_bin(folder / "velodyne" / f"{ref.scan_id}.bin", res.as_kitti())
+                labelled.append(lab is not None)
+                if lab is not None:
+                    kitti.write_label(folder / "labels" / f"{ref.scan_id}.label", res.label)
+                if len(set(labelled)) > 1:
+                    raise DataError(ref.source, "some scans of this input have labels and others not")
+                rings += np.bincount(res.ring, minlength=sensor.n_beams)
+                n_points += len(res)
+                sources.append(f"{ref.scan_id}\t{ref.source}\n")
+                done += 1
+                if progress is not None:
+                    progress(plan.sequence, done, total)
+            if plan.poses is not None:
+                shift = np.eye(4)
+                shift[:3, 3] = origin if origin is not None else config.mount_offset or sensor.mount_offset
+                poses = plan.poses @ shift
+                if plan.tr is not None:
+                    kitti.write_calib(folder / "calib.txt", {"P0": kitti.KITTI_P0, "Tr": plan.tr})
+                    kitti.write_poses(folder / "poses.txt", kitti.camera_poses(poses, plan.tr))
+                else:
+                    kitti.write_poses(folder / "poses.txt", poses)
+            if plan.from_files:
+                (folder / "sources.txt").write_text("".join(sources))
+            meta = {"kind": "lidpm.resample", "lidpm_version": __version__, "input": str(source),
+                    "sequence": plan.sequence, "config": config.model_dump(), "sensor": sensor.model_dump(),
+                    "new_sensor_origin_in_source_frame": None if origin is None else [float(v) for v in origin],
+                    "frame": "points in the new sensor frame: source frame shifted by -origin, axes parallel"}
+            folder.mkdir(parents=True, exist_ok=True)
+            (folder / "resample.json").write_text(json.dumps(meta, indent=2))
+            summary.sequences[plan.sequence] = {"scans": len(plan.scans), "points": n_points,
+                                                "rings": rings.tolist(), "labels": bool(labelled and labelled[0])}
+        for plan in plans:
+            target = out / "sequences" / plan.sequence
+            if target.exists():
+                shutil.rmtree(target)
+            target.parent.mkdir(parents=True, exist_ok=True)
+            os.replace(tmp_root / plan.sequence, target)
+    finally:
+        shutil.rmtree(tmp_root, ignore_errors=True)
+    summary.seconds = time.perf_counter() - t0
+    return summary
