@@ -2,8 +2,9 @@
 
 Each measurement runs in a fresh subprocess; after the clouds are made the peak RSS is reset
 (``/proc/self/clear_refs``) and the reported memory is the new peak (``VmHWM``) minus the RSS at that point: what
-the metric itself adds. Time is the best of ``--repeats`` calls. Clouds are street-like (ground, walls,
-poles, clutter within 50 m); the prediction is a noisy resample of the GT plus 10 % outliers.
+the metric itself adds. Time (wall) and CPU time (all threads of the process) are the best of ``--repeats``
+calls; on a shared machine the wall time depends on the load, printed before and after. Clouds are street-like
+(ground, walls, poles, clutter within 50 m); the prediction is a noisy resample of the GT plus 10 % outliers.
 
 - ``sparse full``: :func:`lidpm_data.metrics.scan_metrics` — CD, JSD 3D + BEV, IoU at 0.5/0.2/0.1, P/R/F.
 - ``sparse hist@0.5``: only the 0.5 m part (JSD 3D + BEV + IoU 0.5) with sparse keys.
@@ -104,14 +105,15 @@ def child(way: str, n_pred: int, n_gt: int, repeats: int) -> None:
     gc.collect()
     _reset_peak()
     base = _status_kb("VmRSS")
-    times = []
+    times, cpu = [], []
     for _ in range(repeats):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         out = WAYS[way](pred, gt)
         times.append(time.perf_counter() - t)
+        cpu.append(time.process_time() - c)
     peak = _status_kb("VmHWM")
     print(json.dumps({"way": way, "n_pred": n_pred, "n_gt": n_gt, "time_s": min(times), "times": times,
-                      "peak_extra_mb": (peak - base) / 1024, "result": out}))
+                      "cpu_s": min(cpu), "peak_extra_mb": (peak - base) / 1024, "result": out}))
 
 
 def _reset_peak() -> None:
@@ -147,11 +149,11 @@ def main() -> None:
         return
     sizes = [(180_000, 180_000)] if args.quick else [(180_000, 180_000), (180_000, 500_000), (500_000, 500_000)]
     print(f"cores: {os.cpu_count()}, load average before: {os.getloadavg()[0]:.2f}; best of {args.repeats}")
-    print(f"{'pred/gt points':>16} | {'way':<16} | {'time (s)':>8} | {'peak extra (MB)':>15}")
+    print(f"{'pred/gt points':>16} | {'way':<16} | {'time (s)':>8} | {'CPU (s)':>7} | {'peak extra (MB)':>15}")
     for n_pred, n_gt in sizes:
         rows = {w: measure(w, n_pred, n_gt, args.repeats) for w in WAYS}
         for w, r in rows.items():
-            print(f"{n_pred // 1000:>7}K/{n_gt // 1000:>4}K | {w:<16} | {r['time_s']:8.3f} | "
+            print(f"{n_pred // 1000:>7}K/{n_gt // 1000:>4}K | {w:<16} | {r['time_s']:8.3f} | {r['cpu_s']:7.3f} | "
                   f"{r['peak_extra_mb']:15.1f}")
         s, d = rows["sparse hist@0.5"], rows["dense hist@0.5"]
         same = (s["result"]["tp"], s["result"]["fp"], s["result"]["fn"]) == \

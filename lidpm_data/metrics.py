@@ -83,7 +83,7 @@ def grid_bins(voxel_size: float, half_extent: float = MAX_RANGE) -> tuple[int, n
 
 
 def axis_bins(x: np.ndarray, edges: np.ndarray) -> np.ndarray:
-    """Bin index of each coordinate under histogramdd rules; -1 for a value outside ``[edges[0], edges[-1]]``.
+    """Bin index of each coordinate (any shape) under histogramdd rules; -1 outside ``[edges[0], edges[-1]]``.
 
     Bin k holds ``edges[k] <= x < edges[k+1]``; the last bin also holds ``x == edges[-1]``. The index is found with
     ``floor((x - e0) / step)`` and then corrected against the actual edges, so values exactly on an edge land where
@@ -113,11 +113,14 @@ def voxel_keys(points: np.ndarray, voxel_size: float, half_extent: float = MAX_R
     ``key = (ix * n + iy) * n + iz`` with ``n = int(2 * half_extent / voxel_size)``: sorted keys follow the C order
     of the flattened dense histogram, and ``key // n`` is the BEV column ``ix * n + iy``.
     """
-    xyz = _xyz(points, "points")
+    return _keys_of(_xyz(points, "points"), voxel_size, half_extent)
+
+
+def _keys_of(xyz: np.ndarray, voxel_size: float, half_extent: float = MAX_RANGE) -> np.ndarray:
     n, edges = grid_bins(voxel_size, half_extent)
-    ix, iy, iz = (axis_bins(xyz[:, a], edges) for a in range(3))
-    keep = (ix >= 0) & (iy >= 0) & (iz >= 0)
-    return (ix[keep] * n + iy[keep]) * n + iz[keep]
+    k = axis_bins(xyz, edges)  # (N, 3), all axes at once
+    k = k[(k >= 0).all(axis=1)]
+    return (k[:, 0] * n + k[:, 1]) * n + k[:, 2]
 
 
 @dataclass(frozen=True)
@@ -229,6 +232,18 @@ def _query(tree, n_dst: int, src: np.ndarray, workers: int) -> np.ndarray:
     return np.asarray(d, dtype=np.float64)
 
 
+def spatial_order(xyz: np.ndarray) -> np.ndarray:
+    """A permutation that groups points by 1 m cells (coarser for huge extents): queries and trees in this order
+    are about twice as fast as in a random order. Any order gives the same distances."""
+    if len(xyz) == 0:
+        return np.zeros(0, np.int64)
+    lo = xyz.min(axis=0)
+    cell = max(1.0, float((xyz.max(axis=0) - lo).max()) / 2**20)
+    k = np.floor((xyz - lo) / cell).astype(np.int64)
+    dims = k.max(axis=0) + 1
+    return np.argsort((k[:, 0] * dims[1] + k[:, 1]) * dims[2] + k[:, 2])
+
+
 def nn_distances(src: np.ndarray, dst: np.ndarray, workers: int = -1) -> np.ndarray:
     """Euclidean distance from every point of ``src`` to its nearest point of ``dst`` (inf if ``dst`` is empty).
 
@@ -236,19 +251,23 @@ def nn_distances(src: np.ndarray, dst: np.ndarray, workers: int = -1) -> np.ndar
     ``src_pcd.compute_point_cloud_distance(dst_pcd)``.
     """
     src = _xyz(src, "src")
-    dst = _xyz(dst, "dst")
-    return _query(_tree(dst) if len(dst) else None, len(dst), src, workers)
+    order = spatial_order(src)
+    out = np.empty(len(src))
+    out[order] = PreparedCloud(dst, "dst").distances_from(src[order], workers)
+    return out
 
 
 class PreparedCloud:
-    """A cloud with its KD-tree and sorted unique voxel keys (and counts), computed once on first use.
+    """A cloud (points reordered by :func:`spatial_order`) with its KD-tree and sorted unique voxel keys and
+    counts, computed once on first use.
 
     Pass one as ``gt`` to :func:`scan_metrics` to score several predictions (model, baselines) against the same
     GT without rebuilding its tree and keys.
     """
 
     def __init__(self, points: np.ndarray, name: str = "points"):
-        self.xyz = _xyz(points, name)
+        xyz = _xyz(points, name)
+        self.xyz = xyz[spatial_order(xyz)]  # the metrics do not depend on the order; locality speeds them up
         self._tree = None
         self._keys: dict[float, tuple[np.ndarray, np.ndarray]] = {}
 
@@ -263,7 +282,7 @@ class PreparedCloud:
 
     def keys(self, voxel_size: float) -> tuple[np.ndarray, np.ndarray]:
         if voxel_size not in self._keys:
-            k, c = np.unique(voxel_keys(self.xyz, voxel_size), return_counts=True)
+            k, c = np.unique(_keys_of(self.xyz, voxel_size), return_counts=True)
             self._keys[voxel_size] = (k, c.astype(np.int64))
         return self._keys[voxel_size]
 
