@@ -92,18 +92,24 @@ def axis_bins(x: np.ndarray, edges: np.ndarray) -> np.ndarray:
     n = len(edges) - 1
     x = np.asarray(x, dtype=np.float64)
     step = (edges[-1] - edges[0]) / n
-    k = np.floor((x - edges[0]) / step)
+    t = (x - edges[0]) / step
+    k = np.floor(t)
     np.clip(k, 0, n - 1, out=k)
     k = k.astype(np.int64)
-    while True:  # the float estimate is off by at most one bin; step until every index is settled
-        down = (x < edges[k]) & (k > 0)
-        up = (x >= edges[k + 1]) & (k < n - 1)
-        if not (down.any() or up.any()):
-            break
-        k -= down
-        k += up
-    inside = (x >= edges[0]) & (x <= edges[-1])
-    k[~inside] = -1
+    # The float estimate can only be wrong for values within rounding error of an edge: settle those (a tiny
+    # subset) against the actual edges, stepping until every index satisfies edges[k] <= x < edges[k + 1].
+    near = np.abs(t - np.rint(t)) < 1e-6
+    if near.any():
+        xs, ks = x[near], k[near]
+        while True:
+            down = (xs < edges[ks]) & (ks > 0)
+            up = (xs >= edges[ks + 1]) & (ks < n - 1)
+            if not (down.any() or up.any()):
+                break
+            ks -= down
+            ks += up
+        k[near] = ks
+    k[(x < edges[0]) | (x > edges[-1])] = -1
     return k
 
 
