@@ -177,20 +177,25 @@ def store_cases(st: Any, run: str, keys: Sequence[tuple[str, int]], baselines: S
                 max_range: float = M.MAX_RANGE) -> Iterator[ScanCase]:
     """Cases of a completion run in a store, under LiDiff's protocol.
 
-    ``st`` needs ``read_map(seq) -> (points, labels)``, ``pose(seq, i) -> 4x4``, ``read_raw(seq, i) -> ((N, 4),
-    labels)``, ``read_run(run, seq, i) -> (K, 3)`` and, for the ``input`` baseline, ``read_samples(seq, i)['scan']``.
-    GT per scan: :func:`lidpm_data.metrics.ground_truth_for_scan`; every prediction cropped to ``d < max_range``.
-    The sequence map is read once per sequence.
+    ``st`` needs ``pose(seq, i) -> 4x4``, ``read_raw(seq, i) -> ((N, 4), labels)``, ``read_run(run, seq, i) ->
+    (K, 3)``, the map as ``map_index(seq)`` + ``map_rows(seq, ranges)`` (only the columns near each pose are read)
+    or else ``read_map(seq) -> (points, labels)`` (read once per sequence), and, for the ``input`` baseline,
+    ``read_samples(seq, i)['scan']``. GT per scan: :func:`lidpm_data.metrics.ground_truth_for_scan` (on the
+    nearby map rows, a superset of the 50 m ball, so the result is the same); predictions cropped to
+    ``d < max_range``.
     """
     unknown = sorted(set(baselines) - set(BASELINES))
     if unknown:
         raise ValueError(f"unknown baseline(s) {', '.join(unknown)}; known: {', '.join(BASELINES)}")
+    indexed = hasattr(st, "map_index") and hasattr(st, "map_rows")
     cur_seq, cur_map = None, None
     for seq, i in keys:
+        pose = np.asarray(st.pose(seq, i), dtype=np.float64)
         if seq != cur_seq:
-            cur_seq, cur_map = seq, np.asarray(st.read_map(seq)[0])
+            cur_seq, cur_map = seq, (st.map_index(seq) if indexed else np.asarray(st.read_map(seq)[0]))
+        near = st.map_rows(seq, cur_map.ranges_near(pose[:3, 3], max_range))[0] if indexed else cur_map
         raw, _ = st.read_raw(seq, i)
-        gt = M.ground_truth_for_scan(cur_map, st.pose(seq, i), np.asarray(raw)[:, :3], max_range)
+        gt = M.ground_truth_for_scan(near, pose, np.asarray(raw)[:, :3], max_range)
         preds = {MODEL: M.crop_prediction(st.read_run(run, seq, i), max_range)}
         if "input" in baselines:
             scan = np.asarray(st.read_samples(seq, i)["scan"])[:, :3]

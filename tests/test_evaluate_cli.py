@@ -179,7 +179,9 @@ class FakeStore:
     def __init__(self, rng: np.random.Generator, n: int = 2):
         self.offset = np.array([100.0, 20.0, 0.0])
         self.gts = [scene(rng, 4000) for _ in range(n)]
-        self.map = np.concatenate(self.gts) + self.offset.astype(np.float32)
+        far = scene(rng, 3000) + np.float32([300.0, 0.0, 0.0])  # another street 300 m away: never in a GT
+        self.n_far = len(far)
+        self.map = np.concatenate([*self.gts, far]) + self.offset.astype(np.float32)
         self.runs = {"tiny": [g[::3] + rng.normal(0, 0.05, (len(g[::3]), 3)).astype(np.float32) for g in self.gts]}
 
     def run_keys(self, name):
@@ -216,6 +218,51 @@ def test_store_cases_follow_the_protocol():
         assert len(c.predictions["input"]) == 10 * len(M.crop_prediction(st.read_samples("00", i)["scan"]))
     with pytest.raises(ValueError, match="unknown baseline"):
         next(R.store_cases(st, "tiny", st.run_keys("tiny"), ["nonsense"]))
+
+
+class IndexedFakeStore(FakeStore):
+    """The same store read through a column index: map rows sorted by 5 m x/y columns, ranges near a pose."""
+
+    def __init__(self, rng):
+        super().__init__(rng)
+        cols = np.floor(self.map[:, :2] / 5.0).astype(np.int64)
+        order = np.lexsort((cols[:, 1], cols[:, 0]))
+        self.map, self.cols = self.map[order], cols[order]
+        self.reads = 0
+        self.rows_read = 0
+
+    def read_map(self, seq):
+        raise AssertionError("the indexed path must not read the whole map")
+
+    def map_index(self, seq):
+        store = self
+
+        class Index:
+            def ranges_near(self, center, radius):
+                lo = np.floor((np.asarray(center[:2]) - radius) / 5.0)
+                hi = np.floor((np.asarray(center[:2]) + radius) / 5.0)
+                ok = ((store.cols >= lo) & (store.cols <= hi)).all(axis=1)
+                rows = np.flatnonzero(ok)
+                return [(int(r), int(r) + 1) for r in rows]  # unmerged ranges are still valid
+
+        return Index()
+
+    def map_rows(self, seq, ranges):
+        self.reads += 1
+        rows = np.array([s for s, _ in ranges], np.int64)
+        self.rows_read += len(rows)
+        return self.map[rows], rows
+
+
+def test_store_cases_with_map_index_equal_full_map():
+    full = FakeStore(np.random.default_rng(5))
+    idx = IndexedFakeStore(np.random.default_rng(5))
+    a = list(R.store_cases(full, "tiny", full.run_keys("tiny")))
+    b = list(R.store_cases(idx, "tiny", idx.run_keys("tiny")))
+    assert idx.reads == 2 and idx.rows_read == 2 * (len(idx.map) - idx.n_far)  # the far street is never read
+    for ca, cb in zip(a, b, strict=True):
+        # same GT points (the map order differs between the two fakes)
+        np.testing.assert_array_equal(np.unique(ca.gt, axis=0), np.unique(cb.gt, axis=0))
 
 
 def test_store_mode_cli(tmp_path, monkeypatch):
