@@ -1,0 +1,123 @@
+"""The typed configuration of ``lidpm-data build`` (defaults = LiDiff / LiDPM data preparation).
+
+Every field names the stage whose results it changes (``stage`` in its JSON schema extra); a store records
+a digest of each stage's parameters next to that stage's outputs, so a changed parameter makes exactly the
+affected outputs stale. Load from YAML with :meth:`BuildConfig.from_yaml`; unknown keys are refused.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from .errors import DataError
+
+#: Stages in dependency order. ``raw`` copies scans into the store, ``map`` aggregates each sequence,
+#: ``crop`` cuts the input scan and the ground truth of every scan, ``sample`` draws the fixed-size clouds.
+STAGES: tuple[str, ...] = ("raw", "map", "crop", "sample")
+
+
+def _f(default, stage: str | None, description: str, **kw):
+    return Field(default, description=description, json_schema_extra={"stage": stage}, **kw)
+
+
+class BuildConfig(BaseModel):
+    """Parameters of the four build stages. Distances in metres, counts in points."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    kind: Literal["lidpm-build"] = _f("lidpm-build", None, "identifies this config")
+
+    # --- map (reference.md §2.4)
+    static_label_min: int = _f(1, "map", "keep semantic ids strictly above this (drops 0 unlabeled, 1 outlier)")
+    static_label_max: int = _f(252, "map", "keep semantic ids strictly below this (drops moving 252-259)")
+    map_min_range: float = _f(3.5, "map", "drop scan points with range (x, y, z) <= this before aggregating", ge=0)
+    map_voxel: float = _f(0.1, "map", "dedupe grid; one original point kept per voxel", gt=0)
+    map_index_cell: float = _f(10.0, "map", "x/y column size of the map's spatial index", gt=0)
+    map_chunk_scans: int = _f(16, None, "scans per leaf of the aggregation tree (memory/parallelism only; "
+                              "the map does not depend on it)", ge=1)
+
+    # --- crop (reference.md §2.5)
+    input_min_range: float = _f(3.5, "crop", "input scan keeps range > this", ge=0)
+    input_max_range: float = _f(50.0, "crop", "input scan keeps range < this", gt=0)
+    input_min_z: float = _f(-4.0, "crop", "input scan keeps z > this (lidar frame)")
+    input_static_filter: bool = _f(False, "crop", "also apply the static label filter to the input scan "
+                                   "(LiDiff/LiDPM training data); False = the scan as the sensor saw it")
+    gt_max_range: float = _f(50.0, "crop", "ground truth keeps map points closer than this to the pose (world)",
+                             gt=0)
+    gt_min_z: float = _f(-4.0, "crop", "ground truth keeps z > this (lidar frame)")
+    viewpoint_voxel: float = _f(10.0, "crop", "viewpoint mask grid: keep ground truth in cells the scan "
+                                "occupies (open3d VoxelGrid semantics)", gt=0)
+
+    # --- sample (reference.md §2.5-2.6)
+    n_scan: int = _f(18000, "sample", "farthest-point sample of the input scan", ge=1)
+    n_gt: int = _f(180000, "sample", "uniform sample of the ground truth (tiled when smaller)", ge=1)
+    n_disc: int = _f(1000, "sample", "points of the ground disc (completion start cloud only)", ge=0)
+    disc_radius: float = _f(3.5, "sample", "ground disc radius", gt=0)
+    lidar_height: float = _f(1.73, "sample", "ground disc at z = -lidar_height", gt=0)
+    seed: int = _f(0, "sample", "base seed; each scan draws from (seed, sequence, scan index)", ge=0)
+
+    @model_validator(mode="after")
+    def _check(self) -> BuildConfig:
+        if self.input_max_range <= self.input_min_range:
+            raise ValueError("input_max_range must be greater than input_min_range")
+        if self.static_label_max <= self.static_label_min + 1:
+            raise ValueError("static_label_max must exceed static_label_min + 1 (no label would pass)")
+        return self
+
+    # ------------------------------------------------------------------ helpers
+    @classmethod
+    def stage_of(cls, name: str) -> str | None:
+        extra = cls.model_fields[name].json_schema_extra or {}
+        return extra.get("stage")  # type: ignore[union-attr]
+
+    def stage_params(self, stage: str) -> dict:
+        """The fields that change ``stage``'s results."""
+        return {k: v for k, v in self.model_dump().items() if self.stage_of(k) == stage}
+
+    def stage_digest(self, stage: str) -> str:
+        text = json.dumps(self.stage_params(stage), sort_keys=True)
+        return hashlib.blake2b(text.encode(), digest_size=8).hexdigest()
+
+    def changed_stages(self, other: BuildConfig) -> dict[str, list[str]]:
+        """{stage: [changed fields]} between ``self`` and ``other``."""
+        a, b = self.model_dump(), other.model_dump()
+        out: dict[str, list[str]] = {}
+        for k in a:
+            st = self.stage_of(k)
+            if st is not None and a[k] != b[k]:
+                out.setdefault(st, []).append(k)
+        return out
+
+    @classmethod
+    def from_yaml(cls, path: str | Path) -> BuildConfig:
+        import yaml
+
+        path = Path(path)
+        if not path.is_file():
+            raise DataError(path, "config file does not exist")
+        try:
+            data = yaml.safe_load(path.read_text()) or {}
+        except yaml.YAMLError as exc:
+            raise DataError(path, f"not valid YAML: {str(exc).splitlines()[0]}") from None
+        if not isinstance(data, dict):
+            raise DataError(path, "expected a mapping of build settings")
+        return cls.from_dict(data, path)
+
+    @classmethod
+    def from_dict(cls, data: dict, path: str | Path | None = None) -> BuildConfig:
+        try:
+            return cls(**data)
+        except ValidationError as exc:
+            err = exc.errors()[0]
+            loc = ".".join(str(p) for p in err["loc"]) or "config"
+            raise DataError(path, f"invalid build config: {loc}: {err['msg']}") from None
+
+    def to_yaml(self) -> str:
+        import yaml
+
+        return yaml.safe_dump(self.model_dump(), sort_keys=False)

@@ -1,0 +1,503 @@
+"""The ``build`` stage graphs: raw -> map -> crop -> sample, as dask graphs over scans.
+
+- **raw** (per scan): read and check the ``.bin`` / ``.label`` pair, copy it into the store.
+- **map** (per sequence): a streaming tree reduction. Leaves read ``map_chunk_scans`` scans, keep
+  ``1 < sem < 252`` and range > 3.5 m, move them to the world frame and keep the first point of every 0.1 m
+  voxel; pairs of partial maps are merged (the earlier part wins a shared voxel), level by level. The
+  result does not depend on the chunking, and memory holds the map plus O(log n) partial maps.
+- **crop** (per scan): the input scan (3.5 < d < 50 m, z > -4) and the ground truth (map points within
+  50 m of the pose, through the map's x/y column index, then z > -4 in the lidar frame and the 10 m
+  viewpoint mask of the input scan), stored as row indices.
+- **sample** (per scan): FPS of the input to 18K, uniform sample of the ground truth to 180K, the ground
+  disc; every random draw is seeded by (seed, sequence, scan index).
+
+Every task reads its inputs from the store and writes only its own outputs, so the schedulers
+(synchronous, threads, processes, a distributed cluster) give identical stores. Work that is already done
+(a current stage record, see :mod:`lidpm_data.store`) is skipped, which makes a build resumable after any
+interruption and idempotent.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from lidpm_data.build_config import STAGES, BuildConfig
+from lidpm_data.errors import DataError
+
+#: ``progress(stage, advance, total)``: ``advance`` units done (0 announces the stage and its total).
+Progress = Callable[[str, int, int], None]
+
+STAGE_ALIASES = {"aggregate": "map", "maps": "map", "ingest": "raw", "samples": "sample", "crops": "crop"}
+LOCAL_SCHEDULERS = ("synchronous", "threads", "processes")
+
+
+def parse_stage(name: str) -> str:
+    s = STAGE_ALIASES.get(name.strip().lower(), name.strip().lower())
+    if s not in STAGES:
+        raise DataError(None, f"unknown stage {name!r}; stages: {', '.join(STAGES)} (aggregate = map)")
+    return s
+
+
+@dataclass
+class StageReport:
+    stage: str
+    total: int = 0  # units this run looked at (scans; sequences for map)
+    already: int = 0  # already done before this run
+    computed: int = 0
+    bad: int = 0
+    seconds: float = 0.0
+    unit: str = "scans"
+    points: int = 0
+
+
+@dataclass
+class BuildResult:
+    store: Path
+    sequences: list[str]
+    reports: list[StageReport] = field(default_factory=list)
+    bad: list[dict] = field(default_factory=list)
+
+    @property
+    def nothing_to_do(self) -> bool:
+        return all(r.computed == 0 and r.bad == 0 for r in self.reports)
+
+
+# ----------------------------------------------------------------------------- schedulers
+class Runner:
+    """Runs lists of dask delayed objects on one scheduler, reporting each finished item."""
+
+    def __init__(self, scheduler: str = "synchronous", workers: int | None = None):
+        self.scheduler = scheduler
+        self.workers = workers
+        self.client = None
+        if scheduler.startswith("tcp://"):
+            try:
+                from distributed import Client
+
+                self.client = Client(scheduler, timeout="20s")
+            except OSError as exc:
+                raise DataError(None, f"--scheduler {scheduler}: cannot reach the dask scheduler ({exc})") from None
+        elif scheduler not in LOCAL_SCHEDULERS:
+            raise DataError(None, f"--scheduler {scheduler!r}: use one of {', '.join(LOCAL_SCHEDULERS)} or "
+                                  "tcp://HOST:PORT (a dask.distributed scheduler)")
+
+    def close(self) -> None:
+        if self.client is not None:
+            self.client.close()
+            self.client = None
+
+    def __enter__(self) -> Runner:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def run(self, items: list, on_item: Callable[[int, Any], None] | None = None,
+            watch: list[tuple[Any, Callable[[], None]]] | None = None) -> list:
+        """Compute ``items``; ``on_item(k, result)`` as each finishes; for each ``(delayed, callback)`` in
+        ``watch`` (intermediate tasks of the same graphs) the callback runs when that task finishes."""
+        if not items:
+            return []
+        watch = watch or []
+        if self.client is not None:
+            return self._run_distributed(items, on_item, watch)
+        import dask
+        from dask.callbacks import Callback
+
+        index = {d.key: k for k, d in enumerate(items)}
+        hooks = {d.key: cb for d, cb in watch}
+
+        def posttask(key, result, dsk, state, worker_id):
+            if key in hooks:
+                hooks[key]()
+            if on_item is not None and key in index:
+                on_item(index[key], result)
+
+        kw = {} if self.workers is None or self.scheduler == "synchronous" else {"num_workers": self.workers}
+        with Callback(posttask=posttask):
+            return list(dask.compute(*items, scheduler=self.scheduler, **kw))
+
+    def _run_distributed(self, items, on_item, watch) -> list:
+        from distributed import as_completed
+
+        futures = self.client.compute(list(items) + [d for d, _ in watch])
+        main, side = futures[:len(items)], futures[len(items):]
+        index = {f.key: k for k, f in enumerate(main)}
+        hooks = {f.key: cb for f, (_, cb) in zip(side, watch, strict=True)}
+        results: list = [None] * len(items)
+        for fut in as_completed(futures):
+            if fut.key in hooks:
+                hooks.pop(fut.key)()
+                fut.release()  # the reduction keeps what it still needs; we hold nothing
+                continue
+            k = index[fut.key]
+            results[k] = fut.result()
+            if on_item is not None:
+                on_item(k, results[k])
+        return results
+
+
+# ----------------------------------------------------------------------------- tasks (run on workers)
+def _bad(seq: str, i: int, stage: str, exc: DataError) -> dict:
+    return {"status": "bad", "seq": seq, "i": i, "stage": stage,
+            "path": None if exc.path is None else str(exc.path), "problem": exc.problem}
+
+
+def task_raw(store_path: str, seq: str, i: int, scan_path: str, label_path: str | None) -> dict:
+    """Read one scan (and labels), check it, copy it into the store."""
+    from lidpm_data import kitti
+    from lidpm_data.store import Store, digest_arrays
+
+    try:
+        pts = kitti.read_bin(scan_path)
+        labels = None
+        if label_path is not None:
+            if not Path(label_path).is_file():
+                raise DataError(label_path, "label file missing (labels/ exists for this sequence)")
+            labels = kitti.read_label(label_path, len(pts))
+    except DataError as exc:
+        return _bad(seq, i, "raw", exc)
+    cfg = BuildConfig()
+    st = Store(store_path, "a")
+    g = st.begin_stage(seq, i, "raw")
+    st.write_array(g, "points", pts.astype(np.float32), "float")
+    if labels is not None:
+        st.write_array(g, "labels", labels.astype(np.uint32), "int")
+    st.finish_stage(g, {"params": cfg.stage_digest("raw"), "inputs": {}, "digest": digest_arrays(pts, labels),
+                        "counts": {"points": int(len(pts))}, "source": str(scan_path)})
+    return {"status": "done", "seq": seq, "i": i, "points": int(len(pts))}
+
+
+def task_map_leaf(store_path: str, seq: str, scans: list[int], cfg: dict):
+    """Dedupe the static points of a run of consecutive scans into a partial map."""
+    from lidpm_data import geometry as G
+    from lidpm_data.store import Store
+
+    c = BuildConfig(**cfg)
+    st = Store(store_path, "r")
+    poses = st.poses(seq)
+    pts_w, labs = [], []
+    for i in scans:
+        pts, raw_labels = st.read_raw(seq, i)
+        sem = (raw_labels & 0xFFFF).astype(np.uint16)
+        keep = G.static_points(pts, sem, c.map_min_range, c.static_label_min, c.static_label_max)
+        pts_w.append(G.to_world(pts[keep], poses[i]))
+        labs.append(sem[keep])
+    if not pts_w:
+        return G.MapPart.empty()
+    return G.dedupe(np.concatenate(pts_w), np.concatenate(labs), c.map_voxel)
+
+
+def task_map_merge(first, second):
+    from lidpm_data.geometry import merge_parts
+
+    return merge_parts(first, second)
+
+
+def task_map_write(store_path: str, seq: str, part, cfg: dict, raw_digest: str, n_scans: int) -> dict:
+    """Order the final map by x/y column, write it with its spatial index and stage record."""
+    from lidpm_data import geometry as G
+    from lidpm_data.store import Store, digest_arrays
+
+    c = BuildConfig(**cfg)
+    order, index = G.cell_order(part.points, c.map_index_cell)
+    pts, labels = part.points[order], part.labels[order]
+    st = Store(store_path, "a")
+    st.write_map(seq, pts, labels, index.keys, index.offsets, {
+        "params": c.stage_digest("map"), "inputs": {"raw": raw_digest}, "digest": digest_arrays(pts, labels),
+        "counts": {"points": int(len(pts)), "scans": int(n_scans)}, "cell": c.map_index_cell,
+        "voxel": c.map_voxel})
+    return {"status": "done", "seq": seq, "points": int(len(pts))}
+
+
+def crop_scan(pts: np.ndarray, labels: np.ndarray | None, pose: np.ndarray, c: BuildConfig, map_query,
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The crops of one scan: (input row indices, ground-truth map rows, ground-truth lidar points).
+
+    ``map_query(center, radius) -> (world points, map rows)`` returns a superset of the map points near
+    ``center`` (the column index of the map)."""
+    from lidpm_data import geometry as G
+
+    xyz = pts[:, :3]
+    keep = G.range_mask(xyz, c.input_min_range, c.input_max_range) & G.z_mask(xyz, c.input_min_z)
+    if c.input_static_filter:
+        if labels is None:
+            raise DataError(None, "input_static_filter needs labels")
+        sem = labels & 0xFFFF
+        keep &= (sem > c.static_label_min) & (sem < c.static_label_max)
+    input_idx = np.flatnonzero(keep)
+    if len(input_idx) == 0:
+        raise DataError(None, "no points left in the input crop")
+    scan_in = xyz[input_idx]
+    center = pose[:3, 3]
+    world, rows = map_query(center, c.gt_max_range)
+    near = G.within(world, center, c.gt_max_range)
+    local = G.to_lidar(world[near], pose)
+    rows = rows[near]
+    up = G.z_mask(local, c.gt_min_z)
+    local, rows = local[up], rows[up]
+    seen = G.viewpoint_mask(scan_in, local, c.viewpoint_voxel)
+    return input_idx, rows[seen], local[seen]
+
+
+def task_crop(store_path: str, seq: str, i: int, cfg: dict) -> dict:
+    from lidpm_data.store import Store, digest_arrays
+
+    c = BuildConfig(**cfg)
+    st = Store(store_path, "a")
+    raw_rec = st.scan_record(seq, i, "raw")
+    source = raw_rec.get("source")
+    pts, labels = st.read_raw(seq, i)
+    pose = st.pose(seq, i)
+    index = st.map_index(seq)
+    try:
+        input_idx, gt_rows, _ = crop_scan(pts, labels, pose, c,
+                                          lambda ctr, r: st.map_rows(seq, index.ranges_near(ctr, r)))
+        if len(gt_rows) == 0:
+            raise DataError(None, "empty ground-truth crop (no map point near the scan)")
+    except DataError as exc:
+        return _bad(seq, i, "crop", DataError(source, exc.problem))
+    in32, gt32 = input_idx.astype(np.uint32), gt_rows.astype(np.uint32)
+    g = st.begin_stage(seq, i, "crop")
+    st.write_array(g, "input_index", in32, "int")
+    st.write_array(g, "gt_index", gt32, "int")
+    st.finish_stage(g, {"params": c.stage_digest("crop"),
+                        "inputs": {"raw": raw_rec.get("digest"), "map": st.map_record(seq).get("digest")},
+                        "digest": digest_arrays(in32, gt32),
+                        "counts": {"input": int(len(in32)), "gt": int(len(gt32))}})
+    return {"status": "done", "seq": seq, "i": i, "points": int(len(gt32))}
+
+
+def sample_scan(scan_in: np.ndarray, gt: np.ndarray, seq: str, i: int, c: BuildConfig) -> dict[str, np.ndarray]:
+    """The fixed-size clouds of one scan (all draws seeded by (seed, sequence, scan))."""
+    from lidpm_data import geometry as G
+
+    return {
+        "scan": G.fps_sample(scan_in, c.n_scan),
+        "gt": G.uniform_sample(gt, c.n_gt, G.scan_rng(c.seed, seq, i, 1)),
+        "disc": G.ground_disc(c.n_disc, c.disc_radius, c.lidar_height, G.scan_rng(c.seed, seq, i, 2)),
+    }
+
+
+def task_sample(store_path: str, seq: str, i: int, cfg: dict) -> dict:
+    from lidpm_data.store import Store
+
+    c = BuildConfig(**cfg)
+    st = Store(store_path, "a")
+    crop_rec = st.scan_record(seq, i, "crop")
+    out = sample_scan(st.read_input(seq, i), st.read_gt(seq, i), seq, i, c)
+    g = st.begin_stage(seq, i, "sample")
+    for k, v in out.items():
+        st.write_array(g, k, v, "float")
+    st.finish_stage(g, {"params": c.stage_digest("sample"), "inputs": {"crop": crop_rec.get("digest")},
+                        "counts": {k: int(len(v)) for k, v in out.items()}})
+    return {"status": "done", "seq": seq, "i": i, "points": int(len(out["gt"]))}
+
+
+# ----------------------------------------------------------------------------- graphs
+def raw_digest_of(st, seq: str) -> str:
+    from lidpm_data.store import digest_json
+
+    return digest_json([[i, st.scan_record(seq, i, "raw").get("digest")] for i in st.map_scans(seq)])
+
+
+def map_graph(store_path: str, seq: str, scans: list[int], cfg: BuildConfig, raw_digest: str):
+    """Delayed map build of one sequence: (final delayed, [(leaf delayed, number of scans)])."""
+    from dask import delayed
+
+    size = cfg.map_chunk_scans
+    chunks = [scans[k:k + size] for k in range(0, len(scans), size)]
+    cd = cfg.model_dump()
+    level = [delayed(task_map_leaf, pure=True)(store_path, seq, ch, cd, dask_key_name=f"map-leaf-{seq}-{k}")
+             for k, ch in enumerate(chunks)]
+    leaves = [(d, len(ch)) for d, ch in zip(level, chunks, strict=True)]
+    depth = 0
+    while len(level) > 1:
+        nxt = [delayed(task_map_merge, pure=True)(level[k], level[k + 1],
+                                                  dask_key_name=f"map-merge-{seq}-{depth}-{k}")
+               for k in range(0, len(level) - 1, 2)]
+        if len(level) % 2:
+            nxt.append(level[-1])
+        level, depth = nxt, depth + 1
+    if not level:
+        from lidpm_data.geometry import MapPart
+
+        level = [delayed(MapPart.empty)()]
+    final = delayed(task_map_write, pure=True)(store_path, seq, level[0], cd, raw_digest, len(scans),
+                                               dask_key_name=f"map-write-{seq}")
+    return final, leaves
+
+
+# ----------------------------------------------------------------------------- the build
+def _scan_files(seq_obj) -> list[tuple[str, str | None]]:
+    has = seq_obj.has_labels
+    return [(str(seq_obj.scan_path(i)), str(seq_obj.label_path(i)) if has else None) for i in range(len(seq_obj))]
+
+
+def resolve_config(st_config: dict | None, requested: BuildConfig | None, force: list[str]) -> BuildConfig:
+    """The config of this build: the requested one, else the store's, else the defaults. A requested
+    config that changes a stage's parameters needs ``--force`` of that stage (or an earlier one)."""
+    if requested is None:
+        return BuildConfig(**st_config) if st_config else BuildConfig()
+    if not st_config:
+        return requested
+    old = BuildConfig(**st_config)
+    changed = requested.changed_stages(old)
+    if not changed:
+        return requested
+    first = min(changed, key=STAGES.index)
+    if not force or min(STAGES.index(f) for f in force) > STAGES.index(first):
+        fields = ", ".join(f for st in STAGES for f in changed.get(st, []))
+        raise DataError(None, f"the config changes {fields} (stage '{first}') of a store built with other "
+                              f"settings; add --force {first} to recompute it and what depends on it, "
+                              "or build into a new store")
+    return requested
+
+
+def build(dataset: str | Path, store_path: str | Path, *, sequences: list[str] | None = None,
+          scheduler: str = "synchronous", workers: int | None = None, config: BuildConfig | None = None,
+          force: list[str] | tuple[str, ...] = (), skip_bad: bool = False,
+          progress: Progress | None = None) -> BuildResult:
+    """Build (or complete) a store from a SemanticKITTI tree. See the module docstring."""
+    from dask import delayed
+
+    from lidpm_data import kitti
+    from lidpm_data.store import Store, create_store
+
+    from . import __version__
+
+    progress = progress or (lambda stage, adv, total: None)
+    force = sorted({parse_stage(f) for f in force}, key=STAGES.index)
+    forced = set(STAGES[STAGES.index(force[0]):]) if force else set()
+    dataset = Path(dataset)
+    available = kitti.list_sequences(dataset)
+    if sequences is None:
+        seqs = available
+    else:
+        missing = [s for s in sequences if s not in available]
+        if missing:
+            raise DataError(dataset, f"no sequence {', '.join(missing)} (found {', '.join(available)})")
+        seqs = list(sequences)
+    store_path = Path(store_path)
+    seq_objs = {s: kitti.open_sequence(dataset, s, require_poses=True) for s in seqs}
+    for so in seq_objs.values():
+        if not so.has_labels:
+            raise DataError(so.path / "labels", "missing: the static map needs SemanticKITTI labels")
+        if len(so) == 0:
+            raise DataError(so.path / "velodyne", "no scans")
+
+    if (store_path / "zarr.json").is_file():
+        st = Store(store_path, "a")
+        cfg = resolve_config(st.config, config, force)
+        if cfg.model_dump() != st.config:
+            st.write_root_attrs(config=cfg.model_dump())
+    else:
+        cfg = config or BuildConfig()
+        st = create_store(store_path, cfg.model_dump(), str(dataset.resolve()), f"lidpm {__version__}")
+    for s, so in seq_objs.items():
+        st.init_sequence(s, so.scan_ids, so.poses, so.tr, str(so.path.resolve()))
+    for s in seqs:  # --force: drop the stage and its dependents (records first)
+        for stage in reversed(STAGES):
+            if stage in forced:
+                st.remove_stage(s, stage)
+        if "raw" in forced:
+            for i in range(st.n_scans(s)):
+                st.clear_bad(s, i)
+
+    result = BuildResult(store=store_path, sequences=seqs)
+    sp = str(store_path)
+    cd = cfg.model_dump()
+    with Runner(scheduler, workers) as runner:
+        # ---------------------------------------------------------------- raw
+        rep = StageReport("raw")
+        todo = []
+        for s in seqs:
+            for i, state in st.status(s, "raw").items():
+                rep.total += 1
+                if state == "done":
+                    rep.already += 1
+                elif state != "bad":
+                    todo.append((s, i))
+        files = {s: _scan_files(so) for s, so in seq_objs.items()}
+        items = [delayed(task_raw, pure=True)(sp, s, i, *files[s][i], dask_key_name=f"raw-{s}-{i}")
+                 for s, i in todo]
+        rep.bad = sum(1 for s in seqs for i in range(st.n_scans(s)) if st.bad(s, i))
+        _run_stage(runner, rep, items, progress, result, st, skip_bad)
+        result.reports.append(rep)
+
+        # ---------------------------------------------------------------- map
+        rep = StageReport("map", unit="sequences")
+        finals, watch, scan_total = [], [], 0
+        for s in seqs:
+            rep.total += 1
+            if st.status(s, "map")[0] == "done":
+                rep.already += 1
+                continue
+            good = st.map_scans(s)
+            final, leaves = map_graph(sp, s, good, cfg, raw_digest_of(st, s))
+            finals.append(final)
+            watch.extend(leaves)
+            scan_total += len(good)
+        t0 = time.perf_counter()
+        if finals:
+            progress("map", 0, scan_total)
+            hooks = [(d, lambda n=n: progress("map", n, scan_total)) for d, n in watch]
+            outs = runner.run(finals, watch=hooks)
+            rep.computed = len(outs)
+            rep.points = sum(o["points"] for o in outs)
+        rep.seconds = time.perf_counter() - t0
+        result.reports.append(rep)
+
+        # ---------------------------------------------------------------- crop, sample
+        for stage, fn in (("crop", task_crop), ("sample", task_sample)):
+            rep = StageReport(stage)
+            todo = []
+            for s in seqs:
+                for i, state in st.status(s, stage).items():
+                    if state == "bad":
+                        continue
+                    rep.total += 1
+                    if state == "done":
+                        rep.already += 1
+                    else:
+                        todo.append((s, i))
+            items = [delayed(fn, pure=True)(sp, s, i, cd, dask_key_name=f"{stage}-{s}-{i}") for s, i in todo]
+            _run_stage(runner, rep, items, progress, result, st, skip_bad)
+            result.reports.append(rep)
+    st.write_root_attrs(complete=all(st.status(s, "sample")[i] in ("done", "bad")
+                                     for s in st.sequences for i in range(st.n_scans(s))))
+    return result
+
+
+def _run_stage(runner: Runner, rep: StageReport, items: list, progress: Progress, result: BuildResult,
+               st, skip_bad: bool) -> None:
+    t0 = time.perf_counter()
+    progress(rep.stage, 0, len(items))
+    bad: list[dict] = []
+
+    def on_item(k: int, out: dict) -> None:
+        if out["status"] == "bad":
+            bad.append(out)
+        else:
+            rep.computed += 1
+            rep.points += int(out.get("points", 0))
+        progress(rep.stage, 1, len(items))
+
+    runner.run(items, on_item=on_item)
+    rep.seconds = time.perf_counter() - t0
+    bad.sort(key=lambda b: (b["seq"], b["i"]))
+    if bad and not skip_bad:
+        first = bad[0]
+        more = f" ({len(bad) - 1} more bad scan(s); --skip-bad records them and goes on)" if len(bad) > 1 else \
+            " (--skip-bad records it as bad and goes on)"
+        raise DataError(first["path"], first["problem"] + more)
+    for b in bad:
+        st.mark_bad(b["seq"], b["i"], b["stage"], b["path"], b["problem"])
+    rep.bad += len(bad)
+    result.bad.extend(bad)
