@@ -102,9 +102,9 @@ def register(app: typer.Typer) -> None:
     @app.command("evaluate")
     @user_errors
     def evaluate_cmd(
-        source: Path = typer.Argument(..., help="A predicted point cloud (.ply/.pcd/.bin/.npy), or a lidpm store "
+        source: Path = typer.Argument(..., metavar="PRED|STORE", help="A predicted point cloud (.ply/.pcd/.bin/.npy), or a lidpm store "
                                                 "together with --run."),
-        gt: Path = typer.Argument(None, help="[Optional] the ground-truth point cloud (file mode)."),
+        gt: Path = typer.Argument(None, metavar="[GT]", help="[Optional] the ground-truth point cloud (file mode)."),
         run: str = typer.Option(None, "--run", "-r", help="[Optional] store mode: the completion run to score."),
         baseline: list[str] = typer.Option([], "--baseline", "-b",
                                            help="[Optional] store mode: also score a baseline; 'input' = the 18K "
@@ -122,12 +122,15 @@ def register(app: typer.Typer) -> None:
                                                                           "scans of the run.",
                                     rich_help_panel="Additional Options"),
     ) -> None:
-        """Score a completion with LiDiff's metrics (after its IoU fix): Chamfer distance, JSD 3D and BEV, voxel
-        IoU at 0.5/0.2/0.1 m, precision/recall/F-score (AUC over 5-10 cm).
+        """Score a completion with LiDiff's metrics (after its IoU fix): CD, JSD 3D/BEV, IoU, P/R/F.
 
-        File mode compares PRED with GT as given (scan frame, metres). Store mode applies LiDiff's protocol to every
-        scan of a run (GT cut from the sequence map) and writes a report: report.md, scans.csv, dataset.csv,
-        metrics.json, summary.png and BEV pictures. IoU is a fraction in JSON/CSV and x100 in tables.
+        File mode compares PRED with GT as given (scan frame, metres).
+
+        Store mode applies LiDiff's protocol to every scan of a run (GT cut from the sequence map).
+
+        It writes report.md, scans.csv, dataset.csv, metrics.json, summary.png and BEV pictures.
+
+        IoU at 0.5/0.2/0.1 m is a fraction in JSON/CSV, x100 in tables; P/R/F are % (AUC over 5-10 cm).
 
         [bold green]Examples:[/]
           $ lidpm-data evaluate completed/000123.ply gt/000123.ply
