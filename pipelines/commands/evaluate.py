@@ -102,8 +102,9 @@ def register(app: typer.Typer) -> None:
     @app.command("evaluate")
     @user_errors
     def evaluate_cmd(
-        source: Path = typer.Argument(..., metavar="PRED|STORE", help="A predicted point cloud (.ply/.pcd/.bin/.npy), or a lidpm store "
-                                                "together with --run."),
+        source: Path = typer.Argument(..., metavar="PRED|STORE",
+                                      help="A predicted point cloud (.ply/.pcd/.bin/.npy), or a lidpm store "
+                                           "together with --run."),
         gt: Path = typer.Argument(None, metavar="[GT]", help="[Optional] the ground-truth point cloud (file mode)."),
         run: str = typer.Option(None, "--run", "-r", help="[Optional] store mode: the completion run to score."),
         baseline: list[str] = typer.Option([], "--baseline", "-b",
