@@ -105,7 +105,7 @@ def register(app: typer.Typer) -> None:
         source: Path = typer.Argument(..., metavar="PRED|STORE",
                                       help="A predicted point cloud (.ply/.pcd/.bin/.npy), or a lidpm store "
                                            "together with --run."),
-        gt: Path = typer.Argument(None, metavar="[GT]", help="[Optional] the ground-truth point cloud (file mode)."),
+        gt: Path = typer.Argument(None, metavar="GT", help="[Optional] the ground-truth point cloud (file mode)."),
         run: str = typer.Option(None, "--run", "-r", help="[Optional] store mode: the completion run to score."),
         baseline: list[str] = typer.Option([], "--baseline", "-b",
                                            help="[Optional] store mode: also score a baseline; 'input' = the 18K "
