@@ -168,10 +168,12 @@ def resample_to_kitti(
     summary = ResampleSummary()
     t0 = time.perf_counter()
     done = 0
+    created = not out.exists()
     out.mkdir(parents=True, exist_ok=True)
     tmp_root = out / f".resample-tmp{os.getpid()}"
     if tmp_root.exists():
         shutil.rmtree(tmp_root)
+    ok = False
     try:
         for plan in plans:
             folder = tmp_root / plan.sequence
@@ -225,7 +227,10 @@ def resample_to_kitti(
                 shutil.rmtree(target)
             target.parent.mkdir(parents=True, exist_ok=True)
             os.replace(tmp_root / plan.sequence, target)
+        ok = True
     finally:
         shutil.rmtree(tmp_root, ignore_errors=True)
+        if not ok and created:
+            shutil.rmtree(out, ignore_errors=True)  # we made it and it holds nothing finished
     summary.seconds = time.perf_counter() - t0
     return summary
