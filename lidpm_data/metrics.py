@@ -32,6 +32,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .geometry import viewpoint_mask  # open3d VoxelGrid semantics (origin = scan min bound - voxel / 2)
+
 MAX_RANGE = 50.0
 """Half extent of the evaluated cube and range limit of the protocol (m)."""
 JSD_VOXEL = 0.5
@@ -473,33 +475,6 @@ def crop_range(points: np.ndarray, max_range: float = MAX_RANGE) -> np.ndarray:
     return arr[d < max_range]
 
 
-def viewpoint_mask(scan_xyz: np.ndarray, points: np.ndarray, voxel_size: float = VIEWPOINT_VOXEL) -> np.ndarray:
-    """Boolean mask of ``points`` lying in a ``voxel_size`` voxel that holds at least one scan point.
-
-    Same result as ``o3d.geometry.VoxelGrid.create_from_point_cloud(scan, voxel_size).check_if_included(points)``:
-    the grid origin is the scan's minimum bound minus half a voxel, a voxel index is
-    ``floor((p - origin) / voxel_size)``.
-    """
-    scan = _xyz(scan_xyz, "scan")
-    pts = _xyz(points, "points")
-    if len(scan) == 0 or len(pts) == 0:
-        return np.zeros(len(pts), bool)
-    origin = scan.min(axis=0) - voxel_size * 0.5
-    occ = np.floor((scan - origin) / voxel_size).astype(np.int64)
-    top = occ.max(axis=0)
-    idx = np.floor((pts - origin) / voxel_size)
-    inside = ((idx >= 0) & (idx <= top)).all(axis=1)
-    idx = idx[inside].astype(np.int64)
-    dims = top + 1
-
-    def flat(i: np.ndarray) -> np.ndarray:
-        return (i[:, 0] * dims[1] + i[:, 1]) * dims[2] + i[:, 2]
-
-    mask = np.zeros(len(pts), bool)
-    mask[inside] = np.isin(flat(idx), np.unique(flat(occ)))
-    return mask
-
-
 def ground_truth_for_scan(map_points: np.ndarray, pose: np.ndarray, raw_scan_xyz: np.ndarray,
                           max_range: float = MAX_RANGE) -> np.ndarray:
     """GT of one scan cut from the sequence map (world frame), in the scan frame, float64 (M, 3).
@@ -524,7 +499,7 @@ def ground_truth_for_scan(map_points: np.ndarray, pose: np.ndarray, raw_scan_xyz
     local = (homo @ np.linalg.inv(pose).T)[:, :3]
     local = local[(local[:, 2] > GT_Z_MIN) & (local[:, 2] < GT_Z_MAX)]
     scan = crop_range(np.asarray(raw_scan_xyz)[:, :3], max_range)
-    return local[viewpoint_mask(scan, local)]
+    return local[viewpoint_mask(scan, local, VIEWPOINT_VOXEL)]
 
 
 def crop_prediction(pred: np.ndarray, max_range: float = MAX_RANGE) -> np.ndarray:
