@@ -285,3 +285,33 @@ def test_store_mode_cli(tmp_path, monkeypatch):
     assert res.exit_code == 2 and "nope" in res.output
     res = runner.invoke(app, ["evaluate", str(tmp_path / "store.zarr"), "--run", "tiny", "--baseline", "gt"])
     assert res.exit_code == 2
+
+
+@pytest.mark.slow
+def test_store_mode_on_a_built_store(synth_world, tmp_path):
+    """End to end on a real store: build from the synthetic world, store a fake run, evaluate it."""
+    from lidpm_data.store import open_store
+    from pipelines.build import build
+
+    store = tmp_path / "st.zarr"
+    build(synth_world, store)
+    st = open_store(store, "a")
+    keys = st.scan_keys("sample")[:3]
+    rng = np.random.default_rng(0)
+    for seq, i in keys:
+        gt = st.read_samples(seq, i)["gt"]
+        st.write_run("noisy", seq, i, gt + rng.normal(0, 0.05, gt.shape).astype(np.float32))
+    out = tmp_path / "rep"
+    res = runner.invoke(app, ["evaluate", str(store), "--run", "noisy", "--baseline", "input", "--out", str(out),
+                              "--images", "1"])
+    assert res.exit_code == 0, res.output
+    doc = json.loads((out / "metrics.json").read_text())
+    assert [(s["seq"], s["index"]) for s in doc["scans"]] == [(s, i) for s, i in keys]
+    # the report's GT is LiDiff's protocol applied to the stored map, pose and raw scan
+    seq, i = keys[0]
+    gt = M.ground_truth_for_scan(st.read_map(seq)[0], st.pose(seq, i), st.read_raw(seq, i)[0][:, :3])
+    assert doc["scans"][0]["model"]["n_gt"] == len(gt)
+    ref = M.evaluate_pair(M.crop_prediction(st.read_run("noisy", seq, i)), gt)
+    assert doc["scans"][0]["model"]["cd"] == pytest.approx(ref["cd"], rel=1e-9)
+    assert doc["dataset"]["model"]["cd"] < doc["dataset"]["input"]["cd"]
+    assert len(list((out / "images").glob("*.png"))) == 1
