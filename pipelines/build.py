@@ -501,3 +501,40 @@ def _run_stage(runner: Runner, rep: StageReport, items: list, progress: Progress
         st.mark_bad(b["seq"], b["i"], b["stage"], b["path"], b["problem"])
     rep.bad += len(bad)
     result.bad.extend(bad)
+
+
+# ----------------------------------------------------------------------------- the embedded default dataset
+#: The synthetic world ``lidpm-data build STORE`` uses when no DATASET is given (small, so a demo is quick).
+DEMO_SYNTH = {"sequences": ["00"], "n_scans": 30, "seed": 0, "n_azimuth": 1024}
+
+
+def cache_dir() -> Path:
+    """``$LIDPM_CACHE`` or ``~/.cache/lidpm``."""
+    import os
+
+    env = os.environ.get("LIDPM_CACHE")
+    return Path(env).expanduser() if env else Path.home() / ".cache" / "lidpm"
+
+
+def synthetic_dataset(settings: dict | None = None, progress: Callable[[str, int, int], None] | None = None,
+                      ) -> Path:
+    """The embedded synthetic world, generated once into the cache (``synth-v1-<digest>``) and reused."""
+    import os
+    import shutil
+
+    from lidpm_data.store import digest_json
+    from lidpm_data.synth import SynthConfig, generate_world
+
+    cfg = SynthConfig(**(settings or DEMO_SYNTH))
+    target = cache_dir() / f"synth-v1-{digest_json(cfg.model_dump())}"
+    if (target / "sequences").is_dir() and (target / "synth-config.json").is_file():
+        return target
+    tmp = target.with_name(f".{target.name}.tmp{os.getpid()}")
+    shutil.rmtree(tmp, ignore_errors=True)
+    generate_world(tmp, cfg, progress=progress)
+    (tmp / "synth-config.json").write_text(cfg.model_dump_json(indent=2))
+    try:
+        os.replace(tmp, target)
+    except OSError:  # another process finished first: use its copy
+        shutil.rmtree(tmp, ignore_errors=True)
+    return target

@@ -1,0 +1,71 @@
+"""``lidpm-data info``: what a build store holds."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+from ._common import console, user_errors
+
+
+def register(app: typer.Typer) -> None:
+    @app.command("info")
+    @user_errors
+    def info_cmd(
+        store: Path = typer.Argument(..., help="A store written by lidpm-data build."),
+        show_config: bool = typer.Option(True, "--config/--no-config", help="Also print the build config."),
+    ) -> None:
+        """Sequences, scan and point counts, stage completeness, completion runs and the build config.
+
+        [bold green]Examples:[/]
+          $ lidpm-data info demo.zarr
+          $ lidpm-data info kitti.zarr --no-config
+        """
+        from rich.table import Table
+
+        from lidpm_data.store import open_store
+
+        st = open_store(store)
+        a = st.attrs
+        console.print(f"[bold]{store}[/]: {a.get('format_name')} v{a.get('format_version')}, "
+                      f"created by {a.get('created_by')}, source {a.get('source_root')}")
+        stages = Table(title="stages (done/scans)")
+        points = Table(title="points")
+        for col in ("seq", "scans", "raw", "map", "crop", "sample", "bad"):
+            stages.add_column(col, justify="left" if col == "seq" else "right")
+        for col in ("seq", "raw", "map", "input/scan", "gt crop/scan"):
+            points.add_column(col, justify="left" if col == "seq" else "right")
+        for r in st.summary():
+            n = r["n_scans"]
+
+            def cell(stage: str, r=r, n=n) -> str:
+                stale = f" ({r[f'{stage}_stale']} stale)" if r[f"{stage}_stale"] else ""
+                return f"{r[stage]}/{n}{stale}"
+
+            per = max(1, r["crop"])
+            stages.add_row(r["sequence"], str(n), cell("raw"), r["map"], cell("crop"), cell("sample"), str(r["bad"]))
+            points.add_row(r["sequence"], f"{r['raw_points']:,}", f"{r['map_points']:,}",
+                           f"{r['crop_input_points'] / per:,.0f}", f"{r['crop_gt_points'] / per:,.0f}")
+        console.print(stages)
+        console.print(points)
+        for s in st.sequences:
+            for i in range(st.n_scans(s)):
+                b = st.bad(s, i)
+                if b:
+                    console.print(f"[yellow]bad[/] {s}/{i:06d} ({b['stage']}): {b['path']}: {b['problem']}")
+        runs = st.run_names()
+        if runs:
+            rt = Table(title="runs")
+            rt.add_column("run")
+            rt.add_column("scans", justify="right")
+            for name in runs:
+                rt.add_row(name, str(len(st.run_keys(name))))
+            console.print(rt)
+        else:
+            console.print("runs: none")
+        if show_config:
+            import yaml
+
+            console.print("[bold]config[/]:")
+            console.print(yaml.safe_dump(st.config, sort_keys=False).rstrip(), markup=False, highlight=False)

@@ -1,0 +1,117 @@
+"""Every rerun call of lidpm lives here (rerun-sdk is pinned to 0.41; its API changes between versions).
+
+Conventions (style.md §8.3): application id ``lidpm``; ``world`` is right-handed z-up (KITTI velodyne);
+entity paths follow the transform tree, ``world/ego`` carries the lidar pose and ``world/ego/lidar/...`` the
+clouds in the lidar frame; maps are static; scans advance a ``scan`` timeline (sequences follow each
+other on it, so several sequences fit in one recording).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterable
+from pathlib import Path
+
+import numpy as np
+
+APP_ID = "lidpm"
+
+#: Entity paths written by :func:`record_build`.
+BUILD_ENTITIES = {
+    "map": "world/map/{seq}",
+    "trajectory": "world/trajectory/{seq}",
+    "ego": "world/ego",
+    "raw": "world/ego/lidar/raw",
+    "input": "world/ego/lidar/input",
+    "gt": "world/ego/lidar/gt",
+    "sample_scan": "world/ego/lidar/sample/scan",
+    "sample_gt": "world/ego/lidar/sample/gt",
+    "disc": "world/ego/lidar/sample/disc",
+}
+
+
+def open_recording(path: str | Path, app_id: str = APP_ID):
+    """A recording stream saving to ``path`` (.rrd), with the static world frame already logged."""
+    import rerun as rr
+
+    rec = rr.RecordingStream(app_id)
+    rec.save(str(path))
+    rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+    return rec
+
+
+def close_recording(rec) -> None:
+    rec.flush()
+    rec.disconnect()
+
+
+def _label_colours(labels: np.ndarray | None, n: int) -> np.ndarray | None:
+    if labels is None:
+        return None
+    from lidpm_data.labels import colour_lut
+
+    return colour_lut()[np.asarray(labels, dtype=np.uint32) & 0xFFFF]
+
+
+def log_points(rec, entity: str, points: np.ndarray, labels: np.ndarray | None = None,
+               colour: tuple[int, int, int] | None = None, radius: float = 0.03, static: bool = False) -> None:
+    """A cloud coloured by SemanticKITTI label (RGB) or with one colour."""
+    import rerun as rr
+
+    pts = np.asarray(points, dtype=np.float32)[:, :3]
+    colours = _label_colours(labels, len(pts))
+    if colours is None and colour is not None:
+        colours = [colour]  # one colour for the whole cloud
+    rec.log(entity, rr.Points3D(pts, colors=colours, radii=radius), static=static)
+
+
+def log_pose(rec, entity: str, pose: np.ndarray) -> None:
+    """The lidar pose as the transform of ``entity`` relative to its parent (``world``)."""
+    import rerun as rr
+
+    pose = np.asarray(pose, dtype=np.float64)
+    rec.log(entity, rr.Transform3D(translation=pose[:3, 3], mat3x3=pose[:3, :3]))
+
+
+def log_trajectory(rec, entity: str, poses: np.ndarray) -> None:
+    import rerun as rr
+
+    rec.log(entity, rr.LineStrips3D([np.asarray(poses)[:, :3, 3]], colors=[(255, 200, 0)], radii=0.08),
+            static=True)
+
+
+def record_build(store, path: str | Path, keys: Iterable[tuple[str, int]] | None = None,
+                 on_scan: Callable[[str, int], None] | None = None) -> dict[str, int]:
+    """Record a built store: per sequence its map and trajectory (static), per scan on the ``scan``
+    timeline the pose, the raw scan (label colours), the cropped input, the ground-truth crop, the samples and
+    the ground disc. ``keys`` defaults to every sampled scan. Returns {entity kind: rows logged}."""
+    keys = sorted(store.scan_keys("sample") if keys is None else keys)
+    counts = dict.fromkeys(BUILD_ENTITIES, 0)
+    rec = open_recording(path)
+    try:
+        offset, seen = 0, {}
+        for seq in sorted({s for s, _ in keys}):
+            seen[seq] = offset
+            offset += store.n_scans(seq)
+            pts, labels = store.read_map(seq)
+            log_points(rec, BUILD_ENTITIES["map"].format(seq=seq), pts, labels, radius=0.04, static=True)
+            log_trajectory(rec, BUILD_ENTITIES["trajectory"].format(seq=seq), store.poses(seq))
+            counts["map"] += 1
+            counts["trajectory"] += 1
+        for seq, i in keys:
+            rec.set_time("scan", sequence=seen[seq] + int(i))
+            log_pose(rec, BUILD_ENTITIES["ego"], store.pose(seq, i))
+            raw, labels = store.read_raw(seq, i)
+            log_points(rec, BUILD_ENTITIES["raw"], raw, labels, radius=0.03)
+            log_points(rec, BUILD_ENTITIES["input"], store.read_input(seq, i), colour=(230, 230, 230), radius=0.03)
+            log_points(rec, BUILD_ENTITIES["gt"], store.read_gt(seq, i), colour=(80, 160, 255), radius=0.03)
+            samples = store.read_samples(seq, i)
+            log_points(rec, BUILD_ENTITIES["sample_scan"], samples["scan"], colour=(255, 80, 80), radius=0.05)
+            log_points(rec, BUILD_ENTITIES["sample_gt"], samples["gt"], colour=(80, 220, 120), radius=0.03)
+            log_points(rec, BUILD_ENTITIES["disc"], samples["disc"], colour=(255, 170, 0), radius=0.05)
+            for k in ("ego", "raw", "input", "gt", "sample_scan", "sample_gt", "disc"):
+                counts[k] += 1
+            if on_scan is not None:
+                on_scan(seq, i)
+    finally:
+        close_recording(rec)
+    return counts
