@@ -12,7 +12,7 @@ import typer
 
 from . import __version__
 
-COMMANDS = ["check", "sensors", "synth", "evaluate", "resample"]
+COMMANDS = ["check", "sensors", "synth", "build", "info", "evaluate", "resample"]
 
 app = typer.Typer(
     name="lidpm-data",
