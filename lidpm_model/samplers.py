@@ -18,27 +18,13 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
 
 import torch
 
+from .diffusion import Schedule
+
 EpsFn = Callable[[torch.Tensor, int], torch.Tensor]
 StepCallback = Callable[[dict], None]
-
-
-@dataclass(frozen=True)
-class NoiseSchedule:
-    """The training schedule: linear β from ``beta_start`` to ``beta_end`` over ``num_steps`` steps."""
-
-    beta_start: float = 3.5e-5
-    beta_end: float = 0.007
-    num_steps: int = 1000
-
-    def betas(self) -> torch.Tensor:
-        return torch.linspace(self.beta_start, self.beta_end, self.num_steps, dtype=torch.float64)
-
-    def alphas_cumprod(self) -> torch.Tensor:
-        return torch.cumprod(1.0 - self.betas(), dim=0)
 
 
 def cfg_combine(eps_cond: torch.Tensor, eps_uncond: torch.Tensor, guidance: float) -> torch.Tensor:
@@ -60,11 +46,11 @@ def _noise_like(x: torch.Tensor, generator: torch.Generator | None) -> torch.Ten
     return torch.randn(x.shape, generator=generator, device=x.device, dtype=x.dtype)
 
 
-def _check_start(x_init: torch.Tensor, t0: int, schedule: NoiseSchedule) -> None:
+def _check_start(x_init: torch.Tensor, t0: int, schedule: Schedule) -> None:
     if x_init.ndim != 3 or x_init.shape[-1] != 3:
         raise ValueError(f"x_init must be [B, N, 3], got {tuple(x_init.shape)}")
-    if not 1 <= t0 <= schedule.num_steps:
-        raise ValueError(f"t0 must be in 1..{schedule.num_steps}, got {t0}")
+    if not 1 <= t0 <= schedule.t_steps:
+        raise ValueError(f"t0 must be in 1..{schedule.t_steps}, got {t0}")
 
 
 @torch.no_grad()
@@ -72,7 +58,7 @@ def sample_ddpm(
     eps_fn: EpsFn,
     x_init: torch.Tensor,
     t0: int = 300,
-    schedule: NoiseSchedule = NoiseSchedule(),
+    schedule: Schedule = Schedule(),
     generator: torch.Generator | None = None,
     callback: StepCallback | None = None,
 ) -> torch.Tensor:
@@ -94,14 +80,14 @@ def sample_ddpm(
     return x
 
 
-def dpm_solver_scheduler(t0: int = 300, steps: int = 20, schedule: NoiseSchedule = NoiseSchedule()):
+def dpm_solver_scheduler(t0: int = 300, steps: int = 20, schedule: Schedule = Schedule()):
     """LiDPM's DPM-Solver++: the scheduler rebuilt on the truncated schedule linspace(β_start, β_{t0}, t0)."""
     from diffusers import DPMSolverMultistepScheduler
 
     if not 1 <= steps <= t0:
         raise ValueError(f"steps must be in 1..t0={t0}, got {steps}")
     betas = schedule.betas().float()
-    beta_end = float(betas[min(t0, schedule.num_steps - 1)])
+    beta_end = float(betas[min(t0, schedule.t_steps - 1)])
     sched = DPMSolverMultistepScheduler(
         num_train_timesteps=t0,
         beta_start=schedule.beta_start,
@@ -125,7 +111,7 @@ def sample_dpm_solver(
     x_init: torch.Tensor,
     t0: int = 300,
     steps: int = 20,
-    schedule: NoiseSchedule = NoiseSchedule(),
+    schedule: Schedule = Schedule(),
     generator: torch.Generator | None = None,
     callback: StepCallback | None = None,
 ) -> torch.Tensor:

@@ -7,9 +7,9 @@ import math
 import pytest
 import torch
 
+from lidpm_model.diffusion import Schedule
 from lidpm_model.samplers import (
-    NoiseSchedule,
-    cfg_combine,
+        cfg_combine,
     dpm_solver_scheduler,
     dpm_solver_timesteps,
     guided,
@@ -25,7 +25,7 @@ def test_lidpm_dpm_solver_timesteps_and_schedule():
     sched = dpm_solver_scheduler(300, 20)
     assert math.isclose(sched.config.beta_end, 0.0021265916, rel_tol=1e-6)
     assert abs(float(sched.alphas_cumprod[299]) - 0.72291) < 5e-5
-    abar = NoiseSchedule().alphas_cumprod()
+    abar = Schedule().alphas_cumprod()
     assert abs(float(abar[299]) - 0.72367) < 5e-5 and abs(float(abar[999]) - 0.02943) < 5e-5
 
 
@@ -50,7 +50,7 @@ def test_perfect_predictor_recovers_x0_dpm_solver():
 
 def test_perfect_predictor_recovers_x0_ddpm():
     x0 = torch.randn(1, 400, 3, dtype=torch.float64) * 10
-    abar = NoiseSchedule().alphas_cumprod()
+    abar = Schedule().alphas_cumprod()
     steps = []
     out = sample_ddpm(_oracle(x0, abar), x0.clone(), 300, generator=torch.Generator().manual_seed(1),
                       callback=lambda d: steps.append(d["t"]))
