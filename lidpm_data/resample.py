@@ -129,13 +129,13 @@ class _SortedCounter:
             self.lut_lt = self.lut_le = None
             return
         edges = self.lo + self.width * np.arange(self.n)
-        self.lut_lt = np.searchsorted(v, edges, side="left")
-        self.lut_le = np.searchsorted(v, edges, side="right")
+        self.lut_lt = np.searchsorted(v, edges, side="left").astype(np.int32)
+        self.lut_le = np.searchsorted(v, edges, side="right").astype(np.int32)
         self.above = np.append(v, np.inf)  # above[c] = v[c]
         self.below = np.insert(v, 0, -np.inf)  # below[c] = v[c - 1]
 
     def _bin(self, x: np.ndarray) -> np.ndarray:
-        return np.clip(((x - self.lo) * (1.0 / self.width)).astype(np.int64), 0, self.n - 1)
+        return np.clip(((x - self.lo) * (1.0 / self.width)).astype(np.int32), 0, self.n - 1)
 
     def count_lt(self, x: np.ndarray) -> np.ndarray:
         """Number of values < x (``searchsorted(v, x, 'left')``)."""
@@ -165,7 +165,7 @@ def _row_lookup(sensor: Sensor) -> tuple[_SortedCounter, _SortedCounter | None, 
 def _nearest_rows(sensor: Sensor, e: np.ndarray) -> np.ndarray:
     """:meth:`Sensor.nearest_row` through the lookup (same result, several times faster)."""
     _, mids, top, bottom = _row_lookup(sensor)
-    below_mid = np.zeros(len(e), np.int64) if mids is None else mids.count_lt(e)
+    below_mid = np.zeros(len(e), np.int32) if mids is None else mids.count_lt(e)
     row = sensor.n_beams - 1 - below_mid
     row[(e > top) | (e < bottom)] = -1
     return row
@@ -200,11 +200,13 @@ def _drop_mask(sensor: Sensor, cell: np.ndarray, ray_drop: float, seed: int) -> 
 
 
 def _expand(counts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """For counts c_i: parent index i repeated c_i times and the position 0..c_i-1 within each run."""
-    counts = counts.astype(np.int64)
-    parent = np.repeat(np.arange(len(counts)), counts)
-    starts = np.cumsum(counts) - counts
-    pos = np.arange(len(parent), dtype=np.int64) - starts[parent]
+    """For counts c_i: parent index i repeated c_i times and the position 0..c_i-1 within each run (int32)."""
+    counts = counts.astype(np.int32, copy=False)
+    parent = np.repeat(np.arange(len(counts), dtype=np.int32), counts)
+    if len(parent) == len(counts):  # every count is 1 (counts are >= 0)
+        return parent, np.zeros(len(parent), np.int32)
+    starts = np.cumsum(counts, dtype=np.int64).astype(np.int32) - counts
+    pos = np.arange(len(parent), dtype=np.int32) - starts[parent]
     return parent, pos
 
 
@@ -276,15 +278,18 @@ def zbuffer(
         az_row = az_row - np.deg2rad(np.asarray(sensor.azimuth_offset_deg)).astype(f32)[row]
     u = (f32(np.pi) - az_row) * scale - f32(0.5)  # column coordinate, column c centred at u = c
     half = chord * scale
-    cn = np.floor(u + f32(0.5)).astype(np.int64)
-    f0 = np.ceil(u - half).astype(np.int64)  # columns whose ray crosses the disk: f0..f1
-    f1 = np.floor(u + half).astype(np.int64)
+    cn = np.floor(u + f32(0.5)).astype(np.int32)
+    f0 = np.ceil(u - half).astype(np.int32)  # columns whose ray crosses the disk: f0..f1
+    f1 = np.floor(u + half).astype(np.int32)
     c0 = np.where(is_near, np.minimum(f0, cn), f0)
     c1 = np.where(is_near, np.maximum(f1, cn), f1)
     ncols = np.clip(c1 - c0 + 1, 0, w)
     pc, kc = _expand(ncols)
-    cu = c0[pc] + kc
-    col = cu % w
+    cu = c0[pc] + kc  # in [-w, 2w): wrap without an integer division
+    if len(cu) and (cu.min() < -w or cu.max() >= 2 * w):  # large per-beam azimuth offsets
+        col = cu % w
+    else:
+        col = np.where(cu < 0, cu + w, np.where(cu >= w, cu - w, cu))
     cell = row[pc] * w + col
     point = pe[pc]
 

@@ -1,12 +1,15 @@
 """Resample whole inputs with a new beam pattern and write a SemanticKITTI tree.
 
-Inputs (:func:`plan_inputs`): one point-cloud file, a folder of point-cloud files (both become sequence ``00``)
-or a SemanticKITTI tree / sequence folder. Each scan goes through :func:`lidpm_data.resample.resample`; the
+Inputs (:func:`plan_inputs`): one point-cloud file, a folder of point-cloud files (both become sequence ``00``),
+a SemanticKITTI tree / sequence folder, or a build store (:mod:`lidpm_data.store`) with a stage: ``raw`` (the
+ingested scans, with remission and labels), ``gt`` (the ground-truth crops, labels from the map) or
+``run:NAME`` (the completions of a run). Each scan goes through :func:`lidpm_data.resample.resample`; the
 result is written by :func:`resample_to_kitti` as::
 
     OUT/sequences/SS/velodyne/NNNNNN.bin    float32 x, y, z, intensity (new sensor frame)
     OUT/sequences/SS/labels/NNNNNN.label    when the source has labels (carried from the source points)
-    OUT/sequences/SS/poses.txt, calib.txt   when the source has poses: the new sensor's poses
+    OUT/sequences/SS/poses.txt, calib.txt   when the source has poses: the new sensor's poses (a store's
+                                            lidar-frame poses are written as they are, without calib.txt)
     OUT/sequences/SS/sources.txt            for file / folder inputs: output scan id <TAB> source file
     OUT/sequences/SS/resample.json          the settings, the sensor spec and the input
 
@@ -100,12 +103,80 @@ def _file_ids(files: list[Path]) -> list[str]:
     return [f"{i:06d}" for i in range(len(files))]
 
 
-def plan_inputs(path: str | Path, sequences: list[str] | None = None) -> list[SequencePlan]:
-    """What to resample: a cloud file, a folder of cloud files or a SemanticKITTI tree (``sequences`` picks
-    sequences of a tree)."""
+STORE_STAGES = "raw, gt or run:NAME"
+
+
+def is_store(path: Path) -> bool:
+    """A folder whose zarr.json names the lidpm store format."""
+    meta = path / "zarr.json"
+    if not meta.is_file():
+        return False
+    try:
+        return json.loads(meta.read_text()).get("attributes", {}).get("format_name") == "lidpm-store"
+    except (OSError, ValueError):
+        return False
+
+
+def _store_plans(path: Path, stage: str | None, sequences: list[str] | None) -> list[SequencePlan]:
+    from lidpm_data.store import open_store
+
+    store = open_store(path)
+    if stage is None:
+        runs = ", ".join(store.run_names()) or "none"
+        raise DataError(path, f"is a build store: pick what to resample with --stage {STORE_STAGES} (runs: {runs})")
+    seqs = store.sequences
+    if sequences is not None:
+        missing = sorted(set(sequences) - set(seqs))
+        if missing:
+            raise DataError(path, f"no sequence {', '.join(missing)} in the store (has {', '.join(seqs) or 'none'})")
+        seqs = [s for s in seqs if s in sequences]
+    if stage == "raw":
+        keys = store.scan_keys("raw", seqs)
+    elif stage == "gt":
+        keys = store.scan_keys("crop", seqs)
+    elif stage.startswith("run:") and stage[4:]:
+        keys = [k for k in store.run_keys(stage[4:]) if k[0] in seqs]
+    else:
+        raise DataError(path, f"unknown stage {stage!r}; valid: {STORE_STAGES}")
+    if not keys:
+        raise DataError(path, f"no scan of stage {stage!r} is built in sequences {', '.join(seqs) or 'none'}")
+    map_labels: dict[str, np.ndarray] = {}
+
+    def loader(seq: str, i: int) -> Callable[[], Loaded]:
+        def load() -> Loaded:
+            if stage == "raw":
+                pts, lab = store.read_raw(seq, i)
+                return pts[:, :3], pts[:, 3], lab
+            if stage == "gt":
+                if seq not in map_labels:
+                    map_labels[seq] = store.read_map(seq)[1]
+                _, gidx = store.read_crop_index(seq, i)
+                return store.read_gt(seq, i), None, map_labels[seq][gidx].astype(np.uint32)
+            return store.read_run(stage[4:], seq, i), None, None
+
+        return load
+
+    plans = []
+    for seq in sorted({k[0] for k in keys}):
+        idx = sorted(i for s, i in keys if s == seq)
+        ids = store.sequence_attrs(seq).get("scan_ids") or [f"{i:06d}" for i in range(store.n_scans(seq))]
+        refs = [ScanRef(f"{int(ids[i]):06d}", path / "sequences" / seq / "scans" / f"{i:06d}", loader(seq, i))
+                for i in idx]
+        plans.append(SequencePlan(seq, refs, store.poses(seq)[idx], None))
+    return plans
+
+
+def plan_inputs(path: str | Path, sequences: list[str] | None = None, stage: str | None = None) -> list[SequencePlan]:
+    """What to resample: a cloud file, a folder of cloud files, a SemanticKITTI tree (``sequences`` picks
+    sequences) or a build store (``stage``: raw, gt or run:NAME)."""
     path = Path(path)
     if not path.exists():
-        raise DataError(path, "does not exist (expected a point-cloud file, a folder of them or a SemanticKITTI tree)")
+        raise DataError(path, "does not exist (expected a point-cloud file, a folder of them, a SemanticKITTI tree "
+                              "or a build store)")
+    if path.is_dir() and is_store(path):
+        return _store_plans(path, stage, sequences)
+    if stage is not None:
+        raise DataError(path, "--stage applies to a build store input only")
     if path.is_file():
         cloud_format(path)  # raises for unknown suffixes
         return [SequencePlan("00", [ScanRef(_file_ids([path])[0], path, _cloud_loader(path))], from_files=True)]

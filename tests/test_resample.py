@@ -510,3 +510,54 @@ def test_cli_missing_input(tmp_path):
     (tmp_path / "empty").mkdir()
     res = _run(tmp_path / "empty", "--sensor", "32beam", "--out", tmp_path / "out")
     assert res.exit_code == 2 and "no point-cloud files" in res.output
+
+
+@pytest.fixture(scope="module")
+def small_store(tmp_path_factory):
+    from _buildtools import SMALL, tiny_world
+
+    from lidpm_data.build_config import BuildConfig
+    from lidpm_data.store import open_store
+    from pipelines.build import build
+
+    root = tiny_world(tmp_path_factory.mktemp("kitti"), n_scans=3)
+    path = tmp_path_factory.mktemp("st") / "s.zarr"
+    build(root, path, config=BuildConfig(**SMALL))
+    store = open_store(path, mode="a")
+    store.create_run("toy", {"what": "test"})
+    store.write_run("toy", "00", 1, store.read_gt("00", 1))
+    return path
+
+
+def test_cli_store_stages(tmp_path, small_store):
+    from lidpm_data.store import open_store
+
+    store = open_store(small_store)
+    need = _run(small_store, "--sensor", "32beam", "--out", tmp_path / "o")
+    assert need.exit_code == 2 and "--stage" in need.output and "toy" in need.output
+    raw = _run(small_store, "--stage", "raw", "--sensor", "32beam", "--out", tmp_path / "raw")
+    assert raw.exit_code == 0, raw.output
+    seq = kitti.open_sequence(tmp_path / "raw", "00")
+    assert len(seq) == 3 and seq.has_labels
+    pts, lab = store.read_raw("00", 2)
+    expect = zbuffer(pts[:, :3], SENSORS["hdl32e"], intensity=pts[:, 3], labels=lab)
+    got, got_lab = seq.read(2)
+    np.testing.assert_array_equal(got, expect.as_kitti())
+    np.testing.assert_array_equal(got_lab, expect.label)
+    np.testing.assert_allclose(seq.poses, store.poses("00"), atol=1e-9)
+    gt = _run(small_store, "--stage", "gt", "--sensor", "16beam", "--out", tmp_path / "gt")
+    assert gt.exit_code == 0, gt.output
+    g_pts, g_lab = kitti.open_sequence(tmp_path / "gt", "00").read(0)
+    assert len(g_pts) > 100 and set(np.unique(g_lab)) <= {10, 40, 50}  # static classes of the map only
+    run = _run(small_store, "--stage", "run:toy", "--sensor", "32beam", "--out", tmp_path / "run")
+    assert run.exit_code == 0, run.output
+    r_seq = kitti.open_sequence(tmp_path / "run", "00")
+    assert len(r_seq) == 1 and not r_seq.has_labels
+    np.testing.assert_allclose(r_seq.poses[0], store.pose("00", 1), atol=1e-9)
+    np.testing.assert_array_equal(r_seq.read_scan(0)[:, :3], zbuffer(store.read_run("toy", "00", 1),
+                                                                     SENSORS["hdl32e"]).xyz)
+    bad = _run(small_store, "--stage", "run:nope", "--sensor", "32beam", "--out", tmp_path / "x")
+    assert bad.exit_code == 2 and "nope" in bad.output
+    assert _run(small_store, "--stage", "maps", "--sensor", "32beam", "--out", tmp_path / "x").exit_code == 2
+    not_store = _run(tmp_path / "raw", "--stage", "raw", "--sensor", "32beam", "--out", tmp_path / "y")
+    assert not_store.exit_code == 2 and "store input only" in not_store.output

@@ -29,7 +29,8 @@ def register(app: typer.Typer) -> None:
     @user_errors
     def resample_cmd(
         input: Path = typer.Argument(..., help="A point-cloud file (.bin/.pcd.bin/.ply/.pcd/.npy), a folder of "
-                                               "them, or a SemanticKITTI root / sequence folder."),
+                                               "them, a SemanticKITTI root / sequence folder, or a build store "
+                                               "(with --stage)."),
         sensor: str = typer.Option(..., "--sensor", help="Target sensor: a name or alias from `lidpm-data sensors` "
                                                          "or a .yaml/.json sensor file."),
         out: Path = typer.Option(..., "--out", "-o", help="Output root; scans go to OUT/sequences/SS/velodyne."),
@@ -44,8 +45,10 @@ def register(app: typer.Typer) -> None:
         mount_offset: str = typer.Option(None, "--mount-offset",
                                          help="[Optional] X,Y,Z of the new sensor in the source sensor frame (m); "
                                               "default: the sensor's mount_offset (0,0,0 = the source origin)."),
-        sequences: str = typer.Option("all", "--sequences", "-s", help="SemanticKITTI input: comma-separated ids, "
-                                                                        "or 'all'."),
+        sequences: str = typer.Option("all", "--sequences", "-s", help="SemanticKITTI or store input: "
+                                                                        "comma-separated ids, or 'all'."),
+        stage: str = typer.Option(None, "--stage", help="Store input: raw (ingested scans), gt (ground-truth "
+                                                        "crops) or run:NAME (a completion run)."),
         mesh: str = typer.Option("ball_pivoting", "--mesh", rich_help_panel="Raycast options",
                                  help="Surface reconstruction: ball_pivoting or poisson (fills holes; better "
                                       "for sparse raw scans)."),
@@ -65,6 +68,8 @@ def register(app: typer.Typer) -> None:
           $ lidpm-data resample scan.ply --sensor 32beam --out resampled
           $ lidpm-data resample ~/data/SemanticKITTI --sequences 08 --sensor kitti64-32 --out kitti32
           $ lidpm-data resample completed/ --sensor vlp16 --method raycast --out vlp16
+          $ lidpm-data resample store.zarr --stage run:lidpm --sensor 32beam --out completed32
+          $ lidpm-data resample store.zarr --stage gt --sequences 08 --sensor 16beam --out gt16
           $ lidpm-data resample scan.bin --sensor my_lidar.yaml --mount-offset 0,0,0.3 --ray-drop 0.1 --out o
         """
         from pydantic import ValidationError
@@ -85,7 +90,7 @@ def register(app: typer.Typer) -> None:
             err = exc.errors()[0]
             where = "--" + str(err["loc"][0]).replace("_", "-") if err.get("loc") else "options"
             raise DataError(None, f"{where}: {err['msg']}") from None
-        plans = plan_inputs(input, parse_sequences(sequences))
+        plans = plan_inputs(input, parse_sequences(sequences), stage)
         total = sum(len(p.scans) for p in plans)
         with Progress(TextColumn("sequence {task.fields[seq]}"), BarColumn(), MofNCompleteColumn(),
                       TextColumn("scans"), TimeRemainingColumn(), console=console, transient=True) as bar:
