@@ -21,6 +21,14 @@ from lidpm_model.sparse import SparseTensor, kernel_offsets, voxelize
 DT = torch.float64
 
 
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 def random_coords(seed: int, batch: int = 2, lo: int = -7, hi: int = 7, density: float = 0.25) -> torch.Tensor:
     """Unique random voxel coordinates [N, 4] (batch, x, y, z) in lo..hi-1, including negatives."""
     g = torch.Generator().manual_seed(seed)

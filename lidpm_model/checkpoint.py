@@ -1,0 +1,103 @@
+"""Training checkpoints: plain dicts that load with ``torch.load(path, weights_only=True)``.
+
+Layout (``FORMAT`` / ``VERSION``)::
+
+    {"format": "lidpm-train-checkpoint", "version": 1,
+     "config": <TrainConfig as JSON-able dict>, "net_config": <NetConfig dict>,
+     "model": <LiDPMNet state dict: partial_enc.*, model.*>, "optimizer": <Adam state dict>,
+     "scaler": <GradScaler state dict or {}>, "step": int, "epoch": int, "world_size": int,
+     "rng": [per-rank {"torch": uint8 tensor, "numpy": PCG64 state dict}]}
+
+Only tensors, dicts, lists, str, int, float, bool and None appear (tuples are stored as lists). Writes go to a
+temporary file renamed into place, so a crash never leaves a half-written checkpoint under the final name.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import torch
+
+from .errors import CheckpointError
+from .network import LiDPMNet, NetConfig
+
+FORMAT = "lidpm-train-checkpoint"
+VERSION = 1
+REQUIRED = ("format", "version", "config", "net_config", "model", "step")
+
+
+def plain(obj):
+    """``obj`` with tuples turned into lists, recursively (dict keys kept)."""
+    if isinstance(obj, dict):
+        return {k: plain(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [plain(v) for v in obj]
+    return obj
+
+
+def save_checkpoint(path: str | Path, payload: dict) -> Path:
+    """Write ``payload`` atomically (temporary file + rename)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    try:
+        torch.save(plain(payload), tmp)
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    return path
+
+
+def load_checkpoint(path: str | Path, preset: str | None = None) -> dict:
+    """Read and validate a checkpoint (on CPU). Raises :class:`CheckpointError` for a missing, unreadable or
+    truncated file, another format, or (when ``preset`` is given) a checkpoint of another network preset."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(path, "no such checkpoint file")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # torch raises RuntimeError/EOFError/UnpicklingError/... for damaged files
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise CheckpointError(path, f"cannot read the checkpoint (truncated or not a lidpm checkpoint?): "
+                                    f"{first}") from None
+    if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT:
+        raise CheckpointError(path, f"not a lidpm training checkpoint (expected format {FORMAT!r})")
+    missing = [k for k in REQUIRED if k not in ckpt]
+    if missing:
+        raise CheckpointError(path, f"checkpoint lacks {', '.join(missing)}")
+    if ckpt["version"] != VERSION:
+        raise CheckpointError(path, f"checkpoint format version {ckpt['version']}, this lidpm reads {VERSION}")
+    saved = ckpt["net_config"].get("preset")
+    if preset is not None and saved != preset:
+        raise CheckpointError(path, f"checkpoint is for network preset {saved!r}, not {preset!r}")
+    return ckpt
+
+
+def net_from_checkpoint(ckpt: dict, path: str | Path | None = None) -> LiDPMNet:
+    """A :class:`LiDPMNet` built from the checkpoint's network config with its weights loaded (strict)."""
+    try:
+        config = NetConfig(**ckpt["net_config"])
+    except Exception as exc:
+        raise CheckpointError(path, f"bad network config in checkpoint: {exc}") from None
+    net = LiDPMNet(config)
+    load_weights(net, ckpt["model"], path)
+    return net
+
+
+def load_weights(net: LiDPMNet, state: dict, path: str | Path | None = None) -> None:
+    """Load a state dict strictly; shape or key mismatches become one :class:`CheckpointError`."""
+    try:
+        net.load_state_dict(state, strict=True)
+    except RuntimeError as exc:
+        lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
+        detail = lines[1] if len(lines) > 1 else lines[0]
+        raise CheckpointError(path, f"weights do not fit network preset {net.config.preset!r}: "
+                                    f"{detail[:300]}") from None
+
+
+def load_net(path: str | Path, device: torch.device | str = "cpu", preset: str | None = None) -> LiDPMNet:
+    """The trained network of a checkpoint file, in eval mode on ``device``."""
+    ckpt = load_checkpoint(path, preset)
+    return net_from_checkpoint(ckpt, path).to(device).eval()
