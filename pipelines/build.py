@@ -50,7 +50,8 @@ class StageReport:
     total: int = 0  # units this run looked at (scans; sequences for map)
     already: int = 0  # already done before this run
     computed: int = 0
-    bad: int = 0
+    bad: int = 0  # found bad in this run
+    known_bad: int = 0  # recorded as bad by an earlier run (skipped)
     seconds: float = 0.0
     unit: str = "scans"
     points: int = 0
@@ -427,7 +428,7 @@ def build(dataset: str | Path, store_path: str | Path, *, sequences: list[str] |
         files = {s: _scan_files(so) for s, so in seq_objs.items()}
         items = [delayed(task_raw, pure=True)(sp, s, i, *files[s][i], dask_key_name=f"raw-{s}-{i}")
                  for s, i in todo]
-        rep.bad = sum(1 for s in seqs for i in range(st.n_scans(s)) if st.bad(s, i))
+        rep.known_bad = sum(1 for s in seqs for i in range(st.n_scans(s)) if st.bad(s, i))
         _run_stage(runner, rep, items, progress, result, st, skip_bad)
         result.reports.append(rep)
 

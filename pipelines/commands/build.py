@@ -107,7 +107,7 @@ def register(app: typer.Typer) -> None:
         for r in result.reports:
             rate = f"{r.computed / r.seconds:.1f}" if r.computed and r.seconds > 0 else "-"
             table.add_row(r.stage, f"{r.total} {'seq' if r.unit == 'sequences' else 'scans'}", str(r.already),
-                          str(r.computed), str(r.bad), f"{r.seconds:.1f}", rate, f"{r.points:,}")
+                          str(r.computed), str(r.bad + r.known_bad), f"{r.seconds:.1f}", rate, f"{r.points:,}")
         console.print(table)
         for b in result.bad:
             console.print(f"[yellow]bad scan[/] {b['seq']}/{b['i']:06d} ({b['stage']}): {b['path']}: {b['problem']}")
