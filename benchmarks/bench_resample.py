@@ -51,13 +51,20 @@ def _cloud(n_points: int, scans: int) -> tuple[np.ndarray, np.ndarray, object]:
         return local[pick].astype(np.float32), pose, truth
 
 
-def _time(fn, repeat: int) -> tuple[float, float]:
+CPU: dict[str, float] = {}
+
+
+def _time(fn, repeat: int, key: str | None = None) -> tuple[float, float]:
+    """Median and best wall seconds; the median CPU seconds (all threads of this process) go to CPU[key]."""
     fn()  # warm caches (ray tables, lookups, open3d)
-    ts = []
+    ts, cs = [], []
     for _ in range(repeat):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         fn()
         ts.append(time.perf_counter() - t0)
+        cs.append(time.process_time() - c0)
+    if key is not None:
+        CPU[key] = float(np.median(cs))
     return float(np.median(ts)), float(np.min(ts))
 
 
@@ -76,25 +83,30 @@ def main() -> None:
           f"{os.cpu_count()} CPUs")
 
     rows = []
-    zb_med, zb_min = _time(lambda: zbuffer(xyz, sensor), args.repeat)
-    rows.append(("zbuffer (surfel 0.05 m)", zb_med, zb_min, len(zbuffer(xyz, sensor))))
-    z0_med, z0_min = _time(lambda: zbuffer(xyz, sensor, surfel_radius=0.0), args.repeat)
-    rows.append(("zbuffer (radius 0, projection)", z0_med, z0_min, len(zbuffer(xyz, sensor, surfel_radius=0.0))))
-    rc_med, rc_min = _time(lambda: raycast(xyz, sensor), rep_rc)
-    rows.append(("raycast (ball pivoting, voxel 0.2)", rc_med, rc_min, len(raycast(xyz, sensor))))
-    mesh_med, _ = _time(lambda: reconstruct_mesh(xyz, voxel_size=0.2), rep_rc)
-    rows.append(("  of which reconstruct_mesh", mesh_med, float("nan"), 0))
-    rp_med, rp_min = _time(lambda: raycast(xyz, sensor, mesh="poisson"), rep_rc)
-    rows.append(("raycast (Poisson depth 9, voxel 0.2)", rp_med, rp_min, len(raycast(xyz, sensor, mesh="poisson"))))
-    ex_med, ex_min = _time(lambda: cast_mesh(truth.vertices, truth.triangles, sensor, pose=pose), args.repeat)
-    rows.append(("exact mesh cast (Embree only)", ex_med, ex_min,
-                 len(cast_mesh(truth.vertices, truth.triangles, sensor, pose=pose))))
+    zb = "zbuffer (surfel 0.05 m)"
+    zb_med, zb_min = _time(lambda: zbuffer(xyz, sensor), args.repeat, zb)
+    rows.append((zb, zb_med, zb_min, len(zbuffer(xyz, sensor))))
+    z0 = "zbuffer (radius 0, projection)"
+    z0_med, z0_min = _time(lambda: zbuffer(xyz, sensor, surfel_radius=0.0), args.repeat, z0)
+    rows.append((z0, z0_med, z0_min, len(zbuffer(xyz, sensor, surfel_radius=0.0))))
+    rc = "raycast (ball pivoting, voxel 0.2)"
+    rc_med, rc_min = _time(lambda: raycast(xyz, sensor), rep_rc, rc)
+    rows.append((rc, rc_med, rc_min, len(raycast(xyz, sensor))))
+    me = "  of which reconstruct_mesh"
+    mesh_med, _ = _time(lambda: reconstruct_mesh(xyz, voxel_size=0.2), rep_rc, me)
+    rows.append((me, mesh_med, float("nan"), 0))
+    rp = "raycast (Poisson depth 9, voxel 0.2)"
+    rp_med, rp_min = _time(lambda: raycast(xyz, sensor, mesh="poisson"), rep_rc, rp)
+    rows.append((rp, rp_med, rp_min, len(raycast(xyz, sensor, mesh="poisson"))))
+    ex = "exact mesh cast (Embree only)"
+    ex_med, ex_min = _time(lambda: cast_mesh(truth.vertices, truth.triangles, sensor, pose=pose), args.repeat, ex)
+    rows.append((ex, ex_med, ex_min, len(cast_mesh(truth.vertices, truth.triangles, sensor, pose=pose))))
 
-    print("\n| method | s per scan (median) | best | scans/s (median) | points out |")
-    print("|---|---|---|---|---|")
+    print("\n| method | s per scan (median) | best | scans/s (median) | CPU s per scan | points out |")
+    print("|---|---|---|---|---|---|")
     for name, med, best, n in rows:
         rate = "" if name.startswith("  ") else f"{1.0 / med:.1f}"
-        print(f"| {name} | {med:.4f} | {best:.4f} | {rate} | {n:,} |")
+        print(f"| {name} | {med:.4f} | {best:.4f} | {rate} | {CPU[name]:.4f} | {n:,} |")
     print(f"\nratios (same run): zbuffer / projection time {zb_med / z0_med:.2f}; raycast / zbuffer time "
           f"{rc_med / zb_med:.0f}; meshing share of raycast {mesh_med / rc_med:.0%}; raycast / exact-mesh cast "
           f"{rc_med / ex_med:.0f}")

@@ -10,7 +10,9 @@ sensor really would have recorded. Sources resimulated into that sensor, per eva
 
 Reported within 50 m: the Chamfer distance (``lidpm_data.metrics.chamfer_distance``: mean of both directed mean
 NN distances, metres), the two directed means, the point count against the true scan's and the per-ring point
-counts (median and worst |count / true - 1| over rings with >= 50 true points). Run::
+counts (median and worst |count / true - 1| over the rings with >= 50 true points and >= 50 source points in
+the ring's elevation band: no method can show what the source never saw, e.g. above the HDL-64E's +2 deg).
+Run::
 
     .venv/bin/python benchmarks/fidelity_resample.py [--scans 40] [--sensor hdl32e] [--eval 10,20,30]
 """
@@ -47,14 +49,23 @@ def _methods():
     }
 
 
-def _score(res, true) -> dict:
+def _covered_rings(src: np.ndarray, sensor) -> np.ndarray:
+    """Rings of ``sensor`` whose elevation band (half a gap either side) holds >= 50 source points."""
+    src = np.asarray(src, np.float64)
+    e = np.arctan2(src[:, 2], np.hypot(src[:, 0], src[:, 1]))
+    rows = sensor.nearest_row(e)
+    counts = np.bincount(sensor.ring_of_row(rows[rows >= 0]), minlength=sensor.n_beams)
+    return counts >= 50
+
+
+def _score(res, true, covered: np.ndarray) -> dict:
     t = true.range < RANGE
     p = res.range < RANGE
     d_pt = nn_distances(res.xyz[p], true.xyz[t])
     d_tp = nn_distances(true.xyz[t], res.xyz[p])
     tc = np.bincount(true.ring[t], minlength=true.sensor.n_beams)
     pc = np.bincount(res.ring[p], minlength=true.sensor.n_beams)
-    ok = tc >= 50
+    ok = (tc >= 50) & covered
     rel = np.abs(pc[ok] / tc[ok] - 1.0)
     return {"cd": float((d_pt.mean() + d_tp.mean()) / 2), "pred_to_true": float(d_pt.mean()),
             "true_to_pred": float(d_tp.mean()), "points": int(p.sum()), "true_points": int(t.sum()),
@@ -100,12 +111,14 @@ def main() -> None:
         sources = {"map": local, "map-180k": local[rng.choice(len(local), 180_000, replace=False)],
                    "raw": raws[i]}
         for src_name, src in sources.items():
+            covered = _covered_rings(src, sensor)
             for m_name, fn in _methods().items():
                 t0 = time.perf_counter()
                 res = fn(src, sensor)
                 dt = time.perf_counter() - t0
-                sc = _score(res, true)
-                sc.update(scan=i, source=src_name, method=m_name, seconds=dt, source_points=len(src))
+                sc = _score(res, true, covered)
+                sc.update(scan=i, source=src_name, method=m_name, seconds=dt, source_points=len(src),
+                          covered_rings=covered.tolist())
                 results.append(sc)
                 print(f"scan {i:3d} {src_name:9s} {m_name:16s} cd {sc['cd']:.3f} m  pred->true "
                       f"{sc['pred_to_true']:.3f}  true->pred {sc['true_to_pred']:.3f}  points "
@@ -125,11 +138,15 @@ def main() -> None:
                         f"{mean['ring_rel_err_max']:.2f} | {mean['seconds']:.2f} |")
     print("\n".join(rows))
     last = results[-1]["scan"]
-    print(f"\nper-ring counts, scan {last}, ring 0 (lowest) first:")
-    print("true       ", " ".join(f"{c:5d}" for c in results[-1]["rings_true"]))
-    for r in results:
-        if r["scan"] == last and r["source"] == "map-180k":
-            print(f"{r['method']:11s}", " ".join(f"{c:5d}" for c in r["rings_pred"]))
+    for src_name in ("map-180k", "raw"):
+        sel = [r for r in results if r["scan"] == last and r["source"] == src_name]
+        cov = sel[0]["covered_rings"]
+        print(f"\nper-ring counts within 50 m, scan {last}, source {src_name}, ring 0 (lowest) first; "
+              f"* = ring the source covers:")
+        print(f"{'':16s}", " ".join(f"{'*' if c else ' ':>4s}" for c in cov))
+        print(f"{'true':16s}", " ".join(f"{c:4d}" for c in sel[0]["rings_true"]))
+        for r in sel:
+            print(f"{r['method']:16s}", " ".join(f"{c:4d}" for c in r["rings_pred"]))
     if args.json:
         args.json.write_text(json.dumps(results, indent=1))
 
