@@ -2,14 +2,19 @@
 
 Two methods (shared/docs/sensors.md §4):
 
-* :func:`zbuffer` (default) projects the points into the target sensor's range image. Each point lands in its
-  nearest cell (nearest beam within half the local beam gap, the azimuth bin holding it) and, when
-  ``surfel_radius > 0``, in every other cell whose ray passes through the disk of that radius around it (angular
-  radius ``atan(surfel_radius / range)``, capped at :data:`MAX_FOOTPRINT_DEG`). Each cell keeps its nearest point.
-* :func:`raycast` reconstructs a mesh from the points (open3d ball pivoting or Poisson, normals oriented toward
-  the source sensor), casts the target sensor's rays against it (:mod:`lidpm_data.raycast`) and drops hits
-  further from every input point than ``max_hit_distance + max_hit_distance_per_m * range`` (Poisson closes
-  holes with surfaces the input never showed).
+* :func:`zbuffer` (default) projects the points into the target sensor's range image. Each point is a disk of
+  ``surfel_radius`` facing the sensor (angular radius ``atan(surfel_radius / range)``, capped at
+  :data:`MAX_FOOTPRINT_DEG`) and lands in every cell whose ray passes through that disk; it also lands in its
+  nearest cell (nearest beam within half the local beam gap, the azimuth bin holding it), so sparse clouds
+  still fill the image. Each cell keeps its nearest point among those whose disk its ray crosses; only a cell
+  no disk covers takes the nearest of the points that fell into it as their nearest cell (with
+  ``prefer_footprint=False``: the nearest of all). Vectorised numpy: one key per (point, cell) entry, packed
+  as [fallback flag | float32 range bits | point index] and reduced with ``np.minimum.at``.
+* :func:`raycast` reconstructs a mesh from the points (voxel downsampling, 0.2 m by default; open3d ball
+  pivoting with radii :data:`BPA_RADII` x voxel, or Poisson; normals oriented toward the source sensor), casts
+  the target sensor's rays against it (:mod:`lidpm_data.raycast`) and drops hits further from every input
+  point than ``max_hit_distance + max_hit_distance_per_m * range`` (Poisson closes holes with surfaces the
+  input never showed).
 
 :func:`cast_mesh` casts against a given mesh (the exact geometry of a synthetic world: the true new-sensor scan).
 
@@ -20,9 +25,11 @@ Conventions, for every method:
   origin). Output points are in the **new sensor's frame** (source frame shifted by ``-origin``).
 * Every output point lies exactly on one of the new sensor's rays: ``xyz = range * direction(row, col)``, the
   direction being the beam's table elevation and the column's centre azimuth (plus the beam's azimuth offset).
-  For the z-buffer the range is the winning point's own range, so a point keeps its distance and moves at most
-  half a beam gap vertically and half an azimuth step sideways (a fronto-parallel surfel model). Outputs are
-  thereby at most one per (row, column) cell and exactly on their ring's elevation.
+  For the z-buffer the range is the winning point's own range, so a point keeps its distance and turns by at
+  most its footprint or half a beam gap vertically, half an azimuth step sideways (a fronto-parallel surfel
+  model: on grazing ground and facades the kept range is off by ~footprint / tan(grazing angle); raycast is
+  the accurate method there). Outputs are thereby at most one per (row, column) cell and exactly on their
+  ring's elevation.
 * ``ring`` is 0 for the lowest beam (nuScenes convention); ``row`` 0 is the highest beam.
 * Intensity is the winning (z-buffer) or nearest (raycast) source point's, 0 when the source has none; labels
   are carried the same way when the source has them.
@@ -238,7 +245,8 @@ def zbuffer(
     seed: int = 0,
     prefer_footprint: bool = True,
 ) -> ResampleResult:
-    """Project points into ``sensor``'s range image with surfel splatting; the nearest point wins each cell."""
+    """Project points into ``sensor``'s range image with surfel splatting; the nearest point wins each cell
+    (see the module docstring for the rule; ``prefer_footprint=False`` ignores whether a disk covers the ray)."""
     xyz = _check_inputs(xyz, intensity, labels)
     if surfel_radius < 0:
         raise DataError(None, f"surfel radius must be >= 0, got {surfel_radius}")
