@@ -5,8 +5,8 @@ MinkowskiEngine state dicts load unchanged. Kernel index ``k`` follows Minkowski
 ``k = ix + K*iy + K^2*iz`` with ``i = offset - min offset`` (see :func:`lidpm_model.sparse.kernel_offsets`).
 
 * :class:`SubmanifoldConv3d` (k=3, s=1): ``out(p) = sum_k W[k]^T in(p + o_k*s)`` over the voxels present,
-  output on the input coordinates. Per offset: gather -> mm -> ``index_add`` (a custom autograd function that
-  keeps only the input and the kernel for backward).
+  output on the input coordinates: gather the neighbour rows of a group of offsets -> one mm per offset ->
+  one ``index_add`` per group (a custom autograd function that keeps only the input and the kernel).
 * :class:`StridedConv3d` (k=2, s=2): coarse voxel ``q = floor(c / 2s) * 2s`` reads its children
   ``q + o_k*s``, ``o_k`` in {0, 1}^3. Each child has one slot, so it is one scatter plus one GEMM.
 * :class:`TransposedConv3d` (k=2, s=2): fine voxel ``q + o_k*s`` receives ``W[k]^T f(q)``; the output is the
@@ -49,9 +49,14 @@ class _SubmanifoldFn(torch.autograd.Function):
                 feats, kernel = feats.to(dtype), kernel.to(dtype)
             elif kernel.dtype != feats.dtype:
                 kernel = kernel.to(feats.dtype)
+            c_out = kernel.shape[2]
             out = feats @ kernel[CENTER_OFFSET]
-            for k, rows_in, rows_out in kmap.pairs:
-                out.index_add_(0, rows_out, feats.index_select(0, rows_in) @ kernel[k])
+            for lo, hi, segs in kmap.chunks(feats.shape[1] + c_out):
+                gathered = feats.index_select(0, kmap.rows_in[lo:hi])
+                prod = gathered.new_empty(hi - lo, c_out)
+                for k, a, b in segs:
+                    torch.mm(gathered[a:b], kernel[k], out=prod[a:b])
+                out.index_add_(0, kmap.rows_out[lo:hi], prod)
         ctx.save_for_backward(feats, kernel)
         ctx.kmap = kmap
         return out
@@ -70,12 +75,18 @@ class _SubmanifoldFn(torch.autograd.Function):
             if need_k:
                 grad_k = torch.zeros_like(kernel)
                 grad_k[CENTER_OFFSET] = feats.T @ grad
-            for k, rows_in, rows_out in kmap.pairs:
-                g = grad.index_select(0, rows_out)
+            c_in = feats.shape[1]
+            for lo, hi, segs in kmap.chunks(c_in + grad.shape[1]):
+                g = grad.index_select(0, kmap.rows_out[lo:hi])
+                gathered = feats.index_select(0, kmap.rows_in[lo:hi]) if need_k else None
+                back = g.new_empty(hi - lo, c_in) if need_f else None
+                for k, a, b in segs:
+                    if need_f:
+                        torch.mm(g[a:b], kernel[k].T, out=back[a:b])
+                    if need_k:
+                        torch.mm(gathered[a:b].T, g[a:b], out=grad_k[k])
                 if need_f:
-                    grad_f.index_add_(0, rows_in, g @ kernel[k].T)
-                if need_k:
-                    grad_k[k] = feats.index_select(0, rows_in).T @ g
+                    grad_f.index_add_(0, kmap.rows_in[lo:hi], back)
         if grad_f is not None:
             grad_f = grad_f.to(ctx.in_dtype)
         if grad_k is not None:

@@ -54,15 +54,47 @@ def kernel_offsets(kernel_size: int, device: torch.device | str | None = None) -
     return torch.stack([ox.reshape(-1), oy.reshape(-1), oz.reshape(-1)], dim=1)
 
 
-@dataclass
-class SubmanifoldMap:
-    """Kernel map of a 3x3x3 submanifold convolution: ``pairs[j] = (k, in_rows, out_rows)``, center excluded."""
+CHUNK_ELEMENTS = 1 << 20  # gathered rows x channels per chunk of a submanifold convolution (cache-sized)
 
-    pairs: list[tuple[int, torch.Tensor, torch.Tensor]]
-    n: int
+
+class SubmanifoldMap:
+    """Kernel map of a 3x3x3 submanifold convolution (center offset excluded).
+
+    ``pairs[j] = (k, in_rows, out_rows)`` per offset; the same pairs concatenated in ``rows_in``/``rows_out``
+    with ``segments[j] = (k, start, end)``, so a convolution gathers many offsets at once.
+    """
+
+    def __init__(self, pairs: list[tuple[int, torch.Tensor, torch.Tensor]], n: int, device: torch.device):
+        self.pairs = pairs
+        self.n = n
+        self.segments: list[tuple[int, int, int]] = []
+        start = 0
+        for k, rows_in, _ in pairs:
+            self.segments.append((k, start, start + int(rows_in.numel())))
+            start += int(rows_in.numel())
+        empty = torch.zeros(0, dtype=torch.long, device=device)
+        self.rows_in = torch.cat([p[1] for p in pairs]) if pairs else empty
+        self.rows_out = torch.cat([p[2] for p in pairs]) if pairs else empty
 
     def n_pairs(self) -> int:
-        return self.n + sum(int(i.numel()) for _, i, _ in self.pairs)
+        """Input-output pairs including the center (= sum of neighbours per voxel incl. itself)."""
+        return self.n + int(self.rows_in.numel())
+
+    def chunks(self, width: int) -> list[tuple[int, int, list[tuple[int, int, int]]]]:
+        """Groups of whole offsets with at most ``CHUNK_ELEMENTS / width`` pairs (one offset at least):
+        ``(start, end, [(k, start_in_chunk, end_in_chunk)])``."""
+        limit = max(1, CHUNK_ELEMENTS // max(1, width))
+        out: list[tuple[int, int, list[tuple[int, int, int]]]] = []
+        cur: list[tuple[int, int, int]] = []
+        lo = 0
+        for k, a, b in self.segments:
+            if cur and b - lo > limit:
+                out.append((lo, a, cur))
+                cur, lo = [], a
+            cur.append((k, a - lo, b - lo))
+        if cur:
+            out.append((lo, self.segments[-1][2], cur))
+        return out
 
 
 @dataclass
@@ -207,7 +239,7 @@ class CoordinateManager:
                 pairs.append((k, in_rows, out_rows))  # out(p) += W[k]^T in(p + o)
                 pairs.append((26 - k, out_rows, in_rows))  # mirrored offset -o
             pairs.sort(key=lambda p: p[0])
-            self._subm[stride] = SubmanifoldMap(pairs=pairs, n=n)
+            self._subm[stride] = SubmanifoldMap(pairs, n, keys.device)
         return self._subm[stride]
 
 
