@@ -99,8 +99,10 @@ def test_coarse_coordinates_floor_like_minkowski():
     assert c2[:, 0].tolist() == sorted(c2[:, 0].tolist())
 
 
-@pytest.mark.parametrize("stride", [1, 2])
-def test_submanifold_matches_dense_conv3d(stride):
+@pytest.mark.parametrize("stride,chunk", [(1, None), (2, None), (1, 64)])
+def test_submanifold_matches_dense_conv3d(stride, chunk, monkeypatch):
+    if chunk is not None:  # many small offset groups instead of one
+        monkeypatch.setattr("lidpm_model.sparse.CHUNK_ELEMENTS", chunk)
     x, feats = make_input(1 + stride, 4, stride)
     conv = SubmanifoldConv3d(4, 5).double()
     out = conv(x)
