@@ -26,10 +26,18 @@ _KEY_MASK = (1 << KEY_BITS) - 1
 
 # ----------------------------------------------------------------------------- transforms and filters
 def transform(points: np.ndarray, pose: np.ndarray) -> np.ndarray:
-    """``pose @ [p, 1]`` for every row of ``points`` (N, >=3); float64 (N, 3)."""
-    p = np.asarray(points, dtype=np.float64)[:, :3]
+    """``pose @ [p, 1]`` for every row of ``points`` (N, >=3); float64 (N, 3).
+
+    Written per output column (``r0 * x + r1 * y + r2 * z + t``): a fixed evaluation order, and much faster
+    than a BLAS matmul on N x 3 (which can be 10x slower on small CPUs)."""
+    p = np.asarray(points)
     pose = np.asarray(pose, dtype=np.float64)
-    return p @ pose[:3, :3].T + pose[:3, 3]
+    x, y, z = (p[:, k].astype(np.float64) for k in range(3))
+    out = np.empty((len(p), 3), dtype=np.float64)
+    for k in range(3):
+        r = pose[k]
+        out[:, k] = r[0] * x + r[1] * y + r[2] * z + r[3]
+    return out
 
 
 def invert_pose(pose: np.ndarray) -> np.ndarray:
@@ -101,7 +109,27 @@ def unpack_keys(keys: np.ndarray) -> np.ndarray:
 
 
 def voxel_keys(points: np.ndarray, voxel: float) -> np.ndarray:
-    return pack_keys(voxel_coords(points, voxel))
+    """``pack_keys(voxel_coords(points, voxel))``, computed column by column (same values, ~3x faster)."""
+    p = np.asarray(points)
+    if len(p) == 0:
+        return np.zeros(0, dtype=np.int64)
+    lo = np.floor(np.float64(p[:, :3].min()) / voxel)
+    hi = np.floor(np.float64(p[:, :3].max()) / voxel)
+    if lo < -_KEY_OFFSET or hi > _KEY_MASK - _KEY_OFFSET:
+        raise ValueError(f"voxel coordinates outside +-2**{KEY_BITS - 1}; points too far from the origin")
+    key = None
+    for k in range(3):
+        c = p[:, k].astype(np.float64)
+        c /= voxel
+        np.floor(c, out=c)
+        ck = c.astype(np.int64)
+        ck += _KEY_OFFSET
+        if key is None:
+            key = ck
+        else:
+            key <<= KEY_BITS
+            key |= ck
+    return key
 
 
 def first_per_voxel(keys: np.ndarray) -> np.ndarray:
@@ -148,11 +176,21 @@ def static_points(points: np.ndarray, semantic: np.ndarray, min_range: float,
 
 
 def dedupe(points_world: np.ndarray, labels: np.ndarray, voxel: float) -> MapPart:
-    """Keep the first point of every ``voxel`` cell (rows in input order)."""
+    """Keep the first point of every ``voxel`` cell (rows in input order).
+
+    A row whose voxel equals the previous row's cannot be the first of its voxel, so such rows are dropped
+    before sorting (scans are ordered along the sweep: this about halves the sort)."""
     pts = np.ascontiguousarray(points_world, dtype=np.float32)
     keys = voxel_keys(pts, voxel)
+    labels = np.asarray(labels, dtype=np.uint16)
+    if len(keys) > 1:
+        run = np.empty(len(keys), dtype=bool)
+        run[0] = True
+        np.not_equal(keys[1:], keys[:-1], out=run[1:])
+        if not run.all():
+            keys, pts, labels = keys[run], pts[run], labels[run]
     idx = first_per_voxel(keys)
-    return MapPart(keys[idx], pts[idx], np.asarray(labels, dtype=np.uint16)[idx])
+    return MapPart(keys[idx], pts[idx], labels[idx])
 
 
 def merge_parts(first: MapPart, second: MapPart) -> MapPart:
@@ -300,7 +338,8 @@ def viewpoint_mask(scan: np.ndarray, query: np.ndarray, voxel: float = 10.0) -> 
 
 # ----------------------------------------------------------------------------- farthest point sampling
 class _Grid3:
-    """Points bucketed in cubes of ``h`` metres (sorted by cube), for gathering the points near a query."""
+    """Points bucketed in cubes of ``h`` metres (sorted by cube), with the largest current FPS distance of
+    every occupied cube, for finding the points a new pick can bring closer."""
 
     def __init__(self, p: np.ndarray, h: float):
         self.h = h
@@ -309,11 +348,33 @@ class _Grid3:
         self.n = c.max(axis=0) + 1
         key = (c[:, 0] * self.n[1] + c[:, 1]) * self.n[2] + c[:, 2]
         self.order = np.argsort(key, kind="stable")
-        self.sorted_keys = key[self.order]
+        sk = key[self.order]
+        self.sorted_keys = sk
+        starts = np.flatnonzero(np.r_[True, sk[1:] != sk[:-1]])
+        self.cell_start = np.r_[starts, len(sk)]
+        self.cell_of = np.repeat(np.arange(len(starts)), np.diff(self.cell_start))
+        ck = sk[starts]
+        nz, ny = self.n[2], self.n[1]
+        ijk = np.stack([ck // (ny * nz), (ck // nz) % ny, ck % nz], axis=1)
+        eps = 1e-6 * (1.0 + float(np.abs(p).max()))  # cube bounds widened: membership used rounded floats
+        self.cell_lo = self.lo + h * ijk - eps
+        self.cell_hi = self.lo + h * (ijk + 1) + eps
+        self.cellmax = np.zeros(len(starts))
 
-    def boxes(self, q: np.ndarray, r: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """For each query row ``q[j]`` the runs of sorted positions within its box of half-size ``r[j]``:
-        (query id, run start, run length) per run."""
+    def reset_max(self, dist: np.ndarray) -> None:
+        self.cellmax = np.maximum.reduceat(dist, self.cell_start[:-1])
+
+    def refresh_max(self, dist: np.ndarray, cells: np.ndarray) -> None:
+        if len(cells) == 0:
+            return
+        bounds = np.empty(2 * len(cells), dtype=np.int64)
+        bounds[0::2] = self.cell_start[cells]
+        bounds[1::2] = self.cell_start[cells + 1]
+        ext = np.append(dist, 0.0)  # reduceat needs every index < len
+        self.cellmax[cells] = np.maximum.reduceat(ext, bounds)[0::2]
+
+    def cells_near(self, q: np.ndarray, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(query id, cell) for every occupied cube within the box of half-size ``r[j]`` around ``q[j]``."""
         h, n = self.h, self.n
         c0 = np.maximum(np.floor((q - r[:, None] - self.lo) / h).astype(np.int64), 0)
         c1 = np.minimum(np.floor((q + r[:, None] - self.lo) / h).astype(np.int64), n - 1)
@@ -327,7 +388,10 @@ class _Grid3:
         base = (ix * n[1] + iy) * n[2]
         start = np.searchsorted(self.sorted_keys, base + c0[qid, 2])
         stop = np.searchsorted(self.sorted_keys, base + c1[qid, 2] + 1)
-        return qid, start, stop - start
+        has = stop > start
+        qid, start, stop = qid[has], start[has], stop[has]
+        first, last = self.cell_of[start], self.cell_of[stop - 1]
+        return _expand_runs(qid, first, last - first + 1)
 
 
 def _expand_runs(qid: np.ndarray, start: np.ndarray, length: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -337,8 +401,14 @@ def _expand_runs(qid: np.ndarray, start: np.ndarray, length: np.ndarray) -> tupl
 
 
 def _sqd(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Squared distances ``(dx*dx + dy*dy) + dz*dz`` in float64: the same rounding as ``(d*d).sum(-1)`` (and
+    open3d's), without numpy's slow reduction over a length-3 axis."""
     d = a - b
-    return (d * d).sum(axis=-1)
+    x, y, z = d[..., 0], d[..., 1], d[..., 2]
+    out = x * x
+    out += y * y
+    out += z * z
+    return out
 
 
 def _independent_picks(pc: np.ndarray, val0: np.ndarray, orig: np.ndarray, tau: float):
@@ -402,6 +472,7 @@ def farthest_point_indices(points: np.ndarray, n: int, start: int = 0, batch: in
     orig = grid.order  # sorted position -> original index
     p = p0[orig]
     dist = _sqd(p, p0[start])
+    grid.reset_max(dist)
     chosen = [np.array([start], dtype=np.int64)]
     count, last = 1, 1
     while count < min(n, total):
@@ -456,18 +527,33 @@ def _sequential_picks(p, dist, cand, cval, orig, tau, limit):
 
 
 def _update(p, dist, grid, picks, pval) -> None:
-    """Lower ``dist`` with the new picks, touching only points within each pick's value of distance."""
+    """Lower ``dist`` with the new picks. A point can only get closer to a pick lying within its current
+    distance, so only cubes whose nearest corner is closer than both the pick's value and the cube's own
+    largest distance are visited."""
+    q = p[picks]
     r = np.sqrt(pval) * (1 + 1e-9) + 1e-9
-    qid, start, length = grid.boxes(p[picks], r)
+    qid, cell = grid.cells_near(q, r)
+    s = q[qid]
+    gap = np.maximum(grid.cell_lo[cell] - s, 0.0) + np.maximum(s - grid.cell_hi[cell], 0.0)
+    mind = _sqd(gap, 0.0)
+    keep = (mind < grid.cellmax[cell]) & (mind < pval[qid])
+    qid, cell = qid[keep], cell[keep]
+    length = grid.cell_start[cell + 1] - grid.cell_start[cell]
     per_pick = np.bincount(qid, weights=length, minlength=len(picks))
-    dense = per_pick > 0.25 * len(p)
-    for k in np.flatnonzero(dense):  # huge early balls: a dense pass is cheaper than gathering
-        np.minimum(dist, _sqd(p, p[picks[k]]), out=dist)
-    keep = ~dense[qid]
-    qq, pos = _expand_runs(qid[keep], start[keep], length[keep])
-    d = _sqd(p[pos], p[picks[qq]])
+    dense = per_pick > 0.1 * len(p)
+    if dense.any():  # huge early balls: a dense pass is cheaper than gathering
+        for k in np.flatnonzero(dense):
+            np.minimum(dist, _sqd(p, q[k]), out=dist)
+        sparse = ~dense[qid]
+        qid, cell, length = qid[sparse], cell[sparse], length[sparse]
+    qq, pos = _expand_runs(qid, grid.cell_start[cell], length)
+    d = _sqd(p[pos], q[qq])
     lower = d < dist[pos]
     np.minimum.at(dist, pos[lower], d[lower])
+    if dense.any():
+        grid.reset_max(dist)
+    else:
+        grid.refresh_max(dist, np.unique(grid.cell_of[pos[lower]]))
 
 
 def fps_sample(points: np.ndarray, n: int) -> np.ndarray:

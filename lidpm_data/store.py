@@ -320,14 +320,29 @@ class Store:
         return CellIndex(float(self.map_record(seq)["cell"]), np.asarray(g["cell_keys"][:]),
                          np.asarray(g["cell_offsets"][:]))
 
-    def map_rows(self, seq: str, ranges: list[tuple[int, int]]) -> tuple[np.ndarray, np.ndarray]:
-        """Map points and their row numbers for row ranges ``[start, stop)`` (reads only those chunks)."""
+    def map_rows(self, seq: str, ranges: list[tuple[int, int]], gap: int = 1 << 15,
+                 ) -> tuple[np.ndarray, np.ndarray]:
+        """Map points and their row numbers for row ranges ``[start, stop)``, reading only the spans they
+        cover (ranges closer than ``gap`` rows are read in one go)."""
         arr = self._root[f"sequences/{seq}/map/points"]
+        ranges = sorted((int(s), int(e)) for s, e in ranges if e > s)
         if not ranges:
             return np.zeros((0, 3), np.float32), np.zeros(0, np.int64)
-        pts = np.concatenate([np.asarray(arr[s:e], np.float32) for s, e in ranges])
+        spans = [list(ranges[0])]
+        for s, e in ranges[1:]:
+            if s - spans[-1][1] <= gap:
+                spans[-1][1] = max(spans[-1][1], e)
+            else:
+                spans.append([s, e])
         rows = np.concatenate([np.arange(s, e, dtype=np.int64) for s, e in ranges])
-        return pts, rows
+        if len(spans) == len(ranges):
+            return np.concatenate([np.asarray(arr[s:e], np.float32) for s, e in ranges]), rows
+        parts = []
+        for s, e in spans:
+            block = np.asarray(arr[s:e], np.float32)
+            inside = rows[(rows >= s) & (rows < e)]
+            parts.append(block[inside - s])
+        return np.concatenate(parts), rows
 
     # ------------------------------------------------------------------ runs (completions)
     def run_names(self) -> list[str]:

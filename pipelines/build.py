@@ -19,6 +19,7 @@ interruption and idempotent.
 
 from __future__ import annotations
 
+import functools
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -247,6 +248,14 @@ def crop_scan(pts: np.ndarray, labels: np.ndarray | None, pose: np.ndarray, c: B
     return input_idx, rows[seen], local[seen]
 
 
+@functools.lru_cache(maxsize=8)
+def _map_index(store_path: str, seq: str, map_digest: str):
+    """The map's column index, read once per process and map version."""
+    from lidpm_data.store import Store
+
+    return Store(store_path, "r").map_index(seq)
+
+
 def task_crop(store_path: str, seq: str, i: int, cfg: dict) -> dict:
     from lidpm_data.store import Store, digest_arrays
 
@@ -256,7 +265,8 @@ def task_crop(store_path: str, seq: str, i: int, cfg: dict) -> dict:
     source = raw_rec.get("source")
     pts, labels = st.read_raw(seq, i)
     pose = st.pose(seq, i)
-    index = st.map_index(seq)
+    map_digest = st.map_record(seq).get("digest")
+    index = _map_index(store_path, seq, map_digest)
     try:
         input_idx, gt_rows, _ = crop_scan(pts, labels, pose, c,
                                           lambda ctr, r: st.map_rows(seq, index.ranges_near(ctr, r)))
@@ -269,7 +279,7 @@ def task_crop(store_path: str, seq: str, i: int, cfg: dict) -> dict:
     st.write_array(g, "input_index", in32, "int")
     st.write_array(g, "gt_index", gt32, "int")
     st.finish_stage(g, {"params": c.stage_digest("crop"),
-                        "inputs": {"raw": raw_rec.get("digest"), "map": st.map_record(seq).get("digest")},
+                        "inputs": {"raw": raw_rec.get("digest"), "map": map_digest},
                         "digest": digest_arrays(in32, gt32),
                         "counts": {"input": int(len(in32)), "gt": int(len(gt32))}})
     return {"status": "done", "seq": seq, "i": i, "points": int(len(gt32))}
@@ -364,8 +374,9 @@ def resolve_config(st_config: dict | None, requested: BuildConfig | None, force:
 def build(dataset: str | Path, store_path: str | Path, *, sequences: list[str] | None = None,
           scheduler: str = "synchronous", workers: int | None = None, config: BuildConfig | None = None,
           force: list[str] | tuple[str, ...] = (), skip_bad: bool = False,
-          progress: Progress | None = None) -> BuildResult:
-    """Build (or complete) a store from a SemanticKITTI tree. See the module docstring."""
+          progress: Progress | None = None, until: str | None = None) -> BuildResult:
+    """Build (or complete) a store from a SemanticKITTI tree (see the module docstring); ``until`` stops
+    after that stage."""
     from dask import delayed
 
     from lidpm_data import kitti
@@ -376,6 +387,7 @@ def build(dataset: str | Path, store_path: str | Path, *, sequences: list[str] |
     progress = progress or (lambda stage, adv, total: None)
     force = sorted({parse_stage(f) for f in force}, key=STAGES.index)
     forced = set(STAGES[STAGES.index(force[0]):]) if force else set()
+    last = STAGES.index(parse_stage(until)) if until else len(STAGES) - 1
     dataset = Path(dataset)
     available = kitti.list_sequences(dataset)
     if sequences is None:
@@ -431,6 +443,8 @@ def build(dataset: str | Path, store_path: str | Path, *, sequences: list[str] |
         rep.known_bad = sum(1 for s in seqs for i in range(st.n_scans(s)) if st.bad(s, i))
         _run_stage(runner, rep, items, progress, result, st, skip_bad)
         result.reports.append(rep)
+        if last < 1:
+            return result
 
         # ---------------------------------------------------------------- map
         rep = StageReport("map", unit="sequences")
@@ -456,7 +470,7 @@ def build(dataset: str | Path, store_path: str | Path, *, sequences: list[str] |
         result.reports.append(rep)
 
         # ---------------------------------------------------------------- crop, sample
-        for stage, fn in (("crop", task_crop), ("sample", task_sample)):
+        for stage, fn in (("crop", task_crop), ("sample", task_sample))[: last - 1]:
             rep = StageReport(stage)
             todo = []
             for s in seqs:
