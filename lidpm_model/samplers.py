@@ -42,7 +42,17 @@ def guided(eps_pair_fn: Callable[[torch.Tensor, int], tuple[torch.Tensor, torch.
     return eps_fn
 
 
-def _noise_like(x: torch.Tensor, generator: torch.Generator | None) -> torch.Tensor:
+Generators = torch.Generator | list[torch.Generator] | None
+
+
+def _noise_like(x: torch.Tensor, generator: Generators) -> torch.Tensor:
+    """Standard normal noise shaped like ``x``; a list of generators draws each sample from its own, so a
+    scan's result does not depend on the batch it was put in."""
+    if isinstance(generator, list):
+        if len(generator) != x.shape[0]:
+            raise ValueError(f"{len(generator)} generators for a batch of {x.shape[0]}")
+        return torch.cat([torch.randn((1, *x.shape[1:]), generator=g, device=x.device, dtype=x.dtype)
+                          for g in generator])
     return torch.randn(x.shape, generator=generator, device=x.device, dtype=x.dtype)
 
 
@@ -59,7 +69,7 @@ def sample_ddpm(
     x_init: torch.Tensor,
     t0: int = 300,
     schedule: Schedule = Schedule(),
-    generator: torch.Generator | None = None,
+    generator: Generators = None,
     callback: StepCallback | None = None,
 ) -> torch.Tensor:
     """DDPM ancestral sampling from q(x_init, t0−1): t = t0−1 … 0, x ← (x − β_t/√(1−ᾱ_t)·ε̂)/√α_t + √β_t·z."""
@@ -112,7 +122,7 @@ def sample_dpm_solver(
     t0: int = 300,
     steps: int = 20,
     schedule: Schedule = Schedule(),
-    generator: torch.Generator | None = None,
+    generator: Generators = None,
     callback: StepCallback | None = None,
 ) -> torch.Tensor:
     """DPM-Solver++ (SDE, order 2) from q'(x_init, t0−1) on the truncated schedule, ``steps`` network calls."""

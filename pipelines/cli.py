@@ -12,7 +12,7 @@ import typer
 
 from . import __version__
 
-COMMANDS = ["check", "sensors", "synth", "build", "info", "evaluate", "resample"]
+COMMANDS = ["check", "sensors", "synth", "build", "info", "complete", "evaluate", "resample"]
 
 app = typer.Typer(
     name="lidpm-data",

@@ -115,3 +115,56 @@ def record_build(store, path: str | Path, keys: Iterable[tuple[str, int]] | None
     finally:
         close_recording(rec)
     return counts
+
+
+#: Entity paths written by :func:`record_completion` (in the lidar frame under ``world/ego/lidar``).
+COMPLETE_ENTITIES = {
+    "ego": "world/ego",
+    "input": "world/ego/lidar/input",
+    "start": "world/ego/lidar/start",
+    "diffusion": "world/ego/lidar/diffusion",
+    "completed": "world/ego/lidar/completed",
+    "resampled": "world/ego/lidar/resampled/{sensor}",
+}
+
+
+def record_completion(path: str | Path, inputs, completions, store=None,
+                      resampled: dict[str, dict[str, np.ndarray]] | None = None) -> dict[str, int]:
+    """Record a completion run: per scan on the ``scan`` timeline the condition, the start cloud, the
+    completed scene and each resampled scan; every recorded diffusion step on the ``diffusion_step`` timeline.
+    ``resampled`` maps sensor -> {scan name: points} in the order of ``completions``. Returns rows per kind."""
+    import rerun as rr
+
+    counts = dict.fromkeys(COMPLETE_ENTITIES, 0)
+    by_key = {s.key: s for s in inputs}
+    rec = open_recording(path)
+    try:
+        for k, c in enumerate(completions):
+            s = by_key[c.key]
+            rec.set_time("scan", sequence=k)
+            rec.log("world/ego/lidar/name", rr.TextDocument(c.name))
+            if store is not None:
+                log_pose(rec, COMPLETE_ENTITIES["ego"], store.pose(*c.key))
+                counts["ego"] += 1
+            log_points(rec, COMPLETE_ENTITIES["input"], s.cond, colour=(255, 80, 80), radius=0.05)
+            log_points(rec, COMPLETE_ENTITIES["start"], s.start, colour=(160, 160, 160), radius=0.02)
+            log_points(rec, COMPLETE_ENTITIES["completed"], c.points, colour=(80, 200, 255), radius=0.03)
+            counts["input"] += 1
+            counts["start"] += 1
+            counts["completed"] += 1
+            for step, (t, x) in enumerate(zip(c.step_ts, c.steps, strict=True)):
+                rec.set_time("diffusion_step", sequence=step)
+                rec.log(COMPLETE_ENTITIES["diffusion"], rr.Points3D(x, radii=0.02, colors=[(200, 200, 255)]))
+                rec.log("world/ego/lidar/diffusion_t", rr.TextDocument(f"t = {t}"))
+                counts["diffusion"] += 1
+            rec.reset_time()
+            rec.set_time("scan", sequence=k)
+            for sensor, clouds in (resampled or {}).items():
+                names = list(clouds)
+                if k < len(names):
+                    log_points(rec, COMPLETE_ENTITIES["resampled"].format(sensor=sensor), clouds[names[k]],
+                               colour=(255, 200, 0), radius=0.04)
+                    counts["resampled"] += 1
+    finally:
+        close_recording(rec)
+    return counts

@@ -91,3 +91,21 @@ def test_bad_arguments():
         sample_ddpm(lambda x, t: x, torch.zeros(1, 5, 3), t0=0)
     with pytest.raises(ValueError, match="B, N, 3"):
         sample_dpm_solver(lambda x, t: x, torch.zeros(5, 3))
+
+
+@pytest.mark.parametrize("sampler", ["dpm", "ddpm"])
+def test_per_sample_generators_make_results_batch_independent(sampler):
+    x_init = torch.randn(2, 200, 3)
+
+    def eps_fn(x, t):
+        return 0.05 * x
+
+    def run(x, seeds):
+        gens = [torch.Generator().manual_seed(s) for s in seeds]
+        if sampler == "dpm":
+            return sample_dpm_solver(eps_fn, x, 300, 20, generator=gens)
+        return sample_ddpm(eps_fn, x, 30, generator=gens)
+
+    both = run(x_init, [7, 8])
+    assert torch.allclose(both[0:1], run(x_init[0:1], [7]), atol=1e-6)
+    assert torch.allclose(both[1:2], run(x_init[1:2], [8]), atol=1e-6)

@@ -16,15 +16,17 @@ err_console = Console(stderr=True)
 
 
 def user_errors(fn: F) -> F:
-    """Decorate a command so bad input (any :class:`LidpmError`) prints one red line and exits 2."""
+    """Decorate a command so bad input (a ``LidpmError`` of lidpm_data or a ``LidpmModelError`` of
+    lidpm_model) prints one red line and exits 2."""
 
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
         from lidpm_data.errors import LidpmError
+        from lidpm_model.errors import LidpmModelError
 
         try:
             return fn(*args, **kwargs)
-        except LidpmError as exc:
+        except (LidpmError, LidpmModelError) as exc:
             lines = str(exc).splitlines() or [type(exc).__name__]
             err_console.print(f"[bold red]error:[/] {lines[0]}", markup=True, highlight=False, soft_wrap=True)
             for extra in lines[1:]:  # e.g. the expected dataset tree
