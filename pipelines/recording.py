@@ -44,6 +44,31 @@ def close_recording(rec) -> None:
     rec.disconnect()
 
 
+class _Target:
+    """``with _Target(path_or_stream) as rec``: opens and closes a recording for a path; an open stream (for one
+    recording of several stages) is used as it is and left open."""
+
+    def __init__(self, target):
+        self.owned = isinstance(target, (str, Path))
+        self.rec = open_recording(target) if self.owned else target
+
+    def __enter__(self):
+        return self.rec
+
+    def __exit__(self, *exc) -> None:
+        if self.owned:
+            close_recording(self.rec)
+
+
+def scan_offsets(store, sequences) -> dict[str, int]:
+    """Start of each sequence on the ``scan`` timeline (sequences follow each other)."""
+    offsets, k = {}, 0
+    for seq in sorted(sequences):
+        offsets[seq] = k
+        k += store.n_scans(seq)
+    return offsets
+
+
 def _label_colours(labels: np.ndarray | None, n: int) -> np.ndarray | None:
     if labels is None:
         return None
@@ -86,12 +111,9 @@ def record_build(store, path: str | Path, keys: Iterable[tuple[str, int]] | None
     the ground disc. ``keys`` defaults to every sampled scan. Returns {entity kind: rows logged}."""
     keys = sorted(store.scan_keys("sample") if keys is None else keys)
     counts = dict.fromkeys(BUILD_ENTITIES, 0)
-    rec = open_recording(path)
-    try:
-        offset, seen = 0, {}
-        for seq in sorted({s for s, _ in keys}):
-            seen[seq] = offset
-            offset += store.n_scans(seq)
+    with _Target(path) as rec:
+        seen = scan_offsets(store, {s for s, _ in keys})
+        for seq in seen:
             pts, labels = store.read_map(seq)
             log_points(rec, BUILD_ENTITIES["map"].format(seq=seq), pts, labels, radius=0.04, static=True)
             log_trajectory(rec, BUILD_ENTITIES["trajectory"].format(seq=seq), store.poses(seq))
@@ -112,59 +134,57 @@ def record_build(store, path: str | Path, keys: Iterable[tuple[str, int]] | None
                 counts[k] += 1
             if on_scan is not None:
                 on_scan(seq, i)
-    finally:
-        close_recording(rec)
     return counts
 
 
 #: Entity paths written by :func:`record_completion` (in the lidar frame under ``world/ego/lidar``).
 COMPLETE_ENTITIES = {
     "ego": "world/ego",
-    "input": "world/ego/lidar/input",
-    "start": "world/ego/lidar/start",
-    "diffusion": "world/ego/lidar/diffusion",
-    "completed": "world/ego/lidar/completed",
-    "resampled": "world/ego/lidar/resampled/{sensor}",
+    "condition": "world/ego/lidar/completion/condition",
+    "start": "world/ego/lidar/completion/start",
+    "diffusion": "world/ego/lidar/completion/diffusion",
+    "completed": "world/ego/lidar/completion/completed",
+    "resampled": "world/ego/lidar/completion/resampled/{sensor}",
 }
 
 
 def record_completion(path: str | Path, inputs, completions, store=None,
                       resampled: dict[str, dict[str, np.ndarray]] | None = None) -> dict[str, int]:
-    """Record a completion run: per scan on the ``scan`` timeline the condition, the start cloud, the
+    """Record a completion run (``path``: an .rrd path or an open stream): per scan on the ``scan`` timeline
+    the condition, the start cloud, the
     completed scene and each resampled scan; every recorded diffusion step on the ``diffusion_step`` timeline.
     ``resampled`` maps sensor -> {scan name: points} in the order of ``completions``. Returns rows per kind."""
     import rerun as rr
 
     counts = dict.fromkeys(COMPLETE_ENTITIES, 0)
     by_key = {s.key: s for s in inputs}
-    rec = open_recording(path)
-    try:
+    offsets = scan_offsets(store, {c.key[0] for c in completions}) if store is not None else {}
+    with _Target(path) as rec:
         for k, c in enumerate(completions):
             s = by_key[c.key]
-            rec.set_time("scan", sequence=k)
-            rec.log("world/ego/lidar/name", rr.TextDocument(c.name))
+            tick = offsets[c.key[0]] + c.key[1] if store is not None else k  # a store scan keeps its build time
+            rec.set_time("scan", sequence=tick)
+            rec.log("world/ego/lidar/completion/name", rr.TextDocument(c.name))
             if store is not None:
                 log_pose(rec, COMPLETE_ENTITIES["ego"], store.pose(*c.key))
                 counts["ego"] += 1
-            log_points(rec, COMPLETE_ENTITIES["input"], s.cond, colour=(255, 80, 80), radius=0.05)
+            log_points(rec, COMPLETE_ENTITIES["condition"], s.cond, colour=(255, 80, 80), radius=0.05)
             log_points(rec, COMPLETE_ENTITIES["start"], s.start, colour=(160, 160, 160), radius=0.02)
             log_points(rec, COMPLETE_ENTITIES["completed"], c.points, colour=(80, 200, 255), radius=0.03)
-            counts["input"] += 1
+            counts["condition"] += 1
             counts["start"] += 1
             counts["completed"] += 1
             for step, (t, x) in enumerate(zip(c.step_ts, c.steps, strict=True)):
                 rec.set_time("diffusion_step", sequence=step)
                 rec.log(COMPLETE_ENTITIES["diffusion"], rr.Points3D(x, radii=0.02, colors=[(200, 200, 255)]))
-                rec.log("world/ego/lidar/diffusion_t", rr.TextDocument(f"t = {t}"))
+                rec.log("world/ego/lidar/completion/diffusion_t", rr.TextDocument(f"t = {t}"))
                 counts["diffusion"] += 1
             rec.reset_time()
-            rec.set_time("scan", sequence=k)
+            rec.set_time("scan", sequence=tick)
             for sensor, clouds in (resampled or {}).items():
                 names = list(clouds)
                 if k < len(names):
                     log_points(rec, COMPLETE_ENTITIES["resampled"].format(sensor=sensor), clouds[names[k]],
                                colour=(255, 200, 0), radius=0.04)
                     counts["resampled"] += 1
-    finally:
-        close_recording(rec)
     return counts

@@ -119,9 +119,10 @@ def test_file_completion_with_resampling_and_rerun(small_store, checkpoint, tmp_
     for chunk in RrdReader(str(rrd)).stream().to_chunks():
         rows[chunk.entity_path] = rows.get(chunk.entity_path, 0) + chunk.num_rows
         timelines.update(chunk.timeline_names)
-    assert rows["/world/ego/lidar/completed"] == 2 and rows["/world/ego/lidar/input"] == 2
-    assert rows["/world/ego/lidar/diffusion"] == 2 * 5  # every step of both scans
-    assert rows["/world/ego/lidar/resampled/hdl32e"] == 2
+    base = "/world/ego/lidar/completion"
+    assert rows[f"{base}/completed"] == 2 and rows[f"{base}/condition"] == 2 and rows[f"{base}/start"] == 2
+    assert rows[f"{base}/diffusion"] == 2 * 5  # every step of both scans
+    assert rows[f"{base}/resampled/hdl32e"] == 2
     assert {"scan", "diffusion_step"} <= timelines
 
 
