@@ -440,3 +440,39 @@ def _markdown(ev: Evaluation, summ: Mapping[str, Mapping], config: EvaluateConfi
         parts += ["", "## Pictures (BEV: GT, prediction, error per method; grey TP, red FP, blue FN)", ""]
         parts += [f"### {r.seq}/{r.index:06d}\n\n![{r.seq}/{r.index:06d}]({r.image})\n" for r in imaged]
     return "\n".join(parts) + "\n"
+
+
+def evaluate_store(store: str | Path, run: str, baselines: Sequence[str] = (), out: str | Path | None = None, *,
+                   max_range: float = 50.0, max_images: int = 50, n_scans: int | None = None,
+                   on_scan: Callable[[int, int], None] | None = None) -> Evaluation:
+    """Score the completion run ``run`` of a store (and ``baselines``) by LiDiff's protocol; with ``out``, the
+    report is written there (atomically). ``on_scan(done, total)`` reports progress."""
+    from lidpm_data.errors import DataError
+    from lidpm_data.store import open_store
+    from pipelines import __version__
+
+    st = open_store(store)
+    keys = list(st.run_keys(run))
+    if not keys:
+        raise DataError(store, f"run {run!r} holds no completed scans (runs: {', '.join(st.run_names()) or 'none'})")
+    if n_scans is not None:
+        keys = keys[:n_scans]
+    methods = [MODEL, *baselines]
+    config = EvaluateConfig(version=__version__, store=str(store), run=run, baselines=list(baselines),
+                            max_range=max_range, max_images=max_images)
+    picks = pick_image_scans(len(keys), max_images)
+    done = 0
+
+    def tick(_i, _r) -> None:
+        nonlocal done
+        done += 1
+        if on_scan is not None:
+            on_scan(done, len(keys))
+
+    if out is None:
+        return run_evaluation(store_cases(st, run, keys, baselines, max_range), methods, None, set(), on_scan=tick)
+    with atomic_dir(Path(out)) as tmp:
+        ev = run_evaluation(store_cases(st, run, keys, baselines, max_range), methods, tmp / "images", picks,
+                            on_scan=tick)
+        write_report(ev, tmp, config)
+    return ev

@@ -184,6 +184,9 @@ class FakeStore:
         self.map = np.concatenate([*self.gts, far]) + self.offset.astype(np.float32)
         self.runs = {"tiny": [g[::3] + rng.normal(0, 0.05, (len(g[::3]), 3)).astype(np.float32) for g in self.gts]}
 
+    def run_names(self):
+        return list(self.runs)
+
     def run_keys(self, name):
         return [("00", i) for i in range(len(self.runs.get(name, [])))]
 

@@ -46,56 +46,42 @@ def _evaluate_files(pred: Path, gt: Path, max_range: float | None, as_json: bool
 def _evaluate_store(store: Path, run: str, baselines: list[str], out: Path | None, max_range: float,
                     max_images: int, n_scans: int | None, as_json: bool) -> None:
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
-    from rich.table import Table
 
-    from lidpm_data.errors import DataError
-    from pipelines import __version__
-    from pipelines.report import (
-        MODEL,
-        EvaluateConfig,
-        atomic_dir,
-        comparison_rows,
-        jsonable,
-        pick_image_scans,
-        run_evaluation,
-        store_cases,
-        write_report,
-    )
+    from pipelines.report import evaluate_store, jsonable
 
-    try:
-        from lidpm_data.store import open_store
-    except ImportError:
-        raise DataError(store, "this lidpm build cannot read stores (lidpm_data.store is missing)") from None
-    st = open_store(store)
-    keys = list(st.run_keys(run))
-    if not keys:
-        raise DataError(store, f"run {run!r} holds no completed scans")
-    if n_scans is not None:
-        keys = keys[:n_scans]
     out = Path(out) if out is not None else Path(f"eval_{run}")
-    methods = [MODEL, *baselines]
-    config = EvaluateConfig(version=__version__, store=str(store), run=run, baselines=baselines,
-                            max_range=max_range, max_images=max_images)
-    picks = pick_image_scans(len(keys), max_images)
     columns = (TextColumn("scoring"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn())
-    with Progress(*columns, console=console, transient=True) as progress, atomic_dir(out) as tmp:
-        task = progress.add_task("scans", total=len(keys))
-        ev = run_evaluation(store_cases(st, run, keys, baselines, max_range), methods, tmp / "images", picks,
-                            on_scan=lambda _i, _r: progress.advance(task))
-        write_report(ev, tmp, config)
+    with Progress(*columns, console=console, transient=True) as progress:
+        task = progress.add_task("scans", total=None)
+
+        def on_scan(done: int, total: int) -> None:
+            progress.update(task, completed=done, total=total)
+
+        ev = evaluate_store(store, run, baselines, out, max_range=max_range, max_images=max_images,
+                            n_scans=n_scans, on_scan=on_scan)
     summary = ev.summary()
     if as_json:
         typer.echo(json.dumps(jsonable(summary), allow_nan=False))
         return
+    print_comparison(summary, f"run {run}: {len(ev.records)} scans")
+    console.print(f"[green]report[/]: {out / 'report.md'} (also scans.csv, dataset.csv, metrics.json, "
+                  f"summary.png, images/)")
+
+
+def print_comparison(summary: dict, title: str) -> None:
+    """The dataset metrics of each method side by side (model first), with the difference and the winner."""
+    from rich.table import Table
+
+    from pipelines.report import comparison_rows
+
+    methods = list(summary)
     header = ["metric", "unit", *methods] + ([f"{methods[0]} - {methods[1]}", "better"] if len(methods) > 1 else [])
-    table = Table(title=f"run {run}: {len(keys)} scans")
+    table = Table(title=title)
     for col in header:
         table.add_column(col)
     for row in comparison_rows(summary):
         table.add_row(*row)
     console.print(table)
-    console.print(f"[green]report[/]: {out / 'report.md'} (also scans.csv, dataset.csv, metrics.json, "
-                  f"summary.png, images/)")
 
 
 def register(app: typer.Typer) -> None:
