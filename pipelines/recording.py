@@ -188,3 +188,41 @@ def record_completion(path: str | Path, inputs, completions, store=None,
                                colour=(255, 200, 0), radius=0.04)
                     counts["resampled"] += 1
     return counts
+
+
+#: Entity paths written during training (timeline ``train_step``).
+TRAIN_ENTITIES = {
+    "loss": "train/loss",
+    "mse": "train/mse",
+    "reg": "train/reg",
+    "lr": "train/lr",
+    "x_t": "train/sample/x_t",
+    "x0_hat": "train/sample/x0_hat",
+    "gt": "train/sample/gt",
+    "scan": "train/sample/scan",
+    "t": "train/sample/t",
+}
+
+
+def log_train_step(rec, step: int, loss: float, mse: float, reg: float | None, lr: float) -> None:
+    """Loss curves of one optimizer step on the ``train_step`` timeline."""
+    import rerun as rr
+
+    rec.set_time("train_step", sequence=step)
+    rec.log(TRAIN_ENTITIES["loss"], rr.Scalars(loss))
+    rec.log(TRAIN_ENTITIES["mse"], rr.Scalars(mse))
+    if reg is not None:
+        rec.log(TRAIN_ENTITIES["reg"], rr.Scalars(reg))
+    rec.log(TRAIN_ENTITIES["lr"], rr.Scalars(lr))
+
+
+def log_train_preview(rec, step: int, preview: dict) -> None:
+    """A training sample: noisy input x_t, the clean cloud implied by ε̂, the target and the condition."""
+    import rerun as rr
+
+    rec.set_time("train_step", sequence=step)
+    log_points(rec, TRAIN_ENTITIES["x_t"], preview["x_t"], colour=(160, 160, 160), radius=0.02)
+    log_points(rec, TRAIN_ENTITIES["x0_hat"], preview["x0_hat"], colour=(80, 200, 255), radius=0.03)
+    log_points(rec, TRAIN_ENTITIES["gt"], preview["gt"], colour=(80, 255, 120), radius=0.02)
+    log_points(rec, TRAIN_ENTITIES["scan"], preview["scan"], colour=(255, 80, 80), radius=0.05)
+    rec.log(TRAIN_ENTITIES["t"], rr.TextDocument(f"t = {preview['t']}"))

@@ -1,0 +1,110 @@
+"""``lidpm-data train``: train the LiDPM diffusion network on a build store's samples."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import typer
+
+from ._common import console, parse_sequences, user_errors
+
+ADVANCED = "Advanced"
+
+
+def register(app: typer.Typer) -> None:
+    @app.command("train")
+    @user_errors
+    def train_cmd(
+        store: Path = typer.Argument(..., help="A build store with the 'sample' stage (`lidpm-data build`)."),
+        out: Path = typer.Option(..., "--out", "-o", help="Run folder: config.yaml and checkpoints/last.pt."),
+        preset: str = typer.Option(None, "--preset", help="[Optional] network preset: tiny (default) or paper "
+                                   "(32.7 M parameters); with --resume, the checkpoint's."),
+        formulation: str = typer.Option(None, "--formulation", help="[Optional] lidpm (default: DDPM, condition "
+                                        "scaled by sqrt(ᾱ_t)) or lidiff (local noise + regularizer)."),
+        epochs: int = typer.Option(None, "--epochs", help="[Optional] passes over the samples (default 1)."),
+        max_steps: int = typer.Option(None, "--max-steps", help="[Optional] optimizer steps instead of epochs."),
+        batch_size: int = typer.Option(None, "--batch-size", "-b", help="[Optional] samples per step and "
+                                       "process (default: tiny 1, paper 2)."),
+        lr: float = typer.Option(None, "--lr", help="[Optional] base learning rate (default 1e-4, scaled by "
+                                 "sqrt(world size x batch / 2) as LiDPM)."),
+        device: str = typer.Option("cpu", "--device", help="cpu or cuda (AMP on CUDA)."),
+        resume: bool = typer.Option(False, "--resume", help="Continue from RUN_DIR/checkpoints/last.pt."),
+        rerun: Path = typer.Option(None, "--rerun", help="[Optional] record loss curves and sample previews "
+                                   "to this .rrd file."),
+        sequences: str = typer.Option("all", "--sequences", "-s", help="Sequences of the store to train on, "
+                                      "e.g. 00,01,02 ('all')."),
+        n_points: int = typer.Option(None, "--n-points", help="[Optional] ground-truth points per sample "
+                                     "(default: tiny 20000, paper 180000).", rich_help_panel=ADVANCED),
+        n_cond: int = typer.Option(None, "--n-cond", help="[Optional] condition points per sample "
+                                   "(default: tiny 2000, paper 18000).", rich_help_panel=ADVANCED),
+        checkpoint_every: int = typer.Option(500, "--checkpoint-every", help="Steps between checkpoints.",
+                                             rich_help_panel=ADVANCED),
+        preview_every: int = typer.Option(100, "--preview-every", help="Steps between sample previews in "
+                                          "the --rerun recording.", rich_help_panel=ADVANCED),
+        seed: int = typer.Option(None, "--seed", help="[Optional] seed (default 42).", rich_help_panel=ADVANCED),
+        no_augment: bool = typer.Option(False, "--no-augment", help="Train without the augmentations.",
+                                        rich_help_panel=ADVANCED),
+    ) -> None:
+        """Train the LiDPM noise predictor and condition encoder on the store's (scan, ground truth) samples.
+
+        Uses the paper's augmentations (yaw, small rotations, scale, y flip), 10 % condition dropout and Adam
+        with LiDPM's batch-size scaling. Under torchrun it trains data-parallel (DDP). A checkpoint of another
+        preset, or a truncated one, is an error (exit 2).
+
+        [bold green]Examples:[/]
+          $ lidpm-data train kitti.zarr --out runs/tiny --max-steps 2000
+          $ lidpm-data train kitti.zarr --out runs/tiny --max-steps 4000 --resume
+          $ lidpm-data train kitti.zarr -o runs/paper --preset paper --device cuda --epochs 40 --rerun train.rrd
+          $ torchrun --nproc_per_node 4 -m pipelines train kitti.zarr -o runs/paper --preset paper --device cuda
+        """
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+        from lidpm_data.errors import DataError
+        from lidpm_model.training import TrainConfig
+
+        from ..train import run_training
+
+        if epochs is not None and max_steps is not None:
+            raise DataError(None, "give --epochs or --max-steps, not both")
+        if preset not in (None, "tiny", "paper"):
+            raise DataError(None, f"--preset {preset!r}: use tiny or paper")
+        if formulation not in (None, "lidpm", "lidiff"):
+            raise DataError(None, f"--formulation {formulation!r}: use lidpm or lidiff")
+        if device.startswith("cuda"):
+            import torch
+
+            if not torch.cuda.is_available():
+                raise DataError(None, f"--device {device}: CUDA is not available on this machine")
+        given = {"preset": preset, "formulation": formulation, "epochs": epochs, "max_steps": max_steps,
+                 "batch_size": batch_size, "lr": lr, "n_points": n_points, "n_cond": n_cond, "seed": seed}
+        opts = {k: v for k, v in given.items() if v is not None}
+        opts.update(device=device, checkpoint_every=checkpoint_every,
+                    preview_every=preview_every if rerun is not None else 0)
+        if no_augment:
+            opts["augment"] = False
+        try:
+            cfg = TrainConfig(**opts)
+        except ValueError as exc:
+            raise DataError(None, f"bad option: {exc}") from None
+
+        show = int(os.environ.get("RANK", "0")) == 0
+        columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
+                   TextColumn("loss {task.fields[loss]}"), TextColumn("{task.fields[speed]}"), TimeRemainingColumn())
+        with Progress(*columns, console=console, disable=not show) as progress:
+            task = progress.add_task("train", total=None, loss="-", speed="")
+
+            def on_step(p) -> None:
+                progress.update(task, total=p.total_steps, completed=p.step, loss=f"{p.loss:.4f}",
+                                speed=f"{p.seconds:.2f} s/step")
+
+            result = run_training(store, out, cfg, resume=resume, sequences=parse_sequences(sequences),
+                                  callback=on_step, rerun=rerun)
+        if show:
+            last = f"{result.losses[-1]:.4f}" if result.losses else "-"
+            console.print(f"trained to step {result.steps} (last loss {last}; preset {result.config.preset}, "
+                          f"{result.config.formulation})")
+            if result.checkpoint is not None:
+                console.print(f"-> {result.checkpoint}")
+            if rerun is not None:
+                console.print(f"-> recording {rerun}")
