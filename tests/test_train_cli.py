@@ -1,0 +1,75 @@
+"""``lidpm-data train`` and ``model-summary`` through the CLI on a small built store."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from pipelines.cli import app
+
+N_COND = 100
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory, synth_world) -> Path:
+    from lidpm_data.build_config import BuildConfig
+    from pipelines.build import build
+
+    path = tmp_path_factory.mktemp("train_cli") / "st.zarr"
+    build(synth_world, path, config=BuildConfig(n_scan=N_COND, n_gt=1000, n_disc=100))
+    return path
+
+
+def run(*args):
+    return CliRunner().invoke(app, [str(a) for a in args])
+
+
+def test_model_summary_ends_with_parameter_count():
+    res = run("model-summary", "--preset", "paper", "--depth", "1")
+    assert res.exit_code == 0, res.output
+    assert res.output.strip().splitlines()[-1] == "parameters: 32672467"
+    assert "partial_enc" in res.output and "model" in res.output
+    bad = run("model-summary", "--preset", "huge")
+    assert bad.exit_code == 2 and "huge" in bad.output
+
+
+def test_train_resume_rerun_and_bad_checkpoints(store, tmp_path):
+    out = tmp_path / "run"
+    common = ["--n-points", 1000, "--n-cond", N_COND]
+    res = run("train", store, "--out", out, "--max-steps", 2, *common, "--rerun", tmp_path / "t.rrd",
+              "--preview-every", 1)
+    assert res.exit_code == 0, res.output
+    assert "trained to step 2" in res.output
+    ck = out / "checkpoints" / "last.pt"
+    assert torch.load(ck, weights_only=True)["step"] == 2
+    assert (out / "config.yaml").is_file() and (tmp_path / "t.rrd").stat().st_size > 0
+
+    res = run("train", store, "--out", out, "--max-steps", 3, "--resume")
+    assert res.exit_code == 0, res.output
+    assert torch.load(ck, weights_only=True)["step"] == 3
+
+    res = run("train", store, "--out", out, "--max-steps", 4, "--resume", "--preset", "paper")
+    assert res.exit_code == 2 and "preset 'tiny', not 'paper'" in res.output
+
+    blob = ck.read_bytes()
+    ck.write_bytes(blob[: len(blob) // 3])
+    res = run("train", store, "--out", out, "--max-steps", 4, "--resume")
+    assert res.exit_code == 2 and "truncated" in res.output and "Traceback" not in res.output
+
+
+def test_train_bad_input(tmp_path):
+    res = run("train", tmp_path / "nope.zarr", "--out", tmp_path / "r", "--max-steps", 1)
+    assert res.exit_code == 2
+    res = run("train", tmp_path / "nope.zarr", "--out", tmp_path / "r", "--max-steps", 1, "--epochs", 1)
+    assert res.exit_code == 2 and "not both" in res.output
