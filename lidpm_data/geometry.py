@@ -319,20 +319,30 @@ def viewpoint_mask(scan: np.ndarray, query: np.ndarray, voxel: float = 10.0) -> 
     ``check_if_included(query)`` (the LiDiff/LiDPM viewpoint mask): the grid origin is the scan's minimum
     bound minus half a voxel, and a point's cell is ``floor((p - origin) / voxel)`` in float64.
     """
-    q = np.asarray(query, dtype=np.float64)[:, :3]
+    q = np.asarray(query)
     s = np.asarray(scan, dtype=np.float64)[:, :3]
     if len(s) == 0 or len(q) == 0:
         return np.zeros(len(q), dtype=bool)
     origin = s.min(axis=0) - 0.5 * voxel
     sc = np.floor((s - origin) / voxel).astype(np.int64)
     shape = sc.max(axis=0) + 1
-    occ = np.zeros(tuple(int(v) for v in shape), dtype=bool)
-    occ[sc[:, 0], sc[:, 1], sc[:, 2]] = True
-    qc = np.floor((q - origin) / voxel)
-    inside = np.all((qc >= 0) & (qc < shape), axis=1)
+    occ = np.zeros(int(np.prod(shape)), dtype=bool)
+    occ[(sc[:, 0] * shape[1] + sc[:, 1]) * shape[2] + sc[:, 2]] = True
+    flat = np.zeros(len(q), dtype=np.int64)
+    inside = np.ones(len(q), dtype=bool)
+    for k in range(3):  # column by column: the same float64 arithmetic, fewer passes
+        c = q[:, k].astype(np.float64)
+        c -= origin[k]
+        c /= voxel
+        np.floor(c, out=c)
+        inside &= c >= 0
+        inside &= c < shape[k]
+        np.clip(c, 0, shape[k] - 1, out=c)
+        if k:
+            flat *= shape[k]
+        flat += c.astype(np.int64)
     out = np.zeros(len(q), dtype=bool)
-    qi = qc[inside].astype(np.int64)
-    out[inside] = occ[qi[:, 0], qi[:, 1], qi[:, 2]]
+    out[inside] = occ[flat[inside]]
     return out
 
 
@@ -450,7 +460,7 @@ def _independent_picks(pc: np.ndarray, val0: np.ndarray, orig: np.ndarray, tau: 
     return np.concatenate(rows), np.concatenate(vals)
 
 
-def farthest_point_indices(points: np.ndarray, n: int, start: int = 0, batch: int = 1024,
+def farthest_point_indices(points: np.ndarray, n: int, start: int = 0, batch: int = 512,
                            cube: float = 0.5) -> np.ndarray:
     """Indices (increasing) of the points chosen by farthest-point sampling, starting at ``start``.
 

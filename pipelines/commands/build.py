@@ -13,11 +13,10 @@ def register(app: typer.Typer) -> None:
     @app.command("build")
     @user_errors
     def build_cmd(
-        first: Path = typer.Argument(..., metavar="[DATASET] STORE",
-                                     help="SemanticKITTI root (optional), then the output store. With only STORE "
-                                          "the embedded synthetic world is used (generated once into "
-                                          "$LIDPM_CACHE or ~/.cache/lidpm)."),
-        second: Path = typer.Argument(None, hidden=True),
+        paths: list[Path] = typer.Argument(..., metavar="[DATASET] STORE",
+                                           help="SemanticKITTI root (optional), then the output store. With only "
+                                                "STORE the embedded synthetic world is used (generated once into "
+                                                "$LIDPM_CACHE or ~/.cache/lidpm)."),
         sequences: str = typer.Option("all", "--sequences", "-s", help="Comma-separated ids, or 'all'."),
         scheduler: str = typer.Option("threads", "--scheduler",
                                       help="synchronous | threads | processes | tcp://HOST:PORT (dask.distributed)."),
@@ -58,7 +57,9 @@ def register(app: typer.Typer) -> None:
         from lidpm_data.build_config import BuildConfig
         from pipelines import build as B
 
-        dataset, store = (first, second) if second is not None else (None, first)
+        if len(paths) > 2:
+            raise typer.BadParameter("give [DATASET] STORE: at most two paths", param_hint="'[DATASET] STORE'")
+        dataset, store = (paths[0], paths[1]) if len(paths) == 2 else (None, paths[0])
         seqs = parse_sequences(sequences)
         cfg = BuildConfig.from_yaml(config) if config is not None else None
         forced = [B.parse_stage(s) for s in force.split(",")] if force else []
