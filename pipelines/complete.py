@@ -275,12 +275,13 @@ def run_completion(
     workers: int | None = None,
     resample: list[str] | None = None,
     resample_method: str = "zbuffer",
-    rerun: str | Path | None = None,
+    rerun=None,
     on_progress: Callable[[str, int, int], None] | None = None,
 ) -> CompleteResult:
     """Complete a store (results become the store run ``run_name``) or point-cloud files (written under
     ``out`` as ``ply/NAME.ply`` and ``velodyne/NAME.bin``), then optionally resimulate each completion
-    with other sensors (``resample``: names of :mod:`lidpm_data.sensors`)."""
+    with other sensors (``resample``: names of :mod:`lidpm_data.sensors`). ``rerun``: an .rrd path or an open
+    recording stream (see :mod:`pipelines.recording`)."""
     import json
     import os
     import time

@@ -1,0 +1,121 @@
+"""``lidpm-data demo``: the whole tool on a small synthetic world, in one go.
+
+synth (one sequence at full HDL-64E density) → build (map, crops, 18K/180K samples) → complete a few scans with
+the bundled tiny model (DPM-Solver, 20 steps, γ = 6) and resimulate them as HDL-32E scans → evaluate against the
+ground truth with the 10×-duplicated input as the baseline. Every stage goes into one rerun recording.
+"""
+
+from __future__ import annotations
+
+import shutil
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from lidpm_data.errors import DataError
+
+
+class DemoConfig(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    n_scans: int = Field(12, ge=2, description="scans of the synthetic sequence")
+    complete_scans: int = Field(3, ge=1, description="scans to complete (evenly spaced)")
+    seed: int = 0
+    checkpoint: str | None = Field(None, description="default: the bundled tiny checkpoint")
+    resample: str = "32beam"
+    rerun: bool = True
+
+
+@dataclass
+class DemoResult:
+    out: Path
+    paths: dict[str, Path] = field(default_factory=dict)
+    seconds: dict[str, float] = field(default_factory=dict)
+    summary: dict = field(default_factory=dict)
+
+
+def run_demo(out: str | Path, cfg: DemoConfig = DemoConfig(),
+             on_progress: Callable[[str, int, int], None] | None = None) -> DemoResult:
+    from lidpm_data.build_config import BuildConfig
+    from lidpm_data.store import open_store
+    from lidpm_data.synth import SynthConfig, generate_world
+
+    from .build import build
+    from .complete import CompleteConfig, default_checkpoint, run_completion
+    from .report import evaluate_store
+
+    out = Path(out)
+    if out.exists() and not (out / "demo.json").is_file():
+        if any(out.iterdir()):
+            raise DataError(out, "exists and is not an earlier demo folder; choose another --out")
+    for sub in ("synth", "store.zarr", "report", "resampled_hdl32e", "demo.rrd"):  # start clean, every run
+        target = out / sub
+        if target.is_dir():
+            shutil.rmtree(target)
+        elif target.exists():
+            target.unlink()
+    out.mkdir(parents=True, exist_ok=True)
+    res = DemoResult(out)
+    progress = on_progress or (lambda *_: None)
+    checkpoint = cfg.checkpoint or default_checkpoint()
+
+    t = time.perf_counter()
+    world = generate_world(out / "synth", SynthConfig(sequences=["00"], n_scans=cfg.n_scans, seed=cfg.seed),
+                           progress=lambda s, k, n: progress("synth", k, n))
+    res.seconds["synth"] = time.perf_counter() - t
+    res.paths["dataset"] = world
+
+    t = time.perf_counter()
+    store_path = out / "store.zarr"
+    done: dict[str, int] = {}
+
+    def build_progress(stage: str, advance: int, total: int) -> None:  # the build reports increments
+        done[stage] = done.get(stage, 0) + advance
+        progress(f"build {stage}", done[stage], total)
+
+    build(world, store_path, config=BuildConfig(), progress=build_progress)
+    res.seconds["build"] = time.perf_counter() - t
+    res.paths["store"] = store_path
+
+    rec = None
+    if cfg.rerun:
+        from . import recording
+
+        res.paths["recording"] = out / "demo.rrd"
+        rec = recording.open_recording(res.paths["recording"])
+    try:
+        if rec is not None:
+            t = time.perf_counter()
+            recording.record_build(open_store(store_path), rec)
+            res.seconds["rerun (build)"] = time.perf_counter() - t
+
+        n = cfg.n_scans
+        picks = sorted({round(k * (n - 1) / max(cfg.complete_scans - 1, 1)) for k in range(cfg.complete_scans)})
+        t = time.perf_counter()
+        comp = run_completion(store_path, CompleteConfig(checkpoint=checkpoint, seed=cfg.seed), run_name="demo",
+                              out=out, scans=set(picks), resample=[cfg.resample], rerun=rec, on_progress=progress)
+        res.seconds["complete + resample"] = time.perf_counter() - t
+        res.seconds["per scan"] = sum(c.seconds for c in comp.completions) / len(comp.completions)
+        for name, root in comp.resampled.items():
+            res.paths[f"resampled {name}"] = Path(root)
+    finally:
+        if rec is not None:
+            recording.close_recording(rec)
+
+    t = time.perf_counter()
+    ev = evaluate_store(store_path, "demo", ["input"], out / "report",
+                        on_scan=lambda k, total: progress("evaluate", k, total))
+    res.seconds["evaluate"] = time.perf_counter() - t
+    res.paths["report"] = out / "report" / "report.md"
+    res.summary = ev.summary()
+
+    import json
+
+    (out / "demo.json").write_text(json.dumps({"config": cfg.model_dump(), "seconds": res.seconds,
+                                               "paths": {k: str(v) for k, v in res.paths.items()},
+                                               "scans": picks}, indent=2))
+    return res
+
