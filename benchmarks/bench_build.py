@@ -8,6 +8,7 @@ sequence, against the size of the map, to show memory grows with the map and not
 
     .venv/bin/python benchmarks/bench_build.py                  # 200 scans, threads, 2 workers
     .venv/bin/python benchmarks/bench_build.py --scans 250 --scheduler processes
+    .venv/bin/python benchmarks/bench_build.py --scans 600 --stages raw,map   # aggregation only, longer
 
 The world is generated once into ``$LIDPM_CACHE/bench-build-<scans>`` (default ~/.cache/lidpm).
 """
@@ -57,10 +58,10 @@ def child_stage(args) -> dict:
 
 def child_map_prefix(args) -> dict:
     """The map graph over the first ``args.prefix`` scans (nothing written)."""
+    from dask import delayed
+
     from lidpm_data.build_config import BuildConfig
     from pipelines.build import Runner, task_map_leaf, task_map_merge
-
-    from dask import delayed
 
     base = _rss_mb()
     cfg = BuildConfig()
@@ -140,6 +141,7 @@ def main() -> None:
     ap.add_argument("--scheduler", default="threads")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--skip-lidiff", action="store_true")
+    ap.add_argument("--stages", default="raw,map,crop,sample", help="stages to time (raw and map are needed)")
     ap.add_argument("--child", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--stage", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--prefix", type=int, default=None, help=argparse.SUPPRESS)
@@ -162,7 +164,7 @@ def main() -> None:
           f"scheduler {args.scheduler}, {args.workers} workers, {os.cpu_count()} cores, "
           f"load average {os.getloadavg()[0]:.1f}")
     rows = []
-    for stage in ("raw", "map", "crop", "sample"):
+    for stage in [s for s in ("raw", "map", "crop", "sample") if s in args.stages.split(",")]:
         r = _run_child("stage", args, stage=stage)
         rows.append(r)
         n = len(seq)
@@ -170,8 +172,10 @@ def main() -> None:
               f"cpu {r['cpu']:7.1f} s  peak RSS {r['rss_mb']:7.0f} MB (imports {r['import_rss_mb']:.0f} MB)",
               flush=True)
     by = {r["stage"]: r for r in rows}
-    cs = by["crop"]["stage_seconds"] + by["sample"]["stage_seconds"]
-    print(f"crop+sample {len(seq) / cs:.1f} scans/s; map {by['map']['points']:,} points")
+    if "sample" in by:
+        cs = by["crop"]["stage_seconds"] + by["sample"]["stage_seconds"]
+        print(f"crop+sample {len(seq) / cs:.1f} scans/s")
+    print(f"map {by['map']['points']:,} points")
     print("aggregation peak RSS by prefix (RSS above imports vs map size):")
     for k in sorted({max(16, args.scans // 4), args.scans // 2, args.scans}):
         r = _run_child("prefix", args, prefix=k)

@@ -82,9 +82,16 @@ def z_mask(points: np.ndarray, min_z: float) -> np.ndarray:
 
 
 def within(points: np.ndarray, center: np.ndarray, radius: float) -> np.ndarray:
-    """Euclidean (x, y, z) distance to ``center`` strictly below ``radius``."""
-    d = np.asarray(points, dtype=np.float64)[:, :3] - np.asarray(center, dtype=np.float64)[:3]
-    return np.einsum("ij,ij->i", d, d) < radius * radius
+    """Euclidean (x, y, z) distance to ``center`` strictly below ``radius`` (squared, in float64)."""
+    p = np.asarray(points)
+    c = np.asarray(center, dtype=np.float64)
+    d2 = np.zeros(len(p), dtype=np.float64)
+    for k in range(3):  # column by column: no (N, 3) float64 temporaries
+        d = p[:, k].astype(np.float64)
+        d -= c[k]
+        d *= d
+        d2 += d
+    return d2 < radius * radius
 
 
 # ----------------------------------------------------------------------------- voxel keys and dedupe
