@@ -328,20 +328,18 @@ class Store:
         ranges = sorted((int(s), int(e)) for s, e in ranges if e > s)
         if not ranges:
             return np.zeros((0, 3), np.float32), np.zeros(0, np.int64)
-        spans = [list(ranges[0])]
+        spans: list[list] = [[ranges[0][0], ranges[0][1], [ranges[0]]]]
         for s, e in ranges[1:]:
             if s - spans[-1][1] <= gap:
                 spans[-1][1] = max(spans[-1][1], e)
+                spans[-1][2].append((s, e))
             else:
-                spans.append([s, e])
-        rows = np.concatenate([np.arange(s, e, dtype=np.int64) for s, e in ranges])
-        if len(spans) == len(ranges):
-            return np.concatenate([np.asarray(arr[s:e], np.float32) for s, e in ranges]), rows
+                spans.append([s, e, [(s, e)]])
         parts = []
-        for s, e in spans:
-            block = np.asarray(arr[s:e], np.float32)
-            inside = rows[(rows >= s) & (rows < e)]
-            parts.append(block[inside - s])
+        for lo, hi, members in spans:
+            block = np.asarray(arr[lo:hi], np.float32)
+            parts.extend(block[s - lo:e - lo] for s, e in members)
+        rows = np.concatenate([np.arange(s, e, dtype=np.int64) for s, e in ranges])
         return np.concatenate(parts), rows
 
     # ------------------------------------------------------------------ runs (completions)
