@@ -33,7 +33,15 @@ ROOT = HERE.parents[1]
 
 
 def _rss_mb() -> float:
+    """Peak RSS of this process (VmHWM: unlike ru_maxrss it does not inherit the parent's peak across
+    fork + exec) or of its largest waited-for child (dask worker processes), in MB."""
     self_kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                self_kb = int(line.split()[1])
+    except OSError:
+        pass
     child_kb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
     return max(self_kb, child_kb) / 1024.0
 

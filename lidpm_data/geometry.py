@@ -214,14 +214,23 @@ def merge_parts(first: MapPart, second: MapPart) -> MapPart:
     keys = np.concatenate([first.keys, second.keys])
     order = np.argsort(keys, kind="stable")  # two sorted runs: a linear merge, first's rows before second's
     sk = keys[order]
+    del keys
     keep = np.ones(len(sk), dtype=bool)
-    keep[1:] = sk[1:] != sk[:-1]
+    np.not_equal(sk[1:], sk[:-1], out=keep[1:])
     sel = order[keep]
-    return MapPart(
-        sk[keep],
-        np.concatenate([first.points, second.points])[sel],
-        np.concatenate([first.labels, second.labels])[sel],
-    )
+    del order
+    out_keys = sk[keep]
+    del sk, keep
+    # gather straight from both parts (no concatenated copies of the points)
+    from_first = sel < len(first)
+    points = np.empty((len(sel), 3), dtype=np.float32)
+    labels = np.empty(len(sel), dtype=np.uint16)
+    points[from_first] = first.points[sel[from_first]]
+    labels[from_first] = first.labels[sel[from_first]]
+    rest = sel[~from_first] - len(first)
+    points[~from_first] = second.points[rest]
+    labels[~from_first] = second.labels[rest]
+    return MapPart(out_keys, points, labels)
 
 
 def tree_merge(parts: list[MapPart]) -> MapPart:
