@@ -32,7 +32,7 @@ writes only its own arrays: no coordination, no preallocation, no shared chunk e
 The stage record is written last; zarr's local store replaces ``zarr.json`` atomically (temporary file +
 rename), so a scan is either visibly done or not at all, and a rerun simply overwrites whatever a killed
 task left behind. Flat + offsets would need the scan sizes up front or a final single-writer concatenation
-(and would lose resumability inside that step). The price, many small files, is modest (about 15 per scan).
+(and would lose resumability inside that step). The price, many small files, is modest (18 per scan).
 
 Crops are stored as row indices (u32, bit-shuffled) into the raw scan and into the map: the same points at
 a twelfth of the size of coordinates; :meth:`Store.read_input` / :meth:`Store.read_gt` return coordinates.
