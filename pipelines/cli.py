@@ -12,7 +12,19 @@ import typer
 
 from . import __version__
 
-COMMANDS = ["demo", "check", "sensors", "synth", "build", "info", "train", "model_summary", "complete", "evaluate", "resample"]
+COMMANDS = [
+    "demo",
+    "check",
+    "sensors",
+    "synth",
+    "build",
+    "info",
+    "train",
+    "model_summary",
+    "complete",
+    "evaluate",
+    "resample",
+]
 
 app = typer.Typer(
     name="lidpm-data",
