@@ -93,17 +93,20 @@ def diffusion_loss(
     scale_condition: bool | None = None,
     reg_weight: float = REG_WEIGHT,
     generator: torch.Generator | None = None,
+    t_max: int | None = None,
 ) -> LossTerms:
     """One training loss. ``net(x_t, t, cond_points) -> ε̂`` (a :class:`~lidpm_model.network.LiDPMNet`).
 
     ``gt [B, N, 3]`` clean points, ``scan [B, M, 3]`` the conditioning scan. Randomness (t, ε, the dropout
-    draw) comes from ``generator`` (on ``gt``'s device) or torch's global RNG.
+    draw) comes from ``generator`` (on ``gt``'s device) or torch's global RNG. ``t_max`` draws t from
+    0..t_max−1 only (default: all T steps, as the paper).
     """
     b = gt.shape[0]
     dev = gt.device
     if generator is not None and generator.device.type != dev.type:
         raise ValueError(f"generator on {generator.device}, points on {dev}")
-    t = torch.randint(0, schedule.t_steps, (b,), device=dev, generator=generator)
+    t_hi = schedule.t_steps if t_max is None else min(int(t_max), schedule.t_steps)
+    t = torch.randint(0, t_hi, (b,), device=dev, generator=generator)
     noise = torch.randn(gt.shape, device=dev, dtype=gt.dtype, generator=generator)
     x_t = q_sample(gt, t, noise, schedule, formulation)
     conditioned = bool(torch.rand(1, device=dev, generator=generator).item() >= uncond_prob)

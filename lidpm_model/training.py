@@ -85,6 +85,9 @@ class TrainConfig(BaseModel):
     beta_start: float = BETA_START
     beta_end: float = BETA_END
     t_steps: int = T_STEPS
+    t_max: int | None = None
+    """Train on t < t_max only (None: every step, the paper). Completion starts at t0 = 300, so a small CPU
+    budget spent on t < 300 trains the only steps the sampler uses; such a model cannot generate from noise."""
     augment: bool = True
     perturb_sigma: float = 0.06
     perturb_clip: float = 0.18
@@ -107,7 +110,7 @@ class TrainConfig(BaseModel):
     def _check(self) -> TrainConfig:
         if self.epochs is not None and self.max_steps is not None:
             raise ValueError("give epochs or max_steps, not both")
-        for name in ("epochs", "max_steps", "batch_size", "n_points", "n_cond"):
+        for name in ("epochs", "max_steps", "batch_size", "n_points", "n_cond", "t_max"):
             v = getattr(self, name)
             if v is not None and v < 1:
                 raise ValueError(f"{name} must be at least 1, got {v}")
@@ -399,7 +402,7 @@ def _train_loop(cfg, data, out, ckpt, callback, device, d: _Dist) -> TrainResult
         gt = torch.from_numpy(np.stack([p[1] for p in pairs])).to(device)
         with torch.autocast(device.type, dtype=amp_dtype, enabled=use_amp):
             terms = diffusion_loss(model, gt, scan, cfg.formulation, schedule, cfg.uncond_prob,
-                                   cfg.scale_condition, cfg.reg_weight, generator=gen)
+                                   cfg.scale_condition, cfg.reg_weight, generator=gen, t_max=cfg.t_max)
         opt.zero_grad(set_to_none=True)
         scaler.scale(terms.loss).backward()
         scaler.step(opt)

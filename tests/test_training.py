@@ -107,6 +107,16 @@ def test_diffusion_loss_condition_handling():
     assert not terms.conditioned and not seen["cond"].any()
 
 
+
+def test_diffusion_loss_t_max():
+    gt, scan = torch.randn(64, 4, 3), torch.randn(64, 2, 3)
+    g = torch.Generator().manual_seed(2)
+    ts = torch.cat([diffusion_loss(lambda x, t, c: torch.zeros_like(x), gt, scan, t_max=300, generator=g).t
+                    for _ in range(20)])
+    assert int(ts.max()) < 300 and int(ts.max()) > 250 and int(ts.min()) < 20
+    with pytest.raises(ValueError, match="t_max"):
+        TrainConfig(t_max=0)
+
 @pytest.mark.slow
 def test_tiny_overfits_one_scene():
     """A few hundred steps on one small scene bring the loss well below the trivial predictor's 1.0."""
