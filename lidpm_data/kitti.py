@@ -150,6 +150,17 @@ def find_sequences_dir(root: str | Path) -> tuple[Path, str | None]:
     raise DataError(root, f"no sequences/, dataset/sequences/ or velodyne/ folder here\n{EXPECTED_TREE}")
 
 
+def select_sequences(found: list[str], wanted: list[str] | None, where: str | Path | None) -> list[str]:
+    """``found`` restricted to ``wanted`` (None = all); a wanted id that is not there is a :class:`DataError`."""
+    if wanted is None:
+        return list(found)
+    wanted = [normalize_sequence_id(s) for s in wanted]
+    missing = sorted(set(wanted) - set(found))
+    if missing:
+        raise DataError(where, f"no sequence {', '.join(missing)} (found: {', '.join(found) or 'none'})")
+    return [s for s in found if s in wanted]
+
+
 def list_sequences(root: str | Path) -> list[str]:
     seq_dir, single = find_sequences_dir(root)
     if single is not None:

@@ -253,7 +253,7 @@ def _run_name_ok(name: str) -> str:
 def _input_files(path: Path) -> list[Path]:
     from lidpm_data.pointio import SUFFIXES
 
-    from .resampling import _natural_key as natural_key
+    from .resampling import natural_key
 
     if path.is_file():
         return [path]

@@ -91,7 +91,7 @@ def _is_cloud_file(p: Path) -> bool:
     return p.is_file() and not name.startswith(".") and any(name.endswith(s) for s in SUFFIXES)
 
 
-def _natural_key(p: Path) -> list:
+def natural_key(p: Path) -> list:
     return [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", p.name)]
 
 
@@ -124,12 +124,7 @@ def _store_plans(path: Path, stage: str | None, sequences: list[str] | None) -> 
     if stage is None:
         runs = ", ".join(store.run_names()) or "none"
         raise DataError(path, f"is a build store: pick what to resample with --stage {STORE_STAGES} (runs: {runs})")
-    seqs = store.sequences
-    if sequences is not None:
-        missing = sorted(set(sequences) - set(seqs))
-        if missing:
-            raise DataError(path, f"no sequence {', '.join(missing)} in the store (has {', '.join(seqs) or 'none'})")
-        seqs = [s for s in seqs if s in sequences]
+    seqs = kitti.select_sequences(store.sequences, sequences, path)
     if stage == "raw":
         keys = store.scan_keys("raw", seqs)
     elif stage == "gt":
@@ -181,19 +176,14 @@ def plan_inputs(path: str | Path, sequences: list[str] | None = None, stage: str
         cloud_format(path)  # raises for unknown suffixes
         return [SequencePlan("00", [ScanRef(_file_ids([path])[0], path, _cloud_loader(path))], from_files=True)]
     if any((path / d).is_dir() for d in ("sequences", "dataset/sequences", "velodyne")):
-        seqs = kitti.list_sequences(path)
-        if sequences is not None:
-            missing = sorted(set(sequences) - set(seqs))
-            if missing:
-                raise DataError(path, f"no sequence {', '.join(missing)} (found: {', '.join(seqs)})")
-            seqs = [s for s in seqs if s in sequences]
+        seqs = kitti.select_sequences(kitti.list_sequences(path), sequences, path)
         plans = []
         for s in seqs:
             seq = kitti.open_sequence(path, s)
             refs = [ScanRef(seq.scan_ids[i], seq.scan_path(i), _kitti_loader(seq, i)) for i in range(len(seq))]
             plans.append(SequencePlan(s, refs, seq.poses, seq.tr))
         return plans
-    files = sorted((p for p in path.iterdir() if _is_cloud_file(p)), key=_natural_key)
+    files = sorted((p for p in path.iterdir() if _is_cloud_file(p)), key=natural_key)
     if not files:
         raise DataError(path, f"no point-cloud files ({', '.join(SUFFIXES)}) and no SemanticKITTI tree here\n"
                               f"{kitti.EXPECTED_TREE}")

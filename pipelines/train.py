@@ -31,14 +31,12 @@ class StoreSamples(Sequence):
 def store_samples(path: str | Path, sequences: list[str] | None = None) -> StoreSamples:
     """The training pairs of a store; :class:`~lidpm_data.errors.DataError` when it has none."""
     from lidpm_data.errors import DataError
+    from lidpm_data.kitti import select_sequences
     from lidpm_data.store import open_store
 
     st = open_store(path)
     if sequences is not None:
-        missing = sorted(set(sequences) - set(st.sequences))
-        if missing:
-            raise DataError(path, f"no sequence {', '.join(missing)} in the store (it has "
-                                  f"{', '.join(st.sequences) or 'none'})")
+        select_sequences(st.sequences, sequences, path)
     keys = st.scan_keys(stage="sample", sequences=sequences)
     if not keys:
         raise DataError(path, "no built training samples (stage 'sample'); run `lidpm-data build` first")

@@ -28,15 +28,7 @@ def register(app: typer.Typer) -> None:
 
         from lidpm_data import kitti
 
-        wanted = parse_sequences(sequences)
-        seqs = kitti.list_sequences(dataset)
-        if wanted is not None:
-            missing = sorted(set(wanted) - set(seqs))
-            if missing:
-                from lidpm_data.errors import DataError
-
-                raise DataError(dataset, f"no sequence {', '.join(missing)} (found: {', '.join(seqs)})")
-            seqs = [s for s in seqs if s in wanted]
+        seqs = kitti.select_sequences(kitti.list_sequences(dataset), parse_sequences(sequences), dataset)
         table = Table(title=f"{dataset}")
         for col in ("sequence", "scans", "points", "labels", "poses", "calib"):
             table.add_column(col)
