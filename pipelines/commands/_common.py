@@ -43,3 +43,30 @@ def parse_sequences(text: str | None) -> list[str] | None:
     from lidpm_data.kitti import normalize_sequence_id
 
     return [normalize_sequence_id(s) for s in text.split(",") if s.strip()]
+
+
+class StageProgress:
+    """A rich progress display with one bar per stage, fed by ``callback(stage, done, total)``.
+
+    ``with StageProgress() as on_progress: run(..., on_progress=on_progress)``
+    """
+
+    def __init__(self, width: int = 18):
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+        columns = (TextColumn(f"{{task.description:<{width}}}"), BarColumn(), MofNCompleteColumn(),
+                   TimeElapsedColumn())
+        self.progress = Progress(*columns, console=console)
+        self.tasks: dict[str, int] = {}
+
+    def __call__(self, stage: str, done: int, total: int) -> None:
+        if stage not in self.tasks:
+            self.tasks[stage] = self.progress.add_task(stage, total=total)
+        self.progress.update(self.tasks[stage], completed=done, total=total)
+
+    def __enter__(self) -> StageProgress:
+        self.progress.__enter__()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.progress.__exit__(*exc)

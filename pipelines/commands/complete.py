@@ -6,7 +6,7 @@ from pathlib import Path
 
 import typer
 
-from ._common import console, parse_sequences, user_errors
+from ._common import StageProgress, console, parse_sequences, user_errors
 
 
 def register(app: typer.Typer) -> None:
@@ -45,8 +45,6 @@ def register(app: typer.Typer) -> None:
           $ lidpm-data complete scan.bin --out completed/ --resample 32beam
           $ lidpm-data complete scans/ --out out/ --checkpoint run/last.pt --sampler ddpm --device cuda
         """
-        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
-
         from lidpm_data.errors import DataError
 
         from ..complete import CompleteConfig, default_checkpoint, parse_scan_selection, run_completion
@@ -67,15 +65,7 @@ def register(app: typer.Typer) -> None:
         except ValueError as exc:
             raise DataError(None, f"bad option: {exc}") from None
         sensors = [s.strip() for s in resample.split(",") if s.strip()] if resample else []
-        columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())
-        with Progress(*columns, console=console) as progress:
-            tasks: dict[str, int] = {}
-
-            def on_progress(stage: str, k: int, n: int) -> None:
-                if stage not in tasks:
-                    tasks[stage] = progress.add_task(stage, total=n)
-                progress.update(tasks[stage], completed=k)
-
+        with StageProgress() as on_progress:
             result = run_completion(input, cfg, run_name=run, out=out, sequences=parse_sequences(sequences),
                                     scans=parse_scan_selection(scans), scheduler=scheduler, workers=workers,
                                     resample=sensors, resample_method=resample_method, rerun=rerun,

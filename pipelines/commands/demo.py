@@ -6,7 +6,7 @@ from pathlib import Path
 
 import typer
 
-from ._common import console, user_errors
+from ._common import StageProgress, console, user_errors
 
 
 def register(app: typer.Typer) -> None:
@@ -30,7 +30,6 @@ def register(app: typer.Typer) -> None:
         """
         import time
 
-        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
         from rich.table import Table
 
         from ..demo import DemoConfig, run_demo
@@ -39,15 +38,7 @@ def register(app: typer.Typer) -> None:
         cfg = DemoConfig(n_scans=scans, complete_scans=complete_scans, seed=seed,
                          checkpoint=str(checkpoint) if checkpoint is not None else None, rerun=not no_rerun)
         t0 = time.perf_counter()
-        columns = (TextColumn("{task.description:<18}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())
-        with Progress(*columns, console=console) as progress:
-            tasks: dict[str, int] = {}
-
-            def on_progress(stage: str, k: int, n: int) -> None:
-                if stage not in tasks:
-                    tasks[stage] = progress.add_task(stage, total=n)
-                progress.update(tasks[stage], completed=k, total=n)
-
+        with StageProgress() as on_progress:
             res = run_demo(out, cfg, on_progress)
         print_comparison(res.summary, "completion (tiny model) vs the 10x input scan, against the ground truth")
         table = Table(title="demo outputs")
