@@ -26,28 +26,30 @@ class SparseInstanceNorm(nn.Module):
         self.instance_norm = nn.InstanceNorm1d(num_features, eps=eps, affine=True)
 
     def forward(self, x: SparseTensor) -> SparseTensor:
-        return x.replace(instance_norm(x.feats, x.batch, x.manager.batch_counts(x.stride),
-                                       self.instance_norm.weight, self.instance_norm.bias, self.instance_norm.eps))
+        return x.replace(instance_norm(x.feats, x.manager.batch_slices(x.stride), self.instance_norm.weight,
+                                       self.instance_norm.bias, self.instance_norm.eps))
 
 
-def instance_norm(feats: torch.Tensor, batch: torch.Tensor, counts: torch.Tensor, weight: torch.Tensor | None,
+def instance_norm(feats: torch.Tensor, slices: list[tuple[int, int]], weight: torch.Tensor | None,
                   bias: torch.Tensor | None, eps: float = 1e-5) -> torch.Tensor:
-    """Normalize rows ``feats [N, C]`` per sample (``batch [N]``, ``counts [B]`` rows per sample)."""
+    """Normalize rows ``feats [N, C]`` per sample; sample ``b`` owns rows ``slices[b] = (start, end)``."""
     dtype = feats.dtype
     with torch.autocast(feats.device.type, enabled=False):
         x = feats.float() if dtype in (torch.float16, torch.bfloat16) else feats
-        n_b = counts.clamp(min=1).to(x.dtype)[:, None]
-        zeros = x.new_zeros(counts.shape[0], x.shape[1])
-        mean = zeros.index_add(0, batch, x) / n_b
-        centred = x - mean.index_select(0, batch)
-        var = zeros.index_add(0, batch, centred * centred) / n_b
-        y = centred * torch.rsqrt(var + eps).index_select(0, batch)
-        if weight is not None:
-            y = y * weight.to(x.dtype)
-        if bias is not None:
-            y = y + bias.to(x.dtype)
-        single = (counts == 1).index_select(0, batch)
-        y = torch.where(single[:, None], x, y)
+        w = None if weight is None else weight.to(x.dtype)
+        b = None if bias is None else bias.to(x.dtype)
+        parts = []
+        for start, end in slices:
+            xs = x[start:end]
+            if end - start <= 1:  # empty, or one voxel: passes through (MinkIN)
+                parts.append(xs)
+                continue
+            centred = xs - xs.mean(0)
+            scale = torch.rsqrt((centred * centred).mean(0) + eps)  # biased variance, as InstanceNorm1d
+            if w is not None:
+                scale = scale * w
+            parts.append(torch.addcmul(b, centred, scale) if b is not None else centred * scale)
+        y = parts[0] if len(parts) == 1 else torch.cat(parts)
     return y.to(dtype)
 
 

@@ -199,6 +199,17 @@ class CoordinateManager:
             self._counts[stride] = torch.bincount(self.coords(stride)[:, 0], minlength=self.batch_size)
         return self._counts[stride]
 
+    def batch_slices(self, stride: int) -> list[tuple[int, int]]:
+        """Row range ``(start, end)`` of each sample at ``stride`` (rows are sorted by sample)."""
+        key = ("batch_slices", stride)
+        if key not in self.cache:
+            counts = self.batch_counts(stride).tolist()
+            starts = [0]
+            for c in counts:
+                starts.append(starts[-1] + int(c))
+            self.cache[key] = list(zip(starts[:-1], starts[1:], strict=True))
+        return self.cache[key]
+
     # ---------------------------------------------------------------- kernel maps
     def down_map(self, stride: int) -> StrideMap:
         """Map from the set at ``stride`` to the set at ``2*stride`` (creating the latter)."""

@@ -45,6 +45,8 @@ def register(app: typer.Typer) -> None:
         seed: int = typer.Option(None, "--seed", help="[Optional] seed (default 42).", rich_help_panel=ADVANCED),
         no_augment: bool = typer.Option(False, "--no-augment", help="Train without the augmentations.",
                                         rich_help_panel=ADVANCED),
+        threads: int = typer.Option(None, "--threads", help="[Optional] torch CPU threads (1 is steadier on a "
+                                    "busy machine).", rich_help_panel=ADVANCED),
     ) -> None:
         """Train the LiDPM noise predictor and condition encoder on the store's (scan, ground truth) samples.
 
@@ -71,11 +73,14 @@ def register(app: typer.Typer) -> None:
             raise DataError(None, f"--preset {preset!r}: use tiny or paper")
         if formulation not in (None, "lidpm", "lidiff"):
             raise DataError(None, f"--formulation {formulation!r}: use lidpm or lidiff")
-        if device.startswith("cuda"):
-            import torch
+        import torch
 
-            if not torch.cuda.is_available():
-                raise DataError(None, f"--device {device}: CUDA is not available on this machine")
+        if device.startswith("cuda") and not torch.cuda.is_available():
+            raise DataError(None, f"--device {device}: CUDA is not available on this machine")
+        if threads is not None:
+            if threads < 1:
+                raise DataError(None, f"--threads {threads}: must be at least 1")
+            torch.set_num_threads(threads)
         given = {"preset": preset, "formulation": formulation, "epochs": epochs, "max_steps": max_steps,
                  "batch_size": batch_size, "lr": lr, "n_points": n_points, "n_cond": n_cond, "seed": seed}
         opts = {k: v for k, v in given.items() if v is not None}
