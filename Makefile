@@ -4,6 +4,8 @@ VENV ?= .venv
 TORCH_SPEC ?= torch==2.13.0
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.lidpm-installed
+# torch's OpenMP threads spin while waiting; on a busy 2-core machine that slows every step many times over.
+export OMP_WAIT_POLICY ?= PASSIVE
 
 .PHONY: demo test setup lint bench clean
 

@@ -1,0 +1,36 @@
+"""The demo end to end with the bundled checkpoint (slow: a real completion on CPU)."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+
+@pytest.mark.slow
+def test_demo_end_to_end(tmp_path):
+    from typer.testing import CliRunner
+
+    from pipelines.cli import app
+
+    out = tmp_path / "demo"
+    res = CliRunner().invoke(app, ["demo", "--out", str(out), "--scans", "4", "--complete", "1"])
+    assert res.exit_code == 0, res.output
+    for rel in ("synth/sequences/00/velodyne/000003.bin", "store.zarr/zarr.json", "report/report.md",
+                "report/metrics.json", "report/summary.png", "demo.rrd", "demo.json",
+                "resampled_hdl32e/sequences/00/velodyne"):
+        assert (out / rel).exists(), rel
+    metrics = json.loads((out / "report" / "metrics.json").read_text())
+    assert set(metrics["dataset"]) == {"model", "input"}
+    assert metrics["dataset"]["model"]["n_scans"] == 1
+    assert "model - input" in res.output  # the comparison table against the input baseline
+    from rerun.chunk import RrdReader
+
+    paths = {c.entity_path for c in RrdReader(str(out / "demo.rrd")).stream().to_chunks()}
+    assert {"/world/ego/lidar/raw", "/world/ego/lidar/gt", "/world/ego/lidar/completion/completed",
+            "/world/ego/lidar/completion/diffusion", "/world/ego/lidar/completion/resampled/hdl32e"} <= paths
+    # a second run into the same folder starts clean; a foreign non-empty folder is refused
+    (tmp_path / "other").mkdir()
+    (tmp_path / "other" / "keep.txt").write_text("x")
+    res = CliRunner().invoke(app, ["demo", "--out", str(tmp_path / "other"), "--scans", "2", "--complete", "1"])
+    assert res.exit_code == 2 and "not an earlier demo folder" in res.output
