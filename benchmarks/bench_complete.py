@@ -1,0 +1,96 @@
+"""Benchmark of completion: seconds per scan and per step, and batched cond+uncond against two passes.
+
+Measured in one run, on a synthetic scene (lidpm_model.toy) with an untrained network of each preset (speed
+does not depend on the weights):
+
+1. ``tiny``: a whole DPM-Solver completion (20 steps, γ = 6) from its 2K-point condition (20K start points):
+   seconds per scan and per step, through pipelines.complete.complete_batch (the code `lidpm-data complete`
+   runs).
+2. ``paper``: one guided step at its 18K / 180K budget (one batched forward of cond + uncond).
+3. The CFG pass of each preset both ways: one forward over the doubled batch (what lidpm does) and two
+   separate forwards (cond, then uncond), as a ratio.
+
+    .venv/bin/python benchmarks/bench_complete.py [--threads 1] [--device cpu] [--skip-paper]
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from lidpm_model.checkpoint import save_checkpoint
+from lidpm_model.network import LiDPMNet
+from lidpm_model.toy import toy_scene
+from lidpm_model.training import TrainConfig
+
+
+def median_time(fn, repeats: int) -> float:
+    fn()  # warm-up (allocator, first kernel maps)
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t)
+    return float(np.median(times))
+
+
+def cfg_pass_ratio(net: LiDPMNet, n_points: int, device: torch.device, repeats: int) -> tuple[float, float]:
+    scan, gt = toy_scene(n_points, seed=1)
+    x = torch.from_numpy(gt)[None].to(device) + 0.5 * torch.randn(1, n_points, 3, device=device)
+    cond_pts = torch.from_numpy(scan)[None].to(device)
+    with torch.no_grad():
+        cond = net.encode_condition(cond_pts)
+
+        def batched():
+            net.predict_eps(x, 150, cond, guidance=6.0)
+
+        def two_passes():
+            net.predict_eps(x, 150, cond)
+            net.predict_eps(x, 150, cond.null)
+
+        return median_time(batched, repeats), median_time(two_passes, repeats)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--skip-paper", action="store_true")
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    device = torch.device(args.device)
+    from pipelines.complete import CompleteConfig, ScanInput, complete_batch, prepare_points, scan_seed
+
+    print(f"device {device}, torch threads {torch.get_num_threads()}")
+    torch.manual_seed(0)
+    net = LiDPMNet("tiny").eval()
+    with tempfile.TemporaryDirectory() as tmp:
+        ckpt = Path(tmp) / "tiny.pt"
+        tc = TrainConfig(preset="tiny").resolved()
+        save_checkpoint(ckpt, {"format": "lidpm-train-checkpoint", "version": 1, "config": tc.model_dump(),
+                               "net_config": net.config.model_dump(), "model": net.state_dict(), "step": 0})
+        cfg = CompleteConfig(checkpoint=str(ckpt), device=args.device, n_cond=tc.n_cond)
+        scan, _ = toy_scene(120_000, seed=2)
+        cond, start = prepare_points(scan, cfg, tc.n_cond, np.random.default_rng(0))
+        item = ScanInput(("bench", 0), "bench", cond, start, scan_seed(0, "bench"))
+        per_scan = median_time(lambda: complete_batch([item], cfg), args.repeats)
+        print(f"tiny completion ({tc.n_cond} cond / {len(start)} start points, 20 DPM-Solver steps, γ=6): "
+              f"{per_scan:.2f} s/scan, {per_scan / 20:.3f} s/step")
+    b, two = cfg_pass_ratio(net, 20_000, device, args.repeats)
+    print(f"tiny CFG pass at 20K points: batched {b:.3f} s, two passes {two:.3f} s, ratio two/batched "
+          f"{two / b:.2f}")
+    if not args.skip_paper:
+        paper = LiDPMNet("paper").to(device).eval()
+        b, two = cfg_pass_ratio(paper, 180_000, device, max(1, args.repeats - 2))
+        print(f"paper guided step at 180K points (18K cond): {b:.2f} s (batched); two passes {two:.2f} s; "
+              f"ratio two/batched {two / b:.2f}")
+
+
+if __name__ == "__main__":
+    main()

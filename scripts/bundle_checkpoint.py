@@ -1,0 +1,33 @@
+"""Make the bundled checkpoint: a training checkpoint without optimizer/RNG state (inference only).
+
+    .venv/bin/python scripts/bundle_checkpoint.py RUN/checkpoints/last.pt lidpm_model/resources/tiny_synthetic.pt \
+        --note "trained on the synthetic world only: ..."
+
+The result still loads with ``lidpm_model.checkpoint.load_checkpoint`` (format, config, weights, step) and
+carries a ``provenance`` string; its weights are float32.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+from lidpm_model.checkpoint import load_checkpoint, save_checkpoint
+
+KEEP = ("format", "version", "config", "net_config", "model", "step", "epoch", "world_size")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("src")
+    ap.add_argument("dst")
+    ap.add_argument("--note", default="", help="provenance: data, command, steps")
+    args = ap.parse_args()
+    ckpt = load_checkpoint(args.src)
+    out = {k: ckpt[k] for k in KEEP if k in ckpt}
+    out["provenance"] = args.note
+    path = save_checkpoint(args.dst, out)
+    print(f"{path}: step {out['step']}, {path.stat().st_size / 1e6:.1f} MB")
+
+
+if __name__ == "__main__":
+    main()
