@@ -34,7 +34,8 @@ from lidpm_data import metrics as M
 MODEL = "model"
 """Method name of the completion run in every table."""
 BASELINES = ("input",)
-"""Known baselines. ``input``: the 18K conditioning scan repeated K = 10 times, scored like the model."""
+"""Known baselines. ``input``: the conditioning scan the model saw (18K FPS points, or the run's ``n_cond``)
+repeated K = 10 times, scored like the model."""
 K_DUPLICATION = 10
 """LiDiff/LiDPM repeat the 18K scan 10 times to build the 180K start cloud."""
 
@@ -57,6 +58,8 @@ class EvaluateConfig(BaseModel):
     baselines: list[str] = []
     max_range: float = M.MAX_RANGE
     max_images: int = 50
+    n_cond: int | None = None
+    """The run's condition budget (the ``input`` baseline uses the same number of scan points)."""
     n_scans: int = 0
     created: str = ""
 
@@ -174,14 +177,17 @@ def run_evaluation(cases: Iterable[ScanCase], methods: Sequence[str], image_dir:
 
 
 def store_cases(st: Any, run: str, keys: Sequence[tuple[str, int]], baselines: Sequence[str] = (),
-                max_range: float = M.MAX_RANGE) -> Iterator[ScanCase]:
+                max_range: float = M.MAX_RANGE, n_cond: int | None = None) -> Iterator[ScanCase]:
     """Cases of a completion run in a store, under LiDiff's protocol.
 
     ``st`` needs ``pose(seq, i) -> 4x4``, ``read_raw(seq, i) -> ((N, 4), labels)``, ``read_run(run, seq, i) ->
     (K, 3)``, the map as ``map_index(seq)`` + ``map_rows(seq, ranges)`` (only the columns near each pose are read)
     or else ``read_map(seq) -> (points, labels)`` (read once per sequence), and, for the ``input`` baseline,
-    ``read_samples(seq, i)['scan']``. GT per scan: :func:`lidpm_data.metrics.ground_truth_for_scan` (on the
-    nearby map rows, a superset of the 50 m ball, so the result is the same); predictions cropped to
+    ``read_samples(seq, i)['scan']``. ``n_cond``: the run's condition budget; when it is not the stored sample's
+    size (the ``tiny`` model completes from 2K points), the ``input`` baseline is the same FPS of the cropped
+    input (``read_input``) the model was given, repeated 10x — what the model itself started from.
+    GT per scan: :func:`lidpm_data.metrics.ground_truth_for_scan` (on the nearby map rows, a superset of the
+    50 m ball, so the result is the same); predictions cropped to
     ``d < max_range``.
     """
     unknown = sorted(set(baselines) - set(BASELINES))
@@ -199,6 +205,10 @@ def store_cases(st: Any, run: str, keys: Sequence[tuple[str, int]], baselines: S
         preds = {MODEL: M.crop_prediction(st.read_run(run, seq, i), max_range)}
         if "input" in baselines:
             scan = np.asarray(st.read_samples(seq, i)["scan"])[:, :3]
+            if n_cond is not None and n_cond != len(scan):
+                from lidpm_data.geometry import fps_sample
+
+                scan = fps_sample(st.read_input(seq, i), n_cond)
             preds["input"] = M.crop_prediction(np.tile(scan, (K_DUPLICATION, 1)), max_range)
         yield ScanCase(seq, int(i), gt, preds)
 
@@ -405,8 +415,10 @@ def _markdown(ev: Evaluation, summ: Mapping[str, Mapping], config: EvaluateConfi
         f"scan (d < {config.max_range:g}); predictions cropped to d < {config.max_range:g} m.",
     ]
     if "input" in methods:
-        parts.append(f"- baseline `input`: the 18K conditioning scan repeated {K_DUPLICATION}x, scored the same way "
-                     "(duplicates change none of the metrics; it is what the model starts from).")
+        n_in = f"{config.n_cond:,}-point" if config.n_cond else "18K"
+        parts.append(f"- baseline `input`: the {n_in} FPS of the input scan the model was conditioned on, repeated "
+                     f"{K_DUPLICATION}x, scored the same way (duplicates change none of the metrics; it is what the "
+                     "model starts from).")
     parts += [
         "- CD: mean over scans (std below); JSD: mean over scans of the JS distance (natural log) of 0.5 m "
         "histograms; IoU: global TP/(TP+FP+FN) over all scans (shown x100); P/R/F: Simpson AUC over "
@@ -458,8 +470,9 @@ def evaluate_store(store: str | Path, run: str, baselines: Sequence[str] = (), o
     if n_scans is not None:
         keys = keys[:n_scans]
     methods = [MODEL, *baselines]
+    n_cond = st.run_config(run).get("n_cond")
     config = EvaluateConfig(version=__version__, store=str(store), run=run, baselines=list(baselines),
-                            max_range=max_range, max_images=max_images)
+                            max_range=max_range, max_images=max_images, n_cond=n_cond)
     picks = pick_image_scans(len(keys), max_images)
     done = 0
 
@@ -469,10 +482,10 @@ def evaluate_store(store: str | Path, run: str, baselines: Sequence[str] = (), o
         if on_scan is not None:
             on_scan(done, len(keys))
 
+    cases = store_cases(st, run, keys, baselines, max_range, n_cond)
     if out is None:
-        return run_evaluation(store_cases(st, run, keys, baselines, max_range), methods, None, set(), on_scan=tick)
+        return run_evaluation(cases, methods, None, set(), on_scan=tick)
     with atomic_dir(Path(out)) as tmp:
-        ev = run_evaluation(store_cases(st, run, keys, baselines, max_range), methods, tmp / "images", picks,
-                            on_scan=tick)
+        ev = run_evaluation(cases, methods, tmp / "images", picks, on_scan=tick)
         write_report(ev, tmp, config)
     return ev

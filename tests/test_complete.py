@@ -154,3 +154,15 @@ def test_cli_store_run(small_store, checkpoint):
     from lidpm_data.store import open_store
 
     assert open_store(small_store).run_keys("cli") == [("00", 0)]
+
+
+def test_dask_scheduler_gives_the_same_run(small_store, checkpoint):
+    from lidpm_data.store import open_store
+
+    run_completion(small_store, _cfg(checkpoint, seed=5, steps=4), run_name="sync", scans={0, 1})
+    run_completion(small_store, _cfg(checkpoint, seed=5, steps=4), run_name="thr", scans={0, 1},
+                   scheduler="threads", workers=2)
+    st = open_store(small_store)
+    assert st.run_keys("thr") == st.run_keys("sync") == [("00", 0), ("00", 1)]
+    for k in st.run_keys("sync"):
+        np.testing.assert_allclose(st.read_run("thr", *k), st.read_run("sync", *k), atol=1e-4)

@@ -318,3 +318,14 @@ def test_store_mode_on_a_built_store(synth_world, tmp_path):
     assert doc["scans"][0]["model"]["cd"] == pytest.approx(ref["cd"], rel=1e-9)
     assert doc["dataset"]["model"]["cd"] < doc["dataset"]["input"]["cd"]
     assert len(list((out / "images").glob("*.png"))) == 1
+    # a run with a smaller condition budget (the tiny model's 2K points) is compared with that same input
+    st.create_run("small", {"n_cond": 500})
+    for seq, i in keys:
+        st.write_run("small", seq, i, st.read_samples(seq, i)["gt"][:5000])
+    ev = R.evaluate_store(store, "small", ["input"])
+    seq, i = keys[0]
+    from lidpm_data.geometry import fps_sample
+
+    ref = M.evaluate_pair(M.crop_prediction(np.tile(fps_sample(st.read_input(seq, i), 500), (10, 1))),
+                          M.ground_truth_for_scan(st.read_map(seq)[0], st.pose(seq, i), st.read_raw(seq, i)[0][:, :3]))
+    assert ev.records[0].results["input"].row()["cd"] == pytest.approx(ref["cd"], rel=1e-9)

@@ -94,8 +94,8 @@ def register(app: typer.Typer) -> None:
         gt: Path = typer.Argument(None, metavar="GT", help="[Optional] the ground-truth point cloud (file mode)."),
         run: str = typer.Option(None, "--run", "-r", help="[Optional] store mode: the completion run to score."),
         baseline: list[str] = typer.Option([], "--baseline", "-b",
-                                           help="[Optional] store mode: also score a baseline; 'input' = the 18K "
-                                                "input scan repeated 10x."),
+                                           help="[Optional] store mode: also score a baseline; 'input' = the "
+                                                "model's own condition (FPS of the input scan) repeated 10x."),
         out: Path = typer.Option(None, "--out", "-o", help="[Optional] store mode: report folder "
                                                            "(default ./eval_<run>; replaced when it exists)."),
         as_json: bool = typer.Option(False, "--json", help="Print one JSON object instead of a table."),
