@@ -187,6 +187,9 @@ class FakeStore:
     def run_names(self):
         return list(self.runs)
 
+    def run_config(self, name):
+        return {}
+
     def run_keys(self, name):
         return [("00", i) for i in range(len(self.runs.get(name, [])))]
 
