@@ -24,3 +24,15 @@ def synth_world(tmp_path_factory) -> Path:
 
     return generate_world(tmp_path_factory.mktemp("synth_world"),
                           SynthConfig(sequences=["00"], n_scans=8, n_azimuth=512, seed=0))
+
+
+@pytest.fixture(scope="module")
+def one_torch_thread():
+    """Small problems: one intra-op thread is as fast and does not stall when the 2 cores are shared.
+    Use with ``pytestmark = pytest.mark.usefixtures("one_torch_thread")``."""
+    import torch
+
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)

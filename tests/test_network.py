@@ -19,14 +19,7 @@ from lidpm_model.network import (
 from lidpm_model.sparse import voxelize
 from lidpm_model.toy import toy_scene
 
-
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """Small problems: one intra-op thread is as fast and does not stall when the cores are shared."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")

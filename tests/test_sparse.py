@@ -21,12 +21,7 @@ from lidpm_model.sparse import SparseTensor, kernel_offsets, voxelize
 DT = torch.float64
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def random_coords(seed: int, batch: int = 2, lo: int = -7, hi: int = 7, density: float = 0.25) -> torch.Tensor:

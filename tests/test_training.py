@@ -17,13 +17,7 @@ from lidpm_model.network import count_parameters
 from lidpm_model.toy import toy_scene
 from lidpm_model.training import TrainConfig, adam_hyperparameters, augment, resize, train
 
-
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def small_data(n_samples=3, n=800):
