@@ -6,7 +6,9 @@ sensor really would have recorded. Sources resimulated into that sensor, per eva
 * ``map``: the aggregated static map (every simulated HDL-64E scan of the sequence in the world frame, moving
   objects removed), cropped to 50 m around the scan pose: dense, like a ground-truth completion crop;
 * ``map-180k``: 180K random points of ``map`` (the size of a LiDPM completion);
-* ``raw``: the simulated HDL-64E scan itself (static points only).
+* ``raw``: the simulated HDL-64E scan itself (static points only);
+* ``completion`` (with ``--store STORE --run NAME``): a completion run of a store built from a synthetic world
+  (the world is the store's source; the evaluated scans are the run's).
 
 Reported within 50 m: the Chamfer distance (``lidpm_data.metrics.chamfer_distance``: mean of both directed mean
 NN distances, metres), the two directed means, the point count against the true scan's and the per-ring point
@@ -15,6 +17,7 @@ the ring's elevation band: no method can show what the source never saw, e.g. ab
 Run::
 
     .venv/bin/python benchmarks/fidelity_resample.py [--scans 40] [--sensor hdl32e] [--eval 10,20,30]
+    .venv/bin/python benchmarks/fidelity_resample.py --store demo_out/store.zarr --run demo
 """
 
 from __future__ import annotations
@@ -80,7 +83,16 @@ def main() -> None:
     ap.add_argument("--eval", default="10,20,30", help="scan indices to evaluate")
     ap.add_argument("--world", type=Path, default=None, help="reuse (or create) the synthetic world here")
     ap.add_argument("--json", type=Path, default=None, help="write all numbers to this file")
+    ap.add_argument("--store", type=Path, default=None, help="a store built from a synthetic world (sequence 00)")
+    ap.add_argument("--run", default=None, help="with --store: the completion run to score as a source")
     args = ap.parse_args()
+    store = None
+    if args.store is not None:
+        from lidpm_data.store import open_store
+
+        store = open_store(args.store)
+        args.world = Path(store.attrs["source_root"])
+        args.eval = ",".join(str(i) for s, i in store.run_keys(args.run) if s == "00")
 
     sensor = get_sensor(args.sensor)
     tmp = tempfile.TemporaryDirectory(prefix="fidelity_resample_")
@@ -108,8 +120,10 @@ def main() -> None:
         inv = np.linalg.inv(pose)
         local = world_map @ inv[:3, :3].T + inv[:3, 3]
         local = local[np.linalg.norm(local, axis=1) < RANGE]
-        sources = {"map": local, "map-180k": local[rng.choice(len(local), 180_000, replace=False)],
+        sources = {"map": local, "map-180k": local[rng.choice(len(local), min(180_000, len(local)), replace=False)],
                    "raw": raws[i]}
+        if store is not None:
+            sources["completion"] = store.read_run(args.run, "00", i)
         for src_name, src in sources.items():
             covered = _covered_rings(src, sensor)
             for m_name, fn in _methods().items():
@@ -127,7 +141,7 @@ def main() -> None:
     print("\n| source | method | CD (m) | pred->true | true->pred | points / true | ring count err median | "
           "ring count err max | s per scan |")
     print("|---|---|---|---|---|---|---|---|---|")
-    for src_name in ("map", "map-180k", "raw"):
+    for src_name in dict.fromkeys(r["source"] for r in results):
         for m_name in _methods():
             sel = [r for r in results if r["source"] == src_name and r["method"] == m_name]
             mean = {k: float(np.mean([r[k] for r in sel])) for k in
