@@ -130,8 +130,8 @@ def write_cloud(path: str | Path, cloud: Cloud | np.ndarray) -> Path:
         pcd.point.intensity = o3d.core.Tensor(cloud.intensity.astype(np.float32)[:, None])
     if cloud.ring is not None:
         pcd.point.ring = o3d.core.Tensor(cloud.ring.astype(np.int32)[:, None])
-    if cloud.label is not None:
-        pcd.point.label = o3d.core.Tensor(cloud.label.astype(np.uint32)[:, None])
+    if cloud.label is not None:  # open3d's PLY writer takes no uint32: store the same 32 bits as int32
+        pcd.point.label = o3d.core.Tensor(np.ascontiguousarray(cloud.label, dtype=np.uint32).view(np.int32)[:, None])
     if not o3d.t.io.write_point_cloud(str(tmp), pcd):
         raise DataError(path, "open3d could not write the file")
     os.replace(tmp, path)

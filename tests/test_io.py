@@ -100,8 +100,11 @@ def test_cloud_round_trip(tmp_path, suffix):
     xyz = RNG.normal(size=(500, 3)).astype(np.float32) * 20
     inten = RNG.uniform(0, 1, 500).astype(np.float32)
     ring = RNG.integers(0, 32, 500).astype(np.int32)
-    path = write_cloud(tmp_path / f"c{suffix}", Cloud(xyz, inten, ring))
+    label = ((RNG.integers(0, 1 << 16, 500) << 16) | RNG.integers(0, 260, 500)).astype(np.uint32)
+    path = write_cloud(tmp_path / f"c{suffix}", Cloud(xyz, inten, ring, label))
     back = read_cloud(path)
+    if suffix in (".ply", ".pcd"):
+        np.testing.assert_array_equal(back.label, label)  # full 32-bit labels survive
     np.testing.assert_array_equal(back.xyz, xyz)
     np.testing.assert_allclose(back.intensity, inten, rtol=0, atol=1e-7)
     if suffix in (".pcd.bin", ".ply", ".pcd", ".npy"):
