@@ -379,7 +379,7 @@ class Store:
         import zarr
 
         self._require_writable()
-        _check_name(self.path, name)
+        check_run_name(name, self.path)
         g = zarr.open_group(self._zstore, path=f"runs/{name}", mode="a")
         if config is not None:
             g.attrs.update({"config": config})
@@ -523,9 +523,11 @@ class Store:
         return rows
 
 
-def _check_name(path: Path, name: str) -> None:
+def check_run_name(name: str, path: str | Path | None = None) -> str:
+    """A run name is letters, digits, '-', '_' or '.' (not leading); a :class:`DataError` otherwise."""
     if not name or not all(c.isalnum() or c in "-_." for c in name) or name.startswith("."):
         raise DataError(path, f"run name {name!r}: use letters, digits, '-', '_' or '.'")
+    return name
 
 
 def take_rows(array, rows: np.ndarray, gap: int = MAP_CHUNK) -> np.ndarray:

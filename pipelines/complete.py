@@ -244,12 +244,6 @@ def parse_scan_selection(text: str | None) -> set[int] | None:
     return out
 
 
-def _run_name_ok(name: str) -> str:
-    if not name or not all(c.isalnum() or c in "-_." for c in name) or name.startswith("."):
-        raise DataError(None, f"run name {name!r}: use letters, digits, '-', '_' or '.'")
-    return name
-
-
 def _input_files(path: Path) -> list[Path]:
     from lidpm_data.pointio import SUFFIXES
 
@@ -301,9 +295,9 @@ def run_completion(
     cfg = cfg.model_copy(update={"n_cond": n_cond})
     store_mode = input_path.is_dir() and is_store(input_path)
     if store_mode:
-        from lidpm_data.store import open_store
+        from lidpm_data.store import check_run_name, open_store
 
-        _run_name_ok(run_name)
+        check_run_name(run_name, input_path)  # before any work
         store = open_store(input_path, mode="a")
         keys = store.scan_keys("sample", sequences)
         if scans is not None:

@@ -143,6 +143,8 @@ def test_cli_errors(small_store, checkpoint, tmp_path):
     assert res.exit_code == 2 and "missing.bin" in res.output
     res = _cli("complete", small_store, "--checkpoint", checkpoint, "--scans", "99")
     assert res.exit_code == 2 and "no sampled scan" in res.output
+    res = _cli("complete", small_store, "--checkpoint", checkpoint, "--run", "../up")
+    assert res.exit_code == 2 and "run name '../up'" in res.output
     res = _cli("complete", small_store, "--checkpoint", checkpoint, "--sampler", "euler")
     assert res.exit_code == 2 and "--sampler" in res.output
 

@@ -57,6 +57,15 @@ def dense_kernel(kernel: torch.Tensor, k: int) -> torch.Tensor:
     return kernel.reshape(k, k, k, c_in, c_out).permute(3, 4, 2, 1, 0)  # k index = ix + k*iy + k²*iz
 
 
+def assert_same_grads(sparse_out: torch.Tensor, dense_ref: torch.Tensor, inputs: list[torch.Tensor]) -> None:
+    """Gradients of both outputs w.r.t. ``inputs`` agree for one random upstream gradient."""
+    upstream = torch.randn_like(dense_ref)
+    g_sparse = torch.autograd.grad((sparse_out * upstream).sum(), inputs)
+    g_dense = torch.autograd.grad((dense_ref * upstream).sum(), inputs)
+    for a, b in zip(g_sparse, g_dense, strict=True):
+        torch.testing.assert_close(a, b)
+
+
 def make_input(seed: int, c_in: int, stride: int = 1, **kw):
     coords = random_coords(seed, **kw)
     g = torch.Generator().manual_seed(seed + 100)
@@ -107,11 +116,7 @@ def test_submanifold_matches_dense_conv3d(stride, chunk, monkeypatch):
     ref_dense = F.conv3d(dense_in, w, padding=1)
     ref = from_dense(ref_dense, x.coords, origin, stride)
     torch.testing.assert_close(out.feats, ref)
-    upstream = torch.randn_like(ref)
-    g_sparse = torch.autograd.grad((out.feats * upstream).sum(), [feats, conv.kernel])
-    g_dense = torch.autograd.grad((ref * upstream).sum(), [feats, conv.kernel])
-    torch.testing.assert_close(g_sparse[0], g_dense[0])
-    torch.testing.assert_close(g_sparse[1], g_dense[1])
+    assert_same_grads(out.feats, ref, [feats, conv.kernel])
 
 
 @pytest.mark.parametrize("stride", [1, 2])
@@ -130,11 +135,7 @@ def test_strided_matches_dense_conv3d(stride):
     ref_dense = F.conv3d(dense_in, w, stride=2)
     ref = from_dense(ref_dense, out.coords, origin, 2 * stride)
     torch.testing.assert_close(out.feats, ref)
-    upstream = torch.randn_like(ref)
-    g_sparse = torch.autograd.grad((out.feats * upstream).sum(), [feats, conv.kernel])
-    g_dense = torch.autograd.grad((ref * upstream).sum(), [feats, conv.kernel])
-    torch.testing.assert_close(g_sparse[0], g_dense[0])
-    torch.testing.assert_close(g_sparse[1], g_dense[1])
+    assert_same_grads(out.feats, ref, [feats, conv.kernel])
 
 
 @pytest.mark.parametrize("stride", [2, 4])
@@ -151,11 +152,7 @@ def test_transposed_matches_dense_conv_transpose3d(stride):
     ref_dense = F.conv_transpose3d(dense_in, w, stride=2)
     ref = from_dense(ref_dense, out.coords, origin, fine)
     torch.testing.assert_close(out.feats, ref)
-    upstream = torch.randn_like(ref)
-    g_sparse = torch.autograd.grad((out.feats * upstream).sum(), [feats, conv.kernel])
-    g_dense = torch.autograd.grad((ref * upstream).sum(), [feats, conv.kernel])
-    torch.testing.assert_close(g_sparse[0], g_dense[0])
-    torch.testing.assert_close(g_sparse[1], g_dense[1])
+    assert_same_grads(out.feats, ref, [feats, conv.kernel])
 
 
 def test_pointwise_and_factory():
