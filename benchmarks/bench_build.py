@@ -9,6 +9,7 @@ sequence, against the size of the map, to show memory grows with the map and not
     .venv/bin/python benchmarks/bench_build.py                  # 200 scans, threads, 2 workers
     .venv/bin/python benchmarks/bench_build.py --scans 250 --scheduler processes
     .venv/bin/python benchmarks/bench_build.py --scans 600 --stages raw,map   # aggregation only, longer
+    .venv/bin/python benchmarks/bench_build.py --stages raw,map,crop,sample   # crop and sample apart
 
 The world is generated once into ``$LIDPM_CACHE/bench-build-<scans>`` (default ~/.cache/lidpm).
 """
@@ -57,9 +58,12 @@ def child_stage(args) -> dict:
 
     base = _rss_mb()
     t0, c0 = time.perf_counter(), _cpu()
-    res = build(args.data, args.store, scheduler=args.scheduler, workers=args.workers, until=args.stage)
+    fused = args.stage == "crop+sample"  # both stages missing: one task per scan (pipelines.build)
+    until = "sample" if fused else args.stage
+    res = build(args.data, args.store, scheduler=args.scheduler, workers=args.workers, until=until)
     wall, cpu = time.perf_counter() - t0, _cpu() - c0
-    rep = [r for r in res.reports if r.stage == args.stage][0]
+    rep = [r for r in res.reports if r.stage == until][0]
+    assert rep.fused == fused
     return {"stage": args.stage, "wall": wall, "cpu": cpu, "rss_mb": _rss_mb(), "import_rss_mb": base,
             "computed": rep.computed, "stage_seconds": rep.seconds, "points": rep.points}
 
@@ -146,10 +150,12 @@ def world(n: int) -> Path:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scans", type=int, default=200)
-    ap.add_argument("--scheduler", default="threads")
+    ap.add_argument("--scheduler", default="auto")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--skip-lidiff", action="store_true")
-    ap.add_argument("--stages", default="raw,map,crop,sample", help="stages to time (raw and map are needed)")
+    ap.add_argument("--stages", default="raw,map,crop+sample",
+                    help="stages to time: raw,map then crop+sample (fused, as a build runs them) or crop,sample "
+                         "(one after the other, each reading the previous from the store); raw and map are needed")
     ap.add_argument("--child", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--stage", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--prefix", type=int, default=None, help=argparse.SUPPRESS)
@@ -172,17 +178,17 @@ def main() -> None:
           f"scheduler {args.scheduler}, {args.workers} workers, {os.cpu_count()} cores, "
           f"load average {os.getloadavg()[0]:.1f}")
     rows = []
-    for stage in [s for s in ("raw", "map", "crop", "sample") if s in args.stages.split(",")]:
+    for stage in [s for s in ("raw", "map", "crop", "sample", "crop+sample") if s in args.stages.split(",")]:
         r = _run_child("stage", args, stage=stage)
         rows.append(r)
         n = len(seq)
-        print(f"{stage:7s} {r['stage_seconds']:7.2f} s  {n / r['stage_seconds']:7.1f} scans/s  "
+        print(f"{stage:11s} {r['stage_seconds']:7.2f} s  {n / r['stage_seconds']:7.1f} scans/s  "
               f"cpu {r['cpu']:7.1f} s  peak RSS {r['rss_mb']:7.0f} MB (imports {r['import_rss_mb']:.0f} MB)",
               flush=True)
     by = {r["stage"]: r for r in rows}
-    if "sample" in by:
+    if "sample" in by and "crop" in by:
         cs = by["crop"]["stage_seconds"] + by["sample"]["stage_seconds"]
-        print(f"crop+sample {len(seq) / cs:.1f} scans/s")
+        print(f"crop then sample {len(seq) / cs:.1f} scans/s")
     print(f"map {by['map']['points']:,} points")
     print("aggregation peak RSS by prefix (RSS above imports vs map size):")
     for k in sorted({max(16, args.scans // 4), args.scans // 2, args.scans}):

@@ -25,6 +25,10 @@ def _f(default, stage: str | None, description: str, **kw):
     return Field(default, description=description, json_schema_extra={"stage": stage}, **kw)
 
 
+#: Fields added after the first stores were written, with the value that reproduces what those stores did.
+LEGACY_VALUES: dict[str, object] = {"fps_method": "exact"}
+
+
 class BuildConfig(BaseModel):
     """Parameters of the four build stages. Distances in metres, counts in points."""
 
@@ -55,6 +59,9 @@ class BuildConfig(BaseModel):
 
     # --- sample (reference.md §2.5-2.6)
     n_scan: int = _f(18000, "sample", "farthest-point sample of the input scan", ge=1)
+    fps_method: Literal["fpsample", "exact"] = _f(
+        "fpsample", "sample", "FPS implementation: fpsample (QuickFPS, fast) or exact (open3d's selection "
+        "point for point, ~4x slower)")
     n_gt: int = _f(180000, "sample", "uniform sample of the ground truth (tiled when smaller)", ge=1)
     n_disc: int = _f(1000, "sample", "points of the ground disc (completion start cloud only)", ge=0)
     disc_radius: float = _f(3.5, "sample", "ground disc radius", gt=0)
@@ -80,7 +87,10 @@ class BuildConfig(BaseModel):
         return {k: v for k, v in self.model_dump().items() if self.stage_of(k) == stage}
 
     def stage_digest(self, stage: str) -> str:
-        text = json.dumps(self.stage_params(stage), sort_keys=True)
+        """Digest of :meth:`stage_params`. A field added after stores existed is left out while it has the
+        value that reproduces the older behaviour, so those stores' records stay current."""
+        params = {k: v for k, v in self.stage_params(stage).items() if LEGACY_VALUES.get(k, object()) != v}
+        text = json.dumps(params, sort_keys=True)
         return hashlib.blake2b(text.encode(), digest_size=8).hexdigest()
 
     def changed_stages(self, other: BuildConfig) -> dict[str, list[str]]:
@@ -92,6 +102,12 @@ class BuildConfig(BaseModel):
             if st is not None and a[k] != b[k]:
                 out.setdefault(st, []).append(k)
         return out
+
+    @classmethod
+    def from_store(cls, stored: dict) -> BuildConfig:
+        """The config recorded in a store. Fields added since keep what older stores were built with:
+        a store without ``fps_method`` was sampled with the exact FPS."""
+        return cls(**{**{k: v for k, v in LEGACY_VALUES.items() if k not in stored}, **stored})
 
     @classmethod
     def from_yaml(cls, path: str | Path) -> BuildConfig:

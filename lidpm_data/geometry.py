@@ -30,10 +30,15 @@ def transform(points: np.ndarray, pose: np.ndarray) -> np.ndarray:
 
     Written per output column (``r0 * x + r1 * y + r2 * z + t``): a fixed evaluation order, and much faster
     than a BLAS matmul on N x 3 (which can be 10x slower on small CPUs)."""
+    return _transform(points, pose, np.float64)
+
+
+def _transform(points: np.ndarray, pose: np.ndarray, out_dtype) -> np.ndarray:
+    """:func:`transform` computed in float64, written (rounded once) as ``out_dtype``."""
     p = np.asarray(points)
     pose = np.asarray(pose, dtype=np.float64)
     x, y, z = (p[:, k].astype(np.float64) for k in range(3))
-    out = np.empty((len(p), 3), dtype=np.float64)
+    out = np.empty((len(p), 3), dtype=out_dtype)
     for k in range(3):
         r = pose[k]
         out[:, k] = r[0] * x + r[1] * y + r[2] * z + r[3]
@@ -51,12 +56,12 @@ def invert_pose(pose: np.ndarray) -> np.ndarray:
 
 def to_world(points: np.ndarray, pose: np.ndarray) -> np.ndarray:
     """Lidar-frame points to float32 world coordinates."""
-    return transform(points, pose).astype(np.float32)
+    return _transform(points, pose, np.float32)
 
 
 def to_lidar(points: np.ndarray, pose: np.ndarray) -> np.ndarray:
     """World points to float32 coordinates in the lidar frame of ``pose``."""
-    return transform(points, invert_pose(pose)).astype(np.float32)
+    return _transform(points, invert_pose(pose), np.float32)
 
 
 def ranges(points: np.ndarray) -> np.ndarray:
@@ -582,16 +587,32 @@ def _update(p, dist, grid, picks, pval) -> None:
         grid.refresh_max(dist, np.unique(grid.cell_of[pos[lower]]))
 
 
-def fps_sample(points: np.ndarray, n: int) -> np.ndarray:
+#: Farthest-point sampling implementations: ``exact`` (this module; open3d's selection point for point) and
+#: ``fpsample`` (fpsample's bucket/KD-line "QuickFPS", height 7: another 18K selection of the same coverage,
+#: ~4x faster than ``exact`` on a 120K scan; see benchmarks/RESULTS.md).
+FPS_METHODS: tuple[str, ...] = ("exact", "fpsample")
+_KDLINE_HEIGHT = 7
+
+
+def fps_sample(points: np.ndarray, n: int, method: str = "exact") -> np.ndarray:
     """Exactly ``n`` points by farthest-point sampling (in index order); a cloud with fewer distinct points
     gives all of them, tiled to ``n`` (LiDiff tiles before open3d's FPS, which then returns only the
-    distinct points)."""
+    distinct points). ``method`` is one of :data:`FPS_METHODS`; clouds of at most ``n`` or 128 points
+    always take the exact path."""
+    if method not in FPS_METHODS:
+        raise ValueError(f"unknown FPS method {method!r}; use one of {', '.join(FPS_METHODS)}")
     pts = np.asarray(points, dtype=np.float32)[:, :3]
     if len(pts) == 0:
         raise ValueError("cannot sample an empty cloud")
-    idx = farthest_point_indices(pts, n)
-    if len(idx) < n:
-        idx = np.resize(idx, n)
+    if method == "fpsample" and len(pts) > max(n, 2**_KDLINE_HEIGHT):
+        import fpsample
+
+        idx = np.sort(fpsample.bucket_fps_kdline_sampling(np.ascontiguousarray(pts), n, h=_KDLINE_HEIGHT,
+                                                          start_idx=0).astype(np.int64))
+    else:
+        idx = farthest_point_indices(pts, n)
+        if len(idx) < n:
+            idx = np.resize(idx, n)
     return np.ascontiguousarray(pts[idx])
 
 

@@ -80,6 +80,37 @@ def _codec(kind: str):
     return BloscCodec(cname="lz4", clevel=5, shuffle=shuffle)
 
 
+_BLOSC_SHUFFLE = {"float": 1, "int": 2}  # numcodecs.Blosc.SHUFFLE / BITSHUFFLE, as _codec
+_TEMPLATES: dict[tuple, dict] = {}
+
+
+def _array_metadata(kind: str, dtype: np.dtype, shape: tuple, chunks: tuple) -> dict:
+    """The ``zarr.json`` zarr itself writes for an array of this kind and dtype (asked once per process from a
+    throw-away array), with ``shape`` and ``chunks`` filled in."""
+    import copy
+    import tempfile
+
+    key = (kind, np.dtype(dtype).str, len(shape))
+    if key not in _TEMPLATES:
+        import zarr
+
+        with tempfile.TemporaryDirectory() as tmp:
+            zarr.create_array(zarr.storage.LocalStore(tmp), shape=(1,) * len(shape), chunks=(1,) * len(shape),
+                              dtype=dtype, compressors=[_codec(kind)])
+            _TEMPLATES[key] = json.loads((Path(tmp) / "zarr.json").read_text())
+    meta = copy.deepcopy(_TEMPLATES[key])
+    meta["shape"] = list(shape)
+    meta["chunk_grid"]["configuration"]["chunk_shape"] = list(chunks)
+    return meta
+
+
+def _write_bytes(path: Path, data: bytes) -> None:
+    """Write a file atomically (temporary file + rename), like zarr's local store."""
+    tmp = path.with_name(f".{path.name}.partial")
+    tmp.write_bytes(data)
+    tmp.replace(path)
+
+
 def scan_name(i: int) -> str:
     return f"{int(i):06d}"
 
@@ -106,6 +137,7 @@ class Store:
         self._attrs = attrs
         self._zstore = zarr.storage.LocalStore(self.path, read_only=(mode == "r"))
         self._root = zarr.open_group(self._zstore, mode="r" if mode == "r" else "r+")
+        self._poses: dict[str, np.ndarray] = {}
         self._map_records: dict[str, dict | None] = {}
 
     # ------------------------------------------------------------------ small helpers
@@ -154,7 +186,7 @@ class Store:
     def build_config(self):
         from .build_config import BuildConfig
 
-        return BuildConfig(**self.config)
+        return BuildConfig.from_store(self.config)
 
     @property
     def attrs(self) -> dict:
@@ -174,11 +206,17 @@ class Store:
         return int(self._group_attrs(f"sequences/{self._seq(seq)}").get("n_scans", 0))
 
     def poses(self, seq: str) -> np.ndarray:
-        return np.asarray(self._root[f"sequences/{self._seq(seq)}/poses"][:], dtype=np.float64)
+        """(N, 4, 4) float64 lidar poses (read once per Store object; a copy)."""
+        seq = self._seq(seq)
+        if seq not in self._poses:
+            self._poses[seq] = np.asarray(self._root[f"sequences/{seq}/poses"][:], dtype=np.float64)
+        return self._poses[seq].copy()
 
     def pose(self, seq: str, i: int) -> np.ndarray:
         seq, i = self._check_scan(seq, i)
-        return np.asarray(self._root[f"sequences/{seq}/poses"][i], dtype=np.float64)
+        if seq not in self._poses:
+            self.poses(seq)
+        return self._poses[seq][i].copy()
 
     def scan_record(self, seq: str, i: int, stage: str) -> dict:
         """The stage record of one scan ({} when absent)."""
@@ -204,7 +242,7 @@ class Store:
         """Per scan of ``seq``: "done", "stale" (outputs from other params/inputs), "missing" or "bad"."""
         from .build_config import BuildConfig
 
-        cfg = BuildConfig(**self.config)
+        cfg = BuildConfig.from_store(self.config)
         seq = self._seq(seq)
         n = self.n_scans(seq)
         if stage == "map":
@@ -269,20 +307,51 @@ class Store:
             why = f"recorded as bad ({bad['problem']})" if bad else f"stage '{stage}' not built"
             raise DataError(self.path, f"scan {seq}/{scan_name(i)}: {why}")
 
+    def _stage_array(self, rel: str, name: str) -> np.ndarray | None:
+        """Array ``name`` of the group ``rel`` (None when absent). A single-chunk little-endian Blosc array,
+        the layout :meth:`write_stage` (and zarr for such arrays) writes, is decoded straight from its chunk
+        file with the same codec; anything else is read through zarr."""
+        d = self.path / rel / name
+        if not (d / "zarr.json").is_file():
+            return None
+        meta = self._json(d / "zarr.json")
+        shape = tuple(int(n) for n in meta.get("shape", ()))
+        codecs = meta.get("codecs", [])
+        simple = (meta.get("node_type") == "array" and len(shape) >= 1
+                  and meta.get("chunk_grid", {}).get("configuration", {}).get("chunk_shape")
+                  == [max(1, shape[0]), *shape[1:]]
+                  and meta.get("chunk_key_encoding") == {"name": "default", "configuration": {"separator": "/"}}
+                  and len(codecs) == 2 and codecs[0] == {"name": "bytes", "configuration": {"endian": "little"}}
+                  and codecs[1].get("name") == "blosc")
+        if not simple:
+            return np.asarray(self._root[f"{rel}/{name}"][:])
+        import numcodecs
+
+        out = np.empty(shape, dtype=np.dtype(meta["data_type"]).newbyteorder("<"))
+        chunk = d / "c" / "/".join(["0"] * len(shape))
+        if out.size == 0:
+            return out
+        if not chunk.is_file():  # zarr: a chunk never written reads as the fill value
+            out.fill(meta.get("fill_value") or 0)
+            return out
+        numcodecs.Blosc().decode(chunk.read_bytes(), out=out)
+        return out
+
     def read_raw(self, seq: str, i: int) -> tuple[np.ndarray, np.ndarray | None]:
         """The scan as ingested: float32 (N, 4) and uint32 labels (or None without labels)."""
         seq, i = self._check_scan(seq, i)
         self._require_done(seq, i, "raw")
-        g = self._root[self._scan_rel(seq, i, "raw")]
-        pts = np.asarray(g["points"][:], dtype=np.float32)
-        labels = np.asarray(g["labels"][:], dtype=np.uint32) if "labels" in g else None
-        return pts, labels
+        rel = self._scan_rel(seq, i, "raw")
+        pts = self._stage_array(rel, "points").astype(np.float32, copy=False)
+        labels = self._stage_array(rel, "labels")
+        return pts, None if labels is None else labels.astype(np.uint32, copy=False)
 
     def read_crop_index(self, seq: str, i: int) -> tuple[np.ndarray, np.ndarray]:
         seq, i = self._check_scan(seq, i)
         self._require_done(seq, i, "crop")
-        g = self._root[self._scan_rel(seq, i, "crop")]
-        return np.asarray(g["input_index"][:], np.int64), np.asarray(g["gt_index"][:], np.int64)
+        rel = self._scan_rel(seq, i, "crop")
+        return (self._stage_array(rel, "input_index").astype(np.int64),
+                self._stage_array(rel, "gt_index").astype(np.int64))
 
     def read_input(self, seq: str, i: int) -> np.ndarray:
         """The cropped input scan, float32 (N, 3), lidar frame."""
@@ -302,8 +371,8 @@ class Store:
         """``{"scan": (18000, 3), "gt": (180000, 3), "disc": (1000, 3)}`` float32, lidar frame."""
         seq, i = self._check_scan(seq, i)
         self._require_done(seq, i, "sample")
-        g = self._root[self._scan_rel(seq, i, "sample")]
-        return {k: np.asarray(g[k][:], dtype=np.float32) for k in ("scan", "gt", "disc")}
+        rel = self._scan_rel(seq, i, "sample")
+        return {k: self._stage_array(rel, k).astype(np.float32, copy=False) for k in ("scan", "gt", "disc")}
 
     def read_map(self, seq: str) -> tuple[np.ndarray, np.ndarray]:
         """The static map of ``seq``: float32 (M, 3) world points and uint16 (M,) raw semantic ids."""
@@ -382,7 +451,7 @@ class Store:
         check_run_name(name, self.path)
         g = zarr.open_group(self._zstore, path=f"runs/{name}", mode="a")
         if config is not None:
-            g.attrs.update({"config": config})
+            g.update_attributes({"config": config})
 
     def write_run(self, name: str, seq: str, i: int, points: np.ndarray, attrs: dict | None = None) -> None:
         """Store one completed cloud (K, 3) float32; visible to readers only once fully written."""
@@ -397,12 +466,12 @@ class Store:
                                       chunks=(max(1, len(pts)), 3), compressors=[_codec("float")],
                                       overwrite=True)
         arr[...] = pts
-        arr.attrs.update({**(attrs or {}), "done": True})  # last: the scan becomes visible only now
+        arr.update_attributes({**(attrs or {}), "done": True})  # last: the scan becomes visible only now
 
     # ------------------------------------------------------------------ writer API (used by the build)
     def write_root_attrs(self, **attrs) -> None:
         self._require_writable()
-        self._root.attrs.update(attrs)
+        self._root.update_attributes(attrs)
         self._attrs.update(attrs)
 
     def init_sequence(self, seq: str, scan_ids: list[str], poses: np.ndarray, tr: np.ndarray | None,
@@ -411,6 +480,7 @@ class Store:
         import zarr
 
         self._require_writable()
+        self._poses.pop(seq, None)
         rel = f"sequences/{seq}"
         old = self._group_attrs(rel)
         if old:
@@ -428,39 +498,62 @@ class Store:
             sg = zarr.open_group(self._zstore, path=f"{rel}/scans", mode="a")
             for i, sid in enumerate(scan_ids):
                 sg.create_group(scan_name(i), attributes={"index": i, "scan_id": sid}, overwrite=True)
-            g.attrs.update({"sequence": seq, "n_scans": len(scan_ids), "scan_ids": list(scan_ids),
+            g.update_attributes({"sequence": seq, "n_scans": len(scan_ids), "scan_ids": list(scan_ids),
                             "source": source, "pose_source": "poses.txt (inv(Tr) @ P @ Tr)" if tr is not None
                             else "poses.txt (no calib.txt)"})
         seqs = sorted(set(self._attrs.get("sequences", [])) | {seq})
         self.write_root_attrs(sequences=seqs)
 
-    def begin_stage(self, seq: str, i: int, stage: str):
-        """An empty group for ``stage`` of scan ``i`` (whatever a killed task left there is removed)."""
-        import zarr
-
-        self._require_writable()
-        return zarr.create_group(self._zstore, path=self._scan_rel(seq, i, stage), overwrite=True)
-
     def write_array(self, group, name: str, data: np.ndarray, kind: str, chunks: tuple | None = None) -> None:
+        """One array in a freshly created group (the map's): nothing to overwrite."""
         data = np.ascontiguousarray(data)
         if chunks is None:
             chunks = (max(1, data.shape[0]),) + data.shape[1:]
         arr = group.create_array(name, shape=data.shape, dtype=data.dtype, chunks=chunks,
-                                 compressors=[_codec(kind)], overwrite=True)
+                                 compressors=[_codec(kind)], overwrite=False)
         if data.size:
             arr[...] = data
 
+    def write_stage(self, seq: str, i: int, stage: str, arrays: dict[str, tuple[np.ndarray, str]],
+                    record: dict) -> None:
+        """Write one scan stage in one go: ``arrays`` {name: (data, "float" | "int")}, each a single chunk,
+        then the record. The files are exactly those zarr writes (its own metadata; the chunks encoded by the
+        same Blosc codec, byte for byte) without zarr's per-node round trips, which cost more than the data
+        here. Leftovers of an earlier attempt go first, their record before anything else, so a kill at
+        any point leaves the stage missing, never done with partial arrays."""
+        import numcodecs
+
+        self._require_writable()
+        d = self.path / self._scan_rel(seq, i, stage)
+        if d.exists():
+            (d / "zarr.json").unlink(missing_ok=True)
+            shutil.rmtree(d)
+        for name, (data, kind) in arrays.items():
+            data = np.ascontiguousarray(data)
+            chunks = (max(1, data.shape[0]),) + data.shape[1:]
+            (d / name).mkdir(parents=True)
+            meta = _array_metadata(kind, data.dtype, data.shape, chunks)
+            (d / name / "zarr.json").write_text(json.dumps(meta, indent=2))
+            if data.size:
+                chunk = d / name / "c" / "/".join(["0"] * data.ndim)
+                chunk.parent.mkdir(parents=True)
+                blosc = numcodecs.Blosc(cname="lz4", clevel=5, shuffle=_BLOSC_SHUFFLE[kind])
+                chunk.write_bytes(blosc.encode(data.astype(data.dtype.newbyteorder("<"), copy=False)))
+        d.mkdir(parents=True, exist_ok=True)
+        group = {"attributes": {**record, "done": True}, "zarr_format": 3, "node_type": "group"}
+        _write_bytes(d / "zarr.json", json.dumps(group, indent=2).encode())
+
     @staticmethod
     def finish_stage(group, record: dict) -> None:
-        """Write the stage record; the stage counts as done from this moment."""
-        group.attrs.update({**record, "done": True})
+        """Write the stage record (one atomic metadata write); the stage counts as done from this moment."""
+        group.update_attributes({**record, "done": True})
 
     def mark_bad(self, seq: str, i: int, stage: str, path: str | None, problem: str) -> None:
         import zarr
 
         self._require_writable()
         g = zarr.open_group(self._zstore, path=self._scan_rel(seq, i), mode="a")
-        g.attrs.update({"bad": {"stage": stage, "path": path, "problem": problem}})
+        g.update_attributes({"bad": {"stage": stage, "path": path, "problem": problem}})
 
     def clear_bad(self, seq: str, i: int) -> None:
         import zarr
@@ -469,8 +562,7 @@ class Store:
         if "bad" in g.attrs:
             attrs = dict(g.attrs)
             attrs.pop("bad")
-            g.attrs.clear()
-            g.attrs.update(attrs)
+            g.attrs.put(attrs)  # one metadata write
 
     def remove_stage(self, seq: str, stage: str, scans: list[int] | None = None) -> None:
         """Delete a stage's outputs (for ``--force``); the record goes first, so a kill leaves it missing."""

@@ -88,6 +88,9 @@ class TrainConfig(BaseModel):
     t_max: int | None = None
     """Train on t < t_max only (None: every step, the paper). Completion starts at t0 = 300, so a small CPU
     budget spent on t < 300 trains the only steps the sampler uses; such a model cannot generate from noise."""
+    init_from: str | None = None
+    """Start from the weights of this checkpoint (any lidpm checkpoint of the same preset, the bundled one
+    included) with a fresh optimizer at step 0: fine-tuning, unlike ``resume``."""
     augment: bool = True
     perturb_sigma: float = 0.06
     perturb_clip: float = 0.18
@@ -378,6 +381,9 @@ def _train_loop(cfg, data, out, ckpt, callback, device, d: _Dist) -> TrainResult
         else:  # another world size: deterministic, but not the uninterrupted run's stream
             np_rng = np.random.default_rng([cfg.seed, d.rank, step])
             gen.manual_seed(cfg.seed * 1009 + d.rank + 7919 * step)
+    elif cfg.init_from is not None:
+        load_weights(net, load_checkpoint(cfg.init_from, preset=cfg.preset)["model"], cfg.init_from)
+        net.to(device)
     if out is not None and d.rank == 0:
         _write_config(out, cfg)
 

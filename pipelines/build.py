@@ -20,6 +20,7 @@ interruption and idempotent.
 from __future__ import annotations
 
 import functools
+import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -35,7 +36,10 @@ from lidpm_data.errors import DataError
 Progress = Callable[[str, int, int], None]
 
 STAGE_ALIASES = {"aggregate": "map", "maps": "map", "ingest": "raw", "samples": "sample", "crops": "crop"}
-LOCAL_SCHEDULERS = ("synchronous", "threads", "processes")
+LOCAL_SCHEDULERS = ("auto", "synchronous", "threads", "processes")
+#: ``auto`` runs raw and map in threads (numpy releases the GIL; no partial maps to pickle) and crop + sample
+#: in processes (fpsample holds the GIL) once at least this many scans are to do (worker start-up ~1-2 s).
+AUTO_PROCESSES_MIN = 24
 
 
 def parse_stage(name: str) -> str:
@@ -56,6 +60,7 @@ class StageReport:
     seconds: float = 0.0
     unit: str = "scans"
     points: int = 0
+    fused: bool = False  # crop and sample ran as one task per scan; ``seconds`` is their shared time
 
 
 @dataclass
@@ -101,9 +106,11 @@ class Runner:
         self.close()
 
     def run(self, items: list, on_item: Callable[[int, Any], None] | None = None,
-            watch: list[tuple[Any, Callable[[], None]]] | None = None) -> list:
+            watch: list[tuple[Any, Callable[[], None]]] | None = None, gil_bound: bool = False) -> list:
         """Compute ``items``; ``on_item(k, result)`` as each finishes; for each ``(delayed, callback)`` in
-        ``watch`` (intermediate tasks of the same graphs) the callback runs when that task finishes."""
+        ``watch`` (intermediate tasks of the same graphs) the callback runs when that task finishes.
+        ``gil_bound``: the tasks hold the GIL much of the time (fpsample), so ``auto`` runs them in processes
+        when there are enough of them to pay for the workers' start-up."""
         if not items:
             return []
         watch = watch or []
@@ -121,9 +128,13 @@ class Runner:
             if on_item is not None and key in index:
                 on_item(index[key], result)
 
-        kw = {} if self.workers is None or self.scheduler == "synchronous" else {"num_workers": self.workers}
+        scheduler = self.scheduler
+        if scheduler == "auto":
+            many = gil_bound and len(items) >= AUTO_PROCESSES_MIN and (self.workers or os.cpu_count() or 1) > 1
+            scheduler = "processes" if many else "threads"
+        kw = {} if self.workers is None or scheduler == "synchronous" else {"num_workers": self.workers}
         with Callback(posttask=posttask):
-            return list(dask.compute(*items, scheduler=self.scheduler, **kw))
+            return list(dask.compute(*items, scheduler=scheduler, **kw))
 
     def _run_distributed(self, items, on_item, watch) -> list:
         from distributed import as_completed
@@ -167,12 +178,12 @@ def task_raw(store_path: str, seq: str, i: int, scan_path: str, label_path: str 
         return _bad(seq, i, "raw", exc)
     cfg = BuildConfig()
     st = Store(store_path, "a")
-    g = st.begin_stage(seq, i, "raw")
-    st.write_array(g, "points", pts.astype(np.float32), "float")
+    arrays = {"points": (pts.astype(np.float32), "float")}
     if labels is not None:
-        st.write_array(g, "labels", labels.astype(np.uint32), "int")
-    st.finish_stage(g, {"params": cfg.stage_digest("raw"), "inputs": {}, "digest": digest_arrays(pts, labels),
-                        "counts": {"points": int(len(pts))}, "source": str(scan_path)})
+        arrays["labels"] = (labels.astype(np.uint32), "int")
+    st.write_stage(seq, i, "raw", arrays, {"params": cfg.stage_digest("raw"), "inputs": {},
+                                           "digest": digest_arrays(pts, labels),
+                                           "counts": {"points": int(len(pts))}, "source": str(scan_path)})
     return {"status": "done", "seq": seq, "i": i, "points": int(len(pts))}
 
 
@@ -239,13 +250,12 @@ def crop_scan(pts: np.ndarray, labels: np.ndarray | None, pose: np.ndarray, c: B
     scan_in = xyz[input_idx]
     center = pose[:3, 3]
     world, rows = map_query(center, c.gt_max_range)
-    near = G.within(world, center, c.gt_max_range)
+    near = np.flatnonzero(G.within(world, center, c.gt_max_range))
     local = G.to_lidar(world[near], pose)
-    rows = rows[near]
-    up = G.z_mask(local, c.gt_min_z)
-    local, rows = local[up], rows[up]
-    seen = G.viewpoint_mask(scan_in, local, c.viewpoint_voxel)
-    return input_idx, rows[seen], local[seen]
+    keep = G.z_mask(local, c.gt_min_z)  # z and the viewpoint mask on the same rows: one selection at the end
+    keep &= G.viewpoint_mask(scan_in, local, c.viewpoint_voxel)
+    kept = np.flatnonzero(keep)
+    return input_idx, rows[near[kept]], local[kept]
 
 
 @functools.lru_cache(maxsize=8)
@@ -256,33 +266,35 @@ def _map_index(store_path: str, seq: str, map_digest: str):
     return Store(store_path, "r").map_index(seq)
 
 
-def task_crop(store_path: str, seq: str, i: int, cfg: dict) -> dict:
-    from lidpm_data.store import Store, digest_arrays
+def _crop_into(st, seq: str, i: int, c: BuildConfig) -> tuple[dict, np.ndarray | None, np.ndarray | None]:
+    """Crop scan ``i`` and write its crop stage: (task result, cropped input, ground-truth crop)."""
+    from lidpm_data.store import digest_arrays
 
-    c = BuildConfig(**cfg)
-    st = Store(store_path, "a")
     raw_rec = st.scan_record(seq, i, "raw")
     source = raw_rec.get("source")
     pts, labels = st.read_raw(seq, i)
     pose = st.pose(seq, i)
     map_digest = st.map_record(seq).get("digest")
-    index = _map_index(store_path, seq, map_digest)
+    index = _map_index(str(st.path), seq, map_digest)
     try:
-        input_idx, gt_rows, _ = crop_scan(pts, labels, pose, c,
-                                          lambda ctr, r: st.map_rows(seq, index.ranges_near(ctr, r)))
+        input_idx, gt_rows, gt = crop_scan(pts, labels, pose, c,
+                                           lambda ctr, r: st.map_rows(seq, index.ranges_near(ctr, r)))
         if len(gt_rows) == 0:
             raise DataError(None, "empty ground-truth crop (no map point near the scan)")
     except DataError as exc:
-        return _bad(seq, i, "crop", DataError(source, exc.problem))
+        return _bad(seq, i, "crop", DataError(source, exc.problem)), None, None
     in32, gt32 = input_idx.astype(np.uint32), gt_rows.astype(np.uint32)
-    g = st.begin_stage(seq, i, "crop")
-    st.write_array(g, "input_index", in32, "int")
-    st.write_array(g, "gt_index", gt32, "int")
-    st.finish_stage(g, {"params": c.stage_digest("crop"),
-                        "inputs": {"raw": raw_rec.get("digest"), "map": map_digest},
-                        "digest": digest_arrays(in32, gt32),
-                        "counts": {"input": int(len(in32)), "gt": int(len(gt32))}})
-    return {"status": "done", "seq": seq, "i": i, "points": int(len(gt32))}
+    st.write_stage(seq, i, "crop", {"input_index": (in32, "int"), "gt_index": (gt32, "int")},
+                   {"params": c.stage_digest("crop"), "inputs": {"raw": raw_rec.get("digest"), "map": map_digest},
+                    "digest": digest_arrays(in32, gt32), "counts": {"input": int(len(in32)), "gt": int(len(gt32))}})
+    res = {"status": "done", "seq": seq, "i": i, "points": int(len(gt32))}
+    return res, np.ascontiguousarray(pts[input_idx, :3]), gt
+
+
+def task_crop(store_path: str, seq: str, i: int, cfg: dict) -> dict:
+    from lidpm_data.store import Store
+
+    return _crop_into(Store(store_path, "a"), seq, i, BuildConfig(**cfg))[0]
 
 
 def sample_scan(scan_in: np.ndarray, gt: np.ndarray, seq: str, i: int, c: BuildConfig) -> dict[str, np.ndarray]:
@@ -290,25 +302,44 @@ def sample_scan(scan_in: np.ndarray, gt: np.ndarray, seq: str, i: int, c: BuildC
     from lidpm_data import geometry as G
 
     return {
-        "scan": G.fps_sample(scan_in, c.n_scan),
+        "scan": G.fps_sample(scan_in, c.n_scan, c.fps_method),
         "gt": G.uniform_sample(gt, c.n_gt, G.scan_rng(c.seed, seq, i, 1)),
         "disc": G.ground_disc(c.n_disc, c.disc_radius, c.lidar_height, G.scan_rng(c.seed, seq, i, 2)),
     }
 
 
+def _sample_into(st, seq: str, i: int, c: BuildConfig, scan_in: np.ndarray, gt: np.ndarray) -> dict:
+    out = sample_scan(scan_in, gt, seq, i, c)
+    crop_rec = st.scan_record(seq, i, "crop")
+    st.write_stage(seq, i, "sample", {k: (v, "float") for k, v in out.items()},
+                   {"params": c.stage_digest("sample"), "inputs": {"crop": crop_rec.get("digest")},
+                    "counts": {k: int(len(v)) for k, v in out.items()}})
+    return {"status": "done", "seq": seq, "i": i, "points": int(len(out["gt"]))}
+
+
 def task_sample(store_path: str, seq: str, i: int, cfg: dict) -> dict:
     from lidpm_data.store import Store
 
-    c = BuildConfig(**cfg)
     st = Store(store_path, "a")
-    crop_rec = st.scan_record(seq, i, "crop")
-    out = sample_scan(st.read_input(seq, i), st.read_gt(seq, i), seq, i, c)
-    g = st.begin_stage(seq, i, "sample")
-    for k, v in out.items():
-        st.write_array(g, k, v, "float")
-    st.finish_stage(g, {"params": c.stage_digest("sample"), "inputs": {"crop": crop_rec.get("digest")},
-                        "counts": {k: int(len(v)) for k, v in out.items()}})
-    return {"status": "done", "seq": seq, "i": i, "points": int(len(out["gt"]))}
+    return _sample_into(st, seq, i, BuildConfig(**cfg), st.read_input(seq, i), st.read_gt(seq, i))
+
+
+def task_crop_sample(store_path: str, seq: str, i: int, cfg: dict) -> dict:
+    """Crop and sample one scan in one task: the sample stage takes the crops from memory instead of reading
+    them back. Each stage is still written and recorded on its own (the crop first), so an interruption
+    between the two leaves a done crop and a missing sample. Result: ``{"crop": ..., "sample": ...}``."""
+    from lidpm_data.store import Store
+
+    st = Store(store_path, "a")
+    c = BuildConfig(**cfg)
+    crop, scan_in, gt = _crop_into(st, seq, i, c)
+    if crop["status"] != "done":
+        return {"crop": crop, "sample": None}
+    old = st.scan_record(seq, i, "sample")
+    if old.get("done") and old.get("params") == c.stage_digest("sample") and \
+            old.get("inputs", {}).get("crop") == st.scan_record(seq, i, "crop").get("digest"):
+        return {"crop": crop, "sample": {"status": "current", "seq": seq, "i": i}}  # the same crop came out
+    return {"crop": crop, "sample": _sample_into(st, seq, i, c, scan_in, gt)}
 
 
 # ----------------------------------------------------------------------------- graphs
@@ -353,12 +384,13 @@ def _scan_files(seq_obj) -> list[tuple[str, str | None]]:
 
 def resolve_config(st_config: dict | None, requested: BuildConfig | None, force: list[str]) -> BuildConfig:
     """The config of this build: the requested one, else the store's, else the defaults. A requested
-    config that changes a stage's parameters needs ``--force`` of that stage (or an earlier one)."""
+    config that changes a stage's parameters needs ``--force`` of that stage (or an earlier one). A store
+    keeps what it was built with (:meth:`BuildConfig.from_store`)."""
     if requested is None:
-        return BuildConfig(**st_config) if st_config else BuildConfig()
+        return BuildConfig.from_store(st_config) if st_config else BuildConfig()
     if not st_config:
         return requested
-    old = BuildConfig(**st_config)
+    old = BuildConfig.from_store(st_config)
     changed = requested.changed_stages(old)
     if not changed:
         return requested
@@ -470,9 +502,9 @@ def build(dataset: str | Path, store_path: str | Path, *, sequences: list[str] |
         result.reports.append(rep)
 
         # ---------------------------------------------------------------- crop, sample
-        for stage, fn in (("crop", task_crop), ("sample", task_sample))[: last - 1]:
-            rep = StageReport(stage)
-            todo = []
+        reps = {stage: StageReport(stage) for stage in ("crop", "sample")[: last - 1]}
+        todo = {stage: [] for stage in reps}
+        for stage, rep in reps.items():
             for s in seqs:
                 for i, state in st.status(s, stage).items():
                     if state == "bad":
@@ -481,10 +513,24 @@ def build(dataset: str | Path, store_path: str | Path, *, sequences: list[str] |
                     if state == "done":
                         rep.already += 1
                     else:
-                        todo.append((s, i))
-            items = [delayed(fn, pure=True)(sp, s, i, cd, dask_key_name=f"{stage}-{s}-{i}") for s, i in todo]
-            _run_stage(runner, rep, items, progress, result, st, skip_bad)
-            result.reports.append(rep)
+                        todo[stage].append((s, i))
+        if "sample" in reps:  # a scan missing both stages is cropped and sampled in one task
+            fused = sorted(set(todo["crop"]) & set(todo["sample"]))
+            sample_only = sorted(set(todo["sample"]) - set(fused))
+            crop_only = sorted(set(todo["crop"]) - set(fused))
+        else:
+            fused, sample_only, crop_only = [], [], todo.get("crop", [])
+        items = [delayed(task_crop_sample, pure=True)(sp, s, i, cd, dask_key_name=f"crop-sample-{s}-{i}")
+                 for s, i in fused]
+        kinds = ["both"] * len(fused) + ["crop"] * len(crop_only) + ["sample"] * len(sample_only)
+        items += [delayed(task_crop, pure=True)(sp, s, i, cd, dask_key_name=f"crop-{s}-{i}") for s, i in crop_only]
+        items += [delayed(task_sample, pure=True)(sp, s, i, cd, dask_key_name=f"sample-{s}-{i}")
+                  for s, i in sample_only]
+        for rep in reps.values():
+            rep.fused = bool(fused)
+        if reps:
+            _run_stages(runner, reps, items, kinds, progress, result, st, skip_bad)
+            result.reports.extend(reps.values())
     st.write_root_attrs(complete=all(st.status(s, "sample")[i] in ("done", "bad")
                                      for s in st.sequences for i in range(st.n_scans(s))))
     return result
@@ -492,20 +538,43 @@ def build(dataset: str | Path, store_path: str | Path, *, sequences: list[str] |
 
 def _run_stage(runner: Runner, rep: StageReport, items: list, progress: Progress, result: BuildResult,
                st, skip_bad: bool) -> None:
+    _run_stages(runner, {rep.stage: rep}, items, [rep.stage] * len(items), progress, result, st, skip_bad)
+
+
+def _run_stages(runner: Runner, reps: dict[str, StageReport], items: list, kinds: list[str], progress: Progress,
+                result: BuildResult, st, skip_bad: bool) -> None:
+    """Run the tasks of one or more per-scan stages; ``kinds[k]`` is the stage of ``items[k]``, or ``both``
+    for a fused crop + sample task. Bad scans raise (or are recorded with ``skip_bad``) after all ran."""
     t0 = time.perf_counter()
-    progress(rep.stage, 0, len(items))
+    totals = {stage: sum(k in (stage, "both") for k in kinds) for stage in reps}
+    for stage in reps:
+        progress(stage, 0, totals[stage])
     bad: list[dict] = []
 
-    def on_item(k: int, out: dict) -> None:
+    def count(stage: str, out: dict | None) -> None:
+        if out is None:
+            return
         if out["status"] == "bad":
             bad.append(out)
+        elif out["status"] == "current":
+            reps[stage].already += 1
         else:
-            rep.computed += 1
-            rep.points += int(out.get("points", 0))
-        progress(rep.stage, 1, len(items))
+            reps[stage].computed += 1
+            reps[stage].points += int(out.get("points", 0))
+        progress(stage, 1, totals[stage])
 
-    runner.run(items, on_item=on_item)
-    rep.seconds = time.perf_counter() - t0
+    def on_item(k: int, out: dict) -> None:
+        if kinds[k] == "both":
+            count("crop", out["crop"])
+            count("sample", out["sample"])
+            if out["sample"] is None:  # the crop was bad: the sample bar still moves on
+                progress("sample", 1, totals["sample"])
+        else:
+            count(kinds[k], out)
+
+    runner.run(items, on_item=on_item, gil_bound="sample" in reps)
+    for rep in reps.values():
+        rep.seconds = time.perf_counter() - t0
     bad.sort(key=lambda b: (b["seq"], b["i"]))
     if bad and not skip_bad:
         first = bad[0]
@@ -514,7 +583,7 @@ def _run_stage(runner: Runner, rep: StageReport, items: list, progress: Progress
         raise DataError(first["path"], first["problem"] + more)
     for b in bad:
         st.mark_bad(b["seq"], b["i"], b["stage"], b["path"], b["problem"])
-    rep.bad += len(bad)
+        reps[b["stage"]].bad += 1
     result.bad.extend(bad)
 
 

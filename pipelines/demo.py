@@ -76,7 +76,7 @@ def run_demo(out: str | Path, cfg: DemoConfig = DemoConfig(),
         done[stage] = done.get(stage, 0) + advance
         progress(f"build {stage}", done[stage], total)
 
-    build(world, store_path, config=BuildConfig(), progress=build_progress)
+    build(world, store_path, config=BuildConfig(), scheduler="auto", progress=build_progress)
     res.seconds["build"] = time.perf_counter() - t
     res.paths["store"] = store_path
 

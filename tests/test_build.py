@@ -142,7 +142,7 @@ def test_crop_bounds_viewpoint_mask_and_samples(which, request):
         assert set(map(bytes, s["scan"])) <= set(map(bytes, inp))
         assert set(map(bytes, s["gt"])) <= set(map(bytes, gt))
         if len(inp) >= cfg.n_scan:
-            np.testing.assert_array_equal(s["scan"], inp[G.farthest_point_indices(inp, cfg.n_scan)])
+            np.testing.assert_array_equal(s["scan"], G.fps_sample(inp, cfg.n_scan, cfg.fps_method))
         r = np.hypot(s["disc"][:, 0], s["disc"][:, 1])
         assert (r <= 3.5 + 1e-5).all() and np.allclose(s["disc"][:, 2], -1.73)
 
@@ -158,12 +158,13 @@ def test_samples_are_seeded_per_scan(tiny):
 
 # ----------------------------------------------------------------------------- schedulers
 @pytest.mark.slow
-def test_equal_stores_on_every_scheduler(tiny, tmp_path):
+def test_equal_stores_on_every_scheduler(tiny, tmp_path, monkeypatch):
     from distributed import LocalCluster
 
     root, ref = tiny
     cfg = BuildConfig(**SMALL, map_chunk_scans=2)  # a deeper reduction tree; the map must not change
-    for sched in ("threads", "processes"):
+    monkeypatch.setattr(B, "AUTO_PROCESSES_MIN", 2)  # auto: crop + sample of this small world in processes
+    for sched in ("threads", "processes", "auto"):
         out = tmp_path / f"{sched}.zarr"
         B.build(root, out, config=cfg, scheduler=sched, workers=2)
         assert store_arrays(out).keys() == store_arrays(ref).keys()

@@ -186,6 +186,30 @@ def test_fps_sample_tiles_when_fewer_points():
     assert (out[:, None, :] == many[None, :2, :]).all(-1).any()  # the start point (index 0) is chosen
 
 
+def test_fpsample_method_covers_like_exact_fps():
+    from scipy.spatial import cKDTree
+
+    rng = np.random.default_rng(9)
+    p = _surface_cloud(20000, rng)
+    k = 2000
+    exact = G.fps_sample(p, k)
+    fast = G.fps_sample(p, k, "fpsample")
+    assert fast.shape == (k, 3) and len(np.unique(fast, axis=0)) == k
+    assert set(map(bytes, fast)) <= set(map(bytes, p))
+    np.testing.assert_array_equal(fast, G.fps_sample(p, k, "fpsample"))  # deterministic
+    cover = {name: cKDTree(s).query(p)[0] for name, s in (("exact", exact), ("fast", fast))}
+    # FPS quality: the largest distance of any point to the sample (exact FPS is a 2-approximation of the
+    # best possible); a random subset of the same size is far worse
+    assert cover["fast"].max() <= 1.1 * cover["exact"].max()
+    assert abs(cover["fast"].mean() / cover["exact"].mean() - 1) < 0.05
+    rand = cKDTree(p[rng.choice(len(p), k, replace=False)]).query(p)[0]
+    assert rand.max() > 1.5 * cover["exact"].max()
+    small = p[:100]  # below fpsample's bucket size: the exact path, tiled like exact
+    np.testing.assert_array_equal(G.fps_sample(small, 300, "fpsample"), G.fps_sample(small, 300))
+    with pytest.raises(ValueError, match="unknown FPS method"):
+        G.fps_sample(p, 10, "open3d")
+
+
 def test_uniform_sample_subset_tiling_and_seed():
     rng = np.random.default_rng(8)
     p = rng.normal(size=(500, 3)).astype(np.float32)

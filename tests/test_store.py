@@ -169,3 +169,85 @@ def test_info_command(built):
     res = CliRunner().invoke(app, ["info", str(built[0])])
     assert res.exit_code == 2
     assert "not a zarr v3 store" in res.output
+
+
+def test_write_stage_writes_what_zarr_writes(tmp_path, built):
+    """The build's direct stage writer produces zarr's own files: metadata equal, chunks equal byte for byte,
+    readable by zarr; a rewrite replaces a leftover, record first."""
+    import shutil
+
+    import zarr
+
+    from lidpm_data.store import Store, _codec
+
+    store = tmp_path / "copy.zarr"
+    shutil.copytree(built[1], store)
+    st = Store(store, "a")
+    rng = np.random.default_rng(3)
+    arrays = {"f": (np.round(rng.normal(size=(5000, 3)) * 10, 3).astype(np.float32), "float"),
+              "u": (rng.integers(0, 1 << 20, 4000).astype(np.uint32), "int"),
+              "empty": (np.zeros((0, 3), np.float32), "float")}
+    st.write_stage("00", 2, "sample", arrays, {"params": "p", "counts": {"f": 5000}})
+    mine = store / "sequences/00/scans/000002/sample"
+    ref = zarr.open_group(zarr.storage.LocalStore(tmp_path / "ref"), mode="a")
+    for name, (data, kind) in arrays.items():
+        a = ref.create_array(name, shape=data.shape, dtype=data.dtype, chunks=(max(1, len(data)),) + data.shape[1:],
+                             compressors=[_codec(kind)])
+        if data.size:
+            a[...] = data
+        assert json.loads((mine / name / "zarr.json").read_text()) == json.loads(
+            (tmp_path / "ref" / name / "zarr.json").read_text())
+        ref_chunks = sorted(p.relative_to(tmp_path / "ref" / name) for p in (tmp_path / "ref" / name).rglob("c/**/*")
+                            if p.is_file())
+        my_chunks = sorted(p.relative_to(mine / name) for p in (mine / name).rglob("c/**/*") if p.is_file())
+        assert my_chunks == ref_chunks
+        for c in ref_chunks:
+            assert (mine / name / c).read_bytes() == (tmp_path / "ref" / name / c).read_bytes()
+        back = zarr.open_array(zarr.storage.LocalStore(store), path=f"sequences/00/scans/000002/sample/{name}",
+                               mode="r")
+        np.testing.assert_array_equal(back[:], data)
+        fast = st._stage_array("sequences/00/scans/000002/sample", name)  # the direct reader
+        assert fast.dtype == data.dtype and fast.flags.writeable
+        np.testing.assert_array_equal(fast, data)
+    assert zarr.open_group(zarr.storage.LocalStore(store), path="sequences/00/scans/000002/sample",
+                           mode="r").attrs["done"] is True
+    # arrays of another layout (two chunks) are read through zarr
+    two = zarr.open_group(zarr.storage.LocalStore(store), path="sequences/00/scans/000002/sample", mode="a")
+    two.create_array("two", data=arrays["f"][0], chunks=(2500, 3))
+    np.testing.assert_array_equal(st._stage_array("sequences/00/scans/000002/sample", "two"), arrays["f"][0])
+    assert st._stage_array("sequences/00/scans/000002/sample", "absent") is None
+    # a killed attempt left arrays without a record: the stage is missing, and the next write replaces it
+    (mine / "zarr.json").unlink()
+    assert Store(store, "r").status("00", "sample")[2] == "missing"
+    st.write_stage("00", 2, "sample", {"g": arrays["f"]}, {"params": "q"})
+    assert sorted(p.name for p in mine.iterdir()) == ["g", "zarr.json"]
+    assert Store(store, "r").scan_record("00", 2, "sample")["params"] == "q"
+
+
+def test_store_from_before_fps_method_stays_done(tmp_path, built):
+    """A store written before the ``fps_method`` setting existed was sampled with the exact FPS: it stays
+    complete, and a rebuild does nothing but record the setting."""
+    import hashlib
+    import shutil
+
+    store = tmp_path / "old.zarr"
+    shutil.copytree(built[1], store)
+    meta = store / "zarr.json"
+    d = json.loads(meta.read_text())
+    built_with = BuildConfig(**d["attributes"]["config"])
+    for s in open_store(store).sequences:  # the records an exact-FPS build wrote before the field existed
+        for i in range(open_store(store).n_scans(s)):
+            m = store / f"sequences/{s}/scans/{i:06d}/sample/zarr.json"
+            rec = json.loads(m.read_text())
+            legacy = {k: v for k, v in built_with.stage_params("sample").items() if k != "fps_method"}
+            rec["attributes"]["params"] = hashlib.blake2b(json.dumps(legacy, sort_keys=True).encode(),
+                                                          digest_size=8).hexdigest()
+            m.write_text(json.dumps(rec))
+    del d["attributes"]["config"]["fps_method"]
+    meta.write_text(json.dumps(d))
+    st = open_store(store)
+    assert st.build_config.fps_method == "exact"
+    assert set(st.status("00", "sample").values()) == {"done"}
+    res = build(built[0], store)
+    assert res.nothing_to_do
+    assert open_store(store).config["fps_method"] == "exact"

@@ -149,6 +149,30 @@ def test_checkpoint_round_trip_and_exact_resume(tmp_path):
     assert resumed.steps == 4 and resumed.losses == full.losses[2:]  # bit-identical continuation
 
 
+def test_init_from_checkpoint_starts_from_its_weights(tmp_path):
+    data = small_data(2)
+    train(quick(max_steps=3, lr=1e-3), data, tmp_path / "a")
+    src = load_checkpoint(tmp_path / "a" / "checkpoints" / "last.pt")["model"]
+    lr = 1e-5
+    tuned = train(quick(max_steps=1, lr=lr, batch_scaling=False, seed=7,
+                        init_from=str(tmp_path / "a" / "checkpoints" / "last.pt")), data, tmp_path / "b")
+    assert tuned.steps == 1  # a fresh optimizer at step 0, not a resume (that would be at step 3)
+    got = load_checkpoint(tmp_path / "b" / "checkpoints" / "last.pt")
+    assert got["config"]["init_from"].endswith("last.pt")
+    fresh = train(quick(max_steps=1, lr=lr, batch_scaling=False, seed=7), data, tmp_path / "c")
+    fresh_w = load_checkpoint(fresh.checkpoint)["model"]
+    for name, w in src.items():
+        if not w.is_floating_point() or w.numel() < 16:
+            continue
+        # one Adam step moves each weight by at most ~lr; a fresh initialization is far away
+        assert (got["model"][name] - w).abs().max() <= 1.5 * lr, name
+    far = max(float((fresh_w[k] - w).abs().max()) for k, w in src.items() if w.is_floating_point())
+    assert far > 100 * lr
+    with pytest.raises(CheckpointError, match="preset 'tiny', not 'paper'"):
+        train(quick(max_steps=1, preset="paper", init_from=str(tmp_path / "a" / "checkpoints" / "last.pt")),
+              data, tmp_path / "d")
+
+
 def test_bad_checkpoints_raise_clear_errors(tmp_path):
     data = small_data(1)
     train(quick(max_steps=1), data, tmp_path / "run")

@@ -18,8 +18,9 @@ def register(app: typer.Typer) -> None:
                                                 "STORE the embedded synthetic world is used (generated once into "
                                                 "$LIDPM_CACHE or ~/.cache/lidpm)."),
         sequences: str = typer.Option("all", "--sequences", "-s", help="Comma-separated ids, or 'all'."),
-        scheduler: str = typer.Option("threads", "--scheduler",
-                                      help="synchronous | threads | processes | tcp://HOST:PORT (dask.distributed)."),
+        scheduler: str = typer.Option("auto", "--scheduler",
+                                      help="auto (threads; processes for crop + sample of 24+ scans) | synchronous "
+                                           "| threads | processes | tcp://HOST:PORT (dask.distributed)."),
         workers: int = typer.Option(None, "--workers", "-j", min=1,
                                     help="[Optional] threads/processes (default: one per core)."),
         rerun: Path = typer.Option(None, "--rerun", help="[Optional] record the result to this .rrd file."),
@@ -110,6 +111,8 @@ def register(app: typer.Typer) -> None:
             table.add_row(r.stage, f"{r.total} {'seq' if r.unit == 'sequences' else 'scans'}", str(r.already),
                           str(r.computed), str(r.bad + r.known_bad), f"{r.seconds:.1f}", rate, f"{r.points:,}")
         console.print(table)
+        if any(r.fused for r in result.reports):
+            console.print("crop and sample ran as one task per scan: their seconds and rates are shared")
         for b in result.bad:
             console.print(f"[yellow]bad scan[/] {b['seq']}/{b['i']:06d} ({b['stage']}): {b['path']}: {b['problem']}")
         if result.nothing_to_do:

@@ -45,6 +45,10 @@ def register(app: typer.Typer) -> None:
         seed: int = typer.Option(None, "--seed", help="[Optional] seed (default 42).", rich_help_panel=ADVANCED),
         no_augment: bool = typer.Option(False, "--no-augment", help="Train without the augmentations.",
                                         rich_help_panel=ADVANCED),
+        t_max: int = typer.Option(None, "--t-max", help="[Optional] train on diffusion steps t < T only (the "
+                                  "sampler starts at t0 = 300; default: all 1000).", rich_help_panel=ADVANCED),
+        init: Path = typer.Option(None, "--init", help="[Optional] start from this checkpoint's weights with a "
+                                  "fresh optimizer ('bundled' = the bundled tiny model).", rich_help_panel=ADVANCED),
         threads: int = typer.Option(None, "--threads", help="[Optional] torch CPU threads (1 is steadier on a "
                                     "busy machine).", rich_help_panel=ADVANCED),
     ) -> None:
@@ -82,12 +86,23 @@ def register(app: typer.Typer) -> None:
                 raise DataError(None, f"--threads {threads}: must be at least 1")
             torch.set_num_threads(threads)
         given = {"preset": preset, "formulation": formulation, "epochs": epochs, "max_steps": max_steps,
-                 "batch_size": batch_size, "lr": lr, "n_points": n_points, "n_cond": n_cond, "seed": seed}
+                 "batch_size": batch_size, "lr": lr, "n_points": n_points, "n_cond": n_cond, "seed": seed,
+                 "t_max": t_max}
         opts = {k: v for k, v in given.items() if v is not None}
         opts.update(device=device, checkpoint_every=checkpoint_every,
                     preview_every=preview_every if rerun is not None else 0)
         if no_augment:
             opts["augment"] = False
+        if init is not None:
+            if resume:
+                raise DataError(None, "give --init or --resume, not both")
+            if str(init) == "bundled":
+                from ..complete import default_checkpoint
+
+                init = default_checkpoint()
+            elif not init.is_file():
+                raise DataError(init, "--init: no such checkpoint file")
+            opts["init_from"] = str(init)
         try:
             cfg = TrainConfig(**opts)
         except ValueError as exc:
