@@ -62,6 +62,9 @@ def main() -> None:
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--skip-paper", action="store_true")
+    ap.add_argument("--parallel-scans", type=int, default=8,
+                    help="scans for the throughput of `complete --scheduler auto` (one single-threaded process per "
+                         "core); 0 skips it")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     device = torch.device(args.device)
@@ -82,6 +85,27 @@ def main() -> None:
         per_scan = median_time(lambda: complete_batch([item], cfg), args.repeats)
         print(f"tiny completion ({tc.n_cond} cond / {len(start)} start points, 20 DPM-Solver steps, γ=6): "
               f"{per_scan:.2f} s/scan, {per_scan / 20:.3f} s/step")
+        if args.parallel_scans and args.device == "cpu":
+            import os
+
+            from pipelines.build import Runner
+
+            os.environ["OMP_NUM_THREADS"] = "1"  # what `complete --scheduler auto` gives its workers
+            items = []
+            for k in range(args.parallel_scans):
+                sc, _ = toy_scene(120_000, seed=10 + k)
+                c, st = prepare_points(sc, cfg, tc.n_cond, np.random.default_rng(k))
+                items.append(ScanInput(("bench", k), f"b{k}", c, st, scan_seed(0, f"b{k}")))
+            import dask
+
+            workers = os.cpu_count() or 1
+            t = time.perf_counter()
+            with Runner("processes", workers) as r:
+                r.run([dask.delayed(complete_batch, pure=False)([it], cfg) for it in items])
+            wall = time.perf_counter() - t
+            print(f"tiny completion throughput, {len(items)} scans on {workers} single-threaded processes "
+                  f"(worker start-up and model loading included): {wall:.1f} s = {wall / len(items):.2f} s/scan "
+                  f"({per_scan / (wall / len(items)):.2f}x one scan at a time)")
     b, two = cfg_pass_ratio(net, 20_000, device, args.repeats)
     print(f"tiny CFG pass at 20K points: batched {b:.3f} s, two passes {two:.3f} s, ratio two/batched "
           f"{two / b:.2f}")

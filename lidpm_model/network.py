@@ -30,7 +30,7 @@ from torch import nn
 
 from .blocks import down_stage, stem, up_stage
 from .nearest import nearest_rows
-from .sparse import VOXEL_SIZE, PointField, SparseTensor, voxelize
+from .sparse import VOXEL_SIZE, PointField, ReplicatedManager, SparseTensor, replicate, voxelize
 
 BASE_CHANNELS = (32, 32, 64, 128, 256, 256, 128, 96, 96)
 PAPER_PARAMETERS = 32_672_467  # reference.md §3.5: 8,497,952 encoder + 24,174,515 noise predictor
@@ -184,7 +184,12 @@ class NoisePredictor(nn.Module):
         if cond.batch_size != x.batch_size:
             raise ValueError(f"{cond.batch_size} conditions for {x.batch_size} samples")
         temb = timestep_embedding(t, self.embed_dim).to(self.last[0].weight.dtype)
-        x0 = self.stem(x)
+        m = x.manager
+        if isinstance(m, ReplicatedManager):  # copies of one batch (CFG): the stem sees no condition, run it once
+            base = self.stem(SparseTensor(x.feats[:m.base.count(1)], 1, m.base))
+            x0 = x.replace(base.feats.repeat(m.times, 1))
+        else:
+            x0 = self.stem(x)
         x1 = self.stage1(self._gate("stage1", x0, cond, temb))
         x2 = self.stage2(self._gate("stage2", x1, cond, temb))
         x3 = self.stage3(self._gate("stage3", x2, cond, temb))
@@ -215,10 +220,6 @@ def _as_steps(t: int | torch.Tensor, batch_size: int, device: torch.device) -> t
 
 def _batch_len(points: torch.Tensor | Sequence[torch.Tensor]) -> int:
     return points.shape[0] if isinstance(points, torch.Tensor) else len(points)
-
-
-def _twice(points: torch.Tensor | Sequence[torch.Tensor]):
-    return torch.cat([points, points]) if isinstance(points, torch.Tensor) else list(points) + list(points)
 
 
 class LiDPMNet(nn.Module):
@@ -283,7 +284,10 @@ class LiDPMNet(nn.Module):
             raise ValueError(f"{cond.batch_size} conditions for {b} samples")
         null = cond.null if cond.null is not None else self.null_condition(b)
         steps = _as_steps(t, b, self.device)
-        eps = self._eps(_twice(x_points), torch.cat([steps, steps]), cond.concat(null))
+        x, field = voxelize(x_points, self.config.voxel_size)
+        x = x.replace(x.feats.to(self.model.last[0].weight.dtype))
+        x, field = replicate(x, field, 2)  # [x; x] sharing one voxelization and its kernel maps
+        eps = field.split(self.model(x, field, cond.concat(null), torch.cat([steps, steps])))
         return eps[:b], eps[b:]
 
     def forward(self, x_points: torch.Tensor | Sequence[torch.Tensor], t: int | torch.Tensor,

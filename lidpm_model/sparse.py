@@ -254,6 +254,59 @@ class CoordinateManager:
         return self._subm[stride]
 
 
+class ReplicatedManager(CoordinateManager):
+    """``times`` copies of the batch of ``base`` (sample ``b`` of copy ``r`` is sample ``b + r*B``).
+
+    Classifier-free guidance runs the conditional and the unconditional pass over the same points, so every
+    coordinate set, stride map and kernel map of the doubled batch is the base one with rows (and keys)
+    shifted per copy: derived here instead of searched again. The rows come out exactly as a manager built
+    from the concatenated coordinates would order them (samples in batch order)."""
+
+    def __init__(self, base: CoordinateManager, times: int):
+        if times < 1:
+            raise ValueError(f"times must be at least 1, got {times}")
+        super().__init__(base.batch_size * times, base._lo, base._hi, base.device)
+        self.base = base
+        self.times = int(times)
+
+    def _rows(self, rows: torch.Tensor, n: int) -> torch.Tensor:
+        return torch.cat([rows + r * n for r in range(self.times)])
+
+    def set_stride1(self, sorted_keys: torch.Tensor) -> None:
+        raise TypeError("a replicated manager takes its sets from its base")
+
+    def coords(self, stride: int) -> torch.Tensor:
+        if stride not in self._coords:
+            base = self.base.coords(stride)
+            b = self.base.batch_size
+            copies = []
+            for r in range(self.times):
+                c = base.clone()
+                c[:, 0] += r * b
+                copies.append(c)
+            _, dims = self._grid(stride)
+            span = b * dims[0] * dims[1] * dims[2]  # key = batch * prod(dims) + spatial part
+            self._keys[stride] = torch.cat([self.base.keys(stride) + r * span for r in range(self.times)])
+            self._coords[stride] = torch.cat(copies)
+        return self._coords[stride]
+
+    def down_map(self, stride: int) -> StrideMap:
+        if stride not in self._down:
+            m = self.base.down_map(stride)
+            self.coords(2 * stride)
+            self._down[stride] = StrideMap(parent=self._rows(m.parent, m.n_coarse),
+                                           slot=self._rows(m.slot, 8 * m.n_coarse),
+                                           n_fine=m.n_fine * self.times, n_coarse=m.n_coarse * self.times)
+        return self._down[stride]
+
+    def submanifold_map(self, stride: int) -> SubmanifoldMap:
+        if stride not in self._subm:
+            m = self.base.submanifold_map(stride)
+            pairs = [(k, self._rows(i, m.n), self._rows(o, m.n)) for k, i, o in m.pairs]
+            self._subm[stride] = SubmanifoldMap(pairs, m.n * self.times, self.device)
+        return self._subm[stride]
+
+
 class SparseTensor:
     """Features ``[N, C]`` on the coordinate set of ``manager`` at ``stride``."""
 
@@ -390,3 +443,15 @@ def voxelize(
     vfeats = summed / counts[:, None]
     manager.set_stride1(uniq)
     return SparseTensor(vfeats, 1, manager), PointField(inverse=inverse, sizes=sizes)
+
+
+def replicate(x: SparseTensor, field: PointField, times: int) -> tuple[SparseTensor, PointField]:
+    """The stride-1 tensor and point field of ``times`` copies of the batch (``voxelize`` of the points
+    repeated ``times`` times), sharing ``x``'s coordinate sets and kernel maps (:class:`ReplicatedManager`)."""
+    if x.stride != 1:
+        raise ValueError(f"replicate needs a stride-1 tensor, got stride {x.stride}")
+    manager = ReplicatedManager(x.manager, times)
+    n = x.feats.shape[0]
+    inverse = torch.cat([field.inverse + r * n for r in range(times)])
+    return (SparseTensor(x.feats.repeat(times, 1), 1, manager),
+            PointField(inverse=inverse, sizes=list(field.sizes) * times))

@@ -133,6 +133,8 @@ class Runner:
             many = gil_bound and len(items) >= AUTO_PROCESSES_MIN and (self.workers or os.cpu_count() or 1) > 1
             scheduler = "processes" if many else "threads"
         kw = {} if self.workers is None or scheduler == "synchronous" else {"num_workers": self.workers}
+        if scheduler == "processes":
+            kw["chunksize"] = 1  # dask batches 6 tasks per dispatch by default: 4 long tasks ran in one process
         with Callback(posttask=posttask):
             return list(dask.compute(*items, scheduler=scheduler, **kw))
 

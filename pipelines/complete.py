@@ -265,7 +265,7 @@ def run_completion(
     out: str | Path | None = None,
     sequences: list[str] | None = None,
     scans: set[int] | None = None,
-    scheduler: str = "synchronous",
+    scheduler: str = "auto",
     workers: int | None = None,
     resample: list[str] | None = None,
     resample_method: str = "zbuffer",
@@ -344,6 +344,9 @@ def run_completion(
         if on_progress is not None:
             on_progress("complete", done, len(inputs))
 
+    if scheduler == "auto":  # CPU: one single-threaded process per core (torch's threads gain nothing here)
+        many = cfg.device == "cpu" and len(groups) > 1 and (workers or os.cpu_count() or 1) > 1
+        scheduler = "processes" if many else "synchronous"
     if scheduler == "synchronous" or len(groups) == 1:
         for g in groups:
             for c in complete_batch(g, cfg, record):

@@ -16,7 +16,7 @@ from lidpm_model.conv import (
     submanifold_conv,
 )
 from lidpm_model.norm import SparseInstanceNorm
-from lidpm_model.sparse import SparseTensor, kernel_offsets, voxelize
+from lidpm_model.sparse import SparseTensor, kernel_offsets, replicate, voxelize
 
 DT = torch.float64
 
@@ -234,6 +234,33 @@ def test_kernel_maps_are_cached_per_coordinate_set():
     pairs = {k: (i, o) for k, i, o in m.submanifold_map(1).pairs}
     for k, (i, o) in pairs.items():
         assert torch.equal(pairs[26 - k][0], o) and torch.equal(pairs[26 - k][1], i)
+
+
+def test_replicated_batch_equals_voxelizing_the_copies():
+    """CFG's doubled batch: sets, keys, stride maps and kernel maps derived from one voxelization equal those
+    of voxelizing the concatenated copies, at every stride."""
+    g = torch.Generator().manual_seed(21)
+    pts = [torch.randn(700, 3, generator=g, dtype=DT) * 0.6, torch.randn(500, 3, generator=g, dtype=DT) * 0.4]
+    x, field = voxelize(pts)
+    rx, rfield = replicate(x, field, 3)
+    dx, dfield = voxelize(pts * 3)
+    torch.testing.assert_close(rx.feats, dx.feats)
+    assert torch.equal(rfield.inverse, dfield.inverse) and rfield.sizes == dfield.sizes
+    rm, dm = rx.manager, dx.manager
+    assert rm.batch_size == dm.batch_size == 6
+    for stride in (1, 2, 4, 8, 16):
+        assert torch.equal(rm.coords(stride), dm.coords(stride)), stride
+        assert torch.equal(rm.keys(stride), dm.keys(stride)), stride
+        assert torch.equal(rm.batch_counts(stride), dm.batch_counts(stride))
+        a, b = rm.submanifold_map(stride), dm.submanifold_map(stride)
+        assert [k for k, _, _ in a.pairs] == [k for k, _, _ in b.pairs] and a.n == b.n
+        assert torch.equal(a.rows_in, b.rows_in) and torch.equal(a.rows_out, b.rows_out)
+        da, db = rm.down_map(stride), dm.down_map(stride)
+        assert torch.equal(da.parent, db.parent) and torch.equal(da.slot, db.slot)
+        assert (da.n_fine, da.n_coarse) == (db.n_fine, db.n_coarse)
+    assert rm.submanifold_map(1) is rm.submanifold_map(1)
+    w = torch.randn(27, 3, 5, generator=g, dtype=DT)
+    torch.testing.assert_close(submanifold_conv(rx, w).feats, submanifold_conv(dx, w).feats)
 
 
 def test_autocast_cpu_bfloat16_runs_close():

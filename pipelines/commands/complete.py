@@ -29,7 +29,8 @@ def register(app: typer.Typer) -> None:
         seed: int = typer.Option(0, "--seed"),
         batch_size: int = typer.Option(1, "--batch-size", "-b", help="Scans per network forward."),
         device: str = typer.Option("cpu", "--device", help="cpu, cuda or cuda:N."),
-        scheduler: str = typer.Option("synchronous", "--scheduler", help="synchronous, threads, processes or "
+        scheduler: str = typer.Option("auto", "--scheduler", help="auto (CPU: one single-threaded process per "
+                                      "core; GPU: synchronous), synchronous, threads, processes or "
                                       "tcp://HOST:PORT (dask) to spread scan batches over workers."),
         workers: int = typer.Option(None, "--workers", help="[Optional] dask workers."),
         resample: str = typer.Option(None, "--resample", help="[Optional] resimulate each completion with these "
