@@ -68,3 +68,19 @@ def test_train_bad_input(tmp_path):
     assert res.exit_code == 2
     res = run("train", tmp_path / "nope.zarr", "--out", tmp_path / "r", "--max-steps", 1, "--epochs", 1)
     assert res.exit_code == 2 and "not both" in res.output
+
+
+def test_train_fine_tunes_the_bundled_model_on_small_t(store, tmp_path):
+    import yaml
+
+    out = tmp_path / "ft"
+    res = run("train", store, "--out", out, "--max-steps", 1, "--n-points", 1000, "--n-cond", N_COND,
+              "--init", "bundled", "--t-max", 300)
+    assert res.exit_code == 0, res.output
+    cfg = yaml.safe_load((out / "config.yaml").read_text())
+    assert cfg["t_max"] == 300 and cfg["init_from"].endswith("tiny_synthetic.pt")
+    assert torch.load(out / "checkpoints" / "last.pt", weights_only=True)["step"] == 1
+    res = run("train", store, "--out", tmp_path / "x", "--max-steps", 1, "--init", tmp_path / "missing.pt")
+    assert res.exit_code == 2 and "missing.pt" in res.output and "no such checkpoint" in res.output
+    res = run("train", store, "--out", out, "--max-steps", 2, "--init", "bundled", "--resume")
+    assert res.exit_code == 2 and "not both" in res.output
