@@ -20,3 +20,6 @@ class DataError(LidpmError, ValueError):
         self.path = None if path is None else Path(path)
         self.problem = problem
         super().__init__(f"{self.path}: {problem}" if self.path is not None else problem)
+
+    def __reduce__(self):  # pickle with (path, problem): errors travel between dask workers
+        return (type(self), (self.path, self.problem))

@@ -21,6 +21,9 @@ class CheckpointError(LidpmModelError, ValueError):
         self.problem = problem
         super().__init__(f"{self.path}: {problem}" if self.path is not None else problem)
 
+    def __reduce__(self):  # pickle with (path, problem): errors travel between dask workers
+        return (type(self), (self.path, self.problem))
+
 
 class TrainingDataError(LidpmModelError, ValueError):
     """Training samples of the wrong shape or type, or too few of them for one batch."""

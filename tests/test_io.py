@@ -225,3 +225,16 @@ def test_real_shared_files(shared_data):
     assert (inst == 0).all()
     obj = read_cloud(shared_data / "mmdetection3d/demo/data/kitti/000008.bin")
     assert len(obj) == 17_238
+
+
+def test_errors_survive_pickling():
+    """Bad-input errors cross process boundaries (dask workers) with their file and problem intact."""
+    import pickle
+
+    from lidpm_data.errors import DataError
+    from lidpm_model.errors import CheckpointError
+
+    for err in (DataError("/x/scan.bin", "truncated"), DataError(None, "no path"), CheckpointError("/c.pt", "bad")):
+        back = pickle.loads(pickle.dumps(err))
+        assert type(back) is type(err) and str(back) == str(err)
+        assert back.path == err.path and back.problem == err.problem
