@@ -18,7 +18,10 @@ Layout (format ``lidpm-store`` version 1)::
     |       +-- crop/    input_index (n,) u32 -> rows of raw; gt_index (m,) u32 -> rows of map
     |       +-- sample/  scan (18000, 3) f32, gt (180000, 3) f32, disc (1000, 3) f32 (lidar frame)
     +-- runs/NAME/                       attrs: config (the run's settings)
-        +-- SS/NNNNNN    (K, 3) f32      one completed cloud per scan; attrs: done, plus the run's own
+    |   +-- SS/NNNNNN    (K, 3) f32      one completed cloud per scan; attrs: done, plus the run's own
+    +-- resampled/NAME/                  attrs: config (sensor spec, resample settings, source stage)
+        +-- SS/NNNNNN/   points (N, 4) f32 x, y, z, intensity in the new sensor frame, ring (N,) u8,
+                         labels (N,) u32 (when the source has labels); attrs: done, origin
 
 Every stage group (``map``, ``raw``, ``crop``, ``sample``) carries a *stage record* in its attributes:
 ``{"done": true, "params": <digest of the stage's config fields>, "inputs": {<upstream stage>: <digest>},
@@ -468,6 +471,67 @@ class Store:
         arr[...] = pts
         arr.update_attributes({**(attrs or {}), "done": True})  # last: the scan becomes visible only now
 
+    # ------------------------------------------------------------------ resampled scans (new sensors)
+    def resampled_names(self) -> list[str]:
+        d = self.path / "resampled"
+        return sorted(p.name for p in d.iterdir() if (p / "zarr.json").is_file()) if d.is_dir() else []
+
+    def resampled_config(self, name: str) -> dict:
+        if name not in self.resampled_names():
+            raise DataError(self.path, f"no resampled set named {name!r} "
+                                       f"(sets: {', '.join(self.resampled_names()) or 'none'})")
+        return dict(self._group_attrs(f"resampled/{name}").get("config", {}))
+
+    def resampled_keys(self, name: str) -> list[tuple[str, int]]:
+        """(sequence, scan) of every finished scan of resampled set ``name``."""
+        self.resampled_config(name)
+        base = self.path / "resampled" / name
+        return [(sd.name, int(ad.name)) for sd in sorted(p for p in base.iterdir() if p.is_dir())
+                for ad in sorted(p for p in sd.iterdir() if p.is_dir() and p.name.isdigit())
+                if self._json(ad / "zarr.json").get("attributes", {}).get("done")]
+
+    def read_resampled(self, name: str, seq: str, i: int) -> dict[str, np.ndarray]:
+        """``{"points": (N, 4) f32 x, y, z, intensity (new sensor frame), "ring": (N,) u8, "labels": (N,) u32}``
+        (``labels`` only when the source had them)."""
+        seq, i = self._check_scan(seq, i)
+        rel = f"resampled/{name}/{seq}/{scan_name(i)}"
+        if not self._group_attrs(rel).get("done"):
+            raise DataError(self.path, f"resampled set {name!r} has no finished scan {seq}/{scan_name(i)}")
+        out = {k: self._stage_array(rel, k) for k in ("points", "ring", "labels")}
+        return {k: v for k, v in out.items() if v is not None}
+
+    def create_resampled(self, name: str, config: dict, overwrite: bool = False) -> None:
+        """Create the (empty) resampled set ``name`` with its settings; an existing one needs ``overwrite``."""
+        import zarr
+
+        self._require_writable()
+        check_run_name(name, self.path)
+        if name in self.resampled_names() or (self.path / "resampled" / name).exists():
+            if not overwrite:
+                raise DataError(self.path, f"resampled set {name!r} exists; pass --overwrite to replace it")
+            (self.path / "resampled" / name / "zarr.json").unlink(missing_ok=True)  # invisible first
+            shutil.rmtree(self.path / "resampled" / name)
+        zarr.create_group(self._zstore, path=f"resampled/{name}", attributes={"config": config})
+
+    def remove_resampled(self, name: str) -> None:
+        self._require_writable()
+        (self.path / "resampled" / name / "zarr.json").unlink(missing_ok=True)
+        shutil.rmtree(self.path / "resampled" / name, ignore_errors=True)
+
+    def write_resampled(self, name: str, seq: str, i: int, points: np.ndarray, ring: np.ndarray,
+                        labels: np.ndarray | None, attrs: dict | None = None) -> None:
+        """One resampled scan of set ``name``; visible only once fully written (record last)."""
+        import zarr
+
+        self._require_writable()
+        seq, i = self._check_scan(seq, i)
+        if not (self.path / "resampled" / name / seq / "zarr.json").is_file():
+            zarr.open_group(self._zstore, path=f"resampled/{name}/{seq}", mode="a")
+        arrays = {"points": (np.asarray(points, np.float32), "float"), "ring": (np.asarray(ring, np.uint8), "int")}
+        if labels is not None:
+            arrays["labels"] = (np.asarray(labels, np.uint32), "int")
+        self._write_group(f"resampled/{name}/{seq}/{scan_name(i)}", arrays, attrs or {})
+
     # ------------------------------------------------------------------ writer API (used by the build)
     def write_root_attrs(self, **attrs) -> None:
         self._require_writable()
@@ -521,10 +585,14 @@ class Store:
         same Blosc codec, byte for byte) without zarr's per-node round trips, which cost more than the data
         here. Leftovers of an earlier attempt go first, their record before anything else, so a kill at
         any point leaves the stage missing, never done with partial arrays."""
+        self._require_writable()
+        self._write_group(self._scan_rel(seq, i, stage), arrays, record)
+
+    def _write_group(self, rel: str, arrays: dict[str, tuple[np.ndarray, str]], record: dict) -> None:
+        """The writer of :meth:`write_stage` for any group ``rel`` whose parent group exists."""
         import numcodecs
 
-        self._require_writable()
-        d = self.path / self._scan_rel(seq, i, stage)
+        d = self.path / rel
         if d.exists():
             (d / "zarr.json").unlink(missing_ok=True)
             shutil.rmtree(d)

@@ -1,4 +1,5 @@
-"""Resample whole inputs with a new beam pattern and write a SemanticKITTI tree.
+"""Resample whole inputs with a new beam pattern and write a SemanticKITTI tree (or, for a build store's
+stage, a set of the store: :func:`resample_to_store`).
 
 Inputs (:func:`plan_inputs`): one point-cloud file, a folder of point-cloud files (both become sequence ``00``),
 a SemanticKITTI tree / sequence folder, or a build store (:mod:`lidpm_data.store`) with a stage: ``raw`` (the
@@ -48,6 +49,7 @@ class ScanRef:
     scan_id: str  # output file stem (six digits)
     source: Path  # the file the scan comes from (for messages and sources.txt)
     load: Callable[[], Loaded]
+    index: int | None = None  # the scan index in a build store input
 
 
 @dataclass
@@ -155,7 +157,7 @@ def _store_plans(path: Path, stage: str | None, sequences: list[str] | None) -> 
     for seq in sorted({k[0] for k in keys}):
         idx = sorted(i for s, i in keys if s == seq)
         ids = store.sequence_attrs(seq).get("scan_ids") or [f"{i:06d}" for i in range(store.n_scans(seq))]
-        refs = [ScanRef(f"{int(ids[i]):06d}", path / "sequences" / seq / "scans" / f"{i:06d}", loader(seq, i))
+        refs = [ScanRef(f"{int(ids[i]):06d}", path / "sequences" / seq / "scans" / f"{i:06d}", loader(seq, i), i)
                 for i in idx]
         plans.append(SequencePlan(seq, refs, store.poses(seq)[idx], None))
     return plans
@@ -213,6 +215,76 @@ def _check_out(out: Path, plans: list[SequencePlan], source: Path, overwrite: bo
             raise DataError(target, "exists; pass --overwrite to replace it")
 
 
+def _resample_scan(plan: SequencePlan, i: int, ref: ScanRef, sensor: Sensor, config: ResampleConfig):
+    """(result, source labels or None) of scan ``i`` of ``plan``; errors name the scan's file."""
+    xyz, inten, lab = ref.load()
+    try:
+        res = resample(xyz, sensor, config, intensity=inten, labels=lab, seed=scan_seed(config.seed, plan.sequence, i))
+    except DataError as exc:
+        raise DataError(ref.source, exc.problem) from None
+    return res, lab
+
+
+def default_store_name(sensor: Sensor, stage: str) -> str:
+    """``hdl32e_run-lidpm``, ``vlp16_gt``: the resampled set's name when none is given."""
+    return f"{sensor.name}_{stage.replace(':', '-')}"
+
+
+def resample_to_store(
+    store_path: str | Path,
+    plans: list[SequencePlan],
+    name: str,
+    sensor: Sensor,
+    config: ResampleConfig,
+    stage: str,
+    progress: Progress | None = None,
+    overwrite: bool = False,
+) -> ResampleSummary:
+    """Resample the scans of a store stage (``plans`` from :func:`plan_inputs` on that store) into the store's
+    set ``resampled/NAME`` (layout in :mod:`lidpm_data.store`): per scan the points in the new sensor frame
+    with intensity, the ring ids and the carried labels. A failing scan removes the whole set again."""
+    from lidpm_data.store import open_store
+
+    store = open_store(store_path, mode="a")
+    meta = {"kind": "lidpm.resample", "lidpm_version": __version__, "source_stage": stage,
+            "config": config.model_dump(), "sensor": sensor.model_dump(),
+            "frame": "points in the new sensor frame: source frame shifted by -origin, axes parallel"}
+    store.create_resampled(name, meta, overwrite=overwrite)
+    total = sum(len(p.scans) for p in plans)
+    summary = ResampleSummary()
+    t0 = time.perf_counter()
+    done = 0
+    ok = False
+    try:
+        for plan in plans:
+            rings = np.zeros(sensor.n_beams, np.int64)
+            n_points = 0
+            labelled = set()
+            for i, ref in enumerate(plan.scans):
+                res, lab = _resample_scan(plan, i, ref, sensor, config)
+                labelled.add(lab is not None)
+                if len(labelled) > 1:
+                    raise DataError(ref.source, "some scans of this input have labels and others not")
+                if ref.index is None:
+                    raise DataError(ref.source, "resampling into a store needs a build store as the input")
+                store.write_resampled(name, plan.sequence, ref.index, res.as_kitti(), res.ring,
+                                      res.label if lab is not None else None,
+                                      {"origin": [float(v) for v in res.origin], "points": len(res)})
+                rings += np.bincount(res.ring, minlength=sensor.n_beams)
+                n_points += len(res)
+                done += 1
+                if progress is not None:
+                    progress(plan.sequence, done, total)
+            summary.sequences[plan.sequence] = {"scans": len(plan.scans), "points": n_points,
+                                                "rings": rings.tolist(), "labels": labelled == {True}}
+        ok = True
+    finally:
+        if not ok:
+            store.remove_resampled(name)
+    summary.seconds = time.perf_counter() - t0
+    return summary
+
+
 def resample_to_kitti(
     source: str | Path,
     plans: list[SequencePlan],
@@ -244,12 +316,7 @@ def resample_to_kitti(
             sources = []
             origin = None
             for i, ref in enumerate(plan.scans):
-                xyz, inten, lab = ref.load()
-                try:
-                    res = resample(xyz, sensor, config, intensity=inten, labels=lab,
-                                   seed=scan_seed(config.seed, plan.sequence, i))
-                except DataError as exc:
-                    raise DataError(ref.source, exc.problem) from None
+                res, lab = _resample_scan(plan, i, ref, sensor, config)
                 origin = res.origin
                 kitti.write_bin(folder / "velodyne" / f"{ref.scan_id}.bin", res.as_kitti())
                 labelled.append(lab is not None)

@@ -561,3 +561,43 @@ def test_cli_store_stages(tmp_path, small_store):
     assert _run(small_store, "--stage", "maps", "--sensor", "32beam", "--out", tmp_path / "x").exit_code == 2
     not_store = _run(tmp_path / "raw", "--stage", "raw", "--sensor", "32beam", "--out", tmp_path / "y")
     assert not_store.exit_code == 2 and "store input only" in not_store.output
+
+
+def test_cli_store_stage_into_the_store(tmp_path, small_store):
+    """Without --out a store stage is resampled into the store itself: the same scans as the KITTI tree,
+    plus ring ids; an existing set needs --overwrite; a failing scan leaves no set behind."""
+    import shutil
+
+    from lidpm_data.store import open_store
+
+    store_path = tmp_path / "s.zarr"
+    shutil.copytree(small_store, store_path)
+    res = _run(store_path, "--stage", "raw", "--sensor", "32beam")
+    assert res.exit_code == 0, res.output
+    st = open_store(store_path)
+    assert st.resampled_names() == ["hdl32e_raw"]
+    assert st.resampled_config("hdl32e_raw")["sensor"]["name"] == "hdl32e"
+    assert st.resampled_keys("hdl32e_raw") == [("00", 0), ("00", 1), ("00", 2)]
+    tree = _run(store_path, "--stage", "raw", "--sensor", "32beam", "--out", tmp_path / "tree")
+    assert tree.exit_code == 0, tree.output
+    seq = kitti.open_sequence(tmp_path / "tree", "00")
+    for i in range(3):
+        got = st.read_resampled("hdl32e_raw", "00", i)
+        pts, lab = seq.read(i)
+        np.testing.assert_array_equal(got["points"], pts)
+        np.testing.assert_array_equal(got["labels"], lab)
+        elev = np.arctan2(pts[:, 2].astype(np.float64), np.hypot(pts[:, 0], pts[:, 1]).astype(np.float64))
+        np.testing.assert_array_equal(got["ring"], SENSORS["hdl32e"].ring_of_row(SENSORS["hdl32e"].nearest_row(elev)))
+    again = _run(store_path, "--stage", "raw", "--sensor", "32beam")
+    assert again.exit_code == 2 and "--overwrite" in again.output
+    named = _run(store_path, "--stage", "run:toy", "--sensor", "16beam", "--name", "toy16")
+    assert named.exit_code == 0, named.output
+    toy = open_store(store_path).read_resampled("toy16", "00", 1)
+    assert "labels" not in toy and toy["points"].shape[1] == 4 and toy["ring"].max() < 16
+    from pipelines.cli import app
+
+    info = CliRunner().invoke(app, ["info", str(store_path)])
+    assert info.exit_code == 0 and "hdl32e_raw" in info.output and "toy16" in info.output
+    assert _run(tmp_path / "tree", "--stage", "raw", "--sensor", "32beam").exit_code == 2  # not a store: --out
+    bad = _run(store_path, "--stage", "raw", "--sensor", "32beam", "--name", "x", "--out", tmp_path / "t2")
+    assert bad.exit_code == 2 and "--name" in bad.output

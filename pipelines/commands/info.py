@@ -64,6 +64,16 @@ def register(app: typer.Typer) -> None:
             console.print(rt)
         else:
             console.print("runs: none")
+        sets = st.resampled_names()
+        if sets:
+            rs = Table(title="resampled (lidpm-data resample STORE --stage ...)")
+            for col in ("set", "sensor", "source", "scans"):
+                rs.add_column(col, justify="right" if col == "scans" else "left")
+            for name in sets:
+                c = st.resampled_config(name)
+                rs.add_row(name, str(c.get("sensor", {}).get("name", "?")), str(c.get("source_stage", "?")),
+                           str(len(st.resampled_keys(name))))
+            console.print(rs)
         if show_config:
             import yaml
 

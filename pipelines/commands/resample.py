@@ -33,7 +33,10 @@ def register(app: typer.Typer) -> None:
                                                "(with --stage)."),
         sensor: str = typer.Option(..., "--sensor", help="Target sensor: a name or alias from `lidpm-data sensors` "
                                                          "or a .yaml/.json sensor file."),
-        out: Path = typer.Option(..., "--out", "-o", help="Output root; scans go to OUT/sequences/SS/velodyne."),
+        out: Path = typer.Option(None, "--out", "-o", help="Output root; scans go to OUT/sequences/SS/velodyne. "
+                                 "Without it, a build store input is resampled into the store (resampled/NAME)."),
+        name: str = typer.Option(None, "--name", help="[Optional] store output: the set's name "
+                                 "(default SENSOR_STAGE, e.g. hdl32e_run-lidpm)."),
         method: str = typer.Option("zbuffer", "--method", help="zbuffer (range-image splatting, fast) or raycast "
                                                                "(mesh the points, cast the rays)."),
         surfel_radius: float = typer.Option(0.05, "--surfel-radius", min=0.0,
@@ -57,7 +60,8 @@ def register(app: typer.Typer) -> None:
         max_hit_distance: float = typer.Option(0.3, "--max-hit-distance", min=0.01, rich_help_panel="Raycast options",
                                                help="Drop hits further than this (+1 cm per metre of range) from "
                                                     "every input point (m)."),
-        overwrite: bool = typer.Option(False, "--overwrite", help="Replace existing OUT/sequences/SS folders."),
+        overwrite: bool = typer.Option(False, "--overwrite", help="Replace existing OUT/sequences/SS folders (or "
+                                       "the store's set of that name)."),
     ) -> None:
         """Re-simulate point clouds as another lidar would see them and write a SemanticKITTI tree
         (velodyne/*.bin with x, y, z, intensity; labels/*.label when the input has labels; poses when it has
@@ -70,6 +74,7 @@ def register(app: typer.Typer) -> None:
           $ lidpm-data resample completed/ --sensor vlp16 --method raycast --out vlp16
           $ lidpm-data resample store.zarr --stage run:lidpm --sensor 32beam --out completed32
           $ lidpm-data resample store.zarr --stage gt --sequences 08 --sensor 16beam --out gt16
+          $ lidpm-data resample store.zarr --stage run:lidpm --sensor 32beam        # into store.zarr/resampled/
           $ lidpm-data resample scan.bin --sensor my_lidar.yaml --mount-offset 0,0,0.3 --ray-drop 0.1 --out o
         """
         from pydantic import ValidationError
@@ -79,7 +84,13 @@ def register(app: typer.Typer) -> None:
         from lidpm_data.errors import DataError
         from lidpm_data.resample import ResampleConfig
         from lidpm_data.sensors import get_sensor
-        from pipelines.resampling import plan_inputs, resample_to_kitti
+        from pipelines.resampling import (
+            default_store_name,
+            is_store,
+            plan_inputs,
+            resample_to_kitti,
+            resample_to_store,
+        )
 
         target = get_sensor(sensor)
         try:
@@ -91,6 +102,12 @@ def register(app: typer.Typer) -> None:
             where = "--" + str(err["loc"][0]).replace("_", "-") if err.get("loc") else "options"
             raise DataError(None, f"{where}: {err['msg']}") from None
         plans = plan_inputs(input, parse_sequences(sequences), stage)
+        into_store = out is None
+        if into_store and not is_store(input):
+            raise DataError(input, "--out is needed (only a build store input can be resampled into itself)")
+        if name is not None and not into_store:
+            raise DataError(None, "--name names a set inside the store input; drop --out to write there")
+        set_name = (name or default_store_name(target, stage)) if into_store else None
         total = sum(len(p.scans) for p in plans)
         with Progress(TextColumn("sequence {task.fields[seq]}"), BarColumn(), MofNCompleteColumn(),
                       TextColumn("scans"), TimeRemainingColumn(), console=console, transient=True) as bar:
@@ -99,8 +116,13 @@ def register(app: typer.Typer) -> None:
             def step(seq: str, done: int, _total: int) -> None:
                 bar.update(task, completed=done, seq=seq)
 
-            summary = resample_to_kitti(input, plans, out, target, cfg, progress=step, overwrite=overwrite)
-        table = Table(title=f"{out} ({target.name}, {cfg.method})")
+            if into_store:
+                summary = resample_to_store(input, plans, set_name, target, cfg, stage, progress=step,
+                                            overwrite=overwrite)
+            else:
+                summary = resample_to_kitti(input, plans, out, target, cfg, progress=step, overwrite=overwrite)
+        where = f"{input}:resampled/{set_name}" if into_store else str(out)
+        table = Table(title=f"{where} ({target.name}, {cfg.method})")
         for col in ("sequence", "scans", "points", "points/scan", "rings hit", "labels"):
             table.add_column(col)
         for seq, info in summary.sequences.items():
