@@ -65,9 +65,15 @@ def to_lidar(points: np.ndarray, pose: np.ndarray) -> np.ndarray:
 
 
 def ranges(points: np.ndarray) -> np.ndarray:
-    """Euclidean norm of x, y, z (float64)."""
-    p = np.asarray(points, dtype=np.float64)[:, :3]
-    return np.sqrt(np.einsum("ij,ij->i", p, p))
+    """Euclidean norm of x, y, z (float64; ``(x*x + y*y) + z*z``, column by column: no float64 copy of the
+    whole (N, 4) scan)."""
+    p = np.asarray(points)
+    s = np.zeros(len(p), dtype=np.float64)
+    for k in range(3):
+        c = p[:, k].astype(np.float64)
+        c *= c
+        s += c
+    return np.sqrt(s, out=s)
 
 
 def range_mask(points: np.ndarray, min_range: float | None = None, max_range: float | None = None) -> np.ndarray:

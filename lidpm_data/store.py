@@ -46,6 +46,7 @@ from __future__ import annotations
 import hashlib
 import json
 import shutil
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -392,14 +393,46 @@ class Store:
         return CellIndex(float(self.map_record(seq)["cell"]), np.asarray(g["cell_keys"][:]),
                          np.asarray(g["cell_offsets"][:]))
 
+    def map_chunk(self, seq: str, k: int) -> np.ndarray:
+        """Rows ``k * MAP_CHUNK`` to ``(k + 1) * MAP_CHUNK`` of the map's points: one stored chunk, decoded
+        straight from its file when it has the layout the build writes (else read through zarr)."""
+        import numcodecs
+
+        seq = self._seq(seq)
+        d = self.path / "sequences" / seq / "map" / "points"
+        meta = self._json(d / "zarr.json")
+        n = int(meta["shape"][0])
+        lo, hi = k * MAP_CHUNK, min((k + 1) * MAP_CHUNK, n)
+        codecs = meta.get("codecs", [])
+        direct = (meta.get("chunk_grid", {}).get("configuration", {}).get("chunk_shape") == [MAP_CHUNK, 3]
+                  and meta.get("data_type") == "float32" and len(codecs) == 2 and codecs[1].get("name") == "blosc"
+                  and codecs[0] == {"name": "bytes", "configuration": {"endian": "little"}}
+                  and meta.get("chunk_key_encoding") == {"name": "default", "configuration": {"separator": "/"}}
+                  and (d / "c" / str(k) / "0").is_file())
+        if not direct or not 0 <= lo < hi:
+            return np.asarray(self._root[f"sequences/{seq}/map/points"][lo:hi], np.float32)
+        full = np.empty((MAP_CHUNK, 3), np.float32)  # zarr stores the edge chunk at full size
+        numcodecs.Blosc().decode((d / "c" / str(k) / "0").read_bytes(), out=full)
+        return full[: hi - lo]
+
     def map_rows(self, seq: str, ranges: list[tuple[int, int]], gap: int = 1 << 15,
-                 ) -> tuple[np.ndarray, np.ndarray]:
+                 chunk: Callable[[int], np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Map points and their row numbers for row ranges ``[start, stop)``, reading only the spans they
-        cover (ranges closer than ``gap`` rows are read in one go)."""
-        arr = self._root[f"sequences/{seq}/map/points"]
+        cover (ranges closer than ``gap`` rows are read in one go). ``chunk(k)``: a (caching) reader of
+        :meth:`map_chunk`, for a process that crops many scans of one map."""
         ranges = sorted((int(s), int(e)) for s, e in ranges if e > s)
         if not ranges:
             return np.zeros((0, 3), np.float32), np.zeros(0, np.int64)
+        rows = np.concatenate([np.arange(s, e, dtype=np.int64) for s, e in ranges])
+        if chunk is not None:
+            parts = []
+            for s, e in ranges:
+                for k in range(s // MAP_CHUNK, (e - 1) // MAP_CHUNK + 1):
+                    block = chunk(k)
+                    a, b = max(s, k * MAP_CHUNK) - k * MAP_CHUNK, min(e, (k + 1) * MAP_CHUNK) - k * MAP_CHUNK
+                    parts.append(block[a:b])
+            return np.concatenate(parts), rows
+        arr = self._root[f"sequences/{seq}/map/points"]
         spans: list[list] = [[ranges[0][0], ranges[0][1], [ranges[0]]]]
         for s, e in ranges[1:]:
             if s - spans[-1][1] <= gap:
@@ -411,7 +444,6 @@ class Store:
         for lo, hi, members in spans:
             block = np.asarray(arr[lo:hi], np.float32)
             parts.extend(block[s - lo:e - lo] for s, e in members)
-        rows = np.concatenate([np.arange(s, e, dtype=np.int64) for s, e in ranges])
         return np.concatenate(parts), rows
 
     # ------------------------------------------------------------------ runs (completions)

@@ -268,6 +268,17 @@ def _map_index(store_path: str, seq: str, map_digest: str):
     return Store(store_path, "r").map_index(seq)
 
 
+@functools.lru_cache(maxsize=12)
+def _map_chunk(store_path: str, seq: str, map_digest: str, k: int) -> np.ndarray:
+    """One decoded chunk of the map's points (3 MB), kept per process: neighbouring scans of a worker read
+    nearly the same chunks. Keyed by the map's digest, so a rebuilt map is never served stale."""
+    from lidpm_data.store import Store
+
+    block = Store(store_path, "r").map_chunk(seq, k)
+    block.flags.writeable = False
+    return block
+
+
 def _crop_into(st, seq: str, i: int, c: BuildConfig) -> tuple[dict, np.ndarray | None, np.ndarray | None]:
     """Crop scan ``i`` and write its crop stage: (task result, cropped input, ground-truth crop)."""
     from lidpm_data.store import digest_arrays
@@ -278,9 +289,13 @@ def _crop_into(st, seq: str, i: int, c: BuildConfig) -> tuple[dict, np.ndarray |
     pose = st.pose(seq, i)
     map_digest = st.map_record(seq).get("digest")
     index = _map_index(str(st.path), seq, map_digest)
+
+    def chunk(k: int) -> np.ndarray:
+        return _map_chunk(str(st.path), seq, map_digest, k)
+
     try:
         input_idx, gt_rows, gt = crop_scan(pts, labels, pose, c,
-                                           lambda ctr, r: st.map_rows(seq, index.ranges_near(ctr, r)))
+                                           lambda ctr, r: st.map_rows(seq, index.ranges_near(ctr, r), chunk=chunk))
         if len(gt_rows) == 0:
             raise DataError(None, "empty ground-truth crop (no map point near the scan)")
     except DataError as exc:

@@ -251,3 +251,27 @@ def test_store_from_before_fps_method_stays_done(tmp_path, built):
     res = build(built[0], store)
     assert res.nothing_to_do
     assert open_store(store).config["fps_method"] == "exact"
+
+
+def test_map_chunks_and_cached_reads_equal_zarr(tmp_path, monkeypatch):
+    """The direct chunk reader (what crops use, with a per-process cache) gives exactly zarr's rows, on a
+    map of many chunks, for ranges that cross chunk edges."""
+    import lidpm_data.store as S
+
+    monkeypatch.setattr(S, "MAP_CHUNK", 1000)
+    root = tiny_world(tmp_path / "w", n_scans=3)
+    build(root, tmp_path / "s.zarr", config=BuildConfig(**SMALL), until="map")
+    st = open_store(tmp_path / "s.zarr")
+    pts, _ = st.read_map("00")
+    assert len(pts) > 3000  # several chunks, the last one partial
+    chunks = [st.map_chunk("00", k) for k in range((len(pts) + 999) // 1000)]
+    np.testing.assert_array_equal(np.concatenate(chunks), pts)
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        cuts = np.sort(rng.choice(len(pts), 6, replace=False))
+        ranges = [(int(cuts[0]), int(cuts[1])), (int(cuts[2]), int(cuts[3])), (int(cuts[4]), int(cuts[5]))]
+        a, ra = st.map_rows("00", ranges)
+        b, rb = st.map_rows("00", ranges, chunk=lambda k: st.map_chunk("00", k))
+        np.testing.assert_array_equal(a, b)
+        np.testing.assert_array_equal(ra, rb)
+        np.testing.assert_array_equal(a, pts[ra])
