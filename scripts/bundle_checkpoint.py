@@ -24,6 +24,9 @@ def main() -> None:
     args = ap.parse_args()
     ckpt = load_checkpoint(args.src)
     out = {k: ckpt[k] for k in KEEP if k in ckpt}
+    # a fine-tuned run names the checkpoint it started from by a path of the training machine: the note
+    # carries the history instead
+    out["config"] = {**out["config"], "init_from": None}
     out["provenance"] = args.note
     path = save_checkpoint(args.dst, out)
     print(f"{path}: step {out['step']}, {path.stat().st_size / 1e6:.1f} MB")
