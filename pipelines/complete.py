@@ -126,11 +126,11 @@ def load_model(checkpoint: str, device: str):
 
 
 def model_point_budget(checkpoint: str) -> int:
-    """The condition size the checkpoint was trained with."""
-    _, train_cfg = load_model(checkpoint, "cpu")
+    """The condition size the checkpoint was trained with (read from its config; no network is built)."""
+    from lidpm_model.checkpoint import load_checkpoint
     from lidpm_model.training import TrainConfig
 
-    return int(TrainConfig(**train_cfg).resolved().n_cond)
+    return int(TrainConfig(**dict(load_checkpoint(checkpoint)["config"])).resolved().n_cond)
 
 
 def complete_batch(scans: list[ScanInput], cfg: CompleteConfig, record_steps: int = 0,
