@@ -1,9 +1,10 @@
 """Benchmark of ``lidpm-data build`` on a synthetic sequence of full-density HDL-64E scans.
 
-Per stage (raw, map, then crop + sample as a build runs them: one task per scan; or crop and sample apart):
-wall time, scans/s, CPU time and peak RSS, each stage in its own process so its peak RSS is its own. In the same run, the aggregation done LiDiff's way (append each scan,
-re-quantize the whole map after each, single process; reference.md §2.4) on the same scans, checked to
-give the same map, and printed as a ratio. Also the aggregation's peak RSS for growing prefixes of the
+Per stage (raw, map, then crop + sample as a build runs them: one task per scan; or crop and sample
+apart): wall time, scans/s, CPU time and peak RSS, each stage in its own process so its peak RSS is its
+own. In the same run, the aggregation done LiDiff's way (append each scan, re-quantize the whole map after
+each, single process; reference.md §2.4) on the same scans, checked to give the same map, and printed as a
+ratio. Also the aggregation's peak RSS for growing prefixes of the
 sequence, against the size of the map, to show memory grows with the map and not with the scans.
 
     .venv/bin/python benchmarks/bench_build.py                  # 200 scans, --scheduler auto, 2 workers
