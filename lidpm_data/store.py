@@ -77,15 +77,44 @@ def digest_json(obj: Any) -> str:
     return hashlib.blake2b(json.dumps(obj, sort_keys=True).encode(), digest_size=10).hexdigest()
 
 
+_SHUFFLE = {"float": "shuffle", "int": "bitshuffle"}  # byte shuffle for floats, bit shuffle for indices
+
+
 def _codec(kind: str):
     from zarr.codecs import BloscCodec
 
-    shuffle = "bitshuffle" if kind == "int" else "shuffle"
-    return BloscCodec(cname="lz4", clevel=5, shuffle=shuffle)
+    return BloscCodec(cname="lz4", clevel=5, shuffle=_SHUFFLE[kind])
 
 
-_BLOSC_SHUFFLE = {"float": 1, "int": 2}  # numcodecs.Blosc.SHUFFLE / BITSHUFFLE, as _codec
+def _blosc(kind: str):
+    """numcodecs' Blosc with :func:`_codec`'s settings: the same bytes zarr's codec writes."""
+    import numcodecs
+
+    shuffle = {"shuffle": numcodecs.Blosc.SHUFFLE, "bitshuffle": numcodecs.Blosc.BITSHUFFLE}[_SHUFFLE[kind]]
+    return numcodecs.Blosc(cname="lz4", clevel=5, shuffle=shuffle)
+
+
 _TEMPLATES: dict[tuple, dict] = {}
+_DEFAULT_KEYS = {"name": "default", "configuration": {"separator": "/"}}
+_LITTLE_ENDIAN = {"name": "bytes", "configuration": {"endian": "little"}}
+
+
+def _direct_layout(meta: dict, chunk_shape: list[int]) -> bool:
+    """Whether array metadata ``meta`` is the layout this module decodes straight from its chunk files:
+    regular chunks of ``chunk_shape``, default ``c/i/j`` keys, little-endian bytes then Blosc."""
+    codecs = meta.get("codecs", [])
+    return (meta.get("node_type") == "array"
+            and meta.get("chunk_grid", {}).get("configuration", {}).get("chunk_shape") == chunk_shape
+            and meta.get("chunk_key_encoding") == _DEFAULT_KEYS
+            and len(codecs) == 2 and codecs[0] == _LITTLE_ENDIAN and codecs[1].get("name") == "blosc")
+
+
+def _remove_group(d: Path) -> None:
+    """Delete a group folder, its ``zarr.json`` (record) first: a kill midway leaves it absent, never a record
+    over partial arrays."""
+    (d / "zarr.json").unlink(missing_ok=True)
+    if d.exists():
+        shutil.rmtree(d)
 
 
 def _array_metadata(kind: str, dtype: np.dtype, shape: tuple, chunks: tuple) -> dict:
@@ -320,14 +349,7 @@ class Store:
             return None
         meta = self._json(d / "zarr.json")
         shape = tuple(int(n) for n in meta.get("shape", ()))
-        codecs = meta.get("codecs", [])
-        simple = (meta.get("node_type") == "array" and len(shape) >= 1
-                  and meta.get("chunk_grid", {}).get("configuration", {}).get("chunk_shape")
-                  == [max(1, shape[0]), *shape[1:]]
-                  and meta.get("chunk_key_encoding") == {"name": "default", "configuration": {"separator": "/"}}
-                  and len(codecs) == 2 and codecs[0] == {"name": "bytes", "configuration": {"endian": "little"}}
-                  and codecs[1].get("name") == "blosc")
-        if not simple:
+        if not shape or not _direct_layout(meta, [max(1, shape[0]), *shape[1:]]):
             return np.asarray(self._root[f"{rel}/{name}"][:])
         import numcodecs
 
@@ -403,11 +425,7 @@ class Store:
         meta = self._json(d / "zarr.json")
         n = int(meta["shape"][0])
         lo, hi = k * MAP_CHUNK, min((k + 1) * MAP_CHUNK, n)
-        codecs = meta.get("codecs", [])
-        direct = (meta.get("chunk_grid", {}).get("configuration", {}).get("chunk_shape") == [MAP_CHUNK, 3]
-                  and meta.get("data_type") == "float32" and len(codecs) == 2 and codecs[1].get("name") == "blosc"
-                  and codecs[0] == {"name": "bytes", "configuration": {"endian": "little"}}
-                  and meta.get("chunk_key_encoding") == {"name": "default", "configuration": {"separator": "/"}}
+        direct = (_direct_layout(meta, [MAP_CHUNK, 3]) and meta.get("data_type") == "float32"
                   and (d / "c" / str(k) / "0").is_file())
         if not direct or not 0 <= lo < hi:
             return np.asarray(self._root[f"sequences/{seq}/map/points"][lo:hi], np.float32)
@@ -447,9 +465,18 @@ class Store:
         return np.concatenate(parts), rows
 
     # ------------------------------------------------------------------ runs (completions)
-    def run_names(self) -> list[str]:
-        d = self.path / "runs"
+    @staticmethod
+    def _child_groups(d: Path) -> list[str]:
         return sorted(p.name for p in d.iterdir() if (p / "zarr.json").is_file()) if d.is_dir() else []
+
+    def _done_scans(self, base: Path) -> list[tuple[str, int]]:
+        """(sequence, scan) of every ``base/SS/NNNNNN`` node whose attributes say done."""
+        return [(sd.name, int(ad.name)) for sd in sorted(p for p in base.iterdir() if p.is_dir())
+                for ad in sorted(p for p in sd.iterdir() if p.is_dir() and p.name.isdigit())
+                if self._json(ad / "zarr.json").get("attributes", {}).get("done")]
+
+    def run_names(self) -> list[str]:
+        return self._child_groups(self.path / "runs")
 
     def run_config(self, name: str) -> dict:
         if name not in self.run_names():
@@ -459,13 +486,7 @@ class Store:
     def run_keys(self, name: str) -> list[tuple[str, int]]:
         """(sequence, scan) of every completed scan of run ``name``."""
         self.run_config(name)
-        out = []
-        base = self.path / "runs" / name
-        for sd in sorted(p for p in base.iterdir() if p.is_dir()):
-            for ad in sorted(p for p in sd.iterdir() if p.is_dir() and p.name.isdigit()):
-                if self._json(ad / "zarr.json").get("attributes", {}).get("done"):
-                    out.append((sd.name, int(ad.name)))
-        return out
+        return self._done_scans(self.path / "runs" / name)
 
     def read_run(self, name: str, seq: str, i: int) -> np.ndarray:
         seq, i = self._check_scan(seq, i)
@@ -505,8 +526,7 @@ class Store:
 
     # ------------------------------------------------------------------ resampled scans (new sensors)
     def resampled_names(self) -> list[str]:
-        d = self.path / "resampled"
-        return sorted(p.name for p in d.iterdir() if (p / "zarr.json").is_file()) if d.is_dir() else []
+        return self._child_groups(self.path / "resampled")
 
     def resampled_config(self, name: str) -> dict:
         if name not in self.resampled_names():
@@ -517,10 +537,7 @@ class Store:
     def resampled_keys(self, name: str) -> list[tuple[str, int]]:
         """(sequence, scan) of every finished scan of resampled set ``name``."""
         self.resampled_config(name)
-        base = self.path / "resampled" / name
-        return [(sd.name, int(ad.name)) for sd in sorted(p for p in base.iterdir() if p.is_dir())
-                for ad in sorted(p for p in sd.iterdir() if p.is_dir() and p.name.isdigit())
-                if self._json(ad / "zarr.json").get("attributes", {}).get("done")]
+        return self._done_scans(self.path / "resampled" / name)
 
     def read_resampled(self, name: str, seq: str, i: int) -> dict[str, np.ndarray]:
         """``{"points": (N, 4) f32 x, y, z, intensity (new sensor frame), "ring": (N,) u8, "labels": (N,) u32}``
@@ -541,14 +558,12 @@ class Store:
         if name in self.resampled_names() or (self.path / "resampled" / name).exists():
             if not overwrite:
                 raise DataError(self.path, f"resampled set {name!r} exists; pass --overwrite to replace it")
-            (self.path / "resampled" / name / "zarr.json").unlink(missing_ok=True)  # invisible first
-            shutil.rmtree(self.path / "resampled" / name)
+            _remove_group(self.path / "resampled" / name)
         zarr.create_group(self._zstore, path=f"resampled/{name}", attributes={"config": config})
 
     def remove_resampled(self, name: str) -> None:
         self._require_writable()
-        (self.path / "resampled" / name / "zarr.json").unlink(missing_ok=True)
-        shutil.rmtree(self.path / "resampled" / name, ignore_errors=True)
+        _remove_group(self.path / "resampled" / name)
 
     def write_resampled(self, name: str, seq: str, i: int, points: np.ndarray, ring: np.ndarray,
                         labels: np.ndarray | None, attrs: dict | None = None) -> None:
@@ -622,12 +637,8 @@ class Store:
 
     def _write_group(self, rel: str, arrays: dict[str, tuple[np.ndarray, str]], record: dict) -> None:
         """The writer of :meth:`write_stage` for any group ``rel`` whose parent group exists."""
-        import numcodecs
-
         d = self.path / rel
-        if d.exists():
-            (d / "zarr.json").unlink(missing_ok=True)
-            shutil.rmtree(d)
+        _remove_group(d)
         for name, (data, kind) in arrays.items():
             data = np.ascontiguousarray(data)
             chunks = (max(1, data.shape[0]),) + data.shape[1:]
@@ -637,8 +648,7 @@ class Store:
             if data.size:
                 chunk = d / name / "c" / "/".join(["0"] * data.ndim)
                 chunk.parent.mkdir(parents=True)
-                blosc = numcodecs.Blosc(cname="lz4", clevel=5, shuffle=_BLOSC_SHUFFLE[kind])
-                chunk.write_bytes(blosc.encode(data.astype(data.dtype.newbyteorder("<"), copy=False)))
+                chunk.write_bytes(_blosc(kind).encode(data.astype(data.dtype.newbyteorder("<"), copy=False)))
         d.mkdir(parents=True, exist_ok=True)
         group = {"attributes": {**record, "done": True}, "zarr_format": 3, "node_type": "group"}
         _write_bytes(d / "zarr.json", json.dumps(group, indent=2).encode())
@@ -673,11 +683,7 @@ class Store:
             idx = range(self.n_scans(seq)) if scans is None else scans
             targets = [self.path / self._scan_rel(seq, i, stage) for i in idx]
         for t in targets:
-            meta = t / "zarr.json"
-            if meta.exists():
-                meta.unlink()
-            if t.exists():
-                shutil.rmtree(t)
+            _remove_group(t)
 
     def write_map(self, seq: str, points: np.ndarray, labels: np.ndarray, cell_keys: np.ndarray,
                   cell_offsets: np.ndarray, record: dict) -> None:
