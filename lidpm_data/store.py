@@ -307,6 +307,14 @@ class Store:
 
     _UPSTREAM = {"raw": (), "crop": ("raw", "map"), "sample": ("crop",)}
 
+    def scan_status(self, seq: str, i: int, stage: str, map_current: bool = False) -> str:
+        """:meth:`status` of one scan. ``map_current``: the caller knows the map is built and current (a
+        crop task that has just read it), which saves checking every raw record of the sequence."""
+        seq, i = self._check_scan(seq, i)
+        cfg = self.build_config
+        map_state = "done" if map_current or stage == "raw" else self._map_status(seq, cfg)
+        return self._scan_status(seq, i, stage, cfg, map_state, self.map_record(seq).get("digest"))
+
     def _scan_status(self, seq, i, stage, cfg, map_state, map_digest) -> str:
         if self.bad(seq, i):
             return "bad"

@@ -352,10 +352,8 @@ def task_crop_sample(store_path: str, seq: str, i: int, cfg: dict) -> dict:
     crop, scan_in, gt = _crop_into(st, seq, i, c)
     if crop["status"] != "done":
         return {"crop": crop, "sample": None}
-    old = st.scan_record(seq, i, "sample")
-    if old.get("done") and old.get("params") == c.stage_digest("sample") and \
-            old.get("inputs", {}).get("crop") == st.scan_record(seq, i, "crop").get("digest"):
-        return {"crop": crop, "sample": {"status": "current", "seq": seq, "i": i}}  # the same crop came out
+    if st.scan_status(seq, i, "sample", map_current=True) == "done":  # the same crop came out
+        return {"crop": crop, "sample": {"status": "current", "seq": seq, "i": i}}
     return {"crop": crop, "sample": _sample_into(st, seq, i, c, scan_in, gt)}
 
 
