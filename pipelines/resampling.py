@@ -225,6 +225,37 @@ def _resample_scan(plan: SequencePlan, i: int, ref: ScanRef, sensor: Sensor, con
     return res, lab
 
 
+def _resampled(plans: list[SequencePlan], sensor: Sensor, config: ResampleConfig, summary: ResampleSummary,
+               progress: Progress | None):
+    """Per sequence plan, ``(plan, scans)`` where ``scans`` yields ``(ref, result, source labels or None)``.
+    Each sequence is tallied into ``summary`` (points, per-ring counts, labels) once its scans are consumed;
+    its scans must all have labels or none; ``progress`` hears of every finished scan."""
+    total = sum(len(p.scans) for p in plans)
+    done = 0
+
+    def scans(plan: SequencePlan):
+        nonlocal done
+        rings = np.zeros(sensor.n_beams, np.int64)
+        n_points = 0
+        labelled: set[bool] = set()
+        for i, ref in enumerate(plan.scans):
+            res, lab = _resample_scan(plan, i, ref, sensor, config)
+            labelled.add(lab is not None)
+            if len(labelled) > 1:
+                raise DataError(ref.source, "some scans of this input have labels and others not")
+            yield ref, res, lab
+            rings += np.bincount(res.ring, minlength=sensor.n_beams)
+            n_points += len(res)
+            done += 1
+            if progress is not None:
+                progress(plan.sequence, done, total)
+        summary.sequences[plan.sequence] = {"scans": len(plan.scans), "points": n_points,
+                                            "rings": rings.tolist(), "labels": labelled == {True}}
+
+    for plan in plans:
+        yield plan, scans(plan)
+
+
 def default_store_name(sensor: Sensor, stage: str) -> str:
     """``hdl32e_run-lidpm``, ``vlp16_gt``: the resampled set's name when none is given."""
     return f"{sensor.name}_{stage.replace(':', '-')}"
@@ -250,33 +281,17 @@ def resample_to_store(
             "config": config.model_dump(), "sensor": sensor.model_dump(),
             "frame": "points in the new sensor frame: source frame shifted by -origin, axes parallel"}
     store.create_resampled(name, meta, overwrite=overwrite)
-    total = sum(len(p.scans) for p in plans)
     summary = ResampleSummary()
     t0 = time.perf_counter()
-    done = 0
     ok = False
     try:
-        for plan in plans:
-            rings = np.zeros(sensor.n_beams, np.int64)
-            n_points = 0
-            labelled = set()
-            for i, ref in enumerate(plan.scans):
-                res, lab = _resample_scan(plan, i, ref, sensor, config)
-                labelled.add(lab is not None)
-                if len(labelled) > 1:
-                    raise DataError(ref.source, "some scans of this input have labels and others not")
+        for plan, scans in _resampled(plans, sensor, config, summary, progress):
+            for ref, res, lab in scans:
                 if ref.index is None:
                     raise DataError(ref.source, "resampling into a store needs a build store as the input")
                 store.write_resampled(name, plan.sequence, ref.index, res.as_kitti(), res.ring,
                                       res.label if lab is not None else None,
                                       {"origin": [float(v) for v in res.origin], "points": len(res)})
-                rings += np.bincount(res.ring, minlength=sensor.n_beams)
-                n_points += len(res)
-                done += 1
-                if progress is not None:
-                    progress(plan.sequence, done, total)
-            summary.sequences[plan.sequence] = {"scans": len(plan.scans), "points": n_points,
-                                                "rings": rings.tolist(), "labels": labelled == {True}}
         ok = True
     finally:
         if not ok:
@@ -297,10 +312,8 @@ def resample_to_kitti(
     """Resample every scan of ``plans`` and write ``out/sequences/SS`` (see the module docstring)."""
     out = Path(out)
     _check_out(out, plans, Path(source), overwrite)
-    total = sum(len(p.scans) for p in plans)
     summary = ResampleSummary()
     t0 = time.perf_counter()
-    done = 0
     created = not out.exists()
     out.mkdir(parents=True, exist_ok=True)
     tmp_root = out / f".resample-tmp{os.getpid()}"
@@ -308,28 +321,16 @@ def resample_to_kitti(
         shutil.rmtree(tmp_root)
     ok = False
     try:
-        for plan in plans:
+        for plan, scans in _resampled(plans, sensor, config, summary, progress):
             folder = tmp_root / plan.sequence
-            rings = np.zeros(sensor.n_beams, np.int64)
-            n_points = 0
-            labelled: list[bool] = []
             sources = []
             origin = None
-            for i, ref in enumerate(plan.scans):
-                res, lab = _resample_scan(plan, i, ref, sensor, config)
+            for ref, res, lab in scans:
                 origin = res.origin
                 kitti.write_bin(folder / "velodyne" / f"{ref.scan_id}.bin", res.as_kitti())
-                labelled.append(lab is not None)
                 if lab is not None:
                     kitti.write_label(folder / "labels" / f"{ref.scan_id}.label", res.label)
-                if len(set(labelled)) > 1:
-                    raise DataError(ref.source, "some scans of this input have labels and others not")
-                rings += np.bincount(res.ring, minlength=sensor.n_beams)
-                n_points += len(res)
                 sources.append(f"{ref.scan_id}\t{ref.source}\n")
-                done += 1
-                if progress is not None:
-                    progress(plan.sequence, done, total)
             if plan.poses is not None:
                 shift = np.eye(4)
                 shift[:3, 3] = origin if origin is not None else config.mount_offset or sensor.mount_offset
@@ -347,8 +348,6 @@ def resample_to_kitti(
                     "frame": "points in the new sensor frame: source frame shifted by -origin, axes parallel"}
             folder.mkdir(parents=True, exist_ok=True)
             (folder / "resample.json").write_text(json.dumps(meta, indent=2))
-            summary.sequences[plan.sequence] = {"scans": len(plan.scans), "points": n_points,
-                                                "rings": rings.tolist(), "labels": bool(labelled and labelled[0])}
         for plan in plans:
             target = out / "sequences" / plan.sequence
             if target.exists():
