@@ -1,23 +1,30 @@
-"""Fidelity of the resimulation methods on the synthetic world, against the true new-sensor scan.
+"""Resimulation fidelity as a matrix: targets x sources x methods, against the exact new-sensor scan.
 
-The synthetic world is a known mesh, so ray-casting it with the target sensor (``cast_mesh``) gives the scan that
-sensor really would have recorded. Sources resimulated into that sensor, per evaluated scan:
+A synthetic world is a known mesh, so ray-casting it (static mesh + the moving objects where they are at that
+scan's time) with the target sensor at the target mount gives the scan that sensor really would have recorded.
+Targets (``--targets``, default all four):
 
-* ``map``: the aggregated static map (every simulated HDL-64E scan of the sequence in the world frame, moving
-  objects removed), cropped to 50 m around the scan pose: dense, like a ground-truth completion crop;
-* ``map-180k``: 180K random points of ``map`` (the size of a LiDPM completion);
-* ``raw``: the simulated HDL-64E scan itself (static points only);
-* ``completion`` (with ``--store STORE --run NAME``): a completion run of a store built from a synthetic world
-  (the world is the store's source; the evaluated scans are the run's).
+* ``64to32``: HDL-64E world -> HDL-32E, same mount;
+* ``32to64``: HDL-32E world -> HDL-64E (upsampling);
+* ``32up``: HDL-64E world -> HDL-32E mounted 0.5 m higher;
+* ``64fwd``: HDL-64E world -> HDL-64E mounted 1.5 m forward.
 
-Reported within 50 m: the Chamfer distance (``lidpm_data.metrics.chamfer_distance``: mean of both directed mean
-NN distances, metres), the two directed means, the point count against the true scan's and the per-ring point
-counts (median and worst |count / true - 1| over the rings with >= 50 true points and >= 50 source points in
-the ring's elevation band: no method can show what the source never saw, e.g. above the HDL-64E's +2 deg).
-Run::
+Sources per scan: ``raw`` (the whole scan, every point: what ``lidpm-data resample SCAN`` uses), ``completion``
+(the model's output as ``complete`` writes it), ``fused`` (the default source of ``complete --resample``:
+:func:`lidpm_data.fusion.fuse` of the scan and the completion, resimulated with the completed points as the
+z-buffer's secondary points), ``map`` (the oracle: the aggregated static map of the whole sequence cropped to
+50 m, i.e. a perfect dense ground-truth completion). Methods: ``zbuffer`` and ``raycast`` (ball pivoting).
+Completions come from ``pipelines.complete.run_completion`` on the world's scan files (the bundled model by
+default; ``--checkpoint``), cached in ``--work``.
 
-    .venv/bin/python benchmarks/fidelity_resample.py [--scans 40] [--sensor hdl32e] [--eval 10,20,30]
-    .venv/bin/python benchmarks/fidelity_resample.py --store demo_out/store.zarr --run demo
+Metrics within ``--range`` (48 m) of the new sensor: Chamfer distance (mean of both directed mean NN distances),
+coverage at 0.1 / 0.2 m (fraction of true points with a resimulated point that close), precision at 0.2 m
+(fraction of resimulated points with a true point that close), per-ring point-count error (mean over rings with
+>= 50 true points of |count / true - 1|), same-ray agreement (fraction of true (beam, azimuth) cells that the
+resimulation also returned with |range error| < 0.2 m). Run::
+
+    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/fidelity_resample.py            # the whole matrix
+    .venv/bin/python benchmarks/fidelity_resample.py --targets 64to32 --scans 4,8 --methods zbuffer
 """
 
 from __future__ import annotations
@@ -25,7 +32,6 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -34,135 +40,161 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from lidpm_data import kitti  # noqa: E402
+from lidpm_data.fusion import FusionConfig, fuse  # noqa: E402
 from lidpm_data.metrics import nn_distances  # noqa: E402
-from lidpm_data.resample import cast_mesh, raycast, zbuffer  # noqa: E402
+from lidpm_data.resample import ResampleConfig, cast_mesh, resample  # noqa: E402
 from lidpm_data.sensors import get_sensor  # noqa: E402
 from lidpm_data.synth import SynthConfig, generate_world, load_truth  # noqa: E402
 
-RANGE = 50.0
 MOVING = 252  # raw semantic ids >= 252 are moving objects
+TARGETS = {  # name: (world sensor, target sensor, mount offset in the source frame)
+    "64to32": ("hdl64e", "hdl32e", (0.0, 0.0, 0.0)),
+    "32to64": ("hdl32e", "hdl64e", (0.0, 0.0, 0.0)),
+    "32up": ("hdl64e", "hdl32e", (0.0, 0.0, 0.5)),
+    "64fwd": ("hdl64e", "hdl64e", (1.5, 0.0, 0.0)),
+}
+METRICS = ("cd", "cov_0.1", "cov_0.2", "prec_0.2", "ring_err", "same_ray")
 
 
-def _methods():
-    return {
-        "zbuffer": lambda x, s: zbuffer(x, s),
-        "zbuffer r=0": lambda x, s: zbuffer(x, s, surfel_radius=0.0),
-        "raycast bpa": lambda x, s: raycast(x, s, mesh="ball_pivoting"),
-        "raycast poisson": lambda x, s: raycast(x, s, mesh="poisson"),
-    }
+def score(res, true, max_range: float) -> dict:
+    """The metrics of one resimulated scan ``res`` against the true scan ``true`` (both ResampleResults of
+    the same sensor at the same origin)."""
+    t = true.range < max_range
+    p = res.range < max_range
+    d_pt = nn_distances(res.xyz[p], true.xyz[t]) if p.any() else np.full(1, np.inf)
+    d_tp = nn_distances(true.xyz[t], res.xyz[p]) if p.any() else np.full(int(t.sum()), np.inf)
+    n = true.sensor.n_beams
+    tc = np.bincount(true.ring[t], minlength=n)
+    pc = np.bincount(res.ring[p], minlength=n)
+    ok = tc >= 50
+    w = true.sensor.n_azimuth
+    true_cells = true.row[t].astype(np.int64) * w + true.col[t]
+    img = np.full(n * w, np.nan)
+    img[res.row[p].astype(np.int64) * w + res.col[p]] = res.range[p]
+    agree = np.abs(img[true_cells] - true.range[t]) < 0.2
+    return {"cd": float((d_pt.mean() + d_tp.mean()) / 2), "cov_0.1": float((d_tp < 0.1).mean()),
+            "cov_0.2": float((d_tp < 0.2).mean()), "prec_0.2": float((d_pt < 0.2).mean()),
+            "ring_err": float(np.abs(pc[ok] / tc[ok] - 1.0).mean()), "same_ray": float(agree.mean()),
+            "points": int(p.sum()), "true_points": int(t.sum())}
 
 
-def _covered_rings(src: np.ndarray, sensor) -> np.ndarray:
-    """Rings of ``sensor`` whose elevation band (half a gap either side) holds >= 50 source points."""
-    src = np.asarray(src, np.float64)
-    e = np.arctan2(src[:, 2], np.hypot(src[:, 0], src[:, 1]))
-    rows = sensor.nearest_row(e)
-    counts = np.bincount(sensor.ring_of_row(rows[rows >= 0]), minlength=sensor.n_beams)
-    return counts >= 50
+def world(work: Path, sensor: str, n_scans: int, seed: int) -> Path:
+    root = work / f"world_{sensor}_s{seed}_n{n_scans}"
+    if not (root / "sequences" / "00" / "synth" / "config.json").is_file():
+        generate_world(root, SynthConfig(sequences=["00"], n_scans=n_scans, seed=seed, sensor=sensor))
+    return root
 
 
-def _score(res, true, covered: np.ndarray) -> dict:
-    t = true.range < RANGE
-    p = res.range < RANGE
-    d_pt = nn_distances(res.xyz[p], true.xyz[t])
-    d_tp = nn_distances(true.xyz[t], res.xyz[p])
-    tc = np.bincount(true.ring[t], minlength=true.sensor.n_beams)
-    pc = np.bincount(res.ring[p], minlength=true.sensor.n_beams)
-    ok = (tc >= 50) & covered
-    rel = np.abs(pc[ok] / tc[ok] - 1.0)
-    return {"cd": float((d_pt.mean() + d_tp.mean()) / 2), "pred_to_true": float(d_pt.mean()),
-            "true_to_pred": float(d_tp.mean()), "points": int(p.sum()), "true_points": int(t.sum()),
-            "ring_rel_err_median": float(np.median(rel)), "ring_rel_err_max": float(rel.max()),
-            "rings_pred": pc.tolist(), "rings_true": tc.tolist()}
+def completions(root: Path, work: Path, scans: list[int], args) -> dict[int, np.ndarray]:
+    """{scan: completion} of the world's scan files, computed once per (world, checkpoint, refine, scans)."""
+    from pipelines.complete import CompleteConfig, default_checkpoint, run_completion
+
+    ckpt = args.checkpoint or default_checkpoint()
+    tag = f"{Path(ckpt).stem}_{args.tag}" if args.tag else Path(ckpt).stem
+    out = work / f"complete_{root.name}_{tag}"
+    names = {i: out / "ply" / f"{i:06d}.ply" for i in scans}
+    todo = [i for i, p in names.items() if not p.is_file()]
+    if todo:
+        velodyne = root / "sequences" / "00" / "velodyne"
+        files = sorted(velodyne.iterdir())
+        cfg = CompleteConfig(checkpoint=ckpt, seed=0, **json.loads(args.complete_options))
+        t0 = time.perf_counter()
+        run_completion(velodyne, cfg, out=out, scans={files.index(velodyne / f"{i:06d}.bin") for i in todo})
+        print(f"completed {len(todo)} scans of {root.name} in {time.perf_counter() - t0:.0f} s", flush=True)
+    from lidpm_data.pointio import read_cloud
+
+    return {i: read_cloud(p).xyz for i, p in names.items()}
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--scans", type=int, default=40, help="scans of the synthetic sequence (the map's density)")
-    ap.add_argument("--sensor", default="hdl32e", help="target sensor")
-    ap.add_argument("--eval", default="10,20,30", help="scan indices to evaluate")
-    ap.add_argument("--world", type=Path, default=None, help="reuse (or create) the synthetic world here")
-    ap.add_argument("--json", type=Path, default=None, help="write all numbers to this file")
-    ap.add_argument("--store", type=Path, default=None, help="a store built from a synthetic world (sequence 00)")
-    ap.add_argument("--run", default=None, help="with --store: the completion run to score as a source")
+    ap.add_argument("--targets", default=",".join(TARGETS), help=f"comma list of {', '.join(TARGETS)}")
+    ap.add_argument("--methods", default="zbuffer,raycast", help="zbuffer, raycast")
+    ap.add_argument("--sources", default="raw,completion,fused,map", help="raw, completion, fused, map")
+    ap.add_argument("--world-scans", type=int, default=40, help="scans of each synthetic sequence")
+    ap.add_argument("--scans", default="4,8,12,16,20,24,28,32", help="evaluated scan indices")
+    ap.add_argument("--seed", type=int, default=7, help="world seed (no bundled model was trained on 7)")
+    ap.add_argument("--truth", choices=("static", "scene"), default="static",
+                    help="the true scan: of the static mesh (default) or of the scene with its moving objects")
+    ap.add_argument("--range", type=float, default=48.0, help="metrics within this range of the new sensor (m)")
+    ap.add_argument("--checkpoint", default=None, help="diffusion checkpoint (default: the bundled one)")
+    ap.add_argument("--complete-options", default="{}", help="JSON of extra CompleteConfig fields")
+    ap.add_argument("--tag", default="", help="names the cached completions of these options")
+    ap.add_argument("--fusion", default="{}", help="JSON of FusionConfig fields")
+    ap.add_argument("--no-secondary", action="store_true", help="z-buffer the fused cloud without priorities")
+    ap.add_argument("--work", type=Path, default=Path("/tmp/lidpm_fidelity"), help="worlds + completions cache")
+    ap.add_argument("--json", type=Path, default=None, help="write every per-scan number here")
     args = ap.parse_args()
-    store = None
-    if args.store is not None:
-        from lidpm_data.store import open_store
-
-        store = open_store(args.store)
-        args.world = Path(store.attrs["source_root"])
-        args.eval = ",".join(str(i) for s, i in store.run_keys(args.run) if s == "00")
-
-    sensor = get_sensor(args.sensor)
-    tmp = tempfile.TemporaryDirectory(prefix="fidelity_resample_")
-    root = args.world or Path(tmp.name) / "world"
-    if not (root / "sequences" / "00" / "synth" / "config.json").is_file():
-        generate_world(root, SynthConfig(sequences=["00"], n_scans=args.scans, seed=0))
-    truth = load_truth(root / "sequences" / "00")
-    seq = kitti.open_sequence(root, "00")
-    parts = []
-    raws = {}
-    for i in range(len(seq)):
-        pts, lab = seq.read(i)
-        keep = (lab & 0xFFFF) < MOVING
-        pose = truth.lidar_poses[i]
-        parts.append(pts[keep, :3].astype(np.float64) @ pose[:3, :3].T + pose[:3, 3])
-        raws[i] = pts[keep, :3]
-    world_map = np.concatenate(parts)
-    print(f"world: {len(seq)} scans, static map {len(world_map):,} points; target {sensor.name}")
-
-    rng = np.random.default_rng(0)
-    rows, results = [], []
-    for i in [int(v) for v in args.eval.split(",")]:
-        pose = truth.lidar_poses[i]
-        true = cast_mesh(truth.vertices, truth.triangles, sensor, pose=pose)
-        inv = np.linalg.inv(pose)
-        local = world_map @ inv[:3, :3].T + inv[:3, 3]
-        local = local[np.linalg.norm(local, axis=1) < RANGE]
-        sources = {"map": local, "map-180k": local[rng.choice(len(local), min(180_000, len(local)), replace=False)],
-                   "raw": raws[i]}
-        if store is not None:
-            sources["completion"] = store.read_run(args.run, "00", i)
-        for src_name, src in sources.items():
-            covered = _covered_rings(src, sensor)
-            for m_name, fn in _methods().items():
-                t0 = time.perf_counter()
-                res = fn(src, sensor)
-                dt = time.perf_counter() - t0
-                sc = _score(res, true, covered)
-                sc.update(scan=i, source=src_name, method=m_name, seconds=dt, source_points=len(src),
-                          covered_rings=covered.tolist())
-                results.append(sc)
-                print(f"scan {i:3d} {src_name:9s} {m_name:16s} cd {sc['cd']:.3f} m  pred->true "
-                      f"{sc['pred_to_true']:.3f}  true->pred {sc['true_to_pred']:.3f}  points "
-                      f"{sc['points']}/{sc['true_points']}  ring |rel err| median {sc['ring_rel_err_median']:.3f} "
-                      f"max {sc['ring_rel_err_max']:.3f}  {dt:.2f} s", flush=True)
-    print("\n| source | method | CD (m) | pred->true | true->pred | points / true | ring count err median | "
-          "ring count err max | s per scan |")
+    args.work.mkdir(parents=True, exist_ok=True)
+    scans = [int(v) for v in args.scans.split(",")]
+    methods = args.methods.split(",")
+    sources = args.sources.split(",")
+    fcfg = FusionConfig(**json.loads(args.fusion))
+    rows: list[dict] = []
+    for target in args.targets.split(","):
+        src_sensor, dst_name, offset = TARGETS[target]
+        root = world(args.work, src_sensor, args.world_scans, args.seed)
+        truth = load_truth(root / "sequences" / "00")
+        seq = kitti.open_sequence(root, "00")
+        comp = completions(root, args.work, scans, args) if {"completion", "fused"} & set(sources) else {}
+        static = []
+        for i in range(len(seq)):
+            pts, lab = seq.read(i)
+            pose = truth.lidar_poses[i]
+            keep = (lab & 0xFFFF) < MOVING
+            static.append(pts[keep, :3].astype(np.float64) @ pose[:3, :3].T + pose[:3, 3])
+        world_map = np.concatenate(static)
+        sensor = get_sensor(dst_name)
+        for i in scans:
+            pose = truth.lidar_poses[i]
+            mount = np.eye(4)
+            mount[:3, 3] = offset
+            v, f = (truth.vertices, truth.triangles) if args.truth == "static" else truth.mesh_at(i)[:2]
+            true = cast_mesh(v, f, sensor, pose=pose @ mount)
+            pts, lab = seq.read(i)
+            inv = np.linalg.inv(pose)
+            local = world_map @ inv[:3, :3].T + inv[:3, 3]
+            srcs = {"raw": (pts[:, :3], None), "map": (local[np.linalg.norm(local, axis=1) < 50.0], None)}
+            if i in comp:
+                fz = fuse(pts[:, :3], comp[i], fcfg, labels=lab)
+                srcs["completion"] = (comp[i], None)
+                srcs["fused"] = (fz.xyz, None if args.no_secondary else ~fz.observed)
+            for name in sources:
+                xyz, secondary = srcs[name]
+                for method in methods:
+                    t0 = time.perf_counter()
+                    res = resample(xyz, sensor, ResampleConfig(method=method, mount_offset=offset),
+                                   secondary=secondary)
+                    row = {"target": target, "scan": i, "source": name, "method": method,
+                           "seconds": time.perf_counter() - t0, **score(res, true, args.range)}
+                    if name == "fused":
+                        row.update(fz.stats)
+                    rows.append(row)
+                    print(f"{target:7s} scan {i:3d} {name:10s} {method:8s} "
+                          + " ".join(f"{k} {row[k]:.3f}" for k in METRICS), flush=True)
+    print("\n| target | source | method | CD (m) | cov 0.1 | cov 0.2 | prec 0.2 | ring err | same ray |")
     print("|---|---|---|---|---|---|---|---|---|")
-    for src_name in dict.fromkeys(r["source"] for r in results):
-        for m_name in _methods():
-            sel = [r for r in results if r["source"] == src_name and r["method"] == m_name]
-            mean = {k: float(np.mean([r[k] for r in sel])) for k in
-                    ("cd", "pred_to_true", "true_to_pred", "ring_rel_err_median", "ring_rel_err_max", "seconds")}
-            ratio = np.sum([r["points"] for r in sel]) / np.sum([r["true_points"] for r in sel])
-            rows.append(f"| {src_name} | {m_name} | {mean['cd']:.3f} | {mean['pred_to_true']:.3f} | "
-                        f"{mean['true_to_pred']:.3f} | {ratio:.2f} | {mean['ring_rel_err_median']:.3f} | "
-                        f"{mean['ring_rel_err_max']:.2f} | {mean['seconds']:.2f} |")
-    print("\n".join(rows))
-    last = results[-1]["scan"]
-    for src_name in ("map-180k", "raw"):
-        sel = [r for r in results if r["scan"] == last and r["source"] == src_name]
-        cov = sel[0]["covered_rings"]
-        print(f"\nper-ring counts within 50 m, scan {last}, source {src_name}, ring 0 (lowest) first; "
-              f"* = ring the source covers:")
-        print(f"{'':16s}", " ".join(f"{'*' if c else ' ':>4s}" for c in cov))
-        print(f"{'true':16s}", " ".join(f"{c:4d}" for c in sel[0]["rings_true"]))
-        for r in sel:
-            print(f"{r['method']:16s}", " ".join(f"{c:4d}" for c in r["rings_pred"]))
+    for target in dict.fromkeys(r["target"] for r in rows):
+        for name in sources:
+            for method in methods:
+                sel = [r for r in rows if (r["target"], r["source"], r["method"]) == (target, name, method)]
+                m = {k: float(np.mean([r[k] for r in sel])) for k in METRICS}
+                print(f"| {target} | {name} | {method} | {m['cd']:.3f} | {m['cov_0.1']:.3f} | {m['cov_0.2']:.3f} | "
+                      f"{m['prec_0.2']:.3f} | {m['ring_err']:.3f} | {m['same_ray']:.3f} |")
+    for target in dict.fromkeys(r["target"] for r in rows):
+        for method in methods:
+            cd = {s: np.mean([r["cd"] for r in rows if (r["target"], r["source"], r["method"]) == (target, s, method)])
+                  for s in sources}
+            if {"raw", "map", "fused"} <= set(cd):
+                closed = (cd["raw"] - cd["fused"]) / (cd["raw"] - cd["map"])
+                print(f"{target} {method}: fused closes {100 * closed:.0f} % of the raw -> oracle CD gap")
+            if {"raw", "fused"} <= set(cd):
+                wins = sum(f["cd"] < r["cd"] for f in rows for r in rows
+                           if (f["target"], f["method"], f["source"], r["source"]) == (target, method, "fused", "raw")
+                           and f["scan"] == r["scan"])
+                print(f"{target} {method}: fused beats raw on CD in {wins}/{len(scans)} scans")
     if args.json:
-        args.json.write_text(json.dumps(results, indent=1))
+        args.json.write_text(json.dumps(rows, indent=1))
 
 
 if __name__ == "__main__":

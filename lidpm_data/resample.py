@@ -244,10 +244,17 @@ def zbuffer(
     ray_drop: float = 0.0,
     seed: int = 0,
     prefer_footprint: bool = True,
+    secondary: np.ndarray | None = None,
 ) -> ResampleResult:
     """Project points into ``sensor``'s range image with surfel splatting; the nearest point wins each cell
-    (see the module docstring for the rule; ``prefer_footprint=False`` ignores whether a disk covers the ray)."""
+    (see the module docstring for the rule; ``prefer_footprint=False`` ignores whether a disk covers the ray).
+    ``secondary`` (bool per point) marks points that win a cell only where no unmarked point's disk covers it
+    (a fused scene's completed points: observed ones keep every cell they cover)."""
     xyz = _check_inputs(xyz, intensity, labels)
+    if secondary is not None and len(secondary) != len(xyz):
+        raise DataError(None, f"{len(secondary)} secondary flags for {len(xyz)} points")
+    if len(xyz) >= 1 << 30:
+        raise DataError(None, f"{len(xyz)} points: the z-buffer takes at most 2^30")
     if surfel_radius < 0:
         raise DataError(None, f"surfel radius must be >= 0, got {surfel_radius}")
     o = _origin(sensor, origin)
@@ -301,15 +308,18 @@ def zbuffer(
     cell = row[pc] * w + col
     point = pe[pc]
 
-    # nearest per cell: key = [fallback flag | float32 range bits (monotonic for positive floats) | point]
-    key = (r.view(np.int32).astype(np.int64)[point] << 31) | point
+    # nearest per cell: key = [fallback flag | secondary flag | float32 range bits (monotonic for positive
+    # floats) | point]
+    key = (r.view(np.int32).astype(np.int64)[point] << 30) | point
+    if secondary is not None:
+        key |= np.asarray(secondary, bool)[point].astype(np.int64) << 61
     if prefer_footprint:
         covered = (np.abs(de) <= a_pe)[pc] & (cu >= f0[pc]) & (cu <= f1[pc])
         key |= (~covered).astype(np.int64) << 62
     best = np.full(h * w, _NO_WINNER, dtype=np.int64)
     np.minimum.at(best, cell, key)
     cells = np.nonzero(best != _NO_WINNER)[0]
-    winner = best[cells] & 0x7FFFFFFF
+    winner = best[cells] & 0x3FFFFFFF
     rng = np.linalg.norm(np.asarray(xyz)[winner].astype(np.float64) - o, axis=1)
     inten = None if intensity is None else np.asarray(intensity)[winner]
     lab = None if labels is None else np.asarray(labels)[winner]
@@ -428,13 +438,15 @@ def resample(
     intensity: np.ndarray | None = None,
     labels: np.ndarray | None = None,
     seed: int | None = None,
+    secondary: np.ndarray | None = None,
 ) -> ResampleResult:
-    """Resimulate with the method and settings of ``config``; ``seed`` overrides ``config.seed`` (per scan)."""
+    """Resimulate with the method and settings of ``config``; ``seed`` overrides ``config.seed`` (per scan).
+    ``secondary``: the z-buffer's lower-priority points (see :func:`zbuffer`); ray casting meshes all points."""
     cfg = config or ResampleConfig()
     seed = cfg.seed if seed is None else seed
     if cfg.method == "zbuffer":
         return zbuffer(xyz, sensor, surfel_radius=cfg.surfel_radius, origin=cfg.mount_offset, intensity=intensity,
-                       labels=labels, ray_drop=cfg.ray_drop, seed=seed)
+                       labels=labels, ray_drop=cfg.ray_drop, seed=seed, secondary=secondary)
     return raycast(xyz, sensor, origin=cfg.mount_offset, intensity=intensity, labels=labels, mesh=cfg.mesh,
                    voxel_size=cfg.voxel_size, poisson_depth=cfg.poisson_depth, max_hit_distance=cfg.max_hit_distance,
                    max_hit_distance_per_m=cfg.max_hit_distance_per_m, ray_drop=cfg.ray_drop, seed=seed)

@@ -19,6 +19,10 @@ Layout (format ``lidpm-store`` version 1)::
     |       +-- sample/  scan (18000, 3) f32, gt (180000, 3) f32, disc (1000, 3) f32 (lidar frame)
     +-- runs/NAME/                       attrs: config (the run's settings)
     |   +-- SS/NNNNNN    (K, 3) f32      one completed cloud per scan; attrs: done, plus the run's own
+    +-- fused/NAME/                      the fused scenes of run NAME (lidpm_data.fusion): the raw scan plus
+    |   +-- SS/NNNNNN/   points (N, 3) f32  the completed points it did not observe (observed rows first),
+    |                    labels (N,) u32, intensity (N,) f32 (when the raw scan has them); attrs: done,
+    |                    observed (rows 0..observed-1 are the scan's), added, near, free
     +-- resampled/NAME/                  attrs: config (sensor spec, resample settings, source stage)
         +-- SS/NNNNNN/   points (N, 4) f32 x, y, z, intensity in the new sensor frame, ring (N,) u8,
                          labels (N,) u32 (when the source has labels); attrs: done, origin
@@ -531,6 +535,38 @@ class Store:
                                       overwrite=True)
         arr[...] = pts
         arr.update_attributes({**(attrs or {}), "done": True})  # last: the scan becomes visible only now
+
+    def fused_keys(self, name: str) -> list[tuple[str, int]]:
+        """(sequence, scan) of every fused scene stored for run ``name`` (none for runs made before fusion)."""
+        base = self.path / "fused" / name
+        return self._done_scans(base) if base.is_dir() else []
+
+    def read_fused(self, name: str, seq: str, i: int) -> tuple[dict[str, np.ndarray], dict]:
+        """``({"points", "labels"?, "intensity"?}, attrs)`` of the fused scene of run ``name``'s scan;
+        ``attrs["observed"]`` rows come first and are the raw scan's."""
+        seq, i = self._check_scan(seq, i)
+        rel = f"fused/{name}/{seq}/{scan_name(i)}"
+        attrs = self._group_attrs(rel)
+        if not attrs.get("done"):
+            raise DataError(self.path, f"run {name!r} has no fused scene {seq}/{scan_name(i)}")
+        out = {k: self._stage_array(rel, k) for k in ("points", "labels", "intensity")}
+        return {k: v for k, v in out.items() if v is not None}, {k: v for k, v in attrs.items() if k != "done"}
+
+    def write_fused(self, name: str, seq: str, i: int, points: np.ndarray, labels: np.ndarray | None,
+                    intensity: np.ndarray | None, attrs: dict) -> None:
+        """The fused scene of run ``name``'s scan; visible only once fully written (record last)."""
+        import zarr
+
+        self._require_writable()
+        seq, i = self._check_scan(seq, i)
+        if not (self.path / "fused" / name / seq / "zarr.json").is_file():
+            zarr.open_group(self._zstore, path=f"fused/{name}/{seq}", mode="a")
+        arrays = {"points": (np.asarray(points, np.float32), "float")}
+        if labels is not None:
+            arrays["labels"] = (np.asarray(labels, np.uint32), "int")
+        if intensity is not None:
+            arrays["intensity"] = (np.asarray(intensity, np.float32), "float")
+        self._write_group(f"fused/{name}/{seq}/{scan_name(i)}", arrays, attrs)
 
     # ------------------------------------------------------------------ resampled scans (new sensors)
     def resampled_names(self) -> list[str]:

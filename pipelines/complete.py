@@ -8,7 +8,12 @@ Per scan (reference.md §2.6-2.7, §4.4-4.6):
 2. the start cloud is noised to t0 = 300 and denoised by DPM-Solver++ (20 steps on the truncated schedule) or
    DDPM (all t0 steps), with classifier-free guidance ε = ε_u + γ(ε_c − ε_u), γ = 6; the condition encoder runs
    once per scan and the two passes share one batched forward;
-3. post-processing keeps d < 50 m and mean(z) − 2·std(z) < z < max(z) of the condition.
+3. post-processing keeps d < 50 m and mean(z) − 2·std(z) < z < max(z) of the condition; a scan that covers
+   only part of the azimuth (a camera-frustum crop, say) keeps its completion inside the sectors it observed;
+4. the **fused scene** (:func:`lidpm_data.fusion.fuse`): the whole observed scan plus the completed points in
+   space it did not observe, stored with the run; it is what ``--resample`` resimulates by default.
+
+Inputs with fewer than ``min_points`` points in 3.5 < d < 50 m are refused.
 
 Point budgets come from the checkpoint: a model trained on ``n_cond`` scan points completes from ``n_cond``
 points (the ``tiny`` preset trains on 2K/20K points, the ``paper`` one on 18K/180K). Each scan draws its noise
@@ -29,6 +34,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from lidpm_data import geometry
 from lidpm_data.errors import DataError
+from lidpm_data.fusion import FusionConfig
 
 DISC_STREAM = 7  # scan_rng stream of the ground disc drawn for file inputs
 
@@ -54,6 +60,20 @@ class CompleteConfig(BaseModel):
     disc_radius: float = 3.5
     lidar_height: float = 1.73
     postprocess: bool = True
+    min_points: int = Field(1000, ge=1, description="refuse scans with fewer points in min_range < d < max_range")
+    min_azimuth_coverage: float = Field(
+        0.9, ge=0, le=1, description="below this fraction of observed 1-degree azimuth bins, the completion is "
+                                     "kept only inside the observed sectors (dilated by SECTOR_MARGIN_DEG)")
+    source: Literal["fused", "completion", "scan"] = Field(
+        "fused", description="what --resample resimulates: the fused scene (scan + completed points where the "
+                             "scan saw nothing), the completion alone, or the raw scan")
+    mount_offset: tuple[float, float, float] | None = Field(
+        None, description="--resample: new sensor origin in the scan's frame (m); None = the sensor's own")
+    fusion: FusionConfig = Field(default_factory=FusionConfig)
+
+
+#: Observed azimuth sectors are widened by this much on each side before they bound a partial completion.
+SECTOR_MARGIN_DEG = 2
 
 
 @dataclass
@@ -66,6 +86,8 @@ class ScanInput:
     start: np.ndarray  # (n_cond * duplication, 3)
     seed: int
     source: str = ""
+    sectors: np.ndarray | None = None  # (360,) bool observed 1-degree azimuth bins, for a partial scan only
+    coverage: float = 1.0  # fraction of observed 1-degree azimuth bins
 
 
 @dataclass
@@ -75,6 +97,7 @@ class Completion:
     points: np.ndarray  # (K, 3) post-processed completion, lidar frame
     raw_points: int  # points before post-processing
     seconds: float
+    coverage: float = 1.0  # the input's observed azimuth fraction (completion cut to its sectors below 0.9)
     steps: list[np.ndarray] = field(default_factory=list)  # recorded x_t snapshots (for rerun)
     step_ts: list[int] = field(default_factory=list)
 
@@ -92,12 +115,42 @@ def start_cloud(scan: np.ndarray, disc: np.ndarray, n_cond: int, duplication: in
     return np.tile(geometry.fps_sample(pts, n_cond), (duplication, 1))
 
 
+def check_points(pts: np.ndarray, cfg: CompleteConfig) -> None:
+    """ValueError unless the range-filtered scan has at least ``cfg.min_points`` points."""
+    if len(pts) < cfg.min_points:
+        raise ValueError(f"{len(pts)} points with {cfg.min_range} < d < {cfg.max_range} m; completion needs at "
+                         f"least {cfg.min_points} (a whole lidar sweep has tens of thousands)")
+
+
+def azimuth_bins(points: np.ndarray) -> np.ndarray:
+    """The 1-degree azimuth bin (0..359) of each point."""
+    p = np.asarray(points, np.float64)
+    return (np.floor(np.degrees(np.arctan2(p[:, 1], p[:, 0])) + 180.0).astype(np.int64)) % 360
+
+
+def observed_sectors(pts: np.ndarray, cfg: CompleteConfig) -> tuple[np.ndarray | None, float]:
+    """(sectors, coverage): the observed 1-degree azimuth bins widened by :data:`SECTOR_MARGIN_DEG` when
+    the scan covers less than ``cfg.min_azimuth_coverage`` of them (else None), and the covered fraction."""
+    seen = np.bincount(azimuth_bins(pts), minlength=360) > 0
+    coverage = float(seen.mean())
+    if coverage >= cfg.min_azimuth_coverage:
+        return None, coverage
+    wide = seen.copy()
+    for k in range(1, SECTOR_MARGIN_DEG + 1):
+        wide |= np.roll(seen, k) | np.roll(seen, -k)
+    return wide, coverage
+
+
+def in_range(xyz: np.ndarray, cfg: CompleteConfig) -> np.ndarray:
+    """The points of a raw scan (lidar frame) with ``min_range < d < max_range``."""
+    pts = np.asarray(xyz, np.float32)[:, :3]
+    return pts[geometry.range_mask(pts, cfg.min_range, cfg.max_range)]
+
+
 def prepare_points(xyz: np.ndarray, cfg: CompleteConfig, n_cond: int, rng: np.random.Generator):
     """(condition, start cloud) for a raw scan in the lidar frame."""
-    pts = np.asarray(xyz, np.float32)[:, :3]
-    pts = pts[geometry.range_mask(pts, cfg.min_range, cfg.max_range)]
-    if len(pts) == 0:
-        raise ValueError(f"no point with {cfg.min_range} < d < {cfg.max_range} m")
+    pts = in_range(xyz, cfg)
+    check_points(pts, cfg)
     disc = geometry.ground_disc(cfg.disc_points, cfg.disc_radius, cfg.lidar_height, rng)
     return geometry.fps_sample(pts, n_cond), start_cloud(pts, disc, n_cond, cfg.duplication)
 
@@ -179,7 +232,9 @@ def complete_batch(scans: list[ScanInput], cfg: CompleteConfig, record_steps: in
     for b, s in enumerate(scans):
         pts = out_all[b]
         final = postprocess(pts, s.cond, cfg.max_range) if cfg.postprocess else pts
-        results.append(Completion(s.key, s.name, final, len(pts), seconds,
+        if s.sectors is not None:  # a partial scan: complete only the sectors it observed
+            final = final[s.sectors[azimuth_bins(final)]]
+        results.append(Completion(s.key, s.name, final, len(pts), seconds, s.coverage,
                                   [x[b] for _, x in snaps], [t for t, _ in snaps]))
     return results
 
@@ -192,10 +247,15 @@ def store_inputs(store, keys: list[tuple[str, int]], cfg: CompleteConfig, n_cond
     for seq, i in keys:
         samples = store.read_samples(seq, i)
         scan = store.read_input(seq, i)
+        try:
+            check_points(scan, cfg)
+        except ValueError as exc:
+            raise DataError(f"{store.path}:{seq}/{i:06d}", str(exc)) from None
         cond = samples["scan"] if len(samples["scan"]) == n_cond else geometry.fps_sample(scan, n_cond)
         start = start_cloud(scan, samples["disc"], n_cond, cfg.duplication)
+        sectors, coverage = observed_sectors(scan, cfg)
         out.append(ScanInput((seq, i), f"{seq}/{i:06d}", cond, start, scan_seed(cfg.seed, (seq, i)),
-                             f"{store.path}:{seq}/{i:06d}"))
+                             f"{store.path}:{seq}/{i:06d}", sectors, coverage))
     return out
 
 
@@ -212,7 +272,9 @@ def file_inputs(paths: list[Path], cfg: CompleteConfig, n_cond: int) -> list[Sca
             cond, start = prepare_points(xyz, cfg, n_cond, rng)
         except ValueError as exc:
             raise DataError(path, str(exc)) from None
-        out.append(ScanInput(("files", k), stem, cond, start, scan_seed(cfg.seed, stem), str(path)))
+        sectors, coverage = observed_sectors(in_range(xyz, cfg), cfg)
+        out.append(ScanInput(("files", k), stem, cond, start, scan_seed(cfg.seed, stem), str(path), sectors,
+                             coverage))
     return out
 
 
@@ -228,6 +290,7 @@ class CompleteResult:
     resampled: dict[str, str]  # sensor -> where its scans went
     seconds: float
     config: dict
+    fused: list[dict] = field(default_factory=list)  # per scan: the fusion's counts and the azimuth coverage
 
 
 def parse_scan_selection(text: str | None) -> set[int] | None:
@@ -320,6 +383,7 @@ def run_completion(
     done = 0
     completions: list[Completion] = []
     outputs: list[str] = []
+    fused_stats: list[dict] = []
     if store_mode:
         store.create_run(run_name, config)
     else:
@@ -327,19 +391,28 @@ def run_completion(
         (out_dir / "ply").mkdir(parents=True, exist_ok=True)
         (Path(out) / "complete.json").write_text(json.dumps(config, indent=2))
 
+    by_key = {s.key: s for s in inputs}
+
     def write(c: Completion) -> None:
         nonlocal done
+        fz = fuse_with_scan(c, by_key[c.key], cfg, store if store_mode else None)
+        attrs = {"raw_points": c.raw_points, "seconds": round(c.seconds, 3), "azimuth_coverage": c.coverage}
         if store_mode:
-            store.write_run(run_name, c.key[0], c.key[1], c.points,
-                            {"raw_points": c.raw_points, "seconds": round(c.seconds, 3)})
+            store.write_run(run_name, c.key[0], c.key[1], c.points, attrs)
+            store.write_fused(run_name, c.key[0], c.key[1], fz.xyz, fz.labels, fz.intensity, fz.stats)
             outputs.append(f"{input_path}:runs/{run_name}/{c.key[0]}/{c.key[1]:06d}")
         else:
             from lidpm_data.kitti import write_bin
-            from lidpm_data.pointio import write_cloud
+            from lidpm_data.pointio import Cloud, write_cloud
+
+            from .resampling import FUSED_SIDECAR
 
             write_cloud(out_dir / "ply" / f"{c.name}.ply", c.points)
             write_bin(out_dir / "velodyne" / f"{c.name}.bin", c.points)
+            write_cloud(out_dir / "fused" / f"{c.name}.ply", Cloud(fz.xyz, fz.intensity, None, fz.labels))
+            (out_dir / "fused" / f"{c.name}{FUSED_SIDECAR}").write_text(json.dumps({**fz.stats, **attrs}))
             outputs.append(str(out_dir / "ply" / f"{c.name}.ply"))
+        fused_stats.append({"name": c.name, **fz.stats, "azimuth_coverage": c.coverage})
         done += 1
         if on_progress is not None:
             on_progress("complete", done, len(inputs))
@@ -366,8 +439,8 @@ def run_completion(
     resampled: dict[str, str] = {}
     for sensor in sensors:
         resampled[sensor.name] = _resample_outputs(input_path, store_mode, run_name, out, sensor, resample_method,
-                                                   cfg.seed, on_progress)
-    result = CompleteResult(completions, outputs, resampled, time.perf_counter() - t_run, config)
+                                                   cfg, on_progress, {c.name for c in completions})
+    result = CompleteResult(completions, outputs, resampled, time.perf_counter() - t_run, config, fused_stats)
     if rerun is not None:
         from .recording import record_completion
 
@@ -375,29 +448,54 @@ def run_completion(
     return result
 
 
-def _resample_outputs(input_path: Path, store_mode: bool, run_name: str, out, sensor, method: str, seed: int,
-                      on_progress) -> str:
-    """Resimulate the completions with ``sensor`` into a SemanticKITTI tree; returns its root."""
+def fuse_with_scan(c: Completion, scan: ScanInput, cfg: CompleteConfig, store=None):
+    """The fused scene of a completion: the whole raw scan it came from (store raw stage, or the input file)
+    plus the completed points in space the scan did not observe (:func:`lidpm_data.fusion.fuse`)."""
+    from lidpm_data.fusion import fuse
+
+    if store is not None:
+        raw, labels = store.read_raw(*c.key)
+        xyz, intensity, ring = raw[:, :3], raw[:, 3], None
+    else:
+        from lidpm_data.pointio import read_cloud
+
+        cloud = read_cloud(scan.source)
+        xyz, intensity, ring, labels = cloud.xyz, cloud.intensity, cloud.ring, cloud.label
+    try:
+        return fuse(xyz, c.points, cfg.fusion, labels=labels, intensity=intensity, ring=ring)
+    except DataError as exc:
+        raise DataError(scan.source, exc.problem) from None
+
+
+def _resample_outputs(input_path: Path, store_mode: bool, run_name: str, out, sensor, method: str,
+                      cfg: CompleteConfig, on_progress, names: set[str]) -> str:
+    """Resimulate ``cfg.source`` (the fused scenes, the completions or the raw scans) with ``sensor`` into a
+    SemanticKITTI tree; returns its root."""
     from lidpm_data.resample import ResampleConfig
 
     from .resampling import plan_inputs, resample_to_kitti
 
     if store_mode:
         source = input_path
-        plans = plan_inputs(input_path, stage=f"run:{run_name}")
+        plans = plan_inputs(input_path, stage=f"run:{run_name}", source=cfg.source)
         target = Path(out) if out is not None else input_path.parent / f"{input_path.name}.{run_name}"
     else:
-        source = Path(out) / "ply"
+        folder = {"fused": "fused", "completion": "ply"}.get(cfg.source)
+        source = Path(out) / folder if folder else input_path
         plans = plan_inputs(source)
+        if folder is None:  # the raw scans: only those that were completed
+            for plan in plans:
+                plan.scans = [r for r in plan.scans if r.source.name.split(".")[0] in names]
         target = Path(out)
-    root = target / f"resampled_{sensor.name}"
+    root = target / (f"resampled_{sensor.name}" if cfg.source == "fused" else f"resampled_{sensor.name}_{cfg.source}")
 
     def prog(seq: str, k: int, n: int) -> None:
         if on_progress is not None:
             on_progress(f"resample {sensor.name}", k, n)
 
-    resample_to_kitti(source, plans, root, sensor, ResampleConfig(method=method, seed=seed), progress=prog,
-                      overwrite=True)
+    resample_to_kitti(source, plans, root, sensor, ResampleConfig(method=method, seed=cfg.seed,
+                                                                  mount_offset=cfg.mount_offset),
+                      progress=prog, overwrite=True)
     return str(root)
 
 

@@ -33,9 +33,12 @@ from lidpm_data import metrics as M
 
 MODEL = "model"
 """Method name of the completion run in every table."""
-BASELINES = ("input",)
-"""Known baselines. ``input``: the conditioning scan the model saw (18K FPS points, or the run's ``n_cond``)
-repeated K = 10 times, scored like the model."""
+BASELINES = ("fused", "scan", "input")
+"""Known baselines, scored like the model. ``fused``: the run's fused scene (the whole raw scan plus the completed
+points where it saw nothing; what ``complete --resample`` resimulates). ``scan``: the whole raw scan within the
+model's input range (min_range < d < max_range): what a user has without any model. ``input``: the conditioning
+scan the model saw (18K FPS points, or the run's ``n_cond``) repeated K = 10 times; never reported without
+``scan`` (it holds a fraction of the scan's points)."""
 K_DUPLICATION = 10
 """LiDiff/LiDPM repeat the 18K scan 10 times to build the 180K start cloud."""
 
@@ -176,23 +179,33 @@ def run_evaluation(cases: Iterable[ScanCase], methods: Sequence[str], image_dir:
     return ev
 
 
+def resolve_baselines(baselines: Sequence[str]) -> list[str]:
+    """The baselines in their report order; ``input`` brings ``scan`` along (the whole scan beside a part of it)."""
+    unknown = sorted(set(baselines) - set(BASELINES))
+    if unknown:
+        raise ValueError(f"unknown baseline(s) {', '.join(unknown)}; known: {', '.join(BASELINES)}")
+    chosen = set(baselines) | ({"scan"} if "input" in baselines else set())
+    return [b for b in BASELINES if b in chosen]
+
+
 def store_cases(st: Any, run: str, keys: Sequence[tuple[str, int]], baselines: Sequence[str] = (),
-                max_range: float = M.MAX_RANGE, n_cond: int | None = None) -> Iterator[ScanCase]:
+                max_range: float = M.MAX_RANGE, n_cond: int | None = None,
+                min_range: float = 3.5) -> Iterator[ScanCase]:
     """Cases of a completion run in a store, under LiDiff's protocol.
 
     ``st`` needs ``pose(seq, i) -> 4x4``, ``read_raw(seq, i) -> ((N, 4), labels)``, ``read_run(run, seq, i) ->
     (K, 3)``, the map as ``map_index(seq)`` + ``map_rows(seq, ranges)`` (only the columns near each pose are read)
     or else ``read_map(seq) -> (points, labels)`` (read once per sequence), and, for the ``input`` baseline,
-    ``read_samples(seq, i)['scan']``. ``n_cond``: the run's condition budget; when it is not the stored sample's
+    ``read_samples(seq, i)['scan']``; for ``fused``, the run's fused scenes (``fused_keys``/``read_fused``, or
+    the raw scan and the run, fused now). ``scan`` is the raw scan with ``min_range < d < max_range`` (the
+    model's input range). ``n_cond``: the run's condition budget; when it is not the stored sample's
     size (the ``tiny`` model completes from 2K points), the ``input`` baseline is the same FPS of the cropped
     input (``read_input``) the model was given, repeated 10x — what the model itself started from.
     GT per scan: :func:`lidpm_data.metrics.ground_truth_for_scan` (on the nearby map rows, a superset of the
     50 m ball, so the result is the same); predictions cropped to
     ``d < max_range``.
     """
-    unknown = sorted(set(baselines) - set(BASELINES))
-    if unknown:
-        raise ValueError(f"unknown baseline(s) {', '.join(unknown)}; known: {', '.join(BASELINES)}")
+    resolve_baselines(baselines)  # unknown names fail here
     indexed = hasattr(st, "map_index") and hasattr(st, "map_rows")
     cur_seq, cur_map = None, None
     for seq, i in keys:
@@ -203,6 +216,14 @@ def store_cases(st: Any, run: str, keys: Sequence[tuple[str, int]], baselines: S
         raw, _ = st.read_raw(seq, i)
         gt = M.ground_truth_for_scan(near, pose, np.asarray(raw)[:, :3], max_range)
         preds = {MODEL: M.crop_prediction(st.read_run(run, seq, i), max_range)}
+        if "fused" in baselines:
+            from .resampling import fused_scene
+
+            preds["fused"] = M.crop_prediction(fused_scene(st, run, seq, i)[0], max_range)
+        if "scan" in baselines:
+            xyz = np.asarray(raw)[:, :3]
+            d = np.linalg.norm(xyz, axis=1)
+            preds["scan"] = M.crop_prediction(xyz[(d > min_range) & (d < max_range)], max_range)
         if "input" in baselines:
             scan = np.asarray(st.read_samples(seq, i)["scan"])[:, :3]
             if n_cond is not None and n_cond != len(scan):
@@ -414,6 +435,12 @@ def _markdown(ev: Evaluation, summ: Mapping[str, Mapping], config: EvaluateConfi
         f"{M.GT_Z_MIN:g} < z < {M.GT_Z_MAX:g}, inside the {M.VIEWPOINT_VOXEL:g} m viewpoint voxels of the raw "
         f"scan (d < {config.max_range:g}); predictions cropped to d < {config.max_range:g} m.",
     ]
+    if "fused" in methods:
+        parts.append("- baseline `fused`: the fused scene of the run (the whole raw scan plus the completed points "
+                     "where it saw nothing), the default source of `complete --resample`.")
+    if "scan" in methods:
+        parts.append("- baseline `scan`: the whole raw scan within the model's input range: what a user has "
+                     "without any model.")
     if "input" in methods:
         n_in = f"{config.n_cond:,}-point" if config.n_cond else "18K"
         parts.append(f"- baseline `input`: the {n_in} FPS of the input scan the model was conditioned on, repeated "
@@ -469,8 +496,10 @@ def evaluate_store(store: str | Path, run: str, baselines: Sequence[str] = (), o
         raise DataError(store, f"run {run!r} holds no completed scans (runs: {', '.join(st.run_names()) or 'none'})")
     if n_scans is not None:
         keys = keys[:n_scans]
+    baselines = resolve_baselines(baselines)
     methods = [MODEL, *baselines]
     n_cond = st.run_config(run).get("n_cond")
+    min_range = float(st.run_config(run).get("min_range", 3.5))
     config = EvaluateConfig(version=__version__, store=str(store), run=run, baselines=list(baselines),
                             max_range=max_range, max_images=max_images, n_cond=n_cond)
     picks = pick_image_scans(len(keys), max_images)
@@ -482,7 +511,7 @@ def evaluate_store(store: str | Path, run: str, baselines: Sequence[str] = (), o
         if on_scan is not None:
             on_scan(done, len(keys))
 
-    cases = store_cases(st, run, keys, baselines, max_range, n_cond)
+    cases = store_cases(st, run, keys, baselines, max_range, n_cond, min_range)
     if out is None:
         return run_evaluation(cases, methods, None, set(), on_scan=tick)
     with atomic_dir(Path(out)) as tmp:

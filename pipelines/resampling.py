@@ -40,7 +40,10 @@ from lidpm_data.sensors import Sensor
 
 from . import __version__
 
-Loaded = tuple[np.ndarray, np.ndarray | None, np.ndarray | None]  # xyz, intensity, labels
+Loaded = tuple[np.ndarray, np.ndarray | None, np.ndarray | None, np.ndarray | None]  # xyz, intensity, labels,
+# secondary (the z-buffer's lower-priority points: a fused scene's completed points)
+RUN_SOURCES = ("fused", "completion", "scan")
+FUSED_SIDECAR = ".fused.json"  # NAME.ply + NAME.fused.json: a fused scene written next to a file completion
 Progress = Callable[[str, int, int], None]  # (sequence, scans done overall, scans total)
 
 
@@ -72,10 +75,23 @@ class ResampleSummary:
 
 
 # ----------------------------------------------------------------------------- inputs
+def observed_prefix(n: int, observed: int) -> np.ndarray:
+    """The secondary flags of a fused scene of ``n`` points whose first ``observed`` rows are the scan's."""
+    return np.arange(n) >= int(observed)
+
+
 def _cloud_loader(path: Path) -> Callable[[], Loaded]:
+    """A cloud file; a fused scene (``NAME.fused.json`` beside it) marks its completed points secondary."""
     def load() -> Loaded:
         c = read_cloud(path)
-        return c.xyz, c.intensity, c.label
+        sidecar = path.with_name(path.name.split(".")[0] + FUSED_SIDECAR)
+        secondary = None
+        if sidecar.is_file():
+            try:
+                secondary = observed_prefix(len(c), json.loads(sidecar.read_text())["observed"])
+            except (OSError, ValueError, KeyError, TypeError):
+                raise DataError(sidecar, "unreadable fused-scene record (expected JSON with 'observed')") from None
+        return c.xyz, c.intensity, c.label, secondary
 
     return load
 
@@ -83,7 +99,7 @@ def _cloud_loader(path: Path) -> Callable[[], Loaded]:
 def _kitti_loader(seq: kitti.Sequence, i: int) -> Callable[[], Loaded]:
     def load() -> Loaded:
         pts, lab = seq.read(i)
-        return pts[:, :3], pts[:, 3], lab
+        return pts[:, :3], pts[:, 3], lab, None
 
     return load
 
@@ -119,10 +135,32 @@ def is_store(path: Path) -> bool:
         return False
 
 
-def _store_plans(path: Path, stage: str | None, sequences: list[str] | None) -> list[SequencePlan]:
+def fused_scene(store, run: str, seq: str, i: int) -> Loaded:
+    """The fused scene of a run's scan: the stored one, or (runs made before fusion) fused now from the raw
+    scan and the completion with the run's fusion settings."""
+    if (seq, i) in set(store.fused_keys(run)):
+        arrays, attrs = store.read_fused(run, seq, i)
+        pts = arrays["points"]
+        return pts, arrays.get("intensity"), arrays.get("labels"), observed_prefix(len(pts), attrs["observed"])
+    from lidpm_data.fusion import FusionConfig, fuse
+
+    raw, lab = store.read_raw(seq, i)
+    fz = fuse(raw[:, :3], store.read_run(run, seq, i), FusionConfig(**store.run_config(run).get("fusion", {})),
+              labels=lab, intensity=raw[:, 3])
+    return fz.xyz, fz.intensity, fz.labels, ~fz.observed
+
+
+def _store_plans(path: Path, stage: str | None, sequences: list[str] | None,
+                 source: str | None = None) -> list[SequencePlan]:
     from lidpm_data.store import open_store
 
     store = open_store(path)
+    is_run = stage is not None and stage.startswith("run:")
+    if source is not None and not is_run:
+        raise DataError(path, f"--source applies to run stages only (--stage run:NAME), not {stage!r}")
+    if is_run and (source or "fused") not in RUN_SOURCES:
+        raise DataError(path, f"unknown source {source!r}; valid: {', '.join(RUN_SOURCES)}")
+    source = source or "fused"
     if stage is None:
         runs = ", ".join(store.run_names()) or "none"
         raise DataError(path, f"is a build store: pick what to resample with --stage {STORE_STAGES} (runs: {runs})")
@@ -141,15 +179,17 @@ def _store_plans(path: Path, stage: str | None, sequences: list[str] | None) -> 
 
     def loader(seq: str, i: int) -> Callable[[], Loaded]:
         def load() -> Loaded:
-            if stage == "raw":
+            if stage == "raw" or (is_run and source == "scan"):
                 pts, lab = store.read_raw(seq, i)
-                return pts[:, :3], pts[:, 3], lab
+                return pts[:, :3], pts[:, 3], lab, None
             if stage == "gt":
                 if seq not in map_labels:
                     map_labels[seq] = store.read_map(seq)[1]
                 _, gidx = store.read_crop_index(seq, i)
-                return store.read_gt(seq, i), None, map_labels[seq][gidx].astype(np.uint32)
-            return store.read_run(stage[4:], seq, i), None, None
+                return store.read_gt(seq, i), None, map_labels[seq][gidx].astype(np.uint32), None
+            if source == "fused":
+                return fused_scene(store, stage[4:], seq, i)
+            return store.read_run(stage[4:], seq, i), None, None, None
 
         return load
 
@@ -163,17 +203,19 @@ def _store_plans(path: Path, stage: str | None, sequences: list[str] | None) -> 
     return plans
 
 
-def plan_inputs(path: str | Path, sequences: list[str] | None = None, stage: str | None = None) -> list[SequencePlan]:
+def plan_inputs(path: str | Path, sequences: list[str] | None = None, stage: str | None = None,
+                source: str | None = None) -> list[SequencePlan]:
     """What to resample: a cloud file, a folder of cloud files, a SemanticKITTI tree (``sequences`` picks
-    sequences) or a build store (``stage``: raw, gt or run:NAME)."""
+    sequences) or a build store (``stage``: raw, gt or run:NAME; for a run, ``source`` fused (default),
+    completion or scan)."""
     path = Path(path)
     if not path.exists():
         raise DataError(path, "does not exist (expected a point-cloud file, a folder of them, a SemanticKITTI tree "
                               "or a build store)")
     if path.is_dir() and is_store(path):
-        return _store_plans(path, stage, sequences)
-    if stage is not None:
-        raise DataError(path, "--stage applies to a build store input only")
+        return _store_plans(path, stage, sequences, source)
+    if stage is not None or source is not None:
+        raise DataError(path, "--stage and --source apply to a build store input only")
     if path.is_file():
         cloud_format(path)  # raises for unknown suffixes
         return [SequencePlan("00", [ScanRef(_file_ids([path])[0], path, _cloud_loader(path))], from_files=True)]
@@ -217,9 +259,10 @@ def _check_out(out: Path, plans: list[SequencePlan], source: Path, overwrite: bo
 
 def _resample_scan(plan: SequencePlan, i: int, ref: ScanRef, sensor: Sensor, config: ResampleConfig):
     """(result, source labels or None) of scan ``i`` of ``plan``; errors name the scan's file."""
-    xyz, inten, lab = ref.load()
+    xyz, inten, lab, secondary = ref.load()
     try:
-        res = resample(xyz, sensor, config, intensity=inten, labels=lab, seed=scan_seed(config.seed, plan.sequence, i))
+        res = resample(xyz, sensor, config, intensity=inten, labels=lab, seed=scan_seed(config.seed, plan.sequence, i),
+                       secondary=secondary)
     except DataError as exc:
         raise DataError(ref.source, exc.problem) from None
     return res, lab
@@ -256,9 +299,11 @@ def _resampled(plans: list[SequencePlan], sensor: Sensor, config: ResampleConfig
         yield plan, scans(plan)
 
 
-def default_store_name(sensor: Sensor, stage: str) -> str:
-    """``hdl32e_run-lidpm``, ``vlp16_gt``: the resampled set's name when none is given."""
-    return f"{sensor.name}_{stage.replace(':', '-')}"
+def default_store_name(sensor: Sensor, stage: str, source: str | None = None) -> str:
+    """``hdl32e_run-lidpm`` (a run's fused scenes), ``hdl32e_run-lidpm-completion``, ``vlp16_gt``: the
+    resampled set's name when none is given."""
+    tail = f"-{source}" if source not in (None, "fused") else ""
+    return f"{sensor.name}_{stage.replace(':', '-')}{tail}"
 
 
 def resample_to_store(

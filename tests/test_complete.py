@@ -168,3 +168,92 @@ def test_dask_scheduler_gives_the_same_run(small_store, checkpoint):
     assert st.run_keys("thr") == st.run_keys("sync") == [("00", 0), ("00", 1)]
     for k in st.run_keys("sync"):
         np.testing.assert_allclose(st.read_run("thr", *k), st.read_run("sync", *k), atol=1e-4)
+
+
+def test_fused_scene_is_stored_with_the_run_and_resampled_by_default(small_store, checkpoint, tmp_path):
+    from lidpm_data import kitti
+    from lidpm_data.fusion import fuse
+    from lidpm_data.store import open_store
+
+    cfg = _cfg(checkpoint, steps=3)
+    res = run_completion(small_store, cfg, run_name="fz", scans={2}, resample=["32beam"], out=tmp_path / "o")
+    st = open_store(small_store)
+    assert st.fused_keys("fz") == [("00", 2)]
+    arrays, attrs = st.read_fused("fz", "00", 2)
+    raw, lab = st.read_raw("00", 2)
+    n = attrs["observed"]
+    assert n == len(raw)  # every observed point, full density
+    np.testing.assert_array_equal(arrays["points"][:n], raw[:, :3])
+    np.testing.assert_array_equal(arrays["labels"][:n], lab)
+    again = fuse(raw[:, :3], st.read_run("fz", "00", 2), cfg.fusion, labels=lab, intensity=raw[:, 3])
+    np.testing.assert_array_equal(arrays["points"], again.xyz)  # the stored scene is the library's fusion
+    assert attrs["added"] == int((~again.observed).sum()) > 0
+    assert res.fused[0]["added"] == attrs["added"]
+    # the default resampled tree comes from the fused scene: more returns than from the completion alone
+    fused_tree = kitti.open_sequence(res.resampled["hdl32e"], "00")
+    run_completion(small_store, _cfg(checkpoint, steps=3, source="completion"), run_name="fz", scans={2},
+                   resample=["32beam"], out=tmp_path / "o")
+    comp_tree = kitti.open_sequence(tmp_path / "o" / "resampled_hdl32e_completion", "00")
+    assert len(fused_tree.read_scan(0)) > len(comp_tree.read_scan(0))
+
+
+def test_file_completion_writes_the_fused_scene_and_mount_offset_moves_the_sensor(small_store, checkpoint,
+                                                                                  tmp_path):
+    import json
+
+    from lidpm_data import kitti
+    from lidpm_data.pointio import read_cloud
+    from lidpm_data.store import open_store
+
+    raw, lab = open_store(small_store).read_raw("00", 1)
+    src = tmp_path / "in"
+    kitti.write_bin(src / "000001.bin", raw)
+    outs = {}
+    for name, offset in (("here", None), ("up", (0.0, 0.0, 0.5))):
+        out = tmp_path / name
+        run_completion(src, _cfg(checkpoint, steps=3, mount_offset=offset), out=out, resample=["32beam"])
+        outs[name] = out
+    fused = read_cloud(outs["here"] / "fused" / "000001.ply")
+    side = json.loads((outs["here"] / "fused" / "000001.fused.json").read_text())
+    np.testing.assert_array_equal(fused.xyz[:side["observed"]], raw[:, :3])
+    assert side["observed"] == len(raw) and len(fused) == len(raw) + side["added"]
+    meta = [json.loads((outs[k] / "resampled_hdl32e" / "sequences" / "00" / "resample.json").read_text())
+            for k in ("here", "up")]
+    assert meta[0]["new_sensor_origin_in_source_frame"] == [0.0, 0.0, 0.0]
+    assert meta[1]["new_sensor_origin_in_source_frame"] == [0.0, 0.0, 0.5]
+    here = kitti.open_sequence(outs["here"] / "resampled_hdl32e", "00").read_scan(0)[:, :3]
+    up = kitti.open_sequence(outs["up"] / "resampled_hdl32e", "00").read_scan(0)[:, :3]
+    # seen from 0.5 m higher the ground is 0.5 m further below the sensor
+    ground = lambda p: np.median(p[(np.linalg.norm(p[:, :2], axis=1) < 15) & (p[:, 2] < -1.0), 2])  # noqa: E731
+    assert ground(up) - ground(here) == pytest.approx(-0.5, abs=0.1)
+
+
+def test_too_few_points_refused_with_one_line(checkpoint, tmp_path):
+    rng = np.random.default_rng(0)
+    pts = np.c_[rng.uniform(5, 20, (50, 2)), rng.uniform(-1, 1, 50), np.zeros(50)].astype(np.float32)
+    from lidpm_data import kitti
+
+    kitti.write_bin(tmp_path / "few.bin", pts)
+    res = _cli("complete", tmp_path / "few.bin", "--checkpoint", checkpoint, "--out", tmp_path / "o")
+    assert res.exit_code == 2
+    assert "few.bin" in res.output and "50 points" in res.output and "at least 1000" in res.output
+    assert len(res.output.strip().splitlines()) == 1
+    assert not (tmp_path / "o" / "ply").exists() or not any((tmp_path / "o" / "ply").iterdir())
+
+
+def test_partial_azimuth_scan_is_completed_only_inside_its_sectors(small_store, checkpoint, tmp_path):
+    from lidpm_data import kitti
+    from lidpm_data.store import open_store
+    from pipelines.complete import azimuth_bins
+
+    raw, _ = open_store(small_store).read_raw("00", 1)
+    az = np.degrees(np.arctan2(raw[:, 1], raw[:, 0]))
+    front = raw[np.abs(az) < 45]  # a 90-degree camera frustum
+    kitti.write_bin(tmp_path / "in" / "000001.bin", front)
+    res = run_completion(tmp_path / "in", _cfg(checkpoint, steps=3), out=tmp_path / "o")
+    c = res.completions[0]
+    assert c.coverage == pytest.approx(0.25, abs=0.01)
+    bins = azimuth_bins(c.points)
+    assert len(c.points) > 0 and np.isin(bins, np.r_[133:227]).all()  # 45 deg either side + 2 deg margin
+    out = _cli("complete", tmp_path / "in", "--checkpoint", checkpoint, "--out", tmp_path / "o2", "--steps", "2")
+    assert out.exit_code == 0 and "covers 25 % of the azimuth" in out.output

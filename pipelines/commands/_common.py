@@ -45,6 +45,22 @@ def parse_sequences(text: str | None) -> list[str] | None:
     return [normalize_sequence_id(s) for s in text.split(",") if s.strip()]
 
 
+def parse_mount_offset(text: str | None) -> tuple[float, float, float] | None:
+    """'1.5,0,0' -> (1.5, 0.0, 0.0); None -> None (the sensor's own mount)."""
+    if text is None:
+        return None
+    from lidpm_data.errors import DataError
+
+    parts = [p for p in text.replace(" ", "").split(",") if p]
+    try:
+        vals = tuple(float(p) for p in parts)
+    except ValueError:
+        vals = ()
+    if len(vals) != 3:
+        raise DataError(None, f"--mount-offset: expected three numbers X,Y,Z in metres, got {text!r}")
+    return vals  # type: ignore[return-value]
+
+
 class StageProgress:
     """A rich progress display with one bar per stage, fed by ``callback(stage, done, total)``.
 

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import typer
 
-from ._common import StageProgress, console, parse_sequences, user_errors
+from ._common import StageProgress, console, parse_mount_offset, parse_sequences, user_errors
 
 
 def register(app: typer.Typer) -> None:
@@ -36,6 +36,12 @@ def register(app: typer.Typer) -> None:
         resample: str = typer.Option(None, "--resample", help="[Optional] resimulate each completion with these "
                                      "sensors, e.g. 32beam or hdl32e,vlp16 (see `lidpm-data sensors`)."),
         resample_method: str = typer.Option("zbuffer", "--resample-method", help="zbuffer or raycast."),
+        source: str = typer.Option("fused", "--source", help="What --resample resimulates: fused (the whole scan "
+                                   "plus the completed points where the scan saw nothing; default), completion "
+                                   "(the model's output alone) or scan (the raw scan)."),
+        mount_offset: str = typer.Option(None, "--mount-offset", help="[Optional] X,Y,Z of the resimulated "
+                                         "sensor in the scan's frame (m), e.g. 0,0,0.5 (default: the scan's "
+                                         "sensor origin)."),
         rerun: Path = typer.Option(None, "--rerun", help="[Optional] record input, start cloud, every diffusion "
                                    "step, completion and resampled scans to this .rrd file."),
     ) -> None:
@@ -44,6 +50,7 @@ def register(app: typer.Typer) -> None:
         [bold green]Examples:[/]
           $ lidpm-data complete kitti.zarr --sequences 08 --scans 0-9 --run lidpm
           $ lidpm-data complete scan.bin --out completed/ --resample 32beam
+          $ lidpm-data complete scan.bin --out moved/ --resample 64beam --mount-offset 1.5,0,0
           $ lidpm-data complete scans/ --out out/ --checkpoint run/last.pt --sampler ddpm --device cuda
         """
         from lidpm_data.errors import DataError
@@ -54,6 +61,8 @@ def register(app: typer.Typer) -> None:
             raise DataError(None, f"--sampler {sampler!r}: use dpm-solver or ddpm")
         if resample_method not in ("zbuffer", "raycast"):
             raise DataError(None, f"--resample-method {resample_method!r}: use zbuffer or raycast")
+        if source not in ("fused", "completion", "scan"):
+            raise DataError(None, f"--source {source!r}: use fused, completion or scan")
         if device.startswith("cuda"):
             import torch
 
@@ -62,7 +71,8 @@ def register(app: typer.Typer) -> None:
         ckpt = str(checkpoint) if checkpoint is not None else default_checkpoint()
         try:
             cfg = CompleteConfig(checkpoint=ckpt, sampler=sampler, steps=steps, t0=t0, guidance=guidance, seed=seed,
-                                 batch_size=batch_size, device=device)
+                                 batch_size=batch_size, device=device, source=source,
+                                 mount_offset=parse_mount_offset(mount_offset))
         except ValueError as exc:
             raise DataError(None, f"bad option: {exc}") from None
         sensors = [s.strip() for s in resample.split(",") if s.strip()] if resample else []
@@ -76,7 +86,17 @@ def register(app: typer.Typer) -> None:
         n_steps = cfg.steps if cfg.sampler == "dpm-solver" else cfg.t0
         console.print(f"completed {n} scan(s), {per_scan:.1f} s/scan, {result.seconds:.1f} s in all "
                       f"({cfg.sampler}, {n_steps} steps, γ={cfg.guidance})")
-        where = f"store run '{run}' in {input}" if result.config.get("run") else f"{out}/ply, {out}/velodyne"
+        for f in result.fused:
+            if f["azimuth_coverage"] < cfg.min_azimuth_coverage:
+                console.print(f"[yellow]note[/]: {f['name']} covers {100 * f['azimuth_coverage']:.0f} % of the "
+                              "azimuth; its completion is kept only inside the sectors it observed")
+        if result.fused:
+            added = sum(f["added"] for f in result.fused) / len(result.fused)
+            kept = sum(f["observed"] for f in result.fused) / len(result.fused)
+            console.print(f"fused scenes: {kept:,.0f} observed + {added:,.0f} completed points per scan "
+                          "(completed points near observed ones or in observed free space dropped)")
+        where = (f"store run '{run}' in {input} (fused scenes: fused/{run})" if result.config.get("run")
+                 else f"{out}/ply, {out}/velodyne, {out}/fused")
         console.print(f"-> {where}")
         for name, root in result.resampled.items():
             console.print(f"-> resampled {name}: {root}")

@@ -94,8 +94,11 @@ def register(app: typer.Typer) -> None:
         gt: Path = typer.Argument(None, metavar="GT", help="[Optional] the ground-truth point cloud (file mode)."),
         run: str = typer.Option(None, "--run", "-r", help="[Optional] store mode: the completion run to score."),
         baseline: list[str] = typer.Option([], "--baseline", "-b",
-                                           help="[Optional] store mode: also score a baseline; 'input' = the "
-                                                "model's own condition (FPS of the input scan) repeated 10x."),
+                                           help="[Optional] store mode: the baselines scored beside the model "
+                                                "(default all): 'fused' = the run's fused scene (scan + completed "
+                                                "points where it saw nothing), 'scan' = the whole raw scan, "
+                                                "'input' = the model's own condition (FPS of the scan) repeated "
+                                                "10x (brings 'scan' along)."),
         out: Path = typer.Option(None, "--out", "-o", help="[Optional] store mode: report folder "
                                                            "(default ./eval_<run>; replaced when it exists)."),
         as_json: bool = typer.Option(False, "--json", help="Print one JSON object instead of a table."),
@@ -122,7 +125,8 @@ def register(app: typer.Typer) -> None:
         [bold green]Examples:[/]
           $ lidpm-data evaluate completed/000123.ply gt/000123.ply
           $ lidpm-data evaluate pred.npy gt.npy --json
-          $ lidpm-data evaluate kitti.zarr --run lidpm_tiny --baseline input --out reports/tiny
+          $ lidpm-data evaluate kitti.zarr --run lidpm_tiny --out reports/tiny
+          $ lidpm-data evaluate kitti.zarr --run lidpm_tiny --baseline scan
         """
         if run is None:
             if gt is None:
@@ -140,6 +144,6 @@ def register(app: typer.Typer) -> None:
         if unknown:
             raise typer.BadParameter(f"unknown baseline {', '.join(unknown)}; choose from: {', '.join(BASELINES)}",
                                      param_hint="'--baseline'")
-        baselines = list(dict.fromkeys(baseline))
+        baselines = list(dict.fromkeys(baseline)) or list(BASELINES)
         _evaluate_store(source, run, baselines, out, 50.0 if max_range is None else max_range, images, n_scans,
                         as_json)

@@ -6,22 +6,7 @@ from pathlib import Path
 
 import typer
 
-from ._common import console, parse_sequences, user_errors
-
-
-def _offset(text: str | None) -> tuple[float, float, float] | None:
-    if text is None:
-        return None
-    from lidpm_data.errors import DataError
-
-    parts = [p for p in text.replace(" ", "").split(",") if p]
-    try:
-        vals = tuple(float(p) for p in parts)
-    except ValueError:
-        vals = ()
-    if len(vals) != 3:
-        raise DataError(None, f"--mount-offset: expected three numbers X,Y,Z in metres, got {text!r}")
-    return vals  # type: ignore[return-value]
+from ._common import console, parse_mount_offset, parse_sequences, user_errors
 
 
 def register(app: typer.Typer) -> None:
@@ -52,6 +37,8 @@ def register(app: typer.Typer) -> None:
                                                                         "comma-separated ids, or 'all'."),
         stage: str = typer.Option(None, "--stage", help="Store input: raw (ingested scans), gt (ground-truth "
                                                         "crops) or run:NAME (a completion run)."),
+        source: str = typer.Option(None, "--source", help="With --stage run:NAME: fused (default: the raw scan "
+                                   "plus the completed points where it saw nothing), completion or scan."),
         mesh: str = typer.Option("ball_pivoting", "--mesh", rich_help_panel="Raycast options",
                                  help="Surface reconstruction: ball_pivoting or poisson (fills holes; better "
                                       "for sparse raw scans)."),
@@ -73,6 +60,7 @@ def register(app: typer.Typer) -> None:
           $ lidpm-data resample ~/data/SemanticKITTI --sequences 08 --sensor kitti64-32 --out kitti32
           $ lidpm-data resample completed/ --sensor vlp16 --method raycast --out vlp16
           $ lidpm-data resample store.zarr --stage run:lidpm --sensor 32beam --out completed32
+          $ lidpm-data resample store.zarr --stage run:lidpm --source completion --sensor 32beam --out c32
           $ lidpm-data resample store.zarr --stage gt --sequences 08 --sensor 16beam --out gt16
           $ lidpm-data resample store.zarr --stage run:lidpm --sensor 32beam        # into store.zarr/resampled/
           $ lidpm-data resample scan.bin --sensor my_lidar.yaml --mount-offset 0,0,0.3 --ray-drop 0.1 --out o
@@ -95,19 +83,19 @@ def register(app: typer.Typer) -> None:
         target = get_sensor(sensor)
         try:
             cfg = ResampleConfig(method=method, surfel_radius=surfel_radius, ray_drop=ray_drop, seed=seed,
-                                 mount_offset=_offset(mount_offset), mesh=mesh, voxel_size=voxel_size,
+                                 mount_offset=parse_mount_offset(mount_offset), mesh=mesh, voxel_size=voxel_size,
                                  max_hit_distance=max_hit_distance)
         except ValidationError as exc:
             err = exc.errors()[0]
             where = "--" + str(err["loc"][0]).replace("_", "-") if err.get("loc") else "options"
             raise DataError(None, f"{where}: {err['msg']}") from None
-        plans = plan_inputs(input, parse_sequences(sequences), stage)
+        plans = plan_inputs(input, parse_sequences(sequences), stage, source)
         into_store = out is None
         if into_store and not is_store(input):
             raise DataError(input, "--out is needed (only a build store input can be resampled into itself)")
         if name is not None and not into_store:
             raise DataError(None, "--name names a set inside the store input; drop --out to write there")
-        set_name = (name or default_store_name(target, stage)) if into_store else None
+        set_name = (name or default_store_name(target, stage, source)) if into_store else None
         total = sum(len(p.scans) for p in plans)
         with Progress(TextColumn("sequence {task.fields[seq]}"), BarColumn(), MofNCompleteColumn(),
                       TextColumn("scans"), TimeRemainingColumn(), console=console, transient=True) as bar:
@@ -117,7 +105,8 @@ def register(app: typer.Typer) -> None:
                 bar.update(task, completed=done, seq=seq)
 
             if into_store:
-                summary = resample_to_store(input, plans, set_name, target, cfg, stage, progress=step,
+                what = stage if source is None else f"{stage} ({source})"
+                summary = resample_to_store(input, plans, set_name, target, cfg, what, progress=step,
                                             overwrite=overwrite)
             else:
                 summary = resample_to_kitti(input, plans, out, target, cfg, progress=step, overwrite=overwrite)

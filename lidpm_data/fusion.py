@@ -1,0 +1,216 @@
+"""Fusing an observed scan with a completion of it: the source a new sensor is resimulated from.
+
+A completion adds to what the sensor saw and never replaces it. :func:`fuse` keeps **every observed point**
+(full density, with its labels) and adds the completed points that lie in space the scan did not observe.
+A completed point is dropped when
+
+* an observed point lies within ``near_radius`` of it (that surface is already there, measured), or
+* it lies in **observed free space**: a ray of the source sensor passed through it and returned farther away.
+
+The free-space test runs against the source scan's own range image, built from the points themselves
+(:func:`scan_range_image`). Its beam pattern (:func:`source_beams`) is, in this order: a given sensor, the
+per-ring median elevations when the points carry ring ids, or the rings found as peaks of the histogram of
+the points' elevation angles (0.01 deg bins); the azimuth resolution is the median angular step between
+neighbouring points of a ring. A completed point at elevation ``e`` and range ``r``:
+
+* above the top beam or below the bottom one (by more than half the outer beam gap) is unobserved: kept;
+* within ``on_beam`` × the beam gap of a beam is tested against that beam alone; between two beams it is
+  tested against both (a point between rings is in free space only when the rays above *and* below it went
+  past it, so ground and walls between rings are kept);
+* is in free space when every tested beam returned, in the point's column and its two neighbours, farther
+  than ``r + free_margin + free_margin_per_m · r``. A ray without a return says nothing (no-returns are
+  absorbing surfaces and sky alike), so the point is kept.
+
+Labels of added points are those of their nearest observed point. Everything here is a pure function of
+numpy arrays (``scipy.spatial.cKDTree`` for the neighbour search).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from .errors import DataError
+from .sensors import Sensor
+
+#: Elevation histogram bin for the ring search (degrees) and the closest two rings may be (degrees).
+RING_BIN_DEG = 0.01
+RING_MIN_GAP_DEG = 0.15
+
+
+class FusionConfig(BaseModel):
+    """How a completion is fused with its observed scan (saved beside every fused output)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    near_radius: float = Field(0.1, ge=0, description="drop completed points this close to an observed one (m)")
+    free_margin: float = Field(0.3, ge=0, description="free space starts this far before an observed return (m)")
+    free_margin_per_m: float = Field(0.01, ge=0, description="extra free-space margin per metre of range")
+    on_beam: float = Field(0.25, gt=0, le=0.5, description="within this fraction of the beam gap a point is "
+                                                           "tested against the nearest beam alone")
+    min_range: float = Field(1.0, ge=0, description="observed points nearer than this build no range image (m)")
+
+
+@dataclass
+class Fused:
+    """An observed scan plus the completed points it did not observe (observed points first)."""
+
+    xyz: np.ndarray  # (N + A, 3) float32, the scan's frame
+    labels: np.ndarray | None  # (N + A,) uint32 when the scan had labels (added points: nearest observed)
+    intensity: np.ndarray | None  # (N + A,) float32 when the scan had intensity (added points: nearest observed)
+    observed: np.ndarray  # (N + A,) bool
+    stats: dict  # observed, completion, near, free, added counts
+
+    def __len__(self) -> int:
+        return len(self.xyz)
+
+
+# ----------------------------------------------------------------------------- the source beam pattern
+def _elevation_deg(xyz: np.ndarray) -> np.ndarray:
+    p = np.asarray(xyz, np.float64)
+    return np.degrees(np.arctan2(p[:, 2], np.hypot(p[:, 0], p[:, 1])))
+
+
+def _azimuth_columns(xyz: np.ndarray, rows: np.ndarray, n_rows: int) -> int:
+    """Columns per revolution: 360 deg over the median azimuth step between neighbouring points of a ring."""
+    p = np.asarray(xyz, np.float64)
+    az = np.arctan2(p[:, 1], p[:, 0])
+    order = np.lexsort((az, rows))
+    r, a = rows[order], az[order]
+    same = r[1:] == r[:-1]
+    step = np.diff(a)[same]
+    step = step[(step > 1e-6) & (step < np.deg2rad(2.0))]
+    if len(step) < 10:
+        return 2048
+    return int(np.clip(round(2 * np.pi / float(np.median(step))), 64, 8192))
+
+
+def source_beams(xyz: np.ndarray, ring: np.ndarray | None = None, sensor: Sensor | None = None,
+                 min_range: float = 1.0) -> Sensor:
+    """The beam pattern of the sensor that recorded ``xyz`` (see the module docstring for the rule)."""
+    if sensor is not None:
+        return sensor
+    p = np.asarray(xyz, np.float64)
+    keep = np.linalg.norm(p, axis=1) > min_range
+    p = p[keep]
+    if len(p) < 100:
+        raise DataError(None, f"{len(p)} points beyond {min_range} m: too few to find the scan's beam pattern")
+    e = _elevation_deg(p)
+    if ring is not None:
+        ring = np.asarray(ring)[keep]
+        ids = np.unique(ring)
+        elev = np.array([np.median(e[ring == k]) for k in ids])
+    else:
+        lo, hi = float(e.min()) - 2 * RING_BIN_DEG, float(e.max()) + 2 * RING_BIN_DEG
+        counts, edges = np.histogram(e, bins=max(int(np.ceil((hi - lo) / RING_BIN_DEG)), 3), range=(lo, hi))
+        smooth = np.convolve(counts, np.ones(3) / 3.0, mode="same")
+        from scipy.signal import find_peaks
+
+        peaks, props = find_peaks(smooth, distance=max(1, int(RING_MIN_GAP_DEG / RING_BIN_DEG)), height=0)
+        heights = props["peak_heights"]
+        peaks = peaks[heights >= max(2.0, 0.05 * float(np.median(heights)))] if len(peaks) else peaks
+        elev = (edges[peaks] + edges[peaks + 1]) / 2.0
+    elev = np.sort(elev)[::-1]
+    elev = elev[np.concatenate([[True], -np.diff(elev) > 1e-3])]
+    if len(elev) < 2:
+        raise DataError(None, "the scan shows fewer than two rings: cannot build its range image")
+    rows = Sensor(name="scan", elevation_deg=tuple(float(v) for v in elev)).nearest_row(np.deg2rad(e))
+    ok = rows >= 0
+    n_az = _azimuth_columns(p[ok], rows[ok], len(elev))
+    return Sensor(name="scan", elevation_deg=tuple(float(v) for v in elev), n_azimuth=n_az, min_range=0.0,
+                  max_range=1e4, description="beam pattern estimated from the scan's own points")
+
+
+def _columns(xyz: np.ndarray, n_azimuth: int) -> np.ndarray:
+    """Column of each point, as :meth:`Sensor.azimuths_rad` numbers them (from +pi, clockwise)."""
+    p = np.asarray(xyz, np.float64)
+    az = np.arctan2(p[:, 1], p[:, 0])
+    col = np.floor((np.pi - az) * n_azimuth / (2 * np.pi)).astype(np.int64)
+    return np.clip(col, 0, n_azimuth - 1)
+
+
+def scan_range_image(xyz: np.ndarray, beams: Sensor, min_range: float = 1.0) -> np.ndarray:
+    """(rows, columns) nearest observed range per cell of ``beams``; ``inf`` where no point landed."""
+    p = np.asarray(xyz, np.float64)
+    r = np.linalg.norm(p, axis=1)
+    rows = beams.nearest_row(np.arctan2(p[:, 2], np.hypot(p[:, 0], p[:, 1])))
+    ok = (rows >= 0) & (r > min_range)
+    img = np.full(beams.n_beams * beams.n_azimuth, np.inf)
+    np.minimum.at(img, rows[ok] * beams.n_azimuth + _columns(p[ok], beams.n_azimuth), r[ok])
+    return img.reshape(beams.n_beams, beams.n_azimuth)
+
+
+def free_space_mask(points: np.ndarray, image: np.ndarray, beams: Sensor, cfg: FusionConfig) -> np.ndarray:
+    """True for the points that lie in the observed free space of ``image`` (see the module docstring)."""
+    p = np.asarray(points, np.float64)
+    if len(p) == 0:
+        return np.zeros(0, bool)
+    r = np.linalg.norm(p, axis=1)
+    e = np.arctan2(p[:, 2], np.hypot(p[:, 0], p[:, 1]))
+    el = beams.elevations_rad()  # descending
+    h, w = image.shape
+    # the beam just above (row a) and just below (row a + 1) of each point
+    below = np.searchsorted(-el, -e, side="left")  # first row whose elevation is <= e
+    a = below - 1
+    above_gap, below_gap = beams.half_gaps_rad()
+    top = el[0] + above_gap[0]
+    bottom = el[-1] - below_gap[-1]
+    inside = (e <= top) & (e >= bottom)
+    ra = np.clip(a, 0, h - 1)
+    rb = np.clip(below, 0, h - 1)
+    gap = np.where((a >= 0) & (below < h), el[ra] - el[rb], 2 * np.where(a < 0, above_gap[0], below_gap[-1]))
+    near_a = (a >= 0) & (el[ra] - e <= cfg.on_beam * gap)
+    near_b = (below < h) & (e - el[rb] <= cfg.on_beam * gap)
+    use_a = (a >= 0) & ~near_b
+    use_b = (below < h) & ~near_a
+    col = _columns(p, w)
+    reach = r + cfg.free_margin + cfg.free_margin_per_m * r
+
+    def ref(row: np.ndarray) -> np.ndarray:  # nearest return over the column and its two neighbours
+        return np.minimum(np.minimum(image[row, (col - 1) % w], image[row, col]), image[row, (col + 1) % w])
+
+    free_a = np.where(use_a, ref(ra) > reach, True)
+    free_b = np.where(use_b, ref(rb) > reach, True)
+    seen = np.where(use_a, np.isfinite(ref(ra)), True) & np.where(use_b, np.isfinite(ref(rb)), True)
+    return inside & (use_a | use_b) & free_a & free_b & seen
+
+
+# ----------------------------------------------------------------------------- the fusion
+def fuse(
+    observed: np.ndarray,
+    completion: np.ndarray,
+    cfg: FusionConfig | None = None,
+    *,
+    labels: np.ndarray | None = None,
+    intensity: np.ndarray | None = None,
+    ring: np.ndarray | None = None,
+    sensor: Sensor | None = None,
+) -> Fused:
+    """The observed scan (all points) plus the completed points it did not observe; both in the scan frame
+    (origin = the source sensor). ``ring``/``sensor`` tell the source beam pattern (else found from the points)."""
+    from scipy.spatial import cKDTree
+
+    cfg = cfg or FusionConfig()
+    obs = np.asarray(observed, np.float32)[:, :3]
+    comp = np.asarray(completion, np.float32).reshape(-1, 3)
+    for name, arr in (("labels", labels), ("intensity", intensity), ("ring ids", ring)):
+        if arr is not None and len(arr) != len(obs):
+            raise DataError(None, f"{len(arr)} {name} for {len(obs)} observed points")
+    if len(obs) == 0:
+        raise DataError(None, "the observed scan is empty: nothing to fuse with")
+    dist, nearest = cKDTree(obs).query(comp, k=1) if len(comp) else (np.zeros(0), np.zeros(0, np.int64))
+    near = dist <= cfg.near_radius
+    beams = source_beams(obs, ring, sensor, cfg.min_range)
+    free = free_space_mask(comp, scan_range_image(obs, beams, cfg.min_range), beams, cfg) & ~near
+    add = ~near & ~free
+    xyz = np.concatenate([obs, comp[add]])
+    lab = None if labels is None else np.concatenate([np.asarray(labels, np.uint32),
+                                                      np.asarray(labels, np.uint32)[nearest[add]]])
+    inten = None if intensity is None else np.concatenate([np.asarray(intensity, np.float32),
+                                                           np.asarray(intensity, np.float32)[nearest[add]]])
+    flag = np.concatenate([np.ones(len(obs), bool), np.zeros(int(add.sum()), bool)])
+    stats = {"observed": len(obs), "completion": len(comp), "near": int(near.sum()), "free": int(free.sum()),
+             "added": int(add.sum()), "source_beams": beams.n_beams, "source_columns": beams.n_azimuth}
+    return Fused(xyz, lab, inten, flag, stats)

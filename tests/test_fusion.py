@@ -1,0 +1,126 @@
+"""Fusing an observed scan with its completion: observed points kept, free space respected, beams recovered,
+and the z-buffer's priority for observed points."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from lidpm_data.fusion import FusionConfig, free_space_mask, fuse, scan_range_image, source_beams
+from lidpm_data.resample import cast_mesh, zbuffer
+from lidpm_data.sensors import Sensor, get_sensor
+from lidpm_data.synth.mesh import box
+
+SENSOR = Sensor(name="test16", elevation_deg=tuple(np.linspace(10.0, -20.0, 16)), n_azimuth=720, min_range=0.5,
+                max_range=100.0)
+
+
+def _wall_scan(sensor: Sensor = SENSOR, x: float = 10.0):
+    """The scan of a wall x = ``x`` (|y| < 30, -3 < z < 6) and a floor z = -1.7: (points, hits)."""
+    wall_v, wall_f = box(np.array([x, -30.0, -3.0]), np.array([x + 0.5, 30.0, 6.0]))
+    floor_v, floor_f = box(np.array([-40.0, -40.0, -1.8]), np.array([x, 40.0, -1.7]))
+    v = np.concatenate([wall_v, floor_v])
+    f = np.concatenate([wall_f, floor_f + len(wall_v)])
+    res = cast_mesh(v, f, sensor)
+    return res.xyz.astype(np.float64), res
+
+
+def test_free_space_point_in_front_of_wall_is_dropped_and_the_rest_kept():
+    scan, _ = _wall_scan()
+    el = SENSOR.elevations_rad()
+    beam = el[5]  # a beam that hits the wall (elevation 0 deg)
+    between = (el[5] + el[6]) / 2  # between two wall rings
+    az = 0.3 * np.pi / 180
+    d = np.array([np.cos(az), np.sin(az), 0.0])
+
+    def at(elev, r):
+        return r * np.array([np.cos(elev) * d[0], np.cos(elev) * d[1], np.sin(elev)])
+
+    wall_r = lambda elev: 10.0 / (np.cos(elev) * d[0])  # noqa: E731
+    pts = np.array([
+        at(beam, 5.0),  # on a beam, halfway to the wall: observed free space
+        at(between, 5.0),  # between two rings, both of which passed it: free space
+        at(between, wall_r(between) - 0.02),  # on the wall between rings: new surface, kept
+        at(beam, wall_r(beam) + 3.0),  # behind the wall (its shadow): kept
+        at(np.deg2rad(25.0), 12.0),  # above the field of view: kept
+        at(np.deg2rad(-40.0), 2.0),  # below the field of view: kept
+    ])
+    fz = fuse(scan, pts, FusionConfig(near_radius=0.0))
+    added = fz.xyz[~fz.observed]
+    np.testing.assert_allclose(added, pts[2:].astype(np.float32), atol=1e-5)
+    assert fz.stats["free"] == 2 and fz.stats["added"] == 4
+
+
+def test_observed_points_come_first_unchanged_with_labels_and_nearest_labels_for_added():
+    scan, _ = _wall_scan()
+    rng = np.random.default_rng(0)
+    labels = rng.integers(0, 300, len(scan)).astype(np.uint32)
+    inten = rng.random(len(scan)).astype(np.float32)
+    comp = scan[rng.choice(len(scan), 500)] + rng.normal(0, 0.3, (500, 3))
+    comp = np.concatenate([comp, [[0.0, 0.0, 30.0]]])  # far above everything: certainly added
+    fz = fuse(scan, comp, labels=labels, intensity=inten)
+    n = len(scan)
+    np.testing.assert_array_equal(fz.xyz[:n], scan.astype(np.float32))
+    np.testing.assert_array_equal(fz.labels[:n], labels)
+    assert fz.observed[:n].all() and not fz.observed[n:].any()
+    from scipy.spatial import cKDTree
+
+    _, nn = cKDTree(scan).query(fz.xyz[n:])
+    np.testing.assert_array_equal(fz.labels[n:], labels[nn])
+    np.testing.assert_array_equal(fz.intensity[n:], inten[nn])
+    d, _ = cKDTree(scan).query(fz.xyz[n:])
+    assert (d > FusionConfig().near_radius).all()  # nothing added on top of an observed point
+    assert fz.stats["added"] + fz.stats["near"] + fz.stats["free"] == len(comp)
+
+
+def test_no_fused_point_in_observed_free_space_on_a_synthetic_scan(synth_world):
+    """Against the synthetic scan's own range image: no added point lies where a ray of the scan passed
+    farther than it (tested on the exact beam table of the scanner)."""
+    from lidpm_data import kitti
+
+    seq = kitti.open_sequence(synth_world, "00")
+    pts = seq.read_scan(3)[:, :3]
+    rng = np.random.default_rng(1)
+    comp = rng.uniform([-40, -40, -3], [40, 40, 5], (20000, 3))
+    cfg = FusionConfig()
+    fz = fuse(pts, comp, cfg)
+    beams = source_beams(pts)
+    img = scan_range_image(pts, beams)
+    assert not free_space_mask(fz.xyz[~fz.observed], img, beams, cfg).any()
+    assert 0 < fz.stats["free"] < len(comp) and fz.stats["added"] > 0
+
+
+def test_source_beams_recovers_the_scanner_table(synth_world):
+    from lidpm_data import kitti
+
+    sensor = get_sensor("hdl64e")
+    pts = kitti.open_sequence(synth_world, "00").read_scan(0)[:, :3]
+    beams = source_beams(pts)
+    found = np.asarray(beams.elevation_deg)
+    truth = np.asarray(sensor.elevation_deg)
+    visible = truth[(truth <= found.max() + 0.05) & (truth >= found.min() - 0.05)]
+    assert len(found) == len(visible) >= 60  # the beams that hit anything (all but the highest few)
+    np.testing.assert_allclose(found, visible, atol=0.02)
+    assert beams.n_azimuth == 512  # the world's columns per revolution
+    ring = sensor.ring_of_row(sensor.nearest_row(np.arctan2(pts[:, 2], np.hypot(pts[:, 0], pts[:, 1]))))
+    np.testing.assert_allclose(source_beams(pts, ring=ring).elevation_deg, visible, atol=0.02)
+
+
+def test_source_beams_refuses_a_scan_without_rings():
+    with pytest.raises(Exception, match="too few"):
+        source_beams(np.zeros((10, 3)) + 5.0)
+
+
+def test_zbuffer_secondary_points_never_take_a_cell_an_observed_point_covers():
+    sensor = get_sensor("hdl32e")
+    _, res = _wall_scan(sensor)
+    wall = res.xyz[res.range < 12].astype(np.float64)
+    front = wall * 0.9  # nearer than the wall on the same rays
+    xyz = np.concatenate([wall, front])
+    secondary = np.r_[np.zeros(len(wall), bool), np.ones(len(front), bool)]
+    plain = zbuffer(xyz, sensor)
+    prio = zbuffer(xyz, sensor, secondary=secondary)
+    assert (plain.source_index >= len(wall)).mean() > 0.9  # without priority the nearer points win
+    assert (prio.source_index < len(wall)).all()  # with it, every cell a wall point covers stays the wall's
+    only_front = zbuffer(front, sensor, secondary=np.ones(len(front), bool))
+    np.testing.assert_array_equal(only_front.xyz, zbuffer(front, sensor).xyz)  # alone, secondary points fill
