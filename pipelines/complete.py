@@ -384,6 +384,7 @@ def run_completion(
     completions: list[Completion] = []
     outputs: list[str] = []
     fused_stats: list[dict] = []
+    fused_clouds: dict[tuple[str, int], tuple[np.ndarray, np.ndarray]] = {}  # for the recording only
     if store_mode:
         store.create_run(run_name, config)
     else:
@@ -413,6 +414,8 @@ def run_completion(
             (out_dir / "fused" / f"{c.name}{FUSED_SIDECAR}").write_text(json.dumps({**fz.stats, **attrs}))
             outputs.append(str(out_dir / "ply" / f"{c.name}.ply"))
         fused_stats.append({"name": c.name, **fz.stats, "azimuth_coverage": c.coverage})
+        if rerun is not None:
+            fused_clouds[c.key] = (fz.xyz, fz.observed)
         done += 1
         if on_progress is not None:
             on_progress("complete", done, len(inputs))
@@ -444,7 +447,8 @@ def run_completion(
     if rerun is not None:
         from .recording import record_completion
 
-        record_completion(rerun, inputs, completions, store if store_mode else None, resampled_clouds(result))
+        record_completion(rerun, inputs, completions, store if store_mode else None, resampled_clouds(result),
+                          fused_clouds)
     return result
 
 

@@ -1,8 +1,9 @@
 """``lidpm-data demo``: the whole tool on a small synthetic world, in one go.
 
 synth (one sequence at full HDL-64E density) → build (map, crops, 18K/180K samples) → complete a few scans with
-the bundled tiny model (DPM-Solver, 20 steps, γ = 6) and resimulate them as HDL-32E scans → evaluate against the
-ground truth with the 10×-duplicated input as the baseline. Every stage goes into one rerun recording.
+the bundled tiny model (DPM-Solver, 20 steps, γ = 6) and resimulate their fused scenes as HDL-32E scans → evaluate
+against the ground truth beside the raw scan, the fused scene and the 10×-duplicated input. Every stage goes into
+one rerun recording.
 """
 
 from __future__ import annotations
@@ -106,7 +107,7 @@ def run_demo(out: str | Path, cfg: DemoConfig = DemoConfig(),
             recording.close_recording(rec)
 
     t = time.perf_counter()
-    ev = evaluate_store(store_path, "demo", ["input"], out / "report",
+    ev = evaluate_store(store_path, "demo", ["scan", "fused", "input"], out / "report",
                         on_scan=lambda k, total: progress("evaluate", k, total))
     res.seconds["evaluate"] = time.perf_counter() - t
     res.paths["report"] = out / "report" / "report.md"

@@ -144,16 +144,20 @@ COMPLETE_ENTITIES = {
     "start": "world/ego/lidar/completion/start",
     "diffusion": "world/ego/lidar/completion/diffusion",
     "completed": "world/ego/lidar/completion/completed",
+    "fused_observed": "world/ego/lidar/completion/fused/observed",
+    "fused_added": "world/ego/lidar/completion/fused/added",
     "resampled": "world/ego/lidar/completion/resampled/{sensor}",
 }
 
 
 def record_completion(path: str | Path, inputs, completions, store=None,
-                      resampled: dict[str, dict[str, np.ndarray]] | None = None) -> dict[str, int]:
+                      resampled: dict[str, dict[str, np.ndarray]] | None = None,
+                      fused: dict | None = None) -> dict[str, int]:
     """Record a completion run (``path``: an .rrd path or an open stream): per scan on the ``scan`` timeline
-    the condition, the start cloud, the
-    completed scene and each resampled scan; every recorded diffusion step on the ``diffusion_step`` timeline.
-    ``resampled`` maps sensor -> {scan name: points} in the order of ``completions``. Returns rows per kind."""
+    the condition, the start cloud, the completed scene, the fused scene (``fused``: scan key -> (points,
+    observed flags); observed and added points as two entities) and each resampled scan; every recorded
+    diffusion step on the ``diffusion_step`` timeline. ``resampled`` maps sensor -> {scan name: points} in the
+    order of ``completions``. Returns rows per kind."""
     import rerun as rr
 
     counts = dict.fromkeys(COMPLETE_ENTITIES, 0)
@@ -174,6 +178,14 @@ def record_completion(path: str | Path, inputs, completions, store=None,
             counts["condition"] += 1
             counts["start"] += 1
             counts["completed"] += 1
+            if fused is not None and c.key in fused:
+                xyz, observed = fused[c.key]
+                log_points(rec, COMPLETE_ENTITIES["fused_observed"], xyz[observed], colour=(230, 230, 230),
+                           radius=0.03)
+                log_points(rec, COMPLETE_ENTITIES["fused_added"], xyz[~observed], colour=(80, 255, 120),
+                           radius=0.03)
+                counts["fused_observed"] += 1
+                counts["fused_added"] += 1
             for step, (t, x) in enumerate(zip(c.step_ts, c.steps, strict=True)):
                 rec.set_time("diffusion_step", sequence=step)
                 rec.log(COMPLETE_ENTITIES["diffusion"], rr.Points3D(x, radii=0.02, colors=[(200, 200, 255)]))

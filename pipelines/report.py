@@ -33,10 +33,11 @@ from lidpm_data import metrics as M
 
 MODEL = "model"
 """Method name of the completion run in every table."""
-BASELINES = ("fused", "scan", "input")
-"""Known baselines, scored like the model. ``fused``: the run's fused scene (the whole raw scan plus the completed
-points where it saw nothing; what ``complete --resample`` resimulates). ``scan``: the whole raw scan within the
-model's input range (min_range < d < max_range): what a user has without any model. ``input``: the conditioning
+BASELINES = ("scan", "fused", "input")
+"""Known baselines, scored like the model. ``scan``: the whole raw scan within the model's input range
+(min_range < d < max_range): what a user has without any model (the first baseline: the report's deltas are
+against it). ``fused``: the run's fused scene (the whole raw scan plus the completed points where it saw nothing;
+what ``complete --resample`` resimulates). ``input``: the conditioning
 scan the model saw (18K FPS points, or the run's ``n_cond``) repeated K = 10 times; never reported without
 ``scan`` (it holds a fraction of the scan's points)."""
 K_DUPLICATION = 10

@@ -21,14 +21,15 @@ def test_demo_end_to_end(tmp_path):
                 "resampled_hdl32e/sequences/00/velodyne"):
         assert (out / rel).exists(), rel
     metrics = json.loads((out / "report" / "metrics.json").read_text())
-    assert set(metrics["dataset"]) == {"model", "input"}
+    assert list(metrics["dataset"]) == ["model", "scan", "fused", "input"]
     assert metrics["dataset"]["model"]["n_scans"] == 1
-    assert "model - input" in res.output  # the comparison table against the input baseline
+    assert "model - scan" in res.output  # the comparison table against the raw scan
     from rerun.chunk import RrdReader
 
     paths = {c.entity_path for c in RrdReader(str(out / "demo.rrd")).stream().to_chunks()}
     assert {"/world/ego/lidar/raw", "/world/ego/lidar/gt", "/world/ego/lidar/completion/completed",
-            "/world/ego/lidar/completion/diffusion", "/world/ego/lidar/completion/resampled/hdl32e"} <= paths
+            "/world/ego/lidar/completion/diffusion", "/world/ego/lidar/completion/resampled/hdl32e",
+            "/world/ego/lidar/completion/fused/observed", "/world/ego/lidar/completion/fused/added"} <= paths
     # a second run into the same folder starts clean; a foreign non-empty folder is refused
     (tmp_path / "other").mkdir()
     (tmp_path / "other" / "keep.txt").write_text("x")

@@ -226,6 +226,19 @@ def test_store_cases_follow_the_protocol():
         next(R.store_cases(st, "tiny", st.run_keys("tiny"), ["nonsense"]))
 
 
+def test_scan_baseline_is_the_whole_range_filtered_raw_scan():
+    st = FakeStore(np.random.default_rng(7))
+    st.gts[0] = np.concatenate([st.gts[0], np.float32([[1.0, 0.5, 0.0], [60.0, 0.0, 0.0]])])  # < 3.5 m, > 50 m
+    cases = list(R.store_cases(st, "tiny", st.run_keys("tiny"), ["scan"]))
+    for i, c in enumerate(cases):
+        raw = st.read_raw("00", i)[0][:, :3]
+        d = np.linalg.norm(raw, axis=1)
+        np.testing.assert_array_equal(c.predictions["scan"], raw[(d > 3.5) & (d < 50)])
+        assert len(c.predictions["scan"]) > 10 * len(st.read_samples("00", i)["scan"]) / 10
+    assert R.resolve_baselines(["input"]) == ["scan", "input"]
+    assert R.resolve_baselines(["input", "fused", "scan"]) == ["scan", "fused", "input"]
+
+
 class IndexedFakeStore(FakeStore):
     """The same store read through a column index: map rows sorted by 5 m x/y columns, ranges near a pose."""
 
@@ -285,7 +298,7 @@ def test_store_mode_cli(tmp_path, monkeypatch):
                               "--out", str(out), "--json"])
     assert res.exit_code == 0, res.output
     summ = json.loads(res.stdout)
-    assert set(summ) == {"model", "input"} and summ["model"]["n_scans"] == 2
+    assert list(summ) == ["model", "scan", "input"] and summ["model"]["n_scans"] == 2  # input brings scan along
     assert is_png(out / "summary.png") and len(list((out / "images").glob("*.png"))) == 2
     res = runner.invoke(app, ["evaluate", str(tmp_path / "store.zarr"), "--run", "nope"])
     assert res.exit_code == 2 and "nope" in res.output

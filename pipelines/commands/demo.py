@@ -40,7 +40,8 @@ def register(app: typer.Typer) -> None:
         t0 = time.perf_counter()
         with StageProgress() as on_progress:
             res = run_demo(out, cfg, on_progress)
-        print_comparison(res.summary, "completion (tiny model) vs the 10x input scan, against the ground truth")
+        print_comparison(res.summary, "completion (tiny model) vs the raw scan, the fused scene and the 10x input "
+                                      "scan, against the ground truth")
         table = Table(title="demo outputs")
         table.add_column("what")
         table.add_column("where")
