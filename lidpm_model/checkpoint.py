@@ -8,6 +8,10 @@ Layout (``FORMAT`` / ``VERSION``)::
      "scaler": <GradScaler state dict or {}>, "step": int, "epoch": int, "world_size": int,
      "rng": [per-rank {"torch": uint8 tensor, "numpy": PCG64 state dict}]}
 
+An official LiDPM/LiDiff Lightning ``.ckpt`` given to :func:`load_checkpoint` is converted in memory
+(:mod:`lidpm_model.upstream`); ``lidpm-data import-checkpoint`` writes the same conversion, with its
+``provenance`` entry (source file, sha256, upstream hyper-parameters), as a file of this format.
+
 Only tensors, dicts, lists, str, int, float, bool and None appear (tuples are stored as lists). Writes go to a
 temporary file renamed into place, so a crash never leaves a half-written checkpoint under the final name.
 """
@@ -21,6 +25,7 @@ import torch
 
 from .errors import CheckpointError
 from .network import LiDPMNet, NetConfig
+from .upstream import import_checkpoint, is_lightning_file
 
 FORMAT = "lidpm-train-checkpoint"
 VERSION = 1
@@ -56,12 +61,15 @@ def load_checkpoint(path: str | Path, preset: str | None = None) -> dict:
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(path, "no such checkpoint file")
-    try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # torch raises RuntimeError/EOFError/UnpicklingError/... for damaged files
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise CheckpointError(path, f"cannot read the checkpoint (truncated or not a lidpm checkpoint?): "
-                                    f"{first}") from None
+    if is_lightning_file(path):  # an official LiDPM/LiDiff .ckpt: converted in memory, same checks as the import
+        ckpt = import_checkpoint(path).payload
+    else:
+        try:
+            ckpt = torch.load(path, map_location="cpu", weights_only=True)
+        except Exception as exc:  # torch raises RuntimeError/EOFError/UnpicklingError/... for damaged files
+            first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+            raise CheckpointError(path, f"cannot read the checkpoint (truncated or not a lidpm checkpoint?): "
+                                        f"{first}") from None
     if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT:
         raise CheckpointError(path, f"not a lidpm training checkpoint (expected format {FORMAT!r})")
     missing = [k for k in REQUIRED if k not in ckpt]

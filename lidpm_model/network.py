@@ -1,5 +1,8 @@
 """The LiDPM network: condition encoder (``MinkGlobalEncIN``) and noise predictor (``MinkUNetDiffIN``).
 
+With ``NetConfig.norm = "batch"`` the same topology is LiDiff's ``MinkGlobalEnc`` / ``MinkUNetDiff`` (BatchNorm,
+``...bn.*`` keys with running statistics, used in eval mode), which official LiDiff weights load into.
+
 Topology as reference.md §3.3–3.4, with the upstream module names (``partial_enc.stem.0.kernel``,
 ``model.up1.1.0.net.0.kernel``, ``model.latemp_up1.0.weight``, ...), so official weights can be mapped:
 
@@ -30,10 +33,12 @@ from torch import nn
 
 from .blocks import down_stage, stem, up_stage
 from .nearest import nearest_rows
+from .norm import SparseBatchNorm, SparseInstanceNorm
 from .sparse import VOXEL_SIZE, PointField, ReplicatedManager, SparseTensor, replicate, voxelize
 
 BASE_CHANNELS = (32, 32, 64, 128, 256, 256, 128, 96, 96)
 PAPER_PARAMETERS = 32_672_467  # reference.md §3.5: 8,497,952 encoder + 24,174,515 noise predictor
+NORMS = {"instance": SparseInstanceNorm, "batch": SparseBatchNorm}  # NetConfig.norm -> normalization layer
 STAGES = ("stage1", "stage2", "stage3", "stage4", "up1", "up2", "up3", "up4")
 
 
@@ -50,6 +55,8 @@ class NetConfig(BaseModel):
     """Input feature channels (the voxel's mean xyz)."""
     voxel_size: float = VOXEL_SIZE
     """Voxel edge in metres (``round(xyz / voxel_size)``)."""
+    norm: Literal["instance", "batch"] = "instance"
+    """``instance``: LiDPM's per-sample InstanceNorm; ``batch``: LiDiff's BatchNorm (running statistics in eval)."""
 
     @property
     def channels(self) -> list[int]:
@@ -92,27 +99,63 @@ def _mlp(i: int, hidden: int, o: int) -> nn.Sequential:
 class ConditionFeatures:
     """Output of the condition encoder for a batch: stride-16 voxels ``coords [M, 4]`` (stride-1 units, sorted
     by sample) and their features ``feats [M, C]``. ``null`` optionally holds the encoding of the all-zero
-    condition for the same batch size (used by classifier-free guidance)."""
+    condition for the same batch size (used by classifier-free guidance). ``order`` optionally gives each
+    row's priority when several condition voxels are equally near a voxel (lowest wins; default: row index,
+    see :mod:`lidpm_model.nearest`)."""
 
     coords: torch.Tensor
     feats: torch.Tensor
     batch_size: int
     null: ConditionFeatures | None = None
+    order: torch.Tensor | None = None
 
     @property
     def batch(self) -> torch.Tensor:
         return self.coords[:, 0]
 
+    def priority(self) -> torch.Tensor:
+        """Tie priority of every row (``order``, or the row index)."""
+        if self.order is not None:
+            return self.order
+        return torch.arange(self.coords.shape[0], device=self.coords.device)
+
     def concat(self, other: ConditionFeatures) -> ConditionFeatures:
         """The batch of ``self``'s samples followed by ``other``'s."""
         shifted = other.coords.clone()
         shifted[:, 0] += self.batch_size
+        order = None
+        if self.order is not None or other.order is not None:  # priorities only compare within a sample
+            order = torch.cat([self.priority(), other.priority().to(self.coords.device)])
         return ConditionFeatures(torch.cat([self.coords, shifted]), torch.cat([self.feats, other.feats]),
-                                 self.batch_size + other.batch_size)
+                                 self.batch_size + other.batch_size, order=order)
 
     def detach(self) -> ConditionFeatures:
         return ConditionFeatures(self.coords, self.feats.detach(), self.batch_size,
-                                 None if self.null is None else self.null.detach())
+                                 None if self.null is None else self.null.detach(), self.order)
+
+    def with_row_order(self, ordered_coords: torch.Tensor) -> ConditionFeatures:
+        """The same features with ties broken in the row order of ``ordered_coords`` ``[M, 4]`` (the same voxels
+        in another order, e.g. MinkowskiEngine's internal order of upstream's encoder output): the voxel that
+        comes first there wins. Raises ``ValueError`` if the two sets of voxels differ."""
+        ordered = torch.as_tensor(ordered_coords).to(self.coords.device).long()
+        if ordered.shape != self.coords.shape:
+            raise ValueError(f"row order has {tuple(ordered.shape)} coordinates, the condition "
+                             f"{tuple(self.coords.shape)}")
+        lo = torch.minimum(self.coords.amin(0), ordered.amin(0))
+        span = torch.maximum(self.coords.amax(0), ordered.amax(0)) - lo + 1
+
+        def key(c: torch.Tensor) -> torch.Tensor:
+            k = torch.zeros(c.shape[0], dtype=torch.long, device=c.device)
+            for d in range(4):
+                k = k * span[d] + (c[:, d] - lo[d])
+            return k
+
+        mine, theirs = key(self.coords), key(ordered)
+        sorted_theirs, pos = torch.sort(theirs)
+        at = torch.searchsorted(sorted_theirs, mine).clamp_(max=len(theirs) - 1)
+        if not bool((sorted_theirs[at] == mine).all()) or bool((sorted_theirs[1:] == sorted_theirs[:-1]).any()):
+            raise ValueError("the row order does not hold the same condition voxels")
+        return ConditionFeatures(self.coords, self.feats, self.batch_size, self.null, order=pos[at])
 
 
 class ConditionEncoder(nn.Module):
@@ -122,11 +165,12 @@ class ConditionEncoder(nn.Module):
         super().__init__()
         cs = config.channels
         self.config = config
-        self.stem = stem(config.in_channels, cs[0])
-        self.stage1 = down_stage(cs[0], cs[1])
-        self.stage2 = down_stage(cs[1], cs[2])
-        self.stage3 = down_stage(cs[2], cs[3])
-        self.stage4 = down_stage(cs[3], cs[4])
+        n = NORMS[config.norm]
+        self.stem = stem(config.in_channels, cs[0], n)
+        self.stage1 = down_stage(cs[0], cs[1], n)
+        self.stage2 = down_stage(cs[1], cs[2], n)
+        self.stage3 = down_stage(cs[2], cs[3], n)
+        self.stage4 = down_stage(cs[3], cs[4], n)
         _init_norms(self)
 
     def forward(self, points: torch.Tensor | Sequence[torch.Tensor]) -> ConditionFeatures:
@@ -149,19 +193,20 @@ class NoisePredictor(nn.Module):
                        "up1": cs[4], "up2": cs[5], "up3": cs[6], "up4": cs[7]}
         gate_out = {"stage1": cs[0], "stage2": cs[1], "stage3": cs[2], "stage4": cs[3],
                     "up1": cs[4], "up2": cs[5], "up3": cs[6], "up4": cs[7]}
-        self.stem = stem(config.in_channels, cs[0])
+        n = NORMS[config.norm]
+        self.stem = stem(config.in_channels, cs[0], n)
         for name in STAGES:
             setattr(self, f"latent_{name}", _mlp(latent, latent, latent))
             setattr(self, f"latemp_{name}", _mlp(2 * latent, gate_hidden[name], gate_out[name]))
             setattr(self, f"{name}_temp", _mlp(self.embed_dim, self.embed_dim, latent))
-        self.stage1 = down_stage(cs[0], cs[1])
-        self.stage2 = down_stage(cs[1], cs[2])
-        self.stage3 = down_stage(cs[2], cs[3])
-        self.stage4 = down_stage(cs[3], cs[4])
-        self.up1 = up_stage(cs[4], cs[5], cs[3])
-        self.up2 = up_stage(cs[5], cs[6], cs[2])
-        self.up3 = up_stage(cs[6], cs[7], cs[1])
-        self.up4 = up_stage(cs[7], cs[8], cs[0])
+        self.stage1 = down_stage(cs[0], cs[1], n)
+        self.stage2 = down_stage(cs[1], cs[2], n)
+        self.stage3 = down_stage(cs[2], cs[3], n)
+        self.stage4 = down_stage(cs[3], cs[4], n)
+        self.up1 = up_stage(cs[4], cs[5], cs[3], n)
+        self.up2 = up_stage(cs[5], cs[6], cs[2], n)
+        self.up3 = up_stage(cs[6], cs[7], cs[1], n)
+        self.up4 = up_stage(cs[7], cs[8], cs[0], n)
         self.last = nn.Sequential(nn.Linear(cs[8], 20), nn.LeakyReLU(0.1), nn.Linear(20, 3))
         _init_norms(self)
 
@@ -169,7 +214,7 @@ class NoisePredictor(nn.Module):
         key = ("cond_match", id(cond), h.stride)
         cached = h.manager.cache.get(key)
         if cached is None or cached[0] is not cond:
-            idx = nearest_rows(h.coords, cond.coords, h.batch_size)
+            idx = nearest_rows(h.coords, cond.coords, h.batch_size, cond.order)
             h.manager.cache[key] = (cond, idx)
         else:
             idx = cached[1]

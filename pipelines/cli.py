@@ -21,6 +21,7 @@ COMMANDS = [
     "info",
     "train",
     "model_summary",
+    "import_checkpoint",
     "complete",
     "evaluate",
     "resample",

@@ -82,14 +82,44 @@ def test_nearest_kdtree_and_brute_force_agree():
     t = torch.cat([torch.zeros(40, 1, dtype=torch.long), torch.randint(-12, 12, (40, 3), generator=g) * 16], 1)
     t = torch.cat([t, torch.tensor([[1, 1000, 1000, 1000]])])  # sample 1 has one far target
     a, b = _kdtree(q, t, 2), _brute_force(q, t, 2)
+    assert torch.equal(a, b)  # the same rows, ties included: CPU and GPU complete alike
     da = ((q[:, 1:] - t[a, 1:]) ** 2).sum(1)
-    db = ((q[:, 1:] - t[b, 1:]) ** 2).sum(1)
-    assert torch.equal(da, db)
     assert bool((t[a, 0] == q[:, 0]).all())  # matches stay inside their sample
     full = ((q[:300, None, 1:] - t[None, :40, 1:]) ** 2).sum(-1).min(1).values
     assert torch.equal(da[:300], full)
     with pytest.raises(ValueError, match="no condition voxel"):
         nearest_rows(q, t[:40], 2)
+
+
+def test_nearest_ties_go_to_the_lowest_priority_on_both_paths():
+    g = torch.Generator().manual_seed(5)
+    # targets on a 16-voxel lattice, queries on the midpoints between them: 2, 4 or 8 equally near targets
+    grid = torch.stack(torch.meshgrid(*[torch.arange(4)] * 3, indexing="ij"), -1).reshape(-1, 3) * 16
+    t = torch.cat([torch.zeros(len(grid), 1, dtype=torch.long), grid], 1)
+    mid = torch.randint(0, 3, (500, 3), generator=g) * 16 + torch.randint(0, 2, (500, 3), generator=g) * 8
+    q = torch.cat([torch.zeros(500, 1, dtype=torch.long), mid], 1)
+    order = torch.randperm(len(t), generator=g)
+    d = ((q[:, None, 1:] - t[None, :, 1:]) ** 2).sum(-1)
+    tied = d == d.min(1, keepdim=True).values
+    assert int(tied.sum(1).max()) == 8
+    for prio in (None, order):
+        p = torch.arange(len(t)) if prio is None else prio
+        expected = torch.where(tied, p[None, :], len(t)).argmin(1)
+        assert torch.equal(_kdtree(q, t, 1, prio), expected)
+        assert torch.equal(_brute_force(q, t, 1, prio), expected)
+        assert torch.equal(nearest_rows(q, t, 1, prio), expected)
+
+
+def test_condition_row_order_sets_the_tie_priority():
+    torch.manual_seed(4)
+    net = LiDPMNet("tiny")
+    scan, _ = _small_batch(b=1)
+    cond = net.partial_enc(scan)
+    perm = torch.randperm(cond.coords.shape[0])
+    ordered = cond.with_row_order(cond.coords[perm])
+    assert torch.equal(perm[ordered.order], torch.arange(len(perm)))  # row i sits at place order[i] there
+    with pytest.raises(ValueError, match="same condition voxels"):
+        cond.with_row_order(cond.coords[perm] + torch.tensor([0, 1, 0, 0]))
 
 
 def _small_batch(n=1500, seed=0, b=2):
