@@ -30,7 +30,7 @@ import numpy as np
 import torch
 
 CHUNK_ELEMENTS = 1 << 24  # distance entries per brute-force chunk
-KD_NEIGHBOURS = 8  # first k of the k-nearest query; rows whose k-th neighbour is still a tie ask again
+KD_NEIGHBOURS = 2  # first k of the k-nearest query; rows whose k-th neighbour is still a tie ask again
 
 
 def nearest_rows(query: torch.Tensor, target: torch.Tensor, batch_size: int,
