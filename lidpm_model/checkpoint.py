@@ -2,11 +2,14 @@
 
 Layout (``FORMAT`` / ``VERSION``)::
 
-    {"format": "lidpm-train-checkpoint", "version": 1,
+    {"format": "lidpm-train-checkpoint", "version": 1, ["task": "refine",]
      "config": <TrainConfig as JSON-able dict>, "net_config": <NetConfig dict>,
      "model": <LiDPMNet state dict: partial_enc.*, model.*>, "optimizer": <Adam state dict>,
      "scaler": <GradScaler state dict or {}>, "step": int, "epoch": int, "world_size": int,
      "rng": [per-rank {"torch": uint8 tensor, "numpy": PCG64 state dict}]}
+
+``task`` is absent for the diffusion network and ``"refine"`` for the refinement network
+(:mod:`lidpm_model.refine_training`; its ``model`` holds ``model_refine.*`` and ``scaler`` is empty).
 
 Only tensors, dicts, lists, str, int, float, bool and None appear (tuples are stored as lists). Writes go to a
 temporary file renamed into place, so a crash never leaves a half-written checkpoint under the final name.
@@ -50,9 +53,10 @@ def save_checkpoint(path: str | Path, payload: dict) -> Path:
     return path
 
 
-def load_checkpoint(path: str | Path, preset: str | None = None) -> dict:
+def load_checkpoint(path: str | Path, preset: str | None = None, task: str = "diffusion") -> dict:
     """Read and validate a checkpoint (on CPU). Raises :class:`CheckpointError` for a missing, unreadable or
-    truncated file, another format, or (when ``preset`` is given) a checkpoint of another network preset."""
+    truncated file, another format, a checkpoint of another ``task`` (``diffusion`` or ``refine``) or (when
+    ``preset`` is given) of another network preset."""
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(path, "no such checkpoint file")
@@ -69,6 +73,11 @@ def load_checkpoint(path: str | Path, preset: str | None = None) -> dict:
         raise CheckpointError(path, f"checkpoint lacks {', '.join(missing)}")
     if ckpt["version"] != VERSION:
         raise CheckpointError(path, f"checkpoint format version {ckpt['version']}, this lidpm reads {VERSION}")
+    saved_task = ckpt.get("task", "diffusion")
+    if saved_task != task:
+        what = {"diffusion": "a diffusion", "refine": "a refinement"}
+        raise CheckpointError(path, f"this is {what.get(saved_task, repr(saved_task))} checkpoint, "
+                                    f"not {what.get(task, repr(task))} one")
     saved = ckpt["net_config"].get("preset")
     if preset is not None and saved != preset:
         raise CheckpointError(path, f"checkpoint is for network preset {saved!r}, not {preset!r}")

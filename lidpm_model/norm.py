@@ -1,4 +1,5 @@
-"""Per-sample instance normalization of sparse tensors (LiDPM's ``MinkIN``) and a sparse ReLU.
+"""Per-sample instance normalization of sparse tensors (LiDPM's ``MinkIN``), batch normalization (LiDiff's
+``MinkowskiBatchNorm``) and a sparse ReLU.
 
 :class:`SparseInstanceNorm` normalizes each channel of each sample over that sample's voxels (biased variance,
 ``eps`` and affine parameters of its ``instance_norm`` attribute, a ``torch.nn.InstanceNorm1d(c, affine=True)``,
@@ -51,6 +52,21 @@ def instance_norm(feats: torch.Tensor, slices: list[tuple[int, int]], weight: to
             parts.append(torch.addcmul(b, centred, scale) if b is not None else centred * scale)
         y = parts[0] if len(parts) == 1 else torch.cat(parts)
     return y.to(dtype)
+
+
+class SparseBatchNorm(nn.Module):
+    """``MinkowskiBatchNorm``: a ``torch.nn.BatchNorm1d`` (attribute ``bn``, so state-dict keys are
+    ``...bn.weight|bias|running_mean|running_var|num_batches_tracked``) over the rows of the whole batch.
+    Train mode normalizes with the batch's statistics and updates the running ones; eval mode uses the
+    running statistics (LiDiff's refinement network)."""
+
+    def __init__(self, num_features: int, eps: float = 1e-5, momentum: float = 0.1):
+        super().__init__()
+        self.num_features = num_features
+        self.bn = nn.BatchNorm1d(num_features, eps=eps, momentum=momentum)
+
+    def forward(self, x: SparseTensor) -> SparseTensor:
+        return x.replace(self.bn(x.feats))
 
 
 class SparseReLU(nn.Module):

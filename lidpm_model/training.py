@@ -287,12 +287,12 @@ def _as_sequence(samples) -> Sequence:
     raise TrainingDataError(f"training samples must be a sequence of (scan, gt) pairs, got {type(samples).__name__}")
 
 
-def _write_config(out_dir: Path, cfg: TrainConfig) -> None:
+def _write_config(out_dir: Path, cfg: BaseModel, kind: str = "lidpm-train") -> None:
     import yaml
 
     out_dir.mkdir(parents=True, exist_ok=True)
     tmp = out_dir / f".config.yaml.tmp{os.getpid()}"
-    tmp.write_text(yaml.safe_dump({"kind": "lidpm-train", **cfg.model_dump(mode="json")}, sort_keys=False))
+    tmp.write_text(yaml.safe_dump({"kind": kind, **cfg.model_dump(mode="json")}, sort_keys=False))
     os.replace(tmp, out_dir / "config.yaml")
 
 

@@ -201,6 +201,9 @@ TRAIN_ENTITIES = {
     "gt": "train/sample/gt",
     "scan": "train/sample/scan",
     "t": "train/sample/t",
+    "refine_input": "train/refine/input",
+    "refine_output": "train/refine/refined",
+    "refine_target": "train/refine/target",
 }
 
 
@@ -214,6 +217,14 @@ def log_train_step(rec, step: int, loss: float, mse: float, reg: float | None, l
     if reg is not None:
         rec.log(TRAIN_ENTITIES["reg"], rr.Scalars(reg))
     rec.log(TRAIN_ENTITIES["lr"], rr.Scalars(lr))
+
+
+def log_refine_preview(rec, step: int, preview: dict) -> None:
+    """A refinement training sample: jittered input, the network's 6x output and the deduplicated target."""
+    rec.set_time("train_step", sequence=step)
+    log_points(rec, TRAIN_ENTITIES["refine_input"], preview["input"], colour=(160, 160, 160), radius=0.02)
+    log_points(rec, TRAIN_ENTITIES["refine_output"], preview["refined"], colour=(80, 200, 255), radius=0.015)
+    log_points(rec, TRAIN_ENTITIES["refine_target"], preview["target"], colour=(80, 255, 120), radius=0.02)
 
 
 def log_train_preview(rec, step: int, preview: dict) -> None:

@@ -72,3 +72,35 @@ def run_training(store: str | Path, out_dir: str | Path, config, resume: bool = 
             from . import recording
 
             recording.close_recording(rec)
+
+
+def run_refine_training(store: str | Path, out_dir: str | Path, config, resume: bool = False,
+                        sequences: list[str] | None = None, callback: Callable | None = None,
+                        rerun: str | Path | None = None):
+    """Train the refinement network on the store's samples; ``rerun`` records the loss and previews."""
+    from lidpm_model.refine_training import train_refine
+
+    samples = store_samples(store, sequences)
+    rec = None
+    if rerun is not None:
+        from . import recording
+
+        rec = recording.open_recording(rerun)
+
+    def on_step(p) -> None:
+        if rec is not None:
+            from . import recording
+
+            recording.log_train_step(rec, p.step, p.loss, p.loss, None, p.lr)
+            if p.preview is not None:
+                recording.log_refine_preview(rec, p.step, p.preview)
+        if callback is not None:
+            callback(p)
+
+    try:
+        return train_refine(config, samples, out_dir, resume=resume, callback=on_step)
+    finally:
+        if rec is not None:
+            from . import recording
+
+            recording.close_recording(rec)

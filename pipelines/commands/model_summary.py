@@ -11,27 +11,36 @@ def register(app: typer.Typer) -> None:
     @app.command("model-summary")
     @user_errors
     def model_summary_cmd(
-        preset: str = typer.Option("paper", "--preset", help="Network preset: paper or tiny."),
+        preset: str = typer.Option("paper", "--preset", help="Network preset: paper or tiny (diffusion), "
+                                   "refine-paper or refine-tiny (LiDiff's 6x refinement network)."),
         depth: int = typer.Option(2, "--depth", help="Module levels to list (1 = partial_enc / model)."),
     ) -> None:
-        """Print the LiDPM network (condition encoder + noise predictor) with the size of every module.
+        """Print the LiDPM network (condition encoder + noise predictor) or the refinement network with the size
+        of every module.
 
-        The last line is `parameters: N` (32672467 for the paper preset).
+        The last line is `parameters: N` (32672467 for the paper preset, 21722926 for refine-paper).
 
         [bold green]Examples:[/]
           $ lidpm-data model-summary
           $ lidpm-data model-summary --preset tiny --depth 3
+          $ lidpm-data model-summary --preset refine-paper
         """
         from rich.table import Table
 
         from lidpm_data.errors import DataError
         from lidpm_model.network import PRESETS, LiDPMNet, count_parameters, module_table
+        from lidpm_model.refine import REFINE_PRESETS, RefineNet
 
-        if preset not in PRESETS:
-            raise DataError(None, f"--preset {preset!r}: use one of {', '.join(sorted(PRESETS))}")
-        net = LiDPMNet(preset)
+        if preset in REFINE_PRESETS:
+            net = RefineNet(preset)
+            title = f"refinement network (k = {net.up_factor})"
+        elif preset in PRESETS:
+            net = LiDPMNet(preset)
+            title = "LiDPM network"
+        else:
+            raise DataError(None, f"--preset {preset!r}: use one of {', '.join(sorted([*PRESETS, *REFINE_PRESETS]))}")
         cfg = net.config
-        table = Table(title=f"LiDPM network, preset {preset} (cr={cfg.cr:g}, channels {cfg.channels})")
+        table = Table(title=f"{title}, preset {preset} (cr={cfg.cr:g}, channels {cfg.channels})")
         table.add_column("module")
         table.add_column("type")
         table.add_column("parameters", justify="right")

@@ -1,4 +1,5 @@
-"""``lidpm-data train``: train the LiDPM diffusion network on a build store's samples."""
+"""``lidpm-data train``: train the LiDPM diffusion network (or, ``--task refine``, LiDiff's refinement network)
+on a build store's samples."""
 
 from __future__ import annotations
 
@@ -18,8 +19,10 @@ def register(app: typer.Typer) -> None:
     def train_cmd(
         store: Path = typer.Argument(..., help="A build store with the 'sample' stage (`lidpm-data build`)."),
         out: Path = typer.Option(..., "--out", "-o", help="Run folder: config.yaml and checkpoints/last.pt."),
+        task: str = typer.Option("diffusion", "--task", help="diffusion (the LiDPM network) or refine (LiDiff's "
+                                 "6x upsampling refinement network, trained on jittered ground truth)."),
         preset: str = typer.Option(None, "--preset", help="[Optional] network preset: tiny (default) or paper "
-                                   "(32.7 M parameters); with --resume, the checkpoint's."),
+                                   "(32.7 M parameters; refine: 21.7 M); with --resume, the checkpoint's."),
         formulation: str = typer.Option(None, "--formulation", help="[Optional] lidpm (default: DDPM, condition "
                                         "scaled by sqrt(ᾱ_t)) or lidiff (local noise + regularizer)."),
         epochs: int = typer.Option(None, "--epochs", help="[Optional] passes over the samples (default 1)."),
@@ -35,7 +38,8 @@ def register(app: typer.Typer) -> None:
         sequences: str = typer.Option("all", "--sequences", "-s", help="Sequences of the store to train on, "
                                       "e.g. 00,01,02 ('all')."),
         n_points: int = typer.Option(None, "--n-points", help="[Optional] ground-truth points per sample "
-                                     "(default: tiny 20000, paper 180000).", rich_help_panel=ADVANCED),
+                                     "(default: tiny 20000, paper 180000; refine: input points, the target "
+                                     "has twice as many).", rich_help_panel=ADVANCED),
         n_cond: int = typer.Option(None, "--n-cond", help="[Optional] condition points per sample "
                                    "(default: tiny 2000, paper 18000).", rich_help_panel=ADVANCED),
         checkpoint_every: int = typer.Option(500, "--checkpoint-every", help="Steps between checkpoints.",
@@ -58,11 +62,17 @@ def register(app: typer.Typer) -> None:
         with LiDPM's batch-size scaling. Under torchrun it trains data-parallel (DDP). A checkpoint of another
         preset, or a truncated one, is an error (exit 2).
 
+        --task refine trains LiDiff's refinement network instead (no diffusion model in the loop): input = the
+        augmented ground truth ∪ scan jittered by σ = 0.2 m (clip 0.3 m), target = the ground truth deduplicated
+        at 0.1 m with twice the input's points, loss = Chamfer distance of the 6x output, Adam lr 1e-4
+        (single process).
+
         [bold green]Examples:[/]
           $ lidpm-data train kitti.zarr --out runs/tiny --max-steps 2000
           $ lidpm-data train kitti.zarr --out runs/tiny --max-steps 4000 --resume
           $ lidpm-data train kitti.zarr -o runs/paper --preset paper --device cuda --epochs 40 --rerun train.rrd
           $ torchrun --nproc_per_node 4 -m pipelines train kitti.zarr -o runs/paper --preset paper --device cuda
+          $ lidpm-data train kitti.zarr --out runs/refine --task refine --max-steps 2000
         """
         from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
@@ -73,6 +83,13 @@ def register(app: typer.Typer) -> None:
 
         if epochs is not None and max_steps is not None:
             raise DataError(None, "give --epochs or --max-steps, not both")
+        if task not in ("diffusion", "refine"):
+            raise DataError(None, f"--task {task!r}: use diffusion or refine")
+        if task == "refine":
+            _train_refine(store, out, preset, epochs, max_steps, batch_size, lr, device, resume, rerun, sequences,
+                          n_points, checkpoint_every, preview_every, seed, no_augment, threads,
+                          {"--formulation": formulation, "--n-cond": n_cond, "--t-max": t_max, "--init": init})
+            return
         if preset not in (None, "tiny", "paper"):
             raise DataError(None, f"--preset {preset!r}: use tiny or paper")
         if formulation not in (None, "lidpm", "lidiff"):
@@ -128,3 +145,66 @@ def register(app: typer.Typer) -> None:
                 console.print(f"-> {result.checkpoint}")
             if rerun is not None:
                 console.print(f"-> recording {rerun}")
+
+
+def _set_threads(threads: int | None) -> None:
+    from lidpm_data.errors import DataError
+
+    if threads is not None:
+        import torch
+
+        if threads < 1:
+            raise DataError(None, f"--threads {threads}: must be at least 1")
+        torch.set_num_threads(threads)
+
+
+def _train_refine(store, out, preset, epochs, max_steps, batch_size, lr, device, resume, rerun, sequences, n_points,
+                  checkpoint_every, preview_every, seed, no_augment, threads, diffusion_only: dict) -> None:
+    """``train --task refine``: the refinement network on the store's samples."""
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+    from lidpm_data.errors import DataError
+    from lidpm_model.refine_training import RefineTrainConfig
+
+    from ..train import run_refine_training
+
+    given = [name for name, v in diffusion_only.items() if v is not None]
+    if given:
+        raise DataError(None, f"{', '.join(given)}: not an option of --task refine")
+    names = {"tiny": "refine-tiny", "paper": "refine-paper", "refine-tiny": "refine-tiny",
+             "refine-paper": "refine-paper"}
+    if preset is not None and preset not in names:
+        raise DataError(None, f"--preset {preset!r}: use tiny or paper")
+    import torch
+
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise DataError(None, f"--device {device}: CUDA is not available on this machine")
+    _set_threads(threads)
+    given_opts = {"preset": names.get(preset) if preset else None, "epochs": epochs, "max_steps": max_steps,
+                  "batch_size": batch_size, "lr": lr, "n_points": n_points, "seed": seed}
+    opts = {k: v for k, v in given_opts.items() if v is not None}
+    opts.update(device=device, checkpoint_every=checkpoint_every,
+                preview_every=preview_every if rerun is not None else 0)
+    if no_augment:
+        opts["augment"] = False
+    try:
+        cfg = RefineTrainConfig(**opts)
+    except ValueError as exc:
+        raise DataError(None, f"bad option: {exc}") from None
+    columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
+               TextColumn("chamfer {task.fields[loss]}"), TextColumn("{task.fields[speed]}"), TimeRemainingColumn())
+    with Progress(*columns, console=console) as progress:
+        bar = progress.add_task("train refine", total=None, loss="-", speed="")
+
+        def on_step(p) -> None:
+            progress.update(bar, total=p.total_steps, completed=p.step, loss=f"{p.loss:.4f}",
+                            speed=f"{p.seconds:.2f} s/step")
+
+        result = run_refine_training(store, out, cfg, resume=resume, sequences=parse_sequences(sequences),
+                                     callback=on_step, rerun=rerun)
+    last = f"{result.losses[-1]:.4f}" if result.losses else "-"
+    console.print(f"trained to step {result.steps} (last Chamfer loss {last} m²; preset {result.config.preset})")
+    if result.checkpoint is not None:
+        console.print(f"-> {result.checkpoint}")
+    if rerun is not None:
+        console.print(f"-> recording {rerun}")

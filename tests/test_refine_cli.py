@@ -1,0 +1,58 @@
+"""``train --task refine`` and ``model-summary --preset refine-*`` through the CLI on a small built store."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from pipelines.cli import app
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory, synth_world) -> Path:
+    from lidpm_data.build_config import BuildConfig
+    from pipelines.build import build
+
+    path = tmp_path_factory.mktemp("refine_cli") / "st.zarr"
+    build(synth_world, path, config=BuildConfig(n_scan=100, n_gt=1000, n_disc=100))
+    return path
+
+
+def run(*args):
+    return CliRunner().invoke(app, [str(a) for a in args])
+
+
+def test_model_summary_of_the_refinement_network():
+    res = run("model-summary", "--preset", "refine-paper", "--depth", "1")
+    assert res.exit_code == 0, res.output
+    assert res.output.strip().splitlines()[-1] == "parameters: 21722926"
+    assert "model_refine" in res.output
+    res = run("model-summary", "--preset", "refine-tiny", "--depth", "1")
+    assert res.exit_code == 0 and res.output.strip().splitlines()[-1] == "parameters: 1361206"
+
+
+def test_train_refine_resume_rerun_and_errors(store, tmp_path):
+    out = tmp_path / "ref"
+    res = run("train", store, "--out", out, "--task", "refine", "--max-steps", 2, "--n-points", 500,
+              "--rerun", tmp_path / "r.rrd", "--preview-every", 1)
+    assert res.exit_code == 0, res.output
+    assert "trained to step 2" in res.output and "refine-tiny" in res.output
+    ck = out / "checkpoints" / "last.pt"
+    raw = torch.load(ck, weights_only=True)
+    assert raw["step"] == 2 and raw["task"] == "refine" and raw["config"]["n_points"] == 500
+    assert (tmp_path / "r.rrd").stat().st_size > 0
+    res = run("train", store, "--out", out, "--task", "refine", "--max-steps", 3, "--resume")
+    assert res.exit_code == 0, res.output
+    assert torch.load(ck, weights_only=True)["step"] == 3
+    # a refinement checkpoint is not a diffusion one, and diffusion-only options are refused
+    res = run("train", store, "--out", out, "--max-steps", 4, "--resume")
+    assert res.exit_code == 2 and "refinement checkpoint" in res.output
+    res = run("train", store, "--out", tmp_path / "x", "--task", "refine", "--t-max", 300)
+    assert res.exit_code == 2 and "--t-max" in res.output
+    res = run("train", store, "--out", tmp_path / "x", "--task", "denoise")
+    assert res.exit_code == 2 and "denoise" in res.output
