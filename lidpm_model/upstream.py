@@ -207,11 +207,33 @@ def _diffusion_net(kind: str, cr: float):
     return LiDPMNet(NetConfig(preset=preset, cr=cr, norm=norm))
 
 
-def build_network(kind: str, cr: float):
-    """The project's network for an upstream ``kind`` at channel ratio ``cr`` (weights untrained)."""
+def _refine_net(cr: float, up_factor: int):
+    from .refine import REFINE_PRESETS, RefineConfig, RefineNet
+
+    preset = next((name for name, p in REFINE_PRESETS.items() if p.cr == cr), f"refine-cr{cr:g}")
+    return RefineNet(RefineConfig(preset=preset, cr=cr, up_factor=up_factor))
+
+
+def build_network(kind: str, cr: float, up_factor: int = 6):
+    """The project's network for an upstream ``kind`` at channel ratio ``cr`` (weights untrained);
+    ``up_factor`` is the refinement network's k (3k outputs)."""
     if kind in ("lidpm", "lidiff"):
         return _diffusion_net(kind, cr)
+    if kind == "lidiff-refine":
+        return _refine_net(cr, up_factor)
     raise ValueError(f"unknown kind {kind!r}; choose one of {', '.join(KINDS)}")
+
+
+def detect_up_factor(state: dict, hp: dict, path: Path | None = None) -> int:
+    """k of the refinement head ``model_refine.last.2.weight`` ``[3k, 20]`` (and ``train.up_factor``, if given)."""
+    w = state.get("model_refine.last.2.weight")
+    if not isinstance(w, torch.Tensor) or w.ndim != 2 or w.shape[0] % 3:
+        raise CheckpointError(path, "refinement checkpoint lacks model_refine.last.2.weight of shape [3k, 20]")
+    k = w.shape[0] // 3
+    declared = _section(hp, "train").get("up_factor")
+    if declared is not None and int(declared) != k:
+        raise CheckpointError(path, f"hyper-parameters say up_factor {declared}, the head has {3 * k} outputs")
+    return k
 
 
 def check_state(state: dict, reference: dict, kind: str, path: Path | None = None) -> None:
@@ -244,7 +266,8 @@ class Imported:
     def summary(self) -> list[str]:
         p = self.payload["provenance"]
         cfg = self.payload["config"]
-        lines = [f"kind: {self.kind} (channel ratio {self.cr:g}, {self.payload['net_config']['norm']} norm)",
+        norm = self.payload["net_config"].get("norm", "batch")  # the refinement network is BatchNorm only
+        lines = [f"kind: {self.kind} (channel ratio {self.cr:g}, {norm} norm)",
                  f"parameters: {self.parameters:,}",
                  f"source: {p['source']} sha256 {p['sha256']}",
                  f"upstream: Lightning {p['lightning_version']}, epoch {p['epoch']}, step {p['global_step']}"]
@@ -255,12 +278,30 @@ class Imported:
             lines.append(f"schedule: linear β {cfg['beta_start']:g} → {cfg['beta_end']:g}, T = {cfg['t_steps']}")
             lines.append(f"points: {cfg['n_points']} (condition {cfg['n_cond']}), guidance "
                          f"{p['sampler']['guidance']:g}, {p['sampler']['description']}")
+        else:
+            k = self.payload["net_config"]["up_factor"]
+            lines.append(f"refinement: {k} offsets per point ({k}x upsampling, Tanh-bounded to ±1 m), "
+                         f"trained on {cfg['n_points']}-point clouds")
         return lines
 
 
 def _section(hp: dict, name: str) -> dict:
     v = hp.get(name)
     return v if isinstance(v, dict) else {}
+
+
+def _refine_config(cr: float, hp: dict, path: Path | None) -> dict:
+    """RefineTrainConfig dict from LiDiff's config_refine.yaml hyper-parameters (reference.md §8.2)."""
+    from .refine_training import RefineTrainConfig
+
+    data, train = _section(hp, "data"), _section(hp, "train")
+    fields = dict(preset="refine-paper" if cr == 1.0 else "refine-tiny",
+                  n_points=int(data.get("num_points", 180_000)), batch_size=int(train.get("batch_size", 8)),
+                  lr=float(train.get("lr", 1e-4)))
+    try:
+        return RefineTrainConfig(**fields).model_dump(mode="json")
+    except Exception as exc:
+        raise CheckpointError(path, f"unusable hyper-parameters: {str(exc).splitlines()[0]}") from None
 
 
 def _diffusion_config(kind: str, cr: float, hp: dict, path: Path | None) -> tuple[dict, dict]:
@@ -317,8 +358,9 @@ def convert(ckpt: dict, path: str | Path, kind: str = "auto") -> Imported:
     hp = _plain(ckpt.get("hyper_parameters") or {})
     if not isinstance(hp, dict):
         raise CheckpointError(path, f"hyper_parameters is a {type(hp).__name__}, not a dict")
+    up_factor = detect_up_factor(state, hp, path) if found == "lidiff-refine" else 6
     try:
-        net = build_network(found, cr)
+        net = build_network(found, cr, up_factor)
     except ValueError as exc:
         raise CheckpointError(path, f"channel ratio {cr:g} (from the stem's kernel) gives no valid network: {exc}"
                               ) from None
@@ -336,6 +378,7 @@ def convert(ckpt: dict, path: str | Path, kind: str = "auto") -> Imported:
                      "world_size": 1, "provenance": provenance}
     if found == "lidiff-refine":
         payload["task"] = "refine"
+        payload["config"] = _refine_config(cr, hp, path)
     else:
         payload["config"], provenance["sampler"] = _diffusion_config(found, cr, hp, path)
     return Imported(found, cr, count_parameters(net), payload)

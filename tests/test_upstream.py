@@ -84,6 +84,31 @@ def test_diffusion_fixture_imports_and_reproduces_upstream(upstream, tmp_path, n
     _close_to_upstream(eps_u + 6.0 * (eps_c - eps_u), z, meta, "out_guided", "guided")
 
 
+def test_refine_fixture_imports_and_reproduces_upstream(upstream, tmp_path):
+    from lidpm_model.refine_training import load_refine_net
+
+    src = upstream / "refine_cr025.ckpt"
+    meta, z = _fixture(upstream, "refine")
+    out = tmp_path / "refine.pt"
+    res = run("import-checkpoint", src, out, "--kind", "lidiff-refine")
+    assert res.exit_code == 0, res.output
+    assert "kind: lidiff-refine (channel ratio 0.25, batch norm)" in res.output and "6 offsets per point" in res.output
+    ck = torch.load(out, map_location="cpu", weights_only=True)
+    assert ck["task"] == "refine" and ck["provenance"]["sha256"] == sha256_file(src)
+    assert len(ck["model"]) == meta["checkpoint_facts"]["state_dict_keys"]
+    net = load_refine_net(out)
+    pts = torch.from_numpy(z["points"])[None]
+    with torch.no_grad():
+        offsets = net.offsets(pts)[0].reshape(-1, 18).numpy()
+        upsampled = net(pts)[0].numpy()
+    _close_to_upstream(offsets, z, meta, "offsets", "offsets")
+    _close_to_upstream(upsampled, z, meta, "upsampled", "upsampled")
+    from lidpm_model.checkpoint import load_checkpoint
+
+    with pytest.raises(CheckpointError, match="refinement checkpoint, not a diffusion one"):
+        load_checkpoint(src)  # complete --checkpoint refine_net.ckpt
+
+
 def test_upstream_file_loads_directly_as_a_checkpoint(upstream):
     from lidpm_model.checkpoint import load_checkpoint, net_from_checkpoint
 
