@@ -12,6 +12,12 @@ LiDPM's two inference scripts, re-implemented from their description (reference.
 * :func:`sample_dpm_solver` — diffusers' ``DPMSolverMultistepScheduler`` (sde-dpmsolver++, order 2) rebuilt on the
   *truncated* schedule linspace(β_start, β_{t0}, t0), ``set_timesteps(steps)`` → 299, 284, …, 15 for t0 = 300 and
   20 steps; the scheduler's integer t goes to the network unchanged.
+
+LiDiff's own sampler (reference.md §4.5), for LiDiff's weights ("local" formulation):
+
+* :func:`sample_lidiff` — the same scheduler on the full 1000-step schedule, ``set_timesteps(50)`` (999, 979,
+  ..., 20), started from x_init + N(0, I); the solver is given the offsets x_t − x_init and every step puts
+  x_init back: x ← x_init + step(ε̂, t, x − x_init).
 """
 
 from __future__ import annotations
@@ -142,4 +148,48 @@ def sample_dpm_solver(
     return x
 
 
-SAMPLERS = {"dpm-solver": sample_dpm_solver, "ddpm": sample_ddpm}
+def lidiff_scheduler(steps: int = 50, schedule: Schedule = Schedule()):
+    """LiDiff's DPM-Solver++ (sde-dpmsolver++, order 2) on the full training schedule, ``steps`` timesteps."""
+    from diffusers import DPMSolverMultistepScheduler
+
+    if not 1 <= steps <= schedule.t_steps:
+        raise ValueError(f"steps must be in 1..{schedule.t_steps}, got {steps}")
+    sched = DPMSolverMultistepScheduler(
+        num_train_timesteps=schedule.t_steps,
+        beta_start=schedule.beta_start,
+        beta_end=schedule.beta_end,
+        beta_schedule="linear",
+        algorithm_type="sde-dpmsolver++",
+        solver_order=2,
+        prediction_type="epsilon",
+    )
+    sched.set_timesteps(steps)
+    return sched
+
+
+@torch.no_grad()
+def sample_lidiff(
+    eps_fn: EpsFn,
+    x_init: torch.Tensor,
+    steps: int = 50,
+    schedule: Schedule = Schedule(),
+    generator: Generators = None,
+    callback: StepCallback | None = None,
+) -> torch.Tensor:
+    """LiDiff's completion loop: x = x_init + N(0, I) at t = T−1, then ``steps`` solver steps on the offsets
+    x − x_init, x_init added back after each (the VP solver sees the offset as a sample whose x_0 ≈ 0)."""
+    _check_start(x_init, schedule.t_steps, schedule)
+    sched = lidiff_scheduler(steps, schedule)
+    timesteps = [int(t) for t in sched.timesteps]
+    x = x_init + _noise_like(x_init, generator)
+    abar = schedule.alphas_cumprod()
+    for i, t in enumerate(timesteps):
+        eps = eps_fn(x, t)
+        x0_pred = x - math.sqrt(1 - float(abar[t])) * eps  # local formulation: x_t = x_0 + σ_t ε
+        x = x_init + sched.step(eps, t, x - x_init, generator=generator).prev_sample
+        if callback is not None:
+            callback({"i": i, "t": t, "x": x, "x0_pred": x0_pred, "n_steps": len(timesteps)})
+    return x
+
+
+SAMPLERS = {"dpm-solver": sample_dpm_solver, "ddpm": sample_ddpm, "lidiff": sample_lidiff}

@@ -158,13 +158,21 @@ def read_lightning(path: str | Path) -> dict:
         with torch.serialization.safe_globals(aliases):
             ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # the zip's tensor records can be truncated even when data.pkl is intact
-        text = str(exc).strip()
-        detail = next((ln.strip() for ln in text.splitlines() if "WeightsUnpickler error" in ln), None)
-        detail = detail or (text.splitlines()[0] if text else type(exc).__name__)
-        raise CheckpointError(path, f"cannot read the checkpoint (truncated or damaged?): {detail[:200]}") from None
+        raise CheckpointError(path, f"cannot read the checkpoint (truncated or damaged?): {_torch_problem(exc)}"
+                              ) from None
     if not isinstance(ckpt, dict) or "state_dict" not in ckpt:
         raise CheckpointError(path, "not a Lightning checkpoint (no state_dict)")
     return ckpt
+
+
+def _torch_problem(exc: Exception) -> str:
+    """The problem in one of torch.load's errors, without its advice on how to load the file anyway."""
+    text = str(exc).strip()
+    lines = [ln.strip() for ln in text.splitlines() if ln.strip()]
+    mark = "WeightsUnpickler error:"
+    detail = next((ln.split(mark, 1)[1].strip() for ln in lines if mark in ln), None)
+    detail = detail or next((ln for ln in lines if "weights_only" not in ln), None) or type(exc).__name__
+    return detail.split(" Please use ")[0].split(". Re-running")[0][:200]
 
 
 def sha256_file(path: str | Path) -> str:

@@ -10,6 +10,10 @@ Per scan (reference.md §2.6-2.7, §4.4-4.6):
    once per scan and the two passes share one batched forward;
 3. post-processing keeps d < 50 m and mean(z) − 2·std(z) < z < max(z) of the condition.
 
+LiDiff's weights (``lidpm-data import-checkpoint diff_net.ckpt``, or the .ckpt itself; formulation ``lidiff``) run
+LiDiff's pipeline instead (reference.md §2.7, §4.5): no ground disc, start cloud FPS(scan) × 10, x_T = start +
+N(0, I) at t = 999, 50 DPM-Solver++ steps on the offsets from the start cloud, γ = 6.
+
 Point budgets come from the checkpoint: a model trained on ``n_cond`` scan points completes from ``n_cond``
 points (the ``tiny`` preset trains on 2K/20K points, the ``paper`` one on 18K/180K). Each scan draws its noise
 from its own generator seeded by (seed, scan), so results do not depend on batching, order or scheduler.
@@ -31,6 +35,7 @@ from lidpm_data import geometry
 from lidpm_data.errors import DataError
 
 DISC_STREAM = 7  # scan_rng stream of the ground disc drawn for file inputs
+MAX_REACH = 1e4  # metres: a sample beyond this has diverged (the network only ever saw points within 50 m)
 
 
 class CompleteConfig(BaseModel):
@@ -40,7 +45,8 @@ class CompleteConfig(BaseModel):
 
     checkpoint: str = Field(description="training checkpoint (.pt)")
     sampler: Literal["dpm-solver", "ddpm"] = "dpm-solver"
-    steps: int = Field(20, ge=1, description="DPM-Solver steps (DDPM always takes t0 steps)")
+    steps: int | None = Field(None, ge=1, description="DPM-Solver steps (default: 20, LiDiff weights 50; DDPM "
+                                                     "always takes t0 steps)")
     t0: int = Field(300, ge=1, le=1000, description="start step: the scan is noised to t0 - 1")
     guidance: float = Field(6.0, ge=0, description="classifier-free guidance scale γ (0 = unconditional)")
     seed: int = 0
@@ -125,6 +131,22 @@ def load_model(checkpoint: str, device: str):
     return net, dict(ckpt["config"])
 
 
+LIDIFF_STEPS = 50  # LiDiff's diff.s_steps
+
+
+def model_formulation(checkpoint: str) -> str:
+    """``lidpm`` or ``lidiff``: how the checkpoint's network was trained (read from its config)."""
+    from lidpm_model.checkpoint import load_checkpoint
+
+    return str(dict(load_checkpoint(checkpoint)["config"]).get("formulation", "lidpm"))
+
+
+def resolved_steps(cfg: CompleteConfig, formulation: str) -> int:
+    if cfg.steps is not None:
+        return cfg.steps
+    return LIDIFF_STEPS if formulation == "lidiff" else 20
+
+
 def model_point_budget(checkpoint: str) -> int:
     """The condition size the checkpoint was trained with (read from its config; no network is built)."""
     from lidpm_model.checkpoint import load_checkpoint
@@ -140,10 +162,13 @@ def complete_batch(scans: list[ScanInput], cfg: CompleteConfig, record_steps: in
 
     import torch
 
-    from lidpm_model.samplers import sample_ddpm, sample_dpm_solver
+    from lidpm_model.samplers import sample_ddpm, sample_dpm_solver, sample_lidiff
+    from lidpm_model.training import TrainConfig
 
     t_start = time.perf_counter()
-    net, _ = load_model(cfg.checkpoint, cfg.device)
+    net, train_config = load_model(cfg.checkpoint, cfg.device)
+    formulation = train_config.get("formulation", "lidpm")
+    steps = resolved_steps(cfg, formulation)
     device = torch.device(cfg.device)
     cond = torch.from_numpy(np.stack([s.cond for s in scans])).to(device)
     x_init = torch.from_numpy(np.stack([s.start for s in scans])).to(device)
@@ -157,9 +182,13 @@ def complete_batch(scans: list[ScanInput], cfg: CompleteConfig, record_steps: in
             guidance = None if cfg.guidance == 1.0 else cfg.guidance
 
     def eps_fn(x, t):
+        reach = float(x.abs().amax()) if x.numel() else 0.0
+        if not reach <= MAX_REACH:  # also NaN: diverged (random or unsuited weights); nothing to voxelize
+            raise DataError(Path(cfg.checkpoint), f"sampling diverged before t = {t}: points reach {reach:.3g} m "
+                                                  f"(more than {MAX_REACH:g} m from the sensor)")
         return net.predict_eps(x, t, feats, guidance=guidance)
 
-    n_steps = cfg.t0 if cfg.sampler == "ddpm" else cfg.steps
+    n_steps = cfg.t0 if cfg.sampler == "ddpm" else steps
     keep = set(np.linspace(0, n_steps - 1, min(record_steps, n_steps)).round().astype(int).tolist())
     snaps: list[tuple[int, np.ndarray]] = []
 
@@ -169,10 +198,16 @@ def complete_batch(scans: list[ScanInput], cfg: CompleteConfig, record_steps: in
         if on_step is not None:
             on_step(info["i"] + 1, n_steps)
 
-    if cfg.sampler == "ddpm":
+    if formulation == "lidiff":  # LiDiff's own loop, on the schedule of its hyper-parameters
+        if cfg.sampler != "dpm-solver":
+            raise DataError(Path(cfg.checkpoint), "LiDiff weights sample with LiDiff's DPM-Solver loop only "
+                                                  "(use --sampler dpm-solver)")
+        x0 = sample_lidiff(eps_fn, x_init, steps, TrainConfig(**train_config).schedule, generator=gens,
+                           callback=callback)
+    elif cfg.sampler == "ddpm":
         x0 = sample_ddpm(eps_fn, x_init, cfg.t0, generator=gens, callback=callback)
     else:
-        x0 = sample_dpm_solver(eps_fn, x_init, cfg.t0, cfg.steps, generator=gens, callback=callback)
+        x0 = sample_dpm_solver(eps_fn, x_init, cfg.t0, steps, generator=gens, callback=callback)
     out_all = x0.float().cpu().numpy()
     seconds = (time.perf_counter() - t_start) / len(scans)
     results = []
@@ -193,7 +228,8 @@ def store_inputs(store, keys: list[tuple[str, int]], cfg: CompleteConfig, n_cond
         samples = store.read_samples(seq, i)
         scan = store.read_input(seq, i)
         cond = samples["scan"] if len(samples["scan"]) == n_cond else geometry.fps_sample(scan, n_cond)
-        start = start_cloud(scan, samples["disc"], n_cond, cfg.duplication)
+        disc = samples["disc"] if cfg.disc_points else np.zeros((0, 3), np.float32)  # LiDiff: no disc
+        start = start_cloud(scan, disc, n_cond, cfg.duplication)
         out.append(ScanInput((seq, i), f"{seq}/{i:06d}", cond, start, scan_seed(cfg.seed, (seq, i)),
                              f"{store.path}:{seq}/{i:06d}"))
     return out
@@ -292,7 +328,14 @@ def run_completion(
         raise DataError(input_path, "does not exist (expected a build store or point-cloud files)")
     sensors = [get_sensor(s) for s in (resample or [])]  # unknown names fail before any work
     n_cond = cfg.n_cond or model_point_budget(cfg.checkpoint)
-    cfg = cfg.model_copy(update={"n_cond": n_cond})
+    formulation = model_formulation(cfg.checkpoint)
+    if formulation == "lidiff" and cfg.sampler != "dpm-solver":
+        raise DataError(Path(cfg.checkpoint), "LiDiff weights sample with LiDiff's DPM-Solver loop only "
+                                              "(use --sampler dpm-solver)")
+    update = {"n_cond": n_cond, "steps": resolved_steps(cfg, formulation)}
+    if formulation == "lidiff":
+        update["disc_points"] = 0  # LiDiff's start cloud is FPS(scan) x 10, no ground disc
+    cfg = cfg.model_copy(update=update)
     store_mode = input_path.is_dir() and is_store(input_path)
     if store_mode:
         from lidpm_data.store import check_run_name, open_store

@@ -15,6 +15,7 @@ from lidpm_model.samplers import (
     guided,
     sample_ddpm,
     sample_dpm_solver,
+    sample_lidiff,
 )
 
 LIDPM_TIMESTEPS = [299, 284, 269, 254, 239, 224, 209, 194, 179, 164, 150, 135, 120, 105, 90, 75, 60, 45, 30, 15]
@@ -46,6 +47,24 @@ def test_perfect_predictor_recovers_x0_dpm_solver():
                             callback=lambda d: seen.append(d["t"]))
     assert seen == LIDPM_TIMESTEPS
     assert torch.allclose(out, x0, atol=1e-4)
+
+
+def test_lidiff_sampler_solves_for_the_offsets_from_the_start_cloud():
+    """LiDiff's loop: 50 steps from t = 999 (linspace spacing), the solver on x − x_init. A predictor that knows
+    the clean offsets d0 (ε = (y − sqrt(ᾱ) d0) / sqrt(1 − ᾱ) for y = x − x_init) ends at x_init + d0."""
+    x_init = torch.randn(1, 400, 3, dtype=torch.float64) * 10
+    d0 = 0.2 * torch.randn_like(x_init)
+    abar = Schedule().alphas_cumprod()
+    seen = []
+
+    def eps_fn(x, t):
+        a = float(abar[t])
+        return (x - x_init - math.sqrt(a) * d0) / math.sqrt(1 - a)
+
+    out = sample_lidiff(eps_fn, x_init, 50, generator=torch.Generator().manual_seed(2),
+                        callback=lambda d: seen.append(d["t"]))
+    assert len(seen) == 50 and seen[:5] == [999, 979, 959, 939, 919] and seen[-1] == 20
+    assert torch.allclose(out, x_init + d0, atol=1e-4)
 
 
 def test_perfect_predictor_recovers_x0_ddpm():

@@ -15,15 +15,18 @@ def register(app: typer.Typer) -> None:
     def complete_cmd(
         input: Path = typer.Argument(..., help="A build store, or a point-cloud file / folder of them "
                                                "(.bin, .pcd.bin, .ply, .pcd, .npy; lidar frame)."),
-        checkpoint: Path = typer.Option(None, "--checkpoint", "-w", help="[Optional] training checkpoint; "
-                                        "default: the bundled tiny model (trained on synthetic data only)."),
+        checkpoint: Path = typer.Option(None, "--checkpoint", "-w", help="[Optional] training checkpoint, an "
+                                        "imported one, or an official LiDPM/LiDiff .ckpt; default: the bundled "
+                                        "tiny model (trained on synthetic data only)."),
         out: Path = typer.Option(None, "--out", "-o", help="Output folder (needed for file inputs; for a store, "
                                  "where resampled trees go)."),
         run: str = typer.Option("lidpm", "--run", help="Store input: name of the completion run."),
         sequences: str = typer.Option("all", "--sequences", "-s", help="Store input: sequence ids or 'all'."),
         scans: str = typer.Option(None, "--scans", "-n", help="[Optional] scan indices, e.g. 0,5,10-20."),
         sampler: str = typer.Option("dpm-solver", "--sampler", help="dpm-solver (20 steps) or ddpm (t0 steps)."),
-        steps: int = typer.Option(20, "--steps", "-T", help="DPM-Solver steps."),
+        steps: int = typer.Option(None, "--steps", "-T", help="DPM-Solver steps (default: 20; LiDiff weights: 50)."),
+        cond_points: int = typer.Option(None, "--cond-points", help="[Optional] condition points per scan "
+                                        "(default: the checkpoint's, 18000 for the official models)."),
         t0: int = typer.Option(300, "--t0", help="Start step (the scan is noised to t0 - 1)."),
         guidance: float = typer.Option(6.0, "--guidance", "-g", help="Classifier-free guidance γ (0 = none)."),
         seed: int = typer.Option(0, "--seed"),
@@ -41,10 +44,13 @@ def register(app: typer.Typer) -> None:
     ) -> None:
         """Complete lidar scans with LiDPM (DPM-Solver++ from t0 = 300, CFG γ = 6) and resimulate other sensors.
 
+        LiDiff weights run LiDiff's pipeline: no ground disc, 50 DPM-Solver++ steps from t = 999, γ = 6.
+
         [bold green]Examples:[/]
           $ lidpm-data complete kitti.zarr --sequences 08 --scans 0-9 --run lidpm
           $ lidpm-data complete scan.bin --out completed/ --resample 32beam
           $ lidpm-data complete scans/ --out out/ --checkpoint run/last.pt --sampler ddpm --device cuda
+          $ lidpm-data complete scan.bin --out out/ --checkpoint lidpm.pt  # imported official weights
         """
         from lidpm_data.errors import DataError
 
@@ -62,7 +68,7 @@ def register(app: typer.Typer) -> None:
         ckpt = str(checkpoint) if checkpoint is not None else default_checkpoint()
         try:
             cfg = CompleteConfig(checkpoint=ckpt, sampler=sampler, steps=steps, t0=t0, guidance=guidance, seed=seed,
-                                 batch_size=batch_size, device=device)
+                                 batch_size=batch_size, device=device, n_cond=cond_points)
         except ValueError as exc:
             raise DataError(None, f"bad option: {exc}") from None
         sensors = [s.strip() for s in resample.split(",") if s.strip()] if resample else []
@@ -73,7 +79,7 @@ def register(app: typer.Typer) -> None:
                                     on_progress=on_progress)
         n = len(result.completions)
         per_scan = sum(c.seconds for c in result.completions) / max(n, 1)
-        n_steps = cfg.steps if cfg.sampler == "dpm-solver" else cfg.t0
+        n_steps = result.config["steps"] if cfg.sampler == "dpm-solver" else cfg.t0
         console.print(f"completed {n} scan(s), {per_scan:.1f} s/scan, {result.seconds:.1f} s in all "
                       f"({cfg.sampler}, {n_steps} steps, γ={cfg.guidance})")
         where = f"store run '{run}' in {input}" if result.config.get("run") else f"{out}/ply, {out}/velodyne"
