@@ -19,6 +19,8 @@ Layout (format ``lidpm-store`` version 1)::
     |       +-- sample/  scan (18000, 3) f32, gt (180000, 3) f32, disc (1000, 3) f32 (lidar frame)
     +-- runs/NAME/                       attrs: config (the run's settings)
     |   +-- SS/NNNNNN    (K, 3) f32      one completed cloud per scan; attrs: done, plus the run's own
+    |   |                                (``stage: refined`` when it is the refinement network's output)
+    |   +-- SS/NNNNNN.diffusion (K', 3)  beside a refined cloud: the diffusion output it refines
     +-- resampled/NAME/                  attrs: config (sensor spec, resample settings, source stage)
         +-- SS/NNNNNN/   points (N, 4) f32 x, y, z, intensity in the new sensor frame, ring (N,) u8,
                          labels (N,) u32 (when the source has labels); attrs: done, origin
@@ -142,6 +144,10 @@ def _write_bytes(path: Path, data: bytes) -> None:
     tmp = path.with_name(f".{path.name}.partial")
     tmp.write_bytes(data)
     tmp.replace(path)
+
+
+RUN_STAGES = ("final", "diffusion", "refined")
+"""Clouds of a completion run: what it delivers, the diffusion output, the refined cloud."""
 
 
 def scan_name(i: int) -> str:
@@ -496,12 +502,24 @@ class Store:
         self.run_config(name)
         return self._done_scans(self.path / "runs" / name)
 
-    def read_run(self, name: str, seq: str, i: int) -> np.ndarray:
+    def read_run(self, name: str, seq: str, i: int, stage: str = "final") -> np.ndarray:
+        """A completed cloud (K, 3) of run ``name``. ``stage``: ``final`` (what the run delivers: the refined
+        cloud when the run was refined, else the diffusion output), ``diffusion`` (the post-processed diffusion
+        output, also kept beside a refined cloud) or ``refined`` (an error for a run without refinement)."""
+        if stage not in RUN_STAGES:
+            raise DataError(self.path, f"run stage {stage!r}: use one of {', '.join(RUN_STAGES)}")
         seq, i = self._check_scan(seq, i)
         rel = f"runs/{name}/{seq}/{scan_name(i)}"
-        if not self._group_attrs(rel).get("done"):
+        attrs = self._group_attrs(rel)
+        if not attrs.get("done"):
             raise DataError(self.path, f"run {name!r} has no completed scan {seq}/{scan_name(i)}")
-        return np.asarray(self._root[rel][:], dtype=np.float32)
+        kept = attrs.get("stage", "diffusion")  # runs without refinement hold the diffusion output only
+        if stage in ("final", kept):
+            return np.asarray(self._root[rel][:], dtype=np.float32)
+        if stage == "diffusion":  # kept == "refined": the diffusion output sits beside it
+            return np.asarray(self._root[f"{rel}.diffusion"][:], dtype=np.float32)
+        raise DataError(self.path, f"run {name!r} has no refined cloud for {seq}/{scan_name(i)} (it was completed "
+                                   "without refinement, --refine none); use stage 'diffusion'")
 
     def run_attrs(self, name: str, seq: str, i: int) -> dict:
         seq, i = self._check_scan(seq, i)
@@ -517,20 +535,33 @@ class Store:
         if config is not None:
             g.update_attributes({"config": config})
 
-    def write_run(self, name: str, seq: str, i: int, points: np.ndarray, attrs: dict | None = None) -> None:
-        """Store one completed cloud (K, 3) float32; visible to readers only once fully written."""
+    def write_run(self, name: str, seq: str, i: int, points: np.ndarray, attrs: dict | None = None,
+                  diffusion: np.ndarray | None = None) -> None:
+        """Store one completed cloud (K, 3) float32; visible to readers only once fully written. ``diffusion``:
+        the diffusion output that ``points`` refines (kept beside it, written first; ``read_run(...,
+        stage='diffusion')``), which marks ``points`` as a refined cloud."""
         self._require_writable()
         seq, i = self._check_scan(seq, i)
-        pts = np.ascontiguousarray(points, dtype=np.float32)
-        if pts.ndim != 2 or pts.shape[1] != 3:
-            raise DataError(None, f"run points must be (K, 3), got {pts.shape}")
+        clouds = [points] if diffusion is None else [points, diffusion]
+        clouds = [np.ascontiguousarray(c, dtype=np.float32) for c in clouds]
+        for c in clouds:
+            if c.ndim != 2 or c.shape[1] != 3:
+                raise DataError(None, f"run points must be (K, 3), got {c.shape}")
         if name not in self.run_names():
             self.create_run(name, {})
-        arr = self._root.create_array(f"runs/{name}/{seq}/{scan_name(i)}", shape=pts.shape, dtype=np.float32,
-                                      chunks=(max(1, len(pts)), 3), compressors=[_codec("float")],
-                                      overwrite=True)
+        rel = f"runs/{name}/{seq}/{scan_name(i)}"
+        extra = {}
+        if diffusion is not None:
+            self._write_run_array(f"{rel}.diffusion", clouds[1])
+            extra = {"stage": "refined"}
+        arr = self._write_run_array(rel, clouds[0])
+        arr.update_attributes({**(attrs or {}), **extra, "done": True})  # last: the scan becomes visible only now
+
+    def _write_run_array(self, rel: str, pts: np.ndarray):
+        arr = self._root.create_array(rel, shape=pts.shape, dtype=np.float32, chunks=(max(1, len(pts)), 3),
+                                      compressors=[_codec("float")], overwrite=True)
         arr[...] = pts
-        arr.update_attributes({**(attrs or {}), "done": True})  # last: the scan becomes visible only now
+        return arr
 
     # ------------------------------------------------------------------ resampled scans (new sensors)
     def resampled_names(self) -> list[str]:

@@ -134,14 +134,14 @@ class RefineNet(nn.Module):
         dtype = self.model_refine.last[0].weight.dtype
         x, field = voxelize(points, self.config.voxel_size)
         x = x.replace(x.feats.to(dtype))
-        out = field.split(self.model_refine(x, field))
-        if isinstance(out, torch.Tensor):
-            return out.reshape(out.shape[0], out.shape[1], k, 3)
-        return [o.reshape(-1, k, 3) for o in out]
+        out = self.model_refine(x, field)
+        if isinstance(points, torch.Tensor):
+            return out.reshape(points.shape[0], points.shape[1], k, 3)
+        return [o.reshape(-1, k, 3) for o in torch.split(out, field.sizes)]
 
     def forward(self, points: torch.Tensor | Sequence[torch.Tensor]):
         off = self.offsets(points)
-        if isinstance(off, torch.Tensor):
+        if isinstance(points, torch.Tensor):
             b, n, k, _ = off.shape
             return (points[:, :, None, :].to(off.dtype) + off).reshape(b, n * k, 3)
         return [(p[:, None, :].to(o.dtype) + o).reshape(-1, 3) for p, o in zip(points, off, strict=True)]

@@ -8,7 +8,13 @@ Per scan (reference.md §2.6-2.7, §4.4-4.6):
 2. the start cloud is noised to t0 = 300 and denoised by DPM-Solver++ (20 steps on the truncated schedule) or
    DDPM (all t0 steps), with classifier-free guidance ε = ε_u + γ(ε_c − ε_u), γ = 6; the condition encoder runs
    once per scan and the two passes share one batched forward;
-3. post-processing keeps d < 50 m and mean(z) − 2·std(z) < z < max(z) of the condition.
+3. post-processing keeps d < 50 m and mean(z) − 2·std(z) < z < max(z) of the condition;
+4. refinement (``refine``: a checkpoint of LiDiff's refinement network, reference.md §5; the bundled tiny one by
+   default with the bundled diffusion model): every post-processed point gets k = 6 offsets, the 6× cloud is
+   post-processed again (the offsets may cross the range or height limits). Both clouds are kept: a store run
+   holds the refined cloud as the scan's completion and the diffusion output beside it
+   (``Store.read_run(run, seq, i, stage="diffusion")``); file outputs go to ``ply/`` (refined) and
+   ``diffusion/`` (the diffusion output).
 
 Point budgets come from the checkpoint: a model trained on ``n_cond`` scan points completes from ``n_cond``
 points (the ``tiny`` preset trains on 2K/20K points, the ``paper`` one on 18K/180K). Each scan draws its noise
@@ -54,6 +60,7 @@ class CompleteConfig(BaseModel):
     disc_radius: float = 3.5
     lidar_height: float = 1.73
     postprocess: bool = True
+    refine: str | None = Field(None, description="refinement checkpoint (.pt); None = no refinement")
 
 
 @dataclass
@@ -77,6 +84,8 @@ class Completion:
     seconds: float
     steps: list[np.ndarray] = field(default_factory=list)  # recorded x_t snapshots (for rerun)
     step_ts: list[int] = field(default_factory=list)
+    diffusion_points: np.ndarray | None = None  # with refinement: the (post-processed) diffusion output
+    refine_seconds: float = 0.0
 
 
 # ----------------------------------------------------------------------------- pure pre/post-processing
@@ -123,6 +132,34 @@ def load_model(checkpoint: str, device: str):
     ckpt = load_checkpoint(checkpoint)
     net = net_from_checkpoint(ckpt, checkpoint).to(torch_device).eval()
     return net, dict(ckpt["config"])
+
+
+@functools.lru_cache(maxsize=2)
+def load_refine_model(checkpoint: str, device: str):
+    """The refinement network of a checkpoint, in eval mode (cached per process)."""
+    import torch
+
+    from lidpm_model.refine_training import load_refine_net
+
+    return load_refine_net(checkpoint, torch.device(device))
+
+
+def refine_clouds(clouds: list[np.ndarray], conds: list[np.ndarray], cfg: CompleteConfig) -> list[np.ndarray]:
+    """The refinement network's 6× clouds of ``clouds`` (one batched forward), post-processed as the diffusion
+    output when ``cfg.postprocess``. An empty cloud stays empty."""
+    import torch
+
+    net = load_refine_model(cfg.refine, cfg.device)
+    device = torch.device(cfg.device)
+    todo = [k for k, c in enumerate(clouds) if len(c)]
+    out = [np.zeros((0, 3), np.float32) for _ in clouds]
+    if todo:
+        with torch.no_grad():
+            refined = net([torch.from_numpy(np.ascontiguousarray(clouds[k], np.float32)).to(device) for k in todo])
+        for k, r in zip(todo, refined, strict=True):
+            r = r.float().cpu().numpy()
+            out[k] = postprocess(r, conds[k], cfg.max_range) if cfg.postprocess else np.ascontiguousarray(r)
+    return out
 
 
 def model_point_budget(checkpoint: str) -> int:
@@ -174,13 +211,20 @@ def complete_batch(scans: list[ScanInput], cfg: CompleteConfig, record_steps: in
     else:
         x0 = sample_dpm_solver(eps_fn, x_init, cfg.t0, cfg.steps, generator=gens, callback=callback)
     out_all = x0.float().cpu().numpy()
+    diffused = [postprocess(out_all[b], s.cond, cfg.max_range) if cfg.postprocess else out_all[b]
+                for b, s in enumerate(scans)]
+    refined, t_refine = None, 0.0
+    if cfg.refine is not None:
+        t_ref = time.perf_counter()
+        refined = refine_clouds(diffused, [s.cond for s in scans], cfg)
+        t_refine = (time.perf_counter() - t_ref) / len(scans)
     seconds = (time.perf_counter() - t_start) / len(scans)
     results = []
     for b, s in enumerate(scans):
-        pts = out_all[b]
-        final = postprocess(pts, s.cond, cfg.max_range) if cfg.postprocess else pts
-        results.append(Completion(s.key, s.name, final, len(pts), seconds,
-                                  [x[b] for _, x in snaps], [t for t, _ in snaps]))
+        final = diffused[b] if refined is None else refined[b]
+        results.append(Completion(s.key, s.name, final, len(out_all[b]), seconds,
+                                  [x[b] for _, x in snaps], [t for t, _ in snaps],
+                                  diffusion_points=None if refined is None else diffused[b], refine_seconds=t_refine))
     return results
 
 
@@ -291,6 +335,10 @@ def run_completion(
     if not input_path.exists():
         raise DataError(input_path, "does not exist (expected a build store or point-cloud files)")
     sensors = [get_sensor(s) for s in (resample or [])]  # unknown names fail before any work
+    if cfg.refine is not None:
+        from lidpm_model.refine_training import load_refine_checkpoint
+
+        load_refine_checkpoint(cfg.refine)  # a bad refinement checkpoint fails before any work
     n_cond = cfg.n_cond or model_point_budget(cfg.checkpoint)
     cfg = cfg.model_copy(update={"n_cond": n_cond})
     store_mode = input_path.is_dir() and is_store(input_path)
@@ -325,18 +373,24 @@ def run_completion(
     else:
         out_dir = Path(out)
         (out_dir / "ply").mkdir(parents=True, exist_ok=True)
+        if cfg.refine is not None:
+            (out_dir / "diffusion").mkdir(parents=True, exist_ok=True)
         (Path(out) / "complete.json").write_text(json.dumps(config, indent=2))
 
     def write(c: Completion) -> None:
         nonlocal done
         if store_mode:
-            store.write_run(run_name, c.key[0], c.key[1], c.points,
-                            {"raw_points": c.raw_points, "seconds": round(c.seconds, 3)})
+            attrs = {"raw_points": c.raw_points, "seconds": round(c.seconds, 3)}
+            if c.diffusion_points is not None:
+                attrs.update(diffusion_points=len(c.diffusion_points), refine_seconds=round(c.refine_seconds, 3))
+            store.write_run(run_name, c.key[0], c.key[1], c.points, attrs, diffusion=c.diffusion_points)
             outputs.append(f"{input_path}:runs/{run_name}/{c.key[0]}/{c.key[1]:06d}")
         else:
             from lidpm_data.kitti import write_bin
             from lidpm_data.pointio import write_cloud
 
+            if c.diffusion_points is not None:
+                write_cloud(out_dir / "diffusion" / f"{c.name}.ply", c.diffusion_points)
             write_cloud(out_dir / "ply" / f"{c.name}.ply", c.points)
             write_bin(out_dir / "velodyne" / f"{c.name}.bin", c.points)
             outputs.append(str(out_dir / "ply" / f"{c.name}.ply"))
@@ -417,6 +471,7 @@ def resampled_clouds(result: CompleteResult) -> dict[str, dict[str, np.ndarray]]
 
 
 BUNDLED_CHECKPOINT = "tiny_synthetic.pt"
+BUNDLED_REFINE_CHECKPOINT = "refine_tiny_synthetic.pt"
 
 
 def default_checkpoint() -> str:
@@ -428,3 +483,28 @@ def default_checkpoint() -> str:
         raise DataError(None, "no --checkpoint given and this installation has no bundled checkpoint "
                               f"(lidpm_model/resources/{BUNDLED_CHECKPOINT}); train one with `lidpm-data train`")
     return str(path)
+
+
+def default_refine_checkpoint() -> str:
+    """The bundled ``refine-tiny`` checkpoint (trained on the synthetic world only; see README)."""
+    from importlib import resources
+
+    path = resources.files("lidpm_model").joinpath("resources", BUNDLED_REFINE_CHECKPOINT)
+    if not path.is_file():
+        raise DataError(None, "this installation has no bundled refinement checkpoint "
+                              f"(lidpm_model/resources/{BUNDLED_REFINE_CHECKPOINT}); give --refine CKPT or none")
+    return str(path)
+
+
+def resolve_refine(option: str | None, diffusion_checkpoint: str | None) -> str | None:
+    """``--refine``: a checkpoint path, ``bundled`` or ``none``; not given: the bundled refinement model with the
+    bundled diffusion model (``diffusion_checkpoint`` None), no refinement with a user's diffusion model."""
+    if option is None:
+        return default_refine_checkpoint() if diffusion_checkpoint is None else None
+    if option.lower() == "none":
+        return None
+    if option.lower() == "bundled":
+        return default_refine_checkpoint()
+    if not Path(option).is_file():
+        raise DataError(Path(option), "--refine: no such checkpoint file (or use bundled / none)")
+    return option

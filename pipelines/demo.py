@@ -1,8 +1,9 @@
 """``lidpm-data demo``: the whole tool on a small synthetic world, in one go.
 
 synth (one sequence at full HDL-64E density) → build (map, crops, 18K/180K samples) → complete a few scans with
-the bundled tiny model (DPM-Solver, 20 steps, γ = 6) and resimulate them as HDL-32E scans → evaluate against the
-ground truth with the 10×-duplicated input as the baseline. Every stage goes into one rerun recording.
+the bundled tiny model (DPM-Solver, 20 steps, γ = 6, then the bundled 6× refinement network) and resimulate them
+as HDL-32E scans → evaluate against the ground truth with the 10×-duplicated input as the baseline. Every stage
+goes into one rerun recording.
 """
 
 from __future__ import annotations
@@ -25,6 +26,8 @@ class DemoConfig(BaseModel):
     complete_scans: int = Field(3, ge=1, description="scans to complete (evenly spaced)")
     seed: int = 0
     checkpoint: str | None = Field(None, description="default: the bundled tiny checkpoint")
+    refine: str | None = Field(None, description="refinement checkpoint, 'bundled' or 'none'; default: bundled "
+                                                 "with the bundled diffusion model")
     resample: str = "32beam"
     rerun: bool = True
 
@@ -44,7 +47,7 @@ def run_demo(out: str | Path, cfg: DemoConfig = DemoConfig(),
     from lidpm_data.synth import SynthConfig, generate_world
 
     from .build import build
-    from .complete import CompleteConfig, default_checkpoint, run_completion
+    from .complete import CompleteConfig, default_checkpoint, resolve_refine, run_completion
     from .report import evaluate_store
 
     out = Path(out)
@@ -61,6 +64,7 @@ def run_demo(out: str | Path, cfg: DemoConfig = DemoConfig(),
     res = DemoResult(out)
     progress = on_progress or (lambda *_: None)
     checkpoint = cfg.checkpoint or default_checkpoint()
+    refine = resolve_refine(cfg.refine, cfg.checkpoint)
 
     t = time.perf_counter()
     world = generate_world(out / "synth", SynthConfig(sequences=["00"], n_scans=cfg.n_scans, seed=cfg.seed),
@@ -95,8 +99,9 @@ def run_demo(out: str | Path, cfg: DemoConfig = DemoConfig(),
         n = cfg.n_scans
         picks = sorted({round(k * (n - 1) / max(cfg.complete_scans - 1, 1)) for k in range(cfg.complete_scans)})
         t = time.perf_counter()
-        comp = run_completion(store_path, CompleteConfig(checkpoint=checkpoint, seed=cfg.seed), run_name="demo",
-                              out=out, scans=set(picks), resample=[cfg.resample], rerun=rec, on_progress=progress)
+        comp = run_completion(store_path, CompleteConfig(checkpoint=checkpoint, seed=cfg.seed, refine=refine),
+                              run_name="demo", out=out, scans=set(picks), resample=[cfg.resample], rerun=rec,
+                              on_progress=progress)
         res.seconds["complete + resample"] = time.perf_counter() - t
         res.seconds["per scan"] = sum(c.seconds for c in comp.completions) / len(comp.completions)
         for name, root in comp.resampled.items():

@@ -144,6 +144,7 @@ COMPLETE_ENTITIES = {
     "start": "world/ego/lidar/completion/start",
     "diffusion": "world/ego/lidar/completion/diffusion",
     "completed": "world/ego/lidar/completion/completed",
+    "unrefined": "world/ego/lidar/completion/unrefined",
     "resampled": "world/ego/lidar/completion/resampled/{sensor}",
 }
 
@@ -174,6 +175,10 @@ def record_completion(path: str | Path, inputs, completions, store=None,
             counts["condition"] += 1
             counts["start"] += 1
             counts["completed"] += 1
+            if getattr(c, "diffusion_points", None) is not None:  # refined: the diffusion output it started from
+                log_points(rec, COMPLETE_ENTITIES["unrefined"], c.diffusion_points, colour=(200, 200, 255),
+                           radius=0.03)
+                counts["unrefined"] += 1
             for step, (t, x) in enumerate(zip(c.step_ts, c.steps, strict=True)):
                 rec.set_time("diffusion_step", sequence=step)
                 rec.log(COMPLETE_ENTITIES["diffusion"], rr.Points3D(x, radii=0.02, colors=[(200, 200, 255)]))

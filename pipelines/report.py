@@ -60,6 +60,8 @@ class EvaluateConfig(BaseModel):
     max_images: int = 50
     n_cond: int | None = None
     """The run's condition budget (the ``input`` baseline uses the same number of scan points)."""
+    stage: str = "final"
+    """The run's cloud that was scored: final (refined when the run was refined), diffusion or refined."""
     n_scans: int = 0
     created: str = ""
 
@@ -177,7 +179,8 @@ def run_evaluation(cases: Iterable[ScanCase], methods: Sequence[str], image_dir:
 
 
 def store_cases(st: Any, run: str, keys: Sequence[tuple[str, int]], baselines: Sequence[str] = (),
-                max_range: float = M.MAX_RANGE, n_cond: int | None = None) -> Iterator[ScanCase]:
+                max_range: float = M.MAX_RANGE, n_cond: int | None = None,
+                stage: str = "final") -> Iterator[ScanCase]:
     """Cases of a completion run in a store, under LiDiff's protocol.
 
     ``st`` needs ``pose(seq, i) -> 4x4``, ``read_raw(seq, i) -> ((N, 4), labels)``, ``read_run(run, seq, i) ->
@@ -188,7 +191,8 @@ def store_cases(st: Any, run: str, keys: Sequence[tuple[str, int]], baselines: S
     input (``read_input``) the model was given, repeated 10x — what the model itself started from.
     GT per scan: :func:`lidpm_data.metrics.ground_truth_for_scan` (on the nearby map rows, a superset of the
     50 m ball, so the result is the same); predictions cropped to
-    ``d < max_range``.
+    ``d < max_range``. ``stage``: which cloud of the run is scored (``final``, ``diffusion`` or ``refined``;
+    ``read_run(run, seq, i, stage=...)``).
     """
     unknown = sorted(set(baselines) - set(BASELINES))
     if unknown:
@@ -202,7 +206,8 @@ def store_cases(st: Any, run: str, keys: Sequence[tuple[str, int]], baselines: S
         near = st.map_rows(seq, cur_map.ranges_near(pose[:3, 3], max_range))[0] if indexed else cur_map
         raw, _ = st.read_raw(seq, i)
         gt = M.ground_truth_for_scan(near, pose, np.asarray(raw)[:, :3], max_range)
-        preds = {MODEL: M.crop_prediction(st.read_run(run, seq, i), max_range)}
+        cloud = st.read_run(run, seq, i) if stage == "final" else st.read_run(run, seq, i, stage=stage)
+        preds = {MODEL: M.crop_prediction(cloud, max_range)}
         if "input" in baselines:
             scan = np.asarray(st.read_samples(seq, i)["scan"])[:, :3]
             if n_cond is not None and n_cond != len(scan):
@@ -456,9 +461,10 @@ def _markdown(ev: Evaluation, summ: Mapping[str, Mapping], config: EvaluateConfi
 
 def evaluate_store(store: str | Path, run: str, baselines: Sequence[str] = (), out: str | Path | None = None, *,
                    max_range: float = 50.0, max_images: int = 50, n_scans: int | None = None,
-                   on_scan: Callable[[int, int], None] | None = None) -> Evaluation:
+                   on_scan: Callable[[int, int], None] | None = None, stage: str = "final") -> Evaluation:
     """Score the completion run ``run`` of a store (and ``baselines``) by LiDiff's protocol; with ``out``, the
-    report is written there (atomically). ``on_scan(done, total)`` reports progress."""
+    report is written there (atomically). ``on_scan(done, total)`` reports progress. ``stage``: the run's
+    ``final`` cloud (refined when the run was refined), its ``diffusion`` output or its ``refined`` cloud."""
     from lidpm_data.errors import DataError
     from lidpm_data.store import open_store
     from pipelines import __version__
@@ -472,7 +478,7 @@ def evaluate_store(store: str | Path, run: str, baselines: Sequence[str] = (), o
     methods = [MODEL, *baselines]
     n_cond = st.run_config(run).get("n_cond")
     config = EvaluateConfig(version=__version__, store=str(store), run=run, baselines=list(baselines),
-                            max_range=max_range, max_images=max_images, n_cond=n_cond)
+                            max_range=max_range, max_images=max_images, n_cond=n_cond, stage=stage)
     picks = pick_image_scans(len(keys), max_images)
     done = 0
 
@@ -482,7 +488,7 @@ def evaluate_store(store: str | Path, run: str, baselines: Sequence[str] = (), o
         if on_scan is not None:
             on_scan(done, len(keys))
 
-    cases = store_cases(st, run, keys, baselines, max_range, n_cond)
+    cases = store_cases(st, run, keys, baselines, max_range, n_cond, stage)
     if out is None:
         return run_evaluation(cases, methods, None, set(), on_scan=tick)
     with atomic_dir(Path(out)) as tmp:

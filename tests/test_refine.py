@@ -64,6 +64,7 @@ def test_output_is_k_times_input_and_rows_follow_points():
         torch.testing.assert_close(out, (pts[:, :, None, :] + off).reshape(2, -1, 3))
         lst = net([_cloud(300, 3), _cloud(150, 4)])
         assert [tuple(o.shape) for o in lst] == [(1800, 3), (900, 3)]
+        assert [tuple(o.shape) for o in net([_cloud(300, 3)])] == [(1800, 3)]  # a list gives a list
 
 
 def test_zero_offsets_is_the_identity_upsampling():

@@ -17,6 +17,9 @@ def register(app: typer.Typer) -> None:
                                                "(.bin, .pcd.bin, .ply, .pcd, .npy; lidar frame)."),
         checkpoint: Path = typer.Option(None, "--checkpoint", "-w", help="[Optional] training checkpoint; "
                                         "default: the bundled tiny model (trained on synthetic data only)."),
+        refine: str = typer.Option(None, "--refine", help="[Optional] refinement network (LiDiff's 6x upsampling): "
+                                   "a checkpoint, 'bundled' or 'none'; default: bundled with the bundled "
+                                   "diffusion model, none with --checkpoint."),
         out: Path = typer.Option(None, "--out", "-o", help="Output folder (needed for file inputs; for a store, "
                                  "where resampled trees go)."),
         run: str = typer.Option("lidpm", "--run", help="Store input: name of the completion run."),
@@ -45,10 +48,17 @@ def register(app: typer.Typer) -> None:
           $ lidpm-data complete kitti.zarr --sequences 08 --scans 0-9 --run lidpm
           $ lidpm-data complete scan.bin --out completed/ --resample 32beam
           $ lidpm-data complete scans/ --out out/ --checkpoint run/last.pt --sampler ddpm --device cuda
+          $ lidpm-data complete kitti.zarr --run unrefined --refine none
         """
         from lidpm_data.errors import DataError
 
-        from ..complete import CompleteConfig, default_checkpoint, parse_scan_selection, run_completion
+        from ..complete import (
+            CompleteConfig,
+            default_checkpoint,
+            parse_scan_selection,
+            resolve_refine,
+            run_completion,
+        )
 
         if sampler not in ("dpm-solver", "ddpm"):
             raise DataError(None, f"--sampler {sampler!r}: use dpm-solver or ddpm")
@@ -60,9 +70,10 @@ def register(app: typer.Typer) -> None:
             if not torch.cuda.is_available():
                 raise DataError(None, f"--device {device}: CUDA is not available on this machine")
         ckpt = str(checkpoint) if checkpoint is not None else default_checkpoint()
+        refine_ckpt = resolve_refine(refine, None if checkpoint is None else ckpt)
         try:
             cfg = CompleteConfig(checkpoint=ckpt, sampler=sampler, steps=steps, t0=t0, guidance=guidance, seed=seed,
-                                 batch_size=batch_size, device=device)
+                                 batch_size=batch_size, device=device, refine=refine_ckpt)
         except ValueError as exc:
             raise DataError(None, f"bad option: {exc}") from None
         sensors = [s.strip() for s in resample.split(",") if s.strip()] if resample else []
@@ -74,9 +85,14 @@ def register(app: typer.Typer) -> None:
         n = len(result.completions)
         per_scan = sum(c.seconds for c in result.completions) / max(n, 1)
         n_steps = cfg.steps if cfg.sampler == "dpm-solver" else cfg.t0
+        refined = "" if cfg.refine is None else (
+            f", refined 6x ({sum(c.refine_seconds for c in result.completions) / max(n, 1):.1f} s/scan)")
         console.print(f"completed {n} scan(s), {per_scan:.1f} s/scan, {result.seconds:.1f} s in all "
-                      f"({cfg.sampler}, {n_steps} steps, γ={cfg.guidance})")
+                      f"({cfg.sampler}, {n_steps} steps, γ={cfg.guidance}{refined})")
         where = f"store run '{run}' in {input}" if result.config.get("run") else f"{out}/ply, {out}/velodyne"
+        if cfg.refine is not None:
+            where += " (refined; the diffusion output: " + (
+                "stage 'diffusion' of the run)" if result.config.get("run") else f"{out}/diffusion)")
         console.print(f"-> {where}")
         for name, root in result.resampled.items():
             console.print(f"-> resampled {name}: {root}")

@@ -44,7 +44,7 @@ def _evaluate_files(pred: Path, gt: Path, max_range: float | None, as_json: bool
 
 
 def _evaluate_store(store: Path, run: str, baselines: list[str], out: Path | None, max_range: float,
-                    max_images: int, n_scans: int | None, as_json: bool) -> None:
+                    max_images: int, n_scans: int | None, as_json: bool, stage: str = "final") -> None:
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
     from pipelines.report import evaluate_store, jsonable
@@ -58,12 +58,12 @@ def _evaluate_store(store: Path, run: str, baselines: list[str], out: Path | Non
             progress.update(task, completed=done, total=total)
 
         ev = evaluate_store(store, run, baselines, out, max_range=max_range, max_images=max_images,
-                            n_scans=n_scans, on_scan=on_scan)
+                            n_scans=n_scans, on_scan=on_scan, stage=stage)
     summary = ev.summary()
     if as_json:
         typer.echo(json.dumps(jsonable(summary), allow_nan=False))
         return
-    print_comparison(summary, f"run {run}: {len(ev.records)} scans")
+    print_comparison(summary, f"run {run}{'' if stage == 'final' else f' ({stage})'}: {len(ev.records)} scans")
     console.print(f"[green]report[/]: {out / 'report.md'} (also scans.csv, dataset.csv, metrics.json, "
                   f"summary.png, images/)")
 
@@ -98,6 +98,9 @@ def register(app: typer.Typer) -> None:
                                                 "model's own condition (FPS of the input scan) repeated 10x."),
         out: Path = typer.Option(None, "--out", "-o", help="[Optional] store mode: report folder "
                                                            "(default ./eval_<run>; replaced when it exists)."),
+        stage: str = typer.Option(None, "--stage", help="[Optional] store mode: score the run's 'refined' cloud "
+                                                        "or its 'diffusion' output (default: what the run "
+                                                        "delivers, refined when it was refined)."),
         as_json: bool = typer.Option(False, "--json", help="Print one JSON object instead of a table."),
         max_range: float = typer.Option(None, "--max-range", min=0.0,
                                         help="[Optional] crop to points closer than this (m). File mode: no crop "
@@ -123,13 +126,14 @@ def register(app: typer.Typer) -> None:
           $ lidpm-data evaluate completed/000123.ply gt/000123.ply
           $ lidpm-data evaluate pred.npy gt.npy --json
           $ lidpm-data evaluate kitti.zarr --run lidpm_tiny --baseline input --out reports/tiny
+          $ lidpm-data evaluate kitti.zarr --run lidpm_tiny --stage diffusion --out reports/unrefined
         """
         if run is None:
             if gt is None:
                 raise typer.BadParameter("give PRED and GT point-cloud files, or a store with --run NAME",
                                          param_hint="'GT'")
-            if baseline or out is not None or n_scans is not None:
-                raise typer.BadParameter("--baseline, --out and --n-scans need store mode (--run NAME)")
+            if baseline or out is not None or n_scans is not None or stage is not None:
+                raise typer.BadParameter("--baseline, --out, --n-scans and --stage need store mode (--run NAME)")
             _evaluate_files(source, gt, max_range, as_json)
             return
         if gt is not None:
@@ -140,6 +144,8 @@ def register(app: typer.Typer) -> None:
         if unknown:
             raise typer.BadParameter(f"unknown baseline {', '.join(unknown)}; choose from: {', '.join(BASELINES)}",
                                      param_hint="'--baseline'")
+        if stage not in (None, "diffusion", "refined"):
+            raise typer.BadParameter(f"{stage!r}: use diffusion or refined", param_hint="'--stage'")
         baselines = list(dict.fromkeys(baseline))
         _evaluate_store(source, run, baselines, out, 50.0 if max_range is None else max_range, images, n_scans,
-                        as_json)
+                        as_json, stage or "final")
