@@ -200,18 +200,26 @@ def test_a_lightning_file_of_unknown_networks_is_refused(tmp_path):
 # ----------------------------------------------------------------------------- completion with upstream files
 @pytest.mark.slow
 @pytest.mark.parametrize("name", ["lidpm", "lidiff"])
-def test_complete_runs_on_an_upstream_checkpoint(upstream, tmp_path, name):
-    """The whole path runs on the .ckpt itself (random weights: the output is noise). One solver step keeps the
-    random network's output from diverging; 300 condition points keep it fast."""
+def test_complete_runs_on_upstream_checkpoints(upstream, tmp_path, name):
+    """The whole path runs on the .ckpt files themselves (random weights: the output is noise): LiDPM's, and
+    LiDiff's diffusion network with its refinement network. One solver step keeps the random network's output
+    from diverging; 300 condition points keep it fast."""
+    from lidpm_data.pointio import read_cloud
     from lidpm_model.toy import toy_scene
 
     scan, _ = toy_scene(3000, seed=0)
     np.save(tmp_path / "scan.npy", scan * 12.0)  # 10-25 m from the sensor
     out = tmp_path / "out"
+    refine = ["--refine", upstream / "refine_cr025.ckpt"] if name == "lidiff" else []
     res = run("complete", tmp_path / "scan.npy", "--out", out, "--checkpoint", upstream / f"{name}_cr025.ckpt",
-              "--cond-points", 300, "--steps", 1)
+              "--cond-points", 300, "--steps", 1, *refine)
     assert res.exit_code == 0, res.output
     assert (out / "ply" / "scan.ply").is_file() and (out / "velodyne" / "scan.bin").is_file()
     config = json.loads((out / "complete.json").read_text())
     assert config["n_cond"] == 300 and config["steps"] == 1
     assert config["disc_points"] == (0 if name == "lidiff" else 1000)  # LiDiff's start cloud has no ground disc
+    if name == "lidiff":
+        assert "refined 6x" in res.output
+        diffused = read_cloud(out / "diffusion" / "scan.ply").xyz
+        refined = read_cloud(out / "ply" / "scan.ply").xyz
+        assert 0 < len(refined) <= 6 * len(diffused)
