@@ -170,12 +170,13 @@ class _Payload:
         return (os.system, (self.command,))
 
 
-def test_a_pickle_naming_another_global_is_refused_without_running_it(tmp_path):
+@pytest.mark.parametrize("protocol", [2, 4])  # 4: STACK_GLOBAL takes the names from the stack
+def test_a_pickle_naming_another_global_is_refused_without_running_it(tmp_path, protocol):
     marker = tmp_path / "ran"
     evil = tmp_path / "evil.ckpt"
     torch.save({"pytorch-lightning_version": "1.5.10", "epoch": 0,
                 "state_dict": {"model_refine.stem.0.kernel": torch.zeros(27, 3, 8)},
-                "hyper_parameters": {"x": _Payload(f"touch {marker}")}}, evil)
+                "hyper_parameters": {"x": _Payload(f"touch {marker}")}}, evil, pickle_protocol=protocol)
     assert f"{os.system.__module__}.system" in pickle_globals(_data_pkl(evil))
     with pytest.raises(CheckpointError, match=r"refused: .*\.system, which a LiDPM/LiDiff checkpoint never holds"):
         read_lightning(evil)
