@@ -31,6 +31,7 @@ import torch
 
 CHUNK_ELEMENTS = 1 << 24  # distance entries per brute-force chunk
 KD_NEIGHBOURS = 2  # first k of the k-nearest query; rows whose k-th neighbour is still a tie ask again
+KD_WORKERS = 1  # threads per KD-tree query: thread start-up costs more than the queries at these sizes
 
 
 def nearest_rows(query: torch.Tensor, target: torch.Tensor, batch_size: int,
@@ -88,7 +89,7 @@ def _kdtree_sample(q: np.ndarray, t: np.ndarray, prio: np.ndarray, tree) -> np.n
     todo = np.arange(len(q))
     k = min(KD_NEIGHBOURS, len(t))
     while todo.size:
-        _, idx = tree.query(q[todo], k=k, workers=-1)
+        _, idx = tree.query(q[todo], k=k, workers=KD_WORKERS)
         idx = idx.reshape(len(todo), k)
         d = ((q[todo, None, :] - t[idx]) ** 2).sum(-1)  # exact int64 squared distances
         dmin = d.min(1, keepdims=True)
