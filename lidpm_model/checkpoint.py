@@ -2,11 +2,18 @@
 
 Layout (``FORMAT`` / ``VERSION``)::
 
-    {"format": "lidpm-train-checkpoint", "version": 1,
+    {"format": "lidpm-train-checkpoint", "version": 1, ["task": "refine",]
      "config": <TrainConfig as JSON-able dict>, "net_config": <NetConfig dict>,
      "model": <LiDPMNet state dict: partial_enc.*, model.*>, "optimizer": <Adam state dict>,
      "scaler": <GradScaler state dict or {}>, "step": int, "epoch": int, "world_size": int,
      "rng": [per-rank {"torch": uint8 tensor, "numpy": PCG64 state dict}]}
+
+``task`` is absent for the diffusion network and ``"refine"`` for the refinement network
+(:mod:`lidpm_model.refine_training`; its ``model`` holds ``model_refine.*`` and ``scaler`` is empty).
+
+An official LiDPM/LiDiff Lightning ``.ckpt`` given to :func:`load_checkpoint` is converted in memory
+(:mod:`lidpm_model.upstream`); ``lidpm-data import-checkpoint`` writes the same conversion, with its
+``provenance`` entry (source file, sha256, upstream hyper-parameters), as a file of this format.
 
 Only tensors, dicts, lists, str, int, float, bool and None appear (tuples are stored as lists). Writes go to a
 temporary file renamed into place, so a crash never leaves a half-written checkpoint under the final name.
@@ -21,6 +28,7 @@ import torch
 
 from .errors import CheckpointError
 from .network import LiDPMNet, NetConfig
+from .upstream import import_checkpoint, is_lightning_file
 
 FORMAT = "lidpm-train-checkpoint"
 VERSION = 1
@@ -50,18 +58,22 @@ def save_checkpoint(path: str | Path, payload: dict) -> Path:
     return path
 
 
-def load_checkpoint(path: str | Path, preset: str | None = None) -> dict:
+def load_checkpoint(path: str | Path, preset: str | None = None, task: str = "diffusion") -> dict:
     """Read and validate a checkpoint (on CPU). Raises :class:`CheckpointError` for a missing, unreadable or
-    truncated file, another format, or (when ``preset`` is given) a checkpoint of another network preset."""
+    truncated file, another format, a checkpoint of another ``task`` (``diffusion`` or ``refine``) or (when
+    ``preset`` is given) of another network preset."""
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(path, "no such checkpoint file")
-    try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # torch raises RuntimeError/EOFError/UnpicklingError/... for damaged files
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise CheckpointError(path, f"cannot read the checkpoint (truncated or not a lidpm checkpoint?): "
-                                    f"{first}") from None
+    if is_lightning_file(path):  # an official LiDPM/LiDiff .ckpt: converted in memory, same checks as the import
+        ckpt = import_checkpoint(path).payload
+    else:
+        try:
+            ckpt = torch.load(path, map_location="cpu", weights_only=True)
+        except Exception as exc:  # torch raises RuntimeError/EOFError/UnpicklingError/... for damaged files
+            first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+            raise CheckpointError(path, f"cannot read the checkpoint (truncated or not a lidpm checkpoint?): "
+                                        f"{first}") from None
     if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT:
         raise CheckpointError(path, f"not a lidpm training checkpoint (expected format {FORMAT!r})")
     missing = [k for k in REQUIRED if k not in ckpt]
@@ -69,6 +81,11 @@ def load_checkpoint(path: str | Path, preset: str | None = None) -> dict:
         raise CheckpointError(path, f"checkpoint lacks {', '.join(missing)}")
     if ckpt["version"] != VERSION:
         raise CheckpointError(path, f"checkpoint format version {ckpt['version']}, this lidpm reads {VERSION}")
+    saved_task = ckpt.get("task", "diffusion")
+    if saved_task != task:
+        what = {"diffusion": "a diffusion", "refine": "a refinement"}
+        raise CheckpointError(path, f"this is {what.get(saved_task, repr(saved_task))} checkpoint, "
+                                    f"not {what.get(task, repr(task))} one")
     saved = ckpt["net_config"].get("preset")
     if preset is not None and saved != preset:
         raise CheckpointError(path, f"checkpoint is for network preset {saved!r}, not {preset!r}")

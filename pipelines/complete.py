@@ -10,10 +10,20 @@ Per scan (reference.md §2.6-2.7, §4.4-4.6):
    once per scan and the two passes share one batched forward;
 3. post-processing keeps d < 50 m and mean(z) − 2·std(z) < z < max(z) of the condition; a scan that covers
    only part of the azimuth (a camera-frustum crop, say) keeps its completion inside the sectors it observed;
-4. the **fused scene** (:func:`lidpm_data.fusion.fuse`): the whole observed scan plus the completed points in
-   space it did not observe, stored with the run; it is what ``--resample`` resimulates by default.
+4. refinement (``refine``: a checkpoint of LiDiff's refinement network, reference.md §5; the bundled tiny one by
+   default with the bundled diffusion model): every post-processed point gets k = 6 offsets, the 6× cloud is
+   post-processed again (the offsets may cross the range or height limits). Both clouds are kept: a store run
+   holds the refined cloud as the scan's completion and the diffusion output beside it
+   (``Store.read_run(run, seq, i, stage="diffusion")``); file outputs go to ``ply/`` (refined) and
+   ``diffusion/`` (the diffusion output);
+5. the **fused scene** (:func:`lidpm_data.fusion.fuse`): the whole observed scan plus the completed (refined)
+   points in space it did not observe, stored with the run; it is what ``--resample`` resimulates by default.
 
 Inputs with fewer than ``min_points`` points in 3.5 < d < 50 m are refused.
+
+LiDiff's weights (``lidpm-data import-checkpoint diff_net.ckpt``, or the .ckpt itself; formulation ``lidiff``) run
+LiDiff's pipeline instead (reference.md §2.7, §4.5): no ground disc, start cloud FPS(scan) × 10, x_T = start +
+N(0, I) at t = 999, 50 DPM-Solver++ steps on the offsets from the start cloud, γ = 6.
 
 Point budgets come from the checkpoint: a model trained on ``n_cond`` scan points completes from ``n_cond``
 points (the ``tiny`` preset trains on 2K/20K points, the ``paper`` one on 18K/180K). Each scan draws its noise
@@ -37,6 +47,7 @@ from lidpm_data.errors import DataError
 from lidpm_data.fusion import FusionConfig
 
 DISC_STREAM = 7  # scan_rng stream of the ground disc drawn for file inputs
+MAX_REACH = 1e4  # metres: a sample beyond this has diverged (the network only ever saw points within 50 m)
 
 
 class CompleteConfig(BaseModel):
@@ -46,7 +57,8 @@ class CompleteConfig(BaseModel):
 
     checkpoint: str = Field(description="training checkpoint (.pt)")
     sampler: Literal["dpm-solver", "ddpm"] = "dpm-solver"
-    steps: int = Field(20, ge=1, description="DPM-Solver steps (DDPM always takes t0 steps)")
+    steps: int | None = Field(None, ge=1, description="DPM-Solver steps (default: 20, LiDiff weights 50; DDPM "
+                                                     "always takes t0 steps)")
     t0: int = Field(300, ge=1, le=1000, description="start step: the scan is noised to t0 - 1")
     guidance: float = Field(6.0, ge=0, description="classifier-free guidance scale γ (0 = unconditional)")
     seed: int = 0
@@ -60,6 +72,7 @@ class CompleteConfig(BaseModel):
     disc_radius: float = 3.5
     lidar_height: float = 1.73
     postprocess: bool = True
+    refine: str | None = Field(None, description="refinement checkpoint (.pt); None = no refinement")
     min_points: int = Field(1000, ge=1, description="refuse scans with fewer points in min_range < d < max_range")
     min_azimuth_coverage: float = Field(
         0.9, ge=0, le=1, description="below this fraction of observed 1-degree azimuth bins, the completion is "
@@ -100,6 +113,8 @@ class Completion:
     coverage: float = 1.0  # the input's observed azimuth fraction (completion cut to its sectors below 0.9)
     steps: list[np.ndarray] = field(default_factory=list)  # recorded x_t snapshots (for rerun)
     step_ts: list[int] = field(default_factory=list)
+    diffusion_points: np.ndarray | None = None  # with refinement: the (post-processed) diffusion output
+    refine_seconds: float = 0.0
 
 
 # ----------------------------------------------------------------------------- pure pre/post-processing
@@ -178,6 +193,50 @@ def load_model(checkpoint: str, device: str):
     return net, dict(ckpt["config"])
 
 
+LIDIFF_STEPS = 50  # LiDiff's diff.s_steps
+
+
+def model_formulation(checkpoint: str) -> str:
+    """``lidpm`` or ``lidiff``: how the checkpoint's network was trained (read from its config)."""
+    from lidpm_model.checkpoint import load_checkpoint
+
+    return str(dict(load_checkpoint(checkpoint)["config"]).get("formulation", "lidpm"))
+
+
+def resolved_steps(cfg: CompleteConfig, formulation: str) -> int:
+    if cfg.steps is not None:
+        return cfg.steps
+    return LIDIFF_STEPS if formulation == "lidiff" else 20
+
+
+@functools.lru_cache(maxsize=2)
+def load_refine_model(checkpoint: str, device: str):
+    """The refinement network of a checkpoint, in eval mode (cached per process)."""
+    import torch
+
+    from lidpm_model.refine_training import load_refine_net
+
+    return load_refine_net(checkpoint, torch.device(device))
+
+
+def refine_clouds(clouds: list[np.ndarray], conds: list[np.ndarray], cfg: CompleteConfig) -> list[np.ndarray]:
+    """The refinement network's 6× clouds of ``clouds`` (one batched forward), post-processed as the diffusion
+    output when ``cfg.postprocess``. An empty cloud stays empty."""
+    import torch
+
+    net = load_refine_model(cfg.refine, cfg.device)
+    device = torch.device(cfg.device)
+    todo = [k for k, c in enumerate(clouds) if len(c)]
+    out = [np.zeros((0, 3), np.float32) for _ in clouds]
+    if todo:
+        with torch.no_grad():
+            refined = net([torch.from_numpy(np.ascontiguousarray(clouds[k], np.float32)).to(device) for k in todo])
+        for k, r in zip(todo, refined, strict=True):
+            r = r.float().cpu().numpy()
+            out[k] = postprocess(r, conds[k], cfg.max_range) if cfg.postprocess else np.ascontiguousarray(r)
+    return out
+
+
 def model_point_budget(checkpoint: str) -> int:
     """The condition size the checkpoint was trained with (read from its config; no network is built)."""
     from lidpm_model.checkpoint import load_checkpoint
@@ -193,10 +252,13 @@ def complete_batch(scans: list[ScanInput], cfg: CompleteConfig, record_steps: in
 
     import torch
 
-    from lidpm_model.samplers import sample_ddpm, sample_dpm_solver
+    from lidpm_model.samplers import sample_ddpm, sample_dpm_solver, sample_lidiff
+    from lidpm_model.training import TrainConfig
 
     t_start = time.perf_counter()
-    net, _ = load_model(cfg.checkpoint, cfg.device)
+    net, train_config = load_model(cfg.checkpoint, cfg.device)
+    formulation = train_config.get("formulation", "lidpm")
+    steps = resolved_steps(cfg, formulation)
     device = torch.device(cfg.device)
     cond = torch.from_numpy(np.stack([s.cond for s in scans])).to(device)
     x_init = torch.from_numpy(np.stack([s.start for s in scans])).to(device)
@@ -210,9 +272,13 @@ def complete_batch(scans: list[ScanInput], cfg: CompleteConfig, record_steps: in
             guidance = None if cfg.guidance == 1.0 else cfg.guidance
 
     def eps_fn(x, t):
+        reach = float(x.abs().amax()) if x.numel() else 0.0
+        if not reach <= MAX_REACH:  # also NaN: diverged (random or unsuited weights); nothing to voxelize
+            raise DataError(Path(cfg.checkpoint), f"sampling diverged before t = {t}: points reach {reach:.3g} m "
+                                                  f"(more than {MAX_REACH:g} m from the sensor)")
         return net.predict_eps(x, t, feats, guidance=guidance)
 
-    n_steps = cfg.t0 if cfg.sampler == "ddpm" else cfg.steps
+    n_steps = cfg.t0 if cfg.sampler == "ddpm" else steps
     keep = set(np.linspace(0, n_steps - 1, min(record_steps, n_steps)).round().astype(int).tolist())
     snaps: list[tuple[int, np.ndarray]] = []
 
@@ -222,20 +288,33 @@ def complete_batch(scans: list[ScanInput], cfg: CompleteConfig, record_steps: in
         if on_step is not None:
             on_step(info["i"] + 1, n_steps)
 
-    if cfg.sampler == "ddpm":
+    if formulation == "lidiff":  # LiDiff's own loop, on the schedule of its hyper-parameters
+        if cfg.sampler != "dpm-solver":
+            raise DataError(Path(cfg.checkpoint), "LiDiff weights sample with LiDiff's DPM-Solver loop only "
+                                                  "(use --sampler dpm-solver)")
+        x0 = sample_lidiff(eps_fn, x_init, steps, TrainConfig(**train_config).schedule, generator=gens,
+                           callback=callback)
+    elif cfg.sampler == "ddpm":
         x0 = sample_ddpm(eps_fn, x_init, cfg.t0, generator=gens, callback=callback)
     else:
-        x0 = sample_dpm_solver(eps_fn, x_init, cfg.t0, cfg.steps, generator=gens, callback=callback)
+        x0 = sample_dpm_solver(eps_fn, x_init, cfg.t0, steps, generator=gens, callback=callback)
     out_all = x0.float().cpu().numpy()
+    diffused = [postprocess(out_all[b], s.cond, cfg.max_range) if cfg.postprocess else out_all[b]
+                for b, s in enumerate(scans)]
+    # a partial scan: complete only the sectors it observed
+    diffused = [d if s.sectors is None else d[s.sectors[azimuth_bins(d)]] for d, s in zip(diffused, scans, strict=True)]
+    refined, t_refine = None, 0.0
+    if cfg.refine is not None:
+        t_ref = time.perf_counter()
+        refined = refine_clouds(diffused, [s.cond for s in scans], cfg)
+        t_refine = (time.perf_counter() - t_ref) / len(scans)
     seconds = (time.perf_counter() - t_start) / len(scans)
     results = []
     for b, s in enumerate(scans):
-        pts = out_all[b]
-        final = postprocess(pts, s.cond, cfg.max_range) if cfg.postprocess else pts
-        if s.sectors is not None:  # a partial scan: complete only the sectors it observed
-            final = final[s.sectors[azimuth_bins(final)]]
-        results.append(Completion(s.key, s.name, final, len(pts), seconds, s.coverage,
-                                  [x[b] for _, x in snaps], [t for t, _ in snaps]))
+        final = diffused[b] if refined is None else refined[b]
+        results.append(Completion(s.key, s.name, final, len(out_all[b]), seconds, s.coverage,
+                                  [x[b] for _, x in snaps], [t for t, _ in snaps],
+                                  diffusion_points=None if refined is None else diffused[b], refine_seconds=t_refine))
     return results
 
 
@@ -252,7 +331,8 @@ def store_inputs(store, keys: list[tuple[str, int]], cfg: CompleteConfig, n_cond
         except ValueError as exc:
             raise DataError(f"{store.path}:{seq}/{i:06d}", str(exc)) from None
         cond = samples["scan"] if len(samples["scan"]) == n_cond else geometry.fps_sample(scan, n_cond)
-        start = start_cloud(scan, samples["disc"], n_cond, cfg.duplication)
+        disc = samples["disc"] if cfg.disc_points else np.zeros((0, 3), np.float32)  # LiDiff: no disc
+        start = start_cloud(scan, disc, n_cond, cfg.duplication)
         sectors, coverage = observed_sectors(scan, cfg)
         out.append(ScanInput((seq, i), f"{seq}/{i:06d}", cond, start, scan_seed(cfg.seed, (seq, i)),
                              f"{store.path}:{seq}/{i:06d}", sectors, coverage))
@@ -354,8 +434,19 @@ def run_completion(
     if not input_path.exists():
         raise DataError(input_path, "does not exist (expected a build store or point-cloud files)")
     sensors = [get_sensor(s) for s in (resample or [])]  # unknown names fail before any work
+    if cfg.refine is not None:
+        from lidpm_model.refine_training import load_refine_checkpoint
+
+        load_refine_checkpoint(cfg.refine)  # a bad refinement checkpoint fails before any work
     n_cond = cfg.n_cond or model_point_budget(cfg.checkpoint)
-    cfg = cfg.model_copy(update={"n_cond": n_cond})
+    formulation = model_formulation(cfg.checkpoint)
+    if formulation == "lidiff" and cfg.sampler != "dpm-solver":
+        raise DataError(Path(cfg.checkpoint), "LiDiff weights sample with LiDiff's DPM-Solver loop only "
+                                              "(use --sampler dpm-solver)")
+    update = {"n_cond": n_cond, "steps": resolved_steps(cfg, formulation)}
+    if formulation == "lidiff":
+        update["disc_points"] = 0  # LiDiff's start cloud is FPS(scan) x 10, no ground disc
+    cfg = cfg.model_copy(update=update)
     store_mode = input_path.is_dir() and is_store(input_path)
     if store_mode:
         from lidpm_data.store import check_run_name, open_store
@@ -390,6 +481,8 @@ def run_completion(
     else:
         out_dir = Path(out)
         (out_dir / "ply").mkdir(parents=True, exist_ok=True)
+        if cfg.refine is not None:
+            (out_dir / "diffusion").mkdir(parents=True, exist_ok=True)
         (Path(out) / "complete.json").write_text(json.dumps(config, indent=2))
 
     by_key = {s.key: s for s in inputs}
@@ -399,7 +492,9 @@ def run_completion(
         fz = fuse_with_scan(c, by_key[c.key], cfg, store if store_mode else None)
         attrs = {"raw_points": c.raw_points, "seconds": round(c.seconds, 3), "azimuth_coverage": c.coverage}
         if store_mode:
-            store.write_run(run_name, c.key[0], c.key[1], c.points, attrs)
+            if c.diffusion_points is not None:
+                attrs.update(diffusion_points=len(c.diffusion_points), refine_seconds=round(c.refine_seconds, 3))
+            store.write_run(run_name, c.key[0], c.key[1], c.points, attrs, diffusion=c.diffusion_points)
             store.write_fused(run_name, c.key[0], c.key[1], fz.xyz, fz.labels, fz.intensity, fz.stats)
             outputs.append(f"{input_path}:runs/{run_name}/{c.key[0]}/{c.key[1]:06d}")
         else:
@@ -408,6 +503,8 @@ def run_completion(
 
             from .resampling import FUSED_SIDECAR
 
+            if c.diffusion_points is not None:
+                write_cloud(out_dir / "diffusion" / f"{c.name}.ply", c.diffusion_points)
             write_cloud(out_dir / "ply" / f"{c.name}.ply", c.points)
             write_bin(out_dir / "velodyne" / f"{c.name}.bin", c.points)
             write_cloud(out_dir / "fused" / f"{c.name}.ply", Cloud(fz.xyz, fz.intensity, None, fz.labels))
@@ -519,6 +616,7 @@ def resampled_clouds(result: CompleteResult) -> dict[str, dict[str, np.ndarray]]
 
 
 BUNDLED_CHECKPOINT = "tiny_synthetic.pt"
+BUNDLED_REFINE_CHECKPOINT = "refine_tiny_synthetic.pt"
 
 
 def default_checkpoint() -> str:
@@ -530,3 +628,28 @@ def default_checkpoint() -> str:
         raise DataError(None, "no --checkpoint given and this installation has no bundled checkpoint "
                               f"(lidpm_model/resources/{BUNDLED_CHECKPOINT}); train one with `lidpm-data train`")
     return str(path)
+
+
+def default_refine_checkpoint() -> str:
+    """The bundled ``refine-tiny`` checkpoint (trained on the synthetic world only; see README)."""
+    from importlib import resources
+
+    path = resources.files("lidpm_model").joinpath("resources", BUNDLED_REFINE_CHECKPOINT)
+    if not path.is_file():
+        raise DataError(None, "this installation has no bundled refinement checkpoint "
+                              f"(lidpm_model/resources/{BUNDLED_REFINE_CHECKPOINT}); give --refine CKPT or none")
+    return str(path)
+
+
+def resolve_refine(option: str | None, diffusion_checkpoint: str | None) -> str | None:
+    """``--refine``: a checkpoint path, ``bundled`` or ``none``; not given: the bundled refinement model with the
+    bundled diffusion model (``diffusion_checkpoint`` None), no refinement with a user's diffusion model."""
+    if option is None:
+        return default_refine_checkpoint() if diffusion_checkpoint is None else None
+    if option.lower() == "none":
+        return None
+    if option.lower() == "bundled":
+        return default_refine_checkpoint()
+    if not Path(option).is_file():
+        raise DataError(Path(option), "--refine: no such checkpoint file (or use bundled / none)")
+    return option

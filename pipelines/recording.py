@@ -146,6 +146,7 @@ COMPLETE_ENTITIES = {
     "completed": "world/ego/lidar/completion/completed",
     "fused_observed": "world/ego/lidar/completion/fused/observed",
     "fused_added": "world/ego/lidar/completion/fused/added",
+    "unrefined": "world/ego/lidar/completion/unrefined",
     "resampled": "world/ego/lidar/completion/resampled/{sensor}",
 }
 
@@ -186,6 +187,10 @@ def record_completion(path: str | Path, inputs, completions, store=None,
                            radius=0.03)
                 counts["fused_observed"] += 1
                 counts["fused_added"] += 1
+            if getattr(c, "diffusion_points", None) is not None:  # refined: the diffusion output it started from
+                log_points(rec, COMPLETE_ENTITIES["unrefined"], c.diffusion_points, colour=(200, 200, 255),
+                           radius=0.03)
+                counts["unrefined"] += 1
             for step, (t, x) in enumerate(zip(c.step_ts, c.steps, strict=True)):
                 rec.set_time("diffusion_step", sequence=step)
                 rec.log(COMPLETE_ENTITIES["diffusion"], rr.Points3D(x, radii=0.02, colors=[(200, 200, 255)]))
@@ -213,6 +218,9 @@ TRAIN_ENTITIES = {
     "gt": "train/sample/gt",
     "scan": "train/sample/scan",
     "t": "train/sample/t",
+    "refine_input": "train/refine/input",
+    "refine_output": "train/refine/refined",
+    "refine_target": "train/refine/target",
 }
 
 
@@ -226,6 +234,14 @@ def log_train_step(rec, step: int, loss: float, mse: float, reg: float | None, l
     if reg is not None:
         rec.log(TRAIN_ENTITIES["reg"], rr.Scalars(reg))
     rec.log(TRAIN_ENTITIES["lr"], rr.Scalars(lr))
+
+
+def log_refine_preview(rec, step: int, preview: dict) -> None:
+    """A refinement training sample: jittered input, the network's 6x output and the deduplicated target."""
+    rec.set_time("train_step", sequence=step)
+    log_points(rec, TRAIN_ENTITIES["refine_input"], preview["input"], colour=(160, 160, 160), radius=0.02)
+    log_points(rec, TRAIN_ENTITIES["refine_output"], preview["refined"], colour=(80, 200, 255), radius=0.015)
+    log_points(rec, TRAIN_ENTITIES["refine_target"], preview["target"], colour=(80, 255, 120), radius=0.02)
 
 
 def log_train_preview(rec, step: int, preview: dict) -> None:
