@@ -14,8 +14,9 @@ Sources per scan: ``raw`` (the whole scan, every point: what ``lidpm-data resamp
 :func:`lidpm_data.fusion.fuse` of the scan and the completion, resimulated with the completed points as the
 z-buffer's secondary points), ``map`` (the oracle: the aggregated static map of the whole sequence cropped to
 50 m, i.e. a perfect dense ground-truth completion). Methods: ``zbuffer`` and ``raycast`` (ball pivoting).
-Completions come from ``pipelines.complete.run_completion`` on the world's scan files (the bundled model by
-default; ``--checkpoint``), cached in ``--work``.
+Completions come from ``pipelines.complete.run_completion`` on the world's scan files (the bundled model and, as
+``complete`` does, the bundled refinement network by default; ``--checkpoint``, ``--refine``), cached in
+``--work`` (a cache made before refinement existed is found under the diffusion checkpoint's name alone).
 
 Metrics within ``--range`` (48 m) of the new sensor: Chamfer distance (mean of both directed mean NN distances),
 coverage at 0.1 / 0.2 m (fraction of true points with a resimulated point that close), precision at 0.2 m
@@ -86,24 +87,48 @@ def world(work: Path, sensor: str, n_scans: int, seed: int) -> Path:
 
 
 def completions(root: Path, work: Path, scans: list[int], args) -> dict[int, np.ndarray]:
-    """{scan: completion} of the world's scan files, computed once per (world, checkpoint, refine, scans)."""
-    from pipelines.complete import CompleteConfig, default_checkpoint, run_completion
+    """{scan: completion} of the world's scan files, computed once per (world, checkpoint, refinement, options).
+    A refined completion refines the cached unrefined one (what ``complete`` does: the post-processed diffusion
+    output gets its 6x offsets and is post-processed again), so both share one diffusion run."""
+    from lidpm_data.pointio import read_cloud, write_cloud
+    from pipelines.complete import (
+        CompleteConfig,
+        default_checkpoint,
+        in_range,
+        model_point_budget,
+        refine_clouds,
+        resolve_refine,
+        run_completion,
+    )
 
     ckpt = args.checkpoint or default_checkpoint()
-    tag = f"{Path(ckpt).stem}_{args.tag}" if args.tag else Path(ckpt).stem
+    refine = resolve_refine(args.refine, args.checkpoint)
+    tag = Path(ckpt).stem + (f"_{args.tag}" if args.tag else "")
     out = work / f"complete_{root.name}_{tag}"
     names = {i: out / "ply" / f"{i:06d}.ply" for i in scans}
     todo = [i for i, p in names.items() if not p.is_file()]
+    velodyne = root / "sequences" / "00" / "velodyne"
+    cfg = CompleteConfig(checkpoint=ckpt, seed=0, **json.loads(args.complete_options))
     if todo:
-        velodyne = root / "sequences" / "00" / "velodyne"
         files = sorted(velodyne.iterdir())
-        cfg = CompleteConfig(checkpoint=ckpt, seed=0, **json.loads(args.complete_options))
         t0 = time.perf_counter()
         run_completion(velodyne, cfg, out=out, scans={files.index(velodyne / f"{i:06d}.bin") for i in todo})
         print(f"completed {len(todo)} scans of {root.name} in {time.perf_counter() - t0:.0f} s", flush=True)
-    from lidpm_data.pointio import read_cloud
+    clouds = {i: read_cloud(p).xyz for i, p in names.items()}
+    if refine is None:
+        return clouds
+    from lidpm_data.geometry import fps_sample
 
-    return {i: read_cloud(p).xyz for i, p in names.items()}
+    rdir = out / f"refined_{Path(refine).stem}"
+    cfg = cfg.model_copy(update={"refine": refine})
+    n_cond = cfg.n_cond or model_point_budget(ckpt)
+    for i in scans:
+        path = rdir / f"{i:06d}.ply"
+        if not path.is_file():
+            cond = fps_sample(in_range(read_cloud(velodyne / f"{i:06d}.bin").xyz, cfg), n_cond)
+            write_cloud(path, refine_clouds([clouds[i]], [cond], cfg)[0])
+        clouds[i] = read_cloud(path).xyz
+    return clouds
 
 
 def main() -> None:
@@ -118,6 +143,8 @@ def main() -> None:
                     help="the true scan: of the static mesh (default) or of the scene with its moving objects")
     ap.add_argument("--range", type=float, default=48.0, help="metrics within this range of the new sensor (m)")
     ap.add_argument("--checkpoint", default=None, help="diffusion checkpoint (default: the bundled one)")
+    ap.add_argument("--refine", default=None, help="refinement: CKPT, bundled or none (default: as `complete`, "
+                                                   "the bundled one with the bundled diffusion model)")
     ap.add_argument("--complete-options", default="{}", help="JSON of extra CompleteConfig fields")
     ap.add_argument("--tag", default="", help="names the cached completions of these options")
     ap.add_argument("--fusion", default="{}", help="JSON of FusionConfig fields")
@@ -189,9 +216,9 @@ def main() -> None:
                 closed = (cd["raw"] - cd["fused"]) / (cd["raw"] - cd["map"])
                 print(f"{target} {method}: fused closes {100 * closed:.0f} % of the raw -> oracle CD gap")
             if {"raw", "fused"} <= set(cd):
-                wins = sum(f["cd"] < r["cd"] for f in rows for r in rows
-                           if (f["target"], f["method"], f["source"], r["source"]) == (target, method, "fused", "raw")
-                           and f["scan"] == r["scan"])
+                per = {(r["source"], r["scan"]): r["cd"] for r in rows
+                       if (r["target"], r["method"]) == (target, method)}
+                wins = sum(per[("fused", i)] < per[("raw", i)] for i in scans)
                 print(f"{target} {method}: fused beats raw on CD in {wins}/{len(scans)} scans")
     if args.json:
         args.json.write_text(json.dumps(rows, indent=1))
