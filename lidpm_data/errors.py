@@ -6,6 +6,8 @@ names the file (or folder) and the problem, so the command line can print it as 
 
 from __future__ import annotations
 
+import contextlib
+from collections.abc import Iterator
 from pathlib import Path
 
 
@@ -23,3 +25,15 @@ class DataError(LidpmError, ValueError):
 
     def __reduce__(self):  # pickle with (path, problem): errors travel between dask workers
         return (type(self), (self.path, self.problem))
+
+
+@contextlib.contextmanager
+def naming_path(path: str | Path) -> Iterator[None]:
+    """Give an ``OSError`` raised without a file name (zarr's writes, a full disk mid-``write``) the path
+    of what was being written, so the one-line report can name it."""
+    try:
+        yield
+    except OSError as exc:
+        if exc.filename is None and exc.errno is not None:
+            raise type(exc)(exc.errno, exc.strerror, str(path)) from exc
+        raise

@@ -117,6 +117,17 @@ def _remove_group(d: Path) -> None:
         shutil.rmtree(d)
 
 
+_EMPTY_GROUP = {"attributes": {}, "zarr_format": 3, "node_type": "group"}
+
+
+def _discard_group(d: Path) -> None:
+    """Best-effort removal of a group a failed write left (deleting needs no free space)."""
+    try:
+        _remove_group(d)
+    except OSError:
+        pass
+
+
 def _array_metadata(kind: str, dtype: np.dtype, shape: tuple, chunks: tuple) -> dict:
     """The ``zarr.json`` zarr itself writes for an array of this kind and dtype (asked once per process from a
     throw-away array), with ``shape`` and ``chunks`` filled in."""
@@ -140,8 +151,12 @@ def _array_metadata(kind: str, dtype: np.dtype, shape: tuple, chunks: tuple) -> 
 def _write_bytes(path: Path, data: bytes) -> None:
     """Write a file atomically (temporary file + rename), like zarr's local store."""
     tmp = path.with_name(f".{path.name}.partial")
-    tmp.write_bytes(data)
-    tmp.replace(path)
+    try:
+        tmp.write_bytes(data)
+        tmp.replace(path)
+    except OSError:
+        tmp.unlink(missing_ok=True)
+        raise
 
 
 def scan_name(i: int) -> str:
@@ -157,6 +172,8 @@ class Store:
         self.path = Path(path)
         self.mode = mode
         meta = self.path / "zarr.json"
+        if self.path.is_file():
+            raise DataError(self.path, "is a file, not a store (a store is a folder holding zarr.json)")
         if not self.path.is_dir():
             raise DataError(self.path, "store does not exist")
         if not meta.is_file():
@@ -244,6 +261,10 @@ class Store:
         if seq not in self._poses:
             self._poses[seq] = np.asarray(self._root[f"sequences/{seq}/poses"][:], dtype=np.float64)
         return self._poses[seq].copy()
+
+    def calib_tr(self, seq: str) -> np.ndarray:
+        """(4, 4) float64 velodyne -> camera Tr of ``seq`` (identity when the source had no calib.txt)."""
+        return np.asarray(self._root[f"sequences/{self._seq(seq)}/calib_tr"][:], dtype=np.float64)
 
     def pose(self, seq: str, i: int) -> np.ndarray:
         seq, i = self._check_scan(seq, i)
@@ -647,19 +668,25 @@ class Store:
         """The writer of :meth:`write_stage` for any group ``rel`` whose parent group exists."""
         d = self.path / rel
         _remove_group(d)
-        for name, (data, kind) in arrays.items():
-            data = np.ascontiguousarray(data)
-            chunks = (max(1, data.shape[0]),) + data.shape[1:]
-            (d / name).mkdir(parents=True)
-            meta = _array_metadata(kind, data.dtype, data.shape, chunks)
-            (d / name / "zarr.json").write_text(json.dumps(meta, indent=2))
-            if data.size:
+        try:
+            # an empty group first: whatever a kill or a full disk leaves is a valid (not done) zarr group
+            d.mkdir(parents=True)
+            _write_bytes(d / "zarr.json", json.dumps(_EMPTY_GROUP).encode())
+            for name, (data, kind) in arrays.items():
+                data = np.ascontiguousarray(data)
+                chunks = (max(1, data.shape[0]),) + data.shape[1:]
+                (d / name).mkdir()
+                meta = _array_metadata(kind, data.dtype, data.shape, chunks)
                 chunk = d / name / "c" / "/".join(["0"] * data.ndim)
-                chunk.parent.mkdir(parents=True)
-                chunk.write_bytes(_blosc(kind).encode(data.astype(data.dtype.newbyteorder("<"), copy=False)))
-        d.mkdir(parents=True, exist_ok=True)
-        group = {"attributes": {**record, "done": True}, "zarr_format": 3, "node_type": "group"}
-        _write_bytes(d / "zarr.json", json.dumps(group, indent=2).encode())
+                if data.size:  # the chunk before the array's metadata: no array ever reads as fill values
+                    chunk.parent.mkdir(parents=True)
+                    chunk.write_bytes(_blosc(kind).encode(data.astype(data.dtype.newbyteorder("<"), copy=False)))
+                _write_bytes(d / name / "zarr.json", json.dumps(meta, indent=2).encode())
+            group = {"attributes": {**record, "done": True}, "zarr_format": 3, "node_type": "group"}
+            _write_bytes(d / "zarr.json", json.dumps(group, indent=2).encode())
+        except OSError:
+            _discard_group(d)  # e.g. ENOSPC: leave the stage missing, no partial folder
+            raise
 
     @staticmethod
     def finish_stage(group, record: dict) -> None:
@@ -754,10 +781,12 @@ def create_store(path: str | Path, config: dict, source_root: str | None, create
     """Create a new empty store at ``path`` (must not exist, or be an empty folder)."""
     import zarr
 
+    from .lock import LOCK_NAME
+
     path = Path(path)
-    if path.exists() and (not path.is_dir() or any(path.iterdir())):
+    if path.exists() and (not path.is_dir() or any(p.name != LOCK_NAME for p in path.iterdir())):
         raise DataError(path, "exists and is not a lidpm store")
-    zarr.open_group(zarr.storage.LocalStore(path), mode="w", attributes={
+    zarr.open_group(zarr.storage.LocalStore(path), mode="a", attributes={  # "a": keep the writer lock
         "format_name": FORMAT_NAME, "format_version": FORMAT_VERSION, "created_by": created_by,
         "config": config, "source_root": source_root, "sequences": [],
     })
