@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 
 from lidpm_data.build_config import STAGES, BuildConfig
-from lidpm_data.errors import DataError
+from lidpm_data.errors import DataError, naming_path
 
 #: ``progress(stage, advance, total)``: ``advance`` units done (0 announces the stage and its total).
 Progress = Callable[[str, int, int], None]
@@ -76,6 +76,20 @@ class BuildResult:
 
 
 # ----------------------------------------------------------------------------- schedulers
+def _reachable(address: str, timeout: float = 5.0) -> None:
+    """A DataError unless something listens at the ``tcp://HOST:PORT`` address (checked before any work)."""
+    import socket
+
+    host, _, port = address[len("tcp://"):].rstrip("/").rpartition(":")
+    if not host or not port.isdigit():
+        raise DataError(None, f"--scheduler {address}: expected tcp://HOST:PORT")
+    try:
+        socket.create_connection((host.strip("[]"), int(port)), timeout=timeout).close()
+    except OSError as exc:
+        raise DataError(None, f"--scheduler {address}: cannot reach the dask scheduler "
+                              f"({exc.strerror or exc})") from None
+
+
 class Runner:
     """Runs lists of dask delayed objects on one scheduler, reporting each finished item."""
 
@@ -84,6 +98,7 @@ class Runner:
         self.workers = workers
         self.client = None
         if scheduler.startswith("tcp://"):
+            _reachable(scheduler)
             try:
                 from distributed import Client
 
@@ -133,10 +148,19 @@ class Runner:
             many = gil_bound and len(items) >= AUTO_PROCESSES_MIN and (self.workers or os.cpu_count() or 1) > 1
             scheduler = "processes" if many else "threads"
         kw = {} if self.workers is None or scheduler == "synchronous" else {"num_workers": self.workers}
+        pool = None
         if scheduler == "processes":
+            from .workers import process_pool
+
             kw["chunksize"] = 1  # dask batches 6 tasks per dispatch by default: 4 long tasks ran in one process
-        with Callback(posttask=posttask):
-            return list(dask.compute(*items, scheduler=scheduler, **kw))
+            kw.pop("num_workers", None)
+            pool = kw["pool"] = process_pool(self.workers)  # its workers die with this process (kill -9)
+        try:
+            with Callback(posttask=posttask):
+                return list(dask.compute(*items, scheduler=scheduler, **kw))
+        finally:
+            if pool is not None:
+                pool.shutdown(wait=True, cancel_futures=True)
 
     def _run_distributed(self, items, on_item, watch) -> list:
         from distributed import as_completed
@@ -171,6 +195,8 @@ def task_raw(store_path: str, seq: str, i: int, scan_path: str, label_path: str 
 
     try:
         pts = kitti.read_bin(scan_path)
+        if len(pts) == 0:
+            raise DataError(scan_path, "empty scan (0 bytes, no points)")
         labels = None
         if label_path is not None:
             if not Path(label_path).is_file():
@@ -424,18 +450,14 @@ def build(dataset: str | Path, store_path: str | Path, *, sequences: list[str] |
           progress: Progress | None = None, until: str | None = None) -> BuildResult:
     """Build (or complete) a store from a SemanticKITTI tree (see the module docstring); ``until`` stops
     after that stage."""
-    from dask import delayed
-
     from lidpm_data import kitti
-    from lidpm_data.store import Store, create_store
-
-    from . import __version__
+    from lidpm_data.lock import remove_if_only_lock, writer_lock
 
     progress = progress or (lambda stage, adv, total: None)
     force = sorted({parse_stage(f) for f in force}, key=STAGES.index)
     forced = set(STAGES[STAGES.index(force[0]):]) if force else set()
     last = STAGES.index(parse_stage(until)) if until else len(STAGES) - 1
-    dataset = Path(dataset)
+    dataset = Path(dataset).absolute()  # workers (a tcp:// cluster) may run in another directory
     available = kitti.list_sequences(dataset)
     if sequences is None:
         seqs = available
@@ -444,13 +466,38 @@ def build(dataset: str | Path, store_path: str | Path, *, sequences: list[str] |
         if missing:
             raise DataError(dataset, f"no sequence {', '.join(missing)} (found {', '.join(available)})")
         seqs = list(sequences)
-    store_path = Path(store_path)
+    store_path = Path(store_path).absolute()
     seq_objs = {s: kitti.open_sequence(dataset, s, require_poses=True) for s in seqs}
     for so in seq_objs.values():
         if not so.has_labels:
             raise DataError(so.path / "labels", "missing: the static map needs SemanticKITTI labels")
         if len(so) == 0:
             raise DataError(so.path / "velodyne", "no scans")
+
+    if store_path.exists() and not store_path.is_dir():
+        raise DataError(store_path, "is a file, not a store folder")
+    runner = Runner(scheduler, workers)  # an unknown or unreachable scheduler fails before anything is written
+    created = not store_path.exists()
+    try:
+        store_path.mkdir(parents=True, exist_ok=True)
+        with naming_path(store_path), writer_lock(store_path, "lidpm-data build"):
+            return _build_locked(dataset, store_path, seqs, seq_objs, runner, config, force, forced, last, skip_bad,
+                                 progress)
+    finally:
+        runner.close()
+        if created:
+            remove_if_only_lock(store_path)  # failed before the store existed: leave no empty folder
+
+
+def _build_locked(dataset: Path, store_path: Path, seqs: list[str], seq_objs: dict, runner: Runner,
+                  config: BuildConfig | None, force: list[str], forced: set[str], last: int, skip_bad: bool,
+                  progress: Progress) -> BuildResult:
+    """:func:`build` once its inputs are checked and it holds the store's writer lock."""
+    from dask import delayed
+
+    from lidpm_data.store import Store, create_store
+
+    from . import __version__
 
     if (store_path / "zarr.json").is_file():
         st = Store(store_path, "a")
@@ -473,7 +520,7 @@ def build(dataset: str | Path, store_path: str | Path, *, sequences: list[str] |
     result = BuildResult(store=store_path, sequences=seqs)
     sp = str(store_path)
     cd = cfg.model_dump()
-    with Runner(scheduler, workers) as runner:
+    with runner:  # closed here, or by build() after an early error
         # ---------------------------------------------------------------- raw
         rep = StageReport("raw")
         todo = []
