@@ -6,7 +6,8 @@ Layout (any of the three roots is accepted by :func:`find_sequences`)::
       sequences/SS/
         velodyne/NNNNNN.bin    float32 N x 4 (x, y, z, reflectance), lidar frame, metres
         labels/NNNNNN.label    uint32 N (semantic = low 16 bits, instance = high 16 bits)
-        poses.txt              one 3x4 row-major pose per scan (camera-0 frame)
+        poses.txt              one 3x4 row-major pose per scan (camera-0 frame); with fewer scan files than
+                               lines, line k is the pose of scan k
         calib.txt              lines "KEY: 12 floats"; only Tr (velodyne -> camera-0) is used
 
 Lidar-frame poses are ``inv(Tr) @ P @ Tr``; without calib.txt the raw poses are used.
@@ -242,7 +243,10 @@ def open_sequence(root: str | Path, sequence: str | int | None = None, require_p
     poses = None
     if (path / "poses.txt").is_file():
         poses = read_poses(path / "poses.txt")
-        if len(poses) != len(ids):
+        numbers = [int(i) for i in ids]
+        if len(poses) != len(ids) and numbers and max(numbers) < len(poses):
+            poses = poses[numbers]  # a subset of the scans: line k of poses.txt is scan k's pose
+        elif len(poses) != len(ids):
             raise DataError(path / "poses.txt", f"{len(poses)} poses for {len(ids)} scans in velodyne/")
     elif require_poses:
         raise DataError(path / "poses.txt", "missing (needed to aggregate maps)")

@@ -52,6 +52,132 @@ def _check_finite(path: Path, xyz: np.ndarray) -> None:
         raise DataError(path, f"{int(bad.sum())} of {len(xyz)} points have NaN/Inf coordinates")
 
 
+_PLY_SIZES = {"char": 1, "uchar": 1, "int8": 1, "uint8": 1, "short": 2, "ushort": 2, "int16": 2, "uint16": 2,
+              "int": 4, "uint": 4, "int32": 4, "uint32": 4, "float": 4, "float32": 4, "double": 8, "float64": 8}
+_MAX_HEADER = 1 << 16
+
+
+def _header(path: Path, data: bytes, end: bytes, kind: str) -> tuple[list[str], int]:
+    """(header lines, byte offset of the data) of a PLY / PCD file; a DataError when there is none."""
+    stop = data.find(end, 0, _MAX_HEADER) if end else -1
+    if stop < 0:
+        raise DataError(path, f"not a {kind} file (no header end found)")
+    eol = data.find(b"\n", stop + len(end))
+    offset = len(data) if eol < 0 else eol + 1
+    return data[:offset].decode("ascii", "replace").splitlines(), offset
+
+
+def _count_lines(body: bytes) -> int:
+    return sum(1 for ln in body.splitlines() if ln.strip())
+
+
+def expected_points(path: str | Path) -> int:
+    """The number of points the header of a .ply / .pcd file announces, after checking that the file holds
+    that much data: a truncated file, or a header that counts more points than the data has, is refused
+    (open3d reads such files with a warning and returns zeros or garbage for the missing points)."""
+    path = Path(path)
+    fmt = cloud_format(path)
+    data = path.read_bytes()
+    if fmt == "ply":
+        return _ply_points(path, data)
+    if fmt == "pcd":
+        return _pcd_points(path, data)
+    raise DataError(path, "not a .ply or .pcd file")
+
+
+def _ply_points(path: Path, data: bytes) -> int:
+    if not data.startswith(b"ply"):
+        raise DataError(path, "not a PLY file (no 'ply' magic)")
+    lines, offset = _header(path, data, b"end_header", "PLY")
+    fmt, elements = None, []  # [name, count, row bytes or None (list properties)]
+    for ln in lines:
+        tok = ln.split()
+        if not tok:
+            continue
+        if tok[0] == "format" and len(tok) >= 2:
+            fmt = tok[1]
+        elif tok[0] == "element" and len(tok) == 3 and tok[2].isdigit():
+            elements.append([tok[1], int(tok[2]), 0])
+        elif tok[0] == "property" and elements and elements[-1][2] is not None:
+            if len(tok) >= 2 and tok[1] == "list":
+                elements[-1][2] = None
+            elif len(tok) >= 3 and tok[1] in _PLY_SIZES:
+                elements[-1][2] += _PLY_SIZES[tok[1]]
+            else:
+                raise DataError(path, f"PLY header: unknown property line {ln.strip()!r}")
+    vertex = next((e for e in elements if e[0] == "vertex"), None)
+    if fmt not in ("ascii", "binary_little_endian", "binary_big_endian") or vertex is None:
+        raise DataError(path, "PLY header without a format line or a vertex element")
+    n = vertex[1]
+    body = len(data) - offset
+    if fmt == "ascii":
+        have = _count_lines(data[offset:])
+        need = sum(e[1] for e in elements)
+        if have < need:
+            raise DataError(path, f"truncated: the PLY header announces {need} data lines, the file holds {have}")
+        return n
+    need = 0
+    for name, count, row in elements:  # fixed-size elements up to the vertex data must be complete
+        if row is None:
+            break
+        need += count * row
+        if name == "vertex":
+            break
+    else:
+        need = -1
+    if need >= 0 and body < need:
+        raise DataError(path, f"truncated: the PLY header announces {n} points ({need} bytes of data), "
+                              f"the file holds {body} bytes")
+    if all(e[2] is not None for e in elements):
+        total = sum(e[1] * e[2] for e in elements)
+        if body < total:
+            raise DataError(path, f"truncated: the PLY header announces {total} bytes of data, the file holds {body}")
+    return n
+
+
+def _pcd_points(path: Path, data: bytes) -> int:
+    import struct
+
+    head = data[:_MAX_HEADER]
+    at = head.find(b"\nDATA ")
+    if at < 0 and not head.startswith(b"DATA "):
+        raise DataError(path, "not a PCD file (no DATA line in the header)")
+    lines, offset = _header(path, data, b"DATA " if at < 0 else b"\nDATA ", "PCD")
+    fields: dict[str, list[str]] = {}
+    for ln in lines:
+        tok = ln.split()
+        if tok and not tok[0].startswith("#"):
+            fields[tok[0].upper()] = tok[1:]
+    try:
+        sizes = [int(v) for v in fields["SIZE"]]
+        counts = [int(v) for v in fields.get("COUNT", ["1"] * len(sizes))]
+        n = int(fields["POINTS"][0]) if "POINTS" in fields else \
+            int(fields["WIDTH"][0]) * int(fields.get("HEIGHT", ["1"])[0])
+        mode = fields["DATA"][0].lower()
+    except (KeyError, IndexError, ValueError):
+        raise DataError(path, "PCD header lacks SIZE, POINTS/WIDTH or DATA") from None
+    row = sum(s * c for s, c in zip(sizes, counts, strict=False))
+    body = len(data) - offset
+    if mode == "ascii":
+        have = _count_lines(data[offset:])
+        if have < n:
+            raise DataError(path, f"truncated: the PCD header announces {n} points, the file holds {have} lines")
+    elif mode == "binary":
+        if body < n * row:
+            raise DataError(path, f"truncated: the PCD header announces {n} points ({n * row} bytes), "
+                                  f"the file holds {body} bytes")
+    elif mode == "binary_compressed":
+        if body < 8:
+            raise DataError(path, "truncated: no compressed-size words after the PCD header")
+        packed, unpacked = struct.unpack("<II", data[offset:offset + 8])
+        if body - 8 < packed or unpacked != n * row:
+            raise DataError(path, f"truncated or inconsistent compressed PCD data ({body - 8} of {packed} bytes, "
+                                  f"{unpacked} unpacked for {n} points of {row} bytes)")
+    else:
+        raise DataError(path, f"PCD DATA {mode!r}: expected ascii, binary or binary_compressed")
+    return n
+
+
 def read_cloud(path: str | Path) -> Cloud:
     """Read any supported point-cloud file."""
     path = Path(path)
@@ -78,10 +204,15 @@ def read_cloud(path: str | Path) -> Cloud:
         return Cloud(xyz, inten, ring)
     import open3d as o3d
 
+    n = expected_points(path)  # the data must be all there before open3d is trusted with it
     pcd = o3d.t.io.read_point_cloud(str(path))
     if "positions" not in pcd.point:
+        if n == 0:
+            return Cloud(np.zeros((0, 3), np.float32))
         raise DataError(path, f"no point positions could be read (empty or malformed .{fmt} file)")
     xyz = pcd.point.positions.numpy().astype(np.float32)
+    if len(xyz) != n:
+        raise DataError(path, f"the header announces {n} points, open3d read {len(xyz)}")
     _check_finite(path, xyz)
     inten = None
     for key in ("intensity", "intensities", "remission", "reflectance"):

@@ -194,6 +194,23 @@ def get_sensor(name_or_path: str | Path) -> Sensor:
     raise DataError(None, f"unknown sensor {key!r}; valid: {', '.join(sensor_names())} or a .yaml/.json file")
 
 
+def _first_line(exc: Exception) -> str:
+    """One line for a parse or validation error: pydantic's first problem as ``field: message``, else the
+    first line of the message (YAML errors run over several lines)."""
+    errors = getattr(exc, "errors", None)
+    if callable(errors):
+        try:
+            errs = errors()
+            err = errs[0]
+            field = ".".join(str(p) for p in err.get("loc", ())) or "sensor"
+            more = f" (and {len(errs) - 1} more)" if len(errs) > 1 else ""
+            return f"{field}: {err['msg']}{more}"
+        except Exception:  # noqa: BLE001 - fall back to the message
+            pass
+    lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
+    return " ".join(lines[:1] + [ln for ln in lines[1:2] if ln.startswith("in ")]) or type(exc).__name__
+
+
 def load_sensor_file(path: Path) -> Sensor:
     """Read a custom sensor: the fields of :class:`Sensor`; ``fov_up``/``fov_down``/``n_beams`` may
     replace ``elevation_deg`` for uniform spacing."""
@@ -207,7 +224,7 @@ def load_sensor_file(path: Path) -> Sensor:
 
             data = yaml.safe_load(path.read_text())
     except Exception as exc:  # noqa: BLE001 - any parse failure is a bad file
-        raise DataError(path, f"cannot parse sensor file: {exc}") from None
+        raise DataError(path, f"cannot parse sensor file: {_first_line(exc)}") from None
     if not isinstance(data, dict):
         raise DataError(path, "sensor file must hold a mapping of sensor fields")
     if "elevation_deg" not in data and {"fov_up", "fov_down", "n_beams"} <= set(data):
@@ -217,4 +234,4 @@ def load_sensor_file(path: Path) -> Sensor:
     try:
         return Sensor(**data)
     except Exception as exc:  # pydantic ValidationError
-        raise DataError(path, f"invalid sensor spec: {exc}") from None
+        raise DataError(path, f"invalid sensor spec: {_first_line(exc)}") from None

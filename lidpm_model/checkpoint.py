@@ -50,6 +50,23 @@ def save_checkpoint(path: str | Path, payload: dict) -> Path:
     return path
 
 
+def _load_problem(exc: Exception) -> str:
+    """One line for a failed weights-only load. torch's own message advises retrying with
+    ``weights_only=False``, which would run whatever code the file holds: never repeated here."""
+    import pickle
+    import re
+
+    text = str(exc)
+    if isinstance(exc, pickle.UnpicklingError) or "Weights only load failed" in text:
+        found = re.search(r"(?:Unsupported global: GLOBAL|unsupported GLOBAL|global) ([\w.]+)", text)
+        what = f" ({found.group(1)})" if found else ""
+        return (f"refused: the file holds Python objects other than tensors and plain containers{what}; lidpm "
+                "loads checkpoints with torch's weights-only loader and never runs code from one")
+    lines = [ln.strip() for ln in text.splitlines() if ln.strip() and "weights_only" not in ln]
+    first = lines[0].split(". ")[0].rstrip(".") if lines else type(exc).__name__
+    return f"cannot read the checkpoint (truncated or not a lidpm checkpoint?): {first}"
+
+
 def load_checkpoint(path: str | Path, preset: str | None = None) -> dict:
     """Read and validate a checkpoint (on CPU). Raises :class:`CheckpointError` for a missing, unreadable or
     truncated file, another format, or (when ``preset`` is given) a checkpoint of another network preset."""
@@ -59,9 +76,7 @@ def load_checkpoint(path: str | Path, preset: str | None = None) -> dict:
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # torch raises RuntimeError/EOFError/UnpicklingError/... for damaged files
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise CheckpointError(path, f"cannot read the checkpoint (truncated or not a lidpm checkpoint?): "
-                                    f"{first}") from None
+        raise CheckpointError(path, _load_problem(exc)) from None
     if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT:
         raise CheckpointError(path, f"not a lidpm training checkpoint (expected format {FORMAT!r})")
     missing = [k for k in REQUIRED if k not in ckpt]

@@ -28,7 +28,7 @@ COMMANDS = [
 
 app = typer.Typer(
     name="lidpm-data",
-    add_completion=False,
+    add_completion=True,  # --install-completion / --show-completion (bash, zsh, fish, PowerShell)
     rich_markup_mode="rich",
     no_args_is_help=True,
     pretty_exceptions_enable=False,

@@ -28,7 +28,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from lidpm_data import geometry
-from lidpm_data.errors import DataError
+from lidpm_data.errors import DataError, naming_path
 
 DISC_STREAM = 7  # scan_rng stream of the ground disc drawn for file inputs
 
@@ -244,6 +244,23 @@ def parse_scan_selection(text: str | None) -> set[int] | None:
     return out
 
 
+def select_store_scans(store, sequences: list[str] | None, scans: set[int] | None) -> list[tuple[str, int]]:
+    """The sampled scans of the selection; one line naming what exists when a selected scan is not there."""
+    keys = store.scan_keys("sample", sequences)
+    if not keys:
+        raise DataError(store.path, "no sampled scan in the selected sequences (build the store first)")
+    if scans is None:
+        return keys
+    picked = [k for k in keys if k[1] in scans]
+    if not picked:
+        have = sorted({i for _, i in keys})
+        ranges = f"{have[0]}-{have[-1]}" if have == list(range(have[0], have[-1] + 1)) else ",".join(map(str, have))
+        asked = sorted(scans)
+        shown = ",".join(map(str, asked[:5])) + ("..." if len(asked) > 5 else "")
+        raise DataError(store.path, f"--scans {shown}: no sampled scan with these indices (sampled: {ranges})")
+    return picked
+
+
 def _input_files(path: Path) -> list[Path]:
     from lidpm_data.pointio import SUFFIXES
 
@@ -257,7 +274,29 @@ def _input_files(path: Path) -> list[Path]:
     return files
 
 
-def run_completion(
+def run_completion(input_path: str | Path, cfg: CompleteConfig, **kw) -> CompleteResult:
+    """Complete a store (results become the store run ``run_name``) or point-cloud files; see
+    :func:`_run_completion` for the arguments. The scheduler is checked before anything is written, a store
+    input is written under its writer lock (:mod:`lidpm_data.lock`), and paths handed to workers are absolute
+    (a ``tcp://`` cluster may run in another directory)."""
+    from lidpm_data.lock import writer_lock
+
+    from .build import Runner
+    from .resampling import is_store
+
+    input_path = Path(input_path).absolute()
+    cfg = cfg.model_copy(update={"checkpoint": str(Path(cfg.checkpoint).absolute())})
+    scheduler = kw.get("scheduler", "auto")
+    if scheduler not in ("auto", "synchronous"):
+        Runner(scheduler).close()  # unknown or unreachable: one line, nothing written
+    if not (input_path.is_dir() and is_store(input_path)):
+        with naming_path(kw.get("out") or input_path):
+            return _run_completion(input_path, cfg, **kw)
+    with naming_path(input_path), writer_lock(input_path, "lidpm-data complete"):
+        return _run_completion(input_path, cfg, **kw)
+
+
+def _run_completion(
     input_path: str | Path,
     cfg: CompleteConfig,
     *,
@@ -291,19 +330,16 @@ def run_completion(
     if not input_path.exists():
         raise DataError(input_path, "does not exist (expected a build store or point-cloud files)")
     sensors = [get_sensor(s) for s in (resample or [])]  # unknown names fail before any work
-    n_cond = cfg.n_cond or model_point_budget(cfg.checkpoint)
-    cfg = cfg.model_copy(update={"n_cond": n_cond})
     store_mode = input_path.is_dir() and is_store(input_path)
-    if store_mode:
+    if store_mode:  # the selection is checked before the checkpoint is read
         from lidpm_data.store import check_run_name, open_store
 
         check_run_name(run_name, input_path)  # before any work
         store = open_store(input_path, mode="a")
-        keys = store.scan_keys("sample", sequences)
-        if scans is not None:
-            keys = [k for k in keys if k[1] in scans]
-        if not keys:
-            raise DataError(input_path, "no sampled scan matches the selection (build the store first)")
+        keys = select_store_scans(store, sequences, scans)
+    n_cond = cfg.n_cond or model_point_budget(cfg.checkpoint)
+    cfg = cfg.model_copy(update={"n_cond": n_cond})
+    if store_mode:
         inputs = store_inputs(store, keys, cfg, n_cond)
     else:
         if out is None:

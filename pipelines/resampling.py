@@ -9,8 +9,10 @@ result is written by :func:`resample_to_kitti` as::
 
     OUT/sequences/SS/velodyne/NNNNNN.bin    float32 x, y, z, intensity (new sensor frame)
     OUT/sequences/SS/labels/NNNNNN.label    when the source has labels (carried from the source points)
-    OUT/sequences/SS/poses.txt, calib.txt   when the source has poses: the new sensor's poses (a store's
-                                            lidar-frame poses are written as they are, without calib.txt)
+    OUT/sequences/SS/calib.txt              always: the source's Tr (identity when it had none), KITTI's P0
+    OUT/sequences/SS/poses.txt              when the source has poses: the new sensor's poses in KITTI's camera
+                                            convention (Tr @ P @ inv(Tr)), one line per scan index up to the
+                                            last written scan, so ``poses[int(stem)]`` is the scan's pose
     OUT/sequences/SS/sources.txt            for file / folder inputs: output scan id <TAB> source file
     OUT/sequences/SS/resample.json          the settings, the sensor spec and the input
 
@@ -33,7 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from lidpm_data import kitti
-from lidpm_data.errors import DataError
+from lidpm_data.errors import DataError, naming_path
 from lidpm_data.pointio import SUFFIXES, cloud_format, read_cloud
 from lidpm_data.resample import ResampleConfig, resample
 from lidpm_data.sensors import Sensor
@@ -155,11 +157,12 @@ def _store_plans(path: Path, stage: str | None, sequences: list[str] | None) -> 
 
     plans = []
     for seq in sorted({k[0] for k in keys}):
+        # scans keep the store's numbering; poses.txt has a line for every index up to the last (so that
+        # poses[int(stem)] is the scan's pose, as SemanticKITTI readers assume), in KITTI's camera convention
+        # with the store's Tr in calib.txt
         idx = sorted(i for s, i in keys if s == seq)
-        ids = store.sequence_attrs(seq).get("scan_ids") or [f"{i:06d}" for i in range(store.n_scans(seq))]
-        refs = [ScanRef(f"{int(ids[i]):06d}", path / "sequences" / seq / "scans" / f"{i:06d}", loader(seq, i), i)
-                for i in idx]
-        plans.append(SequencePlan(seq, refs, store.poses(seq)[idx], None))
+        refs = [ScanRef(f"{i:06d}", path / "sequences" / seq / "scans" / f"{i:06d}", loader(seq, i), i) for i in idx]
+        plans.append(SequencePlan(seq, refs, store.poses(seq)[: idx[-1] + 1], store.calib_tr(seq)))
     return plans
 
 
@@ -226,10 +229,12 @@ def _resample_scan(plan: SequencePlan, i: int, ref: ScanRef, sensor: Sensor, con
 
 
 def _resampled(plans: list[SequencePlan], sensor: Sensor, config: ResampleConfig, summary: ResampleSummary,
-               progress: Progress | None):
+               progress: Progress | None, finished: Callable[[SequencePlan, ScanRef], dict | None] | None = None):
     """Per sequence plan, ``(plan, scans)`` where ``scans`` yields ``(ref, result, source labels or None)``.
     Each sequence is tallied into ``summary`` (points, per-ring counts, labels) once its scans are consumed;
-    its scans must all have labels or none; ``progress`` hears of every finished scan."""
+    its scans must all have labels or none; ``progress`` hears of every finished scan. ``finished(plan, ref)``:
+    the record of a scan an interrupted run already wrote (``{points, rings, labels, origin}``), yielded as
+    ``(ref, None, record)`` instead of being resampled again."""
     total = sum(len(p.scans) for p in plans)
     done = 0
 
@@ -239,13 +244,22 @@ def _resampled(plans: list[SequencePlan], sensor: Sensor, config: ResampleConfig
         n_points = 0
         labelled: set[bool] = set()
         for i, ref in enumerate(plan.scans):
-            res, lab = _resample_scan(plan, i, ref, sensor, config)
-            labelled.add(lab is not None)
+            rec = finished(plan, ref) if finished is not None else None
+            if rec is not None:
+                res, lab = None, rec
+                labelled.add(bool(rec["labels"]))
+            else:
+                res, lab = _resample_scan(plan, i, ref, sensor, config)
+                labelled.add(lab is not None)
             if len(labelled) > 1:
                 raise DataError(ref.source, "some scans of this input have labels and others not")
             yield ref, res, lab
-            rings += np.bincount(res.ring, minlength=sensor.n_beams)
-            n_points += len(res)
+            if res is None:
+                rings += np.asarray(rec["rings"], np.int64)
+                n_points += int(rec["points"])
+            else:
+                rings += np.bincount(res.ring, minlength=sensor.n_beams)
+                n_points += len(res)
             done += 1
             if progress is not None:
                 progress(plan.sequence, done, total)
@@ -274,6 +288,13 @@ def resample_to_store(
     """Resample the scans of a store stage (``plans`` from :func:`plan_inputs` on that store) into the store's
     set ``resampled/NAME`` (layout in :mod:`lidpm_data.store`): per scan the points in the new sensor frame
     with intensity, the ring ids and the carried labels. A failing scan removes the whole set again."""
+    from lidpm_data.lock import writer_lock
+
+    with naming_path(store_path), writer_lock(store_path, "lidpm-data resample"):
+        return _resample_to_store(store_path, plans, name, sensor, config, stage, progress, overwrite)
+
+
+def _resample_to_store(store_path, plans, name, sensor, config, stage, progress, overwrite) -> ResampleSummary:
     from lidpm_data.store import open_store
 
     store = open_store(store_path, mode="a")
@@ -300,6 +321,18 @@ def resample_to_store(
     return summary
 
 
+def _job_digest(source: Path, plans: list[SequencePlan], sensor: Sensor, config: ResampleConfig) -> dict:
+    """What an interrupted run must have been doing for its finished scans to be kept."""
+    return {"lidpm_version": __version__, "input": str(source.resolve()), "config": config.model_dump(),
+            "sensor": sensor.model_dump(),
+            "scans": {p.sequence: [[r.scan_id, str(r.source)] for r in p.scans] for p in plans}}
+
+
+def _scan_record(res, lab) -> dict:
+    return {"points": len(res), "rings": np.bincount(res.ring, minlength=res.sensor.n_beams).tolist(),
+            "labels": lab is not None, "origin": [float(v) for v in res.origin]}
+
+
 def resample_to_kitti(
     source: str | Path,
     plans: list[SequencePlan],
@@ -309,55 +342,96 @@ def resample_to_kitti(
     progress: Progress | None = None,
     overwrite: bool = False,
 ) -> ResampleSummary:
-    """Resample every scan of ``plans`` and write ``out/sequences/SS`` (see the module docstring)."""
+    """Resample every scan of ``plans`` and write ``out/sequences/SS`` (see the module docstring).
+
+    Resumable: the scans go into ``out/.resample-tmp/SS`` first, each with a done record written after its
+    files, and the sequences are renamed into place at the end. After an interruption (``kill -9``, an OS
+    error such as a full disk) a rerun of the same job (same input, scans, sensor and settings) keeps the
+    finished scans; another job clears the folder; bad input (a DataError) leaves nothing behind. ``out`` is
+    written under its writer lock (:mod:`lidpm_data.lock`)."""
+    from lidpm_data.lock import remove_if_only_lock, writer_lock
+
     out = Path(out)
     _check_out(out, plans, Path(source), overwrite)
     summary = ResampleSummary()
     t0 = time.perf_counter()
     created = not out.exists()
     out.mkdir(parents=True, exist_ok=True)
-    tmp_root = out / f".resample-tmp{os.getpid()}"
-    if tmp_root.exists():
-        shutil.rmtree(tmp_root)
-    ok = False
+    ok = bad_input = False
+    tmp_root = out / ".resample-tmp"
     try:
-        for plan, scans in _resampled(plans, sensor, config, summary, progress):
-            folder = tmp_root / plan.sequence
-            sources = []
-            origin = None
-            for ref, res, lab in scans:
-                origin = res.origin
-                kitti.write_bin(folder / "velodyne" / f"{ref.scan_id}.bin", res.as_kitti())
-                if lab is not None:
-                    kitti.write_label(folder / "labels" / f"{ref.scan_id}.label", res.label)
-                sources.append(f"{ref.scan_id}\t{ref.source}\n")
-            if plan.poses is not None:
-                shift = np.eye(4)
-                shift[:3, 3] = origin if origin is not None else config.mount_offset or sensor.mount_offset
-                poses = plan.poses @ shift
-                if plan.tr is not None:
-                    kitti.write_calib(folder / "calib.txt", {"P0": kitti.KITTI_P0, "Tr": plan.tr})
-                    kitti.write_poses(folder / "poses.txt", kitti.camera_poses(poses, plan.tr))
-                else:
-                    kitti.write_poses(folder / "poses.txt", poses)
-            if plan.from_files:
-                (folder / "sources.txt").write_text("".join(sources))
-            meta = {"kind": "lidpm.resample", "lidpm_version": __version__, "input": str(source),
-                    "sequence": plan.sequence, "config": config.model_dump(), "sensor": sensor.model_dump(),
-                    "new_sensor_origin_in_source_frame": None if origin is None else [float(v) for v in origin],
-                    "frame": "points in the new sensor frame: source frame shifted by -origin, axes parallel"}
-            folder.mkdir(parents=True, exist_ok=True)
-            (folder / "resample.json").write_text(json.dumps(meta, indent=2))
-        for plan in plans:
-            target = out / "sequences" / plan.sequence
-            if target.exists():
-                shutil.rmtree(target)
-            target.parent.mkdir(parents=True, exist_ok=True)
-            os.replace(tmp_root / plan.sequence, target)
-        ok = True
+        with naming_path(out), writer_lock(out, "lidpm-data resample"):
+            job = json.loads(json.dumps(_job_digest(Path(source), plans, sensor, config)))  # as read back
+            for old in out.glob(".resample-tmp*"):  # another job's leftovers, old .resample-tmpPID
+                if old != tmp_root or _read_json(old / "job.json") != job:
+                    shutil.rmtree(old, ignore_errors=True)
+            tmp_root.mkdir(exist_ok=True)
+            if not (tmp_root / "job.json").is_file():
+                _write_text(tmp_root / "job.json", json.dumps(job))
+
+            def finished(plan: SequencePlan, ref: ScanRef) -> dict | None:
+                return _read_json(tmp_root / plan.sequence / ".done" / f"{ref.scan_id}.json") or None
+
+            try:
+                for plan, scans in _resampled(plans, sensor, config, summary, progress, finished):
+                    folder = tmp_root / plan.sequence
+                    sources = []
+                    origin = None
+                    for ref, res, lab in scans:
+                        if res is None:  # finished by an interrupted run
+                            origin = np.asarray(lab["origin"], np.float64)
+                        else:
+                            origin = res.origin
+                            if lab is not None:
+                                kitti.write_label(folder / "labels" / f"{ref.scan_id}.label", res.label)
+                            kitti.write_bin(folder / "velodyne" / f"{ref.scan_id}.bin", res.as_kitti())
+                            _write_text(folder / ".done" / f"{ref.scan_id}.json", json.dumps(_scan_record(res, lab)))
+                        sources.append(f"{ref.scan_id}\t{ref.source}\n")
+                    tr = plan.tr if plan.tr is not None else np.eye(4)
+                    kitti.write_calib(folder / "calib.txt", {"P0": kitti.KITTI_P0, "Tr": tr})
+                    if plan.poses is not None:
+                        shift = np.eye(4)
+                        shift[:3, 3] = origin if origin is not None else config.mount_offset or sensor.mount_offset
+                        kitti.write_poses(folder / "poses.txt", kitti.camera_poses(plan.poses @ shift, tr))
+                    if plan.from_files:
+                        (folder / "sources.txt").write_text("".join(sources))
+                    meta = {"kind": "lidpm.resample", "lidpm_version": __version__, "input": str(source),
+                            "sequence": plan.sequence, "config": config.model_dump(), "sensor": sensor.model_dump(),
+                            "new_sensor_origin_in_source_frame": None if origin is None else [float(v) for v in origin],
+                            "frame": "points in the new sensor frame: source frame shifted by -origin, axes parallel"}
+                    folder.mkdir(parents=True, exist_ok=True)
+                    (folder / "resample.json").write_text(json.dumps(meta, indent=2))
+                for plan in plans:
+                    target = out / "sequences" / plan.sequence
+                    shutil.rmtree(tmp_root / plan.sequence / ".done", ignore_errors=True)
+                    if target.exists():
+                        shutil.rmtree(target)
+                    target.parent.mkdir(parents=True, exist_ok=True)
+                    os.replace(tmp_root / plan.sequence, target)
+                ok = True
+            except DataError:
+                bad_input = True  # a rerun fails the same way: leave nothing behind
+                raise
+            finally:
+                if ok or bad_input or not any(tmp_root.glob("*/.done/*.json")):
+                    shutil.rmtree(tmp_root, ignore_errors=True)  # done, bad input, or nothing to resume from
     finally:
-        shutil.rmtree(tmp_root, ignore_errors=True)
         if not ok and created:
-            shutil.rmtree(out, ignore_errors=True)  # we made it and it holds nothing finished
+            remove_if_only_lock(out)  # we made it and it holds nothing finished
     summary.seconds = time.perf_counter() - t0
     return summary
+
+
+def _read_json(path: Path) -> dict:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return {}
+
+
+def _write_text(path: Path, text: str) -> None:
+    """Write atomically (temporary file + rename): a done record is there whole or not at all."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    tmp.write_text(text)
+    os.replace(tmp, path)

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import errno
 import functools
+import os
 from collections.abc import Callable
 from typing import TypeVar
 
@@ -28,12 +30,49 @@ def user_errors(fn: F) -> F:
             return fn(*args, **kwargs)
         except (LidpmError, LidpmModelError) as exc:
             lines = str(exc).splitlines() or [type(exc).__name__]
-            err_console.print(f"[bold red]error:[/] {lines[0]}", markup=True, highlight=False, soft_wrap=True)
-            for extra in lines[1:]:  # e.g. the expected dataset tree
-                err_console.print(extra, markup=False, highlight=False, soft_wrap=True)
-            raise typer.Exit(2) from None
+        except OSError as exc:
+            if exc.errno not in OS_ERRORS:
+                raise
+            lines = [os_error_line(exc)]
+        except Exception as exc:  # noqa: BLE001 - re-raised unless a settings model refused the options
+            from pydantic import ValidationError
+
+            if not isinstance(exc, ValidationError):
+                raise
+            lines = [validation_line(exc)]
+        err_console.print(f"[bold red]error:[/] {lines[0]}", markup=True, highlight=False, soft_wrap=True)
+        for extra in lines[1:]:  # e.g. the expected dataset tree
+            err_console.print(extra, markup=False, highlight=False, soft_wrap=True)
+        raise typer.Exit(2) from None
 
     return wrapper  # type: ignore[return-value]
+
+
+#: OS errors that are the machine's state, not a bug: reported in one line with exit 2.
+OS_ERRORS = {errno.ENOSPC, errno.EDQUOT, errno.EACCES, errno.EPERM, errno.EROFS, errno.EIO, errno.EMFILE,
+             errno.ENAMETOOLONG}
+
+
+def os_error_line(exc: OSError) -> str:
+    """``PATH: ENOSPC (No space left on device)``; the hint says a rerun resumes."""
+    name = errno.errorcode.get(exc.errno, str(exc.errno))
+    where = exc.filename if exc.filename is not None else "(no path)"
+    hint = "; free some space and run the command again (finished work is kept)" if exc.errno in (
+        errno.ENOSPC, errno.EDQUOT) else ""
+    return f"{where}: {name} ({exc.strerror or os.strerror(exc.errno)}){hint}"
+
+
+def validation_line(exc, options: dict[str, str] | None = None) -> str:
+    """The first problem of a pydantic ``ValidationError`` in one line: ``--option: message``; ``options`` maps
+    field names to the options that set them where the two differ."""
+    errs = exc.errors()
+    if not errs:
+        return str(exc).splitlines()[0]
+    err = errs[0]
+    field = ".".join(str(p) for p in err.get("loc", ()))
+    loc = (options or {}).get(field) or ("--" + field.replace("_", "-") if field else "options")
+    more = f" (and {len(errs) - 1} more)" if len(errs) > 1 else ""
+    return f"{loc}: {err['msg']}{more}"
 
 
 def parse_sequences(text: str | None) -> list[str] | None:

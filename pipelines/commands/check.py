@@ -27,6 +27,7 @@ def register(app: typer.Typer) -> None:
         from rich.table import Table
 
         from lidpm_data import kitti
+        from lidpm_data.errors import DataError
 
         seqs = kitti.select_sequences(kitti.list_sequences(dataset), parse_sequences(sequences), dataset)
         table = Table(title=f"{dataset}")
@@ -39,6 +40,8 @@ def register(app: typer.Typer) -> None:
                 n_points = 0
                 for i in range(len(seq)):
                     pts, _ = seq.read(i)
+                    if len(pts) == 0:
+                        raise DataError(seq.scan_path(i), "empty scan (0 bytes, no points)")
                     n_points += len(pts)
                     progress.advance(task)
                 table.add_row(s, str(len(seq)), f"{n_points:,}", "yes" if seq.has_labels else "no",

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import typer
 
-from ._common import StageProgress, console, parse_sequences, user_errors
+from ._common import StageProgress, console, parse_sequences, user_errors, validation_line
 
 
 def register(app: typer.Typer) -> None:
@@ -63,8 +63,8 @@ def register(app: typer.Typer) -> None:
         try:
             cfg = CompleteConfig(checkpoint=ckpt, sampler=sampler, steps=steps, t0=t0, guidance=guidance, seed=seed,
                                  batch_size=batch_size, device=device)
-        except ValueError as exc:
-            raise DataError(None, f"bad option: {exc}") from None
+        except ValueError as exc:  # pydantic's ValidationError: its first problem, in one line
+            raise DataError(None, validation_line(exc) if hasattr(exc, "errors") else f"bad option: {exc}") from None
         sensors = [s.strip() for s in resample.split(",") if s.strip()] if resample else []
         with StageProgress() as on_progress:
             result = run_completion(input, cfg, run_name=run, out=out, sequences=parse_sequences(sequences),

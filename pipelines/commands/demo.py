@@ -30,13 +30,21 @@ def register(app: typer.Typer) -> None:
         """
         import time
 
+        from pydantic import ValidationError
         from rich.table import Table
 
+        from lidpm_data.errors import DataError
+
         from ..demo import DemoConfig, run_demo
+        from ._common import validation_line
         from .evaluate import print_comparison
 
-        cfg = DemoConfig(n_scans=scans, complete_scans=complete_scans, seed=seed,
-                         checkpoint=str(checkpoint) if checkpoint is not None else None, rerun=not no_rerun)
+        try:
+            cfg = DemoConfig(n_scans=scans, complete_scans=complete_scans, seed=seed,
+                             checkpoint=str(checkpoint) if checkpoint is not None else None, rerun=not no_rerun)
+        except ValidationError as exc:
+            raise DataError(None, validation_line(exc, {"n_scans": "--scans", "complete_scans": "--complete"})) \
+                from None
         t0 = time.perf_counter()
         with StageProgress() as on_progress:
             res = run_demo(out, cfg, on_progress)

@@ -27,9 +27,17 @@ def _read_points(path: Path, max_range: float | None):
 def _evaluate_files(pred: Path, gt: Path, max_range: float | None, as_json: bool) -> None:
     from rich.table import Table
 
+    from lidpm_data.errors import DataError
     from lidpm_data.metrics import evaluate_pair
     from pipelines.report import format_value, jsonable, metric_unit
 
+    for path in (pred, gt):
+        if path.is_dir():
+            from pipelines.resampling import is_store
+
+            what = ("is a build store: score one of its runs with `lidpm-data evaluate STORE --run NAME`"
+                    if is_store(path) else "is a folder; file mode compares two point-cloud files")
+            raise DataError(path, what)
     p, g = _read_points(pred, max_range), _read_points(gt, max_range)
     result = evaluate_pair(p, g)
     if as_json:

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import typer
 
-from ._common import console, parse_sequences, user_errors
+from ._common import console, parse_sequences, user_errors, validation_line
 
 ADVANCED = "Advanced"
 
@@ -105,8 +105,8 @@ def register(app: typer.Typer) -> None:
             opts["init_from"] = str(init)
         try:
             cfg = TrainConfig(**opts)
-        except ValueError as exc:
-            raise DataError(None, f"bad option: {exc}") from None
+        except ValueError as exc:  # pydantic's ValidationError: its first problem, in one line
+            raise DataError(None, validation_line(exc) if hasattr(exc, "errors") else f"bad option: {exc}") from None
 
         show = int(os.environ.get("RANK", "0")) == 0
         columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),

@@ -1,0 +1,485 @@
+"""The fault suite: what a demanding user does to a store and the commands, and what must hold afterwards.
+
+- two writers on one store: the second is refused in one line naming the holder; the store ends up equal to
+  a clean build;
+- ``kill -9`` of build, complete and resample: no process left behind, and a rerun gives what an
+  uninterrupted run gives (resample keeps its finished scans);
+- a full disk (a small tmpfs where the machine allows mounting one, and an injected ``ENOSPC``): one line
+  naming the path and the errno, exit 2, nothing zarr trips over, and a rerun after freeing space is exact;
+- truncated or header-overcounting .ply / .pcd and truncated .bin files: refused with exit 2;
+- one-line messages (no traceback, never torch's ``weights_only=False`` advice) for the cases users hit.
+
+Small synthetic worlds, few kill points, every wait bounded.
+"""
+
+from __future__ import annotations
+
+import errno
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+import psutil
+import pytest
+import yaml
+from _buildtools import SMALL, assert_same_store, store_arrays, tiny_world
+from typer.testing import CliRunner
+
+from lidpm_data.build_config import BuildConfig
+from lidpm_data.errors import DataError
+from lidpm_data.lock import LOCK_NAME, StoreLocked, holder, writer_lock
+from lidpm_data.store import open_store
+from pipelines import build as B
+from pipelines.cli import app
+
+ROOT = Path(__file__).resolve().parents[1]
+ENV = {**os.environ, "COLUMNS": "200", "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"}
+
+
+def _cli(*args: str, env: dict | None = None):
+    return CliRunner().invoke(app, list(args), env={"COLUMNS": "200", **(env or {})})
+
+
+def _cmd(*args: str) -> list[str]:
+    return [sys.executable, "-m", "pipelines", *args]
+
+
+def _error_line(output) -> str:
+    """What a refused command printed on stderr (``output``: a CliRunner result or text): exactly one
+    non-empty line, starting with 'error:'."""
+    output = getattr(output, "stderr", output)
+    lines = [ln for ln in output.splitlines() if ln.strip()]
+    assert len(lines) == 1, output
+    assert lines[0].startswith("error:"), output
+    assert "Traceback" not in output
+    return lines[0]
+
+
+def _wait_for(cond, proc: subprocess.Popen, timeout: float = 120.0) -> None:
+    t0 = time.time()
+    while not cond():
+        if proc.poll() is not None:
+            raise AssertionError(f"exited {proc.returncode} first: {proc.stderr.read().decode()[-2000:]}")
+        if time.time() - t0 > timeout:
+            proc.kill()
+            raise AssertionError("timed out")
+        time.sleep(0.01)
+
+
+def _kill_tree_and_check(proc: subprocess.Popen, grace: float = 6.0) -> int:
+    """SIGKILL the command (only the command: its workers must go by themselves); returns how many workers
+    it had. Fails when any of them is still alive ``grace`` seconds later."""
+    children = psutil.Process(proc.pid).children(recursive=True)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert proc.returncode == -signal.SIGKILL
+    _, alive = psutil.wait_procs(children, timeout=grace)
+    leaked = [p for p in alive if p.is_running() and p.status() != psutil.STATUS_ZOMBIE]
+    for p in leaked:  # do not leak into the rest of the suite
+        p.kill()
+    assert not leaked, f"workers left behind after kill -9: {[p.pid for p in leaked]}"
+    return len(children)
+
+
+def _done(path: Path) -> bool:
+    return path.is_file() and '"done"' in path.read_text()
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory):
+    """A 16-scan tiny world, its build config and a clean reference store."""
+    base = tmp_path_factory.mktemp("faults")
+    root = tiny_world(base / "data", n_scans=16, n_points=6000)
+    cfg = base / "build.yaml"
+    cfg.write_text(yaml.safe_dump(SMALL))
+    ref = base / "ref.zarr"
+    B.build(root, ref, config=BuildConfig(**SMALL), scheduler="synchronous")
+    return root, cfg, ref
+
+
+# ----------------------------------------------------------------------------- one writer per store
+def test_lock_is_exclusive_names_the_holder_and_dies_with_it(tmp_path):
+    folder = tmp_path / "s"
+    folder.mkdir()
+    code = ("import sys, time\nfrom lidpm_data.lock import writer_lock\n"
+            f"with writer_lock({str(folder)!r}, 'holder-cmd'):\n    print('held', flush=True)\n    time.sleep(60)\n")
+    proc = subprocess.Popen([sys.executable, "-c", code], env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    try:
+        assert proc.stdout.readline().strip() == b"held"
+        with pytest.raises(StoreLocked) as info:
+            with writer_lock(folder, "second"):
+                pass
+        msg = str(info.value)
+        assert f"pid {proc.pid}" in msg and "holder-cmd" in msg and " since " in msg and str(folder) in msg
+        assert len(msg.splitlines()) == 1
+    finally:
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
+    with writer_lock(folder, "after"):  # the kernel released the dead holder's lock: no stale lock
+        assert holder(folder)["command"] == "after"
+    assert holder(folder) == {}
+    import zarr
+
+    zarr.open_group(str(folder), mode="a")  # the folder as a store root
+    with warnings.catch_warnings():  # the lock node is a zarr group: no "not recognized" warnings
+        warnings.simplefilter("error")
+        assert [n for n, _ in zarr.open_group(str(folder), mode="r").groups()] == [LOCK_NAME]
+
+
+@pytest.mark.slow
+def test_two_concurrent_builds_one_refused_store_equals_a_clean_build(world, tmp_path):
+    root, cfg, ref = world
+    out = tmp_path / "s.zarr"
+    first = subprocess.Popen(_cmd("build", str(root), str(out), "-c", str(cfg), "--scheduler", "synchronous"),
+                             cwd=ROOT, env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    _wait_for(lambda: _done(out / "sequences/00/scans/000001/raw/zarr.json"), first)
+    for args in (("build", str(root), str(out), "-c", str(cfg)),  # the same build again, and a --force one
+                 ("build", str(root), str(out), "-c", str(cfg), "--force", "raw")):
+        res = _cli(*args)
+        assert res.exit_code == 2, res.output
+        line = _error_line(res)
+        assert "another writer" in line and f"pid {first.pid}" in line and "lidpm-data build" in line
+    assert first.wait(timeout=300) == 0, first.stderr.read().decode()
+    assert_same_store(ref, out)
+    st = open_store(out)
+    for i in range(st.n_scans("00")):  # every scan readable, as it would be after a clean build
+        assert st.read_samples("00", i)["gt"].shape == (SMALL["n_gt"], 3)
+
+
+def test_a_refused_writer_changes_nothing(world, tmp_path):
+    root, cfg, ref = world
+    out = tmp_path / "s.zarr"
+    shutil.copytree(ref, out)
+    with writer_lock(out, "someone else"):
+        lock_pid = os.getpid()
+        code = (f"from pipelines.build import build\nbuild({str(root)!r}, {str(out)!r}, force=['raw'])\n")
+        res = subprocess.run([sys.executable, "-c", code], env=ENV, capture_output=True, text=True, timeout=120)
+        assert res.returncode != 0 and f"pid {lock_pid}" in res.stderr and "someone else" in res.stderr
+    assert_same_store(ref, out)
+
+
+# ----------------------------------------------------------------------------- kill -9: no orphans, exact resume
+@pytest.mark.slow
+@pytest.mark.parametrize("kill_at", ["raw", "sample"])
+def test_kill_build_with_process_workers(world, tmp_path, kill_at):
+    root, cfg, ref = world
+    out = tmp_path / "k.zarr"
+    cmd = _cmd("build", str(root), str(out), "-c", str(cfg), "--scheduler", "processes", "--workers", "2")
+    proc = subprocess.Popen(cmd, cwd=ROOT, env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    _wait_for(lambda: _done(out / "sequences/00/scans/000002" / kill_at / "zarr.json"), proc)
+    assert _kill_tree_and_check(proc) >= 2  # it did run process workers, and none survived it
+    res = subprocess.run(cmd, cwd=ROOT, env=ENV, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr
+    assert_same_store(ref, out)
+
+
+@pytest.fixture(scope="module")
+def sampled(world, tmp_path_factory):
+    """The reference store with a completion run 'ref' of scans 0-2 (synchronous, 2 DPM-Solver steps)."""
+    from pipelines.complete import CompleteConfig, default_checkpoint, run_completion
+
+    _, _, ref = world
+    store = tmp_path_factory.mktemp("complete") / "c.zarr"
+    shutil.copytree(ref, store)
+    run_completion(store, CompleteConfig(checkpoint=default_checkpoint(), steps=2), run_name="ref",
+                   scans={0, 1, 2}, scheduler="synchronous")
+    return store
+
+
+@pytest.mark.slow
+def test_kill_complete_with_process_workers(sampled):
+    store = sampled
+    cmd = _cmd("complete", str(store), "--run", "k", "--scans", "0-2", "--steps", "2", "--scheduler", "processes",
+               "--workers", "2")
+    proc = subprocess.Popen(cmd, cwd=ROOT, env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    _wait_for(lambda: any(_done(p) for p in (store / "runs/k/00").glob("*/zarr.json")), proc, timeout=240)
+    assert _kill_tree_and_check(proc) >= 2
+    res = subprocess.run(cmd, cwd=ROOT, env=ENV, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr
+    st = open_store(store)
+    assert st.run_keys("k") == st.run_keys("ref") == [("00", i) for i in range(3)]
+    for s, i in st.run_keys("ref"):
+        np.testing.assert_array_equal(st.read_run("k", s, i), st.read_run("ref", s, i))
+
+
+def _tree_files(root: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*"))
+            if p.is_file() and LOCK_NAME not in p.parts}
+
+
+@pytest.mark.parametrize("kill_after", [3, 11])
+def test_kill_resample_resumes_keeping_finished_scans(world, tmp_path, kill_after):
+    root, _, _ = world
+    ref_out, out = tmp_path / "ref", tmp_path / "out"
+    args = ("resample", str(root), "--sensor", "16beam")
+    assert _cli(*args, "--out", str(ref_out)).exit_code == 0
+    proc = subprocess.Popen(_cmd(*args, "--out", str(out)), cwd=ROOT, env=ENV, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE)
+    done_dir = out / ".resample-tmp/00/.done"
+    _wait_for(lambda: done_dir.is_dir() and len(list(done_dir.glob("*.json"))) >= kill_after, proc)
+    _kill_tree_and_check(proc)
+    kept = {p.stem: p.stat().st_ino for p in (out / ".resample-tmp/00/velodyne").glob("*.bin")}
+    assert len(kept) >= kill_after
+    res = _cli(*args, "--out", str(out))
+    assert res.exit_code == 0, res.output
+    assert not list(out.glob(".resample-tmp*"))  # the temporary folder is gone
+    velo = out / "sequences/00/velodyne"
+    for stem, ino in kept.items():  # finished scans were kept, not recomputed
+        assert (velo / f"{stem}.bin").stat().st_ino == ino
+    got, want = _tree_files(out), _tree_files(ref_out)
+    assert got.keys() == want.keys()
+    for k in want:
+        if k.endswith("resample.json"):
+            continue  # names its output folder
+        assert got[k] == want[k], k
+
+
+# ----------------------------------------------------------------------------- disk full
+def _mount_tmpfs(path: Path, size_kb: int) -> bool:
+    path.mkdir(parents=True, exist_ok=True)
+    res = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size_kb}k", "tmpfs", str(path)],
+                         capture_output=True)
+    return res.returncode == 0
+
+
+def _no_partial_nodes(store: Path) -> None:
+    """Every folder of the store is a zarr node or lies inside an array; zarr lists the store without a
+    warning."""
+    for d in [store, *[p for p in store.rglob("*") if p.is_dir()]]:
+        inside_array = any((a / "zarr.json").is_file() and '"array"' in (a / "zarr.json").read_text()
+                           for a in d.parents if a.is_relative_to(store))
+        assert inside_array or (d / "zarr.json").is_file(), d
+    assert not list(store.rglob("*.partial"))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        store_arrays(store)
+
+
+def _store_size(path: Path) -> int:
+    return sum(p.stat().st_size for p in path.rglob("*") if p.is_file())
+
+
+@pytest.mark.parametrize("how", ["tmpfs", "injected"])
+def test_disk_full_one_line_nothing_half_written_then_exact_resume(world, tmp_path, monkeypatch, how):
+    root, cfg, ref = world
+    if how == "tmpfs":
+        disk = tmp_path / "disk"
+        # a tmpfs of ~60 % of the finished store (tmpfs counts whole 4 KiB pages per file)
+        pages = sum((p.stat().st_size + 4095) // 4096 for p in ref.rglob("*") if p.is_file())
+        if os.geteuid() != 0 or not _mount_tmpfs(disk, max(64, pages * 4 * 6 // 10)):
+            pytest.skip("cannot mount a tmpfs here (needs root and CAP_SYS_ADMIN)")
+        out = disk / "s.zarr"
+        try:
+            res = _cli("build", str(root), str(out), "-c", str(cfg), "--scheduler", "synchronous")
+            assert res.exit_code == 2, res.output
+            line = _error_line(res)
+            assert "ENOSPC" in line and str(out) in line
+            _no_partial_nodes(out)
+            subprocess.run(["mount", "-o", "remount,size=64m", str(disk)], check=True)  # space freed
+            res = _cli("build", str(root), str(out), "-c", str(cfg), "--scheduler", "synchronous")
+            assert res.exit_code == 0, res.output
+            assert_same_store(ref, out)
+        finally:
+            subprocess.run(["umount", "-l", str(disk)], capture_output=True)
+        return
+    out = tmp_path / "s.zarr"
+    real = Path.write_bytes
+    calls = {"n": 0}
+
+    def full_after_a_while(self, data):  # the disk fills up during the crop/sample stages
+        calls["n"] += 1
+        if calls["n"] > 60:
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(self))
+        return real(self, data)
+
+    monkeypatch.setattr(Path, "write_bytes", full_after_a_while)
+    res = _cli("build", str(root), str(out), "-c", str(cfg), "--scheduler", "synchronous")
+    monkeypatch.setattr(Path, "write_bytes", real)
+    assert res.exit_code == 2, res.output
+    line = _error_line(res)
+    assert "ENOSPC" in line and str(out) in line
+    _no_partial_nodes(out)
+    res = _cli("build", str(root), str(out), "-c", str(cfg), "--scheduler", "synchronous")
+    assert res.exit_code == 0, res.output
+    assert_same_store(ref, out)
+
+
+def test_permission_and_read_only_errors_are_one_line(world, tmp_path, monkeypatch):
+    root, cfg, _ = world
+    real = Path.mkdir
+
+    def refuse(self, *a, **kw):
+        if self.name == "c.zarr":
+            raise OSError(errno.EROFS, os.strerror(errno.EROFS), str(self))
+        return real(self, *a, **kw)
+
+    monkeypatch.setattr(Path, "mkdir", refuse)
+    res = _cli("build", str(root), str(tmp_path / "c.zarr"), "-c", str(cfg))
+    assert res.exit_code == 2
+    assert "EROFS" in _error_line(res) and "c.zarr" in res.output
+
+
+# ----------------------------------------------------------------------------- truncated point-cloud files
+def _cloud_files(tmp_path: Path) -> dict[str, Path]:
+    from lidpm_data.pointio import Cloud, write_cloud
+
+    rng = np.random.default_rng(0)
+    xyz = rng.uniform(-20, 20, (3000, 3)).astype(np.float32)
+    return {s: write_cloud(tmp_path / f"scan{s}", Cloud(xyz, rng.random(3000).astype(np.float32)))
+            for s in (".ply", ".pcd", ".bin")}
+
+
+@pytest.mark.parametrize("suffix", [".ply", ".pcd", ".bin"])
+@pytest.mark.parametrize("damage", ["truncated", "overcount"])
+def test_damaged_cloud_files_are_refused(tmp_path, suffix, damage):
+    path = _cloud_files(tmp_path)[suffix]
+    data = path.read_bytes()
+    if damage == "truncated":
+        path.write_bytes(data[: len(data) * 2 // 3 + 3])
+    elif suffix == ".bin":
+        pytest.skip(".bin has no header")
+    else:
+        key = b"element vertex 3000" if suffix == ".ply" else b"POINTS 3000"
+        new = key.replace(b"3000", b"6000")
+        data = data.replace(key, new).replace(b"WIDTH 3000", b"WIDTH 6000")
+        path.write_bytes(data)
+    out = tmp_path / "out"
+    res = _cli("resample", str(path), "--sensor", "32beam", "--out", str(out))
+    assert res.exit_code == 2, res.output
+    assert str(path) in _error_line(res)
+    assert not out.exists()  # nothing half-written
+    res = _cli("evaluate", str(path), str(path))
+    assert res.exit_code == 2 and str(path) in _error_line(res)
+
+
+# ----------------------------------------------------------------------------- one-line messages
+def test_messages_are_one_line_naming_the_file(world, tmp_path):
+    root, cfg, ref = world
+    cases = []
+    sensor = tmp_path / "bad_sensor.yaml"
+    sensor.write_text("name: x\nelevation_deg: [1, 2\n n_azimuth: 3\n")
+    cases.append((("resample", str(root), "--sensor", str(sensor), "--out", str(tmp_path / "o1")), str(sensor)))
+    sensor2 = tmp_path / "bad_fields.yaml"
+    sensor2.write_text("elevation_deg: [1, 0]\nn_azimuth: -5\nmax_range: nope\n")
+    cases.append((("resample", str(root), "--sensor", str(sensor2), "--out", str(tmp_path / "o2")), str(sensor2)))
+    bad_cfg = tmp_path / "bad.yaml"
+    bad_cfg.write_text("n_scan: -3\nn_gt: [1]\n")
+    cases.append((("build", str(root), str(tmp_path / "b.zarr"), "-c", str(bad_cfg)), str(bad_cfg)))
+    regular = tmp_path / "file.zarr"
+    regular.write_text("x")
+    cases.append((("info", str(regular)), "is a file"))
+    npy = tmp_path / "gt.npy"
+    np.save(npy, np.zeros((10, 3), np.float32))
+    cases.append((("evaluate", str(ref), str(npy)), "--run"))
+    empty = tmp_path / "empty"
+    shutil.copytree(root, empty)
+    (empty / "sequences/00/velodyne/000004.bin").write_bytes(b"")
+    (empty / "sequences/00/labels/000004.label").write_bytes(b"")
+    cases.append((("check", str(empty)), "000004.bin: empty scan"))
+    cases.append((("demo", "--scans", "0", "--out", str(tmp_path / "demo")), "--scans"))
+    cases.append((("complete", str(ref), "--scans", "999"), "--scans 999"))
+    for args, must in cases:
+        t0 = time.perf_counter()
+        res = _cli(*args)
+        assert res.exit_code == 2, (args, res.output)
+        assert must in _error_line(res), (args, res.output)
+        assert time.perf_counter() - t0 < 20, args  # refused up front, not after the work
+    assert not (tmp_path / "b.zarr").exists() and not (tmp_path / "demo").exists()
+    assert not (tmp_path / "o1").exists() and not (tmp_path / "o2").exists()
+
+
+def test_checkpoint_with_code_is_refused_without_unsafe_advice(world, tmp_path):
+    import torch
+
+    _, _, ref = world
+    marker = tmp_path / "pwned"
+
+    class Payload:
+        def __reduce__(self):
+            return (os.system, (f"touch {marker}",))
+
+    evil = tmp_path / "evil.pt"
+    torch.save({"format": "lidpm-checkpoint", "x": Payload()}, evil)
+    trunc = tmp_path / "trunc.pt"
+    trunc.write_bytes(evil.read_bytes()[:40])
+    for ckpt in (evil, trunc):
+        res = _cli("complete", str(ref), "--scans", "0", "--checkpoint", str(ckpt), "--scheduler", "synchronous")
+        assert res.exit_code == 2, res.output
+        line = _error_line(res)
+        assert str(ckpt) in line and "weights_only" not in line.replace(" ", "")
+    assert not marker.exists()
+    assert "refused" in _cli("complete", str(ref), "--scans", "0", "--checkpoint", str(evil)).output
+
+
+@pytest.mark.parametrize("scheduler", ["bogus", "tcp://127.0.0.1:9"])
+def test_bad_scheduler_is_refused_before_anything_is_written(world, tmp_path, scheduler):
+    root, cfg, ref = world
+    out = tmp_path / "new.zarr"
+    res = _cli("build", str(root), str(out), "-c", str(cfg), "--scheduler", scheduler)
+    assert res.exit_code == 2 and "--scheduler" in _error_line(res)
+    assert not out.exists()
+    res = _cli("complete", str(ref), "--run", "x", "--scans", "0", "--scheduler", scheduler)
+    assert res.exit_code == 2 and "--scheduler" in _error_line(res)
+    assert "x" not in open_store(ref).run_names()
+
+
+@pytest.mark.slow
+def test_tcp_scheduler_with_relative_paths_from_another_directory(world, tmp_path, monkeypatch):
+    from distributed import LocalCluster
+
+    root, cfg, ref = world
+    work = tmp_path / "work"
+    work.mkdir()
+    shutil.copytree(root, work / "data")
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
+        monkeypatch.chdir(work)  # the workers keep the directory they started in
+        res = _cli("build", "data", "rel.zarr", "-c", str(cfg), "--scheduler", cluster.scheduler_address)
+        assert res.exit_code == 0, res.output
+    got, want = store_arrays(work / "rel.zarr"), store_arrays(ref)  # records name other source paths
+    assert got.keys() == want.keys()
+    for k in want:
+        np.testing.assert_array_equal(got[k], want[k], err_msg=k)
+
+
+def test_shell_completion_is_offered():
+    res = _cli("--help")
+    assert "--install-completion" in res.output and "--show-completion" in res.output
+
+
+def test_store_dataerror_for_a_regular_file(tmp_path):
+    f = tmp_path / "x"
+    f.write_text("")
+    with pytest.raises(DataError, match="is a file"):
+        open_store(f)
+
+
+# ----------------------------------------------------------------------------- SemanticKITTI-complete outputs
+def test_resampled_tree_of_a_sparse_run_is_a_standard_sequence(world, tmp_path):
+    from lidpm_data import kitti
+
+    _, _, ref = world
+    store = tmp_path / "s.zarr"
+    shutil.copytree(ref, store)
+    st = open_store(store, mode="a")
+    for i in (0, 6, 11):  # a run that completed only some scans, as the demo does
+        st.write_run("some", "00", i, st.read_samples("00", i)["gt"])
+    out = tmp_path / "tree"
+    res = _cli("resample", str(store), "--stage", "run:some", "--sensor", "32beam", "--out", str(out))
+    assert res.exit_code == 0, res.output
+    seq_dir = out / "sequences/00"
+    assert sorted(p.stem for p in (seq_dir / "velodyne").glob("*.bin")) == ["000000", "000006", "000011"]
+    poses = kitti.read_poses(seq_dir / "poses.txt")  # camera frame, one line per index up to the last
+    tr = kitti.read_calib(seq_dir / "calib.txt")["Tr"]
+    np.testing.assert_allclose(tr, st.calib_tr("00"), atol=1e-12)
+    assert len(poses) == 12
+    lidar = kitti.lidar_poses(poses, tr)
+    for stem in ("000000", "000006", "000011"):
+        np.testing.assert_allclose(lidar[int(stem)], st.pose("00", int(stem)), atol=1e-9)
+    seq = kitti.open_sequence(out, "00")  # our own reader takes it, with each file's pose
+    np.testing.assert_allclose(seq.poses[1], st.pose("00", 6), atol=1e-9)
