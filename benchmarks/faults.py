@@ -38,7 +38,7 @@ def _wait(cond, proc, timeout=300.0) -> None:
 
 
 def orphans_after_kill(cmd: list[str], marker, env: dict, watch: float = 10.0) -> str:
-    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    proc = subprocess.Popen(cmd, env=env, cwd=env["PYTHONPATH"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     _wait(marker, proc)
     kids = psutil.Process(proc.pid).children(recursive=True)
     os.kill(proc.pid, signal.SIGKILL)
@@ -60,7 +60,8 @@ def orphans_after_kill(cmd: list[str], marker, env: dict, watch: float = 10.0) -
 def concurrent_builds(root: Path, cfg: Path, store: Path, ref: Path, env: dict, n: int = 2) -> str:
     cmd = [sys.executable, "-m", "pipelines", "build", str(root), str(store), "-c", str(cfg), "--scheduler",
            "synchronous"]
-    procs = [subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE) for _ in range(n)]
+    procs = [subprocess.Popen(cmd, env=env, cwd=env["PYTHONPATH"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+             for _ in range(n)]
     outs = [(p.wait(), p.stderr.read().decode()) for p in procs]
     codes = [c for c, _ in outs]
     lines = [e.strip().splitlines()[-1] if e.strip() else "" for _, e in outs]
@@ -78,6 +79,7 @@ def concurrent_builds(root: Path, cfg: Path, store: Path, ref: Path, env: dict, 
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--repo", type=Path, default=HERE)
+    ap.add_argument("--trials", type=int, default=3, help="concurrent-build trials")
     args = ap.parse_args()
     from _buildtools import SMALL, tiny_world
 
@@ -94,7 +96,8 @@ def main() -> None:
         print("kill -9 build (processes, 2 workers) mid-crop/sample:",
               orphans_after_kill(build, lambda: _done(out / "sequences/00/scans/000002/sample/zarr.json"), env),
               f"[{time.time() - t0:.0f} s]", flush=True)
-        subprocess.run(build[:-4] + ["--scheduler", "synchronous"], env=env, capture_output=True, check=True)
+        subprocess.run(build[:-4] + ["--scheduler", "synchronous"], env=env, capture_output=True, check=True,
+                       cwd=args.repo)
         t0 = time.time()
         comp = [sys.executable, "-m", "pipelines", "complete", str(out), "--run", "k", "--scans", "0-3", "--steps",
                 "2", "--scheduler", "processes", "--workers", "2"]
@@ -103,8 +106,8 @@ def main() -> None:
               f"[{time.time() - t0:.0f} s]", flush=True)
         ref = tmp / "ref.zarr"
         subprocess.run([*build[:4], str(root), str(ref), "-c", str(cfg), "--scheduler", "synchronous"], env=env,
-                       capture_output=True, check=True)
-        for trial in range(3):
+                       capture_output=True, check=True, cwd=args.repo)
+        for trial in range(args.trials):
             t0 = time.time()
             print(f"two concurrent builds on a new store, trial {trial}:",
                   concurrent_builds(root, cfg, tmp / f"c{trial}.zarr", ref, env), f"[{time.time() - t0:.0f} s]",

@@ -92,7 +92,13 @@ class WriterLock:
         except OSError as exc:
             os.close(fd)
             if exc.errno in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
-                raise StoreLocked(self.folder, f"another writer is working on it: {_describe(holder(self.folder))}; "
+                info = holder(self.folder)
+                for _ in range(20):  # the holder writes its details just after taking the lock
+                    if info:
+                        break
+                    time.sleep(0.05)
+                    info = holder(self.folder)
+                raise StoreLocked(self.folder, f"another writer is working on it: {_describe(info)}; "
                                                "wait for it to finish (readers need no lock)") from None
             raise
         info = {"pid": os.getpid(), "host": socket.gethostname(), "command": self.command, "since": time.time()}

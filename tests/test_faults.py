@@ -335,15 +335,13 @@ def _cloud_files(tmp_path: Path) -> dict[str, Path]:
             for s in (".ply", ".pcd", ".bin")}
 
 
-@pytest.mark.parametrize("suffix", [".ply", ".pcd", ".bin"])
-@pytest.mark.parametrize("damage", ["truncated", "overcount"])
+@pytest.mark.parametrize("suffix, damage", [(".ply", "truncated"), (".pcd", "truncated"), (".bin", "truncated"),
+                                            (".ply", "overcount"), (".pcd", "overcount")])
 def test_damaged_cloud_files_are_refused(tmp_path, suffix, damage):
     path = _cloud_files(tmp_path)[suffix]
     data = path.read_bytes()
     if damage == "truncated":
         path.write_bytes(data[: len(data) * 2 // 3 + 3])
-    elif suffix == ".bin":
-        pytest.skip(".bin has no header")
     else:
         key = b"element vertex 3000" if suffix == ".ply" else b"POINTS 3000"
         new = key.replace(b"3000", b"6000")
@@ -413,8 +411,8 @@ def test_checkpoint_with_code_is_refused_without_unsafe_advice(world, tmp_path):
         assert res.exit_code == 2, res.output
         line = _error_line(res)
         assert str(ckpt) in line and "weights_only" not in line.replace(" ", "")
+        assert ("refused" in line) == (ckpt == evil)
     assert not marker.exists()
-    assert "refused" in _cli("complete", str(ref), "--scans", "0", "--checkpoint", str(evil)).output
 
 
 @pytest.mark.parametrize("scheduler", ["bogus", "tcp://127.0.0.1:9"])
