@@ -200,7 +200,8 @@ def test_kill_complete_with_process_workers(sampled):
     proc = subprocess.Popen(cmd, cwd=ROOT, env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     _wait_for(lambda: any(_done(p) for p in (store / "runs/k/00").glob("*/zarr.json")), proc, timeout=240)
     assert _kill_tree_and_check(proc) >= 2
-    res = subprocess.run(cmd, cwd=ROOT, env=ENV, capture_output=True, text=True, timeout=300)
+    rerun = cmd[:cmd.index("--scheduler")] + ["--scheduler", "synchronous"]  # results do not depend on it
+    res = subprocess.run(rerun, cwd=ROOT, env=ENV, capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stderr
     st = open_store(store)
     assert st.run_keys("k") == st.run_keys("ref") == [("00", i) for i in range(3)]
