@@ -451,7 +451,7 @@ def build(dataset: str | Path, store_path: str | Path, *, sequences: list[str] |
     """Build (or complete) a store from a SemanticKITTI tree (see the module docstring); ``until`` stops
     after that stage."""
     from lidpm_data import kitti
-    from lidpm_data.lock import remove_if_only_lock, writer_lock
+    from lidpm_data.lock import LOCK_NAME, remove_if_only_lock, writer_lock
 
     progress = progress or (lambda stage, adv, total: None)
     force = sorted({parse_stage(f) for f in force}, key=STAGES.index)
@@ -476,6 +476,9 @@ def build(dataset: str | Path, store_path: str | Path, *, sequences: list[str] |
 
     if store_path.exists() and not store_path.is_dir():
         raise DataError(store_path, "is a file, not a store folder")
+    if store_path.is_dir() and not (store_path / "zarr.json").is_file() and any(
+            p.name != LOCK_NAME for p in store_path.iterdir()):
+        raise DataError(store_path, "exists and is not a lidpm store")  # before a lock is put into it
     runner = Runner(scheduler, workers)  # an unknown or unreachable scheduler fails before anything is written
     created = not store_path.exists()
     try:

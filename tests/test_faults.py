@@ -482,3 +482,13 @@ def test_resampled_tree_of_a_sparse_run_is_a_standard_sequence(world, tmp_path):
         np.testing.assert_allclose(lidar[int(stem)], st.pose("00", int(stem)), atol=1e-9)
     seq = kitti.open_sequence(out, "00")  # our own reader takes it, with each file's pose
     np.testing.assert_allclose(seq.poses[1], st.pose("00", 6), atol=1e-9)
+
+
+def test_build_into_a_foreign_folder_leaves_it_untouched(world, tmp_path):
+    root, cfg, _ = world
+    folder = tmp_path / "mine"
+    folder.mkdir()
+    (folder / "notes.txt").write_text("x")
+    res = _cli("build", str(root), str(folder), "-c", str(cfg))
+    assert res.exit_code == 2 and "not a lidpm store" in _error_line(res)
+    assert [p.name for p in folder.iterdir()] == ["notes.txt"]  # no lock node, no skeleton
