@@ -47,12 +47,24 @@ def holder(folder: str | Path) -> dict:
         return {}
 
 
-def _write_holder(node: Path, info: dict) -> None:
+def _write_holder(node: Path, info: dict, create: bool = False) -> None:
+    """Write the lock node's ``zarr.json`` atomically; ``create``: only if it does not exist yet (a holder's
+    details are never overwritten by a newcomer creating the node)."""
     meta = {"zarr_format": 3, "node_type": "group", "attributes": {"writer": info}}
     tmp = node / f".zarr.json.{os.getpid()}.partial"
     try:
         tmp.write_text(json.dumps(meta, indent=2))
-        os.replace(tmp, node / "zarr.json")
+        if create:
+            try:
+                os.link(tmp, node / "zarr.json")  # fails if it exists
+            except FileExistsError:
+                pass
+            except OSError:  # a filesystem without hard links: the small race is harmless (details only)
+                if not (node / "zarr.json").exists():
+                    os.replace(tmp, node / "zarr.json")
+            tmp.unlink(missing_ok=True)
+        else:
+            os.replace(tmp, node / "zarr.json")
     except OSError:
         tmp.unlink(missing_ok=True)
         raise
@@ -85,7 +97,7 @@ class WriterLock:
         node = self.folder / LOCK_NAME
         node.mkdir(exist_ok=True)
         if not (node / "zarr.json").is_file():
-            _write_holder(node, {})
+            _write_holder(node, {}, create=True)
         fd = os.open(node, os.O_RDONLY | os.O_DIRECTORY | os.O_CLOEXEC)
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
