@@ -244,8 +244,11 @@ def test_kill_resample_resumes_keeping_finished_scans(world, tmp_path, kill_afte
 # ----------------------------------------------------------------------------- disk full
 def _mount_tmpfs(path: Path, size_kb: int) -> bool:
     path.mkdir(parents=True, exist_ok=True)
-    res = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size_kb}k", "tmpfs", str(path)],
-                         capture_output=True)
+    try:
+        res = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size_kb}k", "tmpfs", str(path)],
+                             capture_output=True, timeout=30)
+    except (OSError, subprocess.TimeoutExpired):  # no mount(8) here
+        return False
     return res.returncode == 0
 
 
