@@ -257,8 +257,12 @@ def open_sequence(root: str | Path, sequence: str | int | None = None, require_p
 def _atomic_write_bytes(path: Path, data: bytes) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_bytes(data)
-    os.replace(tmp, path)
+    try:
+        tmp.write_bytes(data)
+        os.replace(tmp, path)
+    except OSError:  # e.g. ENOSPC: no temporary file left behind
+        tmp.unlink(missing_ok=True)
+        raise
 
 
 def write_bin(path: str | Path, points: np.ndarray) -> None:

@@ -225,7 +225,18 @@ def read_cloud(path: str | Path) -> Cloud:
 
 
 def write_cloud(path: str | Path, cloud: Cloud | np.ndarray) -> Path:
-    """Write a cloud; the suffix picks the format. Written atomically (temp file + rename)."""
+    """Write a cloud; the suffix picks the format. Written atomically (temp file + rename); a failed write
+    (a full disk) leaves no temporary file."""
+    path = Path(path)
+    try:
+        return _write_cloud(path, cloud)
+    except OSError:
+        for tmp in (path.with_name(f".{path.name}.tmp{os.getpid()}"), path.with_name(f".tmp{os.getpid()}.{path.name}")):
+            tmp.unlink(missing_ok=True)
+        raise
+
+
+def _write_cloud(path: Path, cloud: Cloud | np.ndarray) -> Path:
     path = Path(path)
     if not isinstance(cloud, Cloud):
         arr = np.asarray(cloud, dtype=np.float32)
