@@ -181,13 +181,14 @@ def test_kill_build_with_process_workers(world, tmp_path, kill_at):
 
 @pytest.fixture(scope="module")
 def sampled(world, tmp_path_factory):
-    """The reference store with a completion run 'ref' of scans 0-2 (synchronous, 2 DPM-Solver steps)."""
+    """The reference store with a completion run 'ref' of scans 0-2 (synchronous; DDPM from t0 = 3: the
+    cheapest sampler, and no diffusers import in every process)."""
     from pipelines.complete import CompleteConfig, default_checkpoint, run_completion
 
     _, _, ref = world
     store = tmp_path_factory.mktemp("complete") / "c.zarr"
     shutil.copytree(ref, store)
-    run_completion(store, CompleteConfig(checkpoint=default_checkpoint(), steps=2), run_name="ref",
+    run_completion(store, CompleteConfig(checkpoint=default_checkpoint(), sampler="ddpm", t0=3), run_name="ref",
                    scans={0, 1, 2}, scheduler="synchronous")
     return store
 
@@ -195,8 +196,8 @@ def sampled(world, tmp_path_factory):
 @pytest.mark.slow
 def test_kill_complete_with_process_workers(sampled):
     store = sampled
-    cmd = _cmd("complete", str(store), "--run", "k", "--scans", "0-2", "--steps", "2", "--scheduler", "processes",
-               "--workers", "2")
+    cmd = _cmd("complete", str(store), "--run", "k", "--scans", "0-2", "--sampler", "ddpm", "--t0", "3",
+               "--scheduler", "processes", "--workers", "2")
     proc = subprocess.Popen(cmd, cwd=ROOT, env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     _wait_for(lambda: any(_done(p) for p in (store / "runs/k/00").glob("*/zarr.json")), proc, timeout=240)
     assert _kill_tree_and_check(proc) >= 2
