@@ -43,7 +43,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from lidpm_data import geometry
-from lidpm_data.errors import DataError
+from lidpm_data.errors import DataError, naming_path
 from lidpm_data.fusion import FusionConfig
 
 DISC_STREAM = 7  # scan_rng stream of the ground disc drawn for file inputs
@@ -387,6 +387,23 @@ def parse_scan_selection(text: str | None) -> set[int] | None:
     return out
 
 
+def select_store_scans(store, sequences: list[str] | None, scans: set[int] | None) -> list[tuple[str, int]]:
+    """The sampled scans of the selection; one line naming what exists when a selected scan is not there."""
+    keys = store.scan_keys("sample", sequences)
+    if not keys:
+        raise DataError(store.path, "no sampled scan in the selected sequences (build the store first)")
+    if scans is None:
+        return keys
+    picked = [k for k in keys if k[1] in scans]
+    if not picked:
+        have = sorted({i for _, i in keys})
+        ranges = f"{have[0]}-{have[-1]}" if have == list(range(have[0], have[-1] + 1)) else ",".join(map(str, have))
+        asked = sorted(scans)
+        shown = ",".join(map(str, asked[:5])) + ("..." if len(asked) > 5 else "")
+        raise DataError(store.path, f"--scans {shown}: no sampled scan with these indices (sampled: {ranges})")
+    return picked
+
+
 def _input_files(path: Path) -> list[Path]:
     from lidpm_data.pointio import SUFFIXES
 
@@ -400,7 +417,29 @@ def _input_files(path: Path) -> list[Path]:
     return files
 
 
-def run_completion(
+def run_completion(input_path: str | Path, cfg: CompleteConfig, **kw) -> CompleteResult:
+    """Complete a store (results become the store run ``run_name``) or point-cloud files; see
+    :func:`_run_completion` for the arguments. The scheduler is checked before anything is written, a store
+    input is written under its writer lock (:mod:`lidpm_data.lock`), and paths handed to workers are absolute
+    (a ``tcp://`` cluster may run in another directory)."""
+    from lidpm_data.lock import writer_lock
+
+    from .build import Runner
+    from .resampling import is_store
+
+    input_path = Path(input_path).absolute()
+    cfg = cfg.model_copy(update={"checkpoint": str(Path(cfg.checkpoint).absolute())})
+    scheduler = kw.get("scheduler", "auto")
+    if scheduler not in ("auto", "synchronous"):
+        Runner(scheduler).close()  # unknown or unreachable: one line, nothing written
+    if not (input_path.is_dir() and is_store(input_path)):
+        with naming_path(kw.get("out") or input_path):
+            return _run_completion(input_path, cfg, **kw)
+    with naming_path(input_path), writer_lock(input_path, "lidpm-data complete"):
+        return _run_completion(input_path, cfg, **kw)
+
+
+def _run_completion(
     input_path: str | Path,
     cfg: CompleteConfig,
     *,
@@ -438,6 +477,13 @@ def run_completion(
         from lidpm_model.refine_training import load_refine_checkpoint
 
         load_refine_checkpoint(cfg.refine)  # a bad refinement checkpoint fails before any work
+    store_mode = input_path.is_dir() and is_store(input_path)
+    if store_mode:  # the selection is checked before the checkpoint is read
+        from lidpm_data.store import check_run_name, open_store
+
+        check_run_name(run_name, input_path)  # before any work
+        store = open_store(input_path, mode="a")
+        keys = select_store_scans(store, sequences, scans)
     n_cond = cfg.n_cond or model_point_budget(cfg.checkpoint)
     formulation = model_formulation(cfg.checkpoint)
     if formulation == "lidiff" and cfg.sampler != "dpm-solver":
@@ -447,17 +493,7 @@ def run_completion(
     if formulation == "lidiff":
         update["disc_points"] = 0  # LiDiff's start cloud is FPS(scan) x 10, no ground disc
     cfg = cfg.model_copy(update=update)
-    store_mode = input_path.is_dir() and is_store(input_path)
     if store_mode:
-        from lidpm_data.store import check_run_name, open_store
-
-        check_run_name(run_name, input_path)  # before any work
-        store = open_store(input_path, mode="a")
-        keys = store.scan_keys("sample", sequences)
-        if scans is not None:
-            keys = [k for k in keys if k[1] in scans]
-        if not keys:
-            raise DataError(input_path, "no sampled scan matches the selection (build the store first)")
         inputs = store_inputs(store, keys, cfg, n_cond)
     else:
         if out is None:
