@@ -5,7 +5,8 @@ does not depend on the weights):
 
 1. ``tiny``: a whole DPM-Solver completion (20 steps, γ = 6) from its 2K-point condition (20K start points):
    seconds per scan and per step, through pipelines.complete.complete_batch (the code `lidpm-data complete`
-   runs).
+   runs), without and with the refine-tiny network after it (the default with the bundled models), and the
+   refinement's share of the refined completion.
 2. ``paper``: one guided step at its 18K / 180K budget (one batched forward of cond + uncond).
 3. The CFG pass of each preset both ways: one forward over the doubled batch (what lidpm does) and two
    separate forwards (cond, then uncond), as a ratio.
@@ -85,6 +86,23 @@ def main() -> None:
         per_scan = median_time(lambda: complete_batch([item], cfg), args.repeats)
         print(f"tiny completion ({tc.n_cond} cond / {len(start)} start points, 20 DPM-Solver steps, γ=6): "
               f"{per_scan:.2f} s/scan, {per_scan / 20:.3f} s/step")
+        from lidpm_model.refine import RefineNet
+        from lidpm_model.refine_training import RefineTrainConfig
+
+        rnet = RefineNet("refine-tiny").eval()
+        rckpt = Path(tmp) / "refine.pt"
+        save_checkpoint(rckpt, {"format": "lidpm-train-checkpoint", "version": 1, "task": "refine",
+                                "config": RefineTrainConfig().resolved().model_dump(),
+                                "net_config": rnet.config.model_dump(), "model": rnet.state_dict(), "step": 0})
+        rcfg = cfg.model_copy(update={"refine": str(rckpt)})
+        shares = []
+
+        def refined_scan():
+            shares.append(complete_batch([item], rcfg)[0].refine_seconds)
+
+        per_refined = median_time(refined_scan, args.repeats)
+        print(f"tiny completion + refine-tiny (6x, {len(start) * 6:,} points out at most): {per_refined:.2f} s/scan "
+              f"({per_refined / per_scan:.2f}x the unrefined completion; refinement {np.median(shares):.2f} s)")
         if args.parallel_scans and args.device == "cpu":
             import os
 

@@ -11,6 +11,10 @@ Measured in one run:
    noise puts nearly every point in its own voxel, as in training): forward (no grad) and forward+backward,
    conditioned on a scan of N/10 points.
 3. The tiny training step at 20K points (lidpm_model.training.train, batch 1): steps per second.
+4. Refinement per scan (refine-tiny at 20K points, refine-paper at 180K: the size of each diffusion preset's
+   output): the 6x forward (no grad, voxelization included), against the completion it follows, i.e. one
+   guided diffusion step of the matching preset (a completion takes 20), as a ratio; and a refine-tiny training
+   step (20K in, 40K target, Chamfer loss).
 
     .venv/bin/python benchmarks/bench_model.py [--device cuda] [--threads 2] [--quick]
 """
@@ -148,6 +152,40 @@ def bench_train_steps(device: torch.device, steps: int) -> dict:
     return {"steps": len(times), "median_step": per_step, "steps_per_s": 1.0 / per_step, "wall": wall}
 
 
+def bench_refine(preset: str, n_points: int, device: torch.device, repeats: int) -> dict:
+    """The refinement forward on a jittered n-point toy scene, and one guided step of the matching diffusion net."""
+    from lidpm_model.refine import RefineNet
+
+    torch.manual_seed(0)
+    net = RefineNet(f"refine-{preset}").to(device).eval()
+    scan, gt = toy_scene(n_points, seed=3)
+    x = torch.from_numpy(gt)[None].to(device)
+    x = x + (0.1 * torch.randn_like(x)).clamp(-0.3, 0.3)
+    diff = LiDPMNet(preset).to(device).eval()
+    with torch.no_grad():
+        cond = diff.encode_condition(torch.from_numpy(scan)[None].to(device))
+
+        def refine():
+            net(x)
+
+        def step():
+            diff.predict_eps(x, 150, cond, guidance=6.0)
+
+        return {"preset": f"refine-{preset}", "params": count_parameters(net), "points": n_points,
+                "out": n_points * net.up_factor, "refine": timed(refine, device, repeats),
+                "step": timed(step, device, repeats)}
+
+
+def bench_refine_train(device: torch.device, steps: int) -> float:
+    from lidpm_model.refine_training import RefineTrainConfig, train_refine
+
+    scan, gt = toy_scene(180_000, seed=4, n_scan=18_000)
+    times: list[float] = []
+    cfg = RefineTrainConfig(max_steps=steps + 2, device=str(device), checkpoint_every=10_000)
+    train_refine(cfg, [(scan, gt)] * 4, callback=lambda p: times.append(p.seconds))
+    return statistics.median(times[2:])
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--device", default="cpu")
@@ -155,6 +193,7 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--quick", action="store_true", help="small sizes only (smoke run)")
     ap.add_argument("--skip-paper-180k", action="store_true", help="skip the paper net at 180K voxels")
+    ap.add_argument("--refine-only", action="store_true", help="only part 4 (the refinement network)")
     args = ap.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -164,6 +203,9 @@ def main() -> None:
     print("MinkowskiEngine: " + ("importable, timed in the same run" if me else f"not importable ({me_why}); "
                                   "baseline = per-offset autograd (≈ ME on CPU per dependencies.md §9)"))
     sizes = [20_000] if args.quick else [20_000, 180_000]
+    if args.refine_only:
+        bench_refine_part(args, device)
+        return
 
     print("\n| layer 3x3x3 32->32 | voxels | nbrs/voxel | map build | fwd | fwd+bwd | baseline fwd | "
           "baseline fwd+bwd | fwd+bwd ratio (baseline / ours) |" + (" ME fwd+bwd | ME / ours |" if me else ""))
@@ -191,6 +233,21 @@ def main() -> None:
     r = bench_train_steps(device, 3 if args.quick else 10)
     print(f"\ntiny training step, 20,000 points / 2,000 condition points, batch 1: median {r['median_step']:.3f} s "
           f"= {r['steps_per_s']:.2f} steps/s ({r['steps']} steps, {r['wall']:.1f} s wall incl. setup)")
+    bench_refine_part(args, device)
+
+
+def bench_refine_part(args, device: torch.device) -> None:
+    print("\n| refinement per scan | params | points in | points out | refine (no grad) | one guided diffusion "
+          "step, same size | refine / step |")
+    print("|---|---|---|---|---|---|---|")
+    for preset, n in (("tiny", 20_000), ("paper", 180_000)):
+        if preset == "paper" and (args.quick or args.skip_paper_180k):
+            continue
+        r = bench_refine(preset, n, device, 1 if preset == "paper" and device.type == "cpu" else args.repeats)
+        print(f"| {r['preset']} | {r['params']:,} | {r['points']:,} | {r['out']:,} | {r['refine']:.3f} s | "
+              f"{r['step']:.3f} s | {r['refine'] / r['step']:.2f} |", flush=True)
+    t = bench_refine_train(device, 2 if args.quick else 5)
+    print(f"\nrefine-tiny training step, 20,000 points in, 40,000 target, 120,000 out, batch 1: median {t:.3f} s")
     print(f"load average at the end: {np.round(__import__('os').getloadavg(), 2).tolist()}")
 
 

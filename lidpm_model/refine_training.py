@@ -104,8 +104,13 @@ class RefineTrainConfig(BaseModel):
 # ----------------------------------------------------------------------------------------------- data
 def dedupe(points: np.ndarray, voxel: float) -> np.ndarray:
     """One point (the first) per occupied ``floor(p / voxel)`` cell, in the original order."""
-    cells = np.floor(points / voxel).astype(np.int64)
-    _, first = np.unique(cells, axis=0, return_index=True)
+    cells = np.floor(np.asarray(points, np.float64) / voxel).astype(np.int64)
+    if len(cells) == 0:
+        return points
+    cells -= cells.min(0)
+    span = cells.max(0) + 1
+    keys = (cells[:, 0] * span[1] + cells[:, 1]) * span[2] + cells[:, 2]  # one int64 per cell (< 2^63 here)
+    _, first = np.unique(keys, return_index=True)
     return points[np.sort(first)]
 
 

@@ -4,7 +4,8 @@
         --note "trained on the synthetic world only: ..."
 
 The result still loads with ``lidpm_model.checkpoint.load_checkpoint`` (format, config, weights, step) and
-carries a ``provenance`` string; its weights are float32.
+carries a ``provenance`` string; its weights are float32. A refinement checkpoint (``train --task refine``)
+stays one (``task: refine``; the bundled ``refine_tiny_synthetic.pt``).
 """
 
 from __future__ import annotations
@@ -12,8 +13,9 @@ from __future__ import annotations
 import argparse
 
 from lidpm_model.checkpoint import load_checkpoint, save_checkpoint
+from lidpm_model.errors import CheckpointError
 
-KEEP = ("format", "version", "config", "net_config", "model", "step", "epoch", "world_size")
+KEEP = ("format", "version", "task", "config", "net_config", "model", "step", "epoch", "world_size")
 
 
 def main() -> None:
@@ -22,11 +24,17 @@ def main() -> None:
     ap.add_argument("dst")
     ap.add_argument("--note", default="", help="provenance: data, command, steps")
     args = ap.parse_args()
-    ckpt = load_checkpoint(args.src)
+    try:
+        ckpt = load_checkpoint(args.src)
+    except CheckpointError as exc:
+        if "refinement checkpoint" not in str(exc):
+            raise
+        ckpt = load_checkpoint(args.src, task="refine")
     out = {k: ckpt[k] for k in KEEP if k in ckpt}
-    # a fine-tuned run names the checkpoint it started from by a path of the training machine: the note
-    # carries the history instead
-    out["config"] = {**out["config"], "init_from": None}
+    if "init_from" in out["config"]:
+        # a fine-tuned run names the checkpoint it started from by a path of the training machine: the note
+        # carries the history instead
+        out["config"] = {**out["config"], "init_from": None}
     out["provenance"] = args.note
     path = save_checkpoint(args.dst, out)
     print(f"{path}: step {out['step']}, {path.stat().st_size / 1e6:.1f} MB")
