@@ -4,11 +4,15 @@ Measured in one run on a real scan (LiDiff's test scan ``000123.ply`` from ``../
 present, else a synthetic scene), with untrained networks of the released sizes (speed does not depend on the
 weights, so this is the cost of completing with the imported official files):
 
-1. LiDPM (InstanceNorm, 32.7 M parameters): a whole completion through ``pipelines.complete.complete_batch``
-   (range filter, FPS 18K, ground disc, 20 DPM-Solver++ steps with γ = 6, post-processing): seconds per scan and
-   per step. Baseline: the trivial alternative, the scan's own 18K FPS × 10 (preprocessing only).
-2. LiDiff (BatchNorm, same size): ``--lidiff-steps`` guided steps of LiDiff's loop, s/step, and 50 × that.
-3. LiDiff's refinement network (21.7 M parameters): one forward over the 180K-point completion.
+1. LiDPM (InstanceNorm, 32.7 M parameters) through ``pipelines.complete.complete_batch`` (what ``complete``
+   runs): preprocessing (range filter, FPS 18K, ground disc, × 10; also the trivial alternative a user has, the
+   scan's own FPS × 10), then ``--steps`` guided DPM-Solver++ steps (γ = 6), each a batched cond + uncond forward
+   at 180K points; per scan = preprocessing + 20 × the mean step (the first includes model load and encoding).
+2. LiDiff (BatchNorm, same size): ``--lidiff-steps`` guided steps of LiDiff's loop; per scan 50 × the step.
+3. LiDiff's refinement network (21.7 M parameters): one forward over 180K points (-> 1.08M).
+
+Both wall-clock and process CPU seconds are printed: on a shared machine the CPU seconds (one thread) are the
+cost of the work, the wall-clock seconds include the time other processes held the cores.
 
     OMP_WAIT_POLICY=PASSIVE nice .venv/bin/python benchmarks/bench_upstream.py [--threads 1] [--device cpu]
 """
@@ -45,6 +49,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--device", default="cpu")
+    ap.add_argument("--steps", type=int, default=20, help="LiDPM steps to run (20 = a whole completion)")
     ap.add_argument("--lidiff-steps", type=int, default=2, help="LiDiff steps to time (0 skips LiDiff)")
     ap.add_argument("--skip-refine", action="store_true")
     args = ap.parse_args()
@@ -64,32 +69,44 @@ def main() -> None:
     print(f"device {args.device}, torch threads {torch.get_num_threads()}, scan {source} ({len(scan)} points)")
     with tempfile.TemporaryDirectory() as tmp:
         ckpt = _checkpoint(Path(tmp), "instance", "lidpm")
-        cfg = CompleteConfig(checkpoint=ckpt, device=args.device, n_cond=18_000, steps=20)
-        t = time.perf_counter()
+        cfg = CompleteConfig(checkpoint=ckpt, device=args.device, n_cond=18_000, steps=args.steps)
+        w, c = time.perf_counter(), time.process_time()
         cond, start = prepare_points(scan, cfg, 18_000, np.random.default_rng(0))
-        t_pre = time.perf_counter() - t
-        print(f"baseline (no model): range filter + FPS 18K + disc + x10 = {len(start)} points: {t_pre:.2f} s")
+        pre = (time.perf_counter() - w, time.process_time() - c)
+        print(f"preprocessing = the no-model baseline (range filter, exact FPS 18K, disc, x10 = {len(start)} points): "
+              f"{pre[0]:.1f} s wall, {pre[1]:.1f} CPU s", flush=True)
         item = ScanInput(("bench", 0), "bench", cond, start, scan_seed(0, "bench"))
-        stamps: list[float] = []
-        t = time.perf_counter()
-        out = complete_batch([item], cfg, on_step=lambda i, n: stamps.append(time.perf_counter()))
-        per_scan = time.perf_counter() - t + t_pre
-        steps = np.diff([t, *stamps])
-        print(f"LiDPM paper completion (20 DPM-Solver++ steps, γ = 6): {per_scan:.1f} s/scan "
-              f"(model load + encode + steps; median step {np.median(steps):.1f} s, first {steps[0]:.1f} s), "
-              f"{len(out[0].points)} points out, {per_scan / t_pre:.0f}x the baseline")
+        stamps: list[tuple[float, float]] = []
+
+        def tick(i: int, n: int) -> None:
+            stamps.append((time.perf_counter(), time.process_time()))
+            print(f"  step {i}/{n}: {stamps[-1][0] - (stamps[-2][0] if len(stamps) > 1 else w0):.1f} s wall, "
+                  f"{stamps[-1][1] - (stamps[-2][1] if len(stamps) > 1 else c0):.1f} CPU s", flush=True)
+
+        w0, c0 = time.perf_counter(), time.process_time()
+        complete_batch([item], cfg, on_step=tick)
+        wall = np.diff([w0, *[s[0] for s in stamps]])
+        cpu = np.diff([c0, *[s[1] for s in stamps]])
+        step_w, step_c = float(np.mean(wall)), float(np.mean(cpu))  # step 1 also holds model load and encoding
+        scan_w = pre[0] + 20 * step_w
+        scan_c = pre[1] + 20 * step_c
+        print(f"LiDPM paper, guided DPM-Solver++ step at 180K points (mean of {len(cpu)}, the first with model load "
+              f"and encoding): {step_w:.1f} s wall, {step_c:.1f} CPU s")
+        print(f"LiDPM paper per scan ({'measured' if args.steps == 20 else f'{args.steps} steps measured'}, "
+              f"20 steps): {scan_w:.0f} s wall, {scan_c:.0f} CPU s = {scan_c / pre[1]:.0f}x the no-model baseline")
         if args.lidiff_steps:
             ckpt_bn = _checkpoint(Path(tmp), "batch", "lidiff")
             cfg_bn = CompleteConfig(checkpoint=ckpt_bn, device=args.device, n_cond=18_000, steps=args.lidiff_steps,
                                     disc_points=0)
             c2, s2 = prepare_points(scan, cfg_bn, 18_000, np.random.default_rng(0))
-            stamps = []
-            t = time.perf_counter()
+            marks: list[float] = []
+            c1 = time.process_time()
             complete_batch([ScanInput(("bench", 1), "b1", c2, s2, 1)], cfg_bn,
-                           on_step=lambda i, n: stamps.append(time.perf_counter()))
-            st = np.diff([t, *stamps])
-            print(f"LiDiff paper: {args.lidiff_steps} guided steps, median {np.median(st):.1f} s/step -> "
-                  f"50 steps ≈ {50 * np.median(st):.0f} s/scan (extrapolated from the measured steps)")
+                           on_step=lambda i, n: marks.append(time.process_time()))
+            st = np.diff([c1, *marks])
+            step = float(np.mean(st))
+            print(f"LiDiff paper: guided step {step:.1f} CPU s (of {args.lidiff_steps} measured) -> 50 steps "
+                  f"{50 * step:.0f} CPU s per scan (+ preprocessing)")
     if not args.skip_refine:
         from lidpm_model.refine import RefineNet
 
@@ -97,10 +114,11 @@ def main() -> None:
         net = RefineNet("refine-paper").to(args.device).eval()
         pts = torch.from_numpy(np.ascontiguousarray(start))[None].to(args.device)
         with torch.no_grad():
-            t = time.perf_counter()
+            t, c = time.perf_counter(), time.process_time()
             up = net(pts)
-            dt = time.perf_counter() - t
-        print(f"LiDiff refinement (21.7 M parameters) of {pts.shape[1]} points -> {up.shape[1]}: {dt:.1f} s")
+            dt, dc = time.perf_counter() - t, time.process_time() - c
+        print(f"LiDiff refinement (21.7 M parameters) of {pts.shape[1]} points -> {up.shape[1]}: {dt:.1f} s wall, "
+              f"{dc:.1f} CPU s")
 
 
 if __name__ == "__main__":
