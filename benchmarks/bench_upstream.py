@@ -9,7 +9,9 @@ weights, so this is the cost of completing with the imported official files):
    scan's own FPS × 10), then ``--steps`` guided DPM-Solver++ steps (γ = 6), each a batched cond + uncond forward
    at 180K points; per scan = preprocessing + 20 × the mean step (the first includes model load and encoding).
 2. LiDiff (BatchNorm, same size): ``--lidiff-steps`` guided steps of LiDiff's loop; per scan 50 × the step.
-3. LiDiff's refinement network (21.7 M parameters): one forward over 180K points (-> 1.08M).
+3. LiDiff's refinement network (21.7 M parameters): one forward over 180K points (-> 1.08M): the start cloud
+   with 10 cm noise, as many distinct voxels as a completion has (the start cloud itself has only the 18K of
+   its FPS sample). ``--steps 0 --lidiff-steps 0`` runs this part alone.
 
 Both wall-clock and process CPU seconds are printed: on a shared machine the CPU seconds (one thread) are the
 cost of the work, the wall-clock seconds include the time other processes held the cores.
@@ -49,7 +51,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--device", default="cpu")
-    ap.add_argument("--steps", type=int, default=20, help="LiDPM steps to run (20 = a whole completion)")
+    ap.add_argument("--steps", type=int, default=20, help="LiDPM steps to run (20 = a whole completion; 0 skips)")
     ap.add_argument("--lidiff-steps", type=int, default=2, help="LiDiff steps to time (0 skips LiDiff)")
     ap.add_argument("--skip-refine", action="store_true")
     args = ap.parse_args()
@@ -69,13 +71,15 @@ def main() -> None:
     print(f"device {args.device}, torch threads {torch.get_num_threads()}, scan {source} ({len(scan)} points)")
     with tempfile.TemporaryDirectory() as tmp:
         ckpt = _checkpoint(Path(tmp), "instance", "lidpm")
-        cfg = CompleteConfig(checkpoint=ckpt, device=args.device, n_cond=18_000, steps=args.steps)
+        cfg = CompleteConfig(checkpoint=ckpt, device=args.device, n_cond=18_000, steps=max(1, args.steps))
         w, c = time.perf_counter(), time.process_time()
         cond, start = prepare_points(scan, cfg, 18_000, np.random.default_rng(0))
         pre = (time.perf_counter() - w, time.process_time() - c)
         print(f"preprocessing = the no-model baseline (range filter, exact FPS 18K, disc, x10 = {len(start)} points): "
               f"{pre[0]:.1f} s wall, {pre[1]:.1f} CPU s", flush=True)
         item = ScanInput(("bench", 0), "bench", cond, start, scan_seed(0, "bench"))
+        if not args.steps:
+            cfg = None
         stamps: list[tuple[float, float]] = []
 
         def tick(i: int, n: int) -> None:
@@ -84,16 +88,19 @@ def main() -> None:
                   f"{stamps[-1][1] - (stamps[-2][1] if len(stamps) > 1 else c0):.1f} CPU s", flush=True)
 
         w0, c0 = time.perf_counter(), time.process_time()
-        complete_batch([item], cfg, on_step=tick)
+        if cfg is not None:
+            complete_batch([item], cfg, on_step=tick)
         wall = np.diff([w0, *[s[0] for s in stamps]])
         cpu = np.diff([c0, *[s[1] for s in stamps]])
-        step_w, step_c = float(np.mean(wall)), float(np.mean(cpu))  # step 1 also holds model load and encoding
+        step_w, step_c = (float(np.mean(wall)), float(np.mean(cpu))) if stamps else (0.0, 0.0)  # step 1: + load
         scan_w = pre[0] + 20 * step_w
         scan_c = pre[1] + 20 * step_c
-        print(f"LiDPM paper, guided DPM-Solver++ step at 180K points (mean of {len(cpu)}, the first with model load "
-              f"and encoding): {step_w:.1f} s wall, {step_c:.1f} CPU s")
-        print(f"LiDPM paper per scan ({'measured' if args.steps == 20 else f'{args.steps} steps measured'}, "
-              f"20 steps): {scan_w:.0f} s wall, {scan_c:.0f} CPU s = {scan_c / pre[1]:.0f}x the no-model baseline")
+        if stamps:
+            print(f"LiDPM paper, guided DPM-Solver++ step at 180K points (mean of {len(cpu)}, the first with model "
+                  f"load and encoding): {step_w:.1f} s wall, {step_c:.1f} CPU s")
+            print(f"LiDPM paper per scan ({'measured' if args.steps == 20 else f'{args.steps} steps measured'}, "
+                  f"20 steps): {scan_w:.0f} s wall, {scan_c:.0f} CPU s = {scan_c / pre[1]:.0f}x the no-model "
+                  f"baseline")
         if args.lidiff_steps:
             ckpt_bn = _checkpoint(Path(tmp), "batch", "lidiff")
             cfg_bn = CompleteConfig(checkpoint=ckpt_bn, device=args.device, n_cond=18_000, steps=args.lidiff_steps,
@@ -112,7 +119,8 @@ def main() -> None:
 
         torch.manual_seed(0)
         net = RefineNet("refine-paper").to(args.device).eval()
-        pts = torch.from_numpy(np.ascontiguousarray(start))[None].to(args.device)
+        noisy = start + 0.1 * np.random.default_rng(1).standard_normal(start.shape).astype(np.float32)
+        pts = torch.from_numpy(noisy)[None].to(args.device)
         with torch.no_grad():
             t, c = time.perf_counter(), time.process_time()
             up = net(pts)
