@@ -14,7 +14,8 @@ def test_demo_end_to_end(tmp_path):
     from pipelines.cli import app
 
     out = tmp_path / "demo"
-    res = CliRunner().invoke(app, ["demo", "--out", str(out), "--scans", "4", "--complete", "1"])
+    res = CliRunner().invoke(app, ["demo", "--out", str(out), "--scans", "4", "--complete", "1"],
+                             env={"COLUMNS": "240"})  # the four-method comparison table on one line per row
     assert res.exit_code == 0, res.output
     for rel in ("synth/sequences/00/velodyne/000003.bin", "store.zarr/zarr.json", "report/report.md",
                 "report/metrics.json", "report/summary.png", "demo.rrd", "demo.json",
