@@ -183,13 +183,13 @@ def test_kill_build_with_process_workers(world, tmp_path, kill_at):
 def sampled(world, tmp_path_factory):
     """The reference store with a completion run 'ref' of scans 0-2 (synchronous; DDPM from t0 = 3: the
     cheapest sampler, and no diffusers import in every process)."""
-    from pipelines.complete import CompleteConfig, default_checkpoint, run_completion
+    from pipelines.complete import CompleteConfig, default_checkpoint, resolve_refine, run_completion
 
     _, _, ref = world
     store = tmp_path_factory.mktemp("complete") / "c.zarr"
     shutil.copytree(ref, store)
-    run_completion(store, CompleteConfig(checkpoint=default_checkpoint(), sampler="ddpm", t0=3), run_name="ref",
-                   scans={0, 1, 2}, scheduler="synchronous")
+    cfg = CompleteConfig(checkpoint=default_checkpoint(), sampler="ddpm", t0=3, refine=resolve_refine(None, None))
+    run_completion(store, cfg, run_name="ref", scans={0, 1, 2}, scheduler="synchronous")  # the command's defaults
     return store
 
 
