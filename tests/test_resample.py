@@ -549,13 +549,28 @@ def test_cli_store_stages(tmp_path, small_store):
     assert gt.exit_code == 0, gt.output
     g_pts, g_lab = kitti.open_sequence(tmp_path / "gt", "00").read(0)
     assert len(g_pts) > 100 and set(np.unique(g_lab)) <= {10, 40, 50}  # static classes of the map only
-    run = _run(small_store, "--stage", "run:toy", "--sensor", "32beam", "--out", tmp_path / "run")
+    run = _run(small_store, "--stage", "run:toy", "--source", "completion", "--sensor", "32beam",
+               "--out", tmp_path / "run")
     assert run.exit_code == 0, run.output
     r_seq = kitti.open_sequence(tmp_path / "run", "00")
     assert len(r_seq) == 1 and not r_seq.has_labels
     np.testing.assert_allclose(r_seq.poses[0], store.pose("00", 1), atol=1e-9)
     np.testing.assert_array_equal(r_seq.read_scan(0)[:, :3], zbuffer(store.read_run("toy", "00", 1),
                                                                      SENSORS["hdl32e"]).xyz)
+    # by default a run is resimulated from its fused scene (fused now: this run predates fusion), labelled
+    from pipelines.resampling import fused_scene
+
+    fused = _run(small_store, "--stage", "run:toy", "--sensor", "32beam", "--out", tmp_path / "fused")
+    assert fused.exit_code == 0, fused.output
+    f_seq = kitti.open_sequence(tmp_path / "fused", "00")
+    assert len(f_seq) == 1 and f_seq.has_labels
+    xyz, inten, lab, secondary = fused_scene(store, "toy", "00", 1)
+    expect = zbuffer(xyz, SENSORS["hdl32e"], intensity=inten, labels=lab, secondary=secondary)
+    got, got_lab = f_seq.read(0)
+    np.testing.assert_array_equal(got, expect.as_kitti())
+    np.testing.assert_array_equal(got_lab, expect.label)
+    bad_src = _run(small_store, "--stage", "raw", "--source", "fused", "--sensor", "32beam", "--out", tmp_path / "z")
+    assert bad_src.exit_code == 2 and "run stages only" in bad_src.output
     bad = _run(small_store, "--stage", "run:nope", "--sensor", "32beam", "--out", tmp_path / "x")
     assert bad.exit_code == 2 and "nope" in bad.output
     assert _run(small_store, "--stage", "maps", "--sensor", "32beam", "--out", tmp_path / "x").exit_code == 2
@@ -590,7 +605,7 @@ def test_cli_store_stage_into_the_store(tmp_path, small_store):
         np.testing.assert_array_equal(got["ring"], SENSORS["hdl32e"].ring_of_row(SENSORS["hdl32e"].nearest_row(elev)))
     again = _run(store_path, "--stage", "raw", "--sensor", "32beam")
     assert again.exit_code == 2 and "--overwrite" in again.output
-    named = _run(store_path, "--stage", "run:toy", "--sensor", "16beam", "--name", "toy16")
+    named = _run(store_path, "--stage", "run:toy", "--source", "completion", "--sensor", "16beam", "--name", "toy16")
     assert named.exit_code == 0, named.output
     toy = open_store(store_path).read_resampled("toy16", "00", 1)
     assert "labels" not in toy and toy["points"].shape[1] == 4 and toy["ring"].max() < 16
