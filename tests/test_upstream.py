@@ -208,7 +208,7 @@ def test_complete_runs_on_upstream_checkpoints(upstream, tmp_path, name):
     from lidpm_data.pointio import read_cloud
     from lidpm_model.toy import toy_scene
 
-    scan, _ = toy_scene(3000, seed=0)
+    scan, _ = toy_scene(20000, seed=0)  # 2,000 scan points: above complete's 1,000-point minimum
     np.save(tmp_path / "scan.npy", scan * 12.0)  # 10-25 m from the sensor
     out = tmp_path / "out"
     refine = ["--refine", upstream / "refine_cr025.ckpt"] if name == "lidiff" else []
