@@ -226,9 +226,10 @@ def store_cases(st: Any, run: str, keys: Sequence[tuple[str, int]], baselines: S
 
             preds["fused"] = M.crop_prediction(fused_scene(st, run, seq, i)[0], max_range)
         if "scan" in baselines:
+            from lidpm_data.geometry import range_mask
+
             xyz = np.asarray(raw)[:, :3]
-            d = np.linalg.norm(xyz, axis=1)
-            preds["scan"] = M.crop_prediction(xyz[(d > min_range) & (d < max_range)], max_range)
+            preds["scan"] = M.crop_prediction(xyz[range_mask(xyz, min_range, max_range)], max_range)
         if "input" in baselines:
             scan = np.asarray(st.read_samples(seq, i)["scan"])[:, :3]
             if n_cond is not None and n_cond != len(scan):
