@@ -73,7 +73,7 @@ def _elevation_deg(xyz: np.ndarray) -> np.ndarray:
     return np.degrees(np.arctan2(p[:, 2], np.hypot(p[:, 0], p[:, 1])))
 
 
-def _azimuth_columns(xyz: np.ndarray, rows: np.ndarray, n_rows: int) -> int:
+def _azimuth_columns(xyz: np.ndarray, rows: np.ndarray) -> int:
     """Columns per revolution: 360 deg over the median azimuth step between neighbouring points of a ring."""
     p = np.asarray(xyz, np.float64)
     az = np.arctan2(p[:, 1], p[:, 0])
@@ -118,7 +118,7 @@ def source_beams(xyz: np.ndarray, ring: np.ndarray | None = None, sensor: Sensor
         raise DataError(None, "the scan shows fewer than two rings: cannot build its range image")
     rows = Sensor(name="scan", elevation_deg=tuple(float(v) for v in elev)).nearest_row(np.deg2rad(e))
     ok = rows >= 0
-    n_az = _azimuth_columns(p[ok], rows[ok], len(elev))
+    n_az = _azimuth_columns(p[ok], rows[ok])
     return Sensor(name="scan", elevation_deg=tuple(float(v) for v in elev), n_azimuth=n_az, min_range=0.0,
                   max_range=1e4, description="beam pattern estimated from the scan's own points")
 
@@ -171,9 +171,10 @@ def free_space_mask(points: np.ndarray, image: np.ndarray, beams: Sensor, cfg: F
     def ref(row: np.ndarray) -> np.ndarray:  # nearest return over the column and its two neighbours
         return np.minimum(np.minimum(image[row, (col - 1) % w], image[row, col]), image[row, (col + 1) % w])
 
-    free_a = np.where(use_a, ref(ra) > reach, True)
-    free_b = np.where(use_b, ref(rb) > reach, True)
-    seen = np.where(use_a, np.isfinite(ref(ra)), True) & np.where(use_b, np.isfinite(ref(rb)), True)
+    ref_a, ref_b = ref(ra), ref(rb)
+    free_a = np.where(use_a, ref_a > reach, True)
+    free_b = np.where(use_b, ref_b > reach, True)
+    seen = np.where(use_a, np.isfinite(ref_a), True) & np.where(use_b, np.isfinite(ref_b), True)
     return inside & (use_a | use_b) & free_a & free_b & seen
 
 
