@@ -254,6 +254,21 @@ def open_sequence(root: str | Path, sequence: str | int | None = None, require_p
 
 
 # ----------------------------------------------------------------------------- writers
+# The temporary names the atomic writers here and in pointio use: ``.NAME.tmpPID`` and ``.tmpPID.NAME``.
+_TEMPORARY_RE = re.compile(r"^\.(?:.+\.tmp\d+|tmp\d+\..+)$")
+
+
+def remove_temporaries(folder: str | Path) -> int:
+    """Delete the temporary files a killed writer left under ``folder`` (``.NAME.tmpPID``, ``.tmpPID.NAME``);
+    return how many. Call it only while holding the folder's writer lock, so no live writer owns them."""
+    count = 0
+    for path in Path(folder).rglob(".*"):
+        if _TEMPORARY_RE.match(path.name) and path.is_file():
+            path.unlink(missing_ok=True)
+            count += 1
+    return count
+
+
 def _atomic_write_bytes(path: Path, data: bytes) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")

@@ -411,6 +411,7 @@ def resample_to_kitti(
                 if old != tmp_root or _read_json(old / "job.json") != job:
                     shutil.rmtree(old, ignore_errors=True)
             tmp_root.mkdir(exist_ok=True)
+            kitti.remove_temporaries(tmp_root)  # half-written files of a killed run: never promoted
             if not (tmp_root / "job.json").is_file():
                 _write_text(tmp_root / "job.json", json.dumps(job))
 

@@ -423,6 +423,36 @@ def test_cli_folder_of_clouds_keeps_numeric_ids(tmp_path):
     np.testing.assert_array_equal(a, kitti.open_sequence(tmp_path / "out2", "00").read_scan(0))
 
 
+def test_cli_resume_never_promotes_a_killed_writers_temporary_file(tmp_path, monkeypatch):
+    """A run killed inside a write leaves ``.NNNNNN.label.tmpPID`` in ``.resample-tmp``; the resuming run
+    deletes it, so the finished sequence holds exactly the reference run's files."""
+    xyz, lab = _scene_cloud(20_000)
+    scans = [np.c_[xyz, np.full(len(xyz), 0.5, np.float32)] for _ in range(3)]
+    kitti.write_sequence(tmp_path / "ds", "00", scans, [lab] * 3, lidar_pose=np.stack([np.eye(4)] * 3))
+    assert _run(tmp_path / "ds", "--sensor", "16beam", "--out", tmp_path / "ref").exit_code == 0
+    real = kitti.write_label
+    calls = []
+
+    def killed_in_the_third_label(path, labels):
+        calls.append(path)
+        if len(calls) == 3:  # the writer's temporary file is on disk, the rename never happens
+            path.with_name(f".{path.name}.tmp999999").write_bytes(b"half")
+            raise KeyboardInterrupt
+        real(path, labels)
+
+    monkeypatch.setattr(kitti, "write_label", killed_in_the_third_label)
+    assert _run(tmp_path / "ds", "--sensor", "16beam", "--out", tmp_path / "out").exit_code != 0  # "Aborted!"
+    assert list((tmp_path / "out/.resample-tmp/00/labels").glob(".*.tmp999999"))
+    monkeypatch.setattr(kitti, "write_label", real)
+    res = _run(tmp_path / "ds", "--sensor", "16beam", "--out", tmp_path / "out")
+    assert res.exit_code == 0, res.output
+
+    def files(root):
+        return sorted(str(p.relative_to(root)) for p in root.rglob("*") if p.is_file())
+
+    assert files(tmp_path / "out") == files(tmp_path / "ref")
+
+
 def test_cli_kitti_tree_with_poses_and_mount_offset(tmp_path):
     xyz, lab = _scene_cloud(20_000)
     scans = [np.c_[xyz, np.full(len(xyz), 0.5, np.float32)] for _ in range(2)]
