@@ -192,16 +192,15 @@ def test_missing_folder_prints_expected_tree(tmp_path):
     assert "expected a SemanticKITTI tree" in str(info.value) and "velodyne/NNNNNN.bin" in str(info.value)
 
 
-def test_version_and_help_are_fast():
+def test_version_and_help_import_nothing_heavy():
+    """``--help`` and ``--version`` stay instant: the CLI module imports no heavy package (the time itself is
+    a benchmark's business, not a test's)."""
     import subprocess
     import sys
-    import time
 
-    t = time.perf_counter()
     out = subprocess.run([sys.executable, "-m", "pipelines", "--version"], capture_output=True, text=True, check=True)
     assert out.stdout.startswith("lidpm-data ")
     subprocess.run([sys.executable, "-m", "pipelines", "--help"], capture_output=True, check=True)
-    assert time.perf_counter() - t < 5.0  # two interpreter starts; heavy imports would take far longer
     heavy = subprocess.run(
         [sys.executable, "-c", "import sys, pipelines.cli; print(sorted(m for m in ('torch','open3d','dask','zarr',"
          "'rerun','diffusers','matplotlib') if m in sys.modules))"], capture_output=True, text=True, check=True)
