@@ -122,6 +122,7 @@ class BuildConfig(BaseModel):
             raise DataError(path, f"not valid YAML: {str(exc).splitlines()[0]}") from None
         if not isinstance(data, dict):
             raise DataError(path, "expected a mapping of build settings")
+        data = {k: v for k, v in data.items() if k != "storage"}  # storage options: lidpm_data.storage
         return cls.from_dict(data, path)
 
     @classmethod

@@ -9,6 +9,13 @@ from __future__ import annotations
 from pathlib import Path
 
 
+def _as_path(path) -> Path | str:
+    """A local path as :class:`Path`; a URL (``s3://...``, a remote path object) as its display string."""
+    text = str(path)
+    return text if "://" in text and not text.startswith("file://") else Path(path if isinstance(path, Path)
+                                                                               else text)
+
+
 class LidpmError(Exception):
     """Base class of the errors lidpm reports to users (the CLI prints them and exits 2)."""
 
@@ -17,7 +24,7 @@ class DataError(LidpmError, ValueError):
     """Input that lidpm cannot use: names ``path`` and ``problem``."""
 
     def __init__(self, path: str | Path | None, problem: str):
-        self.path = None if path is None else Path(path)
+        self.path = None if path is None else _as_path(path)
         self.problem = problem
         super().__init__(f"{self.path}: {problem}" if self.path is not None else problem)
 

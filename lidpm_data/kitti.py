@@ -16,6 +16,7 @@ Non-finite coordinates are refused (a :class:`DataError` naming the file and the
 from __future__ import annotations
 
 import os
+import posixpath
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -23,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import DataError
+from .storage import RemotePath, as_path, file_size
 
 EXPECTED_TREE = """expected a SemanticKITTI tree:
   ROOT/sequences/SS/velodyne/NNNNNN.bin   (or ROOT/dataset/sequences/..., or the folder SS itself)
@@ -44,14 +46,12 @@ def normalize_sequence_id(seq: str | int) -> str:
 # ----------------------------------------------------------------------------- readers
 def read_bin(path: str | Path, columns: int = 4) -> np.ndarray:
     """A KITTI ``.bin`` as float32 (N, columns). Refuses sizes that are no multiple of the row and NaN/Inf."""
-    path = Path(path)
-    if not path.is_file():
-        raise DataError(path, "file does not exist")
-    size = path.stat().st_size
+    path = as_path(path)
+    data = _read_file(path)
     row = 4 * columns
-    if size % row:
-        raise DataError(path, f"size {size} bytes is not a multiple of {row} (float32 x {columns} per point)")
-    pts = np.fromfile(path, dtype=np.float32).reshape(-1, columns)
+    if len(data) % row:
+        raise DataError(path, f"size {len(data)} bytes is not a multiple of {row} (float32 x {columns} per point)")
+    pts = np.frombuffer(data, dtype=np.float32).reshape(-1, columns).copy()
     bad = ~np.isfinite(pts[:, :3]).all(axis=1)
     if bad.any():
         raise DataError(path, f"{int(bad.sum())} of {len(pts)} points have NaN/Inf coordinates")
@@ -60,21 +60,29 @@ def read_bin(path: str | Path, columns: int = 4) -> np.ndarray:
 
 def read_label(path: str | Path, n_points: int | None = None) -> np.ndarray:
     """A ``.label`` file as uint32 (N,); checks the count against the scan when ``n_points`` is given."""
-    path = Path(path)
-    if not path.is_file():
-        raise DataError(path, "file does not exist")
-    size = path.stat().st_size
-    if size % 4:
-        raise DataError(path, f"size {size} bytes is not a multiple of 4 (uint32 per point)")
-    lab = np.fromfile(path, dtype=np.uint32)
+    path = as_path(path)
+    data = _read_file(path)
+    if len(data) % 4:
+        raise DataError(path, f"size {len(data)} bytes is not a multiple of 4 (uint32 per point)")
+    lab = np.frombuffer(data, dtype=np.uint32).copy()
     if n_points is not None and len(lab) != n_points:
         raise DataError(path, f"{len(lab)} labels for {n_points} points")
     return lab
 
 
+def _read_file(path: Path | RemotePath) -> bytes:
+    """A file's bytes (local or remote); a :class:`DataError` when it is missing."""
+    if isinstance(path, RemotePath):
+        return path.read_bytes()
+    try:
+        return path.read_bytes()
+    except (FileNotFoundError, IsADirectoryError, NotADirectoryError):
+        raise DataError(path, "file does not exist") from None
+
+
 def read_calib(path: str | Path) -> dict[str, np.ndarray]:
     """``calib.txt`` as {key: 4x4 matrix}; 12 floats per line (3x4, row-major)."""
-    path = Path(path)
+    path = as_path(path)
     out: dict[str, np.ndarray] = {}
     for i, line in enumerate(path.read_text().splitlines(), 1):
         if not line.strip():
@@ -96,7 +104,7 @@ def read_calib(path: str | Path) -> dict[str, np.ndarray]:
 
 def read_poses(path: str | Path) -> np.ndarray:
     """``poses.txt`` as (S, 4, 4) float64, in the file's (camera) frame."""
-    path = Path(path)
+    path = as_path(path)
     rows = []
     for i, line in enumerate(path.read_text().splitlines(), 1):
         if not line.strip():
@@ -136,8 +144,9 @@ def _pad(m34: np.ndarray) -> np.ndarray:
 
 # ----------------------------------------------------------------------------- layout
 def find_sequences_dir(root: str | Path) -> tuple[Path, str | None]:
-    """Resolve a dataset root. Returns (folder holding the sequence folders, single sequence id or None)."""
-    root = Path(root)
+    """Resolve a dataset root (a local path or an fsspec URL). Returns (folder holding the sequence folders,
+    single sequence id or None)."""
+    root = as_path(root)
     if not root.exists():
         raise DataError(root, f"folder does not exist\n{EXPECTED_TREE}")
     if not root.is_dir():
@@ -175,7 +184,7 @@ def list_sequences(root: str | Path) -> list[str]:
 class Sequence:
     """One sequence folder: scan files in natural order, optional labels, lidar-frame poses."""
 
-    path: Path
+    path: Path | RemotePath
     sequence: str
     scan_ids: list[str] = field(default_factory=list)
     calib: dict[str, np.ndarray] | None = None
@@ -195,11 +204,20 @@ class Sequence:
             return None
         return lidar_poses(self.camera_poses, self.tr)
 
-    def scan_path(self, i: int) -> Path:
+    def scan_path(self, i: int) -> Path | RemotePath:
         return self.path / "velodyne" / f"{self.scan_ids[i]}.bin"
 
-    def label_path(self, i: int) -> Path:
+    def label_path(self, i: int) -> Path | RemotePath:
         return self.path / "labels" / f"{self.scan_ids[i]}.label"
+
+    def scan_sizes(self) -> list[int]:
+        """Byte size of every scan file (one listing for a remote dataset)."""
+        vel = self.path / "velodyne"
+        if isinstance(vel, RemotePath):
+            sizes = {posixpath.basename(str(e["name"])): int(e.get("size") or 0)
+                     for e in vel.fs.ls(vel._path, detail=True)}
+            return [sizes.get(f"{sid}.bin", 0) for sid in self.scan_ids]
+        return [file_size(self.scan_path(i)) if self.scan_path(i).is_file() else 0 for i in range(len(self))]
 
     @property
     def has_labels(self) -> bool:
@@ -236,7 +254,7 @@ def open_sequence(root: str | Path, sequence: str | int | None = None, require_p
     vel = path / "velodyne"
     if not vel.is_dir():
         raise DataError(vel, f"missing velodyne/ folder\n{EXPECTED_TREE}")
-    names = [n for n in os.listdir(vel) if _SCAN_RE.match(n)]
+    names = [p.name for p in vel.iterdir() if _SCAN_RE.match(p.name)]
     ids = [n[:-4] for n in sorted(names, key=lambda n: int(_SCAN_RE.match(n).group(1)))]
     calib = read_calib(path / "calib.txt") if (path / "calib.txt").is_file() else None
     poses = None

@@ -1,51 +1,55 @@
-"""The build store: a versioned zarr v3 directory holding maps, per-scan crops and samples, and completion
-runs. Open it with :func:`open_store`; ``lidpm-data build`` writes it.
+"""The build store: a versioned zarr v3 store holding maps, per-scan raw scans, crops and samples, and
+completion runs, in a local folder or on object storage (any fsspec URL: ``s3://bucket/kitti.zarr``). Open it
+with :func:`open_store`; ``lidpm-data build`` writes it.
 
-Layout (format ``lidpm-store`` version 1)::
+Layout (format ``lidpm-store`` version 2)::
 
     STORE/                               root attrs: format_name, format_version, created_by, config (the
-    |                                    resolved BuildConfig), source_root, sequences
+    |                                    resolved BuildConfig), source_root, sequences; zarr's consolidated
+    |                                    metadata of every group and array (refreshed after each build)
     +-- sequences/SS/                    attrs: sequence, n_scans, scan_ids, source, pose_source
     |   +-- poses        (S, 4, 4) f64   lidar-frame poses, world = lidar frame of the first pose
     |   +-- calib_tr     (4, 4) f64      velodyne -> camera Tr (identity when the source had no calib.txt)
-    |   +-- map/                         attrs: stage record (below), cell, n_points, n_scans_used
-    |   |   +-- points   (M, 3) f32      world xyz, one original point per 0.1 m voxel, sorted by x/y column
-    |   |   +-- labels   (M,) u16        raw semantic id of each map point
-    |   |   +-- cell_keys    (C,) i64    packed (cx, cy) of each non-empty column (spatial index)
-    |   |   +-- cell_offsets (C+1,) i64  map rows of column k: cell_offsets[k]:cell_offsets[k+1]
-    |   +-- scans/NNNNNN/                attrs: index, scan_id, and ``bad`` {stage, path, problem} if bad
-    |       +-- raw/     points (N, 4) f32 (x, y, z, remission), labels (N,) u32 (absent without labels)
-    |       +-- crop/    input_index (n,) u32 -> rows of raw; gt_index (m,) u32 -> rows of map
-    |       +-- sample/  scan (18000, 3) f32, gt (180000, 3) f32, disc (1000, 3) f32 (lidar frame)
-    +-- runs/NAME/                       attrs: config (the run's settings)
-    |   +-- SS/NNNNNN    (K, 3) f32      one completed cloud per scan; attrs: done, plus the run's own
-    +-- resampled/NAME/                  attrs: config (sensor spec, resample settings, source stage)
-        +-- SS/NNNNNN/   points (N, 4) f32 x, y, z, intensity in the new sensor frame, ring (N,) u8,
-                         labels (N,) u32 (when the source has labels); attrs: done, origin
+    |   +-- raw/points   (S, R, 4) f32   scan i in row i: x, y, z, remission; R = the most points of any scan
+    |   +-- raw/labels   (S, R) u32      (absent without labels); rows past the scan's count are 0
+    |   +-- crop/index   (S, C) u32      row i: the input crop (rows of raw), then the ground truth (rows of
+    |   |                                the map); C = R + map points; sharded: one object per scan
+    |   +-- sample/points (S, n_scan + n_gt + n_disc, 3) f32   row i: FPS scan, ground truth, disc (lidar frame)
+    |   +-- map/                         points (M, 3) f32 world, labels (M,) u16, cell_keys (C,) i64,
+    |   |                                cell_offsets (C+1,) i64 (x/y column index: rows of column k are
+    |   |                                cell_offsets[k]:cell_offsets[k+1])
+    |   +-- records/{raw,crop,sample,map,bad}.json    stage records of every scan (written by the driver)
+    +-- runs/NAME/SS/NNNNNN    (K, 3) f32      completion runs (attrs: done, the run's own; run config in
+    |                                          the run group's attrs)
+    +-- resampled/NAME/SS/NNNNNN/  points (N, 4) f32, ring (N,) u8, labels (N,) u32; attrs: done, origin
 
-Every stage group (``map``, ``raw``, ``crop``, ``sample``) carries a *stage record* in its attributes:
-``{"done": true, "params": <digest of the stage's config fields>, "inputs": {<upstream stage>: <digest>},
-"digest": <digest of this stage's arrays>, "counts": {...}}``. A stage counts as done only when the record
-is present, its params match the store's config and its inputs match the current upstream digests, so a
-recomputed map makes every crop built from the old map stale, and so on.
+Objects per scan: one each in raw/points, raw/labels, crop/index and sample/points (4), whatever the number
+of scans; the records of a sequence are one object per stage. Every row is one chunk (crop/index: one
+shard), so concurrent workers never write the same object, and the row counts live in the records
+(``counts``): ``raw/points[i, :n]`` with ``n = records/raw.json["scans"]["%06d" % i]["counts"]["points"]``.
+Plain ``zarr.open_group(STORE)`` and ``dask.array.from_zarr(STORE, component="sequences/00/sample/points")``
+read it.
 
-Why one group per scan rather than flat arrays + offsets: a build is many independent tasks (one per scan)
-running in threads, processes or on a cluster, and must survive ``kill -9``. With per-scan groups every task
-writes only its own arrays: no coordination, no preallocation, no shared chunk ever written by two tasks.
-The stage record is written last; zarr's local store replaces ``zarr.json`` atomically (temporary file +
-rename), so a scan is either visibly done or not at all, and a rerun simply overwrites whatever a killed
-task left behind. Flat + offsets would need the scan sizes up front or a final single-writer concatenation
-(and would lose resumability inside that step). The price, many small files, is modest (18 per scan).
+A stage record is ``{"done": true, "params": <digest of the stage's config fields>, "inputs": {<upstream
+stage>: <digest>}, "digest": <digest of this stage's arrays>, "counts": {...}}``. A stage counts as done only
+when its record is present, its params match the store's config and its inputs match the current upstream
+digests, so a recomputed map makes every crop built from the old map stale, and so on. Tasks (on any
+worker) write only their own rows and return the record; the process driving the build (the only writer
+of ``records/``) stores it once the rows are written, so a scan is never visible as done while half
+written. The driver writes the records of a sequence's stage every couple of seconds and at the end of a
+stage (``LIDPM_RECORD_FLUSH_SECONDS``); after a kill, scans whose records were not yet written are
+simply computed again. Each records file is replaced in one atomic write (a rename, or one PUT).
 
-Crops are stored as row indices (u32, bit-shuffled) into the raw scan and into the map: the same points at
-a twelfth of the size of coordinates; :meth:`Store.read_input` / :meth:`Store.read_gt` return coordinates.
+Version-1 stores (one group per scan and stage, ~18 files per scan) are not read: :class:`Store` names the
+command that converts them in place, ``lidpm-data migrate STORE`` (:func:`migrate_v1`).
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
-import shutil
+import os
+import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -53,11 +57,27 @@ from typing import Any
 import numpy as np
 
 from .errors import DataError
+from .storage import Location
 
 FORMAT_NAME = "lidpm-store"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
 SCAN_STAGES = ("raw", "crop", "sample")
 MAP_CHUNK = 1 << 18
+#: Inner chunk (rows) of the sharded crop index: a read fetches only the inner chunks it needs.
+CROP_INNER = 1 << 16
+#: The stage arrays of a scan stage: {stage: {array: (parts packed into the row, dtype, kind, columns)}}.
+STAGE_LAYOUT: dict[str, dict[str, tuple[tuple[str, ...], str, str, int]]] = {
+    "raw": {"points": (("points",), "float32", "float", 4), "labels": (("labels",), "uint32", "int", 0)},
+    "crop": {"index": (("input_index", "gt_index"), "uint32", "int", 0)},
+    "sample": {"points": (("scan", "gt", "disc"), "float32", "float", 3)},
+}
+
+
+def _flush_seconds() -> float:
+    try:
+        return float(os.environ.get("LIDPM_RECORD_FLUSH_SECONDS", "2"))
+    except ValueError:
+        return 2.0
 
 
 def digest_arrays(*arrays: np.ndarray | None) -> str:
@@ -109,14 +129,6 @@ def _direct_layout(meta: dict, chunk_shape: list[int]) -> bool:
             and len(codecs) == 2 and codecs[0] == _LITTLE_ENDIAN and codecs[1].get("name") == "blosc")
 
 
-def _remove_group(d: Path) -> None:
-    """Delete a group folder, its ``zarr.json`` (record) first: a kill midway leaves it absent, never a record
-    over partial arrays."""
-    (d / "zarr.json").unlink(missing_ok=True)
-    if d.exists():
-        shutil.rmtree(d)
-
-
 def _array_metadata(kind: str, dtype: np.dtype, shape: tuple, chunks: tuple) -> dict:
     """The ``zarr.json`` zarr itself writes for an array of this kind and dtype (asked once per process from a
     throw-away array), with ``shape`` and ``chunks`` filled in."""
@@ -137,54 +149,81 @@ def _array_metadata(kind: str, dtype: np.dtype, shape: tuple, chunks: tuple) -> 
     return meta
 
 
-def _write_bytes(path: Path, data: bytes) -> None:
-    """Write a file atomically (temporary file + rename), like zarr's local store."""
-    tmp = path.with_name(f".{path.name}.partial")
-    tmp.write_bytes(data)
-    tmp.replace(path)
-
-
 def scan_name(i: int) -> str:
     return f"{int(i):06d}"
 
 
+def _chunk_key(i: int, ndim: int) -> str:
+    return "c/" + "/".join([str(int(i))] + ["0"] * (ndim - 1))
+
+
 class Store:
-    """A build store opened read-only (``mode="r"``) or for writing (``mode="a"``)."""
+    """A build store opened read-only (``mode="r"``) or for writing (``mode="a"``); ``path`` is a local path,
+    a ``file://`` URL or any fsspec URL (``storage_options`` for its filesystem)."""
 
-    def __init__(self, path: str | Path, mode: str = "r"):
-        import zarr
-
-        self.path = Path(path)
+    def __init__(self, path: str | Path | Location, mode: str = "r", storage_options: dict | None = None,
+                 _migrating: bool = False):
+        self.loc = Location(path, storage_options)
         self.mode = mode
-        meta = self.path / "zarr.json"
-        if not self.path.is_dir():
-            raise DataError(self.path, "store does not exist")
-        if not meta.is_file():
+        #: a local :class:`Path`, or the URL (credentials removed) of a remote store
+        self.path: Path | str = self.loc.local if self.loc.is_local else str(self.loc)
+        root = self.loc.read_json("zarr.json")
+        if not root:
+            absent = not self.loc.local.is_dir() if self.loc.is_local else self.loc.is_empty_or_absent()
+            if absent:
+                raise DataError(self.path, "store does not exist")
             raise DataError(self.path, "not a zarr v3 store (no zarr.json)")
-        attrs = self._json(meta).get("attributes", {})
+        attrs = root.get("attributes", {})
         if attrs.get("format_name") != FORMAT_NAME:
             raise DataError(self.path, f"not a {FORMAT_NAME} (format_name={attrs.get('format_name')!r})")
-        if attrs.get("format_version") != FORMAT_VERSION:
-            raise DataError(self.path, f"store format version {attrs.get('format_version')} is not "
-                                       f"{FORMAT_VERSION}; rebuild it with this lidpm")
+        version = attrs.get("format_version")
+        if version == 1 and not _migrating:
+            raise DataError(self.path, "store format version 1 (one folder per scan, ~18 files each); convert it "
+                                       f"in place with: lidpm-data migrate {self.path}")
+        if version != FORMAT_VERSION and not (_migrating and version == 1):
+            raise DataError(self.path, f"store format version {version} is not {FORMAT_VERSION}; rebuild it "
+                                       "with this lidpm")
         self._attrs = attrs
-        self._zstore = zarr.storage.LocalStore(self.path, read_only=(mode == "r"))
-        self._root = zarr.open_group(self._zstore, mode="r" if mode == "r" else "r+")
+        self._consolidated = (root.get("consolidated_metadata") or {}).get("metadata") or {} if mode == "r" else {}
+        self._zstore = None
+        self._root_group = None
+        self._arrays: dict[str, Any] = {}
+        self._direct: dict[str, dict] = {}
         self._poses: dict[str, np.ndarray] = {}
-        self._map_records: dict[str, dict | None] = {}
+        self._seq_attrs: dict[str, dict] = {}
+        self._records: dict[tuple[str, str], dict[str, dict]] = {}
+        self._dirty: set[tuple[str, str]] = set()
+        self._flushed_at = time.monotonic()
 
     # ------------------------------------------------------------------ small helpers
-    @staticmethod
-    def _json(path: Path) -> dict:
-        try:
-            return json.loads(path.read_text())
-        except FileNotFoundError:
-            return {}
-        except (OSError, ValueError) as exc:
-            raise DataError(path, f"unreadable metadata: {exc}") from None
+    def _zstore_rw(self):
+        """zarr's store over the location (created on first use)."""
+        if self._zstore is None:
+            self._zstore = self.loc.zarr_store(read_only=(self.mode == "r"))
+        return self._zstore
+
+    @property
+    def _root(self):
+        """The zarr root group (opened on first use, without consolidated metadata: always current)."""
+        if self._root_group is None:
+            import zarr
+
+            self._root_group = zarr.open_group(self._zstore_rw(), mode="r" if self.mode == "r" else "r+",
+                                               use_consolidated=False)
+        return self._root_group
+
+    def _array(self, rel: str):
+        """A zarr array of the store (its metadata read once per Store object)."""
+        if rel not in self._arrays:
+            import zarr
+
+            self._arrays[rel] = zarr.open_array(self._zstore_rw(), path=rel, mode="r" if self.mode == "r" else "r+")
+        return self._arrays[rel]
 
     def _group_attrs(self, rel: str) -> dict:
-        return self._json(self.path / rel / "zarr.json").get("attributes", {})
+        if rel in self._consolidated:
+            return dict(self._consolidated[rel].get("attributes", {}))
+        return self.loc.read_json(f"{rel}/zarr.json").get("attributes", {})
 
     def _require_writable(self) -> None:
         if self.mode == "r":
@@ -205,10 +244,36 @@ class Store:
             raise DataError(self.path, f"no sequence {s} in the store (has {', '.join(self.sequences) or 'none'})")
         return s
 
-    @staticmethod
-    def _scan_rel(seq: str, i: int, stage: str | None = None) -> str:
-        rel = f"sequences/{seq}/scans/{scan_name(i)}"
-        return rel if stage is None else f"{rel}/{stage}"
+    # ------------------------------------------------------------------ records
+    def _stage_records(self, seq: str, stage: str) -> dict[str, dict]:
+        """{scan name: record} of one stage of one sequence (read once per Store object)."""
+        key = (seq, stage)
+        if key not in self._records:
+            self._records[key] = dict(self.loc.read_json(f"sequences/{seq}/records/{stage}.json").get("scans", {}))
+        return self._records[key]
+
+    def put_record(self, seq: str, stage: str, i: int, record: dict | None) -> None:
+        """Set (``None``: drop) one scan's record of ``stage`` (``map``: ``i`` = 0; ``bad``: the bad mark).
+        Written out by :meth:`flush_records` (here: when the last write is a couple of seconds old)."""
+        self._require_writable()
+        recs = self._stage_records(seq, stage)
+        name = scan_name(i)
+        if record is None:
+            if recs.pop(name, None) is None:
+                return
+        else:
+            recs[name] = {**record, "done": True} if stage != "bad" else dict(record)
+        self._dirty.add((seq, stage))
+        if time.monotonic() - self._flushed_at >= _flush_seconds():
+            self.flush_records()
+
+    def flush_records(self) -> None:
+        """Write every changed records file (one atomic write each)."""
+        for seq, stage in sorted(self._dirty):
+            self.loc.write_json(f"sequences/{seq}/records/{stage}.json",
+                                {"scans": dict(sorted(self._records[(seq, stage)].items()))})
+        self._dirty.clear()
+        self._flushed_at = time.monotonic()
 
     # ------------------------------------------------------------------ read API
     @property
@@ -227,22 +292,22 @@ class Store:
 
     @property
     def sequences(self) -> list[str]:
-        d = self.path / "sequences"
-        if not d.is_dir():
-            return []
-        return sorted(p.name for p in d.iterdir() if (p / "zarr.json").is_file())
+        return sorted(self._attrs.get("sequences", []))
 
     def sequence_attrs(self, seq: str) -> dict:
-        return self._group_attrs(f"sequences/{self._seq(seq)}")
+        seq = self._seq(seq)
+        if seq not in self._seq_attrs:
+            self._seq_attrs[seq] = self._group_attrs(f"sequences/{seq}")
+        return dict(self._seq_attrs[seq])
 
     def n_scans(self, seq: str) -> int:
-        return int(self._group_attrs(f"sequences/{self._seq(seq)}").get("n_scans", 0))
+        return int(self.sequence_attrs(seq).get("n_scans", 0))
 
     def poses(self, seq: str) -> np.ndarray:
         """(N, 4, 4) float64 lidar poses (read once per Store object; a copy)."""
         seq = self._seq(seq)
         if seq not in self._poses:
-            self._poses[seq] = np.asarray(self._root[f"sequences/{seq}/poses"][:], dtype=np.float64)
+            self._poses[seq] = np.asarray(self._array(f"sequences/{seq}/poses")[:], dtype=np.float64)
         return self._poses[seq].copy()
 
     def pose(self, seq: str, i: int) -> np.ndarray:
@@ -253,14 +318,15 @@ class Store:
 
     def scan_record(self, seq: str, i: int, stage: str) -> dict:
         """The stage record of one scan ({} when absent)."""
-        return self._group_attrs(self._scan_rel(seq, i, stage))
+        return dict(self._stage_records(seq, stage).get(scan_name(i), {}))
 
     def map_record(self, seq: str) -> dict:
-        return self._group_attrs(f"sequences/{seq}/map")
+        return dict(self._stage_records(seq, "map").get(scan_name(0), {}))
 
     def bad(self, seq: str, i: int) -> dict | None:
         """``{stage, path, problem}`` when the scan was recorded as bad, else None."""
-        return self._group_attrs(self._scan_rel(seq, i)).get("bad")
+        b = self._stage_records(seq, "bad").get(scan_name(i))
+        return dict(b) if b else None
 
     def raw_bad(self, seq: str, i: int) -> bool:
         """Bad at ingestion (unreadable scan): such scans are left out of the map."""
@@ -284,10 +350,7 @@ class Store:
             raise DataError(None, f"unknown stage {stage!r}; stages: map, {', '.join(SCAN_STAGES)}")
         map_state = self._map_status(seq, cfg) if stage != "raw" else "done"
         map_digest = self.map_record(seq).get("digest")
-        out = {}
-        for i in range(n):
-            out[i] = self._scan_status(seq, i, stage, cfg, map_state, map_digest)
-        return out
+        return {i: self._scan_status(seq, i, stage, cfg, map_state, map_digest) for i in range(n)}
 
     def _map_status(self, seq: str, cfg) -> str:
         rec = self.map_record(seq)
@@ -308,8 +371,8 @@ class Store:
     _UPSTREAM = {"raw": (), "crop": ("raw", "map"), "sample": ("crop",)}
 
     def scan_status(self, seq: str, i: int, stage: str, map_current: bool = False) -> str:
-        """:meth:`status` of one scan. ``map_current``: the caller knows the map is built and current (a
-        crop task that has just read it), which saves checking every raw record of the sequence."""
+        """:meth:`status` of one scan. ``map_current``: the caller knows the map is built and current, which
+        saves checking every raw record of the sequence."""
         seq, i = self._check_scan(seq, i)
         cfg = self.build_config
         map_state = "done" if map_current or stage == "raw" else self._map_status(seq, cfg)
@@ -341,51 +404,80 @@ class Store:
             out.extend((s, i) for i, st in self.status(s, stage).items() if st == "done")
         return out
 
-    def _require_done(self, seq: str, i: int, stage: str) -> None:
+    def _require_done(self, seq: str, i: int, stage: str) -> dict:
         rec = self.scan_record(seq, i, stage)
         if not rec.get("done"):
             bad = self.bad(seq, i)
             why = f"recorded as bad ({bad['problem']})" if bad else f"stage '{stage}' not built"
             raise DataError(self.path, f"scan {seq}/{scan_name(i)}: {why}")
+        return rec
 
-    def _stage_array(self, rel: str, name: str) -> np.ndarray | None:
-        """Array ``name`` of the group ``rel`` (None when absent). A single-chunk little-endian Blosc array,
-        the layout :meth:`write_stage` (and zarr for such arrays) writes, is decoded straight from its chunk
-        file with the same codec; anything else is read through zarr."""
-        d = self.path / rel / name
-        if not (d / "zarr.json").is_file():
-            return None
-        meta = self._json(d / "zarr.json")
-        shape = tuple(int(n) for n in meta.get("shape", ()))
-        if not shape or not _direct_layout(meta, [max(1, shape[0]), *shape[1:]]):
-            return np.asarray(self._root[f"{rel}/{name}"][:])
+    def read_stage(self, seq: str, i: int, stage: str, counts: dict | None = None) -> dict[str, np.ndarray]:
+        """The arrays of one scan stage, ``{part: array}`` (e.g. crop: ``input_index``, ``gt_index``), cut from
+        the stage's rows by ``counts`` (default: the record's; a task passes the counts it was given)."""
+        if counts is None:
+            counts = self._require_done(seq, i, stage).get("counts", {})
+        sizes = self._part_sizes(stage, counts)
+        out: dict[str, np.ndarray] = {}
+        for name, (parts, _dtype, _kind, _cols) in STAGE_LAYOUT[stage].items():
+            if not all(p in sizes for p in parts):
+                continue
+            rel = f"sequences/{seq}/{stage}/{name}"
+            total = sum(sizes[p] for p in parts)
+            row = self._read_row(rel, i, total)
+            start = 0
+            for p in parts:
+                out[p] = row[start:start + sizes[p]]
+                start += sizes[p]
+        return out
+
+    @staticmethod
+    def _part_sizes(stage: str, counts: dict) -> dict[str, int]:
+        if stage == "raw":
+            n = int(counts.get("points", 0))
+            return {"points": n, "labels": n} if counts.get("labels", True) else {"points": n}
+        if stage == "crop":
+            return {"input_index": int(counts.get("input", 0)), "gt_index": int(counts.get("gt", 0))}
+        return {k: int(counts[k]) for k in ("scan", "gt", "disc") if k in counts}
+
+    def _row_meta(self, rel: str) -> tuple[dict, bool]:
+        """(array metadata, whether each row is one plain chunk this module encodes and decodes itself)."""
+        if rel not in self._direct:
+            meta = self.loc.read_json(f"{rel}/zarr.json")
+            if not meta:
+                raise DataError(self.path, f"missing array {rel}")
+            shape = [int(n) for n in meta.get("shape", [])]
+            chunks = meta.get("chunk_grid", {}).get("configuration", {}).get("chunk_shape")
+            self._direct[rel] = meta
+            meta["_rows_direct"] = bool(len(shape) >= 2 and chunks == [1, *shape[1:]] and _direct_layout(meta, chunks))
+        meta = self._direct[rel]
+        return meta, meta["_rows_direct"]
+
+    def _read_row(self, rel: str, i: int, n: int) -> np.ndarray:
+        """Rows ``[0, n)`` of scan ``i`` of the stage array ``rel``: decoded straight from the scan's chunk
+        when the array has the one-chunk-per-row layout this module writes, else through zarr."""
+        meta, direct = self._row_meta(rel)
+        if not direct:
+            return np.asarray(self._array(rel)[i, :n])
         import numcodecs
 
-        out = np.empty(shape, dtype=np.dtype(meta["data_type"]).newbyteorder("<"))
-        chunk = d / "c" / "/".join(["0"] * len(shape))
-        if out.size == 0:
-            return out
-        if not chunk.is_file():  # zarr: a chunk never written reads as the fill value
-            out.fill(meta.get("fill_value") or 0)
-            return out
-        numcodecs.Blosc().decode(chunk.read_bytes(), out=out)
-        return out
+        full = np.zeros(meta["shape"][1:], dtype=np.dtype(meta["data_type"]).newbyteorder("<"))
+        data = self.loc.read_bytes(f"{rel}/{_chunk_key(i, len(meta['shape']))}")
+        if data is not None:  # a row never written reads as zeros (the fill value)
+            numcodecs.Blosc().decode(data, out=full)
+        return full[:n]
 
     def read_raw(self, seq: str, i: int) -> tuple[np.ndarray, np.ndarray | None]:
         """The scan as ingested: float32 (N, 4) and uint32 labels (or None without labels)."""
         seq, i = self._check_scan(seq, i)
-        self._require_done(seq, i, "raw")
-        rel = self._scan_rel(seq, i, "raw")
-        pts = self._stage_array(rel, "points").astype(np.float32, copy=False)
-        labels = self._stage_array(rel, "labels")
-        return pts, None if labels is None else labels.astype(np.uint32, copy=False)
+        d = self.read_stage(seq, i, "raw")
+        labels = d.get("labels")
+        return d["points"].astype(np.float32, copy=False), None if labels is None else labels.astype(np.uint32)
 
     def read_crop_index(self, seq: str, i: int) -> tuple[np.ndarray, np.ndarray]:
         seq, i = self._check_scan(seq, i)
-        self._require_done(seq, i, "crop")
-        rel = self._scan_rel(seq, i, "crop")
-        return (self._stage_array(rel, "input_index").astype(np.int64),
-                self._stage_array(rel, "gt_index").astype(np.int64))
+        d = self.read_stage(seq, i, "crop")
+        return d["input_index"].astype(np.int64), d["gt_index"].astype(np.int64)
 
     def read_input(self, seq: str, i: int) -> np.ndarray:
         """The cropped input scan, float32 (N, 3), lidar frame."""
@@ -398,47 +490,48 @@ class Store:
         from .geometry import to_lidar
 
         _, gidx = self.read_crop_index(seq, i)
-        pts = take_rows(self._root[f"sequences/{seq}/map/points"], gidx)
+        pts = take_rows(self._array(f"sequences/{seq}/map/points"), gidx)
         return to_lidar(pts, self.pose(seq, i))
 
     def read_samples(self, seq: str, i: int) -> dict[str, np.ndarray]:
         """``{"scan": (18000, 3), "gt": (180000, 3), "disc": (1000, 3)}`` float32, lidar frame."""
         seq, i = self._check_scan(seq, i)
-        self._require_done(seq, i, "sample")
-        rel = self._scan_rel(seq, i, "sample")
-        return {k: self._stage_array(rel, k).astype(np.float32, copy=False) for k in ("scan", "gt", "disc")}
+        d = self.read_stage(seq, i, "sample")
+        return {k: np.ascontiguousarray(d[k], dtype=np.float32) for k in ("scan", "gt", "disc")}
 
     def read_map(self, seq: str) -> tuple[np.ndarray, np.ndarray]:
         """The static map of ``seq``: float32 (M, 3) world points and uint16 (M,) raw semantic ids."""
         seq = self._seq(seq)
         if not self.map_record(seq).get("done"):
             raise DataError(self.path, f"sequence {seq}: map not built")
-        g = self._root[f"sequences/{seq}/map"]
-        return np.asarray(g["points"][:], np.float32), np.asarray(g["labels"][:], np.uint16)
+        return (np.asarray(self._array(f"sequences/{seq}/map/points")[:], np.float32),
+                np.asarray(self._array(f"sequences/{seq}/map/labels")[:], np.uint16))
 
     def map_index(self, seq: str):
         from .geometry import CellIndex
 
-        g = self._root[f"sequences/{self._seq(seq)}/map"]
-        return CellIndex(float(self.map_record(seq)["cell"]), np.asarray(g["cell_keys"][:]),
-                         np.asarray(g["cell_offsets"][:]))
+        seq = self._seq(seq)
+        return CellIndex(float(self.map_record(seq)["cell"]),
+                         np.asarray(self._array(f"sequences/{seq}/map/cell_keys")[:]),
+                         np.asarray(self._array(f"sequences/{seq}/map/cell_offsets")[:]))
 
     def map_chunk(self, seq: str, k: int) -> np.ndarray:
         """Rows ``k * MAP_CHUNK`` to ``(k + 1) * MAP_CHUNK`` of the map's points: one stored chunk, decoded
-        straight from its file when it has the layout the build writes (else read through zarr)."""
+        straight from its object when it has the layout the build writes (else read through zarr)."""
         import numcodecs
 
         seq = self._seq(seq)
-        d = self.path / "sequences" / seq / "map" / "points"
-        meta = self._json(d / "zarr.json")
+        rel = f"sequences/{seq}/map/points"
+        meta = self.loc.read_json(f"{rel}/zarr.json")
         n = int(meta["shape"][0])
         lo, hi = k * MAP_CHUNK, min((k + 1) * MAP_CHUNK, n)
-        direct = (_direct_layout(meta, [MAP_CHUNK, 3]) and meta.get("data_type") == "float32"
-                  and (d / "c" / str(k) / "0").is_file())
-        if not direct or not 0 <= lo < hi:
-            return np.asarray(self._root[f"sequences/{seq}/map/points"][lo:hi], np.float32)
+        data = None
+        if _direct_layout(meta, [MAP_CHUNK, 3]) and meta.get("data_type") == "float32" and 0 <= lo < hi:
+            data = self.loc.read_bytes(f"{rel}/c/{k}/0")
+        if data is None:
+            return np.asarray(self._array(rel)[lo:hi], np.float32)
         full = np.empty((MAP_CHUNK, 3), np.float32)  # zarr stores the edge chunk at full size
-        numcodecs.Blosc().decode((d / "c" / str(k) / "0").read_bytes(), out=full)
+        numcodecs.Blosc().decode(data, out=full)
         return full[: hi - lo]
 
     def map_rows(self, seq: str, ranges: list[tuple[int, int]], gap: int = 1 << 15,
@@ -458,7 +551,7 @@ class Store:
                     a, b = max(s, k * MAP_CHUNK) - k * MAP_CHUNK, min(e, (k + 1) * MAP_CHUNK) - k * MAP_CHUNK
                     parts.append(block[a:b])
             return np.concatenate(parts), rows
-        arr = self._root[f"sequences/{seq}/map/points"]
+        arr = self._array(f"sequences/{seq}/map/points")
         spans: list[list] = [[ranges[0][0], ranges[0][1], [ranges[0]]]]
         for s, e in ranges[1:]:
             if s - spans[-1][1] <= gap:
@@ -472,40 +565,91 @@ class Store:
             parts.extend(block[s - lo:e - lo] for s, e in members)
         return np.concatenate(parts), rows
 
+    # ------------------------------------------------------------------ per-scan groups (runs, resampled)
+    def _child_groups(self, rel: str) -> list[str]:
+        return [n for n in self.loc.listdir(rel) if self.loc.isfile(f"{rel}/{n}/zarr.json")]
+
+    def _done_scans(self, rel: str) -> list[tuple[str, int]]:
+        """(sequence, scan) of every ``rel/SS/NNNNNN`` node whose attributes say done."""
+        out = []
+        for s in self.loc.listdir(rel):
+            if s == "zarr.json":
+                continue
+            for a in self.loc.listdir(f"{rel}/{s}"):
+                if a.isdigit() and self.loc.read_json(f"{rel}/{s}/{a}/zarr.json").get("attributes", {}).get("done"):
+                    out.append((s, int(a)))
+        return out
+
+    def _group_array(self, rel: str, name: str) -> np.ndarray | None:
+        """Array ``name`` of the per-scan group ``rel`` (None when absent): a single-chunk little-endian Blosc
+        array (what :meth:`_write_group` writes) is decoded straight from its chunk, anything else read
+        through zarr."""
+        meta = self.loc.read_json(f"{rel}/{name}/zarr.json")
+        if not meta:
+            return None
+        shape = tuple(int(n) for n in meta.get("shape", ()))
+        if not shape or not _direct_layout(meta, [max(1, shape[0]), *shape[1:]]):
+            return np.asarray(self._array(f"{rel}/{name}")[:])
+        import numcodecs
+
+        out = np.empty(shape, dtype=np.dtype(meta["data_type"]).newbyteorder("<"))
+        if out.size == 0:
+            return out
+        data = self.loc.read_bytes(f"{rel}/{name}/" + "c/" + "/".join(["0"] * len(shape)))
+        if data is None:  # zarr: a chunk never written reads as the fill value
+            out.fill(meta.get("fill_value") or 0)
+            return out
+        numcodecs.Blosc().decode(data, out=out)
+        return out
+
+    def _write_group(self, rel: str, arrays: dict[str, tuple[np.ndarray, str]], record: dict) -> None:
+        """One per-scan group ``rel`` in one go (its parent group exists): each array a single chunk encoded
+        by the same Blosc codec as zarr's, with zarr's own metadata, then the group's attributes (``done``).
+        Leftovers of an earlier attempt go first, the group's metadata before anything else."""
+        self._remove_group(rel)
+        for name, (data, kind) in arrays.items():
+            data = np.ascontiguousarray(data)
+            chunks = (max(1, data.shape[0]),) + data.shape[1:]
+            meta = _array_metadata(kind, data.dtype, data.shape, chunks)
+            self.loc.write_bytes(f"{rel}/{name}/zarr.json", json.dumps(meta, indent=2).encode())
+            if data.size:
+                key = f"{rel}/{name}/c/" + "/".join(["0"] * data.ndim)
+                self.loc.write_bytes(key, _blosc(kind).encode(data.astype(data.dtype.newbyteorder("<"), copy=False)))
+        group = {"attributes": {**record, "done": True}, "zarr_format": 3, "node_type": "group"}
+        self.loc.write_bytes(f"{rel}/zarr.json", json.dumps(group, indent=2).encode())
+
+    def _remove_group(self, rel: str) -> None:
+        """Delete a group, its ``zarr.json`` first: a kill midway leaves it absent, never done over partial
+        arrays."""
+        self.loc.remove(f"{rel}/zarr.json")
+        self.loc.remove(rel)
+
     # ------------------------------------------------------------------ runs (completions)
-    @staticmethod
-    def _child_groups(d: Path) -> list[str]:
-        return sorted(p.name for p in d.iterdir() if (p / "zarr.json").is_file()) if d.is_dir() else []
-
-    def _done_scans(self, base: Path) -> list[tuple[str, int]]:
-        """(sequence, scan) of every ``base/SS/NNNNNN`` node whose attributes say done."""
-        return [(sd.name, int(ad.name)) for sd in sorted(p for p in base.iterdir() if p.is_dir())
-                for ad in sorted(p for p in sd.iterdir() if p.is_dir() and p.name.isdigit())
-                if self._json(ad / "zarr.json").get("attributes", {}).get("done")]
-
     def run_names(self) -> list[str]:
-        return self._child_groups(self.path / "runs")
+        return self._child_groups("runs")
 
     def run_config(self, name: str) -> dict:
         if name not in self.run_names():
             raise DataError(self.path, f"no run named {name!r} (runs: {', '.join(self.run_names()) or 'none'})")
-        return dict(self._group_attrs(f"runs/{name}").get("config", {}))
+        return dict(self.loc.read_json(f"runs/{name}/zarr.json").get("attributes", {}).get("config", {}))
 
     def run_keys(self, name: str) -> list[tuple[str, int]]:
         """(sequence, scan) of every completed scan of run ``name``."""
         self.run_config(name)
-        return self._done_scans(self.path / "runs" / name)
+        return self._done_scans(f"runs/{name}")
 
     def read_run(self, name: str, seq: str, i: int) -> np.ndarray:
         seq, i = self._check_scan(seq, i)
         rel = f"runs/{name}/{seq}/{scan_name(i)}"
-        if not self._group_attrs(rel).get("done"):
+        meta = self.loc.read_json(f"{rel}/zarr.json")
+        if not meta.get("attributes", {}).get("done"):
             raise DataError(self.path, f"run {name!r} has no completed scan {seq}/{scan_name(i)}")
-        return np.asarray(self._root[rel][:], dtype=np.float32)
+        return np.asarray(self._array(rel)[:], dtype=np.float32)
 
     def run_attrs(self, name: str, seq: str, i: int) -> dict:
         seq, i = self._check_scan(seq, i)
-        return {k: v for k, v in self._group_attrs(f"runs/{name}/{seq}/{scan_name(i)}").items() if k != "done"}
+        attrs = self.loc.read_json(f"runs/{name}/{seq}/{scan_name(i)}/zarr.json").get("attributes", {})
+        return {k: v for k, v in attrs.items() if k != "done"}
 
     def create_run(self, name: str, config: dict | None = None) -> None:
         """Create run ``name`` (or update its config)."""
@@ -513,7 +657,7 @@ class Store:
 
         self._require_writable()
         check_run_name(name, self.path)
-        g = zarr.open_group(self._zstore, path=f"runs/{name}", mode="a")
+        g = zarr.open_group(self._zstore_rw(), path=f"runs/{name}", mode="a")
         if config is not None:
             g.update_attributes({"config": config})
 
@@ -526,35 +670,37 @@ class Store:
             raise DataError(None, f"run points must be (K, 3), got {pts.shape}")
         if name not in self.run_names():
             self.create_run(name, {})
-        arr = self._root.create_array(f"runs/{name}/{seq}/{scan_name(i)}", shape=pts.shape, dtype=np.float32,
-                                      chunks=(max(1, len(pts)), 3), compressors=[_codec("float")],
-                                      overwrite=True)
+        rel = f"runs/{name}/{seq}/{scan_name(i)}"
+        self._arrays.pop(rel, None)
+        self.loc.remove(f"{rel}/zarr.json")  # the done mark goes first
+        arr = self._root.create_array(rel, shape=pts.shape, dtype=np.float32, chunks=(max(1, len(pts)), 3),
+                                      compressors=[_codec("float")], overwrite=True)
         arr[...] = pts
         arr.update_attributes({**(attrs or {}), "done": True})  # last: the scan becomes visible only now
 
     # ------------------------------------------------------------------ resampled scans (new sensors)
     def resampled_names(self) -> list[str]:
-        return self._child_groups(self.path / "resampled")
+        return self._child_groups("resampled")
 
     def resampled_config(self, name: str) -> dict:
         if name not in self.resampled_names():
             raise DataError(self.path, f"no resampled set named {name!r} "
                                        f"(sets: {', '.join(self.resampled_names()) or 'none'})")
-        return dict(self._group_attrs(f"resampled/{name}").get("config", {}))
+        return dict(self.loc.read_json(f"resampled/{name}/zarr.json").get("attributes", {}).get("config", {}))
 
     def resampled_keys(self, name: str) -> list[tuple[str, int]]:
         """(sequence, scan) of every finished scan of resampled set ``name``."""
         self.resampled_config(name)
-        return self._done_scans(self.path / "resampled" / name)
+        return self._done_scans(f"resampled/{name}")
 
     def read_resampled(self, name: str, seq: str, i: int) -> dict[str, np.ndarray]:
         """``{"points": (N, 4) f32 x, y, z, intensity (new sensor frame), "ring": (N,) u8, "labels": (N,) u32}``
         (``labels`` only when the source had them)."""
         seq, i = self._check_scan(seq, i)
         rel = f"resampled/{name}/{seq}/{scan_name(i)}"
-        if not self._group_attrs(rel).get("done"):
+        if not self.loc.read_json(f"{rel}/zarr.json").get("attributes", {}).get("done"):
             raise DataError(self.path, f"resampled set {name!r} has no finished scan {seq}/{scan_name(i)}")
-        out = {k: self._stage_array(rel, k) for k in ("points", "ring", "labels")}
+        out = {k: self._group_array(rel, k) for k in ("points", "ring", "labels")}
         return {k: v for k, v in out.items() if v is not None}
 
     def create_resampled(self, name: str, config: dict, overwrite: bool = False) -> None:
@@ -563,15 +709,15 @@ class Store:
 
         self._require_writable()
         check_run_name(name, self.path)
-        if name in self.resampled_names() or (self.path / "resampled" / name).exists():
+        if name in self.resampled_names() or self.loc.exists(f"resampled/{name}"):
             if not overwrite:
                 raise DataError(self.path, f"resampled set {name!r} exists; pass --overwrite to replace it")
-            _remove_group(self.path / "resampled" / name)
-        zarr.create_group(self._zstore, path=f"resampled/{name}", attributes={"config": config})
+            self._remove_group(f"resampled/{name}")
+        zarr.create_group(self._zstore_rw(), path=f"resampled/{name}", attributes={"config": config})
 
     def remove_resampled(self, name: str) -> None:
         self._require_writable()
-        _remove_group(self.path / "resampled" / name)
+        self._remove_group(f"resampled/{name}")
 
     def write_resampled(self, name: str, seq: str, i: int, points: np.ndarray, ring: np.ndarray,
                         labels: np.ndarray | None, attrs: dict | None = None) -> None:
@@ -580,8 +726,8 @@ class Store:
 
         self._require_writable()
         seq, i = self._check_scan(seq, i)
-        if not (self.path / "resampled" / name / seq / "zarr.json").is_file():
-            zarr.open_group(self._zstore, path=f"resampled/{name}/{seq}", mode="a")
+        if not self.loc.isfile(f"resampled/{name}/{seq}/zarr.json"):
+            zarr.open_group(self._zstore_rw(), path=f"resampled/{name}/{seq}", mode="a")
         arrays = {"points": (np.asarray(points, np.float32), "float"), "ring": (np.asarray(ring, np.uint8), "int")}
         if labels is not None:
             arrays["labels"] = (np.asarray(labels, np.uint32), "int")
@@ -593,117 +739,168 @@ class Store:
         self._root.update_attributes(attrs)
         self._attrs.update(attrs)
 
+    def consolidate(self) -> None:
+        """Refresh zarr's consolidated metadata (root ``zarr.json``): plain zarr then opens the whole tree
+        with one request. Driver only, after the nodes changed (a build does it at its end)."""
+        import warnings
+
+        import zarr
+
+        self._require_writable()
+        self.flush_records()
+        with warnings.catch_warnings():  # "not part of the v3 spec"; records/ is no zarr node
+            warnings.simplefilter("ignore")
+            zarr.consolidate_metadata(self._zstore_rw())
+        self._attrs = self.loc.read_json("zarr.json").get("attributes", self._attrs)
+
     def init_sequence(self, seq: str, scan_ids: list[str], poses: np.ndarray, tr: np.ndarray | None,
-                      source: str) -> None:
-        """Create (or check) a sequence group, its poses and one empty group per scan."""
+                      source: str, max_points: int = 1) -> None:
+        """Create (or check) a sequence group, its poses and the raw arrays, ``max_points`` rows per scan
+        (a store whose rows are too short for the source gets new raw arrays: every raw record goes)."""
         import zarr
 
         self._require_writable()
         self._poses.pop(seq, None)
+        self._seq_attrs.pop(seq, None)
         rel = f"sequences/{seq}"
-        old = self._group_attrs(rel)
+        old = self.loc.read_json(f"{rel}/zarr.json").get("attributes", {})
         if old:
             if old.get("scan_ids") != list(scan_ids):
                 raise DataError(source, f"sequence {seq} in the store has {old.get('n_scans')} scans with other "
                                         f"ids than the source's {len(scan_ids)}; use a new store")
-            stored = np.asarray(self._root[f"{rel}/poses"][:])
+            stored = np.asarray(self._array(f"{rel}/poses")[:])
             if stored.shape != poses.shape or not np.array_equal(stored, poses):
                 raise DataError(source, f"sequence {seq}: poses differ from the store's; use a new store")
-        g = zarr.open_group(self._zstore, path=rel, mode="a")
+        g = zarr.open_group(self._zstore_rw(), path=rel, mode="a")
         if not old:
             g.create_array("poses", data=np.asarray(poses, np.float64), overwrite=True)
             g.create_array("calib_tr", data=np.eye(4) if tr is None else np.asarray(tr, np.float64),
                            overwrite=True)
-            sg = zarr.open_group(self._zstore, path=f"{rel}/scans", mode="a")
-            for i, sid in enumerate(scan_ids):
-                sg.create_group(scan_name(i), attributes={"index": i, "scan_id": sid}, overwrite=True)
             g.update_attributes({"sequence": seq, "n_scans": len(scan_ids), "scan_ids": list(scan_ids),
-                            "source": source, "pose_source": "poses.txt (inv(Tr) @ P @ Tr)" if tr is not None
-                            else "poses.txt (no calib.txt)"})
+                                 "source": source, "pose_source": "poses.txt (inv(Tr) @ P @ Tr)" if tr is not None
+                                 else "poses.txt (no calib.txt)"})
         seqs = sorted(set(self._attrs.get("sequences", [])) | {seq})
         self.write_root_attrs(sequences=seqs)
+        n, cap = len(scan_ids), max(1, int(max_points))
+        if self._row_capacity(f"{rel}/raw/points") < cap:
+            for st in ("raw", "crop", "sample"):  # the rows move: nothing built on them stays
+                self._drop_records(seq, st)
+            self._create_rows(f"{rel}/raw/points", (n, cap, 4), "float32", "float")
+            self._create_rows(f"{rel}/raw/labels", (n, cap), "uint32", "int")
 
-    def write_array(self, group, name: str, data: np.ndarray, kind: str, chunks: tuple | None = None) -> None:
-        """One array in a freshly created group (the map's): nothing to overwrite."""
-        data = np.ascontiguousarray(data)
-        if chunks is None:
-            chunks = (max(1, data.shape[0]),) + data.shape[1:]
-        arr = group.create_array(name, shape=data.shape, dtype=data.dtype, chunks=chunks,
-                                 compressors=[_codec(kind)], overwrite=False)
-        if data.size:
-            arr[...] = data
+    def _row_capacity(self, rel: str) -> int:
+        meta = self.loc.read_json(f"{rel}/zarr.json")
+        return int(meta["shape"][1]) if meta.get("shape") else 0
 
-    def write_stage(self, seq: str, i: int, stage: str, arrays: dict[str, tuple[np.ndarray, str]],
-                    record: dict) -> None:
-        """Write one scan stage in one go: ``arrays`` {name: (data, "float" | "int")}, each a single chunk,
-        then the record. The files are exactly those zarr writes (its own metadata; the chunks encoded by the
-        same Blosc codec, byte for byte) without zarr's per-node round trips, which cost more than the data
-        here. Leftovers of an earlier attempt go first, their record before anything else, so a kill at
-        any point leaves the stage missing, never done with partial arrays."""
+    def _drop_records(self, seq: str, stage: str) -> None:
+        recs = self._stage_records(seq, stage)
+        if recs:
+            recs.clear()
+            self._dirty.add((seq, stage))
+            self.flush_records()
+
+    def _create_rows(self, rel: str, shape: tuple, dtype: str, kind: str, sharded: bool = False) -> None:
+        """A stage array with one row per scan: one chunk per row, or (``sharded``) one shard per row of
+        :data:`CROP_INNER`-row inner chunks, so a row's unused capacity costs nothing."""
+        self._arrays.pop(rel, None)
+        self._direct.pop(rel, None)
+        self.loc.remove(rel)
+        if sharded and shape[1] > CROP_INNER:  # a shard holds whole inner chunks
+            shape = (shape[0], -(-shape[1] // CROP_INNER) * CROP_INNER) + tuple(shape[2:])
+        row = (1,) + tuple(shape[1:])
+        kw = {"chunks": (1, min(CROP_INNER, shape[1])) + tuple(shape[2:]), "shards": row} if sharded else \
+            {"chunks": row}
+        self._root.create_array(rel, shape=shape, dtype=dtype, compressors=[_codec(kind)], fill_value=0,
+                                overwrite=True, **kw)
+
+    def prepare_stage(self, seq: str, stage: str) -> None:
+        """Make sure the arrays of ``crop`` or ``sample`` hold rows long enough for the current map and
+        config (driver only, before the stage's tasks); new arrays drop the stage's records."""
         self._require_writable()
-        self._write_group(self._scan_rel(seq, i, stage), arrays, record)
+        rel = f"sequences/{seq}/{stage}"
+        if stage == "crop":
+            n_map = int(self.map_record(seq).get("counts", {}).get("points", 0))
+            need = self._row_capacity(f"sequences/{seq}/raw/points") + n_map
+            if self._row_capacity(f"{rel}/index") < need:
+                self._drop_records(seq, "crop")
+                self._create_rows(f"{rel}/index", (self.n_scans(seq), need), "uint32", "int", sharded=True)
+        elif stage == "sample":
+            c = self.build_config
+            shape = (self.n_scans(seq), c.n_scan + c.n_gt + c.n_disc, 3)
+            meta = self.loc.read_json(f"{rel}/points/zarr.json")
+            if tuple(meta.get("shape", ())) != shape:
+                self._drop_records(seq, "sample")
+                self._create_rows(f"{rel}/points", shape, "float32", "float")
 
-    def _write_group(self, rel: str, arrays: dict[str, tuple[np.ndarray, str]], record: dict) -> None:
-        """The writer of :meth:`write_stage` for any group ``rel`` whose parent group exists."""
-        d = self.path / rel
-        _remove_group(d)
-        for name, (data, kind) in arrays.items():
-            data = np.ascontiguousarray(data)
-            chunks = (max(1, data.shape[0]),) + data.shape[1:]
-            (d / name).mkdir(parents=True)
-            meta = _array_metadata(kind, data.dtype, data.shape, chunks)
-            (d / name / "zarr.json").write_text(json.dumps(meta, indent=2))
-            if data.size:
-                chunk = d / name / "c" / "/".join(["0"] * data.ndim)
-                chunk.parent.mkdir(parents=True)
-                chunk.write_bytes(_blosc(kind).encode(data.astype(data.dtype.newbyteorder("<"), copy=False)))
-        d.mkdir(parents=True, exist_ok=True)
-        group = {"attributes": {**record, "done": True}, "zarr_format": 3, "node_type": "group"}
-        _write_bytes(d / "zarr.json", json.dumps(group, indent=2).encode())
+    def write_stage_rows(self, seq: str, i: int, stage: str, arrays: dict[str, np.ndarray]) -> None:
+        """Write scan ``i``'s rows of ``stage`` (``arrays`` by part name, see :data:`STAGE_LAYOUT`), nothing
+        else: the caller stores the record afterwards (:meth:`put_record`). A task on any worker may call
+        it; rows of other scans are other objects."""
+        self._require_writable()
+        for name, (parts, dtype, kind, cols) in STAGE_LAYOUT[stage].items():
+            if not all(p in arrays for p in parts):
+                continue
+            data = np.concatenate([np.asarray(arrays[p], dtype=dtype).reshape((-1, cols) if cols else (-1,))
+                                   for p in parts])
+            rel = f"sequences/{seq}/{stage}/{name}"
+            meta, direct = self._row_meta(rel)
+            shape = meta["shape"]
+            if len(data) > shape[1]:
+                raise DataError(self.path, f"scan {seq}/{scan_name(i)}: {len(data)} rows do not fit the "
+                                           f"{shape[1]} of {rel} (rebuild with --force {stage})")
+            key = f"{rel}/{_chunk_key(i, len(shape))}"
+            if direct:  # the whole row, one chunk encoded as zarr's codec does, written in one go
+                row = np.zeros(shape[1:], dtype=np.dtype(dtype).newbyteorder("<"))
+                row[:len(data)] = data
+                self.loc.write_bytes(key, _blosc(kind).encode(row))
+            else:  # a sharded row: a fresh shard, no leftover of a longer earlier row
+                self.loc.remove(key)
+                if len(data):
+                    self._array(rel)[i, :len(data)] = data
 
-    @staticmethod
-    def finish_stage(group, record: dict) -> None:
-        """Write the stage record (one atomic metadata write); the stage counts as done from this moment."""
-        group.update_attributes({**record, "done": True})
+    def write_stage(self, seq: str, i: int, stage: str, arrays: dict[str, tuple[np.ndarray, str] | np.ndarray],
+                    record: dict) -> None:
+        """Rows and record of one scan stage in one process (rows first): :meth:`write_stage_rows` then
+        :meth:`put_record`. ``arrays``: {part: data} (or {part: (data, kind)})."""
+        plain = {k: v[0] if isinstance(v, tuple) else v for k, v in arrays.items()}
+        self.write_stage_rows(seq, i, stage, plain)
+        self.put_record(seq, stage, i, record)
 
     def mark_bad(self, seq: str, i: int, stage: str, path: str | None, problem: str) -> None:
-        import zarr
-
-        self._require_writable()
-        g = zarr.open_group(self._zstore, path=self._scan_rel(seq, i), mode="a")
-        g.update_attributes({"bad": {"stage": stage, "path": path, "problem": problem}})
+        self.put_record(seq, "bad", i, {"stage": stage, "path": path, "problem": problem})
 
     def clear_bad(self, seq: str, i: int) -> None:
-        import zarr
-
-        g = zarr.open_group(self._zstore, path=self._scan_rel(seq, i), mode="a")
-        if "bad" in g.attrs:
-            attrs = dict(g.attrs)
-            attrs.pop("bad")
-            g.attrs.put(attrs)  # one metadata write
+        self.put_record(seq, "bad", i, None)
 
     def remove_stage(self, seq: str, stage: str, scans: list[int] | None = None) -> None:
-        """Delete a stage's outputs (for ``--force``); the record goes first, so a kill leaves it missing."""
+        """Forget a stage's outputs (for ``--force``): their records go, the rows are overwritten later."""
         self._require_writable()
         if stage == "map":
-            targets = [self.path / "sequences" / seq / "map"]
+            self.put_record(seq, "map", 0, None)
         else:
-            idx = range(self.n_scans(seq)) if scans is None else scans
-            targets = [self.path / self._scan_rel(seq, i, stage) for i in idx]
-        for t in targets:
-            _remove_group(t)
+            for i in (range(self.n_scans(seq)) if scans is None else scans):
+                self.put_record(seq, stage, i, None)
+        self.flush_records()
 
     def write_map(self, seq: str, points: np.ndarray, labels: np.ndarray, cell_keys: np.ndarray,
-                  cell_offsets: np.ndarray, record: dict) -> None:
+                  cell_offsets: np.ndarray) -> None:
+        """The map arrays of ``seq`` (its record is stored afterwards by the driver: :meth:`put_record`)."""
         import zarr
 
         self._require_writable()
-        g = zarr.create_group(self._zstore, path=f"sequences/{seq}/map", overwrite=True)
-        self.write_array(g, "points", points.astype(np.float32), "float", chunks=(MAP_CHUNK, 3))
-        self.write_array(g, "labels", labels.astype(np.uint16), "int", chunks=(MAP_CHUNK,))
-        self.write_array(g, "cell_keys", cell_keys.astype(np.int64), "int")
-        self.write_array(g, "cell_offsets", cell_offsets.astype(np.int64), "int")
-        self.finish_stage(g, record)
+        g = zarr.create_group(self._zstore_rw(), path=f"sequences/{seq}/map", overwrite=True)
+        for rel in list(self._arrays):
+            if rel.startswith(f"sequences/{seq}/map/"):
+                self._arrays.pop(rel)
+        for name, data, kind, chunks in (("points", points.astype(np.float32), "float", (MAP_CHUNK, 3)),
+                                         ("labels", labels.astype(np.uint16), "int", (MAP_CHUNK,)),
+                                         ("cell_keys", cell_keys.astype(np.int64), "int", None),
+                                         ("cell_offsets", cell_offsets.astype(np.int64), "int", None)):
+            data = np.ascontiguousarray(data)
+            arr = g.create_array(name, shape=data.shape, dtype=data.dtype, compressors=[_codec(kind)],
+                                 chunks=chunks or ((max(1, data.shape[0]),) + data.shape[1:]))
+            if data.size:
+                arr[...] = data
 
     def summary(self) -> list[dict]:
         """Per sequence: scan counts per stage state, point counts, map size."""
@@ -715,13 +912,11 @@ class Store:
                 states = self.status(s, st)
                 row[st] = sum(v == "done" for v in states.values())
                 row[f"{st}_stale"] = sum(v == "stale" for v in states.values())
-            row["bad"] = sum(1 for i in range(n) if self.bad(s, i))
-            row["raw_points"] = sum(int(self.scan_record(s, i, "raw").get("counts", {}).get("points", 0))
-                                    for i in range(n))
-            row["crop_input_points"] = sum(int(self.scan_record(s, i, "crop").get("counts", {}).get("input", 0))
-                                           for i in range(n))
-            row["crop_gt_points"] = sum(int(self.scan_record(s, i, "crop").get("counts", {}).get("gt", 0))
-                                        for i in range(n))
+            row["bad"] = len(self._stage_records(s, "bad"))
+            raw, crop = self._stage_records(s, "raw").values(), self._stage_records(s, "crop").values()
+            row["raw_points"] = sum(int(r.get("counts", {}).get("points", 0)) for r in raw)
+            row["crop_input_points"] = sum(int(r.get("counts", {}).get("input", 0)) for r in crop)
+            row["crop_gt_points"] = sum(int(r.get("counts", {}).get("gt", 0)) for r in crop)
             mrec = self.map_record(s)
             row["map"] = self._map_status(s, self.build_config)
             row["map_points"] = int(mrec.get("counts", {}).get("points", 0)) if mrec.get("done") else 0
@@ -750,25 +945,105 @@ def take_rows(array, rows: np.ndarray, gap: int = MAP_CHUNK) -> np.ndarray:
     return np.concatenate(parts)
 
 
-def create_store(path: str | Path, config: dict, source_root: str | None, created_by: str) -> Store:
+def is_store(path: str | Path | Location, storage_options: dict | None = None) -> bool:
+    """Whether ``path`` (local or URL) holds a lidpm store (any format version)."""
+    try:
+        loc = Location(path, storage_options)
+        return loc.read_json("zarr.json").get("attributes", {}).get("format_name") == FORMAT_NAME
+    except (DataError, OSError, ValueError):
+        return False
+
+
+def create_store(path: str | Path | Location, config: dict, source_root: str | None, created_by: str,
+                 storage_options: dict | None = None) -> Store:
     """Create a new empty store at ``path`` (must not exist, or be an empty folder)."""
     import zarr
 
-    path = Path(path)
-    if path.exists() and (not path.is_dir() or any(path.iterdir())):
-        raise DataError(path, "exists and is not a lidpm store")
-    zarr.open_group(zarr.storage.LocalStore(path), mode="w", attributes={
+    loc = Location(path, storage_options)
+    if loc.is_local and loc.local.exists() and not loc.local.is_dir():
+        raise DataError(loc.local, "exists and is not a lidpm store")
+    if not loc.is_empty_or_absent():
+        raise DataError(loc.local if loc.is_local else str(loc), "exists and is not a lidpm store")
+    zarr.open_group(loc.zarr_store(read_only=False), mode="w", attributes={
         "format_name": FORMAT_NAME, "format_version": FORMAT_VERSION, "created_by": created_by,
         "config": config, "source_root": source_root, "sequences": [],
     })
-    return Store(path, "a")
+    return Store(loc, "a")
 
 
-def open_store(path: str | Path, mode: str = "r") -> Store:
-    """Open a build store: ``mode="r"`` read-only, ``mode="a"`` to add runs (or for the build itself).
+def open_store(path: str | Path | Location, mode: str = "r", storage_options: dict | None = None) -> Store:
+    """Open a build store (a local path or an fsspec URL): ``mode="r"`` read-only, ``mode="a"`` to add runs
+    (or for the build itself).
 
-    Raises :class:`DataError` when the folder is missing, is not a zarr store or has another format version.
+    Raises :class:`DataError` when it is missing, is not a zarr store or has another format version.
     """
     if mode not in ("r", "a"):
         raise ValueError("mode must be 'r' or 'a'")
-    return Store(path, mode)
+    return Store(path, mode, storage_options)
+
+
+def migrate_v1(path: str | Path | Location, storage_options: dict | None = None,
+               progress: Callable[[str, int, int], None] | None = None) -> int:
+    """Convert a version-1 store (one group per scan and stage) to version 2 in place; returns the number of
+    scans moved. The version-2 rows and records are written beside the old groups, then the root switches to
+    version 2 (one write), then the old groups go: a kill before the switch leaves a version-1 store to
+    migrate again, one after it a version-2 store (and ``migrate`` again removes the leftovers)."""
+    loc = Location(path, storage_options)
+    where = loc.local if loc.is_local else str(loc)
+    attrs = loc.read_json("zarr.json").get("attributes", {})
+    if attrs.get("format_name") != FORMAT_NAME:
+        raise DataError(where, f"not a {FORMAT_NAME} (format_name={attrs.get('format_name')!r})")
+    version = attrs.get("format_version")
+    if version == FORMAT_VERSION:
+        if any(loc.exists(f"sequences/{seq}/scans") for seq in attrs.get("sequences", [])):
+            st = Store(loc, "a")
+            for seq in st.sequences:
+                loc.remove(f"sequences/{seq}/scans")
+            st.consolidate()
+        return 0
+    if version != 1:
+        raise DataError(where, f"store format version {version}: only version 1 can be migrated")
+    st = Store(loc, "a", _migrating=True)
+    moved = 0
+    for seq in st.sequences:
+        rel = f"sequences/{seq}"
+        sa = st.sequence_attrs(seq)
+        n = int(sa.get("n_scans", 0))
+        old = {stage: [loc.read_json(f"{rel}/scans/{scan_name(i)}/{stage}/zarr.json").get("attributes", {})
+                       for i in range(n)] for stage in SCAN_STAGES}
+        cap = max([int(r.get("counts", {}).get("points", 0)) for r in old["raw"]] + [1])
+        st.init_sequence(seq, sa.get("scan_ids", []), st.poses(seq), np.asarray(st._array(f"{rel}/calib_tr")[:]),
+                         sa.get("source", ""), cap)
+        map_meta = loc.read_json(f"{rel}/map/zarr.json")
+        map_rec = map_meta.get("attributes", {})
+        if map_rec.get("done"):
+            st.put_record(seq, "map", 0, map_rec)
+            st.flush_records()
+            loc.write_json(f"{rel}/map/zarr.json", {**map_meta, "attributes": {}})  # the record lives in records/
+        for stage in ("crop", "sample"):
+            st.prepare_stage(seq, stage)
+        for i in range(n):
+            bad = loc.read_json(f"{rel}/scans/{scan_name(i)}/zarr.json").get("attributes", {}).get("bad")
+            if bad:
+                st.put_record(seq, "bad", i, bad)
+            for stage in SCAN_STAGES:
+                rec = old[stage][i]
+                if not rec.get("done"):
+                    continue
+                g = f"{rel}/scans/{scan_name(i)}/{stage}"
+                names = {"raw": ("points", "labels"), "crop": ("input_index", "gt_index"),
+                         "sample": ("scan", "gt", "disc")}[stage]
+                arrays = {k: st._group_array(g, k) for k in names}
+                st.write_stage_rows(seq, i, stage, {k: v for k, v in arrays.items() if v is not None})
+                if stage == "raw" and arrays["labels"] is None:
+                    rec = {**rec, "counts": {**rec.get("counts", {}), "labels": 0}}
+                st.put_record(seq, stage, i, rec)
+            moved += 1
+            if progress is not None:
+                progress(seq, i + 1, n)
+        st.flush_records()
+    st.write_root_attrs(format_version=FORMAT_VERSION)  # the switch (it drops the stale consolidated metadata)
+    for seq in st.sequences:
+        loc.remove(f"sequences/{seq}/scans")
+    st.consolidate()
+    return moved

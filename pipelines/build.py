@@ -65,7 +65,7 @@ class StageReport:
 
 @dataclass
 class BuildResult:
-    store: Path
+    store: Path | str
     sequences: list[str]
     reports: list[StageReport] = field(default_factory=list)
     bad: list[dict] = field(default_factory=list)
@@ -164,8 +164,8 @@ def _bad(seq: str, i: int, stage: str, exc: DataError) -> dict:
             "path": None if exc.path is None else str(exc.path), "problem": exc.problem}
 
 
-def task_raw(store_path: str, seq: str, i: int, scan_path: str, label_path: str | None) -> dict:
-    """Read one scan (and labels), check it, copy it into the store."""
+def task_raw(store, seq: str, i: int, scan_path, label_path) -> dict:
+    """Read one scan (and labels), check it, write its raw rows; the result carries the stage record."""
     from lidpm_data import kitti
     from lidpm_data.store import Store, digest_arrays
 
@@ -173,33 +173,38 @@ def task_raw(store_path: str, seq: str, i: int, scan_path: str, label_path: str 
         pts = kitti.read_bin(scan_path)
         labels = None
         if label_path is not None:
-            if not Path(label_path).is_file():
-                raise DataError(label_path, "label file missing (labels/ exists for this sequence)")
-            labels = kitti.read_label(label_path, len(pts))
+            try:
+                labels = kitti.read_label(label_path, len(pts))
+            except DataError as exc:
+                if exc.problem == "file does not exist":
+                    raise DataError(label_path, "label file missing (labels/ exists for this sequence)") from None
+                raise
     except DataError as exc:
         return _bad(seq, i, "raw", exc)
     cfg = BuildConfig()
-    st = Store(store_path, "a")
-    arrays = {"points": (pts.astype(np.float32), "float")}
+    st = Store(store, "a")
+    arrays = {"points": pts.astype(np.float32)}
     if labels is not None:
-        arrays["labels"] = (labels.astype(np.uint32), "int")
-    st.write_stage(seq, i, "raw", arrays, {"params": cfg.stage_digest("raw"), "inputs": {},
-                                           "digest": digest_arrays(pts, labels),
-                                           "counts": {"points": int(len(pts))}, "source": str(scan_path)})
-    return {"status": "done", "seq": seq, "i": i, "points": int(len(pts))}
+        arrays["labels"] = labels.astype(np.uint32)
+    st.write_stage_rows(seq, i, "raw", arrays)
+    record = {"params": cfg.stage_digest("raw"), "inputs": {}, "digest": digest_arrays(pts, labels),
+              "counts": {"points": int(len(pts)), **({} if labels is not None else {"labels": 0})},
+              "source": str(scan_path)}
+    return {"status": "done", "seq": seq, "i": i, "points": int(len(pts)), "record": record}
 
 
-def task_map_leaf(store_path: str, seq: str, scans: list[int], cfg: dict):
+def task_map_leaf(store, seq: str, scans: list[int], cfg: dict, raw_counts: list[dict]):
     """Dedupe the static points of a run of consecutive scans into a partial map."""
     from lidpm_data import geometry as G
     from lidpm_data.store import Store
 
     c = BuildConfig(**cfg)
-    st = Store(store_path, "r")
+    st = Store(store, "r")
     poses = st.poses(seq)
     pts_w, labs = [], []
-    for i in scans:
-        pts, raw_labels = st.read_raw(seq, i)
+    for i, counts in zip(scans, raw_counts, strict=True):
+        raw = st.read_stage(seq, i, "raw", counts)
+        pts, raw_labels = raw["points"], raw["labels"]
         sem = (raw_labels & 0xFFFF).astype(np.uint16)
         keep = G.static_points(pts, sem, c.map_min_range, c.static_label_min, c.static_label_max)
         pts_w.append(G.to_world(pts[keep], poses[i]))
@@ -215,20 +220,20 @@ def task_map_merge(first, second):
     return merge_parts(first, second)
 
 
-def task_map_write(store_path: str, seq: str, part, cfg: dict, raw_digest: str, n_scans: int) -> dict:
-    """Order the final map by x/y column, write it with its spatial index and stage record."""
+def task_map_write(store, seq: str, part, cfg: dict, raw_digest: str, n_scans: int) -> dict:
+    """Order the final map by x/y column, write it with its spatial index; the result carries the record."""
     from lidpm_data import geometry as G
     from lidpm_data.store import Store, digest_arrays
 
     c = BuildConfig(**cfg)
     order, index = G.cell_order(part.points, c.map_index_cell)
     pts, labels = part.points[order], part.labels[order]
-    st = Store(store_path, "a")
-    st.write_map(seq, pts, labels, index.keys, index.offsets, {
-        "params": c.stage_digest("map"), "inputs": {"raw": raw_digest}, "digest": digest_arrays(pts, labels),
-        "counts": {"points": int(len(pts)), "scans": int(n_scans)}, "cell": c.map_index_cell,
-        "voxel": c.map_voxel})
-    return {"status": "done", "seq": seq, "points": int(len(pts))}
+    st = Store(store, "a")
+    st.write_map(seq, pts, labels, index.keys, index.offsets)
+    record = {"params": c.stage_digest("map"), "inputs": {"raw": raw_digest}, "digest": digest_arrays(pts, labels),
+              "counts": {"points": int(len(pts)), "scans": int(n_scans)}, "cell": c.map_index_cell,
+              "voxel": c.map_voxel}
+    return {"status": "done", "seq": seq, "points": int(len(pts)), "record": record}
 
 
 def crop_scan(pts: np.ndarray, labels: np.ndarray | None, pose: np.ndarray, c: BuildConfig, map_query,
@@ -261,37 +266,38 @@ def crop_scan(pts: np.ndarray, labels: np.ndarray | None, pose: np.ndarray, c: B
 
 
 @functools.lru_cache(maxsize=8)
-def _map_index(store_path: str, seq: str, map_digest: str):
+def _map_index(store, seq: str, map_digest: str):
     """The map's column index, read once per process and map version."""
     from lidpm_data.store import Store
 
-    return Store(store_path, "r").map_index(seq)
+    return Store(store, "r").map_index(seq)
 
 
 @functools.lru_cache(maxsize=12)
-def _map_chunk(store_path: str, seq: str, map_digest: str, k: int) -> np.ndarray:
+def _map_chunk(store, seq: str, map_digest: str, k: int) -> np.ndarray:
     """One decoded chunk of the map's points (3 MB), kept per process: neighbouring scans of a worker read
     nearly the same chunks. Keyed by the map's digest, so a rebuilt map is never served stale."""
     from lidpm_data.store import Store
 
-    block = Store(store_path, "r").map_chunk(seq, k)
+    block = Store(store, "r").map_chunk(seq, k)
     block.flags.writeable = False
     return block
 
 
-def _crop_into(st, seq: str, i: int, c: BuildConfig) -> tuple[dict, np.ndarray | None, np.ndarray | None]:
-    """Crop scan ``i`` and write its crop stage: (task result, cropped input, ground-truth crop)."""
+def _crop_into(st, seq: str, i: int, c: BuildConfig, raw: dict, map_digest: str,
+               ) -> tuple[dict, np.ndarray | None, np.ndarray | None]:
+    """Crop scan ``i`` and write its crop rows: (task result with the record, cropped input, ground-truth
+    crop). ``raw``: the scan's raw record (digest, counts, source)."""
     from lidpm_data.store import digest_arrays
 
-    raw_rec = st.scan_record(seq, i, "raw")
-    source = raw_rec.get("source")
-    pts, labels = st.read_raw(seq, i)
+    source = raw.get("source")
+    rows = st.read_stage(seq, i, "raw", raw.get("counts", {}))
+    pts, labels = rows["points"], rows.get("labels")
     pose = st.pose(seq, i)
-    map_digest = st.map_record(seq).get("digest")
-    index = _map_index(str(st.path), seq, map_digest)
+    index = _map_index(st.loc, seq, map_digest)
 
     def chunk(k: int) -> np.ndarray:
-        return _map_chunk(str(st.path), seq, map_digest, k)
+        return _map_chunk(st.loc, seq, map_digest, k)
 
     try:
         input_idx, gt_rows, gt = crop_scan(pts, labels, pose, c,
@@ -301,17 +307,17 @@ def _crop_into(st, seq: str, i: int, c: BuildConfig) -> tuple[dict, np.ndarray |
     except DataError as exc:
         return _bad(seq, i, "crop", DataError(source, exc.problem)), None, None
     in32, gt32 = input_idx.astype(np.uint32), gt_rows.astype(np.uint32)
-    st.write_stage(seq, i, "crop", {"input_index": (in32, "int"), "gt_index": (gt32, "int")},
-                   {"params": c.stage_digest("crop"), "inputs": {"raw": raw_rec.get("digest"), "map": map_digest},
-                    "digest": digest_arrays(in32, gt32), "counts": {"input": int(len(in32)), "gt": int(len(gt32))}})
-    res = {"status": "done", "seq": seq, "i": i, "points": int(len(gt32))}
+    st.write_stage_rows(seq, i, "crop", {"input_index": in32, "gt_index": gt32})
+    record = {"params": c.stage_digest("crop"), "inputs": {"raw": raw.get("digest"), "map": map_digest},
+              "digest": digest_arrays(in32, gt32), "counts": {"input": int(len(in32)), "gt": int(len(gt32))}}
+    res = {"status": "done", "seq": seq, "i": i, "points": int(len(gt32)), "record": record}
     return res, np.ascontiguousarray(pts[input_idx, :3]), gt
 
 
-def task_crop(store_path: str, seq: str, i: int, cfg: dict) -> dict:
+def task_crop(store, seq: str, i: int, cfg: dict, raw: dict, map_digest: str) -> dict:
     from lidpm_data.store import Store
 
-    return _crop_into(Store(store_path, "a"), seq, i, BuildConfig(**cfg))[0]
+    return _crop_into(Store(store, "a"), seq, i, BuildConfig(**cfg), raw, map_digest)[0]
 
 
 def sample_scan(scan_in: np.ndarray, gt: np.ndarray, seq: str, i: int, c: BuildConfig) -> dict[str, np.ndarray]:
@@ -325,36 +331,46 @@ def sample_scan(scan_in: np.ndarray, gt: np.ndarray, seq: str, i: int, c: BuildC
     }
 
 
-def _sample_into(st, seq: str, i: int, c: BuildConfig, scan_in: np.ndarray, gt: np.ndarray) -> dict:
+def _sample_into(st, seq: str, i: int, c: BuildConfig, scan_in: np.ndarray, gt: np.ndarray, crop_digest: str,
+                 ) -> dict:
     out = sample_scan(scan_in, gt, seq, i, c)
-    crop_rec = st.scan_record(seq, i, "crop")
-    st.write_stage(seq, i, "sample", {k: (v, "float") for k, v in out.items()},
-                   {"params": c.stage_digest("sample"), "inputs": {"crop": crop_rec.get("digest")},
-                    "counts": {k: int(len(v)) for k, v in out.items()}})
-    return {"status": "done", "seq": seq, "i": i, "points": int(len(out["gt"]))}
+    st.write_stage_rows(seq, i, "sample", out)
+    record = {"params": c.stage_digest("sample"), "inputs": {"crop": crop_digest},
+              "counts": {k: int(len(v)) for k, v in out.items()}}
+    return {"status": "done", "seq": seq, "i": i, "points": int(len(out["gt"])), "record": record}
 
 
-def task_sample(store_path: str, seq: str, i: int, cfg: dict) -> dict:
-    from lidpm_data.store import Store
+def task_sample(store, seq: str, i: int, cfg: dict, raw: dict, crop: dict) -> dict:
+    """Sample one scan from its stored crops (``raw``, ``crop``: the scan's records)."""
+    from lidpm_data.geometry import to_lidar
+    from lidpm_data.store import Store, take_rows
 
-    st = Store(store_path, "a")
-    return _sample_into(st, seq, i, BuildConfig(**cfg), st.read_input(seq, i), st.read_gt(seq, i))
+    st = Store(store, "a")
+    pts = st.read_stage(seq, i, "raw", raw.get("counts", {}))["points"]
+    idx = st.read_stage(seq, i, "crop", crop.get("counts", {}))
+    scan_in = np.ascontiguousarray(pts[idx["input_index"].astype(np.int64), :3])
+    gt = to_lidar(take_rows(st._array(f"sequences/{seq}/map/points"), idx["gt_index"].astype(np.int64)),
+                  st.pose(seq, i))
+    return _sample_into(st, seq, i, BuildConfig(**cfg), scan_in, gt, crop.get("digest"))
 
 
-def task_crop_sample(store_path: str, seq: str, i: int, cfg: dict) -> dict:
+def task_crop_sample(store, seq: str, i: int, cfg: dict, raw: dict, map_digest: str, sample: dict) -> dict:
     """Crop and sample one scan in one task: the sample stage takes the crops from memory instead of reading
-    them back. Each stage is still written and recorded on its own (the crop first), so an interruption
-    between the two leaves a done crop and a missing sample. Result: ``{"crop": ..., "sample": ...}``."""
+    them back. Each stage still gets its own record (the driver stores the crop's first), so an interruption
+    between the two leaves a done crop and a missing sample. ``sample``: the scan's current sample record
+    (a recomputed crop that comes out identical keeps it). Result: ``{"crop": ..., "sample": ...}``."""
     from lidpm_data.store import Store
 
-    st = Store(store_path, "a")
+    st = Store(store, "a")
     c = BuildConfig(**cfg)
-    crop, scan_in, gt = _crop_into(st, seq, i, c)
+    crop, scan_in, gt = _crop_into(st, seq, i, c, raw, map_digest)
     if crop["status"] != "done":
         return {"crop": crop, "sample": None}
-    if st.scan_status(seq, i, "sample", map_current=True) == "done":  # the same crop came out
+    digest = crop["record"]["digest"]
+    if sample.get("done") and sample.get("params") == c.stage_digest("sample") and \
+            sample.get("inputs") == {"crop": digest}:  # the same crop came out
         return {"crop": crop, "sample": {"status": "current", "seq": seq, "i": i}}
-    return {"crop": crop, "sample": _sample_into(st, seq, i, c, scan_in, gt)}
+    return {"crop": crop, "sample": _sample_into(st, seq, i, c, scan_in, gt, digest)}
 
 
 # ----------------------------------------------------------------------------- graphs
@@ -364,14 +380,22 @@ def raw_digest_of(st, seq: str) -> str:
     return digest_json([[i, st.scan_record(seq, i, "raw").get("digest")] for i in st.map_scans(seq)])
 
 
-def map_graph(store_path: str, seq: str, scans: list[int], cfg: BuildConfig, raw_digest: str):
-    """Delayed map build of one sequence: (final delayed, [(leaf delayed, number of scans)])."""
+def map_graph(store, seq: str, scans: list[int], cfg: BuildConfig, raw_digest: str,
+              raw_counts: dict[int, dict] | None = None):
+    """Delayed map build of one sequence: (final delayed, [(leaf delayed, number of scans)]).
+    ``raw_counts``: {scan: raw record counts} (default: read from the store)."""
     from dask import delayed
 
+    if raw_counts is None:
+        from lidpm_data.store import Store
+
+        st = Store(store, "r")
+        raw_counts = {i: st.scan_record(seq, i, "raw").get("counts", {}) for i in scans}
     size = cfg.map_chunk_scans
     chunks = [scans[k:k + size] for k in range(0, len(scans), size)]
     cd = cfg.model_dump()
-    level = [delayed(task_map_leaf, pure=True)(store_path, seq, ch, cd, dask_key_name=f"map-leaf-{seq}-{k}")
+    level = [delayed(task_map_leaf, pure=True)(store, seq, ch, cd, [raw_counts[i] for i in ch],
+                                               dask_key_name=f"map-leaf-{seq}-{k}")
              for k, ch in enumerate(chunks)]
     leaves = [(d, len(ch)) for d, ch in zip(level, chunks, strict=True)]
     depth = 0
@@ -386,15 +410,21 @@ def map_graph(store_path: str, seq: str, scans: list[int], cfg: BuildConfig, raw
         from lidpm_data.geometry import MapPart
 
         level = [delayed(MapPart.empty)()]
-    final = delayed(task_map_write, pure=True)(store_path, seq, level[0], cd, raw_digest, len(scans),
+    final = delayed(task_map_write, pure=True)(store, seq, level[0], cd, raw_digest, len(scans),
                                                dask_key_name=f"map-write-{seq}")
     return final, leaves
 
 
 # ----------------------------------------------------------------------------- the build
-def _scan_files(seq_obj) -> list[tuple[str, str | None]]:
+def _scan_files(seq_obj) -> list[tuple[Any, Any]]:
+    """(scan file, label file or None) of every scan: local paths as strings, remote ones as
+    :class:`~lidpm_data.storage.RemotePath` (they carry their storage options to the workers)."""
     has = seq_obj.has_labels
-    return [(str(seq_obj.scan_path(i)), str(seq_obj.label_path(i)) if has else None) for i in range(len(seq_obj))]
+
+    def ref(p):
+        return str(p) if isinstance(p, Path) else p
+
+    return [(ref(seq_obj.scan_path(i)), ref(seq_obj.label_path(i)) if has else None) for i in range(len(seq_obj))]
 
 
 def resolve_config(st_config: dict | None, requested: BuildConfig | None, force: list[str]) -> BuildConfig:
@@ -421,13 +451,14 @@ def resolve_config(st_config: dict | None, requested: BuildConfig | None, force:
 def build(dataset: str | Path, store_path: str | Path, *, sequences: list[str] | None = None,
           scheduler: str = "synchronous", workers: int | None = None, config: BuildConfig | None = None,
           force: list[str] | tuple[str, ...] = (), skip_bad: bool = False,
-          progress: Progress | None = None, until: str | None = None) -> BuildResult:
+          progress: Progress | None = None, until: str | None = None,
+          storage_options: dict | None = None) -> BuildResult:
     """Build (or complete) a store from a SemanticKITTI tree (see the module docstring); ``until`` stops
-    after that stage."""
-    from dask import delayed
-
+    after that stage. ``dataset`` and ``store_path`` are local paths or fsspec URLs (``storage_options``
+    for their filesystems; never written anywhere)."""
     from lidpm_data import kitti
-    from lidpm_data.store import Store, create_store
+    from lidpm_data.storage import Location, as_path, display_url
+    from lidpm_data.store import Store, create_store, is_store
 
     from . import __version__
 
@@ -435,7 +466,7 @@ def build(dataset: str | Path, store_path: str | Path, *, sequences: list[str] |
     force = sorted({parse_stage(f) for f in force}, key=STAGES.index)
     forced = set(STAGES[STAGES.index(force[0]):]) if force else set()
     last = STAGES.index(parse_stage(until)) if until else len(STAGES) - 1
-    dataset = Path(dataset)
+    dataset = as_path(dataset, storage_options)
     available = kitti.list_sequences(dataset)
     if sequences is None:
         seqs = available
@@ -444,7 +475,7 @@ def build(dataset: str | Path, store_path: str | Path, *, sequences: list[str] |
         if missing:
             raise DataError(dataset, f"no sequence {', '.join(missing)} (found {', '.join(available)})")
         seqs = list(sequences)
-    store_path = Path(store_path)
+    loc = Location(store_path, storage_options)
     seq_objs = {s: kitti.open_sequence(dataset, s, require_poses=True) for s in seqs}
     for so in seq_objs.values():
         if not so.has_labels:
@@ -452,16 +483,17 @@ def build(dataset: str | Path, store_path: str | Path, *, sequences: list[str] |
         if len(so) == 0:
             raise DataError(so.path / "velodyne", "no scans")
 
-    if (store_path / "zarr.json").is_file():
-        st = Store(store_path, "a")
+    if is_store(loc):
+        st = Store(loc, "a")
         cfg = resolve_config(st.config, config, force)
         if cfg.model_dump() != st.config:
             st.write_root_attrs(config=cfg.model_dump())
     else:
         cfg = config or BuildConfig()
-        st = create_store(store_path, cfg.model_dump(), str(dataset.resolve()), f"lidpm {__version__}")
+        st = create_store(loc, cfg.model_dump(), display_url(str(dataset.resolve())), f"lidpm {__version__}")
     for s, so in seq_objs.items():
-        st.init_sequence(s, so.scan_ids, so.poses, so.tr, str(so.path.resolve()))
+        max_points = max(so.scan_sizes()) // 16
+        st.init_sequence(s, so.scan_ids, so.poses, so.tr, display_url(str(so.path.resolve())), max_points)
     for s in seqs:  # --force: drop the stage and its dependents (records first)
         for stage in reversed(STAGES):
             if stage in forced:
@@ -469,86 +501,116 @@ def build(dataset: str | Path, store_path: str | Path, *, sequences: list[str] |
         if "raw" in forced:
             for i in range(st.n_scans(s)):
                 st.clear_bad(s, i)
+    st.flush_records()
 
-    result = BuildResult(store=store_path, sequences=seqs)
-    sp = str(store_path)
+    result = BuildResult(store=loc.local if loc.is_local else str(loc), sequences=seqs)
+    try:
+        with Runner(scheduler, workers) as runner:
+            _build_stages(runner, st, loc, seqs, seq_objs, cfg, last, progress, result, skip_bad)
+    finally:
+        st.flush_records()
+    st.write_root_attrs(complete=all(st.status(s, "sample")[i] in ("done", "bad")
+                                     for s in st.sequences for i in range(st.n_scans(s))))
+    st.consolidate()
+    return result
+
+
+def _build_stages(runner, st, loc, seqs, seq_objs, cfg, last, progress, result, skip_bad) -> None:
+    from dask import delayed
+
     cd = cfg.model_dump()
-    with Runner(scheduler, workers) as runner:
-        # ---------------------------------------------------------------- raw
-        rep = StageReport("raw")
-        todo = []
+    # ---------------------------------------------------------------- raw
+    rep = StageReport("raw")
+    todo = []
+    for s in seqs:
+        for i, state in st.status(s, "raw").items():
+            rep.total += 1
+            if state == "done":
+                rep.already += 1
+            elif state != "bad":
+                todo.append((s, i))
+    files = {s: _scan_files(so) for s, so in seq_objs.items()}
+    items = [delayed(task_raw, pure=True)(loc, s, i, *files[s][i], dask_key_name=f"raw-{s}-{i}")
+             for s, i in todo]
+    rep.known_bad = sum(1 for s in seqs for i in range(st.n_scans(s)) if st.bad(s, i))
+    _run_stage(runner, rep, items, progress, result, st, skip_bad)
+    result.reports.append(rep)
+    st.flush_records()
+    if last < 1:
+        return
+
+    # ---------------------------------------------------------------- map
+    rep = StageReport("map", unit="sequences")
+    finals, watch, scan_total = [], [], 0
+    for s in seqs:
+        rep.total += 1
+        if st.status(s, "map")[0] == "done":
+            rep.already += 1
+            continue
+        good = st.map_scans(s)
+        counts = {i: st.scan_record(s, i, "raw").get("counts", {}) for i in good}
+        final, leaves = map_graph(loc, s, good, cfg, raw_digest_of(st, s), counts)
+        finals.append(final)
+        watch.extend(leaves)
+        scan_total += len(good)
+    t0 = time.perf_counter()
+    if finals:
+        progress("map", 0, scan_total)
+        hooks = [(d, lambda n=n: progress("map", n, scan_total)) for d, n in watch]
+        outs = runner.run(finals, watch=hooks)
+        for o in outs:
+            st.put_record(o["seq"], "map", 0, o["record"])
+        st.flush_records()
+        rep.computed = len(outs)
+        rep.points = sum(o["points"] for o in outs)
+    rep.seconds = time.perf_counter() - t0
+    result.reports.append(rep)
+
+    # ---------------------------------------------------------------- crop, sample
+    reps = {stage: StageReport(stage) for stage in ("crop", "sample")[: last - 1]}
+    for s in seqs:
+        for stage in reps:
+            st.prepare_stage(s, stage)
+    todo = {stage: [] for stage in reps}
+    for stage, rep in reps.items():
         for s in seqs:
-            for i, state in st.status(s, "raw").items():
+            for i, state in st.status(s, stage).items():
+                if state == "bad":
+                    continue
                 rep.total += 1
                 if state == "done":
                     rep.already += 1
-                elif state != "bad":
-                    todo.append((s, i))
-        files = {s: _scan_files(so) for s, so in seq_objs.items()}
-        items = [delayed(task_raw, pure=True)(sp, s, i, *files[s][i], dask_key_name=f"raw-{s}-{i}")
-                 for s, i in todo]
-        rep.known_bad = sum(1 for s in seqs for i in range(st.n_scans(s)) if st.bad(s, i))
-        _run_stage(runner, rep, items, progress, result, st, skip_bad)
-        result.reports.append(rep)
-        if last < 1:
-            return result
+                else:
+                    todo[stage].append((s, i))
+    if "sample" in reps:  # a scan missing both stages is cropped and sampled in one task
+        fused = sorted(set(todo["crop"]) & set(todo["sample"]))
+        sample_only = sorted(set(todo["sample"]) - set(fused))
+        crop_only = sorted(set(todo["crop"]) - set(fused))
+    else:
+        fused, sample_only, crop_only = [], [], todo.get("crop", [])
 
-        # ---------------------------------------------------------------- map
-        rep = StageReport("map", unit="sequences")
-        finals, watch, scan_total = [], [], 0
-        for s in seqs:
-            rep.total += 1
-            if st.status(s, "map")[0] == "done":
-                rep.already += 1
-                continue
-            good = st.map_scans(s)
-            final, leaves = map_graph(sp, s, good, cfg, raw_digest_of(st, s))
-            finals.append(final)
-            watch.extend(leaves)
-            scan_total += len(good)
-        t0 = time.perf_counter()
-        if finals:
-            progress("map", 0, scan_total)
-            hooks = [(d, lambda n=n: progress("map", n, scan_total)) for d, n in watch]
-            outs = runner.run(finals, watch=hooks)
-            rep.computed = len(outs)
-            rep.points = sum(o["points"] for o in outs)
-        rep.seconds = time.perf_counter() - t0
-        result.reports.append(rep)
+    def raw_of(s: str, i: int) -> dict:
+        r = st.scan_record(s, i, "raw")
+        return {k: r.get(k) for k in ("digest", "counts", "source")}
 
-        # ---------------------------------------------------------------- crop, sample
-        reps = {stage: StageReport(stage) for stage in ("crop", "sample")[: last - 1]}
-        todo = {stage: [] for stage in reps}
-        for stage, rep in reps.items():
-            for s in seqs:
-                for i, state in st.status(s, stage).items():
-                    if state == "bad":
-                        continue
-                    rep.total += 1
-                    if state == "done":
-                        rep.already += 1
-                    else:
-                        todo[stage].append((s, i))
-        if "sample" in reps:  # a scan missing both stages is cropped and sampled in one task
-            fused = sorted(set(todo["crop"]) & set(todo["sample"]))
-            sample_only = sorted(set(todo["sample"]) - set(fused))
-            crop_only = sorted(set(todo["crop"]) - set(fused))
-        else:
-            fused, sample_only, crop_only = [], [], todo.get("crop", [])
-        items = [delayed(task_crop_sample, pure=True)(sp, s, i, cd, dask_key_name=f"crop-sample-{s}-{i}")
-                 for s, i in fused]
-        kinds = ["both"] * len(fused) + ["crop"] * len(crop_only) + ["sample"] * len(sample_only)
-        items += [delayed(task_crop, pure=True)(sp, s, i, cd, dask_key_name=f"crop-{s}-{i}") for s, i in crop_only]
-        items += [delayed(task_sample, pure=True)(sp, s, i, cd, dask_key_name=f"sample-{s}-{i}")
-                  for s, i in sample_only]
-        for rep in reps.values():
-            rep.fused = bool(fused)
-        if reps:
-            _run_stages(runner, reps, items, kinds, progress, result, st, skip_bad)
-            result.reports.extend(reps.values())
-    st.write_root_attrs(complete=all(st.status(s, "sample")[i] in ("done", "bad")
-                                     for s in st.sequences for i in range(st.n_scans(s))))
-    return result
+    def map_of(s: str) -> str:
+        return st.map_record(s).get("digest")
+
+    items = [delayed(task_crop_sample, pure=True)(loc, s, i, cd, raw_of(s, i), map_of(s),
+                                                  st.scan_record(s, i, "sample"),
+                                                  dask_key_name=f"crop-sample-{s}-{i}")
+             for s, i in fused]
+    kinds = ["both"] * len(fused) + ["crop"] * len(crop_only) + ["sample"] * len(sample_only)
+    items += [delayed(task_crop, pure=True)(loc, s, i, cd, raw_of(s, i), map_of(s), dask_key_name=f"crop-{s}-{i}")
+              for s, i in crop_only]
+    items += [delayed(task_sample, pure=True)(loc, s, i, cd, raw_of(s, i), st.scan_record(s, i, "crop"),
+                                              dask_key_name=f"sample-{s}-{i}")
+              for s, i in sample_only]
+    for rep in reps.values():
+        rep.fused = bool(fused)
+    if reps:
+        _run_stages(runner, reps, items, kinds, progress, result, st, skip_bad)
+        result.reports.extend(reps.values())
 
 
 def _run_stage(runner: Runner, rep: StageReport, items: list, progress: Progress, result: BuildResult,
@@ -574,6 +636,7 @@ def _run_stages(runner: Runner, reps: dict[str, StageReport], items: list, kinds
         elif out["status"] == "current":
             reps[stage].already += 1
         else:
+            st.put_record(out["seq"], stage, out["i"], out["record"])  # the rows are written: now it is done
             reps[stage].computed += 1
             reps[stage].points += int(out.get("points", 0))
         progress(stage, 1, totals[stage])

@@ -19,6 +19,7 @@ COMMANDS = [
     "synth",
     "build",
     "info",
+    "migrate",
     "train",
     "model_summary",
     "complete",

@@ -271,6 +271,7 @@ def run_completion(
     resample_method: str = "zbuffer",
     rerun=None,
     on_progress: Callable[[str, int, int], None] | None = None,
+    storage_options: dict | None = None,
 ) -> CompleteResult:
     """Complete a store (results become the store run ``run_name``) or point-cloud files (written under
     ``out`` as ``ply/NAME.ply`` and ``velodyne/NAME.bin``), then optionally resimulate each completion
@@ -281,24 +282,27 @@ def run_completion(
     import time
 
     from lidpm_data.sensors import get_sensor
+    from lidpm_data.storage import is_url
 
     from . import __version__
     from .build import Runner
     from .resampling import is_store
 
     t_run = time.perf_counter()
-    input_path = Path(input_path)
-    if not input_path.exists():
+    remote = is_url(input_path)  # a URL input is a store (s3://bucket/kitti.zarr)
+    input_path = str(input_path) if remote else Path(input_path)
+    if not remote and not input_path.exists():
         raise DataError(input_path, "does not exist (expected a build store or point-cloud files)")
     sensors = [get_sensor(s) for s in (resample or [])]  # unknown names fail before any work
     n_cond = cfg.n_cond or model_point_budget(cfg.checkpoint)
     cfg = cfg.model_copy(update={"n_cond": n_cond})
-    store_mode = input_path.is_dir() and is_store(input_path)
+    store_mode = remote or (input_path.is_dir() and is_store(input_path))
     if store_mode:
         from lidpm_data.store import check_run_name, open_store
 
         check_run_name(run_name, input_path)  # before any work
-        store = open_store(input_path, mode="a")
+        store = open_store(input_path, mode="a", storage_options=storage_options)
+        input_path = store.path  # credentials never reach the run's config
         keys = store.scan_keys("sample", sequences)
         if scans is not None:
             keys = [k for k in keys if k[1] in scans]
@@ -366,7 +370,7 @@ def run_completion(
     resampled: dict[str, str] = {}
     for sensor in sensors:
         resampled[sensor.name] = _resample_outputs(input_path, store_mode, run_name, out, sensor, resample_method,
-                                                   cfg.seed, on_progress)
+                                                   cfg.seed, on_progress, storage_options)
     result = CompleteResult(completions, outputs, resampled, time.perf_counter() - t_run, config)
     if rerun is not None:
         from .recording import record_completion
@@ -376,7 +380,7 @@ def run_completion(
 
 
 def _resample_outputs(input_path: Path, store_mode: bool, run_name: str, out, sensor, method: str, seed: int,
-                      on_progress) -> str:
+                      on_progress, storage_options: dict | None = None) -> str:
     """Resimulate the completions with ``sensor`` into a SemanticKITTI tree; returns its root."""
     from lidpm_data.resample import ResampleConfig
 
@@ -384,7 +388,9 @@ def _resample_outputs(input_path: Path, store_mode: bool, run_name: str, out, se
 
     if store_mode:
         source = input_path
-        plans = plan_inputs(input_path, stage=f"run:{run_name}")
+        plans = plan_inputs(input_path, stage=f"run:{run_name}", storage_options=storage_options)
+        if out is None and not isinstance(input_path, Path):
+            raise DataError(input_path, "--resample of a remote store's completions needs --out DIR")
         target = Path(out) if out is not None else input_path.parent / f"{input_path.name}.{run_name}"
     else:
         source = Path(out) / "ply"

@@ -456,14 +456,16 @@ def _markdown(ev: Evaluation, summ: Mapping[str, Mapping], config: EvaluateConfi
 
 def evaluate_store(store: str | Path, run: str, baselines: Sequence[str] = (), out: str | Path | None = None, *,
                    max_range: float = 50.0, max_images: int = 50, n_scans: int | None = None,
-                   on_scan: Callable[[int, int], None] | None = None) -> Evaluation:
+                   on_scan: Callable[[int, int], None] | None = None,
+                   storage_options: dict | None = None) -> Evaluation:
     """Score the completion run ``run`` of a store (and ``baselines``) by LiDiff's protocol; with ``out``, the
     report is written there (atomically). ``on_scan(done, total)`` reports progress."""
     from lidpm_data.errors import DataError
     from lidpm_data.store import open_store
     from pipelines import __version__
 
-    st = open_store(store)
+    st = open_store(store, storage_options=storage_options)
+    store = st.path  # a URL without credentials
     keys = list(st.run_keys(run))
     if not keys:
         raise DataError(store, f"run {run!r} holds no completed scans (runs: {', '.join(st.run_names()) or 'none'})")

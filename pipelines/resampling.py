@@ -108,21 +108,19 @@ def _file_ids(files: list[Path]) -> list[str]:
 STORE_STAGES = "raw, gt or run:NAME"
 
 
-def is_store(path: Path) -> bool:
-    """A folder whose zarr.json names the lidpm store format."""
-    meta = path / "zarr.json"
-    if not meta.is_file():
-        return False
-    try:
-        return json.loads(meta.read_text()).get("attributes", {}).get("format_name") == "lidpm-store"
-    except (OSError, ValueError):
-        return False
+def is_store(path, storage_options: dict | None = None) -> bool:
+    """A folder or URL whose zarr.json names the lidpm store format."""
+    from lidpm_data.store import is_store as _is_store
+
+    return _is_store(path, storage_options)
 
 
-def _store_plans(path: Path, stage: str | None, sequences: list[str] | None) -> list[SequencePlan]:
+def _store_plans(path, stage: str | None, sequences: list[str] | None,
+                 storage_options: dict | None = None) -> list[SequencePlan]:
     from lidpm_data.store import open_store
 
-    store = open_store(path)
+    store = open_store(path, storage_options=storage_options)
+    path = store.path
     if stage is None:
         runs = ", ".join(store.run_names()) or "none"
         raise DataError(path, f"is a build store: pick what to resample with --stage {STORE_STAGES} (runs: {runs})")
@@ -157,21 +155,29 @@ def _store_plans(path: Path, stage: str | None, sequences: list[str] | None) -> 
     for seq in sorted({k[0] for k in keys}):
         idx = sorted(i for s, i in keys if s == seq)
         ids = store.sequence_attrs(seq).get("scan_ids") or [f"{i:06d}" for i in range(store.n_scans(seq))]
-        refs = [ScanRef(f"{int(ids[i]):06d}", path / "sequences" / seq / "scans" / f"{i:06d}", loader(seq, i), i)
-                for i in idx]
+        where = [(path / "sequences" / seq / f"{i:06d}") if isinstance(path, Path) else f"{path}:{seq}/{i:06d}"
+                 for i in idx]
+        refs = [ScanRef(f"{int(ids[i]):06d}", w, loader(seq, i), i) for i, w in zip(idx, where, strict=True)]
         plans.append(SequencePlan(seq, refs, store.poses(seq)[idx], None))
     return plans
 
 
-def plan_inputs(path: str | Path, sequences: list[str] | None = None, stage: str | None = None) -> list[SequencePlan]:
+def plan_inputs(path: str | Path, sequences: list[str] | None = None, stage: str | None = None,
+                storage_options: dict | None = None) -> list[SequencePlan]:
     """What to resample: a cloud file, a folder of cloud files, a SemanticKITTI tree (``sequences`` picks
-    sequences) or a build store (``stage``: raw, gt or run:NAME)."""
+    sequences) or a build store (``stage``: raw, gt or run:NAME; a local path or a URL)."""
+    from lidpm_data.storage import is_url
+
+    if is_url(path):
+        if not is_store(path, storage_options):
+            raise DataError(path, "is no lidpm store (URL inputs must be build stores)")
+        return _store_plans(path, stage, sequences, storage_options)
     path = Path(path)
     if not path.exists():
         raise DataError(path, "does not exist (expected a point-cloud file, a folder of them, a SemanticKITTI tree "
                               "or a build store)")
     if path.is_dir() and is_store(path):
-        return _store_plans(path, stage, sequences)
+        return _store_plans(path, stage, sequences, storage_options)
     if stage is not None:
         raise DataError(path, "--stage applies to a build store input only")
     if path.is_file():
@@ -200,9 +206,17 @@ def scan_seed(seed: int, sequence: str, index: int) -> int:
 
 
 def _check_out(out: Path, plans: list[SequencePlan], source: Path, overwrite: bool) -> None:
+    from lidpm_data.storage import is_url
+
     if out.exists() and not out.is_dir():
         raise DataError(out, "exists and is not a folder")
-    src = source.resolve()
+    if is_url(source):  # a remote input cannot be overwritten by a local output
+        for plan in plans:
+            target = out / "sequences" / plan.sequence
+            if target.exists() and not overwrite:
+                raise DataError(target, "exists; pass --overwrite to replace it")
+        return
+    src = Path(source).resolve()
     src_root = src if src.is_dir() else src.parent
     for plan in plans:
         target = (out / "sequences" / plan.sequence).resolve()
@@ -270,13 +284,14 @@ def resample_to_store(
     stage: str,
     progress: Progress | None = None,
     overwrite: bool = False,
+    storage_options: dict | None = None,
 ) -> ResampleSummary:
     """Resample the scans of a store stage (``plans`` from :func:`plan_inputs` on that store) into the store's
     set ``resampled/NAME`` (layout in :mod:`lidpm_data.store`): per scan the points in the new sensor frame
     with intensity, the ring ids and the carried labels. A failing scan removes the whole set again."""
     from lidpm_data.store import open_store
 
-    store = open_store(store_path, mode="a")
+    store = open_store(store_path, mode="a", storage_options=storage_options)
     meta = {"kind": "lidpm.resample", "lidpm_version": __version__, "source_stage": stage,
             "config": config.model_dump(), "sensor": sensor.model_dump(),
             "frame": "points in the new sensor frame: source frame shifted by -origin, axes parallel"}
@@ -311,7 +326,7 @@ def resample_to_kitti(
 ) -> ResampleSummary:
     """Resample every scan of ``plans`` and write ``out/sequences/SS`` (see the module docstring)."""
     out = Path(out)
-    _check_out(out, plans, Path(source), overwrite)
+    _check_out(out, plans, source if isinstance(source, str) and "://" in source else Path(source), overwrite)
     summary = ResampleSummary()
     t0 = time.perf_counter()
     created = not out.exists()

@@ -2,11 +2,14 @@
 
 The store (``lidpm_data.store``) holds per scan a ``sample`` stage with ``scan (18000, 3)`` and
 ``gt (180000, 3)``; :class:`StoreSamples` reads them lazily, one pair per index, so the training loop can
-shuffle without loading the whole store.
+shuffle without loading the whole store. A store behind a URL (``s3://...``) is streamed: each pair is
+fetched once and kept in a local cache (``cache``; default ``$LIDPM_CACHE/samples``), keyed by the store and
+the sample's record, so a rebuilt sample is fetched again and every later epoch reads local files.
 """
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
@@ -14,41 +17,81 @@ import numpy as np
 
 
 class StoreSamples(Sequence):
-    """(scan, gt) pairs of the built ``sample`` stage of ``keys`` (``[(sequence, scan index)]``)."""
+    """(scan, gt) pairs of the built ``sample`` stage of ``keys`` (``[(sequence, scan index)]``); with
+    ``cache`` (a folder), each pair is read from the store once and from the cache afterwards."""
 
-    def __init__(self, store, keys: list[tuple[str, int]]):
+    def __init__(self, store, keys: list[tuple[str, int]], cache: str | Path | None = None):
         self.store = store
         self.keys = list(keys)
+        self.cache = None
+        if cache is not None:
+            from lidpm_data.store import digest_json
+
+            self.cache = Path(cache) / digest_json(store.loc.url)
+        self.fetched = 0  # pairs read from the store (not from the cache)
 
     def __len__(self) -> int:
         return len(self.keys)
 
     def __getitem__(self, i: int) -> tuple[np.ndarray, np.ndarray]:  # type: ignore[override]
-        s = self.store.read_samples(*self.keys[i])
+        seq, k = self.keys[i]
+        if self.cache is None:
+            s = self.store.read_samples(seq, k)
+            self.fetched += 1
+            return s["scan"], s["gt"]
+        from lidpm_data.store import digest_json
+
+        rec = self.store.scan_record(seq, k, "sample")
+        path = self.cache / f"{seq}_{k:06d}_{digest_json([rec.get('params'), rec.get('inputs')])}.npz"
+        if path.is_file():
+            try:
+                with np.load(path) as z:
+                    return z["scan"], z["gt"]
+            except (OSError, ValueError, KeyError):
+                pass  # a damaged cache file: fetch again
+        s = self.store.read_samples(seq, k)
+        self.fetched += 1
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f".{path.name}.{os.getpid()}.partial.npz")
+        np.savez(tmp, scan=s["scan"], gt=s["gt"])
+        os.replace(tmp, path)  # concurrent ranks write the same bytes; readers never see a part
         return s["scan"], s["gt"]
 
 
-def store_samples(path: str | Path, sequences: list[str] | None = None) -> StoreSamples:
-    """The training pairs of a store; :class:`~lidpm_data.errors.DataError` when it has none."""
+def default_sample_cache() -> Path:
+    from .build import cache_dir
+
+    return cache_dir() / "samples"
+
+
+def store_samples(path: str | Path, sequences: list[str] | None = None, storage_options: dict | None = None,
+                  cache: str | Path | None = None) -> StoreSamples:
+    """The training pairs of a store (local path or URL); :class:`~lidpm_data.errors.DataError` when it has
+    none. A remote store gets the default local cache unless ``cache`` is given."""
     from lidpm_data.errors import DataError
     from lidpm_data.kitti import select_sequences
+    from lidpm_data.storage import is_url
     from lidpm_data.store import open_store
 
-    st = open_store(path)
+    st = open_store(path, storage_options=storage_options)
     if sequences is not None:
         select_sequences(st.sequences, sequences, path)
     keys = st.scan_keys(stage="sample", sequences=sequences)
     if not keys:
-        raise DataError(path, "no built training samples (stage 'sample'); run `lidpm-data build` first")
-    return StoreSamples(st, keys)
+        raise DataError(st.path, "no built training samples (stage 'sample'); run `lidpm-data build` first")
+    if cache is None and is_url(path):
+        cache = default_sample_cache()
+    return StoreSamples(st, keys, cache)
 
 
 def run_training(store: str | Path, out_dir: str | Path, config, resume: bool = False,
-                 sequences: list[str] | None = None, callback: Callable | None = None, rerun: str | Path | None = None):
-    """Train on the store's samples; ``rerun`` records loss curves and previews to an .rrd file."""
+                 sequences: list[str] | None = None, callback: Callable | None = None, rerun: str | Path | None = None,
+                 storage_options: dict | None = None, cache: str | Path | None = None):
+    """Train on the store's samples (a local path or URL; ``cache``: see :func:`store_samples`); ``rerun``
+    records loss curves and previews to an .rrd file."""
     from lidpm_model.training import train
 
-    samples = store_samples(store, sequences)
+    samples = store_samples(store, sequences, storage_options, cache)
     rec = None
     if rerun is not None:
         from . import recording

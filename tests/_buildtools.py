@@ -72,22 +72,74 @@ def _walk(group, prefix: str, out: dict) -> None:
 
 
 def stage_records(path: Path) -> dict[str, dict]:
-    """Attributes of every group (stage records, bad marks, sequence metadata)."""
+    """Attributes of every group (sequence metadata, ...) and every records file (stage records, bad marks)."""
     out = {}
     for meta in sorted(Path(path).rglob("zarr.json")):
         d = json.loads(meta.read_text())
         if d.get("node_type") == "group":
             out[str(meta.parent.relative_to(path))] = d.get("attributes", {})
+    for rec in sorted(Path(path).glob("sequences/*/records/*.json")):
+        out[str(rec.relative_to(path))] = json.loads(rec.read_text())
     return out
 
 
-def assert_same_store(a: Path, b: Path) -> None:
+def write_v1_copy(src: Path, dst: Path) -> None:
+    """A format-version-1 store (one group per scan and stage, records in their attributes) holding what the
+    version-2 store ``src`` holds: what stores built before version 2 look like."""
+    import shutil
+
+    import zarr
+
+    from lidpm_data.store import open_store
+
+    st = open_store(src)
+    shutil.copytree(src, dst)
+    z = zarr.open_group(str(dst), mode="r+", use_consolidated=False)
+    names = {"raw": ("points", "labels"), "crop": ("input_index", "gt_index"), "sample": ("scan", "gt", "disc")}
+    for seq in st.sequences:
+        ids = st.sequence_attrs(seq)["scan_ids"]
+        for i in range(st.n_scans(seq)):
+            g = z.create_group(f"sequences/{seq}/scans/{i:06d}", attributes={"index": i, "scan_id": ids[i]})
+            if st.bad(seq, i):
+                g.update_attributes({"bad": st.bad(seq, i)})
+            for stage in ("raw", "crop", "sample"):
+                rec = st.scan_record(seq, i, stage)
+                if not rec:
+                    continue
+                arrays = st.read_stage(seq, i, stage)
+                sg = g.create_group(stage)
+                for k in names[stage]:
+                    if k in arrays:
+                        a = np.ascontiguousarray(arrays[k])
+                        sg.create_array(k, data=a, chunks=(max(1, len(a)),) + a.shape[1:])
+                sg.update_attributes(rec)
+        z[f"sequences/{seq}/map"].update_attributes(st.map_record(seq))
+        for rel in ("raw", "crop", "sample", "records"):
+            shutil.rmtree(dst / "sequences" / seq / rel)
+    meta = json.loads((dst / "zarr.json").read_text())
+    meta["attributes"]["format_version"] = 1
+    meta.pop("consolidated_metadata", None)
+    (dst / "zarr.json").write_text(json.dumps(meta))
+
+
+def _no_sources(obj):
+    """``obj`` without the keys that name where the data came from (a local folder or a URL)."""
+    if isinstance(obj, dict):
+        return {k: _no_sources(v) for k, v in obj.items() if k not in ("source", "source_root")}
+    return obj
+
+
+def assert_same_store(a: Path, b: Path, sources: bool = True) -> None:
+    """Equal arrays (dtype, shape, values) and equal records; ``sources=False``: the two were built from
+    copies of a dataset in different places."""
     xa, xb = store_arrays(a), store_arrays(b)
     assert sorted(xa) == sorted(xb)
     for k in xa:
         assert xa[k].dtype == xb[k].dtype, k
         np.testing.assert_array_equal(xa[k], xb[k], err_msg=k)
     ra, rb = stage_records(a), stage_records(b)
+    if not sources:
+        ra, rb = _no_sources(ra), _no_sources(rb)
     assert ra.keys() == rb.keys()
     for k in ra:
         assert ra[k] == rb[k], k

@@ -198,11 +198,12 @@ def test_sigkill_then_resume_equals_uninterrupted(tmp_path, kill_at):
     out = tmp_path / "killed.zarr"
     cmd = [sys.executable, "-m", "pipelines", "build", str(root), str(out), "--scheduler", "synchronous",
            "-c", str(cfg)]
-    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    marker = out / "sequences/00/scans/000002" / kill_at / "zarr.json"
+    env = {**os.environ, "LIDPM_RECORD_FLUSH_SECONDS": "0"}  # records written as each scan finishes
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env)
+    marker = out / "sequences/00/records" / f"{kill_at}.json"
     t0 = time.time()
     while proc.poll() is None and time.time() - t0 < 120:
-        if marker.is_file() and '"done"' in marker.read_text():
+        if marker.is_file() and '"000002"' in marker.read_text():
             os.kill(proc.pid, signal.SIGKILL)
             break
         time.sleep(0.005)

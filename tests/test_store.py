@@ -48,17 +48,49 @@ def test_open_refuses_missing_foreign_and_other_versions(tmp_path, built):
 
 def test_layout_matches_the_documented_tree(built):
     _, store = built
-    assert (store / "sequences/00/poses/zarr.json").is_file()
-    for rel in ("map/points", "map/labels", "map/cell_keys", "map/cell_offsets", "calib_tr",
-                "scans/000000/raw/points", "scans/000000/raw/labels", "scans/000000/crop/input_index",
-                "scans/000000/crop/gt_index", "scans/000004/sample/scan", "scans/000004/sample/gt",
-                "scans/000004/sample/disc"):
+    for rel in ("poses", "calib_tr", "map/points", "map/labels", "map/cell_keys", "map/cell_offsets", "raw/points",
+                "raw/labels", "crop/index", "sample/points"):
         assert (store / "sequences/00" / rel / "zarr.json").is_file(), rel
+    for stage in ("raw", "crop", "sample", "map"):
+        assert (store / f"sequences/00/records/{stage}.json").is_file(), stage
+    assert not (store / "sequences/00/scans").exists()
     st = open_store(store)
-    assert st.attrs["format_name"] == "lidpm-store" and st.attrs["format_version"] == FORMAT_VERSION
+    assert st.attrs["format_name"] == "lidpm-store" and st.attrs["format_version"] == FORMAT_VERSION == 2
     assert st.config == BuildConfig(**SMALL).model_dump()
     rec = st.scan_record("00", 2, "crop")
     assert rec["done"] and set(rec["inputs"]) == {"raw", "map"} and rec["counts"]["gt"] > 0
+    # plain zarr reads it (consolidated metadata: the whole tree from the root object) and so does dask
+    import dask.array as da
+    import zarr
+
+    root = zarr.open_group(str(store), mode="r", use_consolidated=True)
+    assert root.metadata.consolidated_metadata is not None
+    raw = root["sequences/00/raw/points"]
+    n = rec_n = st.scan_record("00", 3, "raw")["counts"]["points"]
+    np.testing.assert_array_equal(raw[3, :n], st.read_raw("00", 3)[0])
+    assert not raw[3, rec_n:].any()  # rows past the count are zero
+    samples = da.from_zarr(str(store), component="sequences/00/sample/points")
+    assert samples.shape == (5, SMALL["n_scan"] + SMALL["n_gt"] + SMALL["n_disc"], 3)
+    np.testing.assert_array_equal(samples[1, :SMALL["n_scan"]].compute(), st.read_samples("00", 1)["scan"])
+    crop = root["sequences/00/crop/index"]
+    c = st.scan_record("00", 2, "crop")["counts"]
+    inp, gt = st.read_crop_index("00", 2)
+    np.testing.assert_array_equal(crop[2, :c["input"] + c["gt"]], np.r_[inp, gt])
+
+
+def test_few_objects_per_scan(tmp_path):
+    """raw + crop + sample hold 4 objects per scan, whatever the number of scans; records are one object per
+    sequence and stage."""
+    counts = {}
+    for n in (3, 6):
+        root = tiny_world(tmp_path / f"w{n}", n_scans=n, n_points=1500)
+        store = tmp_path / f"s{n}.zarr"
+        build(root, store, config=BuildConfig(**SMALL))
+        counts[n] = sum(1 for p in store.rglob("*") if p.is_file())
+        chunks = [p for p in store.rglob("*") if p.is_file() and "/c/" in str(p.relative_to(store))
+                  and p.relative_to(store).parts[2] in ("raw", "crop", "sample")]
+        assert len(chunks) == 4 * n
+    assert counts[6] - counts[3] == 4 * 3  # 4 objects per added scan, nothing else grows
 
 
 def test_read_api(built):
@@ -148,9 +180,9 @@ def test_stale_records_are_not_done(tmp_path, built):
 
     store = tmp_path / "copy.zarr"
     shutil.copytree(built[1], store)
-    meta = store / "sequences/00/scans/000001/crop/zarr.json"
+    meta = store / "sequences/00/records/crop.json"
     d = json.loads(meta.read_text())
-    d["attributes"]["inputs"]["map"] = "something-else"
+    d["scans"]["000001"]["inputs"]["map"] = "something-else"
     meta.write_text(json.dumps(d))
     st = open_store(store)
     assert st.status("00", "crop")[1] == "stale"
@@ -165,63 +197,67 @@ def test_stale_records_are_not_done(tmp_path, built):
 def test_info_command(built):
     res = CliRunner().invoke(app, ["info", str(built[1])], env={"COLUMNS": "160"})
     assert res.exit_code == 0, res.output
-    assert "lidpm-store v1" in res.output and "5/5" in res.output and "n_gt: 6000" in res.output
+    assert "lidpm-store v2" in res.output and "5/5" in res.output and "n_gt: 6000" in res.output
     res = CliRunner().invoke(app, ["info", str(built[0])])
     assert res.exit_code == 2
     assert "not a zarr v3 store" in res.output
 
 
-def test_write_stage_writes_what_zarr_writes(tmp_path, built):
-    """The build's direct stage writer produces zarr's own files: metadata equal, chunks equal byte for byte,
-    readable by zarr; a rewrite replaces a leftover, record first."""
+def test_stage_rows_rewrite_and_records(tmp_path, built):
+    """A task writes only its scan's rows; the record (put by the driver) makes them visible; a shorter
+    rewrite of a crop leaves nothing of the longer one; the direct row reader equals zarr."""
     import shutil
 
     import zarr
 
-    from lidpm_data.store import Store, _codec
+    from lidpm_data.store import Store
 
     store = tmp_path / "copy.zarr"
     shutil.copytree(built[1], store)
     st = Store(store, "a")
-    rng = np.random.default_rng(3)
-    arrays = {"f": (np.round(rng.normal(size=(5000, 3)) * 10, 3).astype(np.float32), "float"),
-              "u": (rng.integers(0, 1 << 20, 4000).astype(np.uint32), "int"),
-              "empty": (np.zeros((0, 3), np.float32), "float")}
-    st.write_stage("00", 2, "sample", arrays, {"params": "p", "counts": {"f": 5000}})
-    mine = store / "sequences/00/scans/000002/sample"
-    ref = zarr.open_group(zarr.storage.LocalStore(tmp_path / "ref"), mode="a")
-    for name, (data, kind) in arrays.items():
-        a = ref.create_array(name, shape=data.shape, dtype=data.dtype, chunks=(max(1, len(data)),) + data.shape[1:],
-                             compressors=[_codec(kind)])
-        if data.size:
-            a[...] = data
-        assert json.loads((mine / name / "zarr.json").read_text()) == json.loads(
-            (tmp_path / "ref" / name / "zarr.json").read_text())
-        ref_chunks = sorted(p.relative_to(tmp_path / "ref" / name) for p in (tmp_path / "ref" / name).rglob("c/**/*")
-                            if p.is_file())
-        my_chunks = sorted(p.relative_to(mine / name) for p in (mine / name).rglob("c/**/*") if p.is_file())
-        assert my_chunks == ref_chunks
-        for c in ref_chunks:
-            assert (mine / name / c).read_bytes() == (tmp_path / "ref" / name / c).read_bytes()
-        back = zarr.open_array(zarr.storage.LocalStore(store), path=f"sequences/00/scans/000002/sample/{name}",
-                               mode="r")
-        np.testing.assert_array_equal(back[:], data)
-        fast = st._stage_array("sequences/00/scans/000002/sample", name)  # the direct reader
-        assert fast.dtype == data.dtype and fast.flags.writeable
-        np.testing.assert_array_equal(fast, data)
-    assert zarr.open_group(zarr.storage.LocalStore(store), path="sequences/00/scans/000002/sample",
-                           mode="r").attrs["done"] is True
-    # arrays of another layout (two chunks) are read through zarr
-    two = zarr.open_group(zarr.storage.LocalStore(store), path="sequences/00/scans/000002/sample", mode="a")
-    two.create_array("two", data=arrays["f"][0], chunks=(2500, 3))
-    np.testing.assert_array_equal(st._stage_array("sequences/00/scans/000002/sample", "two"), arrays["f"][0])
-    assert st._stage_array("sequences/00/scans/000002/sample", "absent") is None
-    # a killed attempt left arrays without a record: the stage is missing, and the next write replaces it
-    (mine / "zarr.json").unlink()
-    assert Store(store, "r").status("00", "sample")[2] == "missing"
-    st.write_stage("00", 2, "sample", {"g": arrays["f"]}, {"params": "q"})
-    assert sorted(p.name for p in mine.iterdir()) == ["g", "zarr.json"]
-    assert Store(store, "r").scan_record("00", 2, "sample")["params"] == "q"
+    rec = st.scan_record("00", 2, "crop")
+    inp, gt = st.read_crop_index("00", 2)
+    st.remove_stage("00", "crop", [2])
+    assert Store(store, "r").status("00", "crop")[2] == "missing"
+    assert Store(store, "r").status("00", "sample")[2] == "missing" or \
+        Store(store, "r").status("00", "sample")[2] == "stale"
+    st.write_stage_rows("00", 2, "crop", {"input_index": inp[:10].astype(np.uint32),
+                                          "gt_index": gt[:5].astype(np.uint32)})
+    assert Store(store, "r").status("00", "crop")[2] == "missing"  # rows alone are not a done stage
+    st.put_record("00", "crop", 2, {**rec, "counts": {"input": 10, "gt": 5}})
+    st.flush_records()
+    ro = Store(store, "r")
+    a, b = ro.read_crop_index("00", 2)
+    np.testing.assert_array_equal(a, inp[:10])
+    np.testing.assert_array_equal(b, gt[:5])
+    row = zarr.open_group(str(store), mode="r")["sequences/00/crop/index"][2]
+    np.testing.assert_array_equal(row[:15], np.r_[inp[:10], gt[:5]])
+    assert not row[15:].any()  # nothing left of the longer crop
+    # raw and sample rows: the direct decoder equals zarr's reading
+    for rel, i in (("sequences/00/raw/points", 1), ("sequences/00/sample/points", 4)):
+        arr = zarr.open_array(str(store), path=rel, mode="r")
+        np.testing.assert_array_equal(ro._read_row(rel, i, arr.shape[1]), arr[i])
+    # too long for the row: a clear error
+    with pytest.raises(DataError, match="do not fit"):
+        st.write_stage_rows("00", 1, "raw", {"points": np.zeros((10 ** 6, 4), np.float32)})
+
+
+def test_version_1_store_is_refused_with_the_migrate_command_and_migrates(tmp_path, built):
+    from _buildtools import assert_same_store, write_v1_copy
+
+    old = tmp_path / "old.zarr"
+    write_v1_copy(built[1], old)
+    with pytest.raises(DataError, match=f"lidpm-data migrate {old}"):
+        open_store(old)
+    res = CliRunner().invoke(app, ["info", str(old)], env={"COLUMNS": "200"})
+    assert res.exit_code == 2 and "lidpm-data migrate" in res.output
+    res = CliRunner().invoke(app, ["migrate", str(old)], env={"COLUMNS": "160"})
+    assert res.exit_code == 0, res.output
+    assert "5 scans" in res.output
+    assert not (old / "sequences/00/scans").exists()
+    assert_same_store(built[1], old)
+    res = CliRunner().invoke(app, ["migrate", str(old)])
+    assert res.exit_code == 0 and "already" in res.output
 
 
 def test_store_from_before_fps_method_stays_done(tmp_path, built):
@@ -236,13 +272,12 @@ def test_store_from_before_fps_method_stays_done(tmp_path, built):
     d = json.loads(meta.read_text())
     built_with = BuildConfig(**d["attributes"]["config"])
     for s in open_store(store).sequences:  # the records an exact-FPS build wrote before the field existed
-        for i in range(open_store(store).n_scans(s)):
-            m = store / f"sequences/{s}/scans/{i:06d}/sample/zarr.json"
-            rec = json.loads(m.read_text())
-            legacy = {k: v for k, v in built_with.stage_params("sample").items() if k != "fps_method"}
-            rec["attributes"]["params"] = hashlib.blake2b(json.dumps(legacy, sort_keys=True).encode(),
-                                                          digest_size=8).hexdigest()
-            m.write_text(json.dumps(rec))
+        m = store / f"sequences/{s}/records/sample.json"
+        recs = json.loads(m.read_text())
+        legacy = {k: v for k, v in built_with.stage_params("sample").items() if k != "fps_method"}
+        for rec in recs["scans"].values():
+            rec["params"] = hashlib.blake2b(json.dumps(legacy, sort_keys=True).encode(), digest_size=8).hexdigest()
+        m.write_text(json.dumps(recs))
     del d["attributes"]["config"]["fps_method"]
     meta.write_text(json.dumps(d))
     st = open_store(store)

@@ -36,6 +36,22 @@ def user_errors(fn: F) -> F:
     return wrapper  # type: ignore[return-value]
 
 
+def storage_options_option():
+    """The ``--storage-options`` option of every command that takes a store or dataset URL."""
+    return typer.Option(None, "--storage-options", help="[Optional] JSON object of fsspec storage options for "
+                        "URLs (e.g. '{\"endpoint_url\": \"http://127.0.0.1:9000\"}'); credentials and endpoints "
+                        "otherwise come from the environment or ~/.aws. Never written anywhere.",
+                        rich_help_panel="Storage")
+
+
+def storage_options(text: str | None, config=None) -> dict:
+    """Storage options: the ``storage:`` section of ``config`` (a YAML file), overridden by
+    ``--storage-options`` JSON."""
+    from lidpm_data.storage import config_storage_options, parse_storage_options
+
+    return {**config_storage_options(config), **parse_storage_options(text)}
+
+
 def parse_sequences(text: str | None) -> list[str] | None:
     """'00,08' -> ['00', '08']; 'all' or None -> None (every sequence)."""
     if text is None or text.strip().lower() == "all":

@@ -6,17 +6,18 @@ from pathlib import Path
 
 import typer
 
-from ._common import console, parse_sequences, user_errors
+from ._common import console, parse_sequences, storage_options, storage_options_option, user_errors
 
 
 def register(app: typer.Typer) -> None:
     @app.command("build")
     @user_errors
     def build_cmd(
-        paths: list[Path] = typer.Argument(..., metavar="[DATASET] STORE",
-                                           help="SemanticKITTI root (optional), then the output store. With only "
-                                                "STORE the embedded synthetic world is used (generated once into "
-                                                "$LIDPM_CACHE or ~/.cache/lidpm)."),
+        paths: list[str] = typer.Argument(..., metavar="[DATASET] STORE",
+                                          help="SemanticKITTI root (optional), then the output store; local paths "
+                                               "or URLs (s3://bucket/kitti.zarr, file://...). With only STORE the "
+                                               "embedded synthetic world is used (generated once into "
+                                               "$LIDPM_CACHE or ~/.cache/lidpm)."),
         sequences: str = typer.Option("all", "--sequences", "-s", help="Comma-separated ids, or 'all'."),
         scheduler: str = typer.Option("auto", "--scheduler",
                                       help="auto (threads; processes for crop + sample of 24+ scans) | synchronous "
@@ -32,6 +33,7 @@ def register(app: typer.Typer) -> None:
                                         rich_help_panel="Advanced"),
         skip_bad: bool = typer.Option(False, "--skip-bad", help="Record unreadable scans as bad and go on "
                                       "(default: stop with exit 2).", rich_help_panel="Advanced"),
+        storage: str = storage_options_option(),
     ) -> None:
         """Aggregate static maps, crop every scan's input and ground truth, draw the training samples
         (18K FPS scan, 180K ground truth, 1000-point ground disc) into a zarr store. Resumable: run it again
@@ -43,6 +45,7 @@ def register(app: typer.Typer) -> None:
           $ lidpm-data build ~/data/SemanticKITTI kitti.zarr --scheduler processes --workers 8
           $ lidpm-data build data kitti.zarr --scheduler tcp://10.0.0.5:8786 --rerun build.rrd
           $ lidpm-data build data kitti.zarr --config build.yaml --force crop
+          $ lidpm-data build s3://bucket/SemanticKITTI s3://bucket/kitti.zarr --scheduler tcp://10.0.0.5:8786
         """
         from rich.progress import (
             BarColumn,
@@ -63,6 +66,7 @@ def register(app: typer.Typer) -> None:
         dataset, store = (paths[0], paths[1]) if len(paths) == 2 else (None, paths[0])
         seqs = parse_sequences(sequences)
         cfg = BuildConfig.from_yaml(config) if config is not None else None
+        opts = storage_options(storage, config)
         forced = [B.parse_stage(s) for s in force.split(",")] if force else []
 
         class Rate(ProgressColumn):
@@ -93,12 +97,12 @@ def register(app: typer.Typer) -> None:
                 bar.advance(tasks[stage], advance)
 
             result = B.build(dataset, store, sequences=seqs, scheduler=scheduler, workers=workers, config=cfg,
-                             force=forced, skip_bad=skip_bad, progress=step)
+                             force=forced, skip_bad=skip_bad, progress=step, storage_options=opts)
             if rerun is not None:
                 from lidpm_data.store import open_store
                 from pipelines.recording import record_build
 
-                st = open_store(store)
+                st = open_store(store, storage_options=opts)
                 keys = st.scan_keys("sample", result.sequences)[::rerun_every]
                 rt = bar.add_task("rerun", total=len(keys), unit="scans")
                 record_build(st, rerun, keys, on_scan=lambda s, i: bar.advance(rt))

@@ -6,15 +6,16 @@ from pathlib import Path
 
 import typer
 
-from ._common import StageProgress, console, parse_sequences, user_errors
+from ._common import StageProgress, console, parse_sequences, storage_options, storage_options_option, user_errors
 
 
 def register(app: typer.Typer) -> None:
     @app.command("complete")
     @user_errors
     def complete_cmd(
-        input: Path = typer.Argument(..., help="A build store, or a point-cloud file / folder of them "
-                                               "(.bin, .pcd.bin, .ply, .pcd, .npy; lidar frame)."),
+        input: str = typer.Argument(..., help="A build store (a local path or a URL such as s3://bucket/x.zarr), "
+                                              "or a point-cloud file / folder of them (.bin, .pcd.bin, .ply, .pcd, "
+                                              ".npy; lidar frame)."),
         checkpoint: Path = typer.Option(None, "--checkpoint", "-w", help="[Optional] training checkpoint; "
                                         "default: the bundled tiny model (trained on synthetic data only)."),
         out: Path = typer.Option(None, "--out", "-o", help="Output folder (needed for file inputs; for a store, "
@@ -38,6 +39,7 @@ def register(app: typer.Typer) -> None:
         resample_method: str = typer.Option("zbuffer", "--resample-method", help="zbuffer or raycast."),
         rerun: Path = typer.Option(None, "--rerun", help="[Optional] record input, start cloud, every diffusion "
                                    "step, completion and resampled scans to this .rrd file."),
+        storage: str = storage_options_option(),
     ) -> None:
         """Complete lidar scans with LiDPM (DPM-Solver++ from t0 = 300, CFG γ = 6) and resimulate other sensors.
 
@@ -45,6 +47,7 @@ def register(app: typer.Typer) -> None:
           $ lidpm-data complete kitti.zarr --sequences 08 --scans 0-9 --run lidpm
           $ lidpm-data complete scan.bin --out completed/ --resample 32beam
           $ lidpm-data complete scans/ --out out/ --checkpoint run/last.pt --sampler ddpm --device cuda
+          $ lidpm-data complete s3://bucket/kitti.zarr --run lidpm --scheduler tcp://10.0.0.5:8786
         """
         from lidpm_data.errors import DataError
 
@@ -70,13 +73,14 @@ def register(app: typer.Typer) -> None:
             result = run_completion(input, cfg, run_name=run, out=out, sequences=parse_sequences(sequences),
                                     scans=parse_scan_selection(scans), scheduler=scheduler, workers=workers,
                                     resample=sensors, resample_method=resample_method, rerun=rerun,
-                                    on_progress=on_progress)
+                                    on_progress=on_progress, storage_options=storage_options(storage))
         n = len(result.completions)
         per_scan = sum(c.seconds for c in result.completions) / max(n, 1)
         n_steps = cfg.steps if cfg.sampler == "dpm-solver" else cfg.t0
         console.print(f"completed {n} scan(s), {per_scan:.1f} s/scan, {result.seconds:.1f} s in all "
                       f"({cfg.sampler}, {n_steps} steps, γ={cfg.guidance})")
-        where = f"store run '{run}' in {input}" if result.config.get("run") else f"{out}/ply, {out}/velodyne"
+        where = (f"store run '{run}' in {result.config.get('input')}" if result.config.get("run")
+                 else f"{out}/ply, {out}/velodyne")
         console.print(f"-> {where}")
         for name, root in result.resampled.items():
             console.print(f"-> resampled {name}: {root}")

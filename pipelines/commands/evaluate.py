@@ -7,7 +7,7 @@ from pathlib import Path
 
 import typer
 
-from ._common import console, user_errors
+from ._common import console, storage_options, storage_options_option, user_errors
 
 
 def _read_points(path: Path, max_range: float | None):
@@ -43,8 +43,8 @@ def _evaluate_files(pred: Path, gt: Path, max_range: float | None, as_json: bool
     console.print(table)
 
 
-def _evaluate_store(store: Path, run: str, baselines: list[str], out: Path | None, max_range: float,
-                    max_images: int, n_scans: int | None, as_json: bool) -> None:
+def _evaluate_store(store: str, run: str, baselines: list[str], out: Path | None, max_range: float,
+                    max_images: int, n_scans: int | None, as_json: bool, opts: dict | None = None) -> None:
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
     from pipelines.report import evaluate_store, jsonable
@@ -58,7 +58,7 @@ def _evaluate_store(store: Path, run: str, baselines: list[str], out: Path | Non
             progress.update(task, completed=done, total=total)
 
         ev = evaluate_store(store, run, baselines, out, max_range=max_range, max_images=max_images,
-                            n_scans=n_scans, on_scan=on_scan)
+                            n_scans=n_scans, on_scan=on_scan, storage_options=opts)
     summary = ev.summary()
     if as_json:
         typer.echo(json.dumps(jsonable(summary), allow_nan=False))
@@ -88,9 +88,9 @@ def register(app: typer.Typer) -> None:
     @app.command("evaluate")
     @user_errors
     def evaluate_cmd(
-        source: Path = typer.Argument(..., metavar="PRED|STORE",
-                                      help="A predicted point cloud (.ply/.pcd/.bin/.npy), or a lidpm store "
-                                           "together with --run."),
+        source: str = typer.Argument(..., metavar="PRED|STORE",
+                                     help="A predicted point cloud (.ply/.pcd/.bin/.npy), or a lidpm store "
+                                          "(local path or URL such as s3://bucket/x.zarr) together with --run."),
         gt: Path = typer.Argument(None, metavar="GT", help="[Optional] the ground-truth point cloud (file mode)."),
         run: str = typer.Option(None, "--run", "-r", help="[Optional] store mode: the completion run to score."),
         baseline: list[str] = typer.Option([], "--baseline", "-b",
@@ -108,6 +108,7 @@ def register(app: typer.Typer) -> None:
         n_scans: int = typer.Option(None, "--n-scans", "-n", min=1, help="[Optional] store mode: only the first N "
                                                                           "scans of the run.",
                                     rich_help_panel="Additional Options"),
+        storage: str = storage_options_option(),
     ) -> None:
         """Score a completion with LiDiff's metrics (after its IoU fix): CD, JSD 3D/BEV, IoU, P/R/F.
 
@@ -130,7 +131,7 @@ def register(app: typer.Typer) -> None:
                                          param_hint="'GT'")
             if baseline or out is not None or n_scans is not None:
                 raise typer.BadParameter("--baseline, --out and --n-scans need store mode (--run NAME)")
-            _evaluate_files(source, gt, max_range, as_json)
+            _evaluate_files(Path(source), gt, max_range, as_json)
             return
         if gt is not None:
             raise typer.BadParameter("store mode (--run) takes one path, the store", param_hint="'GT'")
@@ -142,4 +143,4 @@ def register(app: typer.Typer) -> None:
                                      param_hint="'--baseline'")
         baselines = list(dict.fromkeys(baseline))
         _evaluate_store(source, run, baselines, out, 50.0 if max_range is None else max_range, images, n_scans,
-                        as_json)
+                        as_json, storage_options(storage))

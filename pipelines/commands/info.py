@@ -2,31 +2,31 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import typer
 
-from ._common import console, user_errors
+from ._common import console, storage_options, storage_options_option, user_errors
 
 
 def register(app: typer.Typer) -> None:
     @app.command("info")
     @user_errors
     def info_cmd(
-        store: Path = typer.Argument(..., help="A store written by lidpm-data build."),
+        store: str = typer.Argument(..., help="A store written by lidpm-data build (local path or URL)."),
         show_config: bool = typer.Option(True, "--config/--no-config", help="Also print the build config."),
+        storage: str = storage_options_option(),
     ) -> None:
         """Sequences, scan and point counts, stage completeness, completion runs and the build config.
 
         [bold green]Examples:[/]
           $ lidpm-data info demo.zarr
           $ lidpm-data info kitti.zarr --no-config
+          $ lidpm-data info s3://bucket/kitti.zarr
         """
         from rich.table import Table
 
         from lidpm_data.store import open_store
 
-        st = open_store(store)
+        st = open_store(store, storage_options=storage_options(storage))
         a = st.attrs
         console.print(f"[bold]{store}[/]: {a.get('format_name')} v{a.get('format_version')}, "
                       f"created by {a.get('created_by')}, source {a.get('source_root')}")

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import typer
 
-from ._common import console, parse_sequences, user_errors
+from ._common import console, parse_sequences, storage_options, storage_options_option, user_errors
 
 
 def _offset(text: str | None) -> tuple[float, float, float] | None:
@@ -28,9 +28,9 @@ def register(app: typer.Typer) -> None:
     @app.command("resample")
     @user_errors
     def resample_cmd(
-        input: Path = typer.Argument(..., help="A point-cloud file (.bin/.pcd.bin/.ply/.pcd/.npy), a folder of "
-                                               "them, a SemanticKITTI root / sequence folder, or a build store "
-                                               "(with --stage)."),
+        input: str = typer.Argument(..., help="A point-cloud file (.bin/.pcd.bin/.ply/.pcd/.npy), a folder of "
+                                              "them, a SemanticKITTI root / sequence folder, or a build store "
+                                              "(with --stage; a local path or a URL such as s3://bucket/x.zarr)."),
         sensor: str = typer.Option(..., "--sensor", help="Target sensor: a name or alias from `lidpm-data sensors` "
                                                          "or a .yaml/.json sensor file."),
         out: Path = typer.Option(None, "--out", "-o", help="Output root; scans go to OUT/sequences/SS/velodyne. "
@@ -62,6 +62,7 @@ def register(app: typer.Typer) -> None:
                                                     "every input point (m)."),
         overwrite: bool = typer.Option(False, "--overwrite", help="Replace existing OUT/sequences/SS folders (or "
                                        "the store's set of that name)."),
+        storage: str = storage_options_option(),
     ) -> None:
         """Re-simulate point clouds as another lidar would see them and write a SemanticKITTI tree
         (velodyne/*.bin with x, y, z, intensity; labels/*.label when the input has labels; poses when it has
@@ -101,9 +102,10 @@ def register(app: typer.Typer) -> None:
             err = exc.errors()[0]
             where = "--" + str(err["loc"][0]).replace("_", "-") if err.get("loc") else "options"
             raise DataError(None, f"{where}: {err['msg']}") from None
-        plans = plan_inputs(input, parse_sequences(sequences), stage)
+        opts = storage_options(storage)
+        plans = plan_inputs(input, parse_sequences(sequences), stage, storage_options=opts)
         into_store = out is None
-        if into_store and not is_store(input):
+        if into_store and not is_store(input, opts):
             raise DataError(input, "--out is needed (only a build store input can be resampled into itself)")
         if name is not None and not into_store:
             raise DataError(None, "--name names a set inside the store input; drop --out to write there")
@@ -118,10 +120,12 @@ def register(app: typer.Typer) -> None:
 
             if into_store:
                 summary = resample_to_store(input, plans, set_name, target, cfg, stage, progress=step,
-                                            overwrite=overwrite)
+                                            overwrite=overwrite, storage_options=opts)
             else:
                 summary = resample_to_kitti(input, plans, out, target, cfg, progress=step, overwrite=overwrite)
-        where = f"{input}:resampled/{set_name}" if into_store else str(out)
+        from lidpm_data.storage import display_url
+
+        where = f"{display_url(input)}:resampled/{set_name}" if into_store else str(out)
         table = Table(title=f"{where} ({target.name}, {cfg.method})")
         for col in ("sequence", "scans", "points", "points/scan", "rings hit", "labels"):
             table.add_column(col)

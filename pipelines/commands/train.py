@@ -7,7 +7,7 @@ from pathlib import Path
 
 import typer
 
-from ._common import console, parse_sequences, user_errors
+from ._common import console, parse_sequences, storage_options, storage_options_option, user_errors
 
 ADVANCED = "Advanced"
 
@@ -16,7 +16,9 @@ def register(app: typer.Typer) -> None:
     @app.command("train")
     @user_errors
     def train_cmd(
-        store: Path = typer.Argument(..., help="A build store with the 'sample' stage (`lidpm-data build`)."),
+        store: str = typer.Argument(..., help="A build store with the 'sample' stage (`lidpm-data build`): a local "
+                                              "path or a URL (s3://bucket/kitti.zarr), streamed through a local "
+                                              "cache."),
         out: Path = typer.Option(..., "--out", "-o", help="Run folder: config.yaml and checkpoints/last.pt."),
         preset: str = typer.Option(None, "--preset", help="[Optional] network preset: tiny (default) or paper "
                                    "(32.7 M parameters); with --resume, the checkpoint's."),
@@ -51,6 +53,10 @@ def register(app: typer.Typer) -> None:
                                   "fresh optimizer ('bundled' = the bundled tiny model).", rich_help_panel=ADVANCED),
         threads: int = typer.Option(None, "--threads", help="[Optional] torch CPU threads (1 is steadier on a "
                                     "busy machine).", rich_help_panel=ADVANCED),
+        cache: Path = typer.Option(None, "--cache", help="[Optional] local cache of a remote store's samples "
+                                   "(default: $LIDPM_CACHE/samples or ~/.cache/lidpm/samples).",
+                                   rich_help_panel="Storage"),
+        storage: str = storage_options_option(),
     ) -> None:
         """Train the LiDPM noise predictor and condition encoder on the store's (scan, ground truth) samples.
 
@@ -63,6 +69,7 @@ def register(app: typer.Typer) -> None:
           $ lidpm-data train kitti.zarr --out runs/tiny --max-steps 4000 --resume
           $ lidpm-data train kitti.zarr -o runs/paper --preset paper --device cuda --epochs 40 --rerun train.rrd
           $ torchrun --nproc_per_node 4 -m pipelines train kitti.zarr -o runs/paper --preset paper --device cuda
+          $ lidpm-data train s3://bucket/kitti.zarr --out runs/tiny --max-steps 2000
         """
         from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
@@ -119,7 +126,8 @@ def register(app: typer.Typer) -> None:
                                 speed=f"{p.seconds:.2f} s/step")
 
             result = run_training(store, out, cfg, resume=resume, sequences=parse_sequences(sequences),
-                                  callback=on_step, rerun=rerun)
+                                  callback=on_step, rerun=rerun, storage_options=storage_options(storage),
+                                  cache=cache)
         if show:
             last = f"{result.losses[-1]:.4f}" if result.losses else "-"
             console.print(f"trained to step {result.steps} (last loss {last}; preset {result.config.preset}, "

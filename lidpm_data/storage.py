@@ -1,0 +1,388 @@
+"""Where stores and datasets live: a local folder or an fsspec URL (``s3://bucket/path``, ``gs://...``,
+``file://...``).
+
+:class:`Location` is a folder with the few operations the store needs (read, atomic write, list, remove, a
+zarr store over it); :func:`as_path` gives a pathlib-like object for the dataset readers (a plain
+:class:`~pathlib.Path` for local paths, a :class:`RemotePath` for URLs).
+
+Credentials and endpoints come from where the filesystem library looks for them (for S3: the environment,
+``AWS_ENDPOINT_URL``, ``~/.aws``) or from ``storage_options`` (``--storage-options`` JSON, the ``storage:``
+section of ``--config``). Storage options are never written anywhere: they are left out of ``str``/``repr``
+and of everything this module returns for display (:func:`display_url` also strips ``user:password@`` from
+URLs); they travel to dask workers only inside pickled task arguments.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import posixpath
+import re
+from pathlib import Path
+from typing import Any
+
+from .errors import DataError
+
+_URL = re.compile(r"^[a-zA-Z][a-zA-Z0-9+.-]*://")
+#: Installable packages of the usual fsspec protocols (for the "install it" message).
+_PACKAGES = {"s3": "s3fs", "s3a": "s3fs", "gs": "gcsfs", "gcs": "gcsfs", "az": "adlfs", "abfs": "adlfs"}
+
+
+def is_url(path: str | Path | Any) -> bool:
+    """A URL with a protocol other than ``file://`` (``file://`` URLs are local paths)."""
+    return isinstance(path, (str, RemotePath, Location)) and bool(_URL.match(str(path))) and \
+        not str(path).startswith("file://")
+
+
+def local_path(path: str | Path) -> Path:
+    """``file:///x`` -> ``/x``; a plain path unchanged."""
+    s = str(path)
+    return Path(s[len("file://"):]) if s.startswith("file://") else Path(s)
+
+
+def display_url(url: str) -> str:
+    """``url`` without ``user:password@`` (safe to print or record)."""
+    return re.sub(r"^([a-zA-Z][a-zA-Z0-9+.-]*://)[^/@]*@", r"\1", str(url))
+
+
+def parse_storage_options(text: str | None) -> dict:
+    """``--storage-options`` JSON (an object) -> dict; None -> {}."""
+    if not text:
+        return {}
+    try:
+        opts = json.loads(text)
+    except ValueError as exc:
+        raise DataError(None, f"--storage-options: not valid JSON ({exc.msg} at column {exc.colno})") from None
+    if not isinstance(opts, dict):
+        raise DataError(None, "--storage-options: expected a JSON object, e.g. '{\"endpoint_url\": \"http://...\"}'")
+    return opts
+
+
+def config_storage_options(path: str | Path | None) -> dict:
+    """The ``storage:`` section of a YAML config file ({} without a file or a section)."""
+    if path is None:
+        return {}
+    import yaml
+
+    try:
+        data = yaml.safe_load(Path(path).read_text()) or {}
+    except (OSError, yaml.YAMLError):
+        return {}  # the config's own reader reports unreadable files
+    opts = data.get("storage") if isinstance(data, dict) else None
+    if opts is None:
+        return {}
+    if not isinstance(opts, dict):
+        raise DataError(path, "storage: expected a mapping of fsspec storage options")
+    return dict(opts)
+
+
+def filesystem(url: str, storage_options: dict | None = None):
+    """(fsspec filesystem, path inside it) of a URL; a clear error when its package is missing."""
+    import fsspec
+
+    try:
+        fs, path = fsspec.core.url_to_fs(url, **(storage_options or {}))
+    except ImportError:
+        proto = url.split("://", 1)[0]
+        pkg = _PACKAGES.get(proto, f"the fsspec implementation of {proto}://")
+        raise DataError(display_url(url), f"reading {proto}:// needs {pkg} (pip install {pkg})") from None
+    except ValueError as exc:
+        raise DataError(display_url(url), f"unusable URL or storage options ({exc})") from None
+    return fs, path.rstrip("/")
+
+
+def _os_error(where: str, exc: Exception) -> DataError:
+    return DataError(where, f"storage error: {type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}")
+
+
+class Location:
+    """A folder: local (``Path``) or remote (an fsspec URL + storage options). Picklable; the filesystem is
+    created lazily in each process."""
+
+    def __init__(self, url: str | Path | Location, storage_options: dict | None = None):
+        if isinstance(url, Location):
+            storage_options = url.storage_options if storage_options is None else storage_options
+            url = url.url
+        self.storage_options = dict(storage_options or {})
+        if is_url(url):
+            self.url = str(url).rstrip("/")
+            self.local: Path | None = None
+        else:
+            self.local = local_path(url).absolute()
+            self.url = str(self.local)
+        self._fs = None
+        self._root = ""
+
+    # -------------------------------------------------------------- identity
+    def __str__(self) -> str:
+        return display_url(self.url)
+
+    def __repr__(self) -> str:  # never the storage options (they may hold credentials)
+        return f"Location({display_url(self.url)!r})"
+
+    def __getstate__(self) -> dict:
+        return {"url": self.url, "local": self.local, "storage_options": self.storage_options}
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self._fs, self._root = None, ""
+
+    def __eq__(self, other) -> bool:
+        return isinstance(other, Location) and other.url == self.url
+
+    def __hash__(self) -> int:
+        return hash(self.url)
+
+    @property
+    def is_local(self) -> bool:
+        return self.local is not None
+
+    @property
+    def name(self) -> str:
+        return posixpath.basename(self.url.rstrip("/"))
+
+    def child(self, rel: str) -> Location:
+        if self.local is not None:
+            return Location(self.local / rel)
+        return Location(f"{self.url}/{rel.strip('/')}", self.storage_options)
+
+    @property
+    def fs(self):
+        if self._fs is None:
+            self._fs, self._root = filesystem(self.url, self.storage_options)
+        return self._fs
+
+    def _full(self, rel: str) -> str:
+        self.fs  # noqa: B018  (sets _root)
+        return f"{self._root}/{rel.strip('/')}" if rel.strip("/") else self._root
+
+    def where(self, rel: str = "") -> str:
+        """Displayable name of ``rel`` inside this location (for error messages)."""
+        return str(self.local / rel) if self.local is not None else f"{display_url(self.url)}/{rel}".rstrip("/")
+
+    # -------------------------------------------------------------- bytes
+    def read_bytes(self, rel: str) -> bytes | None:
+        """The object's bytes, None when it does not exist."""
+        if self.local is not None:
+            try:
+                return (self.local / rel).read_bytes()
+            except (FileNotFoundError, NotADirectoryError, IsADirectoryError):
+                return None
+        try:
+            return self.fs.cat_file(self._full(rel))
+        except FileNotFoundError:
+            return None
+        except OSError as exc:
+            raise _os_error(self.where(rel), exc) from None
+
+    def read_json(self, rel: str) -> dict:
+        """A JSON object ({} when absent); a :class:`DataError` naming it when unreadable."""
+        data = self.read_bytes(rel)
+        if data is None:
+            return {}
+        try:
+            return json.loads(data)
+        except ValueError as exc:
+            raise DataError(self.where(rel), f"unreadable metadata: {exc}") from None
+
+    def write_bytes(self, rel: str, data: bytes) -> None:
+        """Write an object atomically: readers see the old one or the new one, never a part (local: a
+        temporary file renamed into place; object stores: one PUT)."""
+        if self.local is not None:
+            path = self.local / rel
+            path.parent.mkdir(parents=True, exist_ok=True)
+            tmp = path.with_name(f".{path.name}.partial{os.getpid()}")
+            tmp.write_bytes(data)
+            os.replace(tmp, path)
+            return
+        try:
+            self.fs.pipe_file(self._full(rel), data)
+        except OSError as exc:
+            raise _os_error(self.where(rel), exc) from None
+
+    def write_json(self, rel: str, obj: Any) -> None:
+        self.write_bytes(rel, json.dumps(obj, separators=(",", ":")).encode())
+
+    def exists(self, rel: str = "") -> bool:
+        if self.local is not None:
+            return (self.local / rel).exists()
+        try:
+            return bool(self.fs.exists(self._full(rel)))
+        except OSError as exc:
+            raise _os_error(self.where(rel), exc) from None
+
+    def isfile(self, rel: str) -> bool:
+        if self.local is not None:
+            return (self.local / rel).is_file()
+        try:
+            return bool(self.fs.isfile(self._full(rel)))
+        except OSError as exc:
+            raise _os_error(self.where(rel), exc) from None
+
+    def listdir(self, rel: str = "") -> list[str]:
+        """Names directly under ``rel`` (files and folders; [] when absent)."""
+        if self.local is not None:
+            d = self.local / rel
+            return sorted(os.listdir(d)) if d.is_dir() else []
+        try:
+            items = self.fs.ls(self._full(rel), detail=False, refresh=True)
+        except FileNotFoundError:
+            return []
+        except OSError as exc:
+            raise _os_error(self.where(rel), exc) from None
+        return sorted({posixpath.basename(str(p).rstrip("/")) for p in items} - {""})
+
+    def remove(self, rel: str) -> None:
+        """Delete a file or a folder tree (nothing when absent)."""
+        if self.local is not None:
+            import shutil
+
+            p = self.local / rel
+            if p.is_dir():
+                shutil.rmtree(p)
+            else:
+                p.unlink(missing_ok=True)
+            return
+        try:
+            full = self._full(rel)
+            if self.fs.exists(full):
+                self.fs.rm(full, recursive=True)
+        except FileNotFoundError:
+            pass
+        except OSError as exc:
+            raise _os_error(self.where(rel), exc) from None
+
+    def is_empty_or_absent(self) -> bool:
+        if self.local is not None:
+            return not self.local.exists() or (self.local.is_dir() and not any(self.local.iterdir()))
+        return not self.listdir()
+
+    # -------------------------------------------------------------- zarr
+    def zarr_store(self, read_only: bool):
+        """zarr's store over this folder: ``LocalStore`` locally, ``FsspecStore`` for URLs."""
+        import zarr
+
+        if self.local is not None:
+            return zarr.storage.LocalStore(self.local, read_only=read_only)
+        self.fs  # noqa: B018  (a clear error when the protocol's package is missing)
+        # zarr's own (asynchronous) filesystem instance: the synchronous one above runs on fsspec's loop
+        return zarr.storage.FsspecStore.from_url(self.url, storage_options=self.storage_options,
+                                                 read_only=read_only)
+
+
+class RemotePath:
+    """The part of :class:`pathlib.Path` the dataset readers use, over an fsspec URL (read-only)."""
+
+    def __init__(self, url: str, storage_options: dict | None = None, _fs=None):
+        self.url = str(url).rstrip("/")
+        self.storage_options = dict(storage_options or {})
+        self._fs = _fs
+
+    def __getstate__(self) -> dict:
+        return {"url": self.url, "storage_options": self.storage_options, "_fs": None}
+
+    @property
+    def fs(self):
+        if self._fs is None:
+            self._fs, _ = filesystem(self.url, self.storage_options)
+        return self._fs
+
+    @property
+    def _path(self) -> str:
+        return self.url.split("://", 1)[1]
+
+    def __str__(self) -> str:
+        return display_url(self.url)
+
+    def __repr__(self) -> str:
+        return f"RemotePath({display_url(self.url)!r})"
+
+    def __truediv__(self, rel: str) -> RemotePath:
+        return RemotePath(f"{self.url}/{str(rel).strip('/')}", self.storage_options, self._fs)
+
+    def __eq__(self, other) -> bool:
+        return isinstance(other, RemotePath) and other.url == self.url
+
+    def __hash__(self) -> int:
+        return hash(self.url)
+
+    @property
+    def name(self) -> str:
+        return posixpath.basename(self.url)
+
+    @property
+    def stem(self) -> str:
+        return self.name.split(".")[0]
+
+    @property
+    def suffix(self) -> str:
+        return posixpath.splitext(self.name)[1]
+
+    @property
+    def parent(self) -> RemotePath:
+        return RemotePath(self.url.rsplit("/", 1)[0], self.storage_options, self._fs)
+
+    def resolve(self) -> RemotePath:
+        return self
+
+    def absolute(self) -> RemotePath:
+        return self
+
+    def _info(self) -> dict | None:
+        try:
+            return self.fs.info(self._path)
+        except FileNotFoundError:
+            return None
+        except OSError as exc:
+            raise _os_error(str(self), exc) from None
+
+    def exists(self) -> bool:
+        return self._info() is not None
+
+    def is_dir(self) -> bool:
+        info = self._info()
+        return info is not None and info.get("type") == "directory"
+
+    def is_file(self) -> bool:
+        info = self._info()
+        return info is not None and info.get("type") == "file"
+
+    def size(self) -> int:
+        info = self._info()
+        if info is None:
+            raise DataError(str(self), "file does not exist")
+        return int(info.get("size") or 0)
+
+    def iterdir(self):
+        try:
+            items = self.fs.ls(self._path, detail=False)
+        except FileNotFoundError:
+            return iter(())
+        except OSError as exc:
+            raise _os_error(str(self), exc) from None
+        names = sorted({posixpath.basename(str(p).rstrip("/")) for p in items} - {""})
+        return iter([self / n for n in names])
+
+    def read_bytes(self) -> bytes:
+        try:
+            return self.fs.cat_file(self._path)
+        except FileNotFoundError:
+            raise DataError(str(self), "file does not exist") from None
+        except OSError as exc:
+            raise _os_error(str(self), exc) from None
+
+    def read_text(self) -> str:
+        return self.read_bytes().decode()
+
+
+def as_path(path: str | Path | RemotePath, storage_options: dict | None = None) -> Path | RemotePath:
+    """A :class:`~pathlib.Path` for a local path or ``file://`` URL, a :class:`RemotePath` for other URLs."""
+    if isinstance(path, RemotePath):
+        return path
+    if is_url(path):
+        return RemotePath(str(path), storage_options)
+    return local_path(path)
+
+
+def file_size(path: Path | RemotePath) -> int:
+    return path.size() if isinstance(path, RemotePath) else path.stat().st_size

@@ -1,0 +1,117 @@
+"""Local services for the object-storage tests: an S3-compatible server (moto's server mode) and a dask
+scheduler with workers, all bound to 127.0.0.1, each started as a process of its own and always stopped
+(terminate, a bounded wait, then kill)."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+#: Test credentials: they must never show up in a store, a recording or a log line.
+KEY, SECRET = "lidpm-test-key-id", "lidpm-test-secret-0f9e8d"
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def stop(proc: subprocess.Popen, wait: float = 10.0) -> None:
+    """Terminate ``proc``, wait at most ``wait`` seconds, then kill it."""
+    if proc.poll() is None:
+        proc.terminate()
+        try:
+            proc.wait(wait)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(wait)
+
+
+def _wait_for(check, what: str, timeout: float, proc: subprocess.Popen | None = None) -> None:
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout:
+        if proc is not None and proc.poll() is not None:
+            raise RuntimeError(f"{what}: the process exited with {proc.returncode}")
+        try:
+            if check():
+                return
+        except Exception:  # noqa: BLE001  (not up yet)
+            pass
+        time.sleep(0.1)
+    raise TimeoutError(f"{what}: not ready after {timeout:.0f} s")
+
+
+def s3_env(endpoint: str | None = None) -> dict[str, str]:
+    """Environment of a process that talks to the local S3 server (credentials; the endpoint when given)."""
+    env = {"AWS_ACCESS_KEY_ID": KEY, "AWS_SECRET_ACCESS_KEY": SECRET, "AWS_DEFAULT_REGION": "us-east-1"}
+    if endpoint is not None:
+        env["AWS_ENDPOINT_URL"] = endpoint
+    return env
+
+
+@contextlib.contextmanager
+def moto_server(tmp: Path):
+    """An S3 server on 127.0.0.1 (moto's server mode); yields its endpoint URL."""
+    port = free_port()
+    log = open(tmp / "moto.log", "wb")  # noqa: SIM115
+    proc = subprocess.Popen([sys.executable, "-m", "moto.server", "-H", "127.0.0.1", "-p", str(port)],
+                            stdout=log, stderr=subprocess.STDOUT, cwd=tmp)
+    endpoint = f"http://127.0.0.1:{port}"
+    try:
+        import urllib.request
+
+        _wait_for(lambda: urllib.request.urlopen(endpoint, timeout=1).status == 200, "moto server", 60, proc)
+        yield endpoint
+    finally:
+        stop(proc)
+        log.close()
+
+
+@contextlib.contextmanager
+def dask_cluster(tmp: Path, n_workers: int, env: dict[str, str]):
+    """``dask scheduler`` + ``n_workers`` ``dask worker`` processes (one thread each, no nanny, each in its
+    own empty working directory, so no worker can reach another's files); yields (scheduler address,
+    worker processes)."""
+    sched_file = tmp / "scheduler.json"
+    base = {**os.environ, **env, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1", "OMP_WAIT_POLICY": "PASSIVE"}
+    procs: list[subprocess.Popen] = []
+    logs = []
+    try:
+        sdir = tmp / "scheduler"
+        sdir.mkdir(parents=True)
+        logs.append(open(sdir / "log.txt", "wb"))  # noqa: SIM115
+        sched = subprocess.Popen([sys.executable, "-m", "distributed.cli.dask_scheduler", "--host", "127.0.0.1",
+                                  "--port", "0", "--no-dashboard", "--scheduler-file", str(sched_file)],
+                                 cwd=sdir, env=base, stdout=logs[-1], stderr=subprocess.STDOUT)
+        procs.append(sched)
+        _wait_for(lambda: "address" in json.loads(sched_file.read_text()), "dask scheduler", 60, sched)
+        address = json.loads(sched_file.read_text())["address"]
+        workers = []
+        for k in range(n_workers):
+            wdir = tmp / f"worker{k}"
+            wdir.mkdir()
+            logs.append(open(wdir / "log.txt", "wb"))  # noqa: SIM115
+            w = subprocess.Popen([sys.executable, "-m", "distributed.cli.dask_worker", address, "--nthreads", "1",
+                                  "--no-nanny", "--no-dashboard", "--host", "127.0.0.1", "--name", f"w{k}",
+                                  "--local-directory", str(wdir)], cwd=wdir, env=base, stdout=logs[-1],
+                                 stderr=subprocess.STDOUT)
+            procs.append(w)
+            workers.append(w)
+        from distributed import Client
+
+        with Client(address, timeout="30s") as client:
+            client.wait_for_workers(n_workers, timeout=90)
+        yield address, workers
+    finally:
+        for p in reversed(procs):
+            stop(p)
+        for f in logs:
+            f.close()

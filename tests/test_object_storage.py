@@ -1,0 +1,186 @@
+"""Stores and datasets on object storage: a local S3 server (moto's server mode on 127.0.0.1), the commands
+on ``s3://`` URLs, and a real dask cluster (scheduler + 2 workers in separate working directories, no shared
+disk) building and completing a store on S3."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+import yaml
+from _buildtools import SMALL, assert_same_store, tiny_world
+from _s3tools import KEY, ROOT, SECRET, dask_cluster, moto_server, s3_env
+from typer.testing import CliRunner
+
+from lidpm_data.build_config import BuildConfig
+from lidpm_data.store import open_store
+from pipelines.build import build
+from pipelines.cli import app
+
+pytest.importorskip("s3fs")
+pytest.importorskip("moto")
+
+
+@pytest.fixture(scope="module")
+def s3(tmp_path_factory):
+    """(endpoint, s3fs filesystem); the credentials are in this process's environment, the endpoint is not
+    (commands get it through --storage-options or a config's storage: section)."""
+    tmp = tmp_path_factory.mktemp("moto")
+    with pytest.MonkeyPatch.context() as mp, moto_server(tmp) as endpoint:
+        for k, v in s3_env().items():
+            mp.setenv(k, v)
+        mp.delenv("AWS_ENDPOINT_URL", raising=False)
+        import s3fs
+
+        fs = s3fs.S3FileSystem(endpoint_url=endpoint)
+        fs.mkdir("lidpm")
+        yield endpoint, fs
+
+
+def run(*args, env=None):
+    return CliRunner().invoke(app, [str(a) for a in args], env={"COLUMNS": "200", **(env or {})})
+
+
+def _no_secrets(fs, prefix: str, endpoint: str) -> None:
+    """No credential and no endpoint in any object under ``prefix``."""
+    port = endpoint.rsplit(":", 1)[1]
+    for path in fs.find(prefix):
+        data = fs.cat_file(path)
+        for secret in (KEY, SECRET, endpoint, f"127.0.0.1:{port}"):
+            assert secret.encode() not in data, (path, secret)
+
+
+def test_build_info_resample_train_on_s3(s3, tmp_path):
+    endpoint, fs = s3
+    data = tiny_world(tmp_path / "data", n_scans=4, n_points=1500)
+    fs.put(str(data) + "/", "lidpm/ds1/", recursive=True)
+    ref = tmp_path / "ref.zarr"
+    build(data, ref, config=BuildConfig(**SMALL))
+    opts = json.dumps({"endpoint_url": endpoint})
+    cfg = tmp_path / "build.yaml"  # the endpoint in the config's storage: section
+    cfg.write_text(yaml.safe_dump({**SMALL, "storage": {"endpoint_url": endpoint}}))
+    res = run("build", "s3://lidpm/ds1", "s3://lidpm/s1.zarr", "--scheduler", "synchronous", "-c", cfg)
+    assert res.exit_code == 0, res.output
+    assert SECRET not in res.output and endpoint not in res.output
+    local = tmp_path / "copy.zarr"
+    fs.get("lidpm/s1.zarr/", str(local) + "/", recursive=True)
+    assert_same_store(ref, local, sources=False)
+    st = open_store("s3://lidpm/s1.zarr", storage_options={"endpoint_url": endpoint})
+    assert st.attrs["source_root"] == "s3://lidpm/ds1"
+    assert st.scan_record("00", 1, "raw")["source"] == "s3://lidpm/ds1/sequences/00/velodyne/000001.bin"
+    _no_secrets(fs, "lidpm/s1.zarr", endpoint)
+    # an object count that does not grow with anything but the scans: 4 per scan for raw + crop + sample
+    per_scan = [p for p in fs.find("lidpm/s1.zarr") if "/c/" in p and p.split("/")[4] in ("raw", "crop", "sample")]
+    assert len(per_scan) == 4 * 4
+    res = run("info", "s3://lidpm/s1.zarr", "--storage-options", opts)
+    assert res.exit_code == 0, res.output
+    assert "lidpm-store v2" in res.output and "4/4" in res.output
+    res = run("build", "s3://lidpm/ds1", "s3://lidpm/s1.zarr", "-c", cfg)
+    assert res.exit_code == 0 and "nothing to do" in res.output
+    # a missing store and a bad URL: one line, exit 2
+    res = run("info", "s3://lidpm/none.zarr", "--storage-options", opts)
+    assert res.exit_code == 2 and "does not exist" in res.output
+    res = run("info", "s3://lidpm/s1.zarr", "--storage-options", "{not json")
+    assert res.exit_code == 2 and "--storage-options" in res.output
+    # resample a store stage from S3 into a local tree
+    res = run("resample", "s3://lidpm/s1.zarr", "--stage", "raw", "--sensor", "32beam", "--out", tmp_path / "r32",
+              "--storage-options", opts)
+    assert res.exit_code == 0, res.output
+    assert len(list((tmp_path / "r32/sequences/00/velodyne").glob("*.bin"))) == 4
+    # train from the URL through a local cache
+    cache = tmp_path / "cache"
+    res = run("train", "s3://lidpm/s1.zarr", "--out", tmp_path / "run", "--max-steps", 2, "--n-points", 1000,
+              "--n-cond", 100, "--threads", 1, "--cache", cache, "--storage-options", opts)
+    assert res.exit_code == 0, res.output
+    assert (tmp_path / "run/checkpoints/last.pt").is_file()
+    cached = sorted(cache.rglob("*.npz"))
+    assert 1 <= len(cached) <= 4
+    from pipelines.train import store_samples
+
+    samples = store_samples("s3://lidpm/s1.zarr", storage_options={"endpoint_url": endpoint}, cache=cache)
+    for k in range(len(samples)):
+        scan, gt = samples[k]
+        ref_s = open_store(ref).read_samples(*samples.keys[k])
+        np.testing.assert_array_equal(scan, ref_s["scan"])
+        np.testing.assert_array_equal(gt, ref_s["gt"])
+    fetched = samples.fetched
+    assert fetched == 4 - len(cached)  # what the training run cached is not fetched again
+    samples[0], samples[3]  # noqa: B018
+    assert samples.fetched == fetched  # ... and neither is what this one cached
+    assert not list((tmp_path / "run").rglob("*secret*"))
+    for f in (tmp_path / "run").rglob("*"):
+        if f.is_file() and f.suffix in (".yaml", ".json", ".txt"):
+            assert SECRET not in f.read_text() and endpoint not in f.read_text()
+
+
+@pytest.mark.slow
+def test_cluster_without_shared_disk_builds_and_completes_on_s3(s3, tmp_path):
+    """The README's cluster recipe: a dask scheduler and two workers (separate working directories, the
+    endpoint and credentials from their environment), ``build`` and ``complete`` with the dataset and the
+    store on S3. One worker is killed mid-build; the store still equals a local synchronous build."""
+    endpoint, fs = s3
+    data = tiny_world(tmp_path / "data", n_scans=16, n_points=3000)
+    fs.put(str(data) + "/", "lidpm/ds2/", recursive=True)
+    ref = tmp_path / "ref.zarr"
+    build(data, ref, config=BuildConfig(**SMALL))
+    cfg = tmp_path / "build.yaml"
+    cfg.write_text(yaml.safe_dump(SMALL))
+    env = {**os.environ, **s3_env(endpoint), "PYTHONPATH": str(ROOT), "LIDPM_RECORD_FLUSH_SECONDS": "0",
+           "COLUMNS": "200", "OMP_NUM_THREADS": "1"}
+    with dask_cluster(tmp_path / "cluster", 2, s3_env(endpoint)) as (address, workers):
+        cmd = [sys.executable, "-m", "pipelines", "build", "s3://lidpm/ds2", "s3://lidpm/s2.zarr", "--scheduler",
+               address, "-c", str(cfg)]
+        log = open(tmp_path / "build.log", "wb")  # noqa: SIM115
+        proc = subprocess.Popen(cmd, cwd=tmp_path, env=env, stdout=log, stderr=subprocess.STDOUT)
+        killed = False
+        t0 = time.monotonic()
+        try:
+            while proc.poll() is None and time.monotonic() - t0 < 240:
+                try:
+                    recs = json.loads(fs.cat_file("lidpm/s2.zarr/sequences/00/records/crop.json"))["scans"]
+                except (FileNotFoundError, ValueError, KeyError):
+                    recs = {}
+                if len(recs) >= 2 and not killed:
+                    os.kill(workers[1].pid, signal.SIGKILL)  # mid crop + sample
+                    killed = True
+                fs.invalidate_cache()
+                time.sleep(0.05)
+            proc.wait(timeout=max(1.0, 300 - (time.monotonic() - t0)))
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait(10)
+            log.close()
+        output = (tmp_path / "build.log").read_text()
+        assert proc.returncode == 0, output
+        assert killed and workers[1].poll() is not None
+        assert SECRET not in output and KEY not in output
+        local = tmp_path / "copy.zarr"
+        fs.get("lidpm/s2.zarr/", str(local) + "/", recursive=True)
+        assert_same_store(ref, local, sources=False)
+        # complete two scans on the remaining worker, the store on S3
+        res = subprocess.run([sys.executable, "-m", "pipelines", "complete", "s3://lidpm/s2.zarr", "--run", "c",
+                              "--scans", "3,9", "--scheduler", address], cwd=tmp_path, env=env, capture_output=True,
+                             text=True, timeout=400)
+        assert res.returncode == 0, res.stdout + res.stderr
+    st = open_store("s3://lidpm/s2.zarr", storage_options={"endpoint_url": endpoint})
+    assert st.run_keys("c") == [("00", 3), ("00", 9)]
+    assert st.run_config("c")["input"] == "s3://lidpm/s2.zarr"
+    _no_secrets(fs, "lidpm/s2.zarr", endpoint)
+    # the same completion of a local copy, synchronously: identical clouds
+    from pipelines.complete import CompleteConfig, default_checkpoint, run_completion
+
+    run_completion(local, CompleteConfig(checkpoint=default_checkpoint()), run_name="c", scans={3},
+                   scheduler="synchronous")
+    np.testing.assert_array_equal(open_store(local).read_run("c", "00", 3), st.read_run("c", "00", 3))
+    res = run("evaluate", "s3://lidpm/s2.zarr", "--run", "c", "--json", "--out", tmp_path / "ev",
+              "--storage-options", json.dumps({"endpoint_url": endpoint}))
+    assert res.exit_code == 0, res.output
+    assert json.loads(res.output.strip().splitlines()[-1])["cd"] > 0
+    assert (tmp_path / "ev/report.md").is_file()
