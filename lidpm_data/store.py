@@ -350,7 +350,11 @@ class Store:
             raise DataError(None, f"unknown stage {stage!r}; stages: map, {', '.join(SCAN_STAGES)}")
         map_state = self._map_status(seq, cfg) if stage != "raw" else "done"
         map_digest = self.map_record(seq).get("digest")
-        return {i: self._scan_status(seq, i, stage, cfg, map_state, map_digest) for i in range(n)}
+        params = {st: cfg.stage_digest(st) for st in SCAN_STAGES}
+        chain = SCAN_STAGES[: SCAN_STAGES.index(stage) + 1]
+        recs = {st: self._stage_records(seq, st) for st in chain}
+        bad = self._stage_records(seq, "bad")
+        return {i: self._state(scan_name(i), chain, recs, bad, params, map_state, map_digest) for i in range(n)}
 
     def _map_status(self, seq: str, cfg) -> str:
         rec = self.map_record(seq)
@@ -358,11 +362,13 @@ class Store:
             return "missing"
         if rec.get("params") != cfg.stage_digest("map"):
             return "stale"
+        raw, bad = self._stage_records(seq, "raw"), self._stage_records(seq, "bad")
         raw_digests = []
         for i in range(self.n_scans(seq)):
-            if self.raw_bad(seq, i):
+            name = scan_name(i)
+            if (bad.get(name) or {}).get("stage") == "raw":
                 continue
-            r = self.scan_record(seq, i, "raw")
+            r = raw.get(name, {})
             if not r.get("done"):
                 return "stale"
             raw_digests.append([i, r.get("digest")])
@@ -376,23 +382,28 @@ class Store:
         seq, i = self._check_scan(seq, i)
         cfg = self.build_config
         map_state = "done" if map_current or stage == "raw" else self._map_status(seq, cfg)
-        return self._scan_status(seq, i, stage, cfg, map_state, self.map_record(seq).get("digest"))
-
-    def _scan_status(self, seq, i, stage, cfg, map_state, map_digest) -> str:
-        if self.bad(seq, i):
-            return "bad"
+        params = {st: cfg.stage_digest(st) for st in SCAN_STAGES}
         chain = SCAN_STAGES[: SCAN_STAGES.index(stage) + 1]
-        recs = {st: self.scan_record(seq, i, st) for st in chain}
-        if not recs[stage].get("done"):
+        recs = {st: self._stage_records(seq, st) for st in chain}
+        return self._state(scan_name(i), chain, recs, self._stage_records(seq, "bad"), params, map_state,
+                           self.map_record(seq).get("digest"))
+
+    def _state(self, name: str, chain: tuple, recs: dict, bad: dict, params: dict, map_state: str,
+               map_digest) -> str:
+        """The state of scan ``name`` for the last stage of ``chain`` (``recs``: {stage: records})."""
+        if bad.get(name):
+            return "bad"
+        mine = {st: recs[st].get(name) or {} for st in chain}
+        if not mine[chain[-1]].get("done"):
             return "missing"
         for st in chain:
-            rec = recs[st]
-            if not rec.get("done") or rec.get("params") != cfg.stage_digest(st):
+            rec = mine[st]
+            if not rec.get("done") or rec.get("params") != params[st]:
                 return "stale"
-            want = {up: map_digest if up == "map" else recs[up].get("digest") for up in self._UPSTREAM[st]}
+            want = {up: map_digest if up == "map" else mine[up].get("digest") for up in self._UPSTREAM[st]}
             if rec.get("inputs", {}) != want:
                 return "stale"
-        if stage != "raw" and map_state != "done":
+        if chain[-1] != "raw" and map_state != "done":
             return "stale"
         return "done"
 

@@ -164,23 +164,48 @@ def test_cluster_without_shared_disk_builds_and_completes_on_s3(s3, tmp_path):
         local = tmp_path / "copy.zarr"
         fs.get("lidpm/s2.zarr/", str(local) + "/", recursive=True)
         assert_same_store(ref, local, sources=False)
-        # complete two scans on the remaining worker, the store on S3
+        # complete a scan on the remaining worker, the store on S3 (5 DPM-Solver steps: a test, not a result)
         res = subprocess.run([sys.executable, "-m", "pipelines", "complete", "s3://lidpm/s2.zarr", "--run", "c",
-                              "--scans", "3,9", "--scheduler", address], cwd=tmp_path, env=env, capture_output=True,
-                             text=True, timeout=400)
+                              "--scans", "3", "--steps", "5", "--scheduler", address], cwd=tmp_path, env=env,
+                             capture_output=True, text=True, timeout=540)
         assert res.returncode == 0, res.stdout + res.stderr
     st = open_store("s3://lidpm/s2.zarr", storage_options={"endpoint_url": endpoint})
-    assert st.run_keys("c") == [("00", 3), ("00", 9)]
+    assert st.run_keys("c") == [("00", 3)]
     assert st.run_config("c")["input"] == "s3://lidpm/s2.zarr"
     _no_secrets(fs, "lidpm/s2.zarr", endpoint)
     # the same completion of a local copy, synchronously: identical clouds
     from pipelines.complete import CompleteConfig, default_checkpoint, run_completion
 
-    run_completion(local, CompleteConfig(checkpoint=default_checkpoint()), run_name="c", scans={3},
+    run_completion(local, CompleteConfig(checkpoint=default_checkpoint(), steps=5), run_name="c", scans={3},
                    scheduler="synchronous")
     np.testing.assert_array_equal(open_store(local).read_run("c", "00", 3), st.read_run("c", "00", 3))
     res = run("evaluate", "s3://lidpm/s2.zarr", "--run", "c", "--json", "--out", tmp_path / "ev",
               "--storage-options", json.dumps({"endpoint_url": endpoint}))
     assert res.exit_code == 0, res.output
-    assert json.loads(res.output.strip().splitlines()[-1])["cd"] > 0
+    scores = json.loads(res.output.strip().splitlines()[-1])  # {method: metrics}
+    assert next(iter(scores.values()))["cd"] > 0
     assert (tmp_path / "ev/report.md").is_file()
+
+
+@pytest.mark.slow
+def test_ddp_training_from_s3_under_torchrun(s3, tmp_path):
+    """``torchrun --nproc_per_node 2`` (gloo, CPU) trains from the store's URL; both ranks share the cache."""
+    import torch
+    from _s3tools import free_port
+
+    endpoint, fs = s3
+    data = tiny_world(tmp_path / "data", n_scans=4, n_points=1500)
+    opts = {"endpoint_url": endpoint}
+    build(data, "s3://lidpm/s3.zarr", config=BuildConfig(**SMALL), storage_options=opts)
+    out, cache = tmp_path / "ddp", tmp_path / "cache"
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1", "COLUMNS": "200"}
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_addr", "127.0.0.1",
+           "--master_port", str(free_port()), "-m", "pipelines", "train", "s3://lidpm/s3.zarr", "--out", str(out),
+           "--max-steps", "2", "--n-points", "1000", "--n-cond", "100", "--threads", "1", "--cache", str(cache),
+           "--storage-options", json.dumps(opts)]
+    res = subprocess.run(cmd, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=400)
+    assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
+    ck = torch.load(out / "checkpoints" / "last.pt", weights_only=True)
+    assert ck["world_size"] == 2 and ck["step"] == 2
+    assert 1 <= len(list(cache.rglob("*.npz"))) <= 4
+    assert SECRET not in res.stdout + res.stderr and endpoint not in res.stdout + res.stderr

@@ -1,0 +1,331 @@
+"""Scale benchmark: what a store costs per scan as the number of scans grows, locally and on S3.
+
+1. A synthetic one-sequence dataset of ``--scans`` low-resolution scans (``--points`` each; a car driving
+   loops of ``--loop`` scans around a walled block, so the map stays bounded) is built into a local store
+   (``--scheduler auto``, ``--workers`` cores): build scans/s per stage, the peak RSS of the build's
+   processes at each quarter of each stage (it must stay flat as scans accumulate), objects and bytes per
+   scan, the time to open the store and read one sample, and ``info``'s own time (open + summary).
+2. The local S3 server (moto's server mode on 127.0.0.1): the local store is uploaded, and ``info``, open +
+   read one sample are timed on it; ``--s3-build-scans`` scans of the dataset are uploaded and built from S3
+   into S3 (threads: the tasks wait on requests), for build scans/s per stage on object storage.
+3. ``--full-density`` scans of the synthetic HDL-64E world (~124K points per scan, generated once into
+   ``$LIDPM_CACHE``) are built locally at the paper's sample sizes for the per-scan CPU time and bytes of
+   each stage, and extrapolated to SemanticKITTI sequences 00-10 (23,201 scans): core-hours, objects, bytes.
+
+    .venv/bin/python benchmarks/bench_scale.py                          # 10,000 scans, S3, 100 full-density
+    .venv/bin/python benchmarks/bench_scale.py --scans 2000 --s3-build-scans 100 --full-density 50
+    .venv/bin/python benchmarks/bench_scale.py --skip-s3 --full-density 0
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).resolve()
+ROOT = HERE.parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "tests"))
+
+#: SemanticKITTI sequences 00-10 (the ones with labels): scans per sequence.
+KITTI_00_10 = {"00": 4541, "01": 1101, "02": 4661, "03": 801, "04": 271, "05": 2761, "06": 1101, "07": 1101,
+               "08": 4071, "09": 1591, "10": 1201}
+#: Low-resolution sample sizes (a tenth of the paper's) for the count-bound runs.
+LOW = {"n_scan": 1800, "n_gt": 18000, "n_disc": 100}
+
+
+# ----------------------------------------------------------------------------- data
+def make_world(root: Path, n_scans: int, n_points: int, loop: int, seed: int = 0) -> Path:
+    """A labelled SemanticKITTI tree: ground (40), walls (50) and parked cars (10) of a 120 m block, a car
+    driving loops around it (``loop`` scans per lap), each scan a random ``n_points`` of the world within
+    50 m plus a few moving (252) points."""
+    from lidpm_data import kitti
+
+    if (root / "sequences/00/poses.txt").is_file() and \
+            len(list((root / "sequences/00/velodyne").glob("*.bin"))) == n_scans:
+        return root
+    rng = np.random.default_rng(seed)
+    g = np.c_[rng.uniform(-60, 60, (40000, 2)), np.full(40000, -1.73)]
+    t = rng.uniform(0, 2 * np.pi, 20000)
+    walls = np.c_[45 * np.cos(t), 45 * np.sin(t), rng.uniform(-1.7, 5, 20000)]
+    cars = np.c_[rng.uniform(-30, 30, (3000, 2)), rng.uniform(-1.7, -0.3, 3000)]
+    world = np.r_[g, walls, cars]
+    lab = np.r_[np.full(len(g), 40), np.full(len(walls), 50), np.full(len(cars), 10)].astype(np.uint32)
+    seq = root / "sequences" / "00"
+    poses = []
+    for i in range(n_scans):
+        a = 2 * np.pi * (i % loop) / loop
+        p = np.eye(4)
+        p[:3, :3] = [[np.cos(a + np.pi / 2), -np.sin(a + np.pi / 2), 0], [np.sin(a + np.pi / 2),
+                                                                        np.cos(a + np.pi / 2), 0], [0, 0, 1]]
+        p[:3, 3] = [30 * np.cos(a), 30 * np.sin(a), 0]
+        poses.append(p)
+        near = np.flatnonzero(np.linalg.norm(world[:, :2] - p[:2, 3], axis=1) < 50)
+        pick = rng.choice(near, size=min(n_points - 20, len(near)), replace=False)
+        mov = np.c_[rng.uniform(-2, 2, (20, 2)) + p[:2, 3] + 8, rng.uniform(-1.7, -0.3, 20)]
+        pts_w = np.r_[world[pick], mov]
+        lab_i = np.r_[lab[pick], np.full(20, 252, np.uint32)]
+        inv = np.linalg.inv(p)
+        local = pts_w @ inv[:3, :3].T + inv[:3, 3]
+        kitti.write_bin(seq / "velodyne" / f"{i:06d}.bin", np.c_[local, rng.random(len(local))])
+        kitti.write_label(seq / "labels" / f"{i:06d}.label", lab_i)
+    kitti.write_calib(seq / "calib.txt", {"P0": kitti.KITTI_P0, "Tr": kitti.KITTI_TR})
+    kitti.write_poses(seq / "poses.txt", kitti.camera_poses(np.stack(poses), kitti.KITTI_TR))
+    return root
+
+
+# ----------------------------------------------------------------------------- child: one build, RSS sampled
+def _tree_rss_mb(pid: int) -> float:
+    import psutil
+
+    try:
+        p = psutil.Process(pid)
+        procs = [p, *p.children(recursive=True)]
+    except psutil.NoSuchProcess:
+        return 0.0
+    total = 0
+    for q in procs:
+        try:
+            total += q.memory_info().rss
+        except psutil.NoSuchProcess:
+            pass
+    return total / 2 ** 20
+
+
+def child_build(args) -> dict:
+    from lidpm_data.build_config import BuildConfig
+    from pipelines.build import build
+
+    cfg = BuildConfig(**json.loads(args.config))
+    opts = json.loads(args.storage_options) if args.storage_options else None
+    peak = {"now": 0.0}
+    stop = threading.Event()
+
+    def sample() -> None:
+        while not stop.is_set():
+            peak["now"] = max(peak["now"], _tree_rss_mb(os.getpid()))
+            time.sleep(0.2)
+
+    threading.Thread(target=sample, daemon=True).start()
+    quarters: dict[str, list] = {}
+    done: dict[str, int] = {}
+
+    def progress(stage: str, adv: int, total: int) -> None:
+        done[stage] = done.get(stage, 0) + adv
+        q = quarters.setdefault(stage, [])
+        if total and done[stage] >= (len(q) + 1) * total / 4:
+            q.append([done[stage], round(peak["now"], 1)])  # the peak so far, at each quarter of the stage
+
+    t0 = time.perf_counter()
+    res = build(args.dataset, args.store, config=cfg, scheduler=args.scheduler, workers=args.workers,
+                progress=progress, storage_options=opts)
+    wall = time.perf_counter() - t0
+    stop.set()
+    import resource
+
+    ru = resource.getrusage(resource.RUSAGE_SELF)
+    rc = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return {"wall": wall, "cpu": ru.ru_utime + ru.ru_stime + rc.ru_utime + rc.ru_stime,
+            "stages": {r.stage: {"computed": r.computed, "seconds": r.seconds, "fused": r.fused}
+                       for r in res.reports}, "rss_quarters": quarters, "peak_rss_mb": peak["now"]}
+
+
+def child_stage_cpu(args) -> dict:
+    """CPU seconds of each stage alone (synchronous, one process): the per-scan cost on one core."""
+    import resource
+
+    from lidpm_data.build_config import BuildConfig
+    from pipelines.build import build
+
+    cfg = BuildConfig(**json.loads(args.config))
+    out = {}
+    for stage in ("raw", "map", "sample"):
+        a = resource.getrusage(resource.RUSAGE_SELF)
+        t0 = time.perf_counter()
+        build(args.dataset, args.store, config=cfg, scheduler="synchronous", until=stage)
+        b = resource.getrusage(resource.RUSAGE_SELF)
+        out[stage if stage != "sample" else "crop+sample"] = {
+            "cpu": (b.ru_utime + b.ru_stime) - (a.ru_utime + a.ru_stime), "wall": time.perf_counter() - t0}
+    return out
+
+
+def child_open(args) -> dict:
+    """Time to open the store and read one sample, and ``info``'s own work (open + summary + listings)."""
+    import numcodecs  # noqa: F401  (imports are not what is timed)
+    import zarr  # noqa: F401
+
+    from lidpm_data import geometry, kitti  # noqa: F401
+    from lidpm_data.store import open_store
+
+    opts = json.loads(args.storage_options) if args.storage_options else None
+    t0 = time.perf_counter()
+    open_store(args.store, storage_options=opts)
+    t_cold = time.perf_counter() - t0  # the first in a process: the filesystem client is set up
+    t0 = time.perf_counter()
+    st = open_store(args.store, storage_options=opts)
+    t_open = time.perf_counter() - t0
+    seq = st.sequences[0]
+    t1 = time.perf_counter()
+    s = st.read_samples(seq, st.n_scans(seq) // 2)
+    t_read = time.perf_counter() - t1
+    t2 = time.perf_counter()
+    st2 = open_store(args.store, storage_options=opts)
+    rows = st2.summary()
+    st2.run_names()
+    st2.resampled_names()
+    t_info = time.perf_counter() - t2
+    return {"open_first": t_cold, "open": t_open, "read_sample": t_read, "info": t_info, "scans": rows[0]["n_scans"],
+            "sample_done": rows[0]["sample"], "points": int(sum(len(v) for v in s.values()))}
+
+
+def _child(mode: str, **kw) -> dict:
+    cmd = [sys.executable, str(HERE), "--child", mode]
+    for k, v in kw.items():
+        if v is not None:
+            cmd += [f"--{k.replace('_', '-')}", str(v)]
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"}
+    res = subprocess.run(cmd, capture_output=True, text=True, env=env)
+    if res.returncode != 0:
+        raise RuntimeError(f"child {mode} failed:\n{res.stderr[-4000:]}")
+    return json.loads(res.stdout.strip().splitlines()[-1])
+
+
+# ----------------------------------------------------------------------------- report helpers
+def store_objects(store: Path, n_scans: int) -> dict:
+    files = [p for p in store.rglob("*") if p.is_file()]
+    per_stage = {st: [p for p in files if len(p.relative_to(store).parts) > 2
+                      and p.relative_to(store).parts[2] == st and "/c/" in str(p)] for st in ("raw", "crop", "sample")}
+    scan_objs = sum(len(v) for v in per_stage.values())
+    return {"objects": len(files), "objects_per_scan_raw_crop_sample": scan_objs / n_scans,
+            "other_objects": len(files) - scan_objs, "bytes": sum(p.stat().st_size for p in files),
+            "bytes_per_scan": {st: sum(p.stat().st_size for p in v) / n_scans for st, v in per_stage.items()}}
+
+
+def rates(build_out: dict, n_scans: int) -> dict:
+    """Scans per second of each stage (the map: the scans it aggregated over its time)."""
+    out = {}
+    for st, r in build_out["stages"].items():
+        if r["computed"] and r["seconds"] > 0:
+            out[st] = (n_scans if st == "map" else r["computed"]) / r["seconds"]
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--scans", type=int, default=10000)
+    ap.add_argument("--points", type=int, default=1000, help="points per low-resolution scan")
+    ap.add_argument("--loop", type=int, default=400, help="scans per lap of the block")
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--s3-build-scans", type=int, default=500)
+    ap.add_argument("--skip-s3", action="store_true")
+    ap.add_argument("--full-density", type=int, default=100, help="full-density scans for per-scan costs (0: skip)")
+    ap.add_argument("--work", type=Path, default=None, help="work folder (default $LIDPM_CACHE/bench-scale)")
+    ap.add_argument("--json", type=Path, default=None, help="also write the results here")
+    # child modes
+    ap.add_argument("--child", default=None)
+    ap.add_argument("--dataset")
+    ap.add_argument("--store")
+    ap.add_argument("--config")
+    ap.add_argument("--scheduler", default="auto")
+    ap.add_argument("--storage-options", default=None)
+    args = ap.parse_args()
+    if args.child:
+        fn = {"build": child_build, "open": child_open, "stage_cpu": child_stage_cpu}[args.child]
+        print(json.dumps(fn(args)))
+        return
+
+    from pipelines.build import cache_dir
+
+    work = args.work or cache_dir() / "bench-scale"
+    work.mkdir(parents=True, exist_ok=True)
+    results: dict = {"scans": args.scans, "points": args.points}
+    import shutil
+
+    # ------------------------------------------------------------------ 1. local, count-bound
+    t0 = time.perf_counter()
+    data = make_world(work / f"world-{args.scans}-{args.points}", args.scans, args.points, args.loop)
+    print(f"dataset: {args.scans} scans x {args.points} points ({time.perf_counter() - t0:.0f} s)", flush=True)
+    store = work / f"store-{args.scans}.zarr"
+    shutil.rmtree(store, ignore_errors=True)
+    cfg = json.dumps(LOW)
+    b = _child("build", dataset=data, store=store, config=cfg, scheduler="auto", workers=args.workers)
+    results["local_build"] = {**b, "rates": rates(b, args.scans)}
+    results["local_objects"] = store_objects(store, args.scans)
+    results["local_open"] = _child("open", store=store)
+    print(json.dumps({k: results[k] for k in ("local_objects", "local_open")}, indent=1), flush=True)
+    print("local build scans/s:", {k: round(v, 1) for k, v in results["local_build"]["rates"].items()},
+          "peak RSS by quarter:", results["local_build"]["rss_quarters"], flush=True)
+
+    # ------------------------------------------------------------------ 2. S3 (moto on 127.0.0.1)
+    if not args.skip_s3:
+        from _s3tools import moto_server, s3_env
+
+        os.environ.update(s3_env())
+        with moto_server(work) as endpoint:
+            import s3fs
+
+            opts = json.dumps({"endpoint_url": endpoint})
+            fs = s3fs.S3FileSystem(endpoint_url=endpoint)
+            fs.mkdir("bench")
+            t0 = time.perf_counter()
+            fs.put(str(store) + "/", "bench/store.zarr/", recursive=True)
+            results["s3_upload_s"] = time.perf_counter() - t0
+            results["s3_objects"] = len(fs.find("bench/store.zarr"))
+            results["s3_open"] = _child("open", store="s3://bench/store.zarr", storage_options=opts)
+            print("S3:", results["s3_objects"], "objects;", json.dumps(results["s3_open"]), flush=True)
+            cli = subprocess.run([sys.executable, "-m", "pipelines", "info", "s3://bench/store.zarr", "--no-config",
+                                  "--storage-options", opts], capture_output=True, text=True,
+                                 env={**os.environ, "PYTHONPATH": str(ROOT)})
+            t0 = time.perf_counter()
+            cli = subprocess.run([sys.executable, "-m", "pipelines", "info", "s3://bench/store.zarr", "--no-config",
+                                  "--storage-options", opts], capture_output=True, text=True,
+                                 env={**os.environ, "PYTHONPATH": str(ROOT)})
+            results["s3_info_cli_s"] = time.perf_counter() - t0
+            assert cli.returncode == 0, cli.stderr
+            if args.s3_build_scans:
+                m = args.s3_build_scans
+                sub = make_world(work / f"world-{m}-{args.points}", m, args.points, args.loop)
+                fs.put(str(sub) + "/", f"bench/ds{m}/", recursive=True)
+                b = _child("build", dataset=f"s3://bench/ds{m}", store=f"s3://bench/built{m}.zarr", config=cfg,
+                           scheduler="threads", workers=8, storage_options=opts)
+                results["s3_build"] = {**b, "rates": rates(b, m), "scans": m,
+                                       "objects": len(fs.find(f"bench/built{m}.zarr"))}
+                print("S3 build scans/s:", {k: round(v, 1) for k, v in results["s3_build"]["rates"].items()},
+                      flush=True)
+
+    # ------------------------------------------------------------------ 3. full density, extrapolated
+    if args.full_density:
+        from pipelines.build import synthetic_dataset
+
+        k = args.full_density
+        world = synthetic_dataset({"sequences": ["00"], "n_scans": k, "seed": 0})
+        fstore = work / f"full-{k}.zarr"
+        shutil.rmtree(fstore, ignore_errors=True)
+        cpu = _child("stage_cpu", dataset=world, store=fstore, config=json.dumps({}))
+        objs = store_objects(fstore, k)
+        results["full_density"] = {"scans": k, "cpu": cpu, "objects": objs}
+        n = sum(KITTI_00_10.values())
+        map_bytes = sum(p.stat().st_size for p in (fstore / "sequences/00/map").rglob("*") if p.is_file()) / k
+        rows = []
+        for st in ("raw", "map", "crop+sample"):
+            rows.append([st, cpu[st]["cpu"] / k, cpu[st]["cpu"] / k * n / 3600])
+        results["kitti_00_10"] = {
+            "scans": n, "core_hours": {r[0]: r[2] for r in rows}, "cpu_s_per_scan": {r[0]: r[1] for r in rows},
+            "objects": 4 * n + objs["other_objects"] * len(KITTI_00_10),
+            "bytes": {**{st: v * n for st, v in objs["bytes_per_scan"].items()}, "map": map_bytes * n}}
+        print(json.dumps(results["kitti_00_10"], indent=1), flush=True)
+    if args.json:
+        args.json.write_text(json.dumps(results, indent=1))
+    print(json.dumps(results))
+
+
+if __name__ == "__main__":
+    main()
