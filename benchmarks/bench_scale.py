@@ -32,7 +32,8 @@ import numpy as np
 
 HERE = Path(__file__).resolve()
 ROOT = HERE.parents[1]
-sys.path.insert(0, str(ROOT))
+SRC = Path(os.environ.get("BENCH_SRC", ROOT))  # the code under test (--baseline-src: an older lidpm)
+sys.path.insert(0, str(SRC))
 sys.path.insert(0, str(ROOT / "tests"))
 
 #: SemanticKITTI sequences 00-10 (the ones with labels): scans per sequence.
@@ -125,8 +126,9 @@ def child_build(args) -> dict:
             q.append([done[stage], round(peak["now"], 1)])  # the peak so far, at each quarter of the stage
 
     t0 = time.perf_counter()
+    kw = {"storage_options": opts} if opts else {}
     res = build(args.dataset, args.store, config=cfg, scheduler=args.scheduler, workers=args.workers,
-                progress=progress, storage_options=opts)
+                progress=progress, **kw)
     wall = time.perf_counter() - t0
     stop.set()
     import resource
@@ -186,12 +188,12 @@ def child_open(args) -> dict:
             "sample_done": rows[0]["sample"], "points": int(sum(len(v) for v in s.values()))}
 
 
-def _child(mode: str, **kw) -> dict:
+def _child(mode: str, src: Path = ROOT, **kw) -> dict:
     cmd = [sys.executable, str(HERE), "--child", mode]
     for k, v in kw.items():
         if v is not None:
             cmd += [f"--{k.replace('_', '-')}", str(v)]
-    env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"}
+    env = {**os.environ, "PYTHONPATH": str(src), "BENCH_SRC": str(src), "OMP_NUM_THREADS": "1"}
     res = subprocess.run(cmd, capture_output=True, text=True, env=env)
     if res.returncode != 0:
         raise RuntimeError(f"child {mode} failed:\n{res.stderr[-4000:]}")
@@ -229,6 +231,9 @@ def main() -> None:
     ap.add_argument("--full-density", type=int, default=100, help="full-density scans for per-scan costs (0: skip)")
     ap.add_argument("--work", type=Path, default=None, help="work folder (default $LIDPM_CACHE/bench-scale)")
     ap.add_argument("--json", type=Path, default=None, help="also write the results here")
+    ap.add_argument("--baseline-src", type=Path, default=None,
+                    help="an older lidpm source tree (e.g. `git archive 528889b lidpm_data pipelines`, format 1) "
+                         "built on the same dataset in the same run: objects, bytes and scans/s side by side")
     # child modes
     ap.add_argument("--child", default=None)
     ap.add_argument("--dataset")
@@ -263,6 +268,21 @@ def main() -> None:
     print(json.dumps({k: results[k] for k in ("local_objects", "local_open")}, indent=1), flush=True)
     print("local build scans/s:", {k: round(v, 1) for k, v in results["local_build"]["rates"].items()},
           "peak RSS by quarter:", results["local_build"]["rss_quarters"], flush=True)
+    if args.baseline_src is not None:
+        old = work / f"baseline-{args.scans}.zarr"
+        shutil.rmtree(old, ignore_errors=True)
+        b = _child("build", src=args.baseline_src, dataset=data, store=old, config=cfg, scheduler="auto",
+                   workers=args.workers)
+        files = [p for p in old.rglob("*") if p.is_file()]
+        results["baseline"] = {**b, "rates": rates(b, args.scans), "objects": len(files),
+                               "objects_per_scan": len(files) / args.scans,
+                               "bytes_per_scan": sum(p.stat().st_size for p in files) / args.scans}
+        new = results["local_build"]["rates"]
+        print("baseline (format 1) scans/s:", {k: round(v, 1) for k, v in results["baseline"]["rates"].items()},
+              f"objects/scan {results['baseline']['objects_per_scan']:.1f} vs "
+              f"{results['local_objects']['objects'] / args.scans:.2f};",
+              "ratios new/old:", {k: round(new[k] / v, 2) for k, v in results["baseline"]["rates"].items() if k in new},
+              flush=True)
 
     # ------------------------------------------------------------------ 2. S3 (moto on 127.0.0.1)
     if not args.skip_s3:

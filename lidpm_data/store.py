@@ -668,6 +668,7 @@ class Store:
 
         self._require_writable()
         check_run_name(name, self.path)
+        self._drop_consolidated()
         g = zarr.open_group(self._zstore_rw(), path=f"runs/{name}", mode="a")
         if config is not None:
             g.update_attributes({"config": config})
@@ -724,6 +725,7 @@ class Store:
             if not overwrite:
                 raise DataError(self.path, f"resampled set {name!r} exists; pass --overwrite to replace it")
             self._remove_group(f"resampled/{name}")
+        self._drop_consolidated()
         zarr.create_group(self._zstore_rw(), path=f"resampled/{name}", attributes={"config": config})
 
     def remove_resampled(self, name: str) -> None:
@@ -749,6 +751,31 @@ class Store:
         self._require_writable()
         self._root.update_attributes(attrs)
         self._attrs.update(attrs)
+
+    def _drop_consolidated(self) -> None:
+        """Remove zarr's consolidated metadata from the root before adding nodes outside a build (runs,
+        resampled sets): plain zarr then lists the tree instead of trusting a stale copy."""
+        root = self.loc.read_json("zarr.json")
+        if root.get("consolidated_metadata"):
+            root.pop("consolidated_metadata")
+            self.loc.write_bytes("zarr.json", json.dumps(root, indent=2).encode())
+            self._root_group = None
+
+    def write_array(self, group, name: str, data: np.ndarray, kind: str, chunks: tuple | None = None) -> None:
+        """One array in a freshly created zarr group: nothing to overwrite."""
+        data = np.ascontiguousarray(data)
+        if chunks is None:
+            chunks = (max(1, data.shape[0]),) + data.shape[1:]
+        arr = group.create_array(name, shape=data.shape, dtype=data.dtype, chunks=chunks,
+                                 compressors=[_codec(kind)], overwrite=False)
+        if data.size:
+            arr[...] = data
+
+    @staticmethod
+    def finish_stage(group, record: dict) -> None:
+        """Write a record into a zarr group's attributes (one metadata write); scan stages keep theirs in
+        ``records/`` instead (:meth:`put_record`)."""
+        group.update_attributes({**record, "done": True})
 
     def consolidate(self) -> None:
         """Refresh zarr's consolidated metadata (root ``zarr.json``): plain zarr then opens the whole tree
@@ -903,15 +930,10 @@ class Store:
         for rel in list(self._arrays):
             if rel.startswith(f"sequences/{seq}/map/"):
                 self._arrays.pop(rel)
-        for name, data, kind, chunks in (("points", points.astype(np.float32), "float", (MAP_CHUNK, 3)),
-                                         ("labels", labels.astype(np.uint16), "int", (MAP_CHUNK,)),
-                                         ("cell_keys", cell_keys.astype(np.int64), "int", None),
-                                         ("cell_offsets", cell_offsets.astype(np.int64), "int", None)):
-            data = np.ascontiguousarray(data)
-            arr = g.create_array(name, shape=data.shape, dtype=data.dtype, compressors=[_codec(kind)],
-                                 chunks=chunks or ((max(1, data.shape[0]),) + data.shape[1:]))
-            if data.size:
-                arr[...] = data
+        self.write_array(g, "points", points.astype(np.float32), "float", chunks=(MAP_CHUNK, 3))
+        self.write_array(g, "labels", labels.astype(np.uint16), "int", chunks=(MAP_CHUNK,))
+        self.write_array(g, "cell_keys", cell_keys.astype(np.int64), "int")
+        self.write_array(g, "cell_offsets", cell_offsets.astype(np.int64), "int")
 
     def summary(self) -> list[dict]:
         """Per sequence: scan counts per stage state, point counts, map size."""

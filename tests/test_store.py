@@ -130,7 +130,13 @@ def test_runs_round_trip_and_read_only(tmp_path, built):
     with pytest.raises(DataError, match="read-only"):
         ro.write_run("r1", "00", 0, np.zeros((4, 3), np.float32))
     st = open_store(store, mode="a")
+    assert json.loads((store / "zarr.json").read_text()).get("consolidated_metadata")
     st.create_run("r1", {"sampler": "dpm-solver", "steps": 20})
+    # a new node outside a build: no stale consolidated copy stays behind (plain zarr lists the tree)
+    assert not json.loads((store / "zarr.json").read_text()).get("consolidated_metadata")
+    import zarr
+
+    assert "r1" in zarr.open_group(str(store), mode="r")["runs"]
     pts = np.random.default_rng(0).normal(size=(1000, 3)).astype(np.float32)
     st.write_run("r1", "00", 2, pts, {"seconds": 1.5})
     st.write_run("r1", "00", 0, pts[:10])
