@@ -268,6 +268,12 @@ def main() -> None:
     print(json.dumps({k: results[k] for k in ("local_objects", "local_open")}, indent=1), flush=True)
     print("local build scans/s:", {k: round(v, 1) for k, v in results["local_build"]["rates"].items()},
           "peak RSS by quarter:", results["local_build"]["rss_quarters"], flush=True)
+
+    def save() -> None:  # after each part: a later failure keeps what was measured
+        if args.json:
+            args.json.write_text(json.dumps(results, indent=1))
+
+    save()
     if args.baseline_src is not None:
         old = work / f"baseline-{args.scans}.zarr"
         shutil.rmtree(old, ignore_errors=True)
@@ -283,6 +289,7 @@ def main() -> None:
               f"{results['local_objects']['objects'] / args.scans:.2f};",
               "ratios new/old:", {k: round(new[k] / v, 2) for k, v in results["baseline"]["rates"].items() if k in new},
               flush=True)
+        save()
 
     # ------------------------------------------------------------------ 2. S3 (moto on 127.0.0.1)
     if not args.skip_s3:
@@ -300,6 +307,7 @@ def main() -> None:
             results["s3_upload_s"] = time.perf_counter() - t0
             results["s3_objects"] = len(fs.find("bench/store.zarr"))
             results["s3_open"] = _child("open", store="s3://bench/store.zarr", storage_options=opts)
+            save()
             print("S3:", results["s3_objects"], "objects;", json.dumps(results["s3_open"]), flush=True)
             cli = subprocess.run([sys.executable, "-m", "pipelines", "info", "s3://bench/store.zarr", "--no-config",
                                   "--storage-options", opts], capture_output=True, text=True,

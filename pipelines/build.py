@@ -509,8 +509,8 @@ def build(dataset: str | Path, store_path: str | Path, *, sequences: list[str] |
             _build_stages(runner, st, loc, seqs, seq_objs, cfg, last, progress, result, skip_bad)
     finally:
         st.flush_records()
-    st.write_root_attrs(complete=all(st.status(s, "sample")[i] in ("done", "bad")
-                                     for s in st.sequences for i in range(st.n_scans(s))))
+    st.write_root_attrs(complete=all(v in ("done", "bad") for s in st.sequences  # one status per sequence
+                                     for v in st.status(s, "sample").values()))
     st.consolidate()
     return result
 
