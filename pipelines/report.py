@@ -461,11 +461,12 @@ def evaluate_store(store: str | Path, run: str, baselines: Sequence[str] = (), o
     """Score the completion run ``run`` of a store (and ``baselines``) by LiDiff's protocol; with ``out``, the
     report is written there (atomically). ``on_scan(done, total)`` reports progress."""
     from lidpm_data.errors import DataError
+    from lidpm_data.storage import display_url
     from lidpm_data.store import open_store
     from pipelines import __version__
 
-    st = open_store(store, storage_options=storage_options)
-    store = st.path  # a URL without credentials
+    st = open_store(store, **({"storage_options": storage_options} if storage_options else {}))
+    store = display_url(str(store)) if "://" in str(store) else store  # a URL without credentials
     keys = list(st.run_keys(run))
     if not keys:
         raise DataError(store, f"run {run!r} holds no completed scans (runs: {', '.join(st.run_names()) or 'none'})")
