@@ -12,8 +12,13 @@ The lock is per open file description: a child started by ``fork`` would share i
 files close-on-exec and the local dask pools start workers by ``spawn``, so only the command that took the
 lock holds it. Workers write under their driver's lock.
 
-A local-filesystem lock; an object-storage store needs another implementation of the same two calls
-(take, release), e.g. a conditional put of the lock object.
+On object storage (an fsspec URL, no ``flock``) the same node holds a lease instead (:class:`LeaseLock`):
+the holder's details plus a token and the time it last renewed the lease, renewed by a background thread
+every ``ttl / 3`` seconds (``LIDPM_LOCK_TTL``, default 60). A newcomer is refused while the lease is younger
+than ``ttl``; a holder killed with ``kill -9`` stops renewing, and its lease may be taken over ``ttl``
+seconds later. Two writers starting within the same fraction of a second could both write a lease: each
+reads the node back after a short pause and only the one whose token is there goes on (object stores give
+read-after-write consistency), which narrows that race to the pause; it does not replace a conditional put.
 """
 
 from __future__ import annotations
@@ -154,11 +159,120 @@ def command_line() -> str:
     return text if len(text) <= 200 else text[:197] + "..."
 
 
+def _lease_ttl() -> float:
+    try:
+        return max(1.0, float(os.environ.get("LIDPM_LOCK_TTL", "60")))
+    except ValueError:
+        return 60.0
+
+
+class LeaseLock:
+    """The writer lock of a folder on object storage (a :class:`~lidpm_data.storage.Location`): a lease in
+    ``FOLDER/.lidpm-writer.lock/zarr.json``, renewed while held (see the module docstring)."""
+
+    def __init__(self, loc, command: str, ttl: float | None = None, settle: float = 0.3):
+        self.loc = loc
+        self.command = command
+        self.ttl = _lease_ttl() if ttl is None else float(ttl)
+        self.settle = settle
+        self.token: str | None = None
+        self._stop = None
+        self._thread = None
+
+    def _node(self) -> str:
+        return f"{LOCK_NAME}/zarr.json"
+
+    def _read(self) -> dict:
+        try:
+            meta = self.loc.read_json(self._node())
+        except DataError:  # unreadable: treat as free (a holder rewrites it every ttl / 3)
+            return {}
+        return dict(meta.get("attributes", {}).get("writer") or {})
+
+    def _write(self, info: dict) -> None:
+        self.loc.write_json(self._node(), {"zarr_format": 3, "node_type": "group", "attributes": {"writer": info}})
+
+    def acquire(self) -> LeaseLock:
+        import secrets
+        import threading
+
+        key = self.loc.url
+        if key in _HELD:
+            _HELD[key] += 1
+            self.token = ""
+            return self
+        info = self._read()
+        if info.get("token") and time.time() - float(info.get("renewed", 0)) < self.ttl:
+            raise StoreLocked(str(self.loc), f"another writer is working on it: {_describe(info)} (lease renewed "
+                                             f"{time.time() - float(info['renewed']):.0f} s ago); wait for it "
+                                             "to finish (readers need no lock)")
+        token = secrets.token_hex(8)
+        now = time.time()
+        mine = {"pid": os.getpid(), "host": socket.gethostname(), "command": self.command, "since": now,
+                "renewed": now, "token": token}
+        self._write(mine)
+        time.sleep(self.settle)
+        got = self._read()
+        if got.get("token") != token:  # another writer wrote its lease at the same moment, after ours
+            raise StoreLocked(str(self.loc), f"another writer is working on it: {_describe(got)}; wait for it "
+                                             "to finish (readers need no lock)")
+        self.token = token
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._renew, args=(mine,), daemon=True, name="lidpm-lease")
+        self._thread.start()
+        _HELD[key] = 1
+        return self
+
+    def _renew(self, mine: dict) -> None:
+        while not self._stop.wait(self.ttl / 3):
+            with contextlib.suppress(Exception):  # a missed renewal is retried; the lease lasts ttl
+                self._write({**mine, "renewed": time.time()})
+
+    def release(self) -> None:
+        if self.token is None:
+            return
+        token, self.token = self.token, None
+        key = self.loc.url
+        _HELD[key] = _HELD.get(key, 1) - 1
+        if _HELD[key] > 0 or token == "":
+            return
+        _HELD.pop(key, None)
+        self._stop.set()
+        self._thread.join(timeout=10)
+        with contextlib.suppress(Exception):
+            if self._read().get("token") == token:
+                self._write({})
+
+    @property
+    def held(self) -> bool:
+        return self.token is not None
+
+    def __enter__(self) -> LeaseLock:
+        return self.acquire() if self.token is None else self
+
+    def __exit__(self, *exc) -> None:
+        self.release()
+
+
+def _lock_for(folder, command: str):
+    """A :class:`WriterLock` for a local folder (a path, a ``file://`` URL or a local Location), a
+    :class:`LeaseLock` for an fsspec URL or a remote Location."""
+    from .storage import Location, is_url
+
+    if isinstance(folder, Location):
+        return WriterLock(folder.local, command) if folder.is_local else LeaseLock(folder, command)
+    if is_url(folder):
+        return LeaseLock(Location(str(folder)), command)
+    from .storage import local_path
+
+    return WriterLock(local_path(folder), command)
+
+
 @contextlib.contextmanager
-def writer_lock(folder: str | Path, command: str | None = None) -> Iterator[WriterLock]:
-    """Hold the writer lock of ``folder`` for the ``with`` block; :class:`StoreLocked` (a DataError: one line,
-    exit 2) when another process holds it."""
-    lock = WriterLock(folder, command or command_line())
+def writer_lock(folder, command: str | None = None) -> Iterator[WriterLock | LeaseLock]:
+    """Hold the writer lock of ``folder`` (a local path or a :class:`~lidpm_data.storage.Location` / URL) for
+    the ``with`` block; :class:`StoreLocked` (a DataError: one line, exit 2) when another process holds it."""
+    lock = _lock_for(folder, command or command_line())
     lock.acquire()
     try:
         yield lock

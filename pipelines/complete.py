@@ -423,19 +423,22 @@ def run_completion(input_path: str | Path, cfg: CompleteConfig, **kw) -> Complet
     input is written under its writer lock (:mod:`lidpm_data.lock`), and paths handed to workers are absolute
     (a ``tcp://`` cluster may run in another directory)."""
     from lidpm_data.lock import writer_lock
+    from lidpm_data.storage import Location, is_url
 
     from .build import Runner
     from .resampling import is_store
 
-    input_path = Path(input_path).absolute()
+    remote = is_url(input_path)
+    input_path = str(input_path) if remote else Path(input_path).absolute()
     cfg = cfg.model_copy(update={"checkpoint": str(Path(cfg.checkpoint).absolute())})
     scheduler = kw.get("scheduler", "auto")
     if scheduler not in ("auto", "synchronous"):
         Runner(scheduler).close()  # unknown or unreachable: one line, nothing written
-    if not (input_path.is_dir() and is_store(input_path)):
+    if not remote and not (input_path.is_dir() and is_store(input_path)):
         with naming_path(kw.get("out") or input_path):
             return _run_completion(input_path, cfg, **kw)
-    with naming_path(input_path), writer_lock(input_path, "lidpm-data complete"):
+    loc = Location(input_path, kw.get("storage_options"))
+    with naming_path(str(loc)), writer_lock(loc, "lidpm-data complete"):
         return _run_completion(input_path, cfg, **kw)
 
 
@@ -453,6 +456,7 @@ def _run_completion(
     resample_method: str = "zbuffer",
     rerun=None,
     on_progress: Callable[[str, int, int], None] | None = None,
+    storage_options: dict | None = None,
 ) -> CompleteResult:
     """Complete a store (results become the store run ``run_name``) or point-cloud files (written under
     ``out`` as ``ply/NAME.ply`` and ``velodyne/NAME.bin``), then optionally resimulate each completion
@@ -463,26 +467,29 @@ def _run_completion(
     import time
 
     from lidpm_data.sensors import get_sensor
+    from lidpm_data.storage import is_url
 
     from . import __version__
     from .build import Runner
     from .resampling import is_store
 
     t_run = time.perf_counter()
-    input_path = Path(input_path)
-    if not input_path.exists():
+    remote = is_url(input_path)  # a URL input is a store (s3://bucket/kitti.zarr)
+    input_path = str(input_path) if remote else Path(input_path)
+    if not remote and not input_path.exists():
         raise DataError(input_path, "does not exist (expected a build store or point-cloud files)")
     sensors = [get_sensor(s) for s in (resample or [])]  # unknown names fail before any work
     if cfg.refine is not None:
         from lidpm_model.refine_training import load_refine_checkpoint
 
         load_refine_checkpoint(cfg.refine)  # a bad refinement checkpoint fails before any work
-    store_mode = input_path.is_dir() and is_store(input_path)
+    store_mode = remote or (input_path.is_dir() and is_store(input_path))
     if store_mode:  # the selection is checked before the checkpoint is read
         from lidpm_data.store import check_run_name, open_store
 
         check_run_name(run_name, input_path)  # before any work
-        store = open_store(input_path, mode="a")
+        store = open_store(input_path, mode="a", storage_options=storage_options)
+        input_path = store.path  # credentials never reach the run's config
         keys = select_store_scans(store, sequences, scans)
     n_cond = cfg.n_cond or model_point_budget(cfg.checkpoint)
     formulation = model_formulation(cfg.checkpoint)
@@ -575,7 +582,7 @@ def _run_completion(
     resampled: dict[str, str] = {}
     for sensor in sensors:
         resampled[sensor.name] = _resample_outputs(input_path, store_mode, run_name, out, sensor, resample_method,
-                                                   cfg, on_progress, {c.name for c in completions})
+                                                   cfg, on_progress, {c.name for c in completions}, storage_options)
     result = CompleteResult(completions, outputs, resampled, time.perf_counter() - t_run, config, fused_stats)
     if rerun is not None:
         from .recording import record_completion
@@ -604,8 +611,8 @@ def fuse_with_scan(c: Completion, scan: ScanInput, cfg: CompleteConfig, store=No
         raise DataError(scan.source, exc.problem) from None
 
 
-def _resample_outputs(input_path: Path, store_mode: bool, run_name: str, out, sensor, method: str,
-                      cfg: CompleteConfig, on_progress, names: set[str]) -> str:
+def _resample_outputs(input_path, store_mode: bool, run_name: str, out, sensor, method: str, cfg: CompleteConfig,
+                      on_progress, names: set[str], storage_options: dict | None = None) -> str:
     """Resimulate ``cfg.source`` (the fused scenes, the completions or the raw scans) with ``sensor`` into a
     SemanticKITTI tree; returns its root."""
     from lidpm_data.resample import ResampleConfig
@@ -614,7 +621,9 @@ def _resample_outputs(input_path: Path, store_mode: bool, run_name: str, out, se
 
     if store_mode:
         source = input_path
-        plans = plan_inputs(input_path, stage=f"run:{run_name}", source=cfg.source)
+        plans = plan_inputs(input_path, stage=f"run:{run_name}", source=cfg.source, storage_options=storage_options)
+        if out is None and not isinstance(input_path, Path):
+            raise DataError(input_path, "--resample of a remote store's completions needs --out DIR")
         target = Path(out) if out is not None else input_path.parent / f"{input_path.name}.{run_name}"
     else:
         folder = {"fused": "fused", "completion": "ply"}.get(cfg.source)

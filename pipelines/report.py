@@ -489,15 +489,18 @@ def _markdown(ev: Evaluation, summ: Mapping[str, Mapping], config: EvaluateConfi
 
 def evaluate_store(store: str | Path, run: str, baselines: Sequence[str] = (), out: str | Path | None = None, *,
                    max_range: float = 50.0, max_images: int = 50, n_scans: int | None = None,
-                   on_scan: Callable[[int, int], None] | None = None, stage: str = "final") -> Evaluation:
+                   on_scan: Callable[[int, int], None] | None = None, stage: str = "final",
+                   storage_options: dict | None = None) -> Evaluation:
     """Score the completion run ``run`` of a store (and ``baselines``) by LiDiff's protocol; with ``out``, the
     report is written there (atomically). ``on_scan(done, total)`` reports progress. ``stage``: the run's
     ``final`` cloud (refined when the run was refined), its ``diffusion`` output or its ``refined`` cloud."""
     from lidpm_data.errors import DataError
+    from lidpm_data.storage import display_url
     from lidpm_data.store import open_store
     from pipelines import __version__
 
-    st = open_store(store)
+    st = open_store(store, **({"storage_options": storage_options} if storage_options else {}))
+    store = display_url(str(store)) if "://" in str(store) else store  # a URL without credentials
     keys = list(st.run_keys(run))
     if not keys:
         raise DataError(store, f"run {run!r} holds no completed scans (runs: {', '.join(st.run_names()) or 'none'})")

@@ -6,15 +6,25 @@ from pathlib import Path
 
 import typer
 
-from ._common import StageProgress, console, parse_mount_offset, parse_sequences, user_errors, validation_line
+from ._common import (
+    StageProgress,
+    console,
+    parse_mount_offset,
+    parse_sequences,
+    storage_options,
+    storage_options_option,
+    user_errors,
+    validation_line,
+)
 
 
 def register(app: typer.Typer) -> None:
     @app.command("complete")
     @user_errors
     def complete_cmd(
-        input: Path = typer.Argument(..., help="A build store, or a point-cloud file / folder of them "
-                                               "(.bin, .pcd.bin, .ply, .pcd, .npy; lidar frame)."),
+        input: str = typer.Argument(..., help="A build store (a local path or a URL such as s3://bucket/x.zarr), "
+                                              "or a point-cloud file / folder of them (.bin, .pcd.bin, .ply, .pcd, "
+                                              ".npy; lidar frame)."),
         checkpoint: Path = typer.Option(None, "--checkpoint", "-w", help="[Optional] training checkpoint, an "
                                         "imported one, or an official LiDPM/LiDiff .ckpt; default: the bundled "
                                         "tiny model (trained on synthetic data only)."),
@@ -50,6 +60,7 @@ def register(app: typer.Typer) -> None:
                                          "sensor origin)."),
         rerun: Path = typer.Option(None, "--rerun", help="[Optional] record input, start cloud, every diffusion "
                                    "step, completion and resampled scans to this .rrd file."),
+        storage: str = storage_options_option(),
     ) -> None:
         """Complete lidar scans with LiDPM (DPM-Solver++ from t0 = 300, CFG γ = 6) and resimulate other sensors.
 
@@ -62,6 +73,7 @@ def register(app: typer.Typer) -> None:
           $ lidpm-data complete scans/ --out out/ --checkpoint run/last.pt --sampler ddpm --device cuda
           $ lidpm-data complete scan.bin --out out/ --checkpoint lidpm.pt  # imported official weights
           $ lidpm-data complete kitti.zarr --run unrefined --refine none
+          $ lidpm-data complete s3://bucket/kitti.zarr --run lidpm --scheduler tcp://10.0.0.5:8786
         """
         from lidpm_data.errors import DataError
 
@@ -97,7 +109,7 @@ def register(app: typer.Typer) -> None:
             result = run_completion(input, cfg, run_name=run, out=out, sequences=parse_sequences(sequences),
                                     scans=parse_scan_selection(scans), scheduler=scheduler, workers=workers,
                                     resample=sensors, resample_method=resample_method, rerun=rerun,
-                                    on_progress=on_progress)
+                                    on_progress=on_progress, storage_options=storage_options(storage))
         n = len(result.completions)
         per_scan = sum(c.seconds for c in result.completions) / max(n, 1)
         n_steps = result.config["steps"] if cfg.sampler == "dpm-solver" else cfg.t0
@@ -114,7 +126,8 @@ def register(app: typer.Typer) -> None:
             kept = sum(f["observed"] for f in result.fused) / len(result.fused)
             console.print(f"fused scenes: {kept:,.0f} observed + {added:,.0f} completed points per scan "
                           "(completed points near observed ones or in observed free space dropped)")
-        where = (f"store run '{run}' in {input} (fused scenes: fused/{run})" if result.config.get("run")
+        where = (f"store run '{run}' in {result.config.get('input')} (fused scenes: fused/{run})"
+                 if result.config.get("run")
                  else f"{out}/ply, {out}/velodyne, {out}/fused")
         if cfg.refine is not None:
             where += " (refined; the diffusion output: " + (

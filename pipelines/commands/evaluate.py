@@ -7,7 +7,7 @@ from pathlib import Path
 
 import typer
 
-from ._common import console, user_errors
+from ._common import console, storage_options, storage_options_option, user_errors
 
 
 def _read_points(path: Path, max_range: float | None):
@@ -51,8 +51,9 @@ def _evaluate_files(pred: Path, gt: Path, max_range: float | None, as_json: bool
     console.print(table)
 
 
-def _evaluate_store(store: Path, run: str, baselines: list[str], out: Path | None, max_range: float,
-                    max_images: int, n_scans: int | None, as_json: bool, stage: str = "final") -> None:
+def _evaluate_store(store: str, run: str, baselines: list[str], out: Path | None, max_range: float,
+                    max_images: int, n_scans: int | None, as_json: bool, stage: str = "final",
+                    opts: dict | None = None) -> None:
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
     from pipelines.report import evaluate_store, jsonable
@@ -66,7 +67,7 @@ def _evaluate_store(store: Path, run: str, baselines: list[str], out: Path | Non
             progress.update(task, completed=done, total=total)
 
         ev = evaluate_store(store, run, baselines, out, max_range=max_range, max_images=max_images,
-                            n_scans=n_scans, on_scan=on_scan, stage=stage)
+                            n_scans=n_scans, on_scan=on_scan, stage=stage, storage_options=opts)
     summary = ev.summary()
     if as_json:
         typer.echo(json.dumps(jsonable(summary), allow_nan=False))
@@ -96,9 +97,9 @@ def register(app: typer.Typer) -> None:
     @app.command("evaluate")
     @user_errors
     def evaluate_cmd(
-        source: Path = typer.Argument(..., metavar="PRED|STORE",
-                                      help="A predicted point cloud (.ply/.pcd/.bin/.npy), or a lidpm store "
-                                           "together with --run."),
+        source: str = typer.Argument(..., metavar="PRED|STORE",
+                                     help="A predicted point cloud (.ply/.pcd/.bin/.npy), or a lidpm store "
+                                          "(local path or URL such as s3://bucket/x.zarr) together with --run."),
         gt: Path = typer.Argument(None, metavar="GT", help="[Optional] the ground-truth point cloud (file mode)."),
         run: str = typer.Option(None, "--run", "-r", help="[Optional] store mode: the completion run to score."),
         baseline: list[str] = typer.Option([], "--baseline", "-b",
@@ -122,6 +123,7 @@ def register(app: typer.Typer) -> None:
         n_scans: int = typer.Option(None, "--n-scans", "-n", min=1, help="[Optional] store mode: only the first N "
                                                                           "scans of the run.",
                                     rich_help_panel="Additional Options"),
+        storage: str = storage_options_option(),
     ) -> None:
         """Score a completion with LiDiff's metrics (after its IoU fix): CD, JSD 3D/BEV, IoU, P/R/F.
 
@@ -146,7 +148,7 @@ def register(app: typer.Typer) -> None:
                                          param_hint="'GT'")
             if baseline or out is not None or n_scans is not None or stage is not None:
                 raise typer.BadParameter("--baseline, --out, --n-scans and --stage need store mode (--run NAME)")
-            _evaluate_files(source, gt, max_range, as_json)
+            _evaluate_files(Path(source), gt, max_range, as_json)
             return
         if gt is not None:
             raise typer.BadParameter("store mode (--run) takes one path, the store", param_hint="'GT'")
@@ -160,4 +162,4 @@ def register(app: typer.Typer) -> None:
             raise typer.BadParameter(f"{stage!r}: use diffusion or refined", param_hint="'--stage'")
         baselines = list(dict.fromkeys(baseline)) or list(BASELINES)
         _evaluate_store(source, run, baselines, out, 50.0 if max_range is None else max_range, images, n_scans,
-                        as_json, stage or "final")
+                        as_json, stage or "final", storage_options(storage))

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import typer
 
-from ._common import console, parse_sequences, user_errors, validation_line
+from ._common import console, parse_sequences, storage_options, storage_options_option, user_errors, validation_line
 
 ADVANCED = "Advanced"
 
@@ -17,7 +17,9 @@ def register(app: typer.Typer) -> None:
     @app.command("train")
     @user_errors
     def train_cmd(
-        store: Path = typer.Argument(..., help="A build store with the 'sample' stage (`lidpm-data build`)."),
+        store: str = typer.Argument(..., help="A build store with the 'sample' stage (`lidpm-data build`): a local "
+                                              "path or a URL (s3://bucket/kitti.zarr), streamed through a local "
+                                              "cache."),
         out: Path = typer.Option(..., "--out", "-o", help="Run folder: config.yaml and checkpoints/last.pt."),
         task: str = typer.Option("diffusion", "--task", help="diffusion (the LiDPM network) or refine (LiDiff's "
                                  "6x upsampling refinement network, trained on jittered ground truth)."),
@@ -55,6 +57,10 @@ def register(app: typer.Typer) -> None:
                                   "fresh optimizer ('bundled' = the bundled tiny model).", rich_help_panel=ADVANCED),
         threads: int = typer.Option(None, "--threads", help="[Optional] torch CPU threads (1 is steadier on a "
                                     "busy machine).", rich_help_panel=ADVANCED),
+        cache: Path = typer.Option(None, "--cache", help="[Optional] local cache of a remote store's samples "
+                                   "(default: $LIDPM_CACHE/samples or ~/.cache/lidpm/samples).",
+                                   rich_help_panel="Storage"),
+        storage: str = storage_options_option(),
     ) -> None:
         """Train the LiDPM noise predictor and condition encoder on the store's (scan, ground truth) samples.
 
@@ -73,6 +79,7 @@ def register(app: typer.Typer) -> None:
           $ lidpm-data train kitti.zarr -o runs/paper --preset paper --device cuda --epochs 40 --rerun train.rrd
           $ torchrun --nproc_per_node 4 -m pipelines train kitti.zarr -o runs/paper --preset paper --device cuda
           $ lidpm-data train kitti.zarr --out runs/refine --task refine --max-steps 2000
+          $ lidpm-data train s3://bucket/kitti.zarr --out runs/tiny --max-steps 2000
         """
         from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
@@ -136,7 +143,8 @@ def register(app: typer.Typer) -> None:
                                 speed=f"{p.seconds:.2f} s/step")
 
             result = run_training(store, out, cfg, resume=resume, sequences=parse_sequences(sequences),
-                                  callback=on_step, rerun=rerun)
+                                  callback=on_step, rerun=rerun, storage_options=storage_options(storage),
+                                  cache=cache)
         if show:
             last = f"{result.losses[-1]:.4f}" if result.losses else "-"
             console.print(f"trained to step {result.steps} (last loss {last}; preset {result.config.preset}, "
