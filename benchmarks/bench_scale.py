@@ -211,6 +211,21 @@ def store_objects(store: Path, n_scans: int) -> dict:
             "bytes_per_scan": {st: sum(p.stat().st_size for p in v) / n_scans for st, v in per_stage.items()}}
 
 
+def _is_row(rel: Path) -> bool:
+    """A scan's row object (raw/crop/sample chunk): what ``info`` never reads."""
+    parts = rel.parts
+    return len(parts) > 4 and parts[0] == "sequences" and parts[2] in ("raw", "crop", "sample") and parts[4] == "c"
+
+
+def _requests(log: Path) -> int:
+    """HTTP requests moto's server has logged so far (one line each)."""
+    try:
+        return sum(1 for line in log.read_text(errors="replace").splitlines() if '" 20' in line or '" 30' in line
+                   or '" 40' in line)
+    except OSError:
+        return 0
+
+
 def rates(build_out: dict, n_scans: int) -> dict:
     """Scans per second of each stage (the map: the scans it aggregated over its time)."""
     out = {}
@@ -228,6 +243,9 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--s3-build-scans", type=int, default=500)
     ap.add_argument("--skip-s3", action="store_true")
+    ap.add_argument("--s3-metadata-only", action="store_true",
+                    help="upload every object but the scans' rows (what info reads; the upload of 4 objects per "
+                         "scan to moto is the slow part)")
     ap.add_argument("--full-density", type=int, default=100, help="full-density scans for per-scan costs (0: skip)")
     ap.add_argument("--work", type=Path, default=None, help="work folder (default $LIDPM_CACHE/bench-scale)")
     ap.add_argument("--json", type=Path, default=None, help="also write the results here")
@@ -303,20 +321,31 @@ def main() -> None:
             fs = s3fs.S3FileSystem(endpoint_url=endpoint)
             fs.mkdir("bench")
             t0 = time.perf_counter()
-            fs.put(str(store) + "/", "bench/store.zarr/", recursive=True)
+            if args.s3_metadata_only:  # every object but the scans' rows (the sample read keeps its own)
+                mid = f"c/{args.scans // 2}/"
+                files = [p for p in store.rglob("*") if p.is_file()]
+                keep = [p for p in files if not _is_row(p.relative_to(store)) or mid in str(p.relative_to(store))]
+                fs.put([str(p) for p in keep], [f"bench/store.zarr/{p.relative_to(store)}" for p in keep])
+                results["s3_left_out_rows"] = len(files) - len(keep)
+            else:
+                fs.put(str(store) + "/", "bench/store.zarr/", recursive=True)
             results["s3_upload_s"] = time.perf_counter() - t0
             results["s3_objects"] = len(fs.find("bench/store.zarr"))
+            moto_log = work / "moto.log"
+            before = _requests(moto_log)
             results["s3_open"] = _child("open", store="s3://bench/store.zarr", storage_options=opts)
+            results["s3_open_requests"] = _requests(moto_log) - before  # open x3, one sample, info's summary
             save()
             print("S3:", results["s3_objects"], "objects;", json.dumps(results["s3_open"]), flush=True)
             cli = subprocess.run([sys.executable, "-m", "pipelines", "info", "s3://bench/store.zarr", "--no-config",
                                   "--storage-options", opts], capture_output=True, text=True,
                                  env={**os.environ, "PYTHONPATH": str(ROOT)})
-            t0 = time.perf_counter()
+            t0, before = time.perf_counter(), _requests(moto_log)
             cli = subprocess.run([sys.executable, "-m", "pipelines", "info", "s3://bench/store.zarr", "--no-config",
                                   "--storage-options", opts], capture_output=True, text=True,
                                  env={**os.environ, "PYTHONPATH": str(ROOT)})
             results["s3_info_cli_s"] = time.perf_counter() - t0
+            results["s3_info_cli_requests"] = _requests(moto_log) - before
             assert cli.returncode == 0, cli.stderr
             if args.s3_build_scans:
                 m = args.s3_build_scans

@@ -25,6 +25,13 @@ HERE = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(HERE / "tests"))
 
 
+def _text(p: Path) -> str:
+    try:
+        return p.read_text()
+    except OSError:
+        return ""
+
+
 def _done(p: Path) -> bool:
     return p.is_file() and '"done"' in p.read_text()
 
@@ -94,7 +101,8 @@ def main() -> None:
         build = [sys.executable, "-m", "pipelines", "build", str(root), str(out), "-c", str(cfg), "--scheduler",
                  "processes", "--workers", "2"]
         print("kill -9 build (processes, 2 workers) mid-crop/sample:",
-              orphans_after_kill(build, lambda: _done(out / "sequences/00/scans/000002/sample/zarr.json"), env),
+              orphans_after_kill(build, lambda: '"000002"' in _text(out / "sequences/00/records/sample/zarr.json"),
+                                 env),
               f"[{time.time() - t0:.0f} s]", flush=True)
         subprocess.run(build[:-4] + ["--scheduler", "synchronous"], env=env, capture_output=True, check=True,
                        cwd=args.repo)

@@ -80,8 +80,11 @@ def filesystem(url: str, storage_options: dict | None = None):
     """(fsspec filesystem, path inside it) of a URL; a clear error when its package is missing."""
     import fsspec
 
+    # no listings cache: zarr writes through its own filesystem instance, and a cached listing of a folder
+    # would hide an object written since (fsspec answers "missing" from a parent listing it holds)
+    opts = {"use_listings_cache": False, **(storage_options or {})}
     try:
-        fs, path = fsspec.core.url_to_fs(url, **(storage_options or {}))
+        fs, path = fsspec.core.url_to_fs(url, **opts)
     except ImportError:
         proto = url.split("://", 1)[0]
         pkg = _PACKAGES.get(proto, f"the fsspec implementation of {proto}://")
@@ -190,13 +193,19 @@ class Location:
         temporary file renamed into place; object stores: one PUT)."""
         if self.local is not None:
             path = self.local / rel
+            made = [p for p in path.parents if not p.exists() and p.is_relative_to(self.local)]
             path.parent.mkdir(parents=True, exist_ok=True)
             tmp = path.with_name(f".{path.name}.partial{os.getpid()}")
             try:
                 tmp.write_bytes(data)
                 os.replace(tmp, path)
-            except OSError:  # e.g. ENOSPC: no temporary file left behind
+            except OSError:  # e.g. ENOSPC: no temporary file, and no folder made for it, left behind
                 tmp.unlink(missing_ok=True)
+                for d in made:  # deepest first
+                    try:
+                        d.rmdir()
+                    except OSError:
+                        break
                 raise
             return
         try:
@@ -380,12 +389,13 @@ class RemotePath:
 
 
 def as_path(path: str | Path | RemotePath, storage_options: dict | None = None) -> Path | RemotePath:
-    """A :class:`~pathlib.Path` for a local path or ``file://`` URL, a :class:`RemotePath` for other URLs."""
+    """An absolute :class:`~pathlib.Path` for a local path or ``file://`` URL (dask workers may run in another
+    directory), a :class:`RemotePath` for other URLs."""
     if isinstance(path, RemotePath):
         return path
     if is_url(path):
         return RemotePath(str(path), storage_options)
-    return local_path(path)
+    return local_path(path).absolute()
 
 
 def file_size(path: Path | RemotePath) -> int:

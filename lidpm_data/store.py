@@ -18,7 +18,9 @@ Layout (format ``lidpm-store`` version 2)::
     |   +-- map/                         points (M, 3) f32 world, labels (M,) u16, cell_keys (C,) i64,
     |   |                                cell_offsets (C+1,) i64 (x/y column index: rows of column k are
     |   |                                cell_offsets[k]:cell_offsets[k+1])
-    |   +-- records/{raw,crop,sample,map,bad}.json    stage records of every scan (written by the driver)
+    |   +-- records/{raw,crop,sample,map,bad}/  stage records of every scan (written by the driver): groups
+    |   |                                whose attributes hold ``{"scans": {"000123": record}}`` (not in the
+    |   |                                consolidated metadata: they are read where needed)
     +-- runs/NAME/SS/NNNNNN    (K, 3) f32      completion runs (attrs: done, the run's own, ``stage: refined``
     |                                          when it is the refinement network's output; run config in
     |                                          the run group's attrs)
@@ -32,7 +34,7 @@ Layout (format ``lidpm-store`` version 2)::
 Objects per scan: one each in raw/points, raw/labels, crop/index and sample/points (4), whatever the number
 of scans; the records of a sequence are one object per stage. Every row is one chunk (crop/index: one
 shard), so concurrent workers never write the same object, and the row counts live in the records
-(``counts``): ``raw/points[i, :n]`` with ``n = records/raw.json["scans"]["%06d" % i]["counts"]["points"]``.
+(``counts``): ``raw/points[i, :n]`` with ``n = records/raw`` attrs ``["scans"]["%06d" % i]["counts"]["points"]``.
 Plain ``zarr.open_group(STORE)`` and ``dask.array.from_zarr(STORE, component="sequences/00/sample/points")``
 read it.
 
@@ -264,7 +266,8 @@ class Store:
         """{scan name: record} of one stage of one sequence (read once per Store object)."""
         key = (seq, stage)
         if key not in self._records:
-            self._records[key] = dict(self.loc.read_json(f"sequences/{seq}/records/{stage}.json").get("scans", {}))
+            meta = self.loc.read_json(records_key(seq, stage))
+            self._records[key] = dict(meta.get("attributes", {}).get("scans", {}))
         return self._records[key]
 
     def put_record(self, seq: str, stage: str, i: int, record: dict | None) -> None:
@@ -285,8 +288,10 @@ class Store:
     def flush_records(self) -> None:
         """Write every changed records file (one atomic write each)."""
         for seq, stage in sorted(self._dirty):
-            self.loc.write_json(f"sequences/{seq}/records/{stage}.json",
-                                {"scans": dict(sorted(self._records[(seq, stage)].items()))})
+            if not self.loc.isfile(f"sequences/{seq}/records/zarr.json"):
+                self.loc.write_json(f"sequences/{seq}/records/zarr.json", _EMPTY_GROUP)
+            self.loc.write_json(records_key(seq, stage), {**_EMPTY_GROUP, "attributes": {
+                "scans": dict(sorted(self._records[(seq, stage)].items()))}})
         self._dirty.clear()
         self._flushed_at = time.monotonic()
 
@@ -872,10 +877,17 @@ class Store:
 
         self._require_writable()
         self.flush_records()
-        with warnings.catch_warnings():  # "not part of the v3 spec"; records/ is no zarr node
+        with warnings.catch_warnings():  # "not part of the v3 spec"
             warnings.simplefilter("ignore")
             zarr.consolidate_metadata(self._zstore_rw())
-        self._attrs = self.loc.read_json("zarr.json").get("attributes", self._attrs)
+        root = self.loc.read_json("zarr.json")
+        nodes = (root.get("consolidated_metadata") or {}).get("metadata") or {}
+        drop = [k for k in nodes if "/records/" in k]  # ~0.5 KB per scan and stage: read where needed, not here
+        if drop:
+            for k in drop:
+                nodes.pop(k)
+            self.loc.write_bytes("zarr.json", json.dumps(root, indent=2).encode())
+        self._attrs = root.get("attributes", self._attrs)
 
     def init_sequence(self, seq: str, scan_ids: list[str], poses: np.ndarray, tr: np.ndarray | None,
                       source: str, max_points: int = 1) -> None:
@@ -1041,6 +1053,12 @@ class Store:
             row["map_points"] = int(mrec.get("counts", {}).get("points", 0)) if mrec.get("done") else 0
             rows.append(row)
         return rows
+
+
+def records_key(seq: str, stage: str) -> str:
+    """The object holding the records of one stage of one sequence: the ``zarr.json`` of the (empty) group
+    ``sequences/SS/records/STAGE``, records in its attributes under ``scans`` (so zarr sees a plain group)."""
+    return f"sequences/{seq}/records/{stage}/zarr.json"
 
 
 def check_run_name(name: str, path: str | Path | None = None) -> str:

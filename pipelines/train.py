@@ -119,11 +119,13 @@ def run_training(store: str | Path, out_dir: str | Path, config, resume: bool = 
 
 def run_refine_training(store: str | Path, out_dir: str | Path, config, resume: bool = False,
                         sequences: list[str] | None = None, callback: Callable | None = None,
-                        rerun: str | Path | None = None):
-    """Train the refinement network on the store's samples; ``rerun`` records the loss and previews."""
+                        rerun: str | Path | None = None, storage_options: dict | None = None,
+                        cache: str | Path | None = None):
+    """Train the refinement network on the store's samples (a local path or URL; ``cache``: see
+    :func:`store_samples`); ``rerun`` records the loss and previews."""
     from lidpm_model.refine_training import train_refine
 
-    samples = store_samples(store, sequences)
+    samples = store_samples(store, sequences, storage_options, cache)
     rec = None
     if rerun is not None:
         from . import recording

@@ -74,13 +74,20 @@ def _walk(group, prefix: str, out: dict) -> None:
 def stage_records(path: Path) -> dict[str, dict]:
     """Attributes of every group (sequence metadata, ...) and every records file (stage records, bad marks)."""
     out = {}
-    for meta in sorted(Path(path).rglob("zarr.json")):
+    for meta in sorted(Path(path).rglob("zarr.json")):  # records: sequences/SS/records/STAGE groups
         d = json.loads(meta.read_text())
         if d.get("node_type") == "group":
             out[str(meta.parent.relative_to(path))] = d.get("attributes", {})
-    for rec in sorted(Path(path).glob("sequences/*/records/*.json")):
-        out[str(rec.relative_to(path))] = json.loads(rec.read_text())
     return out
+
+
+def read_records(store: Path, seq: str, stage: str) -> dict:
+    """``{scan name: record}`` of one stage of one sequence, read straight from the store's files."""
+    try:
+        meta = json.loads((Path(store) / "sequences" / seq / "records" / stage / "zarr.json").read_text())
+    except (OSError, ValueError):
+        return {}
+    return meta.get("attributes", {}).get("scans", {})
 
 
 def write_v1_copy(src: Path, dst: Path) -> None:

@@ -200,7 +200,7 @@ def test_sigkill_then_resume_equals_uninterrupted(tmp_path, kill_at):
            "-c", str(cfg)]
     env = {**os.environ, "LIDPM_RECORD_FLUSH_SECONDS": "0"}  # records written as each scan finishes
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env)
-    marker = out / "sequences/00/records" / f"{kill_at}.json"
+    marker = out / "sequences/00/records" / kill_at / "zarr.json"
     t0 = time.time()
     while proc.poll() is None and time.time() - t0 < 120:
         if marker.is_file() and '"000002"' in marker.read_text():

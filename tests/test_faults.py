@@ -91,6 +91,13 @@ def _done(path: Path) -> bool:
     return path.is_file() and '"done"' in path.read_text()
 
 
+def _recorded(store: Path, stage: str, i: int) -> bool:
+    """Whether the driver has written scan ``i``'s record of ``stage`` (store format 2: records/STAGE)."""
+    from _buildtools import read_records
+
+    return bool(read_records(store, "00", stage).get(f"{i:06d}", {}).get("done"))
+
+
 @pytest.fixture(scope="module")
 def world(tmp_path_factory):
     """A 16-scan tiny world, its build config and a clean reference store."""
@@ -138,7 +145,7 @@ def test_two_concurrent_builds_one_refused_store_equals_a_clean_build(world, tmp
     out = tmp_path / "s.zarr"
     first = subprocess.Popen(_cmd("build", str(root), str(out), "-c", str(cfg), "--scheduler", "synchronous"),
                              cwd=ROOT, env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    _wait_for(lambda: _done(out / "sequences/00/scans/000001/raw/zarr.json"), first)
+    _wait_for(lambda: _recorded(out, "raw", 1), first)
     for args in (("build", str(root), str(out), "-c", str(cfg)),  # the same build again, and a --force one
                  ("build", str(root), str(out), "-c", str(cfg), "--force", "raw")):
         res = _cli(*args)
@@ -172,7 +179,7 @@ def test_kill_build_with_process_workers(world, tmp_path, kill_at):
     out = tmp_path / "k.zarr"
     cmd = _cmd("build", str(root), str(out), "-c", str(cfg), "--scheduler", "processes", "--workers", "2")
     proc = subprocess.Popen(cmd, cwd=ROOT, env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    _wait_for(lambda: _done(out / "sequences/00/scans/000002" / kill_at / "zarr.json"), proc)
+    _wait_for(lambda: _recorded(out, kill_at, 2), proc)
     assert _kill_tree_and_check(proc) >= 1  # it did run process workers, and none survived it
     res = subprocess.run(cmd, cwd=ROOT, env=ENV, capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stderr
@@ -226,7 +233,8 @@ def test_kill_resample_resumes_keeping_finished_scans(world, tmp_path, kill_afte
     done_dir = out / ".resample-tmp/00/.done"
     _wait_for(lambda: done_dir.is_dir() and len(list(done_dir.glob("*.json"))) >= kill_after, proc)
     _kill_tree_and_check(proc)
-    kept = {p.stem: p.stat().st_ino for p in (out / ".resample-tmp/00/velodyne").glob("*.bin")}
+    done = {p.stem for p in done_dir.glob("*.json")}  # a scan whose done record is missing is done again
+    kept = {p.stem: p.stat().st_ino for p in (out / ".resample-tmp/00/velodyne").glob("*.bin") if p.stem in done}
     assert len(kept) >= kill_after
     res = _cli(*args, "--out", str(out))
     assert res.exit_code == 0, res.output
@@ -260,7 +268,7 @@ def _no_partial_nodes(store: Path) -> None:
         inside_array = any((a / "zarr.json").is_file() and '"array"' in (a / "zarr.json").read_text()
                            for a in d.parents if a.is_relative_to(store))
         assert inside_array or (d / "zarr.json").is_file(), d
-    assert not list(store.rglob("*.partial"))
+    assert not list(store.rglob("*.partial*"))
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         store_arrays(store)
@@ -299,7 +307,7 @@ def test_disk_full_one_line_nothing_half_written_then_exact_resume(world, tmp_pa
 
     def full_after_a_while(self, data):  # the disk fills up during the crop/sample stages
         calls["n"] += 1
-        if calls["n"] > 60:
+        if calls["n"] > 40:  # of ~54 in this build (store format 2): during the sample stage
             raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(self))
         return real(self, data)
 

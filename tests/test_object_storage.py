@@ -119,6 +119,43 @@ def test_build_info_resample_train_on_s3(s3, tmp_path):
             assert SECRET not in f.read_text() and endpoint not in f.read_text()
 
 
+def test_one_writer_per_store_on_s3_a_lease_that_expires_when_its_holder_dies(s3, tmp_path, monkeypatch):
+    """No flock on object storage: the writer lock is a renewed lease. A second writer is refused in one line
+    naming the holder; a holder killed with kill -9 stops renewing and its lease is taken over after the TTL."""
+    endpoint, fs = s3
+    data = tiny_world(tmp_path / "data", n_scans=2, n_points=1000)
+    opts = json.dumps({"endpoint_url": endpoint})
+    monkeypatch.setenv("LIDPM_LOCK_TTL", "3")
+    code = ("import sys, time\nfrom lidpm_data.lock import writer_lock\nfrom lidpm_data.storage import Location\n"
+            f"with writer_lock(Location('s3://lidpm/locked.zarr', {{'endpoint_url': {endpoint!r}}}), 'holder-cmd'):\n"
+            "    print('held', flush=True)\n    time.sleep(120)\n")
+    holder = subprocess.Popen([sys.executable, "-c", code], cwd=ROOT, stdout=subprocess.PIPE, text=True,
+                              env={**os.environ, "LIDPM_LOCK_TTL": "3"})
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        time.sleep(2)  # longer than a renewal period: the lease is renewed, not just fresh
+        res = run("build", data, "s3://lidpm/locked.zarr", "--storage-options", opts, "-c", _small_cfg(tmp_path))
+        assert res.exit_code == 2, res.output
+        line = [ln for ln in res.output.splitlines() if ln.strip()][-1]
+        assert "another writer" in line and f"pid {holder.pid}" in line and "holder-cmd" in line
+        assert not fs.exists("lidpm/locked.zarr/zarr.json")  # the refused build wrote nothing
+    finally:
+        holder.send_signal(signal.SIGKILL)
+        holder.wait()
+    time.sleep(3.5)  # the dead holder's lease runs out
+    res = run("build", data, "s3://lidpm/locked.zarr", "--storage-options", opts, "-c", _small_cfg(tmp_path))
+    assert res.exit_code == 0, res.output
+    lease = json.loads(fs.cat_file("lidpm/locked.zarr/.lidpm-writer.lock/zarr.json"))
+    assert lease["attributes"]["writer"] == {}  # released: no stale holder
+    _no_secrets(fs, "lidpm/locked.zarr", endpoint)
+
+
+def _small_cfg(tmp_path):
+    cfg = tmp_path / "small.yaml"
+    cfg.write_text(yaml.safe_dump(SMALL))
+    return cfg
+
+
 @pytest.mark.slow
 def test_cluster_without_shared_disk_builds_and_completes_on_s3(s3, tmp_path):
     """The README's cluster recipe: a dask scheduler and two workers (separate working directories, the
@@ -143,7 +180,8 @@ def test_cluster_without_shared_disk_builds_and_completes_on_s3(s3, tmp_path):
         try:
             while proc.poll() is None and time.monotonic() - t0 < 240:
                 try:
-                    recs = json.loads(fs.cat_file("lidpm/s2.zarr/sequences/00/records/crop.json"))["scans"]
+                    recs = json.loads(fs.cat_file("lidpm/s2.zarr/sequences/00/records/crop/zarr.json")
+                                      )["attributes"]["scans"]
                 except (FileNotFoundError, ValueError, KeyError):
                     recs = {}
                 if len(recs) >= 2 and not killed:
@@ -174,10 +212,10 @@ def test_cluster_without_shared_disk_builds_and_completes_on_s3(s3, tmp_path):
     assert st.run_config("c")["input"] == "s3://lidpm/s2.zarr"
     _no_secrets(fs, "lidpm/s2.zarr", endpoint)
     # the same completion of a local copy, synchronously: identical clouds
-    from pipelines.complete import CompleteConfig, default_checkpoint, run_completion
+    from pipelines.complete import CompleteConfig, default_checkpoint, resolve_refine, run_completion
 
-    run_completion(local, CompleteConfig(checkpoint=default_checkpoint(), steps=5), run_name="c", scans={3},
-                   scheduler="synchronous")
+    run_completion(local, CompleteConfig(checkpoint=default_checkpoint(), steps=5, refine=resolve_refine(None, None)),
+                   run_name="c", scans={3}, scheduler="synchronous")  # the command's defaults: bundled refinement
     np.testing.assert_array_equal(open_store(local).read_run("c", "00", 3), st.read_run("c", "00", 3))
     res = run("evaluate", "s3://lidpm/s2.zarr", "--run", "c", "--json", "--out", tmp_path / "ev",
               "--storage-options", json.dumps({"endpoint_url": endpoint}))

@@ -52,7 +52,7 @@ def test_layout_matches_the_documented_tree(built):
                 "raw/labels", "crop/index", "sample/points"):
         assert (store / "sequences/00" / rel / "zarr.json").is_file(), rel
     for stage in ("raw", "crop", "sample", "map"):
-        assert (store / f"sequences/00/records/{stage}.json").is_file(), stage
+        assert (store / f"sequences/00/records/{stage}/zarr.json").is_file(), stage
     assert not (store / "sequences/00/scans").exists()
     st = open_store(store)
     assert st.attrs["format_name"] == "lidpm-store" and st.attrs["format_version"] == FORMAT_VERSION == 2
@@ -186,9 +186,9 @@ def test_stale_records_are_not_done(tmp_path, built):
 
     store = tmp_path / "copy.zarr"
     shutil.copytree(built[1], store)
-    meta = store / "sequences/00/records/crop.json"
+    meta = store / "sequences/00/records/crop/zarr.json"
     d = json.loads(meta.read_text())
-    d["scans"]["000001"]["inputs"]["map"] = "something-else"
+    d["attributes"]["scans"]["000001"]["inputs"]["map"] = "something-else"
     meta.write_text(json.dumps(d))
     st = open_store(store)
     assert st.status("00", "crop")[1] == "stale"
@@ -278,10 +278,10 @@ def test_store_from_before_fps_method_stays_done(tmp_path, built):
     d = json.loads(meta.read_text())
     built_with = BuildConfig(**d["attributes"]["config"])
     for s in open_store(store).sequences:  # the records an exact-FPS build wrote before the field existed
-        m = store / f"sequences/{s}/records/sample.json"
+        m = store / f"sequences/{s}/records/sample/zarr.json"
         recs = json.loads(m.read_text())
         legacy = {k: v for k, v in built_with.stage_params("sample").items() if k != "fps_method"}
-        for rec in recs["scans"].values():
+        for rec in recs["attributes"]["scans"].values():
             rec["params"] = hashlib.blake2b(json.dumps(legacy, sort_keys=True).encode(), digest_size=8).hexdigest()
         m.write_text(json.dumps(recs))
     del d["attributes"]["config"]["fps_method"]

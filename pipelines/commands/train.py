@@ -95,7 +95,8 @@ def register(app: typer.Typer) -> None:
         if task == "refine":
             _train_refine(store, out, preset, epochs, max_steps, batch_size, lr, device, resume, rerun, sequences,
                           n_points, checkpoint_every, preview_every, seed, no_augment, threads,
-                          {"--formulation": formulation, "--n-cond": n_cond, "--t-max": t_max, "--init": init})
+                          {"--formulation": formulation, "--n-cond": n_cond, "--t-max": t_max, "--init": init},
+                          storage_options(storage), cache)
             return
         if preset not in (None, "tiny", "paper"):
             raise DataError(None, f"--preset {preset!r}: use tiny or paper")
@@ -167,7 +168,8 @@ def _set_threads(threads: int | None) -> None:
 
 
 def _train_refine(store, out, preset, epochs, max_steps, batch_size, lr, device, resume, rerun, sequences, n_points,
-                  checkpoint_every, preview_every, seed, no_augment, threads, diffusion_only: dict) -> None:
+                  checkpoint_every, preview_every, seed, no_augment, threads, diffusion_only: dict,
+                  opts_storage: dict | None = None, cache=None) -> None:
     """``train --task refine``: the refinement network on the store's samples."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
@@ -209,7 +211,7 @@ def _train_refine(store, out, preset, epochs, max_steps, batch_size, lr, device,
                             speed=f"{p.seconds:.2f} s/step")
 
         result = run_refine_training(store, out, cfg, resume=resume, sequences=parse_sequences(sequences),
-                                     callback=on_step, rerun=rerun)
+                                     callback=on_step, rerun=rerun, storage_options=opts_storage, cache=cache)
     last = f"{result.losses[-1]:.4f}" if result.losses else "-"
     console.print(f"trained to step {result.steps} (last Chamfer loss {last} m²; preset {result.config.preset})")
     if result.checkpoint is not None:
