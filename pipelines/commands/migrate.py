@@ -23,8 +23,16 @@ def register(app: typer.Typer) -> None:
         """
         from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
 
-        from lidpm_data.storage import parse_storage_options
+        from lidpm_data.lock import writer_lock
+        from lidpm_data.storage import Location, parse_storage_options
         from lidpm_data.store import migrate_v1
+
+        opts = parse_storage_options(storage_options)
+        loc = Location(store, opts)
+        if loc.is_local and not loc.local.is_dir():
+            from lidpm_data.errors import DataError
+
+            raise DataError(loc.local, "store does not exist" if not loc.local.exists() else "is a file, not a store")
 
         with Progress(TextColumn("sequence {task.fields[seq]}"), BarColumn(), MofNCompleteColumn(), console=console,
                       transient=True) as bar:
@@ -33,7 +41,8 @@ def register(app: typer.Typer) -> None:
             def step(seq: str, done: int, total: int) -> None:
                 bar.update(task, completed=done, total=total, seq=seq)
 
-            n = migrate_v1(store, parse_storage_options(storage_options), progress=step)
+            with writer_lock(loc, "lidpm-data migrate"):  # the build's own lock: no build runs meanwhile
+                n = migrate_v1(loc, progress=step)
         if n:
             console.print(f"[green]migrated[/] {store}: {n} scans, now format version 2")
         else:
