@@ -243,6 +243,8 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--s3-build-scans", type=int, default=500)
     ap.add_argument("--skip-s3", action="store_true")
+    ap.add_argument("--reuse-store", action="store_true", help="keep a store an earlier run built in --work "
+                    "(for the S3 part alone)")
     ap.add_argument("--s3-metadata-only", action="store_true",
                     help="upload every object but the scans' rows (what info reads; the upload of 4 objects per "
                          "scan to moto is the slow part)")
@@ -277,10 +279,13 @@ def main() -> None:
     data = make_world(work / f"world-{args.scans}-{args.points}", args.scans, args.points, args.loop)
     print(f"dataset: {args.scans} scans x {args.points} points ({time.perf_counter() - t0:.0f} s)", flush=True)
     store = work / f"store-{args.scans}.zarr"
-    shutil.rmtree(store, ignore_errors=True)
     cfg = json.dumps(LOW)
-    b = _child("build", dataset=data, store=store, config=cfg, scheduler="auto", workers=args.workers)
-    results["local_build"] = {**b, "rates": rates(b, args.scans)}
+    if args.reuse_store and (store / "zarr.json").is_file():  # an earlier run's build (its numbers are there)
+        results["local_build"] = {"reused": str(store), "rates": {}, "rss_quarters": {}}
+    else:
+        shutil.rmtree(store, ignore_errors=True)
+        b = _child("build", dataset=data, store=store, config=cfg, scheduler="auto", workers=args.workers)
+        results["local_build"] = {**b, "rates": rates(b, args.scans)}
     results["local_objects"] = store_objects(store, args.scans)
     results["local_open"] = _child("open", store=store)
     print(json.dumps({k: results[k] for k in ("local_objects", "local_open")}, indent=1), flush=True)

@@ -435,8 +435,20 @@ def run_completion(input_path: str | Path, cfg: CompleteConfig, **kw) -> Complet
     if scheduler not in ("auto", "synchronous"):
         Runner(scheduler).close()  # unknown or unreachable: one line, nothing written
     if not remote and not (input_path.is_dir() and is_store(input_path)):
-        with naming_path(kw.get("out") or input_path):
+        out = kw.get("out")
+        if out is None:  # _run_completion refuses it in one line
             return _run_completion(input_path, cfg, **kw)
+        from lidpm_data.lock import remove_if_only_lock
+
+        out = Path(out).absolute()
+        created = not out.exists()
+        out.mkdir(parents=True, exist_ok=True)
+        try:
+            with naming_path(out), writer_lock(out, "lidpm-data complete"):  # one writer per output folder
+                return _run_completion(input_path, cfg, **{**kw, "out": out})
+        finally:
+            if created:
+                remove_if_only_lock(out)  # refused before any output: no empty folder left
     loc = Location(input_path, kw.get("storage_options"))
     with naming_path(str(loc)), writer_lock(loc, "lidpm-data complete"):
         return _run_completion(input_path, cfg, **kw)

@@ -171,6 +171,23 @@ def test_a_refused_writer_changes_nothing(world, tmp_path):
     assert_same_store(ref, out)
 
 
+def test_file_completion_takes_its_output_folders_lock(tmp_path):
+    """``complete FILES --out OUT`` writes under OUT's writer lock: a second writer is refused in one line
+    before any work, and OUT is left as it was."""
+    from lidpm_data.pointio import Cloud, write_cloud
+
+    rng = np.random.default_rng(1)
+    scan = write_cloud(tmp_path / "scan.ply", Cloud(rng.uniform(-20, 20, (3000, 3)).astype(np.float32)))
+    out = tmp_path / "out"
+    out.mkdir()
+    with writer_lock(out, "someone else"):
+        res = subprocess.run(_cmd("complete", str(scan), "--out", str(out)), env=ENV, capture_output=True, text=True,
+                             timeout=300)
+        assert res.returncode == 2, res.stderr
+        assert f"pid {os.getpid()}" in res.stderr and "someone else" in res.stderr and "another writer" in res.stderr
+    assert [p.name for p in out.iterdir()] == [LOCK_NAME]  # nothing written
+
+
 # ----------------------------------------------------------------------------- kill -9: no orphans, exact resume
 @pytest.mark.slow
 @pytest.mark.parametrize("kill_at", ["raw", "sample"])
