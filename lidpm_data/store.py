@@ -882,7 +882,10 @@ class Store:
             zarr.consolidate_metadata(self._zstore_rw())
         root = self.loc.read_json("zarr.json")
         nodes = (root.get("consolidated_metadata") or {}).get("metadata") or {}
-        drop = [k for k in nodes if "/records/" in k]  # ~0.5 KB per scan and stage: read where needed, not here
+        from .lock import LOCK_NAME
+
+        # the records (~0.5 KB per scan and stage) are read where needed; the lock node changes with its holder
+        drop = [k for k in nodes if "/records/" in k or k.split("/")[0] == LOCK_NAME]
         if drop:
             for k in drop:
                 nodes.pop(k)

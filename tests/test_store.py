@@ -65,6 +65,17 @@ def test_layout_matches_the_documented_tree(built):
 
     root = zarr.open_group(str(store), mode="r", use_consolidated=True)
     assert root.metadata.consolidated_metadata is not None
+    nodes = json.loads((store / "zarr.json").read_text())["consolidated_metadata"]["metadata"]
+    assert "sequences/00/records" in nodes  # the records group; its stage groups (per-scan records) and the
+    assert not [k for k in nodes if "/records/" in k or k.startswith(".lidpm-writer.lock")]  # lock are left out
+    import warnings
+
+    with warnings.catch_warnings():  # every object is a zarr node: listing the tree warns about nothing
+        warnings.simplefilter("error")
+        listed = zarr.open_group(str(store), mode="r", use_consolidated=False)
+        stages = sorted(n for n, _ in listed["sequences/00/records"].groups())
+    assert stages == sorted(p.name for p in (store / "sequences/00/records").iterdir() if p.is_dir())
+    assert {"raw", "map", "crop", "sample"} <= set(stages)
     raw = root["sequences/00/raw/points"]
     n = rec_n = st.scan_record("00", 3, "raw")["counts"]["points"]
     np.testing.assert_array_equal(raw[3, :n], st.read_raw("00", 3)[0])
