@@ -226,7 +226,8 @@ def test_kill_resample_resumes_keeping_finished_scans(world, tmp_path, kill_afte
     done_dir = out / ".resample-tmp/00/.done"
     _wait_for(lambda: done_dir.is_dir() and len(list(done_dir.glob("*.json"))) >= kill_after, proc)
     _kill_tree_and_check(proc)
-    kept = {p.stem: p.stat().st_ino for p in (out / ".resample-tmp/00/velodyne").glob("*.bin")}
+    done = {p.stem for p in done_dir.glob("*.json")}  # a scan whose done record is missing is done again
+    kept = {p.stem: p.stat().st_ino for p in (out / ".resample-tmp/00/velodyne").glob("*.bin") if p.stem in done}
     assert len(kept) >= kill_after
     res = _cli(*args, "--out", str(out))
     assert res.exit_code == 0, res.output
