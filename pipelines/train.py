@@ -9,8 +9,9 @@ the sample's record, so a rebuilt sample is fetched again and every later epoch 
 
 from __future__ import annotations
 
+import contextlib
 import os
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -91,30 +92,14 @@ def run_training(store: str | Path, out_dir: str | Path, config, resume: bool = 
     records loss curves and previews to an .rrd file."""
     from lidpm_model.training import train
 
+    def log(recording, rec, p) -> None:
+        recording.log_train_step(rec, p.step, p.loss, p.mse, p.reg, p.lr)
+        if p.preview is not None:
+            recording.log_train_preview(rec, p.step, p.preview)
+
     samples = store_samples(store, sequences, storage_options, cache)
-    rec = None
-    if rerun is not None:
-        from . import recording
-
-        rec = recording.open_recording(rerun)
-
-    def on_step(p) -> None:
-        if rec is not None:
-            from . import recording
-
-            recording.log_train_step(rec, p.step, p.loss, p.mse, p.reg, p.lr)
-            if p.preview is not None:
-                recording.log_train_preview(rec, p.step, p.preview)
-        if callback is not None:
-            callback(p)
-
-    try:
+    with _step_hook(rerun, callback, log) as on_step:
         return train(config, samples, out_dir, resume=resume, callback=on_step)
-    finally:
-        if rec is not None:
-            from . import recording
-
-            recording.close_recording(rec)
 
 
 def run_refine_training(store: str | Path, out_dir: str | Path, config, resume: bool = False,
@@ -125,7 +110,20 @@ def run_refine_training(store: str | Path, out_dir: str | Path, config, resume: 
     :func:`store_samples`); ``rerun`` records the loss and previews."""
     from lidpm_model.refine_training import train_refine
 
+    def log(recording, rec, p) -> None:
+        recording.log_train_step(rec, p.step, p.loss, p.loss, None, p.lr)
+        if p.preview is not None:
+            recording.log_refine_preview(rec, p.step, p.preview)
+
     samples = store_samples(store, sequences, storage_options, cache)
+    with _step_hook(rerun, callback, log) as on_step:
+        return train_refine(config, samples, out_dir, resume=resume, callback=on_step)
+
+
+@contextlib.contextmanager
+def _step_hook(rerun: str | Path | None, callback: Callable | None, log: Callable) -> Iterator[Callable]:
+    """The ``callback(progress)`` of a training loop: ``log(recording, rec, progress)`` into the rerun recording
+    ``rerun`` (opened here and closed after the loop; none without ``rerun``), then the caller's ``callback``."""
     rec = None
     if rerun is not None:
         from . import recording
@@ -134,18 +132,12 @@ def run_refine_training(store: str | Path, out_dir: str | Path, config, resume: 
 
     def on_step(p) -> None:
         if rec is not None:
-            from . import recording
-
-            recording.log_train_step(rec, p.step, p.loss, p.loss, None, p.lr)
-            if p.preview is not None:
-                recording.log_refine_preview(rec, p.step, p.preview)
+            log(recording, rec, p)
         if callback is not None:
             callback(p)
 
     try:
-        return train_refine(config, samples, out_dir, resume=resume, callback=on_step)
+        yield on_step
     finally:
         if rec is not None:
-            from . import recording
-
             recording.close_recording(rec)
