@@ -678,23 +678,23 @@ BUNDLED_REFINE_CHECKPOINT = "refine_tiny_synthetic.pt"
 
 def default_checkpoint() -> str:
     """The bundled ``tiny`` checkpoint (trained on the synthetic world only; see README)."""
-    from importlib import resources
-
-    path = resources.files("lidpm_model").joinpath("resources", BUNDLED_CHECKPOINT)
-    if not path.is_file():
-        raise DataError(None, "no --checkpoint given and this installation has no bundled checkpoint "
-                              f"(lidpm_model/resources/{BUNDLED_CHECKPOINT}); train one with `lidpm-data train`")
-    return str(path)
+    return _bundled(BUNDLED_CHECKPOINT, "no --checkpoint given and this installation has no bundled checkpoint",
+                    "train one with `lidpm-data train`")
 
 
 def default_refine_checkpoint() -> str:
     """The bundled ``refine-tiny`` checkpoint (trained on the synthetic world only; see README)."""
+    return _bundled(BUNDLED_REFINE_CHECKPOINT, "this installation has no bundled refinement checkpoint",
+                    "give --refine CKPT or none")
+
+
+def _bundled(name: str, missing: str, advice: str) -> str:
+    """The path of ``lidpm_model/resources/NAME``; one line (``missing (where); advice``) when it is absent."""
     from importlib import resources
 
-    path = resources.files("lidpm_model").joinpath("resources", BUNDLED_REFINE_CHECKPOINT)
+    path = resources.files("lidpm_model").joinpath("resources", name)
     if not path.is_file():
-        raise DataError(None, "this installation has no bundled refinement checkpoint "
-                              f"(lidpm_model/resources/{BUNDLED_REFINE_CHECKPOINT}); give --refine CKPT or none")
+        raise DataError(None, f"{missing} (lidpm_model/resources/{name}); {advice}")
     return str(path)
 
 
