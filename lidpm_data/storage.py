@@ -193,8 +193,10 @@ class Location:
         temporary file renamed into place; object stores: one PUT)."""
         if self.local is not None:
             path = self.local / rel
-            made = [p for p in path.parents if not p.exists() and p.is_relative_to(self.local)]
-            path.parent.mkdir(parents=True, exist_ok=True)
+            made = []  # the folders this write creates (deepest first): a failed write removes them again
+            if not path.parent.is_dir():  # one stat in the common case (the folder is there)
+                made = [p for p in path.parents if p.is_relative_to(self.local) and not p.exists()]
+                path.parent.mkdir(parents=True, exist_ok=True)
             tmp = path.with_name(f".{path.name}.partial{os.getpid()}")
             try:
                 tmp.write_bytes(data)

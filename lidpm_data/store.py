@@ -210,6 +210,7 @@ class Store:
         self._seq_attrs: dict[str, dict] = {}
         self._records: dict[tuple[str, str], dict[str, dict]] = {}
         self._dirty: set[tuple[str, str]] = set()
+        self._records_groups: set[str] = set()
         self._flushed_at = time.monotonic()
 
     # ------------------------------------------------------------------ small helpers
@@ -288,8 +289,10 @@ class Store:
     def flush_records(self) -> None:
         """Write every changed records file (one atomic write each)."""
         for seq, stage in sorted(self._dirty):
-            if not self.loc.isfile(f"sequences/{seq}/records/zarr.json"):
-                self.loc.write_json(f"sequences/{seq}/records/zarr.json", _EMPTY_GROUP)
+            if seq not in self._records_groups:  # the records group itself: checked once per Store object
+                if not self.loc.isfile(f"sequences/{seq}/records/zarr.json"):
+                    self.loc.write_json(f"sequences/{seq}/records/zarr.json", _EMPTY_GROUP)
+                self._records_groups.add(seq)
             self.loc.write_json(records_key(seq, stage), {**_EMPTY_GROUP, "attributes": {
                 "scans": dict(sorted(self._records[(seq, stage)].items()))}})
         self._dirty.clear()
