@@ -1,0 +1,169 @@
+"""Sweep distortion: a spinning lidar measures its scan over one turn while the car moves.
+
+Every point is measured in the sensor frame *at its own time*. A scan's pose is the sensor pose at the scan's
+reference time, the middle of the sweep. Per-point times come from the azimuth (:func:`sweep_times`), as the
+fraction of the turn since the sweep began, under a :class:`Sweep` convention. The default reads it from the
+file: a scan listed ring by ring in the order it was measured (KITTI .bin/.pcd, the synthetic scanner) begins
+where its first point is and turns the way its points turn; a real KITTI drive is cut in front of the car at
+a slightly different azimuth every scan, so a fixed convention (KISS-ICP's for KITTI: behind the car,
+clockwise, :meth:`Sweep.kitti`) misplaces the seam. Between the reference times of consecutive scans the sensor moves at constant
+velocity (:func:`scan_motion`: the relative pose to the next scan, one sweep long).
+
+* :func:`deskew` moves each point to where it is in the frame of the reference time (what a map needs);
+* :func:`reskew` is its inverse: a point of the reference frame to the sensor frame at the time the sweep
+  passes its azimuth (what a resimulated scan of a moving sensor needs, and what a scan's range image is
+  indexed by); it needs a resolved convention (the source scan's, :meth:`Sweep.resolved`).
+
+Rotations are interpolated on SO(3) (axis-angle), translations linearly (exact for constant velocity along a
+straight line; within millimetres for a car's yaw rate over one sweep).
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+
+class Sweep(BaseModel):
+    """When each azimuth is measured within a sweep (saved with every map built from deskewed scans)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    direction: Literal["cw", "ccw", "file"] = Field(
+        "file", description="turning direction seen from above; 'file': the direction the points turn in, in the "
+                            "file's order (a scan listed ring by ring in the order it was measured)")
+    start_deg: float | None = Field(
+        None, description="azimuth (deg, x forward, y left) where the sweep begins; None: the azimuth of the "
+                          "scan's first point (a scan cut where the sensor was when the sweep began)")
+    reference: float = Field(0.5, ge=0, le=1, description="fraction of the sweep at the scan's pose time")
+
+    @staticmethod
+    def kitti() -> Sweep:
+        """KISS-ICP's reading of KITTI: starts behind the car, clockwise (for files not in sensor order)."""
+        return Sweep(direction="cw", start_deg=180.0)
+
+    @property
+    def is_resolved(self) -> bool:
+        return self.direction != "file" and self.start_deg is not None
+
+    def resolved(self, xyz: np.ndarray) -> Sweep:
+        """A fixed convention for the scan ``xyz`` (whole, in file order): the direction its points turn in,
+        and the start where its rings begin (the median azimuth of the ring starts, for a file in ring order;
+        the first point's azimuth otherwise). Used to place points of other scans in this scan's sweep."""
+        if self.is_resolved:
+            return self
+        from .rings import ring_ids_from_order, turns_from_order
+
+        p = np.asarray(xyz)
+        az = np.arctan2(p[:, 1].astype(np.float64), p[:, 0].astype(np.float64))
+        turned = turns_from_order(p)
+        sign = 1.0 if turned is None else turned[1]
+        direction = self.direction if self.direction != "file" else ("ccw" if sign > 0 else "cw")
+        start = self.start_deg
+        if start is None:
+            ring = ring_ids_from_order(p)
+            if ring is not None:
+                first = np.flatnonzero(np.diff(ring, prepend=-1) != 0)
+                start = float(np.degrees(_circular_median(az[first])))
+            else:
+                start = float(np.degrees(az[0])) if len(az) else 180.0
+        return Sweep(direction=direction, start_deg=start, reference=self.reference)
+
+
+def _circular_median(angles: np.ndarray) -> float:
+    """Median of angles (radians) around their circular mean."""
+    mean = float(np.arctan2(np.sin(angles).mean(), np.cos(angles).mean()))
+    return mean + float(np.median(np.angle(np.exp(1j * (angles - mean)))))
+
+
+def sweep_times(xyz: np.ndarray, sweep: Sweep | None = None) -> np.ndarray:
+    """Per point, the time since the scan's reference time, in sweeps (``-reference`` at the sweep's start).
+
+    With the convention read from the file (the default), pass the whole scan in file order: a scan listed
+    ring by ring gets, per point, the fraction of its ring's turn since the ring began (the seam where the
+    scan was cut differs by a few degrees between rings); any other order gets the azimuth since the first
+    point, in the direction the points turn. A fixed convention uses the azimuth alone."""
+    p = np.asarray(xyz)
+    sweep = sweep or Sweep()
+    if sweep.direction == "file" and sweep.start_deg is None:
+        from .rings import ring_ids_from_order, turns_from_order
+
+        turned = turns_from_order(p)
+        ring = ring_ids_from_order(p)
+        if turned is not None and ring is not None:
+            return np.clip(turned[0] - ring, 0.0, 1.0) - sweep.reference
+    sweep = sweep.resolved(p)
+    az = np.arctan2(p[:, 1].astype(np.float64), p[:, 0].astype(np.float64))
+    turned = np.deg2rad(sweep.start_deg) - az if sweep.direction == "cw" else az - np.deg2rad(sweep.start_deg)
+    return np.mod(turned, 2 * np.pi) / (2 * np.pi) - sweep.reference
+
+
+def _log_rotation(r: np.ndarray) -> np.ndarray:
+    """Axis-angle vector of a rotation matrix."""
+    cos = np.clip((np.trace(r) - 1.0) / 2.0, -1.0, 1.0)
+    angle = float(np.arccos(cos))
+    axis = np.array([r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]])
+    if angle < 1e-9:
+        return axis / 2.0
+    return axis * (angle / (2.0 * np.sin(angle)))
+
+
+def scan_motion(poses: np.ndarray, i: int) -> np.ndarray:
+    """The sensor's motion over one sweep around scan ``i`` (4 x 4, in scan ``i``'s frame): the relative pose to
+    the next scan, or from the previous one for the last scan (identity for a single scan)."""
+    poses = np.asarray(poses, np.float64)
+    if len(poses) < 2:
+        return np.eye(4)
+    if i + 1 < len(poses):
+        return np.linalg.inv(poses[i]) @ poses[i + 1]
+    return np.linalg.inv(poses[i - 1]) @ poses[i]
+
+
+def _rotate(points: np.ndarray, rotvec: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """Rotate each point by ``s_i * rotvec`` (Rodrigues, per point)."""
+    angle = float(np.linalg.norm(rotvec))
+    if angle < 1e-12:
+        return points.copy()
+    k = rotvec / angle
+    th = s * angle
+    c, sn = np.cos(th)[:, None], np.sin(th)[:, None]
+    kxp = np.cross(k[None], points)
+    kdp = (points @ k)[:, None]
+    return points * c + kxp * sn + k[None] * kdp * (1.0 - c)
+
+
+def _pose_apply(points: np.ndarray, motion: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """``T(s) @ p`` for the per-point fraction ``s`` of ``motion`` (T(0) = I, T(1) = motion)."""
+    rot = _rotate(points, _log_rotation(motion[:3, :3]), s)
+    return rot + s[:, None] * motion[:3, 3][None]
+
+
+def _pose_apply_inverse(points: np.ndarray, motion: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """``T(s)^-1 @ p``."""
+    shifted = points - s[:, None] * motion[:3, 3][None]
+    return _rotate(shifted, -_log_rotation(motion[:3, :3]), s)
+
+
+def deskew(xyz: np.ndarray, motion: np.ndarray, times: np.ndarray | None = None,
+           sweep: Sweep | None = None) -> np.ndarray:
+    """Points measured over a sweep (each in the sensor frame at its own time) to the frame of the scan's
+    reference time; ``times`` in sweeps since that time (default: from the azimuth, :func:`sweep_times`).
+    float64 (N, 3)."""
+    p = np.asarray(xyz)[:, :3].astype(np.float64)
+    s = sweep_times(p, sweep) if times is None else np.asarray(times, np.float64)
+    return _pose_apply(p, np.asarray(motion, np.float64), s)
+
+
+def reskew(xyz: np.ndarray, motion: np.ndarray, sweep: Sweep | None = None, iterations: int = 2) -> np.ndarray:
+    """Inverse of :func:`deskew`: points of the reference frame to the sensor frame at the time the sweep
+    passes each of them (the time is found from the azimuth, refined ``iterations`` times). float64 (N, 3)."""
+    if sweep is None or sweep.direction == "file" or sweep.start_deg is None:
+        raise ValueError("reskew needs the source scan's resolved sweep (Sweep.resolved of its points)")
+    p = np.asarray(xyz)[:, :3].astype(np.float64)
+    motion = np.asarray(motion, np.float64)
+    out = p
+    for _ in range(max(1, iterations)):
+        out = _pose_apply_inverse(p, motion, sweep_times(out, sweep))
+    return out

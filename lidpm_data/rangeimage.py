@@ -1,0 +1,97 @@
+"""A scan's range image and the space it observed as empty.
+
+:class:`RangeImage` holds, per ring row and azimuth column of the sensor that took a scan, the horizontal
+distance ``rho`` of the nearest return (``inf`` where no point landed). Rows and their rays come from
+:mod:`lidpm_data.rings` (the lasers' cones, so parallax of lasers mounted off the origin is modelled).
+
+:meth:`RangeImage.free` tells which query points lie in **observed free space**: the rays of the ring just
+above and the ring just below the point both returned farther away than the point (by more than
+``margin + margin_per_m * rho``) in the point's column and its two neighbours. Requiring both bracketing rays
+keeps ground and walls that lie between two rings (the ray below a ground point hits the ground before it);
+taking the nearest return of three columns keeps thin objects and edges; a ray without a return says nothing
+(sky and absorbing surfaces alike); points above the top ring or below the bottom one are never free.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .rings import Beams, Rings, recover_rings
+
+
+def columns(xyz: np.ndarray, n_azimuth: int) -> np.ndarray:
+    """Column of each point, as :meth:`~lidpm_data.sensors.Sensor.azimuths_rad` numbers them (from +pi,
+    clockwise seen from above)."""
+    p = np.asarray(xyz)
+    az = np.arctan2(p[:, 1].astype(np.float64), p[:, 0].astype(np.float64))
+    col = np.floor((np.pi - az) * (n_azimuth / (2 * np.pi))).astype(np.int64)
+    return np.clip(col, 0, n_azimuth - 1)
+
+
+@dataclass
+class RangeImage:
+    """Nearest return per (ring row, column): horizontal distance ``rho`` (float32, ``inf`` = no return)."""
+
+    beams: Beams
+    rho: np.ndarray  # (K, W) float32
+
+    @classmethod
+    def from_points(cls, xyz: np.ndarray, rings: Rings | None = None, ring: np.ndarray | None = None,
+                    min_range: float = 1.0) -> RangeImage:
+        """The range image of a scan in its own sensor frame (``rings``: already recovered; ``ring``: the
+        file's ring ids). Points nearer than ``min_range`` (the car itself) are left out."""
+        p = np.asarray(xyz)[:, :3]
+        rings = rings if rings is not None else recover_rings(p, ring)
+        beams = rings.beams
+        rho = np.hypot(p[:, 0].astype(np.float64), p[:, 1].astype(np.float64))
+        ok = (rings.row >= 0) & (rho > min_range)
+        w = beams.n_azimuth
+        img = np.full(beams.n_beams * w, np.inf, np.float32)
+        np.minimum.at(img, rings.row[ok].astype(np.int64) * w + columns(p[ok], w), rho[ok].astype(np.float32))
+        return cls(beams, img.reshape(beams.n_beams, w))
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.rho.shape
+
+    def _bracket(self, points: np.ndarray):
+        """(horizontal distance, inside the field of view, nearest return of the ray above and of the ray below
+        over the point's column and its two neighbours) per point."""
+        p = np.asarray(points)
+        x, y, z = (p[:, k].astype(np.float64) for k in range(3))
+        rho = np.hypot(x, y)
+        k, w = self.shape
+        below = self.beams.rows_above(rho, z)  # the row just below the point
+        above = below - 1
+        inside = (above >= 0) & (below < k)
+        col = columns(p, w)
+        flat = self.rho.reshape(-1)
+
+        def nearest(row: np.ndarray) -> np.ndarray:
+            base = np.clip(row, 0, k - 1) * w
+            out = flat[base + col]
+            np.minimum(out, flat[base + (col - 1) % w], out=out)
+            np.minimum(out, flat[base + (col + 1) % w], out=out)
+            return out
+
+        return rho, inside, nearest(above), nearest(below)
+
+    def free(self, points: np.ndarray, margin: float = 0.3, margin_per_m: float = 0.01) -> np.ndarray:
+        """True for the points (this sensor's frame) in the space the scan observed as empty (module
+        docstring)."""
+        if len(points) == 0:
+            return np.zeros(0, bool)
+        rho, inside, ra, rb = self._bracket(points)
+        reach = rho + margin + margin_per_m * rho
+        return inside & (ra > reach) & (rb > reach) & np.isfinite(ra) & np.isfinite(rb)
+
+    def unanswered(self, points: np.ndarray) -> np.ndarray:
+        """True for the points inside the field of view toward which neither bracketing ray returned anything in
+        the point's column or its neighbours: the scan looked that way and got no return (sky, the car's own
+        body blocking the lowest lasers, a surface that absorbs the laser)."""
+        if len(points) == 0:
+            return np.zeros(0, bool)
+        _, inside, ra, rb = self._bracket(points)
+        return inside & np.isinf(ra) & np.isinf(rb)
