@@ -42,9 +42,12 @@ def make_scene(vertices: np.ndarray, triangles: np.ndarray):
     return scene
 
 
-def cast_sensor(scene, sensor: Sensor, pose: np.ndarray | None = None, n_azimuth: int | None = None) -> SensorHits:
+def cast_sensor(scene, sensor: Sensor, pose: np.ndarray | None = None, n_azimuth: int | None = None,
+                column_poses: np.ndarray | None = None) -> SensorHits:
     """Cast every ray of ``sensor`` placed at ``pose`` (4x4 sensor-to-world); keep hits in
-    [min_range, max_range]. ``n_azimuth`` overrides the sensor's columns (fewer rays for fast tests)."""
+    [min_range, max_range]. ``n_azimuth`` overrides the sensor's columns (fewer rays for fast tests).
+    ``column_poses`` (W, 4, 4): a pose per column instead (a sensor that moves during its sweep); the hits are
+    then in the sensor frame of their own column, as a real sweeping lidar records them."""
     import open3d as o3d
 
     pose = np.eye(4) if pose is None else np.asarray(pose, dtype=np.float64)
@@ -52,8 +55,18 @@ def cast_sensor(scene, sensor: Sensor, pose: np.ndarray | None = None, n_azimuth
         sensor = sensor.model_copy(update={"n_azimuth": int(n_azimuth)})
     dirs = sensor.ray_directions()  # (H, W, 3) sensor frame
     h, w, _ = dirs.shape
-    d_world = dirs.reshape(-1, 3) @ pose[:3, :3].T
-    origin = np.broadcast_to(pose[:3, 3], d_world.shape)
+    heights = sensor.beam_heights()  # each laser's source above the origin
+    if column_poses is None:
+        d_world = dirs.reshape(-1, 3) @ pose[:3, :3].T
+        origin = np.broadcast_to(pose[:3, 3], d_world.shape)
+        if heights.any():
+            origin = origin + np.repeat(heights, w)[:, None] * pose[:3, 2][None]
+    else:
+        cp = np.asarray(column_poses, dtype=np.float64)
+        if cp.shape != (w, 4, 4):
+            raise ValueError(f"column_poses must be ({w}, 4, 4), got {cp.shape}")
+        d_world = np.einsum("wij,hwj->hwi", cp[:, :3, :3], dirs).reshape(-1, 3)
+        origin = (cp[None, :, :3, 3] + heights[:, None, None] * cp[None, :, :3, 2]).reshape(-1, 3)
     rays = np.concatenate([origin, d_world], axis=1).astype(np.float32)
     ans = scene.cast_rays(o3d.core.Tensor(rays))
     t = ans["t_hit"].numpy().astype(np.float64)
@@ -62,8 +75,11 @@ def cast_sensor(scene, sensor: Sensor, pose: np.ndarray | None = None, n_azimuth
     normals = ans["primitive_normals"].numpy()[idx].astype(np.float64)
     cos = np.abs(np.einsum("ij,ij->i", normals, d_world[idx]))
     rng = t[idx]
+    xyz = dirs.reshape(-1, 3)[idx] * rng[:, None]
+    if heights.any():
+        xyz[:, 2] += heights[idx // w]
     return SensorHits(
-        xyz=dirs.reshape(-1, 3)[idx] * rng[:, None],
+        xyz=xyz,
         range=rng,
         row=(idx // w).astype(np.int32),
         col=(idx % w).astype(np.int32),

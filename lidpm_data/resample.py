@@ -64,6 +64,9 @@ class ResampleConfig(BaseModel):
     surfel_radius: float = Field(
         0.05, ge=0, description="zbuffer: radius (m) of the disk each point covers; 0 = plain point projection"
     )
+    surface: Literal["nearest", "interpolate"] = Field(
+        "interpolate", description="zbuffer: a cell's range is its nearest point's (nearest) or interpolated at the "
+                                   "ray between the front-surface points nearest to it from above and below")
     ray_drop: float = Field(0.0, ge=0, lt=1, description="probability that a ray returns nothing")
     seed: int = Field(0, description="seed of the ray drop")
     mount_offset: tuple[float, float, float] | None = Field(
@@ -223,7 +226,10 @@ def _result(sensor, origin, method, cell, rng, intensity, labels, src, ray_drop,
     src = src[keep]
     w = sensor.n_azimuth
     row = (cell // w).astype(np.int32)
-    xyz = (_directions(sensor)[cell] * rng[:, None]).astype(np.float32)
+    xyz = _directions(sensor)[cell] * rng[:, None]
+    if sensor.beam_height_m is not None:  # the ray starts at its laser's source
+        xyz[:, 2] += sensor.beam_heights()[row]
+    xyz = xyz.astype(np.float32)
     inten = np.zeros(len(cell), np.float32) if intensity is None else np.asarray(intensity, np.float32)[keep]
     lab = None if labels is None else np.asarray(labels, np.uint32)[keep]
     return ResampleResult(
@@ -237,7 +243,7 @@ def zbuffer(
     xyz: np.ndarray,
     sensor: Sensor,
     *,
-    surfel_radius: float = 0.05,
+    surfel_radius: float | np.ndarray = 0.05,
     origin=None,
     intensity: np.ndarray | None = None,
     labels: np.ndarray | None = None,
@@ -245,27 +251,56 @@ def zbuffer(
     seed: int = 0,
     prefer_footprint: bool = True,
     secondary: np.ndarray | None = None,
+    surface: Literal["nearest", "interpolate"] = "interpolate",
+    surface_gap: tuple[float, float] = (0.3, 0.05),
 ) -> ResampleResult:
     """Project points into ``sensor``'s range image with surfel splatting; the nearest point wins each cell
     (see the module docstring for the rule; ``prefer_footprint=False`` ignores whether a disk covers the ray).
-    ``secondary`` (bool per point) marks points that win a cell only where no unmarked point's disk covers it
-    (a fused scene's completed points: observed ones keep every cell they cover)."""
+    ``secondary`` ranks the points: a bool per point (True = secondary), or a priority 0-3 per point (0 first).
+    A point wins a cell only where no point of a better rank covers it with its disk (a fused scene's completed
+    points never take a cell an observed point covers). ``surfel_radius``: one radius, or one per point.
+
+    ``surface``: the range a cell returns. ``nearest`` keeps the winning (nearest) point's own range. With
+    ``interpolate``, the cell's front surface is the entries of the winner's class (footprint flag and rank)
+    from the nearest one back to the first gap in range larger than ``surface_gap = (metres, fraction of the
+    range)`` (what is behind such a gap is occluded), and the range is interpolated, linearly in elevation, at
+    the ray between the front entry nearest to the ray from below and the one from above (the nearer one alone
+    where only one side has entries). On grazing surfaces
+    (ground, facades) the nearest entry is the one furthest toward the sensor within the cell, so ``nearest``
+    returns short; ``interpolate`` puts the return where the ray meets the sampled surface. Labels and
+    intensity come from the entry nearer to the ray."""
     xyz = _check_inputs(xyz, intensity, labels)
-    if secondary is not None and len(secondary) != len(xyz):
-        raise DataError(None, f"{len(secondary)} secondary flags for {len(xyz)} points")
-    if len(xyz) >= 1 << 30:
-        raise DataError(None, f"{len(xyz)} points: the z-buffer takes at most 2^30")
-    if surfel_radius < 0:
-        raise DataError(None, f"surfel radius must be >= 0, got {surfel_radius}")
+    if secondary is not None:
+        secondary = np.asarray(secondary)
+        if len(secondary) != len(xyz):
+            raise DataError(None, f"{len(secondary)} secondary flags for {len(xyz)} points")
+        if secondary.dtype != bool and (secondary.min(initial=0) < 0 or secondary.max(initial=0) > 3):
+            raise DataError(None, "z-buffer priorities must be 0-3")
+    if len(xyz) >= 1 << 29:
+        raise DataError(None, f"{len(xyz)} points: the z-buffer takes at most 2^29")
+    radius = np.asarray(surfel_radius, dtype=np.float32)
+    if radius.ndim and len(radius) != len(xyz):
+        raise DataError(None, f"{len(radius)} surfel radii for {len(xyz)} points")
+    if (radius < 0).any():
+        raise DataError(None, f"surfel radius must be >= 0, got {float(radius.min())}")
     o = _origin(sensor, origin)
     h, w = sensor.n_beams, sensor.n_azimuth
     f32 = np.float32  # angles in float32 (1e-7 rad) halve the memory traffic; ranges of winners in float64
     p = np.asarray(xyz, dtype=f32) - o.astype(f32)
+    lift = sensor.beam_height_m is not None  # lasers above the origin: each point seen from its beam's source
+    if lift:
+        heights = sensor.beam_heights().astype(f32)
+        rho = np.hypot(p[:, 0], p[:, 1])
+        src = np.zeros(len(p), f32)
+        for _ in range(2):  # the nearest beam as seen from its own source (heights vary slowly across beams)
+            row0 = _nearest_rows(sensor, np.arctan2(p[:, 2] - src, rho))
+            src = heights[np.where(row0 >= 0, row0, np.where(p[:, 2] - src > 0, 0, h - 1))]
+        p[:, 2] -= src
     r = np.sqrt(np.einsum("ij,ij->i", p, p))
     e = np.arctan2(p[:, 2], np.hypot(p[:, 0], p[:, 1]))
     az = np.arctan2(p[:, 1], p[:, 0])
     with np.errstate(divide="ignore"):
-        a = np.minimum(np.arctan(f32(surfel_radius) / r), f32(np.deg2rad(MAX_FOOTPRINT_DEG)))
+        a = np.minimum(np.arctan(radius / r), f32(np.deg2rad(MAX_FOOTPRINT_DEG)))
     in_range = (r >= sensor.min_range) & (r <= sensor.max_range) & (r > 0)
 
     # rows: the nearest beam (within half a gap) united with every beam inside the footprint [e - a, e + a]
@@ -308,22 +343,72 @@ def zbuffer(
     cell = row[pc] * w + col
     point = pe[pc]
 
-    # nearest per cell: key = [fallback flag | secondary flag | float32 range bits (monotonic for positive
-    # floats) | point]
-    key = (r.view(np.int32).astype(np.int64)[point] << 30) | point
+    # nearest per cell: key = [fallback flag (bit 62) | rank (bits 60-61) | float32 range bits (monotonic for
+    # positive floats; bits 29-59) | point (bits 0-28)]
+    key = (r.view(np.int32).astype(np.int64)[point] << 29) | point
     if secondary is not None:
-        key |= np.asarray(secondary, bool)[point].astype(np.int64) << 61
+        key |= secondary.astype(np.int64)[point] << 60
     if prefer_footprint:
         covered = (np.abs(de) <= a_pe)[pc] & (cu >= f0[pc]) & (cu <= f1[pc])
         key |= (~covered).astype(np.int64) << 62
     best = np.full(h * w, _NO_WINNER, dtype=np.int64)
     np.minimum.at(best, cell, key)
     cells = np.nonzero(best != _NO_WINNER)[0]
-    winner = best[cells] & 0x3FFFFFFF
-    rng = np.linalg.norm(np.asarray(xyz)[winner].astype(np.float64) - o, axis=1)
+    winner = best[cells] & 0x1FFFFFFF
+    if surface == "interpolate":
+        winner, rng = _front_surface(surface_gap, best, key, cell, point, r, de[pc],
+                                     (u[pc] - cu.astype(f32)) * np.cos(e[point]) / scale, cells)
+    elif surface == "nearest":
+        rng = r[winner].astype(np.float64) if lift else \
+            np.linalg.norm(np.asarray(xyz)[winner].astype(np.float64) - o, axis=1)
+    else:
+        raise DataError(None, f"unknown surface rule {surface!r}; valid: nearest, interpolate")
     inten = None if intensity is None else np.asarray(intensity)[winner]
     lab = None if labels is None else np.asarray(labels)[winner]
     return _result(sensor, o, "zbuffer", cells, rng, inten, lab, winner, ray_drop, seed)
+
+
+def _front_surface(gap, best, key, cell, point, r, de, da, cells) -> tuple[np.ndarray, np.ndarray]:
+    """``surface="interpolate"`` of :func:`zbuffer`: (the entry nearer to the ray, interpolated range) per
+    filled cell. ``de``/``da``: each entry's elevation / azimuth offset from its cell's ray (radians). Per side of
+    the ray the front entry nearest to it (angular distance) is picked; the range is linear in elevation
+    between the two picks."""
+    class_bits = np.int64(0x7) << 60  # footprint flag (bit 62) and rank (bits 60-61)
+    same = np.flatnonzero((key & class_bits) == (best[cell] & class_bits))
+    rr = r[point[same]]
+    order = np.argsort((cell[same].astype(np.int64) << 31) | rr.view(np.int32), kind="stable")
+    sc, sr = cell[same][order], rr[order].astype(np.float64)
+    new_cell = np.ones(len(sc), bool)
+    new_cell[1:] = sc[1:] != sc[:-1]
+    jump = np.zeros(len(sc), bool)
+    jump[1:] = ~new_cell[1:] & (np.diff(sr) > gap[0] + gap[1] * sr[:-1])
+    behind = np.cumsum(jump)
+    behind -= np.maximum.accumulate(np.where(new_cell, behind, 0))  # gaps since the cell's nearest entry
+    ok = same[order[behind == 0]]
+    c, p, de, da = cell[ok], point[ok], de[ok], da[ok]
+    ang = np.sqrt(de * de + da * da).astype(np.float32)
+    picks, offsets = [], []
+    for side in (de >= 0, de < 0):  # entries below the ray (de >= 0: the ray is above them), then above it
+        cs, ps = c[side], p[side]
+        k2 = (ang[side].view(np.int32).astype(np.int64) << 29) | ps
+        b2 = np.full(len(best), _NO_WINNER, dtype=np.int64)
+        np.minimum.at(b2, cs, k2)
+        won = k2 == b2[cs]  # the picked entry of each cell (keys are unique per cell)
+        off = np.zeros(len(best), np.float64)
+        off[cs[won]] = np.abs(de[side][won])
+        picks.append(b2[cells])
+        offsets.append(off[cells])
+    (lo, hi), (e_lo, e_hi) = picks, offsets
+    has_lo, has_hi = lo != _NO_WINNER, hi != _NO_WINNER
+    p_lo, p_hi = np.where(has_lo, lo & 0x1FFFFFFF, 0), np.where(has_hi, hi & 0x1FFFFFFF, 0)
+    r_lo, r_hi = r[p_lo].astype(np.float64), r[p_hi].astype(np.float64)
+    both = has_lo & has_hi
+    span = e_lo + e_hi
+    w_lo = np.where(both, np.divide(e_hi, span, out=np.full(len(span), 0.5), where=span > 0), has_lo)
+    rng = w_lo * np.where(has_lo, r_lo, 0.0) + (1.0 - w_lo) * np.where(has_hi, r_hi, 0.0)
+    a_lo = np.where(has_lo, (lo >> 29).astype(np.int32).view(np.float32), np.inf)
+    a_hi = np.where(has_hi, (hi >> 29).astype(np.int32).view(np.float32), np.inf)
+    return np.where(a_lo <= a_hi, p_lo, p_hi), rng
 
 
 # ----------------------------------------------------------------------------- ray casting
@@ -439,14 +524,17 @@ def resample(
     labels: np.ndarray | None = None,
     seed: int | None = None,
     secondary: np.ndarray | None = None,
+    surfel_radius: float | np.ndarray | None = None,
 ) -> ResampleResult:
     """Resimulate with the method and settings of ``config``; ``seed`` overrides ``config.seed`` (per scan).
-    ``secondary``: the z-buffer's lower-priority points (see :func:`zbuffer`); ray casting meshes all points."""
+    ``secondary``: the z-buffer's point ranks (see :func:`zbuffer`); ``surfel_radius``: per-point disk radii
+    instead of the config's; ray casting meshes all points."""
     cfg = config or ResampleConfig()
     seed = cfg.seed if seed is None else seed
     if cfg.method == "zbuffer":
-        return zbuffer(xyz, sensor, surfel_radius=cfg.surfel_radius, origin=cfg.mount_offset, intensity=intensity,
-                       labels=labels, ray_drop=cfg.ray_drop, seed=seed, secondary=secondary)
+        return zbuffer(xyz, sensor, surfel_radius=cfg.surfel_radius if surfel_radius is None else surfel_radius,
+                       origin=cfg.mount_offset, intensity=intensity, labels=labels, ray_drop=cfg.ray_drop, seed=seed,
+                       secondary=secondary, surface=cfg.surface)
     return raycast(xyz, sensor, origin=cfg.mount_offset, intensity=intensity, labels=labels, mesh=cfg.mesh,
                    voxel_size=cfg.voxel_size, poisson_depth=cfg.poisson_depth, max_hit_distance=cfg.max_hit_distance,
                    max_hit_distance_per_m=cfg.max_hit_distance_per_m, ray_drop=cfg.ray_drop, seed=seed)

@@ -63,6 +63,10 @@ class Sensor(BaseModel):
     max_range: float = Field(120.0, gt=0, description="metres")
     mount_height: float = Field(1.73, description="sensor height above the road, metres")
     azimuth_offset_deg: tuple[float, ...] | None = Field(None, description="optional per-beam azimuth offsets")
+    beam_height_m: tuple[float, ...] | None = Field(
+        None, description="optional per-beam height of the laser's source above the sensor origin (m, top to "
+                          "bottom): ray k starts at (0, 0, h_k), so its points seen from the origin climb toward "
+                          "the beam's elevation with range (HDL-64E: 0.12-0.21 m)")
     mount_offset: tuple[float, float, float] = Field(
         (0.0, 0.0, 0.0),
         description="where resampling places this sensor: x, y, z of its origin in the source sensor's frame, "
@@ -81,6 +85,8 @@ class Sensor(BaseModel):
             raise ValueError("max_range must exceed min_range")
         if self.azimuth_offset_deg is not None and len(self.azimuth_offset_deg) != len(el):
             raise ValueError("azimuth_offset_deg needs one value per beam")
+        if self.beam_height_m is not None and len(self.beam_height_m) != len(el):
+            raise ValueError("beam_height_m needs one value per beam")
         return self
 
     @property
@@ -90,6 +96,12 @@ class Sensor(BaseModel):
     @property
     def azimuth_step_deg(self) -> float:
         return 360.0 / self.n_azimuth
+
+    def beam_heights(self) -> np.ndarray:
+        """Height of each row's laser source above the origin (m; zeros when the sensor models none)."""
+        if self.beam_height_m is None:
+            return np.zeros(self.n_beams)
+        return np.asarray(self.beam_height_m, dtype=np.float64)
 
     def elevations_rad(self) -> np.ndarray:
         return np.deg2rad(np.asarray(self.elevation_deg, dtype=np.float64))

@@ -109,7 +109,7 @@ def test_zbuffer_with_azimuth_offsets_and_mount_offset():
                azimuth_offset_deg=(1.0, -1.0, 0.5, -0.5, 0.0))
     rng = np.random.default_rng(2)
     xyz = rng.normal(size=(20000, 3)) * [10, 10, 2]
-    res = zbuffer(xyz, s, surfel_radius=0.1, origin=(1.0, -2.0, 0.5))
+    res = zbuffer(xyz, s, surfel_radius=0.1, origin=(1.0, -2.0, 0.5), surface="nearest")
     _check_on_rings(res, s)
     np.testing.assert_allclose(res.origin, [1.0, -2.0, 0.5])
     # each output keeps its winner's distance to the new origin and lies on the cell's own (offset) ray
@@ -138,16 +138,41 @@ def test_zbuffer_keeps_the_nearest_wall():
     xyz = np.concatenate([back, front])  # the back wall first, so input order cannot decide
     lab = np.concatenate([lb, lf])
     for radius in (0.0, 0.05, 0.2):
-        res = zbuffer(xyz, s, surfel_radius=radius, labels=lab)
-        dirs = res.xyz / res.range[:, None]
-        # rays through the front wall's interior (0.1 m margin) must end on it
-        t = 5.0 / dirs[:, 0]
-        inside = (np.abs(dirs[:, 1] * t) < 0.9) & (np.abs(dirs[:, 2] * t) < 0.9) & (dirs[:, 0] > 0)
-        assert inside.sum() > 50
-        assert (res.label[inside] == 1).all()
-        assert np.all(np.abs(res.range[inside] - np.linalg.norm(xyz[res.source_index[inside]], axis=1)) < 1e-4)
-        assert np.all(res.range[inside] < 5.0 * 1.2)
-        assert (res.label == 2).sum() > 100  # the back wall is still seen around the front wall
+        for surface in ("nearest", "interpolate"):
+            res = zbuffer(xyz, s, surfel_radius=radius, labels=lab, surface=surface)
+            dirs = res.xyz / res.range[:, None]
+            # rays through the front wall's interior (0.1 m margin) must end on it
+            t = 5.0 / dirs[:, 0]
+            inside = (np.abs(dirs[:, 1] * t) < 0.9) & (np.abs(dirs[:, 2] * t) < 0.9) & (dirs[:, 0] > 0)
+            assert inside.sum() > 50
+            assert (res.label[inside] == 1).all()
+            if surface == "nearest":  # the winner's own distance
+                np.testing.assert_allclose(res.range[inside], np.linalg.norm(xyz[res.source_index[inside]], axis=1),
+                                           atol=1e-4)
+            else:  # between two front-wall points: on the wall (x = 5), never pulled toward the back wall
+                assert np.abs(res.xyz[inside, 0] - 5.0).max() < 0.01
+            assert np.all(res.range[inside] < 5.0 * 1.2)
+            assert (res.label == 2).sum() > 100  # the back wall is still seen around the front wall
+
+
+@pytest.mark.parametrize("radius", [0.0, 0.05])
+def test_interpolated_returns_land_on_a_grazing_ground_plane(radius):
+    """A densely sampled road seen at grazing angles: the nearest point of a cell is short of where the ray meets
+    the road (it is the cell's point nearest to the sensor); the interpolated return is on the ray's hit."""
+    s = SENSORS["hdl64e"]
+    rng = np.random.default_rng(5)
+    xy = rng.uniform(-40, 40, size=(400_000, 2))
+    xyz = np.column_stack([xy, np.full(len(xy), -1.73)])
+    errors = {}
+    for surface in ("nearest", "interpolate"):
+        res = zbuffer(xyz, s, surfel_radius=radius, surface=surface)
+        d = res.xyz / res.range[:, None]
+        ok = (d[:, 2] < -0.05) & (res.range < 35)  # rays that reach the road within the sampled square
+        exact = -1.73 / d[ok, 2]  # where each ray meets z = -1.73
+        errors[surface] = np.abs(res.range[ok] - exact)
+        assert ok.sum() > 50_000
+    assert np.median(errors["interpolate"]) < 0.01
+    assert np.median(errors["interpolate"]) < 0.25 * np.median(errors["nearest"])
 
 
 def test_surfel_radius_closes_holes_in_sparse_surfaces():
@@ -171,10 +196,13 @@ def test_zbuffer_carries_intensity_and_labels_of_the_winner():
     xyz = rng.normal(size=(20000, 3)) * [15, 15, 2]
     inten = rng.random(20000).astype(np.float32)
     lab = rng.integers(0, 260, 20000).astype(np.uint32)
-    res = zbuffer(xyz, SENSORS["hdl32e"], intensity=inten, labels=lab)
+    res = zbuffer(xyz, SENSORS["hdl32e"], intensity=inten, labels=lab, surface="nearest")
     np.testing.assert_array_equal(res.intensity, inten[res.source_index])
     np.testing.assert_array_equal(res.label, lab[res.source_index])
     np.testing.assert_allclose(res.range, np.linalg.norm(xyz[res.source_index], axis=1), rtol=1e-6)
+    both = zbuffer(xyz, SENSORS["hdl32e"], intensity=inten, labels=lab)  # interpolated: the ray-nearest entry's
+    np.testing.assert_array_equal(both.intensity, inten[both.source_index])
+    np.testing.assert_array_equal(both.label, lab[both.source_index])
     plain = zbuffer(xyz, SENSORS["hdl32e"])
     assert plain.label is None and (plain.intensity == 0).all()
     k = res.as_kitti()
