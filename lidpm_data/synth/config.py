@@ -22,6 +22,10 @@ class SynthConfig(BaseModel):
     turn_deg: float = Field(90.0, ge=0, le=120, description="heading change of the turn, degrees")
     behind_m: float = Field(60.0, ge=10, description="street length behind the first pose, metres")
     ahead_m: float = Field(80.0, ge=10, description="street length beyond the last pose, metres")
+    sweep: bool = Field(False, description="scan like a real spinning lidar: each column is measured at its own "
+                                           "time while the car drives on (one turn per scan, starting behind the "
+                                           "car, clockwise; poses.txt holds the pose at the middle of the sweep); "
+                                           "moving objects stay where they are at the scan's time")
 
     @field_validator("sequences", mode="before")
     @classmethod

@@ -19,13 +19,15 @@ for _k, _v in _ALBEDO.items():
 
 def scan_mesh(mesh: LabelledMesh, sensor: Sensor, pose: np.ndarray, rng: np.random.Generator,
               n_azimuth: int | None = None, range_noise: float = 0.02,
-              drop_prob: float = 0.01) -> tuple[np.ndarray, np.ndarray]:
+              drop_prob: float = 0.01, column_poses: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Points (N, 4) float32 in the sensor frame (x, y, z, intensity in [0, 1]) and raw uint32 labels.
 
     Noise is along each ray, so every point keeps its beam's exact elevation. Points are ordered by
-    beam (top first), then azimuth.
+    beam (top first), then azimuth (the order a sweep measures them in, column 0 first). ``column_poses``:
+    one pose per column (a sweep taken while the sensor moves); each point is then in the sensor frame of its
+    column's time.
     """
-    hits = cast_sensor(make_scene(mesh.vertices, mesh.triangles), sensor, pose, n_azimuth)
+    hits = cast_sensor(make_scene(mesh.vertices, mesh.triangles), sensor, pose, n_azimuth, column_poses)
     n = len(hits)
     keep = rng.random(n) >= drop_prob
     noise = rng.normal(0.0, range_noise, n) if range_noise > 0 else np.zeros(n)

@@ -75,10 +75,15 @@ def _generate_sequence(out_dir: Path, cfg: SynthConfig, seq: str, sensor: Sensor
         shutil.rmtree(tmp_root)
     seq_tmp = tmp_root / "sequences" / seq
     try:
+        n_az = cfg.n_azimuth or sensor.n_azimuth
         for i in range(cfg.n_scans):
             mesh = LabelledMesh.concat([street.static] + [t.mesh_at(i) for t in tracks if t.present(i)])
+            columns = None
+            if cfg.sweep:  # column c is measured (c + 0.5) / W of a scan period after the sweep began
+                frac = (np.arange(n_az) + 0.5) / n_az - 0.5
+                columns = np.stack([path.pose(cfg.step_m * (i + f)) for f in frac])
             pts, lab = scan_mesh(mesh, sensor, poses[i], _seed(cfg, seq, 2, i), cfg.n_azimuth,
-                                 cfg.range_noise, cfg.drop_prob)
+                                 cfg.range_noise, cfg.drop_prob, column_poses=columns)
             kitti.write_bin(seq_tmp / "velodyne" / f"{i:06d}.bin", pts)
             kitti.write_label(seq_tmp / "labels" / f"{i:06d}.label", lab)
             if progress is not None:

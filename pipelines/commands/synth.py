@@ -20,6 +20,9 @@ def register(app: typer.Typer) -> None:
         seed: int = typer.Option(0, "--seed", min=0, help="World and noise seed (per sequence)."),
         azimuth: int = typer.Option(None, "--azimuth", min=1,
                                     help="[Optional] columns per sweep (fewer = smaller, faster scans)."),
+        sweep: bool = typer.Option(False, "--sweep", help="[Optional] scan like a real spinning lidar: each "
+                                   "column measured at its own time while the car drives on (motion distortion; "
+                                   "poses are those of the middle of each sweep)."),
     ) -> None:
         """Build a procedural street (labelled mesh), drive a simulated lidar through it and write a
         SemanticKITTI tree with velodyne/, labels/, poses.txt, calib.txt and the exact mesh in synth/.
@@ -28,6 +31,7 @@ def register(app: typer.Typer) -> None:
           $ lidpm-data synth demo_out
           $ lidpm-data synth data --sequences 00,08 --scans 100 --seed 3
           $ lidpm-data synth tiny --scans 5 --azimuth 512 --sensor 32beam
+          $ lidpm-data synth swept --scans 30 --sweep            # motion-distorted scans, as real drives
         """
         from pydantic import ValidationError
         from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
@@ -39,7 +43,8 @@ def register(app: typer.Typer) -> None:
         if not seqs:
             raise DataError(None, "--sequences: name at least one sequence id (e.g. 00,08)")
         try:
-            cfg = SynthConfig(sequences=seqs, n_scans=scans, sensor=sensor, seed=seed, n_azimuth=azimuth)
+            cfg = SynthConfig(sequences=seqs, n_scans=scans, sensor=sensor, seed=seed, n_azimuth=azimuth,
+                              sweep=sweep)
         except ValidationError as exc:
             raise DataError(None, f"invalid synth settings: {exc.errors()[0]['msg']}") from None
         totals: dict[str, int] = {}
