@@ -25,8 +25,16 @@ def _f(default, stage: str | None, description: str, **kw):
     return Field(default, description=description, json_schema_extra={"stage": stage}, **kw)
 
 
-#: Fields added after the first stores were written, with the value that reproduces what those stores did.
-LEGACY_VALUES: dict[str, object] = {"fps_method": "exact"}
+#: Fields added after the first stores were written, with the value that reproduces what those stores did
+#: (every store before the label-free map was built from labels, without deskewing, which ``auto`` still does for
+#: them: labelled SemanticKITTI scans are motion-compensated already).
+LEGACY_VALUES: dict[str, object] = {"fps_method": "exact", "map_dynamic": "auto", "deskew": "auto",
+                                    "visibility_window": 10, "visibility_margin": 0.3,
+                                    "visibility_margin_per_m": 0.01, "visibility_min_seen": 2,
+                                    "sweep_direction": "file", "sweep_start_deg": None}
+#: How the map drops moving things: by the labels (252-259 and the unlabelled ids), by visibility (another scan
+#: saw through the point), both, or neither.
+DYNAMIC_MODES = ("labels", "visibility", "both", "none")
 
 
 class BuildConfig(BaseModel):
@@ -44,6 +52,25 @@ class BuildConfig(BaseModel):
     map_index_cell: float = _f(10.0, "map", "x/y column size of the map's spatial index", gt=0)
     map_chunk_scans: int = _f(16, None, "scans per leaf of the aggregation tree (memory/parallelism only; "
                               "the map does not depend on it)", ge=1)
+    map_dynamic: Literal["auto", "labels", "visibility", "both", "none"] = _f(
+        "auto", "map", "what removes moving things from the map: labels (semantic 252-259 and ids <= 1 go), "
+        "visibility (a point another scan saw through goes), both, none; auto = labels when the sequence has "
+        "labels, else visibility")
+    visibility_window: int = _f(10, "map", "visibility: scans on either side whose rays test a scan's points", ge=1)
+    visibility_margin: float = _f(0.3, "map", "visibility: a ray sees through a point when it returns at least "
+                                  "this much beyond it (m)", ge=0)
+    visibility_margin_per_m: float = _f(0.01, "map", "visibility: extra margin per metre of distance", ge=0)
+    visibility_min_seen: int = _f(2, "map", "visibility: a point is dynamic when this many scans saw through it",
+                                  ge=1)
+    deskew: Literal["auto", "on", "off"] = _f(
+        "auto", "map", "undo the sweep's motion distortion before scans enter the map (constant velocity between "
+        "poses, per-point times from the sweep); auto = on when the scans are as the sensor recorded them (their "
+        "rings fit their lasers' cones) and the source does not declare them instantaneous (synthetic worlds "
+        "without --sweep), off for motion-compensated files such as SemanticKITTI's")
+    sweep_direction: Literal["file", "cw", "ccw"] = _f(
+        "file", "map", "deskew: turning direction; file = the direction the points turn in, in file order")
+    sweep_start_deg: float | None = _f(
+        None, "map", "deskew: azimuth where the sweep starts; None = where the scan's rings start in the file")
 
     # --- crop (reference.md §2.5)
     input_min_range: float = _f(3.5, "crop", "input scan keeps range > this", ge=0)
@@ -89,7 +116,8 @@ class BuildConfig(BaseModel):
     def stage_digest(self, stage: str) -> str:
         """Digest of :meth:`stage_params`. A field added after stores existed is left out while it has the
         value that reproduces the older behaviour, so those stores' records stay current."""
-        params = {k: v for k, v in self.stage_params(stage).items() if LEGACY_VALUES.get(k, object()) != v}
+        params = {k: v for k, v in self.stage_params(stage).items()
+                  if k not in LEGACY_VALUES or LEGACY_VALUES[k] != v}
         text = json.dumps(params, sort_keys=True)
         return hashlib.blake2b(text.encode(), digest_size=8).hexdigest()
 
@@ -133,6 +161,28 @@ class BuildConfig(BaseModel):
             err = exc.errors()[0]
             loc = ".".join(str(p) for p in err["loc"]) or "config"
             raise DataError(path, f"invalid build config: {loc}: {err['msg']}") from None
+
+    def sweep(self):
+        """The :class:`~lidpm_data.deskew.Sweep` convention of the deskewing."""
+        from .deskew import Sweep
+
+        return Sweep(direction=self.sweep_direction, start_deg=self.sweep_start_deg)
+
+    def visibility(self):
+        """The :class:`~lidpm_data.visibility.VisibilityConfig` of the label-free map."""
+        from .visibility import VisibilityConfig
+
+        return VisibilityConfig(window=self.visibility_window, margin=self.visibility_margin,
+                                margin_per_m=self.visibility_margin_per_m, min_seen=self.visibility_min_seen)
+
+    def resolve_dynamic(self, has_labels: bool) -> str:
+        """The map's dynamic-point rule for a sequence with or without labels (``auto`` resolved)."""
+        if self.map_dynamic == "auto":
+            return "labels" if has_labels else "visibility"
+        if self.map_dynamic in ("labels", "both") and not has_labels:
+            raise DataError(None, f"map_dynamic: {self.map_dynamic} needs SemanticKITTI labels; this sequence has "
+                                  "none (use visibility, or auto)")
+        return self.map_dynamic
 
     def to_yaml(self) -> str:
         import yaml

@@ -173,6 +173,7 @@ class MapPart:
     keys: np.ndarray  # (M,) int64, strictly increasing
     points: np.ndarray  # (M, 3) float32
     labels: np.ndarray  # (M,) uint16
+    intensity: np.ndarray | None = None  # (M,) float32: the kept points' intensities, when the scans had them
 
     def __len__(self) -> int:
         return len(self.keys)
@@ -183,7 +184,8 @@ class MapPart:
 
     @property
     def nbytes(self) -> int:
-        return self.keys.nbytes + self.points.nbytes + self.labels.nbytes
+        extra = 0 if self.intensity is None else self.intensity.nbytes
+        return self.keys.nbytes + self.points.nbytes + self.labels.nbytes + extra
 
 
 def static_points(points: np.ndarray, semantic: np.ndarray, min_range: float,
@@ -193,22 +195,25 @@ def static_points(points: np.ndarray, semantic: np.ndarray, min_range: float,
     return (sem > label_min) & (sem < label_max) & range_mask(points, min_range=min_range)
 
 
-def dedupe(points_world: np.ndarray, labels: np.ndarray, voxel: float) -> MapPart:
-    """Keep the first point of every ``voxel`` cell (rows in input order).
+def dedupe(points_world: np.ndarray, labels: np.ndarray, voxel: float,
+           intensity: np.ndarray | None = None) -> MapPart:
+    """Keep the first point of every ``voxel`` cell (rows in input order), with its label and intensity.
 
     A row whose voxel equals the previous row's cannot be the first of its voxel, so such rows are dropped
     before sorting (scans are ordered along the sweep: this about halves the sort)."""
     pts = np.ascontiguousarray(points_world, dtype=np.float32)
     keys = voxel_keys(pts, voxel)
     labels = np.asarray(labels, dtype=np.uint16)
+    inten = None if intensity is None else np.asarray(intensity, dtype=np.float32)
     if len(keys) > 1:
         run = np.empty(len(keys), dtype=bool)
         run[0] = True
         np.not_equal(keys[1:], keys[:-1], out=run[1:])
         if not run.all():
             keys, pts, labels = keys[run], pts[run], labels[run]
+            inten = None if inten is None else inten[run]
     idx = first_per_voxel(keys)
-    return MapPart(keys[idx], pts[idx], labels[idx])
+    return MapPart(keys[idx], pts[idx], labels[idx], None if inten is None else inten[idx])
 
 
 def merge_parts(first: MapPart, second: MapPart) -> MapPart:
@@ -241,7 +246,12 @@ def merge_parts(first: MapPart, second: MapPart) -> MapPart:
     rest = sel[~from_first] - len(first)
     points[~from_first] = second.points[rest]
     labels[~from_first] = second.labels[rest]
-    return MapPart(out_keys, points, labels)
+    inten = None
+    if first.intensity is not None and second.intensity is not None:
+        inten = np.empty(len(sel), dtype=np.float32)
+        inten[from_first] = first.intensity[sel[from_first]]
+        inten[~from_first] = second.intensity[rest]
+    return MapPart(out_keys, points, labels, inten)
 
 
 def tree_merge(parts: list[MapPart]) -> MapPart:

@@ -190,6 +190,7 @@ class Sequence:
     scan_ids: list[str] = field(default_factory=list)
     calib: dict[str, np.ndarray] | None = None
     camera_poses: np.ndarray | None = None
+    instantaneous: bool = False  # the source declares its scans taken at one instant (no sweep to undo)
 
     def __len__(self) -> int:
         return len(self.scan_ids)
@@ -219,6 +220,10 @@ class Sequence:
                      for e in vel.fs.ls(vel._path, detail=True)}
             return [sizes.get(f"{sid}.bin", 0) for sid in self.scan_ids]
         return [file_size(self.scan_path(i)) if self.scan_path(i).is_file() else 0 for i in range(len(self))]
+
+    def max_points(self) -> int:
+        """The most points any scan file holds (from the file sizes)."""
+        return max(self.scan_sizes(), default=16) // 16
 
     @property
     def has_labels(self) -> bool:

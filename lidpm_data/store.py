@@ -545,6 +545,15 @@ class Store:
         return (np.asarray(self._array(f"sequences/{seq}/map/points")[:], np.float32),
                 np.asarray(self._array(f"sequences/{seq}/map/labels")[:], np.uint16))
 
+    def read_map_intensity(self, seq: str, rows: np.ndarray | None = None) -> np.ndarray | None:
+        """The map points' intensities (all, or ``rows``), or None for a map built without them."""
+        seq = self._seq(seq)
+        rel = f"sequences/{seq}/map/intensity"
+        if not self.loc.exists(f"{rel}/zarr.json"):
+            return None
+        arr = self._array(rel)
+        return np.asarray(arr[:] if rows is None else take_rows(arr, np.asarray(rows, np.int64)), np.float32)
+
     def map_index(self, seq: str):
         from .geometry import CellIndex
 
@@ -896,9 +905,10 @@ class Store:
         self._attrs = root.get("attributes", self._attrs)
 
     def init_sequence(self, seq: str, scan_ids: list[str], poses: np.ndarray, tr: np.ndarray | None,
-                      source: str, max_points: int = 1) -> None:
+                      source: str, max_points: int = 1, pose_source: dict | None = None) -> None:
         """Create (or check) a sequence group, its poses and the raw arrays, ``max_points`` rows per scan
-        (a store whose rows are too short for the source gets new raw arrays: every raw record goes)."""
+        (a store whose rows are too short for the source gets new raw arrays: every raw record goes).
+        ``pose_source``: how estimated poses were made (None: the source's poses.txt)."""
         import zarr
 
         self._require_writable()
@@ -918,9 +928,10 @@ class Store:
             g.create_array("poses", data=np.asarray(poses, np.float64), overwrite=True)
             g.create_array("calib_tr", data=np.eye(4) if tr is None else np.asarray(tr, np.float64),
                            overwrite=True)
+            how = pose_source if pose_source is not None else \
+                "poses.txt (inv(Tr) @ P @ Tr)" if tr is not None else "poses.txt (no calib.txt)"
             g.update_attributes({"sequence": seq, "n_scans": len(scan_ids), "scan_ids": list(scan_ids),
-                                 "source": source, "pose_source": "poses.txt (inv(Tr) @ P @ Tr)" if tr is not None
-                                 else "poses.txt (no calib.txt)"})
+                                 "source": source, "pose_source": how})
         seqs = sorted(set(self._attrs.get("sequences", [])) | {seq})
         self.write_root_attrs(sequences=seqs)
         n, cap = len(scan_ids), max(1, int(max_points))
@@ -1025,7 +1036,7 @@ class Store:
         self.flush_records()
 
     def write_map(self, seq: str, points: np.ndarray, labels: np.ndarray, cell_keys: np.ndarray,
-                  cell_offsets: np.ndarray) -> None:
+                  cell_offsets: np.ndarray, intensity: np.ndarray | None = None) -> None:
         """The map arrays of ``seq`` (its record is stored afterwards by the driver: :meth:`put_record`)."""
         import zarr
 
@@ -1036,6 +1047,8 @@ class Store:
                 self._arrays.pop(rel)
         self.write_array(g, "points", points.astype(np.float32), "float", chunks=(MAP_CHUNK, 3))
         self.write_array(g, "labels", labels.astype(np.uint16), "int", chunks=(MAP_CHUNK,))
+        if intensity is not None:
+            self.write_array(g, "intensity", intensity.astype(np.float32), "float", chunks=(MAP_CHUNK,))
         self.write_array(g, "cell_keys", cell_keys.astype(np.int64), "int")
         self.write_array(g, "cell_offsets", cell_offsets.astype(np.int64), "int")
 

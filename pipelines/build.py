@@ -191,10 +191,11 @@ def _bad(seq: str, i: int, stage: str, exc: DataError) -> dict:
 def task_raw(store, seq: str, i: int, scan_path, label_path) -> dict:
     """Read one scan (and labels), check it, write its raw rows; the result carries the stage record."""
     from lidpm_data import kitti
+    from lidpm_data.drives import read_scan_points
     from lidpm_data.store import Store, digest_arrays
 
     try:
-        pts = kitti.read_bin(scan_path)
+        pts = read_scan_points(scan_path)
         if len(pts) == 0:
             raise DataError(scan_path, "empty scan (0 bytes, no points)")
         labels = None
@@ -219,25 +220,55 @@ def task_raw(store, seq: str, i: int, scan_path, label_path) -> dict:
     return {"status": "done", "seq": seq, "i": i, "points": int(len(pts)), "record": record}
 
 
-def task_map_leaf(store, seq: str, scans: list[int], cfg: dict, raw_counts: list[dict]):
-    """Dedupe the static points of a run of consecutive scans into a partial map."""
+def _scan_view(st, seq: str, j: int, counts: dict, poses: np.ndarray, deskewed: bool, sweep):
+    """What scan ``j`` observed (its range image from the raw points, as recorded), for the visibility test."""
+    from lidpm_data.deskew import scan_motion
+    from lidpm_data.rangeimage import RangeImage
+    from lidpm_data.visibility import ScanView
+
+    xyz = st.read_stage(seq, j, "raw", counts)["points"][:, :3]
+    image = RangeImage.from_points(xyz)
+    if not deskewed:
+        return ScanView(image, poses[j])
+    return ScanView(image, poses[j], scan_motion(poses, j), sweep.resolved(xyz))
+
+
+def task_map_leaf(store, seq: str, scans: list[int], cfg: dict, raw_counts: list[dict], dynamic: str = "labels",
+                  deskewed: bool = False, window_counts: dict[int, dict] | None = None):
+    """Dedupe the static points of a run of consecutive scans into a partial map. ``dynamic`` (resolved
+    ``map_dynamic``): labels keep ``label_min < sem < label_max``; visibility drops the points that scans of the
+    window (``window_counts``: their raw record counts) saw through; both; none. ``deskewed``: undo each scan's
+    sweep distortion first."""
     from lidpm_data import geometry as G
+    from lidpm_data.deskew import deskew, scan_motion
     from lidpm_data.store import Store
+    from lidpm_data.visibility import dynamic_mask
 
     c = BuildConfig(**cfg)
     st = Store(store, "r")
     poses = st.poses(seq)
-    pts_w, labs = [], []
+    sweep = c.sweep()
+    by_labels, by_visibility = dynamic in ("labels", "both"), dynamic in ("visibility", "both")
+    views = {}
+    if by_visibility:
+        views = {j: _scan_view(st, seq, j, counts, poses, deskewed, sweep) for j, counts in (window_counts or {}).items()}
+    parts = []
     for i, counts in zip(scans, raw_counts, strict=True):
         raw = st.read_stage(seq, i, "raw", counts)
-        pts, raw_labels = raw["points"], raw["labels"]
-        sem = (raw_labels & 0xFFFF).astype(np.uint16)
-        keep = G.static_points(pts, sem, c.map_min_range, c.static_label_min, c.static_label_max)
-        pts_w.append(G.to_world(pts[keep], poses[i]))
-        labs.append(sem[keep])
-    if not pts_w:
-        return G.MapPart.empty()
-    return G.dedupe(np.concatenate(pts_w), np.concatenate(labs), c.map_voxel)
+        pts, raw_labels = raw["points"], raw.get("labels")
+        sem = np.zeros(len(pts), np.uint16) if raw_labels is None else (raw_labels & 0xFFFF).astype(np.uint16)
+        keep = G.range_mask(pts, min_range=c.map_min_range)
+        if by_labels:
+            keep &= (sem > c.static_label_min) & (sem < c.static_label_max)
+        xyz = deskew(pts[:, :3], scan_motion(poses, i), sweep=sweep) if deskewed else pts[:, :3]
+        part = G.dedupe(G.to_world(xyz[keep], poses[i]), sem[keep], c.map_voxel, pts[keep, 3])
+        if by_visibility and len(part):
+            others = [views[j] for j in range(i - c.visibility_window, i + c.visibility_window + 1)
+                      if j != i and j in views]
+            dyn, _ = dynamic_mask(part.points, others, c.visibility())
+            part = G.MapPart(part.keys[~dyn], part.points[~dyn], part.labels[~dyn], part.intensity[~dyn])
+        parts.append(part)
+    return G.tree_merge(parts)
 
 
 def task_map_merge(first, second):
@@ -246,19 +277,22 @@ def task_map_merge(first, second):
     return merge_parts(first, second)
 
 
-def task_map_write(store, seq: str, part, cfg: dict, raw_digest: str, n_scans: int) -> dict:
-    """Order the final map by x/y column, write it with its spatial index; the result carries the record."""
+def task_map_write(store, seq: str, part, cfg: dict, raw_digest: str, n_scans: int, how: dict | None = None,
+                   ) -> dict:
+    """Order the final map by x/y column, write it with its spatial index; the result carries the record
+    (``how``: the resolved dynamic-point rule and deskewing, recorded with it)."""
     from lidpm_data import geometry as G
     from lidpm_data.store import Store, digest_arrays
 
     c = BuildConfig(**cfg)
     order, index = G.cell_order(part.points, c.map_index_cell)
     pts, labels = part.points[order], part.labels[order]
+    intensity = None if part.intensity is None else part.intensity[order]
     st = Store(store, "a")
-    st.write_map(seq, pts, labels, index.keys, index.offsets)
+    st.write_map(seq, pts, labels, index.keys, index.offsets, intensity)
     record = {"params": c.stage_digest("map"), "inputs": {"raw": raw_digest}, "digest": digest_arrays(pts, labels),
               "counts": {"points": int(len(pts)), "scans": int(n_scans)}, "cell": c.map_index_cell,
-              "voxel": c.map_voxel}
+              "voxel": c.map_voxel, **(how or {"dynamic": "labels", "deskewed": False})}
     return {"status": "done", "seq": seq, "points": int(len(pts)), "record": record}
 
 
@@ -407,9 +441,10 @@ def raw_digest_of(st, seq: str) -> str:
 
 
 def map_graph(store, seq: str, scans: list[int], cfg: BuildConfig, raw_digest: str,
-              raw_counts: dict[int, dict] | None = None):
+              raw_counts: dict[int, dict] | None = None, how: dict | None = None):
     """Delayed map build of one sequence: (final delayed, [(leaf delayed, number of scans)]).
-    ``raw_counts``: {scan: raw record counts} (default: read from the store)."""
+    ``raw_counts``: {scan: raw record counts} (default: read from the store); ``how``: {"dynamic": resolved
+    rule, "deskewed": bool} (default: labels, no deskewing)."""
     from dask import delayed
 
     if raw_counts is None:
@@ -417,11 +452,19 @@ def map_graph(store, seq: str, scans: list[int], cfg: BuildConfig, raw_digest: s
 
         st = Store(store, "r")
         raw_counts = {i: st.scan_record(seq, i, "raw").get("counts", {}) for i in scans}
+    how = how or {"dynamic": "labels", "deskewed": False}
     size = cfg.map_chunk_scans
     chunks = [scans[k:k + size] for k in range(0, len(scans), size)]
     cd = cfg.model_dump()
-    level = [delayed(task_map_leaf, pure=True)(store, seq, ch, cd, [raw_counts[i] for i in ch],
-                                               dask_key_name=f"map-leaf-{seq}-{k}")
+    win = cfg.visibility_window if how["dynamic"] in ("visibility", "both") else None
+
+    def window(ch: list[int]) -> dict[int, dict] | None:
+        if win is None:
+            return None
+        return {j: raw_counts[j] for j in scans if ch[0] - win <= j <= ch[-1] + win}
+
+    level = [delayed(task_map_leaf, pure=True)(store, seq, ch, cd, [raw_counts[i] for i in ch], how["dynamic"],
+                                               how["deskewed"], window(ch), dask_key_name=f"map-leaf-{seq}-{k}")
              for k, ch in enumerate(chunks)]
     leaves = [(d, len(ch)) for d, ch in zip(level, chunks, strict=True)]
     depth = 0
@@ -436,7 +479,7 @@ def map_graph(store, seq: str, scans: list[int], cfg: BuildConfig, raw_digest: s
         from lidpm_data.geometry import MapPart
 
         level = [delayed(MapPart.empty)()]
-    final = delayed(task_map_write, pure=True)(store, seq, level[0], cd, raw_digest, len(scans),
+    final = delayed(task_map_write, pure=True)(store, seq, level[0], cd, raw_digest, len(scans), how,
                                                dask_key_name=f"map-write-{seq}")
     return final, leaves
 
@@ -474,16 +517,20 @@ def resolve_config(st_config: dict | None, requested: BuildConfig | None, force:
     return requested
 
 
+POSE_SOURCES = ("file", "kiss-icp")
+
+
 def build(dataset: str | Path, store_path: str | Path, *, sequences: list[str] | None = None,
           scheduler: str = "synchronous", workers: int | None = None, config: BuildConfig | None = None,
           force: list[str] | tuple[str, ...] = (), skip_bad: bool = False,
           progress: Progress | None = None, until: str | None = None,
-          storage_options: dict | None = None) -> BuildResult:
-    """Build (or complete) a store from a SemanticKITTI tree (see the module docstring); ``until`` stops
-    after that stage. ``dataset`` and ``store_path`` are local paths or fsspec URLs (``storage_options``
-    for their filesystems; never written anywhere). The store is written under its writer lock
-    (:mod:`lidpm_data.lock`)."""
-    from lidpm_data import kitti
+          storage_options: dict | None = None, poses: str = "file") -> BuildResult:
+    """Build (or complete) a store from a SemanticKITTI tree or a folder of consecutive point-cloud files
+    (see the module docstring); ``until`` stops after that stage. ``dataset`` and ``store_path`` are local
+    paths or fsspec URLs (``storage_options`` for their filesystems; never written anywhere). ``poses``:
+    ``file`` (poses.txt) or ``kiss-icp`` (estimated with KISS-ICP for sequences without poses.txt). The store is
+    written under its writer lock (:mod:`lidpm_data.lock`)."""
+    from lidpm_data import drives
     from lidpm_data.lock import LOCK_NAME, remove_if_only_lock, writer_lock
     from lidpm_data.storage import Location, as_path
     from lidpm_data.store import is_store
@@ -492,8 +539,10 @@ def build(dataset: str | Path, store_path: str | Path, *, sequences: list[str] |
     force = sorted({parse_stage(f) for f in force}, key=STAGES.index)
     forced = set(STAGES[STAGES.index(force[0]):]) if force else set()
     last = STAGES.index(parse_stage(until)) if until else len(STAGES) - 1
+    if poses not in POSE_SOURCES:
+        raise DataError(None, f"--poses {poses!r}: use file (poses.txt) or kiss-icp (estimate them)")
     dataset = as_path(dataset, storage_options)  # absolute: workers (a tcp:// cluster) run elsewhere
-    available = kitti.list_sequences(dataset)
+    available = drives.list_sequences(dataset)
     if sequences is None:
         seqs = available
     else:
@@ -503,12 +552,16 @@ def build(dataset: str | Path, store_path: str | Path, *, sequences: list[str] |
         seqs = list(sequences)
     loc = Location(store_path, storage_options)
     where = loc.local if loc.is_local else str(loc)
-    seq_objs = {s: kitti.open_sequence(dataset, s, require_poses=True) for s in seqs}
+    seq_objs = {s: drives.open_sequence(dataset, s) for s in seqs}
     for so in seq_objs.values():
-        if not so.has_labels:
-            raise DataError(so.path / "labels", "missing: the static map needs SemanticKITTI labels")
         if len(so) == 0:
             raise DataError(so.path / "velodyne", "no scans")
+        if so.camera_poses is None and poses != "kiss-icp":
+            where = so.path / "poses.txt" if not isinstance(so, drives.CloudSequence) else so.path
+            raise DataError(where, "no poses: this drive has no poses.txt; pass --poses kiss-icp to estimate "
+                                   "them from the scans (KISS-ICP lidar odometry)")
+        if config is not None:
+            config.resolve_dynamic(so.has_labels)  # map_dynamic: labels on a label-free drive fails now
 
     if loc.is_local and loc.local.exists() and not loc.local.is_dir():
         raise DataError(where, "is a file, not a store folder")
@@ -545,8 +598,9 @@ def _build_locked(dataset, loc, seqs: list[str], seq_objs: dict, runner: Runner,
         cfg = config or BuildConfig()
         st = create_store(loc, cfg.model_dump(), display_url(str(dataset.resolve())), f"lidpm {__version__}")
     for s, so in seq_objs.items():
-        max_points = max(so.scan_sizes()) // 16
-        st.init_sequence(s, so.scan_ids, so.poses, so.tr, display_url(str(so.path.resolve())), max_points)
+        seq_poses, pose_source = _sequence_poses(st, s, so, progress)
+        st.init_sequence(s, so.scan_ids, seq_poses, so.tr, display_url(str(so.path.resolve())), so.max_points(),
+                         pose_source=pose_source)
     for s in seqs:  # --force: drop the stage and its dependents (records first)
         for stage in reversed(STAGES):
             if stage in forced:
@@ -566,6 +620,49 @@ def _build_locked(dataset, loc, seqs: list[str], seq_objs: dict, runner: Runner,
                                      for v in st.status(s, "sample").values()))
     st.consolidate()
     return result
+
+
+def _sequence_poses(st, seq: str, so, progress: Progress) -> tuple[np.ndarray, dict | None]:
+    """(lidar poses, how they were estimated or None for poses.txt) of a sequence about to be initialised: its
+    poses.txt, or the store's earlier KISS-ICP estimate for the same scans, or a new KISS-ICP estimate."""
+    if so.camera_poses is not None:
+        return so.poses, None
+    done = st.sequence_attrs(seq) if seq in st.sequences else {}
+    if done.get("scan_ids") == list(so.scan_ids) and isinstance(done.get("pose_source"), dict):
+        return st.poses(seq), done["pose_source"]  # estimated by an earlier (interrupted) build
+    from lidpm_data.drives import read_scan_points
+    from lidpm_data.odometry import estimate_poses
+
+    n = len(so)
+    progress("poses", 0, n)
+
+    def read(i: int) -> np.ndarray:
+        try:
+            return read_scan_points(so.scan_path(i))
+        except DataError as exc:
+            raise DataError(exc.path, f"{exc.problem} (reading the scans to estimate poses)") from None
+
+    est = estimate_poses(n, read, progress=lambda k, total: progress("poses", 1, total))
+    return est.poses, est.record()
+
+
+def _map_how(st, seq: str, so, cfg: BuildConfig) -> dict:
+    """The resolved dynamic-point rule and deskewing of a sequence's map."""
+    how = {"dynamic": cfg.resolve_dynamic(so.has_labels), "deskewed": False}
+    if cfg.deskew == "on":
+        how["deskewed"] = True
+    elif cfg.deskew == "auto" and not getattr(so, "instantaneous", False):
+        from lidpm_data.rings import recover_rings
+
+        good = st.map_scans(seq)
+        if good:
+            raw = st.read_stage(seq, good[len(good) // 2], "raw", st.scan_record(seq, good[len(good) // 2], "raw")
+                                .get("counts", {}))
+            try:
+                how["deskewed"] = recover_rings(raw["points"][:, :3]).as_recorded
+            except DataError:
+                how["deskewed"] = False
+    return how
 
 
 def _build_stages(runner, st, loc, seqs, seq_objs, cfg, last, progress, result, skip_bad) -> None:
@@ -602,7 +699,7 @@ def _build_stages(runner, st, loc, seqs, seq_objs, cfg, last, progress, result, 
             continue
         good = st.map_scans(s)
         counts = {i: st.scan_record(s, i, "raw").get("counts", {}) for i in good}
-        final, leaves = map_graph(loc, s, good, cfg, raw_digest_of(st, s), counts)
+        final, leaves = map_graph(loc, s, good, cfg, raw_digest_of(st, s), counts, _map_how(st, s, seq_objs[s], cfg))
         finals.append(final)
         watch.extend(leaves)
         scan_total += len(good)

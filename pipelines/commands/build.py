@@ -14,10 +14,11 @@ def register(app: typer.Typer) -> None:
     @user_errors
     def build_cmd(
         paths: list[str] = typer.Argument(..., metavar="[DATASET] STORE",
-                                          help="SemanticKITTI root (optional), then the output store; local paths "
-                                               "or URLs (s3://bucket/kitti.zarr, file://...). With only STORE the "
-                                               "embedded synthetic world is used (generated once into "
-                                               "$LIDPM_CACHE or ~/.cache/lidpm)."),
+                                          help="SemanticKITTI root or a folder of consecutive point-cloud files "
+                                               "(.bin/.pcd/.ply/.npy/.pcd.bin: one sequence, 00) (optional), then "
+                                               "the output store; local paths or URLs (s3://bucket/kitti.zarr, "
+                                               "file://...). With only STORE the embedded synthetic world is used "
+                                               "(generated once into $LIDPM_CACHE or ~/.cache/lidpm)."),
         sequences: str = typer.Option("all", "--sequences", "-s", help="Comma-separated ids, or 'all'."),
         scheduler: str = typer.Option("auto", "--scheduler",
                                       help="auto (threads; processes for crop + sample of 24+ scans) | synchronous "
@@ -33,15 +34,21 @@ def register(app: typer.Typer) -> None:
                                         rich_help_panel="Advanced"),
         skip_bad: bool = typer.Option(False, "--skip-bad", help="Record unreadable scans as bad and go on "
                                       "(default: stop with exit 2).", rich_help_panel="Advanced"),
+        poses: str = typer.Option("file", "--poses", help="file: each sequence's poses.txt; kiss-icp: estimate "
+                                  "the poses of sequences without one with KISS-ICP lidar odometry (recorded in "
+                                  "the store)."),
         storage: str = storage_options_option(),
     ) -> None:
         """Aggregate static maps, crop every scan's input and ground truth, draw the training samples
         (18K FPS scan, 180K ground truth, 1000-point ground disc) into a zarr store. Resumable: run it again
         after any interruption and only what is missing is computed; on a complete store it does nothing.
+        Moving things leave the map by their labels (252-259) or, for a drive without labels, by visibility
+        (points another scan saw through); scans measured over a moving sweep are deskewed first.
 
         [bold green]Examples:[/]
           $ lidpm-data build demo.zarr
           $ lidpm-data build ~/data/SemanticKITTI/dataset kitti.zarr --sequences 08
+          $ lidpm-data build drive_pcds/ drive.zarr --poses kiss-icp        # no labels, no poses
           $ lidpm-data build ~/data/SemanticKITTI kitti.zarr --scheduler processes --workers 8
           $ lidpm-data build data kitti.zarr --scheduler tcp://10.0.0.5:8786 --rerun build.rrd
           $ lidpm-data build data kitti.zarr --config build.yaml --force crop
@@ -97,7 +104,7 @@ def register(app: typer.Typer) -> None:
                 bar.advance(tasks[stage], advance)
 
             result = B.build(dataset, store, sequences=seqs, scheduler=scheduler, workers=workers, config=cfg,
-                             force=forced, skip_bad=skip_bad, progress=step, storage_options=opts)
+                             force=forced, skip_bad=skip_bad, progress=step, storage_options=opts, poses=poses)
             if rerun is not None:
                 from lidpm_data.store import open_store
                 from pipelines.recording import record_build

@@ -1,0 +1,170 @@
+"""The sequence scene: what a whole drive saw around one scan, the source a new sensor is resimulated from.
+
+For scan ``i`` of a sequence the scene holds, in scan ``i``'s sensor frame (as the scan recorded it):
+
+* **observed** - every point of the scan itself (movers and everything that changed included, full density,
+  its labels and intensity);
+* **map** - the sequence's static map around the scan's pose (every scan of the drive, moving things removed by
+  labels or by visibility; :mod:`lidpm_data.visibility`), placed in the scan's own sweep when the scan was
+  measured over a moving sweep (:func:`lidpm_data.deskew.reskew`), so it lines up with the observed points;
+* **completed** - points of a completion of the scan that lie where neither the scan nor the map has a point
+  within ``near_radius`` and in space that no scan of a window around it observed as empty
+  (:meth:`~lidpm_data.rangeimage.RangeImage.free`): what no scan of the drive saw.
+
+Every point says where it came from (``source``: 0 observed, 1 map, 2 completed). The z-buffer resimulates the
+scene with that rank (:func:`lidpm_data.resample.zbuffer`'s ``secondary``): a map point takes a cell only where
+no observed point covers it, a completed point only where neither does. Labels: the scan's own, the map's,
+the nearest observed or map point's for completed points; intensity likewise (the map's where it has one).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from .deskew import Sweep, reskew
+from .errors import DataError
+from .geometry import invert_pose, transform
+from .visibility import ScanView, seen_through
+
+OBSERVED, MAP, COMPLETED = 0, 1, 2
+SOURCE_NAMES = ("observed", "map", "completed")
+
+
+class SceneConfig(BaseModel):
+    """How a scan's scene is assembled and resimulated (saved with every output made from scenes)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    radius: float = Field(120.0, gt=0, description="map points within this distance of the scan's pose (m)")
+    near_radius: float = Field(0.1, ge=0, description="completed points this close to an observed or map point "
+                                                      "are dropped (m)")
+    window: int = Field(10, ge=0, description="scans on either side whose observed free space removes "
+                                              "completed points")
+    free_margin: float = Field(0.3, ge=0, description="free space ends this far before a return (m)")
+    free_margin_per_m: float = Field(0.01, ge=0, description="extra free-space margin per metre of distance")
+    map_surfel_radius: float | None = Field(
+        0.0, ge=0, description="z-buffer disk radius of map points (m); None = the resampling's surfel radius. A "
+                               "dense map needs no disks (they bleed foreground into rays between map points)")
+    completed_surfel_radius: float | None = Field(
+        None, ge=0, description="z-buffer disk radius of completed points (m); None = the resampling's")
+
+
+@dataclass
+class Scene:
+    """A scan's scene (scan frame, observed rows first, then map rows, then completed rows)."""
+
+    xyz: np.ndarray  # (N, 3) float32
+    source: np.ndarray  # (N,) uint8: OBSERVED, MAP or COMPLETED
+    labels: np.ndarray | None = None  # (N,) uint32
+    intensity: np.ndarray | None = None  # (N,) float32
+    stats: dict = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return len(self.xyz)
+
+    def counts(self) -> dict[str, int]:
+        return {name: int((self.source == k).sum()) for k, name in enumerate(SOURCE_NAMES)}
+
+    def surfel_radii(self, default: float, cfg: SceneConfig) -> np.ndarray | float:
+        """Per-point z-buffer disk radii: observed points ``default``, map and completed points as ``cfg``."""
+        radii = [default,
+                 default if cfg.map_surfel_radius is None else cfg.map_surfel_radius,
+                 default if cfg.completed_surfel_radius is None else cfg.completed_surfel_radius]
+        if radii[1] == radii[0] and radii[2] == radii[0]:
+            return default
+        return np.asarray(radii, np.float32)[self.source]
+
+
+def map_in_scan(map_world: np.ndarray, pose: np.ndarray, motion: np.ndarray | None = None,
+                sweep: Sweep | None = None) -> np.ndarray:
+    """Map points (world) in the scan's sensor frame: at the scan's reference time, or, for a scan measured over
+    a moving sweep (``motion`` over one sweep, ``sweep`` resolved from the scan), at the time its sweep passed
+    each point. float32."""
+    local = transform(map_world, invert_pose(pose))
+    if motion is not None:
+        local = reskew(local, motion, sweep)
+    return local.astype(np.float32)
+
+
+def _near(points: np.ndarray, reference: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
+    """(within ``radius`` of a reference point, index of the nearest reference point) per point."""
+    from scipy.spatial import cKDTree
+
+    if len(points) == 0 or len(reference) == 0:
+        return np.zeros(len(points), bool), np.zeros(len(points), np.int64)
+    dist, idx = cKDTree(reference).query(points, k=1, workers=-1)
+    return dist <= radius, idx
+
+
+def build_scene(
+    scan_xyz: np.ndarray,
+    map_local: np.ndarray,
+    cfg: SceneConfig | None = None,
+    *,
+    scan_labels: np.ndarray | None = None,
+    scan_intensity: np.ndarray | None = None,
+    map_labels: np.ndarray | None = None,
+    map_intensity: np.ndarray | None = None,
+    completion: np.ndarray | None = None,
+    own_view: ScanView | None = None,
+    views: Sequence[ScanView] = (),
+    scan_pose: np.ndarray | None = None,
+) -> Scene:
+    """The scene of one scan (module docstring). ``map_local``: the map around the scan in its frame
+    (:func:`map_in_scan`); ``completion`` (scan frame) with ``own_view`` (the scan's own range image, identity
+    pose) and ``views`` (the window's scans, world poses; ``scan_pose`` places the completion in the world) for
+    its free-space test."""
+    cfg = cfg or SceneConfig()
+    obs = np.asarray(scan_xyz, np.float32)[:, :3]
+    if len(obs) == 0:
+        raise DataError(None, "the scan is empty: no scene to build")
+    mp = np.asarray(map_local, np.float32).reshape(-1, 3)
+    for name, arr, n in (("scan labels", scan_labels, len(obs)), ("scan intensities", scan_intensity, len(obs)),
+                         ("map labels", map_labels, len(mp)), ("map intensities", map_intensity, len(mp))):
+        if arr is not None and len(arr) != n:
+            raise DataError(None, f"{len(arr)} {name} for {n} points")
+    parts_xyz = [obs, mp]
+    stats = {"observed": len(obs), "map": len(mp), "completion": 0, "completed": 0, "near": 0, "free": 0}
+    added = np.zeros((0, 3), np.float32)
+    nearest_src = np.zeros(0, np.int64)
+    if completion is not None and len(completion):
+        comp = np.asarray(completion, np.float32).reshape(-1, 3)
+        known = np.concatenate([obs, mp])
+        near, nearest_src = _near(comp, known, cfg.near_radius)
+        free = np.zeros(len(comp), bool)
+        if own_view is not None:
+            free |= own_view.image.free(comp, cfg.free_margin, cfg.free_margin_per_m)
+        if views:
+            if scan_pose is None:
+                raise DataError(None, "the window's free space needs the scan's pose")
+            world = transform(comp, scan_pose)
+            from .visibility import VisibilityConfig
+
+            vcfg = VisibilityConfig(margin=cfg.free_margin, margin_per_m=cfg.free_margin_per_m)
+            for view in views:
+                rest = ~free & ~near
+                if not rest.any():
+                    break
+                free[rest] |= seen_through(world[rest], view, vcfg)
+        free &= ~near
+        keep = ~near & ~free
+        added, nearest_src = comp[keep], nearest_src[keep]
+        stats.update(completion=len(comp), near=int(near.sum()), free=int(free.sum()), completed=int(keep.sum()))
+        parts_xyz.append(added)
+    source = np.concatenate([np.full(len(obs), OBSERVED, np.uint8), np.full(len(mp), MAP, np.uint8),
+                             np.full(len(added), COMPLETED, np.uint8)])
+
+    def carried(own, of_map, dtype):
+        if own is None and of_map is None:
+            return None
+        own = np.zeros(len(obs), dtype) if own is None else np.asarray(own, dtype)
+        of_map = np.zeros(len(mp), dtype) if of_map is None else np.asarray(of_map, dtype)
+        both = np.concatenate([own, of_map])
+        return np.concatenate([both, both[nearest_src]]) if len(added) else both
+
+    return Scene(np.concatenate(parts_xyz), source, carried(scan_labels, map_labels, np.uint32),
+                 carried(scan_intensity, map_intensity, np.float32), stats)
