@@ -1,69 +1,41 @@
-"""Training checkpoints: plain dicts that load with ``torch.load(path, weights_only=True)``.
+"""Reading checkpoints of every kind the project loads, each file opened once.
 
-Layout (``FORMAT`` / ``VERSION``)::
+* this project's checkpoints (:mod:`lidpm_model.checkpoint_format`: training runs' ``checkpoints/last.pt``,
+  ``lidpm-data import-checkpoint`` outputs, the bundled models) load with ``torch.load(weights_only=True)``;
+* an official LiDPM/LiDiff Lightning ``.ckpt`` is read with the safe reader of :mod:`lidpm_model.upstream` and
+  converted in memory (the same checks as the import, its ``provenance`` with the file's sha256).
 
-    {"format": "lidpm-train-checkpoint", "version": 1, ["task": "refine",]
-     "config": <TrainConfig as JSON-able dict>, "net_config": <NetConfig dict>,
-     "model": <LiDPMNet state dict: partial_enc.*, model.*>, "optimizer": <Adam state dict>,
-     "scaler": <GradScaler state dict or {}>, "step": int, "epoch": int, "world_size": int,
-     "rng": [per-rank {"torch": uint8 tensor, "numpy": PCG64 state dict}]}
-
-``task`` is absent for the diffusion network and ``"refine"`` for the refinement network
-(:mod:`lidpm_model.refine_training`; its ``model`` holds ``model_refine.*`` and ``scaler`` is empty).
-
-An official LiDPM/LiDiff Lightning ``.ckpt`` given to :func:`load_checkpoint` is converted in memory
-(:mod:`lidpm_model.upstream`); ``lidpm-data import-checkpoint`` writes the same conversion, with its
-``provenance`` entry (source file, sha256, upstream hyper-parameters), as a file of this format.
-
-Only tensors, dicts, lists, str, int, float, bool and None appear (tuples are stored as lists). Writes go to a
-temporary file renamed into place, so a crash never leaves a half-written checkpoint under the final name.
+:func:`read_checkpoint` opens the file once and does all of it (the Lightning check, the read and the hash) on
+that one open file; :func:`load_checkpoint` adds the validation (format, version, task, preset). The networks
+are built from a checkpoint's ``net_config`` with strict weight loading (:func:`network_from_checkpoint`).
+What a model is (its card) is :mod:`lidpm_model.card`'s; a model loaded once for sampling is
+:mod:`lidpm_model.loader`'s.
 """
 
 from __future__ import annotations
 
-import os
+import pickle
+import re
 from pathlib import Path
 
 import torch
+from torch import nn
 
+from .checkpoint_format import FORMAT, REQUIRED, VERSION, save_checkpoint
 from .errors import CheckpointError
 from .network import LiDPMNet, NetConfig
+from .refine import RefineConfig, RefineNet
 from .upstream import import_checkpoint, is_lightning_file
 
-FORMAT = "lidpm-train-checkpoint"
-VERSION = 1
-REQUIRED = ("format", "version", "config", "net_config", "model", "step")
+__all__ = ["FORMAT", "VERSION", "save_checkpoint", "read_checkpoint", "load_checkpoint", "network_from_checkpoint",
+           "net_from_checkpoint", "load_weights", "load_net", "load_problem"]
+
+TASK_NAMES = {"diffusion": "a diffusion", "refine": "a refinement"}
 
 
-def plain(obj):
-    """``obj`` with tuples turned into lists, recursively (dict keys kept)."""
-    if isinstance(obj, dict):
-        return {k: plain(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [plain(v) for v in obj]
-    return obj
-
-
-def save_checkpoint(path: str | Path, payload: dict) -> Path:
-    """Write ``payload`` atomically (temporary file + rename)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    try:
-        torch.save(plain(payload), tmp)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-    return path
-
-
-def _load_problem(exc: Exception) -> str:
+def load_problem(exc: Exception) -> str:
     """One line for a failed weights-only load. torch's own message advises retrying with
     ``weights_only=False``, which would run whatever code the file holds: never repeated here."""
-    import pickle
-    import re
-
     text = str(exc)
     if isinstance(exc, pickle.UnpicklingError) or "Weights only load failed" in text:
         found = re.search(r"(?:Unsupported global: GLOBAL|unsupported GLOBAL|global) ([\w.]+)", text)
@@ -75,20 +47,27 @@ def _load_problem(exc: Exception) -> str:
     return f"cannot read the checkpoint (truncated or not a lidpm checkpoint?): {first}"
 
 
-def load_checkpoint(path: str | Path, preset: str | None = None, task: str = "diffusion") -> dict:
-    """Read and validate a checkpoint (on CPU). Raises :class:`CheckpointError` for a missing, unreadable or
-    truncated file, another format, a checkpoint of another ``task`` (``diffusion`` or ``refine``) or (when
-    ``preset`` is given) of another network preset."""
+def read_checkpoint(path: str | Path) -> object:
+    """The payload of a checkpoint file (on CPU), the file opened once: this project's format as stored, an
+    official Lightning ``.ckpt`` converted in memory. Raises :class:`CheckpointError` for a missing, unreadable,
+    truncated or refused file; what the payload holds is not checked here (see :func:`load_checkpoint`)."""
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(path, "no such checkpoint file")
-    if is_lightning_file(path):  # an official LiDPM/LiDiff .ckpt: converted in memory, same checks as the import
-        ckpt = import_checkpoint(path).payload
-    else:
+    with open(path, "rb") as f:
+        if is_lightning_file(f):  # an official LiDPM/LiDiff .ckpt: converted in memory, same checks as the import
+            return import_checkpoint(path, file=f).payload
+        f.seek(0)
         try:
-            ckpt = torch.load(path, map_location="cpu", weights_only=True)
+            return torch.load(f, map_location="cpu", weights_only=True)
         except Exception as exc:  # torch raises RuntimeError/EOFError/UnpicklingError/... for damaged files
-            raise CheckpointError(path, _load_problem(exc)) from None
+            raise CheckpointError(path, load_problem(exc)) from None
+
+
+def check_checkpoint(ckpt: object, path: str | Path | None, preset: str | None = None,
+                     task: str = "diffusion") -> dict:
+    """``ckpt`` if it is a valid checkpoint of ``task`` (``diffusion`` or ``refine``) and, when given, of network
+    ``preset``; else one :class:`CheckpointError` naming ``path`` and the problem."""
     if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT:
         raise CheckpointError(path, f"not a lidpm training checkpoint (expected format {FORMAT!r})")
     missing = [k for k in REQUIRED if k not in ckpt]
@@ -98,27 +77,39 @@ def load_checkpoint(path: str | Path, preset: str | None = None, task: str = "di
         raise CheckpointError(path, f"checkpoint format version {ckpt['version']}, this lidpm reads {VERSION}")
     saved_task = ckpt.get("task", "diffusion")
     if saved_task != task:
-        what = {"diffusion": "a diffusion", "refine": "a refinement"}
-        raise CheckpointError(path, f"this is {what.get(saved_task, repr(saved_task))} checkpoint, "
-                                    f"not {what.get(task, repr(task))} one")
+        raise CheckpointError(path, f"this is {TASK_NAMES.get(saved_task, repr(saved_task))} checkpoint, "
+                                    f"not {TASK_NAMES.get(task, repr(task))} one")
     saved = ckpt["net_config"].get("preset")
     if preset is not None and saved != preset:
         raise CheckpointError(path, f"checkpoint is for network preset {saved!r}, not {preset!r}")
     return ckpt
 
 
-def net_from_checkpoint(ckpt: dict, path: str | Path | None = None) -> LiDPMNet:
-    """A :class:`LiDPMNet` built from the checkpoint's network config with its weights loaded (strict)."""
+def load_checkpoint(path: str | Path, preset: str | None = None, task: str = "diffusion") -> dict:
+    """Read (:func:`read_checkpoint`) and validate (:func:`check_checkpoint`) a checkpoint file."""
+    return check_checkpoint(read_checkpoint(path), path, preset, task)
+
+
+def network_from_checkpoint(ckpt: dict, path: str | Path | None = None) -> nn.Module:
+    """The network of a validated checkpoint (:class:`LiDPMNet`, or :class:`RefineNet` for ``task: refine``),
+    built from its ``net_config`` with its weights loaded (strict), on CPU in training mode."""
+    refine = ckpt.get("task") == "refine"
     try:
-        config = NetConfig(**ckpt["net_config"])
+        net: nn.Module = RefineNet(RefineConfig(**ckpt["net_config"])) if refine else LiDPMNet(
+            NetConfig(**ckpt["net_config"]))
     except Exception as exc:
-        raise CheckpointError(path, f"bad network config in checkpoint: {exc}") from None
-    net = LiDPMNet(config)
+        what = "refinement network" if refine else "network"
+        raise CheckpointError(path, f"bad {what} config in checkpoint: {exc}") from None
     load_weights(net, ckpt["model"], path)
     return net
 
 
-def load_weights(net: LiDPMNet, state: dict, path: str | Path | None = None) -> None:
+def net_from_checkpoint(ckpt: dict, path: str | Path | None = None) -> LiDPMNet:
+    """The diffusion network of a checkpoint (see :func:`network_from_checkpoint`)."""
+    return network_from_checkpoint(ckpt, path)  # type: ignore[return-value]
+
+
+def load_weights(net: nn.Module, state: dict, path: str | Path | None = None) -> None:
     """Load a state dict strictly; shape or key mismatches become one :class:`CheckpointError`."""
     try:
         net.load_state_dict(state, strict=True)
@@ -129,7 +120,8 @@ def load_weights(net: LiDPMNet, state: dict, path: str | Path | None = None) -> 
                                     f"{detail[:300]}") from None
 
 
-def load_net(path: str | Path, device: torch.device | str = "cpu", preset: str | None = None) -> LiDPMNet:
+def load_net(path: str | Path, device: torch.device | str = "cpu", preset: str | None = None,
+             task: str = "diffusion") -> nn.Module:
     """The trained network of a checkpoint file, in eval mode on ``device``."""
-    ckpt = load_checkpoint(path, preset)
-    return net_from_checkpoint(ckpt, path).to(device).eval()
+    ckpt = load_checkpoint(path, preset, task)
+    return network_from_checkpoint(ckpt, path).to(device).eval()

@@ -27,3 +27,7 @@ class CheckpointError(LidpmModelError, ValueError):
 
 class TrainingDataError(LidpmModelError, ValueError):
     """Training samples of the wrong shape or type, or too few of them for one batch."""
+
+
+class SamplingError(CheckpointError):
+    """Sampling with a checkpoint's network went wrong (the cloud diverged): names the checkpoint."""

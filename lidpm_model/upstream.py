@@ -15,25 +15,34 @@ upstream config, possibly pickled as Lightning's ``AttributeDict``), ``epoch``, 
    with ``bn``: LiDiff's diffusion network; ``model_refine.*``: LiDiff's refinement network) and the channel ratio
    ``cr`` from the stem's kernel shape; the network of that kind and ``cr`` is built and every key and shape is
    checked (missing, unexpected and mis-shaped keys are listed);
-4. the result is a checkpoint of this project's format (:mod:`lidpm_model.checkpoint`) with ``provenance``
+4. the result is a checkpoint of this project's format (:mod:`lidpm_model.checkpoint_format`) with ``provenance``
    (source file name, sha256, Lightning version, epoch, step, upstream hyper-parameters) and the formulation and
    schedule taken from the hyper-parameters (LiDPM: ``lidpm``; LiDiff: ``lidiff``, its ``reg_weight``).
 
-Nothing here writes files; :func:`lidpm_model.checkpoint.save_checkpoint` does, atomically.
+Nothing here writes files; :func:`lidpm_model.checkpoint_format.save_checkpoint` does, atomically. Every reader
+takes a path or an open binary file (read from its start): :func:`lidpm_model.checkpoint.read_checkpoint` opens a
+file once and hands the open file here.
 """
 
 from __future__ import annotations
 
 import collections
+import contextlib
 import hashlib
 import pickletools
 import zipfile
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from typing import BinaryIO
 
 import torch
 
+from .checkpoint_format import FORMAT, VERSION, plain
+from .configs import RefineTrainConfig, TrainConfig
 from .errors import CheckpointError
+from .network import PRESETS, LiDPMNet, NetConfig, count_parameters
+from .refine import REFINE_PRESETS, RefineConfig, RefineNet
 
 KINDS = ("lidpm", "lidiff", "lidiff-refine")
 LIGHTNING_MARK = b"pytorch-lightning_version"
@@ -53,16 +62,32 @@ ALLOWED_GLOBALS = frozenset(
 
 
 # ----------------------------------------------------------------------------- safe reading
-def _pickle_member(zf: zipfile.ZipFile, path: Path) -> str:
+Source = str | Path | BinaryIO
+"""A checkpoint to read: a path, or a binary file open on one (read from its start)."""
+
+
+@contextlib.contextmanager
+def _opened(source: Source) -> Iterator[BinaryIO]:
+    """``source`` as a binary file at offset 0 (a path is opened here and closed after)."""
+    if isinstance(source, (str, Path)):
+        with open(source, "rb") as f:
+            yield f
+    else:
+        source.seek(0)
+        yield source
+
+
+def _pickle_member(zf: zipfile.ZipFile, path: Path | None) -> str:
     names = [n for n in zf.namelist() if n.endswith("/data.pkl") or n == "data.pkl"]
     if len(names) != 1:
         raise CheckpointError(path, "not a PyTorch checkpoint (no data.pkl in the zip)")
     return names[0]
 
 
-def _read_pickle_bytes(path: Path) -> bytes:
+def _read_pickle_bytes(f: BinaryIO, path: Path | None) -> bytes:
     try:
-        with zipfile.ZipFile(path) as zf:
+        f.seek(0)
+        with zipfile.ZipFile(f) as zf:
             return zf.read(_pickle_member(zf, path))
     except CheckpointError:
         raise
@@ -72,11 +97,11 @@ def _read_pickle_bytes(path: Path) -> bytes:
                               ) from None
 
 
-def is_lightning_file(path: str | Path) -> bool:
-    """Whether ``path`` is a zip checkpoint whose pickle holds Lightning's ``pytorch-lightning_version`` key
+def is_lightning_file(source: Source) -> bool:
+    """Whether ``source`` is a zip checkpoint whose pickle holds Lightning's ``pytorch-lightning_version`` key
     (read as bytes; nothing is unpickled). False for anything else, damaged files included."""
     try:
-        with zipfile.ZipFile(path) as zf:
+        with _opened(source) as f, zipfile.ZipFile(f) as zf:
             names = [n for n in zf.namelist() if n.endswith("/data.pkl") or n == "data.pkl"]
             return len(names) == 1 and LIGHTNING_MARK in zf.read(names[0])
     except (zipfile.BadZipFile, OSError, EOFError, KeyError, ValueError):
@@ -137,26 +162,22 @@ def check_globals(path: Path, data: bytes) -> None:
                                     f"never holds (nothing was executed)")
 
 
-def _plain(obj):
-    """OrderedDict/AttributeDict -> dict and tuples -> lists, recursively (so it loads with weights_only)."""
-    if isinstance(obj, dict):
-        return {k: _plain(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_plain(v) for v in obj]
-    return obj
-
-
-def read_lightning(path: str | Path) -> dict:
-    """The dict of a Lightning checkpoint, read safely (see the module docstring); raises
-    :class:`CheckpointError` with one line for a missing, truncated, damaged or refused file."""
+def read_lightning(path: str | Path, file: BinaryIO | None = None) -> dict:
+    """The dict of a Lightning checkpoint, read safely (see the module docstring) from ``path`` or, when given,
+    from ``file`` open on it (``path`` then only names it in errors); raises :class:`CheckpointError` with one
+    line for a missing, truncated, damaged or refused file."""
     path = Path(path)
-    if not path.is_file():
-        raise CheckpointError(path, "no such checkpoint file")
-    check_globals(path, _read_pickle_bytes(path))
+    if file is None:
+        if not path.is_file():
+            raise CheckpointError(path, "no such checkpoint file")
+        with open(path, "rb") as f:
+            return read_lightning(path, f)
+    check_globals(path, _read_pickle_bytes(file, path))
     aliases = [(collections.OrderedDict, name) for name in ATTRIBUTE_DICTS]
     try:
+        file.seek(0)
         with torch.serialization.safe_globals(aliases):
-            ckpt = torch.load(path, map_location="cpu", weights_only=True)
+            ckpt = torch.load(file, map_location="cpu", weights_only=True)
     except Exception as exc:  # the zip's tensor records can be truncated even when data.pkl is intact
         raise CheckpointError(path, f"cannot read the checkpoint (truncated or damaged?): {_torch_problem(exc)}"
                               ) from None
@@ -175,9 +196,10 @@ def _torch_problem(exc: Exception) -> str:
     return detail.split(" Please use ")[0].split(". Re-running")[0][:200]
 
 
-def sha256_file(path: str | Path) -> str:
+def sha256_file(source: Source) -> str:
+    """SHA-256 (hex) of a file's bytes (a path, or an open file read from its start)."""
     h = hashlib.sha256()
-    with open(path, "rb") as f:
+    with _opened(source) as f:
         for block in iter(lambda: f.read(1 << 20), b""):
             h.update(block)
     return h.hexdigest()
@@ -207,17 +229,13 @@ def detect_cr(state: dict, kind: str, path: Path | None = None) -> float:
     return w.shape[2] / 32
 
 
-def _diffusion_net(kind: str, cr: float):
-    from .network import PRESETS, LiDPMNet, NetConfig
-
+def _diffusion_net(kind: str, cr: float) -> LiDPMNet:
     norm = "instance" if kind == "lidpm" else "batch"
     preset = next((name for name, p in PRESETS.items() if p.cr == cr), f"cr{cr:g}")
     return LiDPMNet(NetConfig(preset=preset, cr=cr, norm=norm))
 
 
-def _refine_net(cr: float, up_factor: int):
-    from .refine import REFINE_PRESETS, RefineConfig, RefineNet
-
+def _refine_net(cr: float, up_factor: int) -> RefineNet:
     preset = next((name for name, p in REFINE_PRESETS.items() if p.cr == cr), f"refine-cr{cr:g}")
     return RefineNet(RefineConfig(preset=preset, cr=cr, up_factor=up_factor))
 
@@ -300,8 +318,6 @@ def _section(hp: dict, name: str) -> dict:
 
 def _refine_config(cr: float, hp: dict, path: Path | None) -> dict:
     """RefineTrainConfig dict from LiDiff's config_refine.yaml hyper-parameters (reference.md §8.2)."""
-    from .refine_training import RefineTrainConfig
-
     data, train = _section(hp, "data"), _section(hp, "train")
     fields = dict(preset="refine-paper" if cr == 1.0 else "refine-tiny",
                   n_points=int(data.get("num_points", 180_000)), batch_size=int(train.get("batch_size", 8)),
@@ -314,8 +330,6 @@ def _refine_config(cr: float, hp: dict, path: Path | None) -> dict:
 
 def _diffusion_config(kind: str, cr: float, hp: dict, path: Path | None) -> tuple[dict, dict]:
     """(TrainConfig dict, sampler defaults) from upstream hyper-parameters (reference.md §8)."""
-    from .training import TrainConfig
-
     data, train, diff = _section(hp, "data"), _section(hp, "train"), _section(hp, "diff")
     func = diff.get("beta_func", "linear")
     if func != "linear":
@@ -350,11 +364,9 @@ def _diffusion_config(kind: str, cr: float, hp: dict, path: Path | None) -> tupl
         raise CheckpointError(path, f"unusable hyper-parameters: {str(exc).splitlines()[0]}") from None
 
 
-def convert(ckpt: dict, path: str | Path, kind: str = "auto") -> Imported:
-    """Convert a Lightning checkpoint dict (from :func:`read_lightning`) read from ``path``."""
-    from .checkpoint import FORMAT, VERSION
-    from .network import count_parameters
-
+def convert(ckpt: dict, path: str | Path, kind: str = "auto", sha256: str | None = None) -> Imported:
+    """Convert a Lightning checkpoint dict (from :func:`read_lightning`) read from ``path`` (``sha256``: of the
+    file's bytes, computed from ``path`` when not given)."""
     path = Path(path)
     state = ckpt["state_dict"]
     if not isinstance(state, dict) or not state:
@@ -363,7 +375,7 @@ def convert(ckpt: dict, path: str | Path, kind: str = "auto") -> Imported:
     if kind not in ("auto", found):
         raise CheckpointError(path, f"this is a {found} checkpoint, not {kind} (see --kind)")
     cr = detect_cr(state, found, path)
-    hp = _plain(ckpt.get("hyper_parameters") or {})
+    hp = plain(ckpt.get("hyper_parameters") or {})
     if not isinstance(hp, dict):
         raise CheckpointError(path, f"hyper_parameters is a {type(hp).__name__}, not a dict")
     up_factor = detect_up_factor(state, hp, path) if found == "lidiff-refine" else 6
@@ -376,7 +388,8 @@ def convert(ckpt: dict, path: str | Path, kind: str = "auto") -> Imported:
     check_state(state, reference, found, path)
     model = {k: state[k].detach().clone().contiguous() for k in reference}
     provenance = {
-        "source": path.name, "sha256": sha256_file(path), "size": path.stat().st_size, "kind": found, "cr": cr,
+        "source": path.name, "sha256": sha256 or sha256_file(path), "size": path.stat().st_size, "kind": found,
+        "cr": cr,
         "lightning_version": str(ckpt.get("pytorch-lightning_version", "unknown")),
         "epoch": ckpt.get("epoch"), "global_step": ckpt.get("global_step"),
         "hparams_name": ckpt.get("hparams_name"), "hyper_parameters": hp,
@@ -392,8 +405,15 @@ def convert(ckpt: dict, path: str | Path, kind: str = "auto") -> Imported:
     return Imported(found, cr, count_parameters(net), payload)
 
 
-def import_checkpoint(path: str | Path, kind: str = "auto") -> Imported:
-    """Read (safely) and convert an upstream Lightning checkpoint; nothing is written."""
+def import_checkpoint(path: str | Path, kind: str = "auto", file: BinaryIO | None = None) -> Imported:
+    """Read (safely) and convert an upstream Lightning checkpoint (from ``file`` open on ``path`` when given:
+    the file is read, hashed and converted without being opened again); nothing is written."""
     if kind not in ("auto", *KINDS):
         raise CheckpointError(None, f"unknown kind {kind!r}; use auto, {', '.join(KINDS)}")
-    return convert(read_lightning(path), path, kind)
+    if file is None:
+        path = Path(path)
+        if not path.is_file():
+            raise CheckpointError(path, "no such checkpoint file")
+        with open(path, "rb") as f:
+            return import_checkpoint(path, kind, f)
+    return convert(read_lightning(path, file), path, kind, sha256_file(file))

@@ -25,14 +25,16 @@ LiDiff's weights (``lidpm-data import-checkpoint diff_net.ckpt``, or the .ckpt i
 LiDiff's pipeline instead (reference.md §2.7, §4.5): no ground disc, start cloud FPS(scan) × 10, x_T = start +
 N(0, I) at t = 999, 50 DPM-Solver++ steps on the offsets from the start cloud, γ = 6.
 
-Point budgets come from the checkpoint: a model trained on ``n_cond`` scan points completes from ``n_cond``
-points (the ``tiny`` preset trains on 2K/20K points, the ``paper`` one on 18K/180K). Each scan draws its noise
-from its own generator seeded by (seed, scan), so results do not depend on batching, order or scheduler.
+The model (:class:`lidpm_model.loader.CompletionModel`: the network, its card and its refiner) is loaded once
+per process (:func:`completion_model`); the run and every batch ask it, never the checkpoint file again. Point
+budgets, formulation and noise schedule come from its card: a model trained on ``n_cond`` scan points completes
+from ``n_cond`` points (the ``tiny`` preset trains on 2K/20K points, the ``paper`` one on 18K/180K), and the
+samplers run on the β schedule it was trained on. Each scan draws its noise from its own generator seeded by
+(seed, scan), so results do not depend on batching, order or scheduler.
 """
 
 from __future__ import annotations
 
-import functools
 import zlib
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -47,7 +49,6 @@ from lidpm_data.errors import DataError, naming_path
 from lidpm_data.fusion import FusionConfig
 
 DISC_STREAM = 7  # scan_rng stream of the ground disc drawn for file inputs
-MAX_REACH = 1e4  # metres: a sample beyond this has diverged (the network only ever saw points within 50 m)
 
 
 class CompleteConfig(BaseModel):
@@ -180,69 +181,20 @@ def postprocess(points: np.ndarray, cond: np.ndarray, max_range: float = 50.0) -
 
 
 # ----------------------------------------------------------------------------- the model (once per process)
-@functools.lru_cache(maxsize=2)
-def load_model(checkpoint: str, device: str):
-    """(network in eval mode, training config dict) — cached, so each worker process loads it once."""
-    import torch
+def completion_model(cfg: CompleteConfig):
+    """The run's :class:`~lidpm_model.loader.CompletionModel` (``cfg.checkpoint`` with the refiner ``cfg.refine``
+    on ``cfg.device``), read once per process: a dask worker loads it on its first batch and keeps it."""
+    from lidpm_model.loader import load_model
 
-    from lidpm_model.checkpoint import load_checkpoint, net_from_checkpoint
-
-    torch_device = torch.device(device)
-    ckpt = load_checkpoint(checkpoint)
-    net = net_from_checkpoint(ckpt, checkpoint).to(torch_device).eval()
-    return net, dict(ckpt["config"])
-
-
-LIDIFF_STEPS = 50  # LiDiff's diff.s_steps
-
-
-def model_formulation(checkpoint: str) -> str:
-    """``lidpm`` or ``lidiff``: how the checkpoint's network was trained (read from its config)."""
-    from lidpm_model.checkpoint import load_checkpoint
-
-    return str(dict(load_checkpoint(checkpoint)["config"]).get("formulation", "lidpm"))
-
-
-def resolved_steps(cfg: CompleteConfig, formulation: str) -> int:
-    if cfg.steps is not None:
-        return cfg.steps
-    return LIDIFF_STEPS if formulation == "lidiff" else 20
-
-
-@functools.lru_cache(maxsize=2)
-def load_refine_model(checkpoint: str, device: str):
-    """The refinement network of a checkpoint, in eval mode (cached per process)."""
-    import torch
-
-    from lidpm_model.refine_training import load_refine_net
-
-    return load_refine_net(checkpoint, torch.device(device))
+    return load_model(cfg.checkpoint, cfg.device, cfg.refine)
 
 
 def refine_clouds(clouds: list[np.ndarray], conds: list[np.ndarray], cfg: CompleteConfig) -> list[np.ndarray]:
     """The refinement network's 6× clouds of ``clouds`` (one batched forward), post-processed as the diffusion
     output when ``cfg.postprocess``. An empty cloud stays empty."""
-    import torch
-
-    net = load_refine_model(cfg.refine, cfg.device)
-    device = torch.device(cfg.device)
-    todo = [k for k, c in enumerate(clouds) if len(c)]
-    out = [np.zeros((0, 3), np.float32) for _ in clouds]
-    if todo:
-        with torch.no_grad():
-            refined = net([torch.from_numpy(np.ascontiguousarray(clouds[k], np.float32)).to(device) for k in todo])
-        for k, r in zip(todo, refined, strict=True):
-            r = r.float().cpu().numpy()
-            out[k] = postprocess(r, conds[k], cfg.max_range) if cfg.postprocess else np.ascontiguousarray(r)
-    return out
-
-
-def model_point_budget(checkpoint: str) -> int:
-    """The condition size the checkpoint was trained with (read from its config; no network is built)."""
-    from lidpm_model.checkpoint import load_checkpoint
-    from lidpm_model.training import TrainConfig
-
-    return int(TrainConfig(**dict(load_checkpoint(checkpoint)["config"])).resolved().n_cond)
+    refined = completion_model(cfg).refine(clouds)
+    return [postprocess(r, cond, cfg.max_range) if cfg.postprocess and len(r) else r
+            for r, cond in zip(refined, conds, strict=True)]
 
 
 def complete_batch(scans: list[ScanInput], cfg: CompleteConfig, record_steps: int = 0,
@@ -252,33 +204,13 @@ def complete_batch(scans: list[ScanInput], cfg: CompleteConfig, record_steps: in
 
     import torch
 
-    from lidpm_model.samplers import sample_ddpm, sample_dpm_solver, sample_lidiff
-    from lidpm_model.training import TrainConfig
-
     t_start = time.perf_counter()
-    net, train_config = load_model(cfg.checkpoint, cfg.device)
-    formulation = train_config.get("formulation", "lidpm")
-    steps = resolved_steps(cfg, formulation)
-    device = torch.device(cfg.device)
+    model = completion_model(cfg)
+    device = model.device
     cond = torch.from_numpy(np.stack([s.cond for s in scans])).to(device)
     x_init = torch.from_numpy(np.stack([s.start for s in scans])).to(device)
     gens = [torch.Generator(device=device).manual_seed(s.seed & 0x7FFF_FFFF_FFFF_FFFF) for s in scans]
-    with torch.no_grad():
-        if cfg.guidance == 0.0:  # unconditional: the null condition only
-            feats = net.null_condition(len(scans))
-            guidance = None
-        else:
-            feats = net.encode_condition(cond, with_null=cfg.guidance != 1.0)
-            guidance = None if cfg.guidance == 1.0 else cfg.guidance
-
-    def eps_fn(x, t):
-        reach = float(x.abs().amax()) if x.numel() else 0.0
-        if not reach <= MAX_REACH:  # also NaN: diverged (random or unsuited weights); nothing to voxelize
-            raise DataError(Path(cfg.checkpoint), f"sampling diverged before t = {t}: points reach {reach:.3g} m "
-                                                  f"(more than {MAX_REACH:g} m from the sensor)")
-        return net.predict_eps(x, t, feats, guidance=guidance)
-
-    n_steps = cfg.t0 if cfg.sampler == "ddpm" else steps
+    n_steps = model.steps_for(cfg.sampler, cfg.t0, cfg.steps)
     keep = set(np.linspace(0, n_steps - 1, min(record_steps, n_steps)).round().astype(int).tolist())
     snaps: list[tuple[int, np.ndarray]] = []
 
@@ -288,16 +220,8 @@ def complete_batch(scans: list[ScanInput], cfg: CompleteConfig, record_steps: in
         if on_step is not None:
             on_step(info["i"] + 1, n_steps)
 
-    if formulation == "lidiff":  # LiDiff's own loop, on the schedule of its hyper-parameters
-        if cfg.sampler != "dpm-solver":
-            raise DataError(Path(cfg.checkpoint), "LiDiff weights sample with LiDiff's DPM-Solver loop only "
-                                                  "(use --sampler dpm-solver)")
-        x0 = sample_lidiff(eps_fn, x_init, steps, TrainConfig(**train_config).schedule, generator=gens,
-                           callback=callback)
-    elif cfg.sampler == "ddpm":
-        x0 = sample_ddpm(eps_fn, x_init, cfg.t0, generator=gens, callback=callback)
-    else:
-        x0 = sample_dpm_solver(eps_fn, x_init, cfg.t0, steps, generator=gens, callback=callback)
+    x0 = model.sample(x_init, cond, guidance=cfg.guidance, sampler=cfg.sampler, t0=cfg.t0, steps=cfg.steps,
+                      generator=gens, callback=callback)
     out_all = x0.float().cpu().numpy()
     diffused = [postprocess(out_all[b], s.cond, cfg.max_range) if cfg.postprocess else out_all[b]
                 for b, s in enumerate(scans)]
@@ -492,9 +416,9 @@ def _run_completion(
         raise DataError(input_path, "does not exist (expected a build store or point-cloud files)")
     sensors = [get_sensor(s) for s in (resample or [])]  # unknown names fail before any work
     if cfg.refine is not None:
-        from lidpm_model.refine_training import load_refine_checkpoint
+        from lidpm_model.loader import load_refiner
 
-        load_refine_checkpoint(cfg.refine)  # a bad refinement checkpoint fails before any work
+        load_refiner(cfg.refine, cfg.device)  # a bad refinement checkpoint fails before any work (read once)
     store_mode = remote or (input_path.is_dir() and is_store(input_path))
     if store_mode:  # the selection is checked before the checkpoint is read
         from lidpm_data.store import check_run_name, open_store
@@ -503,13 +427,12 @@ def _run_completion(
         store = open_store(input_path, mode="a", storage_options=storage_options)
         input_path = store.path  # credentials never reach the run's config
         keys = select_store_scans(store, sequences, scans)
-    n_cond = cfg.n_cond or model_point_budget(cfg.checkpoint)
-    formulation = model_formulation(cfg.checkpoint)
-    if formulation == "lidiff" and cfg.sampler != "dpm-solver":
-        raise DataError(Path(cfg.checkpoint), "LiDiff weights sample with LiDiff's DPM-Solver loop only "
-                                              "(use --sampler dpm-solver)")
-    update = {"n_cond": n_cond, "steps": resolved_steps(cfg, formulation)}
-    if formulation == "lidiff":
+    model = completion_model(cfg)  # its network is built by the first batch, in whichever process runs it
+    card = model.card
+    n_cond = cfg.n_cond or card.n_cond
+    model.check_sampler(cfg.sampler)
+    update = {"n_cond": n_cond, "steps": card.default_steps if cfg.steps is None else cfg.steps}
+    if card.formulation == "lidiff":
         update["disc_points"] = 0  # LiDiff's start cloud is FPS(scan) x 10, no ground disc
     cfg = cfg.model_copy(update=update)
     if store_mode:

@@ -1,4 +1,5 @@
-"""``lidpm-data train``: the build store's samples fed to :func:`lidpm_model.training.train`.
+"""``lidpm-data train``: the build store's samples fed to the training loop (:mod:`lidpm_model.trainer`) of the
+diffusion or the refinement task.
 
 The store (``lidpm_data.store``) holds per scan a ``sample`` stage with ``scan (18000, 3)`` and
 ``gt (180000, 3)``; :class:`StoreSamples` reads them lazily, one pair per index, so the training loop can
@@ -85,45 +86,33 @@ def store_samples(path: str | Path, sequences: list[str] | None = None, storage_
     return StoreSamples(st, keys, cache)
 
 
+def training_task(name: str):
+    """The :class:`lidpm_model.trainer.Task` of ``--task NAME`` (``diffusion`` or ``refine``)."""
+    if name == "refine":
+        from lidpm_model.refine_training import REFINE
+
+        return REFINE
+    from lidpm_model.training import DIFFUSION
+
+    return DIFFUSION
+
+
 def run_training(store: str | Path, out_dir: str | Path, config, resume: bool = False,
                  sequences: list[str] | None = None, callback: Callable | None = None, rerun: str | Path | None = None,
                  storage_options: dict | None = None, cache: str | Path | None = None):
-    """Train on the store's samples (a local path or URL; ``cache``: see :func:`store_samples`); ``rerun``
+    """Train ``config``'s task (a ``TrainConfig``: the diffusion network; a ``RefineTrainConfig``: the refinement
+    network) on the store's samples (a local path or URL; ``cache``: see :func:`store_samples`); ``rerun``
     records loss curves and previews to an .rrd file."""
-    from lidpm_model.training import train
-
-    def log(recording, rec, p) -> None:
-        recording.log_train_step(rec, p.step, p.loss, p.mse, p.reg, p.lr)
-        if p.preview is not None:
-            recording.log_train_preview(rec, p.step, p.preview)
-
     samples = store_samples(store, sequences, storage_options, cache)
-    with _step_hook(rerun, callback, log) as on_step:
-        return train(config, samples, out_dir, resume=resume, callback=on_step)
-
-
-def run_refine_training(store: str | Path, out_dir: str | Path, config, resume: bool = False,
-                        sequences: list[str] | None = None, callback: Callable | None = None,
-                        rerun: str | Path | None = None, storage_options: dict | None = None,
-                        cache: str | Path | None = None):
-    """Train the refinement network on the store's samples (a local path or URL; ``cache``: see
-    :func:`store_samples`); ``rerun`` records the loss and previews."""
-    from lidpm_model.refine_training import train_refine
-
-    def log(recording, rec, p) -> None:
-        recording.log_train_step(rec, p.step, p.loss, p.loss, None, p.lr)
-        if p.preview is not None:
-            recording.log_refine_preview(rec, p.step, p.preview)
-
-    samples = store_samples(store, sequences, storage_options, cache)
-    with _step_hook(rerun, callback, log) as on_step:
-        return train_refine(config, samples, out_dir, resume=resume, callback=on_step)
+    with _step_hook(rerun, callback) as on_step:
+        return training_task(config.task).train(config, samples, out_dir, resume=resume, callback=on_step)
 
 
 @contextlib.contextmanager
-def _step_hook(rerun: str | Path | None, callback: Callable | None, log: Callable) -> Iterator[Callable]:
-    """The ``callback(progress)`` of a training loop: ``log(recording, rec, progress)`` into the rerun recording
-    ``rerun`` (opened here and closed after the loop; none without ``rerun``), then the caller's ``callback``."""
+def _step_hook(rerun: str | Path | None, callback: Callable | None) -> Iterator[Callable]:
+    """The ``callback(progress)`` of the training loop: the loss, and the previews of either task, into the rerun
+    recording ``rerun`` (opened here and closed after the loop; none without ``rerun``), then the caller's
+    ``callback``."""
     rec = None
     if rerun is not None:
         from . import recording
@@ -132,7 +121,10 @@ def _step_hook(rerun: str | Path | None, callback: Callable | None, log: Callabl
 
     def on_step(p) -> None:
         if rec is not None:
-            log(recording, rec, p)
+            recording.log_train_step(rec, p.step, p.loss, p.loss if p.mse is None else p.mse, p.reg, p.lr)
+            if p.preview is not None:
+                log = recording.log_refine_preview if p.task == "refine" else recording.log_train_preview
+                log(rec, p.step, p.preview)
         if callback is not None:
             callback(p)
 

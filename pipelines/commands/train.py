@@ -11,6 +11,16 @@ import typer
 from ._common import console, parse_sequences, storage_options, storage_options_option, user_errors, validation_line
 
 ADVANCED = "Advanced"
+#: --task: (progress label, loss shown)
+SHOWN = {"diffusion": ("train", "loss"), "refine": ("train refine", "chamfer")}
+#: --preset per task: the option's value -> the preset name
+PRESETS = {"diffusion": {"tiny": "tiny", "paper": "paper"},
+           "refine": {"tiny": "refine-tiny", "paper": "refine-paper", "refine-tiny": "refine-tiny",
+                      "refine-paper": "refine-paper"}}
+#: the option of each task setting (named when the other task has no such setting)
+FLAGS = {"preset": "--preset", "formulation": "--formulation", "epochs": "--epochs", "max_steps": "--max-steps",
+         "batch_size": "--batch-size", "lr": "--lr", "n_points": "--n-points", "n_cond": "--n-cond", "seed": "--seed",
+         "t_max": "--t-max", "init_from": "--init"}
 
 
 def register(app: typer.Typer) -> None:
@@ -54,7 +64,8 @@ def register(app: typer.Typer) -> None:
         t_max: int = typer.Option(None, "--t-max", help="[Optional] train on diffusion steps t < T only (the "
                                   "sampler starts at t0 = 300; default: all 1000).", rich_help_panel=ADVANCED),
         init: Path = typer.Option(None, "--init", help="[Optional] start from this checkpoint's weights with a "
-                                  "fresh optimizer ('bundled' = the bundled tiny model).", rich_help_panel=ADVANCED),
+                                  "fresh optimizer ('bundled' = the task's bundled tiny model).",
+                                  rich_help_panel=ADVANCED),
         threads: int = typer.Option(None, "--threads", help="[Optional] torch CPU threads (1 is steadier on a "
                                     "busy machine).", rich_help_panel=ADVANCED),
         cache: Path = typer.Option(None, "--cache", help="[Optional] local cache of a remote store's samples "
@@ -70,8 +81,7 @@ def register(app: typer.Typer) -> None:
 
         --task refine trains LiDiff's refinement network instead (no diffusion model in the loop): input = the
         augmented ground truth ∪ scan jittered by σ = 0.2 m (clip 0.3 m), target = the ground truth deduplicated
-        at 0.1 m with twice the input's points, loss = Chamfer distance of the 6x output, Adam lr 1e-4
-        (single process).
+        at 0.1 m with twice the input's points, loss = Chamfer distance of the 6x output, Adam lr 1e-4.
 
         [bold green]Examples:[/]
           $ lidpm-data train kitti.zarr --out runs/tiny --max-steps 2000
@@ -84,21 +94,21 @@ def register(app: typer.Typer) -> None:
         from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
         from lidpm_data.errors import DataError
-        from lidpm_model.training import TrainConfig
 
-        from ..train import run_training
+        from ..train import run_training, training_task
 
         if epochs is not None and max_steps is not None:
             raise DataError(None, "give --epochs or --max-steps, not both")
-        if task not in ("diffusion", "refine"):
+        if task not in SHOWN:
             raise DataError(None, f"--task {task!r}: use diffusion or refine")
-        if task == "refine":
-            _train_refine(store, out, preset, epochs, max_steps, batch_size, lr, device, resume, rerun, sequences,
-                          n_points, checkpoint_every, preview_every, seed, no_augment, threads,
-                          {"--formulation": formulation, "--n-cond": n_cond, "--t-max": t_max, "--init": init},
-                          storage_options(storage), cache)
-            return
-        if preset not in (None, "tiny", "paper"):
+        given = {"preset": preset, "formulation": formulation, "epochs": epochs, "max_steps": max_steps,
+                 "batch_size": batch_size, "lr": lr, "n_points": n_points, "n_cond": n_cond, "seed": seed,
+                 "t_max": t_max, "init_from": init}
+        trainer = training_task(task)
+        foreign = [FLAGS[k] for k, v in given.items() if v is not None and k not in trainer.config_type.model_fields]
+        if foreign:
+            raise DataError(None, f"{', '.join(foreign)}: not an option of --task {task}")
+        if preset is not None and preset not in PRESETS[task]:
             raise DataError(None, f"--preset {preset!r}: use tiny or paper")
         if formulation not in (None, "lidpm", "lidiff"):
             raise DataError(None, f"--formulation {formulation!r}: use lidpm or lidiff")
@@ -110,10 +120,9 @@ def register(app: typer.Typer) -> None:
             if threads < 1:
                 raise DataError(None, f"--threads {threads}: must be at least 1")
             torch.set_num_threads(threads)
-        given = {"preset": preset, "formulation": formulation, "epochs": epochs, "max_steps": max_steps,
-                 "batch_size": batch_size, "lr": lr, "n_points": n_points, "n_cond": n_cond, "seed": seed,
-                 "t_max": t_max}
         opts = {k: v for k, v in given.items() if v is not None}
+        if preset is not None:
+            opts["preset"] = PRESETS[task][preset]
         opts.update(device=device, checkpoint_every=checkpoint_every,
                     preview_every=preview_every if rerun is not None else 0)
         if no_augment:
@@ -122,25 +131,27 @@ def register(app: typer.Typer) -> None:
             if resume:
                 raise DataError(None, "give --init or --resume, not both")
             if str(init) == "bundled":
-                from ..complete import default_checkpoint
+                from ..complete import default_checkpoint, default_refine_checkpoint
 
-                init = default_checkpoint()
+                init = default_refine_checkpoint() if task == "refine" else default_checkpoint()
             elif not init.is_file():
                 raise DataError(init, "--init: no such checkpoint file")
             opts["init_from"] = str(init)
         try:
-            cfg = TrainConfig(**opts)
+            cfg = trainer.config_type(**opts)
         except ValueError as exc:  # pydantic's ValidationError: its first problem, in one line
             raise DataError(None, validation_line(exc) if hasattr(exc, "errors") else f"bad option: {exc}") from None
 
+        label, metric = SHOWN[task]
         show = int(os.environ.get("RANK", "0")) == 0
         columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
-                   TextColumn("loss {task.fields[loss]}"), TextColumn("{task.fields[speed]}"), TimeRemainingColumn())
+                   TextColumn(metric + " {task.fields[loss]}"), TextColumn("{task.fields[speed]}"),
+                   TimeRemainingColumn())
         with Progress(*columns, console=console, disable=not show) as progress:
-            task = progress.add_task("train", total=None, loss="-", speed="")
+            bar = progress.add_task(label, total=None, loss="-", speed="")
 
             def on_step(p) -> None:
-                progress.update(task, total=p.total_steps, completed=p.step, loss=f"{p.loss:.4f}",
+                progress.update(bar, total=p.total_steps, completed=p.step, loss=f"{p.loss:.4f}",
                                 speed=f"{p.seconds:.2f} s/step")
 
             result = run_training(store, out, cfg, resume=resume, sequences=parse_sequences(sequences),
@@ -148,73 +159,11 @@ def register(app: typer.Typer) -> None:
                                   cache=cache)
         if show:
             last = f"{result.losses[-1]:.4f}" if result.losses else "-"
-            console.print(f"trained to step {result.steps} (last loss {last}; preset {result.config.preset}, "
-                          f"{result.config.formulation})")
+            c = result.config
+            what = (f"last Chamfer loss {last} m²; preset {c.preset}" if task == "refine"
+                    else f"last loss {last}; preset {c.preset}, {c.formulation}")
+            console.print(f"trained to step {result.steps} ({what})")
             if result.checkpoint is not None:
                 console.print(f"-> {result.checkpoint}")
             if rerun is not None:
                 console.print(f"-> recording {rerun}")
-
-
-def _set_threads(threads: int | None) -> None:
-    from lidpm_data.errors import DataError
-
-    if threads is not None:
-        import torch
-
-        if threads < 1:
-            raise DataError(None, f"--threads {threads}: must be at least 1")
-        torch.set_num_threads(threads)
-
-
-def _train_refine(store, out, preset, epochs, max_steps, batch_size, lr, device, resume, rerun, sequences, n_points,
-                  checkpoint_every, preview_every, seed, no_augment, threads, diffusion_only: dict,
-                  opts_storage: dict | None = None, cache=None) -> None:
-    """``train --task refine``: the refinement network on the store's samples."""
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
-
-    from lidpm_data.errors import DataError
-    from lidpm_model.refine_training import RefineTrainConfig
-
-    from ..train import run_refine_training
-
-    given = [name for name, v in diffusion_only.items() if v is not None]
-    if given:
-        raise DataError(None, f"{', '.join(given)}: not an option of --task refine")
-    names = {"tiny": "refine-tiny", "paper": "refine-paper", "refine-tiny": "refine-tiny",
-             "refine-paper": "refine-paper"}
-    if preset is not None and preset not in names:
-        raise DataError(None, f"--preset {preset!r}: use tiny or paper")
-    import torch
-
-    if device.startswith("cuda") and not torch.cuda.is_available():
-        raise DataError(None, f"--device {device}: CUDA is not available on this machine")
-    _set_threads(threads)
-    given_opts = {"preset": names.get(preset) if preset else None, "epochs": epochs, "max_steps": max_steps,
-                  "batch_size": batch_size, "lr": lr, "n_points": n_points, "seed": seed}
-    opts = {k: v for k, v in given_opts.items() if v is not None}
-    opts.update(device=device, checkpoint_every=checkpoint_every,
-                preview_every=preview_every if rerun is not None else 0)
-    if no_augment:
-        opts["augment"] = False
-    try:
-        cfg = RefineTrainConfig(**opts)
-    except ValueError as exc:
-        raise DataError(None, f"bad option: {exc}") from None
-    columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
-               TextColumn("chamfer {task.fields[loss]}"), TextColumn("{task.fields[speed]}"), TimeRemainingColumn())
-    with Progress(*columns, console=console) as progress:
-        bar = progress.add_task("train refine", total=None, loss="-", speed="")
-
-        def on_step(p) -> None:
-            progress.update(bar, total=p.total_steps, completed=p.step, loss=f"{p.loss:.4f}",
-                            speed=f"{p.seconds:.2f} s/step")
-
-        result = run_refine_training(store, out, cfg, resume=resume, sequences=parse_sequences(sequences),
-                                     callback=on_step, rerun=rerun, storage_options=opts_storage, cache=cache)
-    last = f"{result.losses[-1]:.4f}" if result.losses else "-"
-    console.print(f"trained to step {result.steps} (last Chamfer loss {last} m²; preset {result.config.preset})")
-    if result.checkpoint is not None:
-        console.print(f"-> {result.checkpoint}")
-    if rerun is not None:
-        console.print(f"-> recording {rerun}")
