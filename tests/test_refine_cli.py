@@ -56,3 +56,15 @@ def test_train_refine_resume_rerun_and_errors(store, tmp_path):
     assert res.exit_code == 2 and "--t-max" in res.output
     res = run("train", store, "--out", tmp_path / "x", "--task", "denoise")
     assert res.exit_code == 2 and "denoise" in res.output
+
+
+def test_train_refine_fine_tunes_the_bundled_refinement_model(store, tmp_path):
+    import yaml
+
+    out = tmp_path / "ft"
+    res = run("train", store, "--out", out, "--task", "refine", "--max-steps", 1, "--n-points", 500,
+              "--init", "bundled")
+    assert res.exit_code == 0, res.output
+    cfg = yaml.safe_load((out / "config.yaml").read_text())
+    assert cfg["kind"] == "lidpm-train-refine" and cfg["init_from"].endswith("refine_tiny_synthetic.pt")
+    assert torch.load(out / "checkpoints" / "last.pt", weights_only=True)["step"] == 1
