@@ -8,6 +8,7 @@ normalization class: :class:`SparseInstanceNorm` (LiDPM's ``MinkIN``, the defaul
 
 from __future__ import annotations
 
+import torch
 from torch import nn
 
 from .conv import PointwiseConv, StridedConv3d, SubmanifoldConv3d, TransposedConv3d
@@ -28,25 +29,20 @@ def stem(in_channels: int, channels: int, norm: Norm = SparseInstanceNorm) -> nn
 class ConvBlock(nn.Module):
     """``BasicConvolutionBlock``: Conv(i, o, k=2, s=2) -> Norm -> ReLU."""
 
+    conv_type: type[nn.Module] = StridedConv3d
+
     def __init__(self, in_channels: int, out_channels: int, norm: Norm = SparseInstanceNorm):
         super().__init__()
-        self.net = nn.Sequential(StridedConv3d(in_channels, out_channels), norm(out_channels),
-                                 SparseReLU())
+        self.net = nn.Sequential(self.conv_type(in_channels, out_channels), norm(out_channels), SparseReLU())
 
     def forward(self, x: SparseTensor) -> SparseTensor:
         return self.net(x)
 
 
-class DeconvBlock(nn.Module):
+class DeconvBlock(ConvBlock):
     """``BasicDeconvolutionBlock``: transposed Conv(i, o, k=2, s=2) -> Norm -> ReLU."""
 
-    def __init__(self, in_channels: int, out_channels: int, norm: Norm = SparseInstanceNorm):
-        super().__init__()
-        self.net = nn.Sequential(TransposedConv3d(in_channels, out_channels), norm(out_channels),
-                                 SparseReLU())
-
-    def forward(self, x: SparseTensor) -> SparseTensor:
-        return self.net(x)
+    conv_type = TransposedConv3d
 
 
 class ResidualBlock(nn.Module):
@@ -83,3 +79,21 @@ def up_stage(in_channels: int, out_channels: int, skip_channels: int,
         nn.Sequential(ResidualBlock(out_channels + skip_channels, out_channels, norm),
                       ResidualBlock(out_channels, out_channels, norm)),
     ])
+
+
+def add_trunk(module: nn.Module, channels: list[int], norm: Norm) -> None:
+    """Register the MinkUNet trunk both networks share on ``module``: ``stage1..4`` (down, ``channels[0..4]``)
+    and ``up1..4`` (up, skip from the encoder stage of the same stride), in upstream's order."""
+    cs = channels
+    for k in range(4):
+        setattr(module, f"stage{k + 1}", down_stage(cs[k], cs[k + 1], norm))
+    for k in range(4):
+        setattr(module, f"up{k + 1}", up_stage(cs[4 + k], cs[5 + k], cs[3 - k], norm))
+
+
+def up_step(stage: nn.ModuleList, y: SparseTensor, skip: SparseTensor) -> SparseTensor:
+    """One decoder stage (:func:`up_stage`): deconvolve ``y``, concatenate the encoder's ``skip`` features, the
+    two residual blocks."""
+    deconv, blocks = stage
+    up = deconv(y)
+    return blocks(up.replace(torch.cat([up.feats, skip.feats.to(up.feats.dtype)], dim=1)))

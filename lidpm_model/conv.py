@@ -134,6 +134,8 @@ def pointwise_conv(x: SparseTensor, kernel: torch.Tensor) -> SparseTensor:
 
 class _SparseConvBase(nn.Module):
     kernel_volume = 27
+    op = staticmethod(submanifold_conv)
+    """The convolution function ``op(x, kernel)`` of the subclass."""
 
     def __init__(self, in_channels: int, out_channels: int, transposed: bool = False):
         super().__init__()
@@ -154,44 +156,39 @@ class _SparseConvBase(nn.Module):
     def extra_repr(self) -> str:
         return f"{self.in_channels}, {self.out_channels}, kernel={tuple(self.kernel.shape)}"
 
+    def forward(self, x: SparseTensor) -> SparseTensor:
+        return self.op(x, self.kernel)
+
 
 class SubmanifoldConv3d(_SparseConvBase):
     """3x3x3, stride 1, output on the input coordinates (``MinkowskiConvolution(k=3, s=1)``)."""
 
     kernel_volume = 27
-
-    def forward(self, x: SparseTensor) -> SparseTensor:
-        return submanifold_conv(x, self.kernel)
+    op = staticmethod(submanifold_conv)
 
 
 class StridedConv3d(_SparseConvBase):
     """2x2x2, stride 2 (``MinkowskiConvolution(k=2, s=2)``)."""
 
     kernel_volume = 8
-
-    def forward(self, x: SparseTensor) -> SparseTensor:
-        return strided_conv(x, self.kernel)
+    op = staticmethod(strided_conv)
 
 
 class TransposedConv3d(_SparseConvBase):
     """2x2x2, stride 2 transposed, onto the cached finer set (``MinkowskiConvolutionTranspose(k=2, s=2)``)."""
 
     kernel_volume = 8
+    op = staticmethod(transposed_conv)
 
     def __init__(self, in_channels: int, out_channels: int):
         super().__init__(in_channels, out_channels, transposed=True)
-
-    def forward(self, x: SparseTensor) -> SparseTensor:
-        return transposed_conv(x, self.kernel)
 
 
 class PointwiseConv(_SparseConvBase):
     """1x1, stride 1 (``MinkowskiConvolution(k=1, s=1)``; kernel ``(C_in, C_out)``)."""
 
     kernel_volume = 1
-
-    def forward(self, x: SparseTensor) -> SparseTensor:
-        return pointwise_conv(x, self.kernel)
+    op = staticmethod(pointwise_conv)
 
 
 def sparse_conv(in_channels: int, out_channels: int, kernel_size: int, stride: int = 1) -> _SparseConvBase:

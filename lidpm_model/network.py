@@ -31,7 +31,7 @@ import torch
 from pydantic import BaseModel, ConfigDict
 from torch import nn
 
-from .blocks import down_stage, stem, up_stage
+from .blocks import add_trunk, down_stage, stem, up_step
 from .nearest import nearest_rows
 from .norm import SparseBatchNorm, SparseInstanceNorm
 from .sparse import VOXEL_SIZE, PointField, ReplicatedManager, SparseTensor, replicate, voxelize
@@ -42,12 +42,13 @@ NORMS = {"instance": SparseInstanceNorm, "batch": SparseBatchNorm}  # NetConfig.
 STAGES = ("stage1", "stage2", "stage3", "stage4", "up1", "up2", "up3", "up4")
 
 
-class NetConfig(BaseModel):
-    """Network hyper-parameters. ``cr`` multiplies every channel count (upstream's ``cr`` argument)."""
+class TrunkConfig(BaseModel):
+    """What both MinkUNets (this network, the refinement network) are: ``cr`` multiplies every channel count
+    (upstream's ``cr`` argument) of the trunk on 5 cm voxels."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    preset: str = "paper"
+    preset: str = ""
     """Name of the preset these values came from (checked when a checkpoint is loaded)."""
     cr: float = 1.0
     """Channel multiplier: channels = int(cr * [32, 32, 64, 128, 256, 256, 128, 96, 96])."""
@@ -55,12 +56,18 @@ class NetConfig(BaseModel):
     """Input feature channels (the voxel's mean xyz)."""
     voxel_size: float = VOXEL_SIZE
     """Voxel edge in metres (``round(xyz / voxel_size)``)."""
-    norm: Literal["instance", "batch"] = "instance"
-    """``instance``: LiDPM's per-sample InstanceNorm; ``batch``: LiDiff's BatchNorm (running statistics in eval)."""
 
     @property
     def channels(self) -> list[int]:
         return [int(self.cr * c) for c in BASE_CHANNELS]
+
+
+class NetConfig(TrunkConfig):
+    """Network hyper-parameters (saved in its checkpoints)."""
+
+    preset: str = "paper"
+    norm: Literal["instance", "batch"] = "instance"
+    """``instance``: LiDPM's per-sample InstanceNorm; ``batch``: LiDiff's BatchNorm (running statistics in eval)."""
 
 
 PRESETS: dict[str, NetConfig] = {
@@ -70,12 +77,18 @@ PRESETS: dict[str, NetConfig] = {
 PresetName = Literal["paper", "tiny"]
 
 
-def net_config(preset: str | NetConfig) -> NetConfig:
-    if isinstance(preset, NetConfig):
+def preset_config(preset: str | TrunkConfig, presets: dict, what: str = "network"):
+    """``preset`` itself when it is a config, else the config of that name in ``presets`` (ValueError naming
+    the choices)."""
+    if isinstance(preset, TrunkConfig):
         return preset
-    if preset not in PRESETS:
-        raise ValueError(f"unknown network preset {preset!r}; choose one of {sorted(PRESETS)}")
-    return PRESETS[preset]
+    if preset not in presets:
+        raise ValueError(f"unknown {what} preset {preset!r}; choose one of {sorted(presets)}")
+    return presets[preset]
+
+
+def net_config(preset: str | NetConfig) -> NetConfig:
+    return preset_config(preset, PRESETS)
 
 
 def timestep_embedding(t: torch.Tensor, dim: int) -> torch.Tensor:
@@ -199,14 +212,7 @@ class NoisePredictor(nn.Module):
             setattr(self, f"latent_{name}", _mlp(latent, latent, latent))
             setattr(self, f"latemp_{name}", _mlp(2 * latent, gate_hidden[name], gate_out[name]))
             setattr(self, f"{name}_temp", _mlp(self.embed_dim, self.embed_dim, latent))
-        self.stage1 = down_stage(cs[0], cs[1], n)
-        self.stage2 = down_stage(cs[1], cs[2], n)
-        self.stage3 = down_stage(cs[2], cs[3], n)
-        self.stage4 = down_stage(cs[3], cs[4], n)
-        self.up1 = up_stage(cs[4], cs[5], cs[3], n)
-        self.up2 = up_stage(cs[5], cs[6], cs[2], n)
-        self.up3 = up_stage(cs[6], cs[7], cs[1], n)
-        self.up4 = up_stage(cs[7], cs[8], cs[0], n)
+        add_trunk(self, cs, n)
         self.last = nn.Sequential(nn.Linear(cs[8], 20), nn.LeakyReLU(0.1), nn.Linear(20, 3))
         _init_norms(self)
 
@@ -241,9 +247,7 @@ class NoisePredictor(nn.Module):
         x4 = self.stage4(self._gate("stage4", x3, cond, temb))
         y = x4
         for name, skip in (("up1", x3), ("up2", x2), ("up3", x1), ("up4", x0)):
-            deconv, blocks = getattr(self, name)
-            up = deconv(self._gate(name, y, cond, temb))
-            y = blocks(up.replace(torch.cat([up.feats, skip.feats.to(up.feats.dtype)], dim=1)))
+            y = up_step(getattr(self, name), self._gate(name, y, cond, temb), skip)
         return self.last(field.slice(y))
 
 

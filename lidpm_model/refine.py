@@ -20,34 +20,23 @@ from collections.abc import Sequence
 from typing import Literal
 
 import torch
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field
 from torch import nn
 
-from .blocks import down_stage, stem, up_stage
-from .network import BASE_CHANNELS
+from .blocks import add_trunk, stem, up_step
+from .network import TrunkConfig, preset_config
 from .norm import SparseBatchNorm
-from .sparse import VOXEL_SIZE, voxelize
+from .sparse import voxelize
 
 PAPER_REFINE_PARAMETERS = 21_722_926  # reference.md §3.5: LiDiff refine MinkUNet(out=18)
 
 
-class RefineConfig(BaseModel):
+class RefineConfig(TrunkConfig):
     """Hyper-parameters of the refinement network (saved in its checkpoints)."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
-
     preset: str = "refine-paper"
-    """Name of the preset these values came from (checked when a checkpoint is loaded)."""
-    cr: float = 1.0
-    """Channel multiplier: channels = int(cr * [32, 32, 64, 128, 256, 256, 128, 96, 96])."""
     up_factor: int = Field(6, ge=1)
     """k: offsets (output points) per input point; the head has 3k outputs."""
-    in_channels: int = 3
-    voxel_size: float = VOXEL_SIZE
-
-    @property
-    def channels(self) -> list[int]:
-        return [int(self.cr * c) for c in BASE_CHANNELS]
 
 
 REFINE_PRESETS: dict[str, RefineConfig] = {
@@ -58,11 +47,7 @@ RefinePresetName = Literal["refine-paper", "refine-tiny"]
 
 
 def refine_config(preset: str | RefineConfig) -> RefineConfig:
-    if isinstance(preset, RefineConfig):
-        return preset
-    if preset not in REFINE_PRESETS:
-        raise ValueError(f"unknown refinement preset {preset!r}; choose one of {sorted(REFINE_PRESETS)}")
-    return REFINE_PRESETS[preset]
+    return preset_config(preset, REFINE_PRESETS, "refinement")
 
 
 class MinkUNet(nn.Module):
@@ -74,14 +59,7 @@ class MinkUNet(nn.Module):
         bn = SparseBatchNorm
         self.config = config
         self.stem = stem(config.in_channels, cs[0], bn)
-        self.stage1 = down_stage(cs[0], cs[1], bn)
-        self.stage2 = down_stage(cs[1], cs[2], bn)
-        self.stage3 = down_stage(cs[2], cs[3], bn)
-        self.stage4 = down_stage(cs[3], cs[4], bn)
-        self.up1 = up_stage(cs[4], cs[5], cs[3], bn)
-        self.up2 = up_stage(cs[5], cs[6], cs[2], bn)
-        self.up3 = up_stage(cs[6], cs[7], cs[1], bn)
-        self.up4 = up_stage(cs[7], cs[8], cs[0], bn)
+        add_trunk(self, cs, bn)
         self.last = nn.Sequential(nn.Linear(cs[8], 20), nn.LeakyReLU(0.1), nn.Linear(20, 3 * config.up_factor),
                                   nn.Tanh())
         for m in self.modules():  # upstream weight_initialization: BatchNorm weight 1, bias 0
@@ -97,9 +75,7 @@ class MinkUNet(nn.Module):
         x3 = self.stage3(x2)
         y = self.stage4(x3)
         for name, skip in (("up1", x3), ("up2", x2), ("up3", x1), ("up4", x0)):
-            deconv, blocks = getattr(self, name)
-            up = deconv(y)
-            y = blocks(up.replace(torch.cat([up.feats, skip.feats.to(up.feats.dtype)], dim=1)))
+            y = up_step(getattr(self, name), y, skip)
         return self.last(field.slice(y))
 
 

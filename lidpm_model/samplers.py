@@ -98,15 +98,20 @@ def sample_ddpm(
 
 def dpm_solver_scheduler(t0: int = 300, steps: int = 20, schedule: Schedule = Schedule()):
     """LiDPM's DPM-Solver++: the scheduler rebuilt on the truncated schedule linspace(β_start, β_{t0}, t0)."""
-    from diffusers import DPMSolverMultistepScheduler
-
     if not 1 <= steps <= t0:
         raise ValueError(f"steps must be in 1..t0={t0}, got {steps}")
     betas = schedule.betas().float()
-    beta_end = float(betas[min(t0, schedule.t_steps - 1)])
+    return _sde_dpmsolver(t0, schedule.beta_start, float(betas[min(t0, schedule.t_steps - 1)]), steps)
+
+
+def _sde_dpmsolver(t_steps: int, beta_start: float, beta_end: float, steps: int):
+    """diffusers' ``DPMSolverMultistepScheduler`` (sde-dpmsolver++, order 2, ε prediction) on the linear schedule
+    β_start → β_end over ``t_steps``, set to ``steps`` timesteps."""
+    from diffusers import DPMSolverMultistepScheduler
+
     sched = DPMSolverMultistepScheduler(
-        num_train_timesteps=t0,
-        beta_start=schedule.beta_start,
+        num_train_timesteps=t_steps,
+        beta_start=beta_start,
         beta_end=beta_end,
         beta_schedule="linear",
         algorithm_type="sde-dpmsolver++",
@@ -150,21 +155,9 @@ def sample_dpm_solver(
 
 def lidiff_scheduler(steps: int = 50, schedule: Schedule = Schedule()):
     """LiDiff's DPM-Solver++ (sde-dpmsolver++, order 2) on the full training schedule, ``steps`` timesteps."""
-    from diffusers import DPMSolverMultistepScheduler
-
     if not 1 <= steps <= schedule.t_steps:
         raise ValueError(f"steps must be in 1..{schedule.t_steps}, got {steps}")
-    sched = DPMSolverMultistepScheduler(
-        num_train_timesteps=schedule.t_steps,
-        beta_start=schedule.beta_start,
-        beta_end=schedule.beta_end,
-        beta_schedule="linear",
-        algorithm_type="sde-dpmsolver++",
-        solver_order=2,
-        prediction_type="epsilon",
-    )
-    sched.set_timesteps(steps)
-    return sched
+    return _sde_dpmsolver(schedule.t_steps, schedule.beta_start, schedule.beta_end, steps)
 
 
 @torch.no_grad()
