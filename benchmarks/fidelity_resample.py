@@ -93,9 +93,9 @@ def completions(root: Path, work: Path, scans: list[int], args) -> dict[int, np.
     from lidpm_data.pointio import read_cloud, write_cloud
     from pipelines.complete import (
         CompleteConfig,
+        completion_model,
         default_checkpoint,
         in_range,
-        model_point_budget,
         refine_clouds,
         resolve_refine,
         run_completion,
@@ -121,7 +121,7 @@ def completions(root: Path, work: Path, scans: list[int], args) -> dict[int, np.
 
     rdir = out / f"refined_{Path(refine).stem}"
     cfg = cfg.model_copy(update={"refine": refine})
-    n_cond = cfg.n_cond or model_point_budget(ckpt)
+    n_cond = cfg.n_cond or completion_model(cfg).card.n_cond
     for i in scans:
         path = rdir / f"{i:06d}.ply"
         if not path.is_file():
