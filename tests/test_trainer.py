@@ -1,12 +1,8 @@
-"""The one training loop: what each task now shares (the non-finite-loss stop, the saved torch generator, DDP,
-``init_from``) and the checkpoints written before the loops became one."""
+"""The one training loop: what each task now shares (the non-finite-loss stop, the saved torch generator,
+``init_from``; DDP: tests/test_training.py) and the checkpoints written before the loops became one."""
 
 from __future__ import annotations
 
-import os
-import socket
-
-import numpy as np
 import pytest
 import torch
 
@@ -73,34 +69,3 @@ def test_refinement_fine_tunes_from_a_checkpoint(tmp_path):
 def test_each_task_takes_its_own_config():
     with pytest.raises(TypeError, match="refine task trains with a RefineTrainConfig"):
         train_refine(TrainConfig(max_steps=1), _refine_data(1))
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _ddp_refine_worker(rank: int, world: int, port: int, out: str, q) -> None:
-    os.environ.update(WORLD_SIZE=str(world), RANK=str(rank), LOCAL_RANK=str(rank), MASTER_ADDR="127.0.0.1",
-                      MASTER_PORT=str(port))
-    torch.set_num_threads(1)
-    res = train_refine(RefineTrainConfig(n_points=300, max_steps=2), _refine_data(4, 1500), out)
-    q.put((rank, res.losses))
-
-
-@pytest.mark.slow
-def test_refinement_trains_data_parallel_gloo(tmp_path):
-    ctx = torch.multiprocessing.get_context("spawn")
-    q = ctx.Queue()
-    port = _free_port()
-    procs = [ctx.Process(target=_ddp_refine_worker, args=(r, 2, port, str(tmp_path / "ddp"), q)) for r in range(2)]
-    for p in procs:
-        p.start()
-    results = dict(q.get(timeout=180) for _ in procs)
-    for p in procs:
-        p.join(timeout=60)
-        assert p.exitcode == 0
-    assert results[0] == results[1] and len(results[0]) == 2 and np.isfinite(results[0]).all()  # all-reduced
-    ck = torch.load(tmp_path / "ddp" / "checkpoints" / "last.pt", weights_only=True)
-    assert ck["task"] == "refine" and ck["world_size"] == 2 and len(ck["rng"]) == 2

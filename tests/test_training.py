@@ -215,20 +215,27 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _ddp_worker(rank: int, world: int, port: int, out: str, q) -> None:
+def _ddp_worker(rank: int, world: int, port: int, out: str, q, task: str = "diffusion") -> None:
     os.environ.update(WORLD_SIZE=str(world), RANK=str(rank), LOCAL_RANK=str(rank), MASTER_ADDR="127.0.0.1",
                       MASTER_PORT=str(port))
     torch.set_num_threads(1)
-    res = train(quick(max_steps=2, n_points=400, n_cond=40), small_data(4, 400), out)
+    if task == "refine":  # the one training loop: the refinement task trains data-parallel too
+        from lidpm_model.refine_training import RefineTrainConfig, train_refine
+
+        res = train_refine(RefineTrainConfig(n_points=300, max_steps=2),
+                           [toy_scene(1500, seed=s, n_scan=150) for s in range(4)], out)
+    else:
+        res = train(quick(max_steps=2, n_points=400, n_cond=40), small_data(4, 400), out)
     q.put((rank, res.losses))
 
 
 @pytest.mark.slow
-def test_ddp_two_processes_gloo(tmp_path):
+@pytest.mark.parametrize("task", ["diffusion", "refine"])
+def test_ddp_two_processes_gloo(tmp_path, task):
     ctx = torch.multiprocessing.get_context("spawn")
     q = ctx.Queue()
     port = _free_port()
-    procs = [ctx.Process(target=_ddp_worker, args=(r, 2, port, str(tmp_path / "ddp"), q)) for r in range(2)]
+    procs = [ctx.Process(target=_ddp_worker, args=(r, 2, port, str(tmp_path / "ddp"), q, task)) for r in range(2)]
     for p in procs:
         p.start()
     results = dict(q.get(timeout=120) for _ in procs)
@@ -238,3 +245,4 @@ def test_ddp_two_processes_gloo(tmp_path):
     assert results[0] == results[1] and len(results[0]) == 2  # the all-reduced loss
     ck = torch.load(tmp_path / "ddp" / "checkpoints" / "last.pt", weights_only=True)
     assert ck["world_size"] == 2 and len(ck["rng"]) == 2
+    assert ck.get("task", "diffusion") == task
