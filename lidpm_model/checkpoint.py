@@ -27,8 +27,8 @@ from .network import LiDPMNet, NetConfig
 from .refine import RefineConfig, RefineNet
 from .upstream import import_checkpoint, is_lightning_file
 
-__all__ = ["FORMAT", "VERSION", "save_checkpoint", "read_checkpoint", "load_checkpoint", "network_from_checkpoint",
-           "net_from_checkpoint", "load_weights", "load_net", "load_problem"]
+__all__ = ["FORMAT", "VERSION", "save_checkpoint", "read_checkpoint", "check_checkpoint", "load_checkpoint",
+           "network_from_checkpoint", "net_from_checkpoint", "load_weights", "load_net", "load_problem"]
 
 TASK_NAMES = {"diffusion": "a diffusion", "refine": "a refinement"}
 
