@@ -6,8 +6,8 @@ fraction of the turn since the sweep began, under a :class:`Sweep` convention. T
 file: a scan listed ring by ring in the order it was measured (KITTI .bin/.pcd, the synthetic scanner) begins
 where its first point is and turns the way its points turn; a real KITTI drive is cut in front of the car at
 a slightly different azimuth every scan, so a fixed convention (KISS-ICP's for KITTI: behind the car,
-clockwise, :meth:`Sweep.kitti`) misplaces the seam. Between the reference times of consecutive scans the sensor moves at constant
-velocity (:func:`scan_motion`: the relative pose to the next scan, one sweep long).
+clockwise, :meth:`Sweep.kitti`) misplaces the seam. Between the reference times of consecutive scans the
+sensor moves at constant velocity (:func:`scan_motion`: the relative pose to the next scan, one sweep long).
 
 * :func:`deskew` moves each point to where it is in the frame of the reference time (what a map needs);
 * :func:`reskew` is its inverse: a point of the reference frame to the sensor frame at the time the sweep

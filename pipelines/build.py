@@ -251,7 +251,8 @@ def task_map_leaf(store, seq: str, scans: list[int], cfg: dict, raw_counts: list
     by_labels, by_visibility = dynamic in ("labels", "both"), dynamic in ("visibility", "both")
     views = {}
     if by_visibility:
-        views = {j: _scan_view(st, seq, j, counts, poses, deskewed, sweep) for j, counts in (window_counts or {}).items()}
+        views = {j: _scan_view(st, seq, j, counts, poses, deskewed, sweep)
+                 for j, counts in (window_counts or {}).items()}
     parts = []
     for i, counts in zip(scans, raw_counts, strict=True):
         raw = st.read_stage(seq, i, "raw", counts)
