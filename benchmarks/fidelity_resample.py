@@ -1,4 +1,4 @@
-"""Resimulation fidelity as a matrix: targets x sources x methods, against the exact new-sensor scan.
+"""Resimulation fidelity as a matrix: targets x sources x builds, against the exact new-sensor scan.
 
 A synthetic world is a known mesh, so ray-casting it (static mesh + the moving objects where they are at that
 scan's time) with the target sensor at the target mount gives the scan that sensor really would have recorded.
@@ -9,23 +9,32 @@ Targets (``--targets``, default all four):
 * ``32up``: HDL-64E world -> HDL-32E mounted 0.5 m higher;
 * ``64fwd``: HDL-64E world -> HDL-64E mounted 1.5 m forward.
 
-Sources per scan: ``raw`` (the whole scan, every point: what ``lidpm-data resample SCAN`` uses), ``completion``
-(the model's output as ``complete`` writes it), ``fused`` (the default source of ``complete --resample``:
-:func:`lidpm_data.fusion.fuse` of the scan and the completion, resimulated with the completed points as the
-z-buffer's secondary points), ``map`` (the oracle: the aggregated static map of the whole sequence cropped to
-50 m, i.e. a perfect dense ground-truth completion). Methods: ``zbuffer`` and ``raycast`` (ball pivoting).
-Completions come from ``pipelines.complete.run_completion`` on the world's scan files (the bundled model and, as
-``complete`` does, the bundled refinement network by default; ``--checkpoint``, ``--refine``), cached in
-``--work`` (a cache made before refinement existed is found under the diffusion checkpoint's name alone).
+Sources per scan (``--sources``):
+
+* ``raw``: the whole scan, every point, as ``lidpm-data resample SCAN`` resimulates it (its defaults: z-buffer,
+  interpolated front surface); ``raw-nearest``: the same with the nearest-point rule (the earlier default);
+* ``completion``: the model's output alone; ``fused``: :func:`lidpm_data.fusion.fuse` of the scan and the
+  completion (``complete --resample --source fused``);
+* ``scene-nocomp``: the scan's sequence scene without any model (``resample STORE --stage scene``): the scan plus
+  the store's map around it (:mod:`pipelines.scenes`); ``scene``: the same plus the completed points where no
+  scan of the window saw anything (the default source of ``complete --resample`` on a store);
+* ``map``: the oracle of earlier sessions: the static points of every scan (labels) cropped to 50 m.
+
+The scene sources are computed for each build of the world's store (``--builds``): ``labels`` (the world as
+it is) and ``visibility`` (the same scans, poses and calibration without the labels/ folder: the label-free
+map). Completions come from ``pipelines.complete.run_completion`` on the world's scan files (the bundled model
+and, as ``complete`` does, the bundled refinement network by default; ``--checkpoint``, ``--refine``), cached in
+``--work`` with the worlds and stores.
 
 Metrics within ``--range`` (48 m) of the new sensor: Chamfer distance (mean of both directed mean NN distances),
 coverage at 0.1 / 0.2 m (fraction of true points with a resimulated point that close), precision at 0.2 m
 (fraction of resimulated points with a true point that close), per-ring point-count error (mean over rings with
 >= 50 true points of |count / true - 1|), same-ray agreement (fraction of true (beam, azimuth) cells that the
-resimulation also returned with |range error| < 0.2 m). Run::
+resimulation also returned with |range error| < 0.2 m). The issue-17 criteria are checked at the end (scene
+against the better raw baseline and the fused scene). Run::
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/fidelity_resample.py            # the whole matrix
-    .venv/bin/python benchmarks/fidelity_resample.py --targets 64to32 --scans 4,8 --methods zbuffer
+    .venv/bin/python benchmarks/fidelity_resample.py --targets 64to32 --scans 4,8 --sources raw,scene-nocomp
 """
 
 from __future__ import annotations
@@ -131,16 +140,85 @@ def completions(root: Path, work: Path, scans: list[int], args) -> dict[int, np.
     return clouds
 
 
+def store_of(root: Path, work: Path, build_mode: str) -> Path:
+    """The world's build store (cached): ``labels`` from the tree as it is, ``visibility`` from a copy of the
+    tree without its labels (the same scan files, poses and calibration, linked)."""
+    from pipelines.build import build
+
+    out = work / f"store_{root.name}_{build_mode}.zarr"
+    if (out / ".built").is_file():
+        return out
+    tree = root
+    if build_mode == "visibility":
+        tree = work / f"{root.name}_nolabels"
+        seq = tree / "sequences" / "00"
+        if not seq.is_dir():
+            seq.mkdir(parents=True)
+            src = root / "sequences" / "00"
+            for name in ("velodyne", "synth", "poses.txt", "calib.txt"):
+                (seq / name).symlink_to((src / name).resolve())
+    t0 = time.perf_counter()
+    build(tree, out, scheduler="threads", until="map")
+    (out / ".built").write_text("")
+    print(f"built {out.name} in {time.perf_counter() - t0:.0f} s", flush=True)
+    return out
+
+
+METRIC_KEYS = ("cd", "cov_0.2", "prec_0.2")
+
+
+def check_criteria(rows: list[dict], targets: list[str], builds: list[str]) -> list[str]:
+    """The done-when lines of issue 17 for the synthetic matrix (zbuffer), PASS / FAIL each."""
+    def mean(target, source, key):
+        sel = [r[key] for r in rows if r["target"] == target and r["source"] == source and r["method"] == "zbuffer"]
+        return float(np.mean(sel)) if sel else None
+
+    out = []
+    for target in targets:
+        raws = [s for s in ("raw", "raw-nearest") if mean(target, s, "cd") is not None]
+        if not raws:
+            continue
+        best = min(raws, key=lambda s: mean(target, s, "cd"))
+        for b in builds:
+            name = f"scene[{b}]"
+            if mean(target, name, "cd") is None:
+                name = f"scene-nocomp[{b}]"
+                if mean(target, name, "cd") is None:
+                    continue
+            cd, cov, prec = (mean(target, name, k) for k in METRIC_KEYS)
+            checks = [(f"CD {cd:.3f} < {best} {mean(target, best, 'cd'):.3f}", cd < mean(target, best, "cd")),
+                      (f"cov {cov:.3f} > {best} {mean(target, best, 'cov_0.2'):.3f}",
+                       cov > mean(target, best, "cov_0.2")),
+                      (f"prec {prec:.3f} >= {best} {mean(target, best, 'prec_0.2'):.3f} - 0.02",
+                       prec >= mean(target, best, "prec_0.2") - 0.02)]
+            if mean(target, "fused", "cd") is not None:
+                checks += [(f"CD < fused {mean(target, 'fused', 'cd'):.3f}", cd < mean(target, "fused", "cd")),
+                           (f"cov > fused {mean(target, 'fused', 'cov_0.2'):.3f}",
+                            cov > mean(target, "fused", "cov_0.2"))]
+            if target == "32to64":
+                checks.append((f"CD <= 0.6 x {best} ({cd / mean(target, best, 'cd'):.2f} x)",
+                               cd <= 0.6 * mean(target, best, "cd")))
+            for text, ok in checks:
+                out.append(f"{'PASS' if ok else 'FAIL'} {target} {name}: {text}")
+    return out
+
+
 def main() -> None:
+    from lidpm_data.store import open_store
+    from pipelines.scenes import StoreScenes, scene_ranks
+
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--targets", default=",".join(TARGETS), help=f"comma list of {', '.join(TARGETS)}")
-    ap.add_argument("--methods", default="zbuffer,raycast", help="zbuffer, raycast")
-    ap.add_argument("--sources", default="raw,completion,fused,map", help="raw, completion, fused, map")
+    ap.add_argument("--methods", default="zbuffer", help="zbuffer, raycast")
+    ap.add_argument("--sources", default="raw,raw-nearest,fused,scene-nocomp,scene,map",
+                    help="raw, raw-nearest, completion, fused, scene-nocomp, scene, map")
+    ap.add_argument("--builds", default="labels,visibility", help="store builds for the scene sources")
     ap.add_argument("--world-scans", type=int, default=40, help="scans of each synthetic sequence")
     ap.add_argument("--scans", default="4,8,12,16,20,24,28,32", help="evaluated scan indices")
     ap.add_argument("--seed", type=int, default=7, help="world seed (no bundled model was trained on 7)")
-    ap.add_argument("--truth", choices=("static", "scene"), default="static",
-                    help="the true scan: of the static mesh (default) or of the scene with its moving objects")
+    ap.add_argument("--truth", choices=("static", "scene"), default="scene",
+                    help="the true scan: of the scene with its moving objects at that time (default) or of the "
+                         "static mesh alone")
     ap.add_argument("--range", type=float, default=48.0, help="metrics within this range of the new sensor (m)")
     ap.add_argument("--checkpoint", default=None, help="diffusion checkpoint (default: the bundled one)")
     ap.add_argument("--refine", default=None, help="refinement: CKPT, bundled or none (default: as `complete`, "
@@ -148,29 +226,40 @@ def main() -> None:
     ap.add_argument("--complete-options", default="{}", help="JSON of extra CompleteConfig fields")
     ap.add_argument("--tag", default="", help="names the cached completions of these options")
     ap.add_argument("--fusion", default="{}", help="JSON of FusionConfig fields")
-    ap.add_argument("--no-secondary", action="store_true", help="z-buffer the fused cloud without priorities")
-    ap.add_argument("--work", type=Path, default=Path("/tmp/lidpm_fidelity"), help="worlds + completions cache")
+    ap.add_argument("--scene", default="{}", help="JSON of SceneConfig fields")
+    ap.add_argument("--work", type=Path, default=Path("/tmp/lidpm_fidelity"), help="worlds, stores, completions")
     ap.add_argument("--json", type=Path, default=None, help="write every per-scan number here")
     args = ap.parse_args()
+    from lidpm_data.scene import SceneConfig
+
     args.work.mkdir(parents=True, exist_ok=True)
     scans = [int(v) for v in args.scans.split(",")]
     methods = args.methods.split(",")
     sources = args.sources.split(",")
+    builds = args.builds.split(",")
+    scene_sources = [s for s in sources if s in ("scene", "scene-nocomp")]
     fcfg = FusionConfig(**json.loads(args.fusion))
+    scfg = SceneConfig(**json.loads(args.scene))
     rows: list[dict] = []
+    names: list[str] = []
     for target in args.targets.split(","):
         src_sensor, dst_name, offset = TARGETS[target]
         root = world(args.work, src_sensor, args.world_scans, args.seed)
         truth = load_truth(root / "sequences" / "00")
         seq = kitti.open_sequence(root, "00")
-        comp = completions(root, args.work, scans, args) if {"completion", "fused"} & set(sources) else {}
-        static = []
-        for i in range(len(seq)):
-            pts, lab = seq.read(i)
-            pose = truth.lidar_poses[i]
-            keep = (lab & 0xFFFF) < MOVING
-            static.append(pts[keep, :3].astype(np.float64) @ pose[:3, :3].T + pose[:3, 3])
-        world_map = np.concatenate(static)
+        need_comp = {"completion", "fused", "scene"} & set(sources)
+        comp = completions(root, args.work, scans, args) if need_comp else {}
+        scenes = {b: StoreScenes(open_store(store_of(root, args.work, b)), scfg) for b in builds} \
+            if scene_sources else {}
+        world_map = None
+        if "map" in sources:
+            static = []
+            for i in range(len(seq)):
+                pts, lab = seq.read(i)
+                pose = truth.lidar_poses[i]
+                keep = (lab & 0xFFFF) < MOVING
+                static.append(pts[keep, :3].astype(np.float64) @ pose[:3, :3].T + pose[:3, 3])
+            world_map = np.concatenate(static)
         sensor = get_sensor(dst_name)
         for i in scans:
             pose = truth.lidar_poses[i]
@@ -179,47 +268,62 @@ def main() -> None:
             v, f = (truth.vertices, truth.triangles) if args.truth == "static" else truth.mesh_at(i)[:2]
             true = cast_mesh(v, f, sensor, pose=pose @ mount)
             pts, lab = seq.read(i)
-            inv = np.linalg.inv(pose)
-            local = world_map @ inv[:3, :3].T + inv[:3, 3]
-            srcs = {"raw": (pts[:, :3], None), "map": (local[np.linalg.norm(local, axis=1) < 50.0], None)}
+            srcs: dict[str, tuple] = {"raw": (pts[:, :3], None, {}), "raw-nearest": (pts[:, :3], None,
+                                                                                      {"surface": "nearest"})}
+            if world_map is not None:
+                inv = np.linalg.inv(pose)
+                local = world_map @ inv[:3, :3].T + inv[:3, 3]
+                srcs["map"] = (local[np.linalg.norm(local, axis=1) < 50.0], None, {})
             if i in comp:
                 fz = fuse(pts[:, :3], comp[i], fcfg, labels=lab)
-                srcs["completion"] = (comp[i], None)
-                srcs["fused"] = (fz.xyz, None if args.no_secondary else ~fz.observed)
-            for name in sources:
-                xyz, secondary = srcs[name]
+                srcs["completion"] = (comp[i], None, {})
+                srcs["fused"] = (fz.xyz, ~fz.observed, {})
+            for b, sc_src in scenes.items():
+                if "scene-nocomp" in sources:
+                    sc = sc_src.scene("00", i)
+                    srcs[f"scene-nocomp[{b}]"] = (sc.xyz, scene_ranks(sc), {})
+                if "scene" in sources and i in comp:
+                    sc = sc_src.scene("00", i, completion=comp[i])
+                    srcs[f"scene[{b}]"] = (sc.xyz, scene_ranks(sc), {}, sc.stats)
+            for name, spec in srcs.items():
+                if name.split("[")[0] not in sources:
+                    continue
+                xyz, secondary, extra = spec[:3]
+                names.append(name) if name not in names else None
                 for method in methods:
                     t0 = time.perf_counter()
-                    res = resample(xyz, sensor, ResampleConfig(method=method, mount_offset=offset),
+                    res = resample(xyz, sensor, ResampleConfig(method=method, mount_offset=offset, **extra),
                                    secondary=secondary)
                     row = {"target": target, "scan": i, "source": name, "method": method,
                            "seconds": time.perf_counter() - t0, **score(res, true, args.range)}
                     if name == "fused":
                         row.update(fz.stats)
+                    if len(spec) > 3:
+                        row.update({f"scene_{k}": v for k, v in spec[3].items()})
                     rows.append(row)
-                    print(f"{target:7s} scan {i:3d} {name:10s} {method:8s} "
+                    print(f"{target:7s} scan {i:3d} {name:26s} {method:8s} "
                           + " ".join(f"{k} {row[k]:.3f}" for k in METRICS), flush=True)
     print("\n| target | source | method | CD (m) | cov 0.1 | cov 0.2 | prec 0.2 | ring err | same ray |")
     print("|---|---|---|---|---|---|---|---|---|")
-    for target in dict.fromkeys(r["target"] for r in rows):
-        for name in sources:
+    targets = list(dict.fromkeys(r["target"] for r in rows))
+    for target in targets:
+        for name in names:
             for method in methods:
                 sel = [r for r in rows if (r["target"], r["source"], r["method"]) == (target, name, method)]
+                if not sel:
+                    continue
                 m = {k: float(np.mean([r[k] for r in sel])) for k in METRICS}
                 print(f"| {target} | {name} | {method} | {m['cd']:.3f} | {m['cov_0.1']:.3f} | {m['cov_0.2']:.3f} | "
                       f"{m['prec_0.2']:.3f} | {m['ring_err']:.3f} | {m['same_ray']:.3f} |")
-    for target in dict.fromkeys(r["target"] for r in rows):
-        for method in methods:
-            cd = {s: np.mean([r["cd"] for r in rows if (r["target"], r["source"], r["method"]) == (target, s, method)])
-                  for s in sources}
-            if {"raw", "map", "fused"} <= set(cd):
-                closed = (cd["raw"] - cd["fused"]) / (cd["raw"] - cd["map"])
-                print(f"{target} {method}: fused closes {100 * closed:.0f} % of the raw -> oracle CD gap")
-            if {"raw", "fused"} <= set(cd):
-                per = {(r["source"], r["scan"]): r["cd"] for r in rows
-                       if (r["target"], r["method"]) == (target, method)}
-                wins = sum(per[("fused", i)] < per[("raw", i)] for i in scans)
-                print(f"{target} {method}: fused beats raw on CD in {wins}/{len(scans)} scans")
+    for target in targets:
+        per = {(r["source"], r["scan"]): r["cd"] for r in rows if (r["target"], r["method"]) == (target, "zbuffer")}
+        for name in names:
+            if name.startswith("scene") and ("raw", scans[0]) in per:
+                wins = sum(per[(name, i)] < per[("raw", i)] for i in scans if (name, i) in per)
+                print(f"{target}: {name} beats raw on CD in {wins}/{len(scans)} scans")
+    print()
+    for line in check_criteria(rows, targets, builds):
+        print(line)
     if args.json:
         args.json.write_text(json.dumps(rows, indent=1))
 

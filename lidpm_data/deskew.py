@@ -54,7 +54,7 @@ class Sweep(BaseModel):
         the first point's azimuth otherwise). Used to place points of other scans in this scan's sweep."""
         if self.is_resolved:
             return self
-        from .rings import ring_ids_from_order, turns_from_order
+        from .rings import ordered_ring_ids, turns_from_order
 
         p = np.asarray(xyz)
         az = np.arctan2(p[:, 1].astype(np.float64), p[:, 0].astype(np.float64))
@@ -63,7 +63,8 @@ class Sweep(BaseModel):
         direction = self.direction if self.direction != "file" else ("ccw" if sign > 0 else "cw")
         start = self.start_deg
         if start is None:
-            ring = ring_ids_from_order(p)
+            ordered = ordered_ring_ids(p)
+            ring = None if ordered is None else ordered[0]
             if ring is not None:
                 first = np.flatnonzero(np.diff(ring, prepend=-1) != 0)
                 start = float(np.degrees(_circular_median(az[first])))
@@ -88,12 +89,16 @@ def sweep_times(xyz: np.ndarray, sweep: Sweep | None = None) -> np.ndarray:
     p = np.asarray(xyz)
     sweep = sweep or Sweep()
     if sweep.direction == "file" and sweep.start_deg is None:
-        from .rings import ring_ids_from_order, turns_from_order
+        from .rings import ordered_ring_ids, turns_from_order
 
         turned = turns_from_order(p)
-        ring = ring_ids_from_order(p)
-        if turned is not None and ring is not None:
-            return np.clip(turned[0] - ring, 0.0, 1.0) - sweep.reference
+        ordered = ordered_ring_ids(p)
+        if turned is not None and ordered is not None:
+            ring = ordered[0]
+            phase = turned[0] - ring  # the turn since the first point, within the point's ring
+            first = np.flatnonzero(np.diff(ring, prepend=-1) != 0)
+            start = float(np.percentile(phase[first], 10))  # where the sweep began (most rings start there)
+            return np.clip(phase - start, 0.0, 1.0) - sweep.reference
     sweep = sweep.resolved(p)
     az = np.arctan2(p[:, 1].astype(np.float64), p[:, 0].astype(np.float64))
     turned = np.deg2rad(sweep.start_deg) - az if sweep.direction == "cw" else az - np.deg2rad(sweep.start_deg)
@@ -110,15 +115,28 @@ def _log_rotation(r: np.ndarray) -> np.ndarray:
     return axis * (angle / (2.0 * np.sin(angle)))
 
 
+def _rotation(rotvec: np.ndarray) -> np.ndarray:
+    return _rotate(np.eye(3), np.asarray(rotvec, np.float64), np.ones(3)).T
+
+
 def scan_motion(poses: np.ndarray, i: int) -> np.ndarray:
-    """The sensor's motion over one sweep around scan ``i`` (4 x 4, in scan ``i``'s frame): the relative pose to
-    the next scan, or from the previous one for the last scan (identity for a single scan)."""
+    """The sensor's motion over one sweep around scan ``i`` (4 x 4, in scan ``i``'s frame): the mean of the
+    motion from the previous scan and the motion to the next one (both expressed in scan ``i``'s frame), or the
+    one of them a scan at either end of the drive has (identity for a single scan)."""
     poses = np.asarray(poses, np.float64)
-    if len(poses) < 2:
+    n = len(poses)
+    if n < 2:
         return np.eye(4)
-    if i + 1 < len(poses):
-        return np.linalg.inv(poses[i]) @ poses[i + 1]
-    return np.linalg.inv(poses[i - 1]) @ poses[i]
+    ahead = np.linalg.inv(poses[i]) @ poses[i + 1] if i + 1 < n else None
+    behind = np.linalg.inv(poses[i - 1]) @ poses[i] if i > 0 else None
+    if ahead is None or behind is None:
+        return ahead if ahead is not None else behind
+    back_r = behind[:3, :3].T  # from the previous scan's frame into this one's
+    rotvec = (_log_rotation(ahead[:3, :3]) + back_r @ _log_rotation(behind[:3, :3])) / 2.0
+    out = np.eye(4)
+    out[:3, :3] = _rotation(rotvec)
+    out[:3, 3] = (ahead[:3, 3] + back_r @ behind[:3, 3]) / 2.0
+    return out
 
 
 def _rotate(points: np.ndarray, rotvec: np.ndarray, s: np.ndarray) -> np.ndarray:
@@ -158,7 +176,8 @@ def deskew(xyz: np.ndarray, motion: np.ndarray, times: np.ndarray | None = None,
 
 def reskew(xyz: np.ndarray, motion: np.ndarray, sweep: Sweep | None = None, iterations: int = 2) -> np.ndarray:
     """Inverse of :func:`deskew`: points of the reference frame to the sensor frame at the time the sweep
-    passes each of them (the time is found from the azimuth, refined ``iterations`` times). float64 (N, 3)."""
+    passes each of them (the time is found from the azimuth, refined ``iterations`` times; exact to micrometres
+    beyond a few metres, ambiguous for points nearer than the sensor moves in one sweep). float64 (N, 3)."""
     if sweep is None or sweep.direction == "file" or sweep.start_deg is None:
         raise ValueError("reskew needs the source scan's resolved sweep (Sweep.resolved of its points)")
     p = np.asarray(xyz)[:, :3].astype(np.float64)

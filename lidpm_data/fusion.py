@@ -8,10 +8,10 @@ A completed point is dropped when
 * it lies in **observed free space**: a ray of the source sensor passed through it and returned farther away.
 
 The free-space test runs against the source scan's own range image, built from the points themselves
-(:func:`scan_range_image`). Its beam pattern (:func:`source_beams`) is, in this order: a given sensor, the
-per-ring median elevations when the points carry ring ids, or the rings found as peaks of the histogram of
-the points' elevation angles (0.01 deg bins); the azimuth resolution is the median angular step between
-neighbouring points of a ring. A completed point at elevation ``e`` and range ``r``:
+(:func:`scan_range_image`). Its beam pattern (:func:`source_beams`) is a given sensor or the scan's own rings
+(:mod:`lidpm_data.rings`: the ring ids, the point order of a file listed ring by ring, or elevation peaks);
+the azimuth resolution is the median angular step between neighbouring points of a ring. A completed point
+at elevation ``e`` and range ``r``:
 
 * above the top beam or below the bottom one (by more than half the outer beam gap) is unobserved: kept;
 * within ``on_beam`` × the beam gap of a beam is tested against that beam alone; between two beams it is
@@ -34,10 +34,6 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from .errors import DataError
 from .sensors import Sensor
-
-#: Elevation histogram bin for the ring search (degrees) and the closest two rings may be (degrees).
-RING_BIN_DEG = 0.01
-RING_MIN_GAP_DEG = 0.15
 
 
 class FusionConfig(BaseModel):
@@ -68,59 +64,20 @@ class Fused:
 
 
 # ----------------------------------------------------------------------------- the source beam pattern
-def _elevation_deg(xyz: np.ndarray) -> np.ndarray:
-    p = np.asarray(xyz, np.float64)
-    return np.degrees(np.arctan2(p[:, 2], np.hypot(p[:, 0], p[:, 1])))
-
-
-def _azimuth_columns(xyz: np.ndarray, rows: np.ndarray) -> int:
-    """Columns per revolution: 360 deg over the median azimuth step between neighbouring points of a ring."""
-    p = np.asarray(xyz, np.float64)
-    az = np.arctan2(p[:, 1], p[:, 0])
-    order = np.lexsort((az, rows))
-    r, a = rows[order], az[order]
-    same = r[1:] == r[:-1]
-    step = np.diff(a)[same]
-    step = step[(step > 1e-6) & (step < np.deg2rad(2.0))]
-    if len(step) < 10:
-        return 2048
-    return int(np.clip(round(2 * np.pi / float(np.median(step))), 64, 8192))
-
-
 def source_beams(xyz: np.ndarray, ring: np.ndarray | None = None, sensor: Sensor | None = None,
                  min_range: float = 1.0) -> Sensor:
-    """The beam pattern of the sensor that recorded ``xyz`` (see the module docstring for the rule)."""
+    """The beam pattern of the sensor that recorded ``xyz``: ``sensor`` when given, else the scan's rings
+    (:func:`lidpm_data.rings.recover_rings`: the ring ids, the point order, or elevation peaks), each as its
+    elevation seen at 20 m."""
     if sensor is not None:
         return sensor
-    p = np.asarray(xyz, np.float64)
-    keep = np.linalg.norm(p, axis=1) > min_range
-    p = p[keep]
-    if len(p) < 100:
-        raise DataError(None, f"{len(p)} points beyond {min_range} m: too few to find the scan's beam pattern")
-    e = _elevation_deg(p)
-    if ring is not None:
-        ring = np.asarray(ring)[keep]
-        ids = np.unique(ring)
-        elev = np.array([np.median(e[ring == k]) for k in ids])
-    else:
-        lo, hi = float(e.min()) - 2 * RING_BIN_DEG, float(e.max()) + 2 * RING_BIN_DEG
-        counts, edges = np.histogram(e, bins=max(int(np.ceil((hi - lo) / RING_BIN_DEG)), 3), range=(lo, hi))
-        smooth = np.convolve(counts, np.ones(3) / 3.0, mode="same")
-        from scipy.signal import find_peaks
+    from .rings import recover_rings
 
-        peaks, props = find_peaks(smooth, distance=max(1, int(RING_MIN_GAP_DEG / RING_BIN_DEG)), height=0)
-        heights = props["peak_heights"]
-        peaks = peaks[heights >= max(2.0, 0.05 * float(np.median(heights)))] if len(peaks) else peaks
-        elev = (edges[peaks] + edges[peaks + 1]) / 2.0
-    elev = np.sort(elev)[::-1]
-    elev = elev[np.concatenate([[True], -np.diff(elev) > 1e-3])]
-    if len(elev) < 2:
-        raise DataError(None, "the scan shows fewer than two rings: cannot build its range image")
-    rows = Sensor(name="scan", elevation_deg=tuple(float(v) for v in elev)).nearest_row(np.deg2rad(e))
-    ok = rows >= 0
-    n_az = _azimuth_columns(p[ok], rows[ok])
-    return Sensor(name="scan", elevation_deg=tuple(float(v) for v in elev), n_azimuth=n_az, min_range=0.0,
-                  max_range=1e4, description="beam pattern estimated from the scan's own points")
+    p = np.asarray(xyz, np.float64)
+    if (np.linalg.norm(p, axis=1) > min_range).sum() < 100:
+        raise DataError(None, f"{int((np.linalg.norm(p, axis=1) > min_range).sum())} points beyond {min_range} m: "
+                              "too few to find the scan's beam pattern")
+    return recover_rings(p, ring).beams.as_sensor("scan", heights=False, max_range=1e4)
 
 
 def _columns(xyz: np.ndarray, n_azimuth: int) -> np.ndarray:

@@ -313,6 +313,11 @@ def write_bin(path: str | Path, points: np.ndarray) -> None:
     _atomic_write_bytes(Path(path), np.ascontiguousarray(pts).tobytes())
 
 
+def write_bytes(path: str | Path, data: bytes) -> None:
+    """Write a file atomically (temporary file + rename)."""
+    _atomic_write_bytes(Path(path), data)
+
+
 def write_label(path: str | Path, labels: np.ndarray) -> None:
     _atomic_write_bytes(Path(path), np.ascontiguousarray(labels, dtype=np.uint32).tobytes())
 

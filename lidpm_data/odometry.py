@@ -27,6 +27,10 @@ class OdometryConfig(BaseModel):
     min_range: float = Field(3.0, ge=0, description="points nearer than this are ignored: the car itself (m)")
     deskew: bool = Field(True, description="motion-compensate each scan inside the odometry")
     sweep: Sweep = Field(default_factory=Sweep, description="per-point times from the azimuth")
+    both_ways: bool = Field(True, description="register the drive forward and backward and take each half from "
+                                              "the pass that reached it with a settled motion model (KISS-ICP's "
+                                              "first frames have no motion prior and a one-scan map: at 10 m/s it "
+                                              "under-estimates the first steps by a third)")
 
 
 @dataclass
@@ -54,16 +58,31 @@ def estimate_poses(n_scans: int, read_scan: Callable[[int], np.ndarray], cfg: Od
     kcfg.data.max_range = cfg.max_range
     kcfg.data.min_range = cfg.min_range
     kcfg.data.deskew = cfg.deskew
-    odo = KissICP(config=kcfg)
-    poses = np.zeros((n_scans, 4, 4))
-    for i in range(n_scans):
-        pts = np.asarray(read_scan(i))[:, :3].astype(np.float64)
-        # KISS-ICP's times run over [0, 1) across the sweep; it deskews to the middle (our reference time)
-        times = sweep_times(pts, cfg.sweep) + cfg.sweep.reference if cfg.deskew else np.zeros(0)
-        odo.register_frame(np.ascontiguousarray(pts), times)
-        poses[i] = odo.last_pose
-        if progress is not None:
-            progress(i + 1, n_scans)
+    two = cfg.both_ways and n_scans >= 6
+    total = 2 * n_scans if two else n_scans
+    done = [0]
+
+    def register(order: list[int]) -> np.ndarray:
+        odo = KissICP(config=kcfg)
+        out = np.zeros((n_scans, 4, 4))
+        for i in order:
+            pts = np.asarray(read_scan(i))[:, :3].astype(np.float64)
+            # KISS-ICP's times run over [0, 1) across the sweep; it deskews to the middle (our reference time)
+            times = sweep_times(pts, cfg.sweep) + cfg.sweep.reference if cfg.deskew else np.zeros(0)
+            odo.register_frame(np.ascontiguousarray(pts), times)
+            out[i] = odo.last_pose
+            done[0] += 1
+            if progress is not None:
+                progress(done[0], total)
+        return out
+
+    poses = register(list(range(n_scans)))
+    if two:  # the first half from the backward pass, which reaches it with a settled model, joined at the middle
+        back = register(list(range(n_scans - 1, -1, -1)))
+        m = n_scans // 2
+        join = poses[m] @ np.linalg.inv(back[m])
+        poses[:m] = join[None] @ back[:m]
+    poses = np.linalg.inv(poses[0])[None] @ poses  # the first scan's frame
     try:
         version = importlib.metadata.version("kiss-icp")
     except importlib.metadata.PackageNotFoundError:

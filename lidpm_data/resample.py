@@ -95,6 +95,7 @@ class ResampleResult:
     origin: np.ndarray  # (3,) float64, the new sensor's origin in the source frame
     sensor: Sensor
     method: str
+    source: np.ndarray | None = None  # (K,) uint8, when resimulated from a scene: 0 observed, 1 map, 2 completed
 
     def __len__(self) -> int:
         return len(self.xyz)

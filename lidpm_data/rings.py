@@ -65,21 +65,26 @@ class Beams:
 
     def rows_above(self, rho: np.ndarray, z: np.ndarray) -> np.ndarray:
         """For each point, the number of rows whose ray passes at or above it (so the row just above the point
-        is that number minus one, the row just below it that number). A binary search over the rows, which are
-        sorted top to bottom at every distance the model is used at."""
+        is that number minus one, the row just below it that number). The rows' heights at the point's distance
+        are sorted top to bottom wherever the model is used (beyond a couple of metres); the count is found
+        among the rays' slopes with the mean laser height, then corrected by the exact heights of the rows next
+        to it."""
         rho = np.asarray(rho, np.float64)
         z = np.asarray(z, np.float64)
-        lo = np.zeros(len(z), np.int64)
-        hi = np.full(len(z), self.n_beams, np.int64)
-        while True:
-            active = lo < hi
-            if not active.any():
-                return lo
-            mid = (lo + hi) >> 1
-            m = np.minimum(mid, self.n_beams - 1)
-            above = rho * self.tan_e[m] + self.height[m] >= z
-            lo = np.where(active & above, mid + 1, lo)
-            hi = np.where(active & ~above, mid, hi)
+        k = self.n_beams
+        safe = np.maximum(rho, 1e-6)
+        mean_h = float(self.height.mean())
+        # rows at or above = rows whose slope >= (z - h) / rho; tan_e is descending: search its negation
+        count = np.searchsorted(-self.tan_e, -(z - mean_h) / safe, side="right")
+        for _ in range(3):  # heights differ between rows by centimetres: a step or two at most
+            up = np.clip(count - 1, 0, k - 1)  # the last row counted: it must pass at or above the point
+            wrong_up = (count > 0) & (rho * self.tan_e[up] + self.height[up] < z)
+            dn = np.clip(count, 0, k - 1)  # the first row not counted: it must pass below the point
+            wrong_dn = (count < k) & (rho * self.tan_e[dn] + self.height[dn] >= z)
+            if not (wrong_up.any() or wrong_dn.any()):
+                break
+            count = count - wrong_up + wrong_dn
+        return count
 
     def as_sensor(self, name: str = "scan", heights: bool = True, max_range: float = 120.0):
         """The :class:`~lidpm_data.sensors.Sensor` of these rings: each ring's cone as a beam elevation and the
@@ -148,6 +153,9 @@ def ring_ids_from_order(xyz: np.ndarray, min_rings: int = 8, jitter_deg: float =
     if turned is None:
         return None
     ring = np.floor(turned[0] + start_slack_deg / 360.0).astype(np.int64)
+    tail = ring == ring[-1]  # the last ring's end within the start slack is no ring of its own
+    if ring[-1] > 0 and tail.sum() < 0.02 * len(ring) / (ring[-1] + 1):
+        ring[tail] = ring[-1] - 1
     if ring[-1] + 1 < min_rings:
         return None
     return ring
@@ -186,60 +194,94 @@ def ring_ids_from_elevation(xyz: np.ndarray, min_range: float = 1.0) -> np.ndarr
 
 
 # ----------------------------------------------------------------------------- cone fits
-def fit_cones(xyz: np.ndarray, ring: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Per ring id present (ascending): ``(ids, tan_e, height, median residual in degrees)`` of the line
-    ``z = rho * tan_e + height`` through the ring's points with ``rho > FIT_MIN_RHO`` (least squares, then
-    again without the points further than 4 median residuals). A ring with fewer than 20 such points, or
-    all at one distance, gets a cone through the origin (height 0)."""
-    p = np.asarray(xyz, np.float64)
-    rho = np.hypot(p[:, 0], p[:, 1])
-    z = p[:, 2]
-    ok = (ring >= 0) & (rho > FIT_MIN_RHO)
-    ids = np.unique(ring[ring >= 0])
-    tan_e = np.zeros(len(ids))
-    height = np.zeros(len(ids))
-    resid = np.zeros(len(ids))
-    order = np.argsort(ring, kind="stable")
-    starts = np.searchsorted(ring[order], ids)
-    ends = np.searchsorted(ring[order], ids, side="right")
-    for k, (s, t) in enumerate(zip(starts, ends, strict=True)):
-        sel = order[s:t]
-        sel = sel[ok[sel]]
-        if len(sel) == 0:
-            all_k = order[s:t]
-            tan_e[k] = float(np.median(z[all_k] / np.maximum(rho[all_k], 1e-6)))
-            continue
-        r, h = rho[sel], z[sel]
-        if len(sel) < 20 or float(np.ptp(r)) < 1.0:
-            tan_e[k] = float(np.median(h / r))
-            resid[k] = float(np.degrees(np.median(np.abs(np.arctan2(h - tan_e[k] * r, r)))))
-            continue
-        a, b = _line_fit(r, h)
-        res = np.abs(h - (a * r + b)) / r
-        keep = res <= 4.0 * max(float(np.median(res)), 1e-6)
-        if keep.sum() >= 10:
-            a, b = _line_fit(r[keep], h[keep])
-        tan_e[k], height[k] = a, b
-        resid[k] = float(np.degrees(np.median(np.abs(np.arctan(h - (a * r + b)) / r))))
-    return ids, tan_e, height, resid
+@dataclass(frozen=True)
+class ConeFit:
+    """Per ring id present (ascending): its cone ``z = rho * tan_e + height`` and how well its points fit."""
+
+    ids: np.ndarray
+    tan_e: np.ndarray
+    height: np.ndarray
+    counts: np.ndarray  # points of each ring
+    fit_share: np.ndarray  # fraction of its points within CONE_FIT_DEG of the cone
+    order_share: np.ndarray  # fraction within ORDER_REJECT_DEG
+
+    def recorded(self) -> bool:
+        """The rings holding 95 % of the points fit their cones (median residual within CONE_FIT_DEG)."""
+        return bool(self.counts[self.fit_share >= 0.5].sum() >= 0.95 * self.counts.sum())
+
+    def ordered(self) -> bool:
+        """The median ring's median residual is within ORDER_REJECT_DEG (the ids are real rings)."""
+        return len(self.ids) >= 2 and bool(np.median(self.order_share) >= 0.5)
 
 
-def _line_fit(x: np.ndarray, y: np.ndarray) -> tuple[float, float]:
-    xm, ym = float(x.mean()), float(y.mean())
-    dx = x - xm
-    a = float(np.dot(dx, y - ym) / max(float(np.dot(dx, dx)), 1e-12))
-    return a, ym - a * xm
+def fit_cones(xyz: np.ndarray, ring: np.ndarray) -> ConeFit:
+    """The cone of every ring (:class:`ConeFit`): least squares through the ring's points with
+    ``rho > FIT_MIN_RHO``, then again without the points further than 4 mean residuals. A ring with fewer than
+    20 such points, or spanning less than a metre of distance, gets a cone through the origin (height 0) at its
+    points' mean slope. All per-ring sums are bincounts (no sorting)."""
+    p = np.asarray(xyz)
+    rho = np.hypot(p[:, 0].astype(np.float64), p[:, 1].astype(np.float64))
+    z = p[:, 2].astype(np.float64)
+    valid = ring >= 0
+    ids, inv = np.unique(ring[valid], return_inverse=True)
+    k = len(ids)
+    r_all, z_all = rho[valid], z[valid]
+    use = r_all > FIT_MIN_RHO
+
+    def fit(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        g, x, y = inv[mask], r_all[mask], z_all[mask]
+        n = np.bincount(g, minlength=k).astype(np.float64)
+        sx, sy = np.bincount(g, x, k), np.bincount(g, y, k)
+        sxx, sxy = np.bincount(g, x * x, k), np.bincount(g, x * y, k)
+        nn = np.maximum(n, 1.0)
+        var = sxx / nn - (sx / nn) ** 2
+        a = np.where(var > 1e-9, (sxy / nn - sx * sy / nn ** 2) / np.where(var > 1e-9, var, 1.0), 0.0)
+        return a, sy / nn - a * sx / nn, n
+
+    a, b, n = fit(use)
+    lo, hi = np.full(k, np.inf), np.full(k, -np.inf)
+    np.minimum.at(lo, inv[use], r_all[use])
+    np.maximum.at(hi, inv[use], r_all[use])
+    plain = (n < 20) | (hi - lo < 1.0)
+    counts = np.bincount(inv, minlength=k)
+    # a ring at one distance (the ground all around) cannot tell its slope from its height: it takes the height
+    # of the nearest ring (in file order) that could, lasers of one block being mounted alike
+    fitted = np.flatnonzero(~plain)
+    if len(fitted):
+        near = fitted[np.clip(np.searchsorted(fitted, np.arange(k)), 0, len(fitted) - 1)]
+        prev = fitted[np.clip(np.searchsorted(fitted, np.arange(k)) - 1, 0, len(fitted) - 1)]
+        pick = np.where(np.abs(prev - np.arange(k)) < np.abs(near - np.arange(k)), prev, near)
+        b = np.where(plain, b[pick], b)
+    else:
+        b = np.where(plain, 0.0, b)
+    mean_slope = np.bincount(inv, (z_all - b[inv]) / np.maximum(r_all, 1e-6), k) / np.maximum(counts, 1)
+    a = np.where(plain, mean_slope, a)
+    res = np.abs(z_all - (a[inv] * r_all + b[inv])) / np.maximum(r_all, 1e-6)
+    mean_res = np.bincount(inv[use], res[use], k) / np.maximum(n, 1.0)
+    a2, b2, n2 = fit(use & (res <= 4.0 * np.maximum(mean_res[inv], 1e-6)))
+    refit = ~plain & (n2 >= 10)
+    a, b = np.where(refit, a2, a), np.where(refit, b2, b)
+    ang = np.degrees(np.arctan(np.abs(z_all - (a[inv] * r_all + b[inv])) / np.maximum(r_all, 1e-6)))
+    counted = use | plain[inv]  # near points of fitted rings do not vote (the car's body, parallax)
+    g = inv[counted]
+    total = np.maximum(np.bincount(g, minlength=k), 1)
+    share = [np.bincount(g[ang[counted] <= t], minlength=k) / total for t in (CONE_FIT_DEG, ORDER_REJECT_DEG)]
+    return ConeFit(ids, a, b, counts, share[0], share[1])
 
 
-def azimuth_columns(xyz: np.ndarray, row: np.ndarray) -> int:
+def azimuth_columns(xyz: np.ndarray, row: np.ndarray, in_order: bool = False) -> int:
     """Columns per turn: 360 degrees over the median azimuth step between neighbouring points of a ring
-    (2048 when too few steps can be measured)."""
+    (2048 when too few steps can be measured). ``in_order``: the points are listed ring by ring in azimuth
+    order already (no sort needed)."""
     az = _azimuth(xyz)
     ok = row >= 0
-    order = np.lexsort((az[ok], row[ok]))
-    r, a = row[ok][order], az[ok][order]
+    if in_order:
+        r, a = row[ok], az[ok]
+    else:
+        order = np.lexsort((az[ok], row[ok]))
+        r, a = row[ok][order], az[ok][order]
     same = r[1:] == r[:-1]
-    step = np.diff(a)[same]
+    step = np.abs(np.diff(a)[same])
     step = step[(step > 1e-6) & (step < np.deg2rad(2.0))]
     if len(step) < 10:
         return 2048
@@ -247,8 +289,9 @@ def azimuth_columns(xyz: np.ndarray, row: np.ndarray) -> int:
 
 
 # ----------------------------------------------------------------------------- the whole recovery
-def _rows(xyz: np.ndarray, ring: np.ndarray, source: str, fit=None) -> Rings:
-    ids, tan_e, height, resid = fit if fit is not None else fit_cones(xyz, ring)
+def _rows(xyz: np.ndarray, ring: np.ndarray, source: str, fit: ConeFit | None = None) -> Rings:
+    fit = fit if fit is not None else fit_cones(xyz, ring)
+    ids, tan_e, height = fit.ids, fit.tan_e, fit.height
     if len(ids) < 2:
         raise DataError(None, "the scan shows fewer than two rings: cannot build its range image")
     order = np.argsort(-(tan_e + height / 20.0), kind="stable")  # top ring first (at 20 m)
@@ -257,10 +300,9 @@ def _rows(xyz: np.ndarray, ring: np.ndarray, source: str, fit=None) -> Rings:
     lut = np.full(int(ids.max()) + 2, -1, np.int64)
     lut[ids] = rank
     row = np.where(ring >= 0, lut[np.clip(ring, 0, None)], -1).astype(np.int32)
-    n_az = azimuth_columns(xyz, row)
-    counts = np.bincount(ring[ring >= 0], minlength=int(ids.max()) + 1)[ids]
-    recorded = source != "elevation peaks" and counts[resid <= CONE_FIT_DEG].sum() >= 0.95 * counts.sum()
-    return Rings(row, Beams(tan_e[order], height[order], n_az, source), bool(recorded))
+    n_az = azimuth_columns(xyz, row, in_order=source == "point order")
+    recorded = source != "elevation peaks" and fit.recorded()
+    return Rings(row, Beams(tan_e[order], height[order], n_az, source), recorded)
 
 
 def recover_rings(xyz: np.ndarray, ring: np.ndarray | None = None) -> Rings:
@@ -271,9 +313,57 @@ def recover_rings(xyz: np.ndarray, ring: np.ndarray | None = None) -> Rings:
         if len(ring) != len(p):
             raise DataError(None, f"{len(ring)} ring ids for {len(p)} points")
         return _rows(p, ring, "ring ids")
-    ordered = ring_ids_from_order(p)
+    ordered = ordered_ring_ids(p)
     if ordered is not None:
-        fit = fit_cones(p, ordered)
-        if len(fit[0]) >= 2 and float(np.median(fit[3])) <= ORDER_REJECT_DEG:
-            return _rows(p, ordered, "point order", fit)
+        return _rows(p, ordered[0], "point order", ordered[1])
     return _rows(p, ring_ids_from_elevation(p), "elevation peaks")
+
+
+def ordered_ring_ids(xyz: np.ndarray) -> tuple[np.ndarray, ConeFit] | None:
+    """Ring ids from the point order (:func:`ring_ids_from_order`) with the points at each seam that fit the
+    neighbouring ring's cone better moved to it, and their cone fit; None when the file is not in ring order
+    (too few turns, or rings that do not fit cones)."""
+    p = np.asarray(xyz)[:, :3]
+    ring = ring_ids_from_order(p)
+    if ring is None:
+        return None
+    ring = _repair_seams(p, ring, fit_cones(p, ring))
+    fit = fit_cones(p, ring)
+    return (ring, fit) if fit.ordered() else None
+
+
+def _repair_seams(xyz: np.ndarray, ring: np.ndarray, fit: ConeFit, window: int = 64) -> np.ndarray:
+    """Ring ids counted by turns misplace the points near a seam: a ring whose first return comes before the
+    file's first point (in sweep order: a top ring with no return where the sweep begins) lands in the ring
+    before it, and the last points of a ring within the start slack land in the next one. Near each seam (the
+    ``window`` points on either side of every change of id) points move to the neighbouring ring when its cone
+    fits them much better; the file order keeps each ring contiguous, so only a run of points next to the seam
+    moves."""
+    p = np.asarray(xyz, np.float64)
+    rho = np.maximum(np.hypot(p[:, 0], p[:, 1]), 1e-6)
+    lut = {int(r): k for k, r in enumerate(fit.ids)}
+    slope = np.array([fit.tan_e[lut[r]] if r in lut else np.nan for r in range(int(ring.max()) + 2)])
+    height = np.array([fit.height[lut[r]] if r in lut else np.nan for r in range(int(ring.max()) + 2)])
+
+    def miss(ids: np.ndarray, idx: np.ndarray) -> np.ndarray:
+        ids = np.clip(ids, 0, len(slope) - 1)
+        return np.abs(p[idx, 2] - (rho[idx] * slope[ids] + height[ids])) / rho[idx]
+
+    out = ring.copy()
+    seams = np.flatnonzero(np.diff(ring) != 0) + 1  # first index of each new id
+    for s in seams:
+        lo, hi = max(s - window, 0), min(s + window, len(ring))
+        idx = np.arange(lo, hi)
+        before, after = ring[s - 1], ring[s]
+        own = miss(ring[idx], idx)
+        other = miss(np.where(idx < s, after, before), idx)
+        better = np.nan_to_num(other, nan=np.inf) < 0.5 * np.nan_to_num(own, nan=np.inf)
+        b = better[: s - lo]  # just before the seam, fitting the next ring: it began before the first point
+        if b.size and b[-1]:
+            k = len(b) - np.argmin(b[::-1]) if not b.all() else 0
+            out[lo + k:s] = after
+        a = better[s - lo:]  # just after the seam, fitting the ring before: its end within the start slack
+        if a.size and a[0]:
+            k = np.argmin(a) if not a.all() else len(a)
+            out[s:s + k] = before
+    return out

@@ -12,8 +12,11 @@ For scan ``i`` of a sequence the scene holds, in scan ``i``'s sensor frame (as t
   (:meth:`~lidpm_data.rangeimage.RangeImage.free`): what no scan of the drive saw.
 
 Every point says where it came from (``source``: 0 observed, 1 map, 2 completed). The z-buffer resimulates the
-scene with that rank (:func:`lidpm_data.resample.zbuffer`'s ``secondary``): a map point takes a cell only where
-no observed point covers it, a completed point only where neither does. Labels: the scan's own, the map's,
+scene with measured points (observed and map alike: the nearest front surface wins, its range interpolated at
+the ray) ranked before completed points (:func:`lidpm_data.resample.zbuffer`'s ``secondary``): a completed
+point takes a cell only where no measured point covers it. Ranking observed points above the map was measured
+and loses: where the new sensor's rays fall between the scan's rings (32 -> 64 beams, another mount), the map
+has the surface right on the ray and the scan's nearest ring does not. Labels: the scan's own, the map's,
 the nearest observed or map point's for completed points; intensity likewise (the map's where it has one).
 """
 
@@ -46,9 +49,14 @@ class SceneConfig(BaseModel):
                                               "completed points")
     free_margin: float = Field(0.3, ge=0, description="free space ends this far before a return (m)")
     free_margin_per_m: float = Field(0.01, ge=0, description="extra free-space margin per metre of distance")
+    explained_voxel: float = Field(
+        0.1, ge=0, description="map points in a voxel of this size that holds a point of the scan itself are left "
+                               "out: the scan measured that surface at its own time (0 = keep them all)")
+    drop_unanswered: bool = Field(True, description="leave out the map points toward which the scan's own rays got "
+                                                    "no return (the car's body blocking the lowest lasers, "
+                                                    "surfaces that absorb the laser): the new sensor gets none there")
     map_surfel_radius: float | None = Field(
-        0.0, ge=0, description="z-buffer disk radius of map points (m); None = the resampling's surfel radius. A "
-                               "dense map needs no disks (they bleed foreground into rays between map points)")
+        None, ge=0, description="z-buffer disk radius of map points (m); None = the resampling's surfel radius")
     completed_surfel_radius: float | None = Field(
         None, ge=0, description="z-buffer disk radius of completed points (m); None = the resampling's")
 
@@ -127,8 +135,21 @@ def build_scene(
                          ("map labels", map_labels, len(mp)), ("map intensities", map_intensity, len(mp))):
         if arr is not None and len(arr) != n:
             raise DataError(None, f"{len(arr)} {name} for {n} points")
+    explained = 0
+    if cfg.explained_voxel > 0 and len(mp):
+        from .geometry import voxel_keys
+
+        seen = np.unique(voxel_keys(obs, cfg.explained_voxel))
+        keys = voxel_keys(mp, cfg.explained_voxel)
+        pos = np.minimum(np.searchsorted(seen, keys), len(seen) - 1)
+        fresh = seen[pos] != keys
+        explained = int((~fresh).sum())
+        mp = mp[fresh]
+        map_labels = None if map_labels is None else np.asarray(map_labels)[fresh]
+        map_intensity = None if map_intensity is None else np.asarray(map_intensity)[fresh]
     parts_xyz = [obs, mp]
-    stats = {"observed": len(obs), "map": len(mp), "completion": 0, "completed": 0, "near": 0, "free": 0}
+    stats = {"observed": len(obs), "map": len(mp), "explained": explained, "completion": 0, "completed": 0,
+             "near": 0, "free": 0}
     added = np.zeros((0, 3), np.float32)
     nearest_src = np.zeros(0, np.int64)
     if completion is not None and len(completion):

@@ -15,7 +15,8 @@ Layout (format ``lidpm-store`` version 2)::
     |   +-- crop/index   (S, C) u32      row i: the input crop (rows of raw), then the ground truth (rows of
     |   |                                the map); C = R + map points; sharded: one object per scan
     |   +-- sample/points (S, n_scan + n_gt + n_disc, 3) f32   row i: FPS scan, ground truth, disc (lidar frame)
-    |   +-- map/                         points (M, 3) f32 world, labels (M,) u16, cell_keys (C,) i64,
+    |   +-- map/                         points (M, 3) f32 world, labels (M,) u16, intensity (M,) f32,
+    |   |                                cell_keys (C,) i64,
     |   |                                cell_offsets (C+1,) i64 (x/y column index: rows of column k are
     |   |                                cell_offsets[k]:cell_offsets[k+1])
     |   +-- records/{raw,crop,sample,map,bad}/  stage records of every scan (written by the driver): groups
@@ -28,7 +29,11 @@ Layout (format ``lidpm-store`` version 2)::
     +-- fused/NAME/SS/NNNNNN/  points (N, 3) f32, labels (N,) u32, intensity (N,) f32: the fused scene of run
     |                          NAME (lidpm_data.fusion): the raw scan (rows 0..observed-1) plus the completed
     |                          points it did not observe; attrs: done, observed, added, near, free
-    +-- resampled/NAME/SS/NNNNNN/  points (N, 4) f32, ring (N,) u8, labels (N,) u32; attrs: done, origin
+    +-- scenes/NAME/SS/NNNNNN/ completed (K, 3) f32, labels (K,) u32, intensity (K,) f32: the completed points
+    |                          run NAME adds to the scan's sequence scene (lidpm_data.scene: the raw scan, the
+    |                          map around it, then these); attrs: done, observed, map, completed, near, free
+    +-- resampled/NAME/SS/NNNNNN/  points (N, 4) f32, ring (N,) u8, labels (N,) u32, source (N,) u8 (a scene's
+    |                              0 observed / 1 map / 2 completed); attrs: done, origin
     +-- .lidpm-writer.lock/        the writer lock (lidpm_data.lock): an empty group naming its holder
 
 Objects per scan: one each in raw/points, raw/labels, crop/index and sample/points (4), whatever the number
@@ -793,6 +798,40 @@ class Store:
             arrays["intensity"] = (np.asarray(intensity, np.float32), "float")
         self._write_group(f"fused/{name}/{seq}/{scan_name(i)}", arrays, attrs)
 
+    # ------------------------------------------------------------------ sequence scenes of a run
+    def scene_keys(self, name: str) -> list[tuple[str, int]]:
+        """(sequence, scan) of every scene stored for run ``name``."""
+        return self._done_scans(f"scenes/{name}")
+
+    def read_scene(self, name: str, seq: str, i: int) -> tuple[dict[str, np.ndarray], dict]:
+        """``({"completed": (K, 3), "labels"?, "intensity"?}, attrs)``: the completed points run ``name``'s scan
+        adds to its sequence scene (the scan and the map part are the store's own), and the scene's counts and
+        settings (``lidpm_data.scene``)."""
+        seq, i = self._check_scan(seq, i)
+        rel = f"scenes/{name}/{seq}/{scan_name(i)}"
+        attrs = self.loc.read_json(f"{rel}/zarr.json").get("attributes", {})
+        if not attrs.get("done"):
+            raise DataError(self.path, f"run {name!r} has no scene {seq}/{scan_name(i)}")
+        out = {k: self._group_array(rel, k) for k in ("completed", "labels", "intensity")}
+        return {k: v for k, v in out.items() if v is not None}, {k: v for k, v in attrs.items() if k != "done"}
+
+    def write_scene(self, name: str, seq: str, i: int, completed: np.ndarray, labels: np.ndarray | None,
+                    intensity: np.ndarray | None, attrs: dict) -> None:
+        """The completed part of run ``name``'s scan's scene; visible only once fully written (record last)."""
+        import zarr
+
+        self._require_writable()
+        seq, i = self._check_scan(seq, i)
+        if not self.loc.isfile(f"scenes/{name}/{seq}/zarr.json"):
+            self._drop_consolidated()
+            zarr.open_group(self._zstore_rw(), path=f"scenes/{name}/{seq}", mode="a")
+        arrays = {"completed": (np.asarray(completed, np.float32).reshape(-1, 3), "float")}
+        if labels is not None:
+            arrays["labels"] = (np.asarray(labels, np.uint32), "int")
+        if intensity is not None:
+            arrays["intensity"] = (np.asarray(intensity, np.float32), "float")
+        self._write_group(f"scenes/{name}/{seq}/{scan_name(i)}", arrays, attrs)
+
     # ------------------------------------------------------------------ resampled scans (new sensors)
     def resampled_names(self) -> list[str]:
         return self._child_groups("resampled")
@@ -815,7 +854,7 @@ class Store:
         rel = f"resampled/{name}/{seq}/{scan_name(i)}"
         if not self.loc.read_json(f"{rel}/zarr.json").get("attributes", {}).get("done"):
             raise DataError(self.path, f"resampled set {name!r} has no finished scan {seq}/{scan_name(i)}")
-        out = {k: self._group_array(rel, k) for k in ("points", "ring", "labels")}
+        out = {k: self._group_array(rel, k) for k in ("points", "ring", "labels", "source")}
         return {k: v for k, v in out.items() if v is not None}
 
     def create_resampled(self, name: str, config: dict, overwrite: bool = False) -> None:
@@ -836,8 +875,10 @@ class Store:
         self._remove_group(f"resampled/{name}")
 
     def write_resampled(self, name: str, seq: str, i: int, points: np.ndarray, ring: np.ndarray,
-                        labels: np.ndarray | None, attrs: dict | None = None) -> None:
-        """One resampled scan of set ``name``; visible only once fully written (record last)."""
+                        labels: np.ndarray | None, attrs: dict | None = None, source: np.ndarray | None = None,
+                        ) -> None:
+        """One resampled scan of set ``name``; visible only once fully written (record last). ``source``: where
+        each point came from when a scene was resimulated (0 observed, 1 map, 2 completed)."""
         import zarr
 
         self._require_writable()
@@ -847,6 +888,8 @@ class Store:
         arrays = {"points": (np.asarray(points, np.float32), "float"), "ring": (np.asarray(ring, np.uint8), "int")}
         if labels is not None:
             arrays["labels"] = (np.asarray(labels, np.uint32), "int")
+        if source is not None:
+            arrays["source"] = (np.asarray(source, np.uint8), "int")
         self._write_group(f"resampled/{name}/{seq}/{scan_name(i)}", arrays, attrs or {})
 
     # ------------------------------------------------------------------ writer API (used by the build)

@@ -632,7 +632,7 @@ def _sequence_poses(st, seq: str, so, progress: Progress) -> tuple[np.ndarray, d
     if done.get("scan_ids") == list(so.scan_ids) and isinstance(done.get("pose_source"), dict):
         return st.poses(seq), done["pose_source"]  # estimated by an earlier (interrupted) build
     from lidpm_data.drives import read_scan_points
-    from lidpm_data.odometry import estimate_poses
+    from lidpm_data.odometry import OdometryConfig, estimate_poses
 
     n = len(so)
     progress("poses", 0, n)
@@ -643,26 +643,33 @@ def _sequence_poses(st, seq: str, so, progress: Progress) -> tuple[np.ndarray, d
         except DataError as exc:
             raise DataError(exc.path, f"{exc.problem} (reading the scans to estimate poses)") from None
 
-    est = estimate_poses(n, read, progress=lambda k, total: progress("poses", 1, total))
+    cfg = OdometryConfig(deskew=_sweeping(so, read(n // 2)[:, :3]))
+    est = estimate_poses(n, read, cfg, progress=lambda k, total: progress("poses", 1, total))
     return est.poses, est.record()
+
+
+def _sweeping(so, xyz: np.ndarray) -> bool:
+    """Whether a sequence's scans carry sweep distortion: not declared instantaneous (a synthetic world without
+    --sweep) and as the sensor recorded them (their rings fit their lasers' cones; motion-compensated files such
+    as KITTI odometry's do not)."""
+    if getattr(so, "instantaneous", False):
+        return False
+    from lidpm_data.rings import recover_rings
+
+    try:
+        return recover_rings(xyz).as_recorded
+    except DataError:
+        return False
 
 
 def _map_how(st, seq: str, so, cfg: BuildConfig) -> dict:
     """The resolved dynamic-point rule and deskewing of a sequence's map."""
-    how = {"dynamic": cfg.resolve_dynamic(so.has_labels), "deskewed": False}
-    if cfg.deskew == "on":
-        how["deskewed"] = True
-    elif cfg.deskew == "auto" and not getattr(so, "instantaneous", False):
-        from lidpm_data.rings import recover_rings
-
-        good = st.map_scans(seq)
-        if good:
-            raw = st.read_stage(seq, good[len(good) // 2], "raw", st.scan_record(seq, good[len(good) // 2], "raw")
-                                .get("counts", {}))
-            try:
-                how["deskewed"] = recover_rings(raw["points"][:, :3]).as_recorded
-            except DataError:
-                how["deskewed"] = False
+    how = {"dynamic": cfg.resolve_dynamic(so.has_labels), "deskewed": cfg.deskew == "on"}
+    good = st.map_scans(seq)
+    if cfg.deskew == "auto" and good:
+        mid = good[len(good) // 2]
+        raw = st.read_stage(seq, mid, "raw", st.scan_record(seq, mid, "raw").get("counts", {}))
+        how["deskewed"] = _sweeping(so, raw["points"][:, :3])
     return how
 
 

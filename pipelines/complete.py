@@ -329,9 +329,8 @@ def select_store_scans(store, sequences: list[str] | None, scans: set[int] | Non
 
 
 def _input_files(path: Path) -> list[Path]:
+    from lidpm_data.drives import natural_key
     from lidpm_data.pointio import SUFFIXES
-
-    from .resampling import natural_key
 
     if path.is_file():
         return [path]

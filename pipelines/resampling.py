@@ -3,9 +3,11 @@ stage, a set of the store: :func:`resample_to_store`).
 
 Inputs (:func:`plan_inputs`): one point-cloud file, a folder of point-cloud files (both become sequence ``00``),
 a SemanticKITTI tree / sequence folder, or a build store (:mod:`lidpm_data.store`) with a stage: ``raw`` (the
-ingested scans, with remission and labels), ``gt`` (the ground-truth crops, labels from the map) or
-``run:NAME`` (the completions of a run). Each scan goes through :func:`lidpm_data.resample.resample`; the
-result is written by :func:`resample_to_kitti` as::
+ingested scans, with remission and labels), ``gt`` (the ground-truth crops, labels from the map), ``scene``
+(each scan's sequence scene: the scan plus the drive's map around it, :mod:`pipelines.scenes`; no model) or
+``run:NAME`` (a run's completions: by default their scenes, the scan, the map and the completed points where
+no scan of a window saw anything; or ``--source fused|completion|scan``). Each scan goes through
+:func:`lidpm_data.resample.resample`; the result is written by :func:`resample_to_kitti` as::
 
     OUT/sequences/SS/velodyne/NNNNNN.bin    float32 x, y, z, intensity (new sensor frame)
     OUT/sequences/SS/labels/NNNNNN.label    when the source has labels (carried from the source points)
@@ -13,6 +15,7 @@ result is written by :func:`resample_to_kitti` as::
     OUT/sequences/SS/poses.txt              when the source has poses: the new sensor's poses in KITTI's camera
                                             convention (Tr @ P @ inv(Tr)), one line per scan index up to the
                                             last written scan, so ``poses[int(stem)]`` is the scan's pose
+    OUT/sequences/SS/source/NNNNNN.bin      for scenes: one uint8 per point, 0 observed, 1 map, 2 completed
     OUT/sequences/SS/sources.txt            for file / folder inputs: output scan id <TAB> source file
     OUT/sequences/SS/resample.json          the settings, the sensor spec and the input
 
@@ -25,7 +28,6 @@ from __future__ import annotations
 
 import json
 import os
-import re
 import shutil
 import time
 from collections.abc import Callable
@@ -35,6 +37,7 @@ from pathlib import Path
 import numpy as np
 
 from lidpm_data import kitti
+from lidpm_data.drives import cloud_files, file_scan_ids
 from lidpm_data.errors import DataError, naming_path
 from lidpm_data.pointio import SUFFIXES, cloud_format, read_cloud
 from lidpm_data.resample import ResampleConfig, resample
@@ -42,9 +45,10 @@ from lidpm_data.sensors import Sensor
 
 from . import __version__
 
-Loaded = tuple[np.ndarray, np.ndarray | None, np.ndarray | None, np.ndarray | None]  # xyz, intensity, labels,
-# secondary (the z-buffer's lower-priority points: a fused scene's completed points)
-RUN_SOURCES = ("fused", "completion", "scan")
+Loaded = tuple[np.ndarray, np.ndarray | None, np.ndarray | None, np.ndarray | None, np.ndarray | None]
+# xyz, intensity, labels, secondary (the z-buffer's ranks: a fused scene's or a scene's completed points go after
+# the measured ones), source (a scene's provenance per point: 0 observed, 1 map, 2 completed)
+RUN_SOURCES = ("scene", "fused", "completion", "scan")
 FUSED_SIDECAR = ".fused.json"  # NAME.ply + NAME.fused.json: a fused scene written next to a file completion
 Progress = Callable[[str, int, int], None]  # (sequence, scans done overall, scans total)
 
@@ -93,7 +97,7 @@ def _cloud_loader(path: Path) -> Callable[[], Loaded]:
                 secondary = observed_prefix(len(c), json.loads(sidecar.read_text())["observed"])
             except (OSError, ValueError, KeyError, TypeError):
                 raise DataError(sidecar, "unreadable fused-scene record (expected JSON with 'observed')") from None
-        return c.xyz, c.intensity, c.label, secondary
+        return c.xyz, c.intensity, c.label, secondary, None
 
     return load
 
@@ -101,29 +105,12 @@ def _cloud_loader(path: Path) -> Callable[[], Loaded]:
 def _kitti_loader(seq: kitti.Sequence, i: int) -> Callable[[], Loaded]:
     def load() -> Loaded:
         pts, lab = seq.read(i)
-        return pts[:, :3], pts[:, 3], lab, None
+        return pts[:, :3], pts[:, 3], lab, None, None
 
     return load
 
 
-def _is_cloud_file(p: Path) -> bool:
-    name = p.name.lower()
-    return p.is_file() and not name.startswith(".") and any(name.endswith(s) for s in SUFFIXES)
-
-
-def natural_key(p: Path) -> list:
-    return [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", p.name)]
-
-
-def _file_ids(files: list[Path]) -> list[str]:
-    """Six-digit scan ids: the files' own numbers when every stem is a distinct number, else 0, 1, 2, ..."""
-    stems = [f.name.split(".")[0] for f in files]
-    if all(s.isdigit() for s in stems) and len({int(s) for s in stems}) == len(stems):
-        return [f"{int(s):06d}" for s in stems]
-    return [f"{i:06d}" for i in range(len(files))]
-
-
-STORE_STAGES = "raw, gt or run:NAME"
+STORE_STAGES = "raw, gt, scene or run:NAME"
 
 
 def is_store(path, storage_options: dict | None = None) -> bool:
@@ -139,13 +126,26 @@ def fused_scene(store, run: str, seq: str, i: int) -> Loaded:
     if (seq, i) in set(store.fused_keys(run)):
         arrays, attrs = store.read_fused(run, seq, i)
         pts = arrays["points"]
-        return pts, arrays.get("intensity"), arrays.get("labels"), observed_prefix(len(pts), attrs["observed"])
+        return pts, arrays.get("intensity"), arrays.get("labels"), observed_prefix(len(pts), attrs["observed"]), None
     from lidpm_data.fusion import FusionConfig, fuse
 
     raw, lab = store.read_raw(seq, i)
     fz = fuse(raw[:, :3], store.read_run(run, seq, i), FusionConfig(**store.run_config(run).get("fusion", {})),
               labels=lab, intensity=raw[:, 3])
-    return fz.xyz, fz.intensity, fz.labels, ~fz.observed
+    return fz.xyz, fz.intensity, fz.labels, ~fz.observed, None
+
+
+def run_scene(scenes, run: str, seq: str, i: int) -> Loaded:
+    """The sequence scene of a run's scan: the stored one, or (runs made without scenes) built now from the
+    store's map and the run's completion."""
+    from .scenes import scene_ranks
+
+    store = scenes.store
+    if (seq, i) in set(store.scene_keys(run)):
+        sc = scenes.stored_scene(run, seq, i)
+    else:
+        sc = scenes.scene(seq, i, completion=store.read_run(run, seq, i))
+    return sc.xyz, sc.intensity, sc.labels, scene_ranks(sc), sc.source
 
 
 def _store_plans(path, stage: str | None, sequences: list[str] | None, source: str | None = None,
@@ -157,15 +157,17 @@ def _store_plans(path, stage: str | None, sequences: list[str] | None, source: s
     is_run = stage is not None and stage.startswith("run:")
     if source is not None and not is_run:
         raise DataError(path, f"--source applies to run stages only (--stage run:NAME), not {stage!r}")
-    if is_run and (source or "fused") not in RUN_SOURCES:
+    if is_run and (source or "scene") not in RUN_SOURCES:
         raise DataError(path, f"unknown source {source!r}; valid: {', '.join(RUN_SOURCES)}")
-    source = source or "fused"
+    source = source or "scene"
     if stage is None:
         runs = ", ".join(store.run_names()) or "none"
         raise DataError(path, f"is a build store: pick what to resample with --stage {STORE_STAGES} (runs: {runs})")
     seqs = kitti.select_sequences(store.sequences, sequences, path)
     if stage == "raw":
         keys = store.scan_keys("raw", seqs)
+    elif stage == "scene":
+        keys = [k for k in store.scan_keys("raw", seqs) if store.map_record(k[0]).get("done")]
     elif stage == "gt":
         keys = store.scan_keys("crop", seqs)
     elif stage.startswith("run:") and stage[4:]:
@@ -175,20 +177,30 @@ def _store_plans(path, stage: str | None, sequences: list[str] | None, source: s
     if not keys:
         raise DataError(path, f"no scan of stage {stage!r} is built in sequences {', '.join(seqs) or 'none'}")
     map_labels: dict[str, np.ndarray] = {}
+    scenes = None
+    if stage == "scene" or (is_run and source == "scene"):
+        from .scenes import StoreScenes
+
+        scenes = StoreScenes(store)
 
     def loader(seq: str, i: int) -> Callable[[], Loaded]:
         def load() -> Loaded:
             if stage == "raw" or (is_run and source == "scan"):
                 pts, lab = store.read_raw(seq, i)
-                return pts[:, :3], pts[:, 3], lab, None
+                return pts[:, :3], pts[:, 3], lab, None, None
             if stage == "gt":
                 if seq not in map_labels:
                     map_labels[seq] = store.read_map(seq)[1]
                 _, gidx = store.read_crop_index(seq, i)
-                return store.read_gt(seq, i), None, map_labels[seq][gidx].astype(np.uint32), None
+                return store.read_gt(seq, i), None, map_labels[seq][gidx].astype(np.uint32), None, None
+            if stage == "scene":
+                sc = scenes.scene(seq, i)
+                return sc.xyz, sc.intensity, sc.labels, None, sc.source
+            if source == "scene":
+                return run_scene(scenes, stage[4:], seq, i)
             if source == "fused":
                 return fused_scene(store, stage[4:], seq, i)
-            return store.read_run(stage[4:], seq, i), None, None, None
+            return store.read_run(stage[4:], seq, i), None, None, None, None
 
         return load
 
@@ -226,7 +238,7 @@ def plan_inputs(path: str | Path, sequences: list[str] | None = None, stage: str
         raise DataError(path, "--stage and --source apply to a build store input only")
     if path.is_file():
         cloud_format(path)  # raises for unknown suffixes
-        return [SequencePlan("00", [ScanRef(_file_ids([path])[0], path, _cloud_loader(path))], from_files=True)]
+        return [SequencePlan("00", [ScanRef(file_scan_ids([path])[0], path, _cloud_loader(path))], from_files=True)]
     if any((path / d).is_dir() for d in ("sequences", "dataset/sequences", "velodyne")):
         seqs = kitti.select_sequences(kitti.list_sequences(path), sequences, path)
         plans = []
@@ -235,11 +247,11 @@ def plan_inputs(path: str | Path, sequences: list[str] | None = None, stage: str
             refs = [ScanRef(seq.scan_ids[i], seq.scan_path(i), _kitti_loader(seq, i)) for i in range(len(seq))]
             plans.append(SequencePlan(s, refs, seq.poses, seq.tr))
         return plans
-    files = sorted((p for p in path.iterdir() if _is_cloud_file(p)), key=natural_key)
+    files = cloud_files(path)
     if not files:
         raise DataError(path, f"no point-cloud files ({', '.join(SUFFIXES)}) and no SemanticKITTI tree here\n"
                               f"{kitti.EXPECTED_TREE}")
-    refs = [ScanRef(i, f, _cloud_loader(f)) for i, f in zip(_file_ids(files), files, strict=True)]
+    refs = [ScanRef(i, f, _cloud_loader(f)) for i, f in zip(file_scan_ids(files), files, strict=True)]
     return [SequencePlan("00", refs, from_files=True)]
 
 
@@ -275,12 +287,14 @@ def _check_out(out: Path, plans: list[SequencePlan], source: Path, overwrite: bo
 
 def _resample_scan(plan: SequencePlan, i: int, ref: ScanRef, sensor: Sensor, config: ResampleConfig):
     """(result, source labels or None) of scan ``i`` of ``plan``; errors name the scan's file."""
-    xyz, inten, lab, secondary = ref.load()
+    xyz, inten, lab, secondary, tags = ref.load()
     try:
         res = resample(xyz, sensor, config, intensity=inten, labels=lab, seed=scan_seed(config.seed, plan.sequence, i),
                        secondary=secondary)
     except DataError as exc:
         raise DataError(ref.source, exc.problem) from None
+    if tags is not None:
+        res.source = np.asarray(tags, np.uint8)[res.source_index]
     return res, lab
 
 
@@ -375,7 +389,7 @@ def _resample_to_store(store_path, plans, name, sensor, config, stage, progress,
                     raise DataError(ref.source, "resampling into a store needs a build store as the input")
                 store.write_resampled(name, plan.sequence, ref.index, res.as_kitti(), res.ring,
                                       res.label if lab is not None else None,
-                                      {"origin": [float(v) for v in res.origin], "points": len(res)})
+                                      {"origin": [float(v) for v in res.origin], "points": len(res)}, res.source)
         ok = True
     finally:
         if not ok:
@@ -448,6 +462,8 @@ def resample_to_kitti(
                             origin = res.origin
                             if lab is not None:
                                 kitti.write_label(folder / "labels" / f"{ref.scan_id}.label", res.label)
+                            if res.source is not None:  # a scene's provenance: one byte per point
+                                kitti.write_bytes(folder / "source" / f"{ref.scan_id}.bin", res.source.tobytes())
                             kitti.write_bin(folder / "velodyne" / f"{ref.scan_id}.bin", res.as_kitti())
                             _write_text(folder / ".done" / f"{ref.scan_id}.json", json.dumps(_scan_record(res, lab)))
                         sources.append(f"{ref.scan_id}\t{ref.source}\n")

@@ -118,9 +118,10 @@ def test_zbuffer_secondary_points_never_take_a_cell_an_observed_point_covers():
     front = wall * 0.9  # nearer than the wall on the same rays
     xyz = np.concatenate([wall, front])
     secondary = np.r_[np.zeros(len(wall), bool), np.ones(len(front), bool)]
-    plain = zbuffer(xyz, sensor)
-    prio = zbuffer(xyz, sensor, secondary=secondary)
+    plain = zbuffer(xyz, sensor, surface="nearest")
     assert (plain.source_index >= len(wall)).mean() > 0.9  # without priority the nearer points win
-    assert (prio.source_index < len(wall)).all()  # with it, every cell a wall point covers stays the wall's
+    for surface in ("nearest", "interpolate"):
+        prio = zbuffer(xyz, sensor, secondary=secondary, surface=surface)
+        assert (prio.source_index < len(wall)).all()  # with it, every cell a wall point covers stays the wall's
     only_front = zbuffer(front, sensor, secondary=np.ones(len(front), bool))
     np.testing.assert_array_equal(only_front.xyz, zbuffer(front, sensor).xyz)  # alone, secondary points fill

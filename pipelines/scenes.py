@@ -1,0 +1,125 @@
+"""Sequence scenes of a build store's scans (:mod:`lidpm_data.scene` wired to :mod:`lidpm_data.store`).
+
+:class:`StoreScenes` assembles the scene of a store scan: the raw scan as recorded, the sequence's map around
+its pose (placed in the scan's own sweep when the map was deskewed, minus the map points toward which the
+scan's own rays got no return), and optionally a completion of the scan limited to what no scan of a window
+around it observed. Per sequence it keeps the map in memory and the last window's range images, so consecutive
+scans of a sequence cost one new range image each.
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+
+import numpy as np
+
+from lidpm_data.errors import DataError
+from lidpm_data.scene import COMPLETED, Scene, SceneConfig
+
+
+class StoreScenes:
+    """Scenes of the scans of one store (read-only)."""
+
+    def __init__(self, store, cfg: SceneConfig | None = None):
+        self.store = store
+        self.cfg = cfg or SceneConfig()
+        self.build_cfg = store.build_config
+        self._maps: dict[str, tuple] = {}
+        self._views: OrderedDict = OrderedDict()
+
+    # ------------------------------------------------------------------ per sequence
+    def _map(self, seq: str):
+        if seq not in self._maps:
+            rec = self.store.map_record(seq)
+            if not rec.get("done"):
+                raise DataError(self.store.path, f"sequence {seq}: the map is not built (run lidpm-data build)")
+            pts, labels = self.store.read_map(seq)
+            self._maps = {seq: (pts, labels, self.store.read_map_intensity(seq), self.store.map_index(seq),
+                                bool(rec.get("deskewed", False)))}
+        return self._maps[seq]
+
+    def map_near(self, seq: str, pose: np.ndarray):
+        """(world points, labels, intensities or None) of the map within ``cfg.radius`` (x/y) of the pose."""
+        pts, labels, inten, index, _ = self._map(seq)
+        ranges = index.ranges_near(pose[:3, 3], self.cfg.radius)
+        rows = np.concatenate([np.arange(s, e) for s, e in ranges]) if ranges else np.zeros(0, np.int64)
+        near = rows[np.hypot(pts[rows, 0] - pose[0, 3], pts[rows, 1] - pose[1, 3]) < self.cfg.radius]
+        return pts[near], labels[near], None if inten is None else inten[near]
+
+    def deskewed(self, seq: str) -> bool:
+        return self._map(seq)[4]
+
+    def view(self, seq: str, j: int, raw_xyz: np.ndarray | None = None):
+        """What scan ``j`` observed (:class:`~lidpm_data.visibility.ScanView`), kept for the next scans."""
+        from lidpm_data.deskew import scan_motion
+        from lidpm_data.rangeimage import RangeImage
+        from lidpm_data.visibility import ScanView
+
+        key = (seq, j)
+        if key in self._views:
+            self._views.move_to_end(key)
+            return self._views[key]
+        xyz = self.store.read_raw(seq, j)[0][:, :3] if raw_xyz is None else raw_xyz
+        poses = self.store.poses(seq)
+        if self.deskewed(seq):
+            v = ScanView(RangeImage.from_points(xyz), poses[j], scan_motion(poses, j),
+                         self.build_cfg.sweep().resolved(xyz))
+        else:
+            v = ScanView(RangeImage.from_points(xyz), poses[j])
+        self._views[key] = v
+        while len(self._views) > 2 * self.cfg.window + 3:
+            self._views.popitem(last=False)
+        return v
+
+    # ------------------------------------------------------------------ one scene
+    def scene(self, seq: str, i: int, completion: np.ndarray | None = None) -> Scene:
+        """The scene of scan ``(seq, i)``; with ``completion`` (the scan's frame), its completed points where no
+        scan of the window observed anything."""
+        from lidpm_data.scene import build_scene, map_in_scan
+        from lidpm_data.visibility import ScanView
+
+        raw, labels = self.store.read_raw(seq, i)
+        xyz = raw[:, :3]
+        poses = self.store.poses(seq)
+        pose = poses[i]
+        own = self.view(seq, i, xyz)
+        world, map_labels, map_inten = self.map_near(seq, pose)
+        if own.motion is not None:
+            local = map_in_scan(world, pose, own.motion, own.sweep)
+        else:
+            local = map_in_scan(world, pose)
+        if self.cfg.drop_unanswered:
+            answered = ~own.image.unanswered(local)
+            local, map_labels = local[answered], map_labels[answered]
+            map_inten = None if map_inten is None else map_inten[answered]
+        views = []
+        if completion is not None and self.cfg.window:
+            done = set(self.store.map_scans(seq))
+            views = [self.view(seq, j) for j in range(i - self.cfg.window, i + self.cfg.window + 1)
+                     if j != i and j in done]
+        sc = build_scene(xyz, local, self.cfg, scan_labels=labels, scan_intensity=raw[:, 3],
+                         map_labels=None if labels is None else map_labels.astype(np.uint32),
+                         map_intensity=map_inten, completion=completion,
+                         own_view=ScanView(own.image, np.eye(4)), views=views, scan_pose=pose)
+        return sc
+
+    def stored_scene(self, run: str, seq: str, i: int) -> Scene:
+        """The scene of a run's scan from its stored completed part (see :meth:`Store.read_scene`)."""
+        arrays, attrs = self.store.read_scene(run, seq, i)
+        base = self.scene(seq, i)
+        comp = arrays["completed"]
+        n = len(comp)
+        src = np.concatenate([base.source, np.full(n, COMPLETED, np.uint8)])
+
+        def extend(a, b, dtype):
+            if a is None:
+                return None
+            return np.concatenate([a, np.zeros(n, dtype) if b is None else np.asarray(b, dtype)])
+
+        return Scene(np.concatenate([base.xyz, comp]), src, extend(base.labels, arrays.get("labels"), np.uint32),
+                     extend(base.intensity, arrays.get("intensity"), np.float32), {**base.stats, **attrs})
+
+
+def scene_ranks(scene: Scene) -> np.ndarray:
+    """The z-buffer ranks of a scene: measured points (observed or map) first, completed points after them."""
+    return (scene.source == COMPLETED).astype(np.uint8)
