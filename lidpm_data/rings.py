@@ -39,6 +39,8 @@ RING_BIN_DEG = 0.01
 RING_MIN_GAP_DEG = 0.15
 #: Points closer than this (horizontal, metres) do not enter a ring's cone fit (the car's own body).
 FIT_MIN_RHO = 2.0
+#: A ring's laser is within this height of the sensor origin (metres; HDL-64E: 0.12-0.21 m).
+MAX_LASER_HEIGHT = 0.5
 
 
 @dataclass(frozen=True)
@@ -217,8 +219,9 @@ class ConeFit:
 def fit_cones(xyz: np.ndarray, ring: np.ndarray) -> ConeFit:
     """The cone of every ring (:class:`ConeFit`): least squares through the ring's points with
     ``rho > FIT_MIN_RHO``, then again without the points further than 4 mean residuals. A ring with fewer than
-    20 such points, or spanning less than a metre of distance, gets a cone through the origin (height 0) at its
-    points' mean slope. All per-ring sums are bincounts (no sorting)."""
+    20 such points, a standard deviation of distance under 0.5 m, or a fitted height beyond ``MAX_LASER_HEIGHT``
+    gets the height of the nearest properly fitted ring and its points' mean slope from there. All per-ring
+    sums are bincounts (no sorting)."""
     p = np.asarray(xyz)
     rho = np.hypot(p[:, 0].astype(np.float64), p[:, 1].astype(np.float64))
     z = p[:, 2].astype(np.float64)
@@ -228,21 +231,20 @@ def fit_cones(xyz: np.ndarray, ring: np.ndarray) -> ConeFit:
     r_all, z_all = rho[valid], z[valid]
     use = r_all > FIT_MIN_RHO
 
-    def fit(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def fit(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         g, x, y = inv[mask], r_all[mask], z_all[mask]
         n = np.bincount(g, minlength=k).astype(np.float64)
         sx, sy = np.bincount(g, x, k), np.bincount(g, y, k)
         sxx, sxy = np.bincount(g, x * x, k), np.bincount(g, x * y, k)
         nn = np.maximum(n, 1.0)
-        var = sxx / nn - (sx / nn) ** 2
+        var = np.maximum(sxx / nn - (sx / nn) ** 2, 0.0)
         a = np.where(var > 1e-9, (sxy / nn - sx * sy / nn ** 2) / np.where(var > 1e-9, var, 1.0), 0.0)
-        return a, sy / nn - a * sx / nn, n
+        return a, sy / nn - a * sx / nn, n, var
 
-    a, b, n = fit(use)
-    lo, hi = np.full(k, np.inf), np.full(k, -np.inf)
-    np.minimum.at(lo, inv[use], r_all[use])
-    np.maximum.at(hi, inv[use], r_all[use])
-    plain = (n < 20) | (hi - lo < 1.0)
+    a, b, n, var = fit(use)
+    # too few points, too little spread of distance, or a laser "mounted" further than MAX_LASER_HEIGHT from
+    # the origin (a flat road seen by a ring at one distance fits any slope with a matching height)
+    plain = (n < 20) | (var < 0.25) | (np.abs(b) > MAX_LASER_HEIGHT)
     counts = np.bincount(inv, minlength=k)
     # a ring at one distance (the ground all around) cannot tell its slope from its height: it takes the height
     # of the nearest ring (in file order) that could, lasers of one block being mounted alike
@@ -258,8 +260,8 @@ def fit_cones(xyz: np.ndarray, ring: np.ndarray) -> ConeFit:
     a = np.where(plain, mean_slope, a)
     res = np.abs(z_all - (a[inv] * r_all + b[inv])) / np.maximum(r_all, 1e-6)
     mean_res = np.bincount(inv[use], res[use], k) / np.maximum(n, 1.0)
-    a2, b2, n2 = fit(use & (res <= 4.0 * np.maximum(mean_res[inv], 1e-6)))
-    refit = ~plain & (n2 >= 10)
+    a2, b2, n2, _ = fit(use & (res <= 4.0 * np.maximum(mean_res[inv], 1e-6)))
+    refit = ~plain & (n2 >= 10) & (np.abs(b2) <= MAX_LASER_HEIGHT)
     a, b = np.where(refit, a2, a), np.where(refit, b2, b)
     ang = np.degrees(np.arctan(np.abs(z_all - (a[inv] * r_all + b[inv])) / np.maximum(r_all, 1e-6)))
     counted = use | plain[inv]  # near points of fitted rings do not vote (the car's body, parallax)
