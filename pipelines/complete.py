@@ -47,6 +47,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from lidpm_data import geometry
 from lidpm_data.errors import DataError, naming_path
 from lidpm_data.fusion import FusionConfig
+from lidpm_data.scene import SceneConfig
 
 DISC_STREAM = 7  # scan_rng stream of the ground disc drawn for file inputs
 
@@ -78,12 +79,15 @@ class CompleteConfig(BaseModel):
     min_azimuth_coverage: float = Field(
         0.9, ge=0, le=1, description="below this fraction of observed 1-degree azimuth bins, the completion is "
                                      "kept only inside the observed sectors (dilated by SECTOR_MARGIN_DEG)")
-    source: Literal["fused", "completion", "scan"] = Field(
-        "fused", description="what --resample resimulates: the fused scene (scan + completed points where the "
+    source: Literal["auto", "scene", "fused", "completion", "scan"] = Field(
+        "auto", description="what --resample resimulates: auto = the sequence scene for a store (the scan, the "
+                            "drive's map around it, the completed points where no scan saw anything), the fused "
+                            "scene for files; scene; fused (scan + completed points where the "
                              "scan saw nothing), the completion alone, or the raw scan")
     mount_offset: tuple[float, float, float] | None = Field(
         None, description="--resample: new sensor origin in the scan's frame (m); None = the sensor's own")
     fusion: FusionConfig = Field(default_factory=FusionConfig)
+    scene: SceneConfig = Field(default_factory=SceneConfig)
 
 
 #: Observed azimuth sectors are widened by this much on each side before they bound a partial completion.
@@ -433,6 +437,11 @@ def _run_completion(
     update = {"n_cond": n_cond, "steps": card.default_steps if cfg.steps is None else cfg.steps}
     if card.formulation == "lidiff":
         update["disc_points"] = 0  # LiDiff's start cloud is FPS(scan) x 10, no ground disc
+    if cfg.source == "auto":
+        update["source"] = "scene" if store_mode else "fused"
+    elif cfg.source == "scene" and not store_mode:
+        raise DataError(input_path, "--source scene needs a build store input (its map); files resimulate the "
+                                    "fused scene")
     cfg = cfg.model_copy(update=update)
     if store_mode:
         inputs = store_inputs(store, keys, cfg, n_cond)
@@ -463,6 +472,11 @@ def _run_completion(
         (Path(out) / "complete.json").write_text(json.dumps(config, indent=2))
 
     by_key = {s.key: s for s in inputs}
+    scenes = None
+    if store_mode and cfg.source == "scene":
+        from .scenes import StoreScenes
+
+        scenes = StoreScenes(store, cfg.scene)
 
     def write(c: Completion) -> None:
         nonlocal done
@@ -473,6 +487,12 @@ def _run_completion(
                 attrs.update(diffusion_points=len(c.diffusion_points), refine_seconds=round(c.refine_seconds, 3))
             store.write_run(run_name, c.key[0], c.key[1], c.points, attrs, diffusion=c.diffusion_points)
             store.write_fused(run_name, c.key[0], c.key[1], fz.xyz, fz.labels, fz.intensity, fz.stats)
+            if scenes is not None:
+                sc = scenes.scene(c.key[0], c.key[1], completion=c.points)
+                added = sc.source == 2
+                store.write_scene(run_name, c.key[0], c.key[1], sc.xyz[added],
+                                  None if sc.labels is None else sc.labels[added],
+                                  None if sc.intensity is None else sc.intensity[added], sc.stats)
             outputs.append(f"{input_path}:runs/{run_name}/{c.key[0]}/{c.key[1]:06d}")
         else:
             from lidpm_data.kitti import write_bin
@@ -547,8 +567,8 @@ def fuse_with_scan(c: Completion, scan: ScanInput, cfg: CompleteConfig, store=No
 
 def _resample_outputs(input_path, store_mode: bool, run_name: str, out, sensor, method: str, cfg: CompleteConfig,
                       on_progress, names: set[str], storage_options: dict | None = None) -> str:
-    """Resimulate ``cfg.source`` (the fused scenes, the completions or the raw scans) with ``sensor`` into a
-    SemanticKITTI tree; returns its root."""
+    """Resimulate ``cfg.source`` (the scenes, the fused scenes, the completions or the raw scans) with ``sensor``
+    into a SemanticKITTI tree; returns its root."""
     from lidpm_data.resample import ResampleConfig
 
     from .resampling import plan_inputs, resample_to_kitti
@@ -567,7 +587,8 @@ def _resample_outputs(input_path, store_mode: bool, run_name: str, out, sensor, 
             for plan in plans:
                 plan.scans = [r for r in plan.scans if r.source.name.split(".")[0] in names]
         target = Path(out)
-    root = target / (f"resampled_{sensor.name}" if cfg.source == "fused" else f"resampled_{sensor.name}_{cfg.source}")
+    default = "scene" if store_mode else "fused"
+    root = target / (f"resampled_{sensor.name}" if cfg.source == default else f"resampled_{sensor.name}_{cfg.source}")
 
     def prog(seq: str, k: int, n: int) -> None:
         if on_progress is not None:

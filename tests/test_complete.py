@@ -190,12 +190,24 @@ def test_fused_scene_is_stored_with_the_run_and_resampled_by_default(small_store
     np.testing.assert_array_equal(arrays["points"], again.xyz)  # the stored scene is the library's fusion
     assert attrs["added"] == int((~again.observed).sum()) > 0
     assert res.fused[0]["added"] == attrs["added"]
-    # the default resampled tree comes from the fused scene: more returns than from the completion alone
-    fused_tree = kitti.open_sequence(res.resampled["hdl32e"], "00")
+    # a store run also keeps the scan's sequence scene: its completed points are completion points no other
+    # point explains and that no scan of the window saw through
+    assert st.scene_keys("fz") == [("00", 2)]
+    scene, sattrs = st.read_scene("fz", "00", 2)
+    comp = st.read_run("fz", "00", 2)
+    assert len(scene["completed"]) == sattrs["completed"] < len(comp)
+    from scipy.spatial import cKDTree
+
+    assert cKDTree(comp).query(scene["completed"])[0].max() == 0.0
+    assert sattrs["observed"] == len(raw) and sattrs["map"] > 0
+    # the default resampled tree comes from the scene: more returns than from the completion alone, and the
+    # provenance of each point beside it
+    scene_tree = kitti.open_sequence(res.resampled["hdl32e"], "00")
+    assert (tmp_path / "o" / "resampled_hdl32e" / "sequences" / "00" / "source" / "000002.bin").is_file()
     run_completion(small_store, _cfg(checkpoint, steps=3, source="completion"), run_name="fz", scans={2},
                    resample=["32beam"], out=tmp_path / "o")
     comp_tree = kitti.open_sequence(tmp_path / "o" / "resampled_hdl32e_completion", "00")
-    assert len(fused_tree.read_scan(0)) > len(comp_tree.read_scan(0))
+    assert len(scene_tree.read_scan(0)) > len(comp_tree.read_scan(0))
 
 
 def test_file_completion_writes_the_fused_scene_and_mount_offset_moves_the_sensor(small_store, checkpoint,

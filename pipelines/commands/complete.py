@@ -52,9 +52,11 @@ def register(app: typer.Typer) -> None:
         resample: str = typer.Option(None, "--resample", help="[Optional] resimulate each completion with these "
                                      "sensors, e.g. 32beam or hdl32e,vlp16 (see `lidpm-data sensors`)."),
         resample_method: str = typer.Option("zbuffer", "--resample-method", help="zbuffer or raycast."),
-        source: str = typer.Option("fused", "--source", help="What --resample resimulates: fused (the whole scan "
-                                   "plus the completed points where the scan saw nothing; default), completion "
-                                   "(the model's output alone) or scan (the raw scan)."),
+        source: str = typer.Option("auto", "--source", help="What --resample resimulates: scene (a store's scan "
+                                   "plus the drive's map around it plus the completed points where no scan saw "
+                                   "anything; the default for stores), fused (the whole scan plus the completed "
+                                   "points where the scan saw nothing; the default for files), completion (the "
+                                   "model's output alone) or scan (the raw scan)."),
         mount_offset: str = typer.Option(None, "--mount-offset", help="[Optional] X,Y,Z of the resimulated "
                                          "sensor in the scan's frame (m), e.g. 0,0,0.5 (default: the scan's "
                                          "sensor origin)."),
@@ -89,8 +91,8 @@ def register(app: typer.Typer) -> None:
             raise DataError(None, f"--sampler {sampler!r}: use dpm-solver or ddpm")
         if resample_method not in ("zbuffer", "raycast"):
             raise DataError(None, f"--resample-method {resample_method!r}: use zbuffer or raycast")
-        if source not in ("fused", "completion", "scan"):
-            raise DataError(None, f"--source {source!r}: use fused, completion or scan")
+        if source not in ("auto", "scene", "fused", "completion", "scan"):
+            raise DataError(None, f"--source {source!r}: use scene, fused, completion or scan")
         if device.startswith("cuda"):
             import torch
 
