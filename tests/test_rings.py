@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from lidpm_data.raycast import cast_sensor, make_scene
 from lidpm_data.rangeimage import RangeImage
+from lidpm_data.raycast import cast_sensor, make_scene
 from lidpm_data.rings import Beams, recover_rings, ring_ids_from_order
 from lidpm_data.sensors import get_sensor
 from lidpm_data.synth.mesh import box, grid
@@ -17,7 +17,8 @@ def _street_mesh():
     xy = np.stack(np.meshgrid(np.linspace(-80, 80, 41), np.linspace(-80, 80, 41), indexing="ij"), -1)
     g_v, g_t = grid(xy, np.full(xy.shape[:2], -1.73))
     parts = [(g_v, g_t), box(np.array([-60, 8, -1.73]), np.array([60, 14, 12])),
-             box(np.array([-60, -14, -1.73]), np.array([60, -8, 9])), box(np.array([5, -2, -1.73]), np.array([7, 1, 0]))]
+             box(np.array([-60, -14, -1.73]), np.array([60, -8, 9])),
+             box(np.array([5, -2, -1.73]), np.array([7, 1, 0]))]
     verts, tris, off = [], [], 0
     for v, t in parts:
         verts.append(v)
