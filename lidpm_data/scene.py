@@ -50,8 +50,9 @@ class SceneConfig(BaseModel):
     free_margin: float = Field(0.3, ge=0, description="free space ends this far before a return (m)")
     free_margin_per_m: float = Field(0.01, ge=0, description="extra free-space margin per metre of distance")
     explained_voxel: float = Field(
-        0.1, ge=0, description="map points in a voxel of this size that holds a point of the scan itself are left "
-                               "out: the scan measured that surface at its own time (0 = keep them all)")
+        0.0, ge=0, description="map points in a voxel of this size that holds a point of the scan itself are left "
+                               "out (0 = keep them all, the default: on the real drive the other scans' points of "
+                               "the same surfaces help the interpolated returns, CD 0.121 vs 0.129 at 0.1 m)")
     drop_unanswered: bool = Field(True, description="leave out the map points toward which the scan's own rays got "
                                                     "no return (the car's body blocking the lowest lasers, "
                                                     "surfaces that absorb the laser): the new sensor gets none there")
