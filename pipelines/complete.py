@@ -596,7 +596,7 @@ def _resample_outputs(input_path, store_mode: bool, run_name: str, out, sensor, 
 
     resample_to_kitti(source, plans, root, sensor, ResampleConfig(method=method, seed=cfg.seed,
                                                                   mount_offset=cfg.mount_offset),
-                      progress=prog, overwrite=True)
+                      progress=prog, overwrite=True, workers=None)
     return str(root)
 
 

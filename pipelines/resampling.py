@@ -26,6 +26,7 @@ into place: a failing scan leaves nothing behind.
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import shutil
@@ -86,11 +87,16 @@ def observed_prefix(n: int, observed: int) -> np.ndarray:
     return np.arange(n) >= int(observed)
 
 
-def _cloud_loader(path: Path) -> Callable[[], Loaded]:
-    """A cloud file; a fused scene (``NAME.fused.json`` beside it) marks its completed points secondary."""
-    def load() -> Loaded:
-        c = read_cloud(path)
-        sidecar = path.with_name(path.name.split(".")[0] + FUSED_SIDECAR)
+@dataclass(frozen=True)
+class CloudLoad:
+    """A cloud file; a fused scene (``NAME.fused.json`` beside it) marks its completed points secondary.
+    Picklable (like every loader here), so the scans of a plan can be resimulated in worker processes."""
+
+    path: Path
+
+    def __call__(self) -> Loaded:
+        c = read_cloud(self.path)
+        sidecar = self.path.with_name(self.path.name.split(".")[0] + FUSED_SIDECAR)
         secondary = None
         if sidecar.is_file():
             try:
@@ -99,15 +105,23 @@ def _cloud_loader(path: Path) -> Callable[[], Loaded]:
                 raise DataError(sidecar, "unreadable fused-scene record (expected JSON with 'observed')") from None
         return c.xyz, c.intensity, c.label, secondary, None
 
-    return load
+
+@functools.lru_cache(maxsize=8)
+def _kitti_sequence(root: str, sequence: str) -> kitti.Sequence:
+    return kitti.open_sequence(root, sequence)
 
 
-def _kitti_loader(seq: kitti.Sequence, i: int) -> Callable[[], Loaded]:
-    def load() -> Loaded:
-        pts, lab = seq.read(i)
+@dataclass(frozen=True)
+class KittiLoad:
+    """Scan ``index`` of a SemanticKITTI sequence."""
+
+    root: str
+    sequence: str
+    index: int
+
+    def __call__(self) -> Loaded:
+        pts, lab = _kitti_sequence(self.root, self.sequence).read(self.index)
         return pts[:, :3], pts[:, 3], lab, None, None
-
-    return load
 
 
 STORE_STAGES = "raw, gt, scene or run:NAME"
@@ -148,6 +162,49 @@ def run_scene(scenes, run: str, seq: str, i: int) -> Loaded:
     return sc.xyz, sc.intensity, sc.labels, scene_ranks(sc), sc.source
 
 
+@functools.lru_cache(maxsize=4)
+def _store_readers(path: str, options: str):
+    """(store, its scenes, a per-sequence cache of map labels) per process, opened once."""
+    from lidpm_data.store import open_store
+
+    from .scenes import StoreScenes
+
+    store = open_store(path, storage_options=json.loads(options) or None)
+    return store, StoreScenes(store), {}
+
+
+@dataclass(frozen=True)
+class StoreLoad:
+    """Scan ``(seq, i)`` of a store stage: ``raw``, ``gt``, ``scene``, or ``run:NAME`` with its ``source``."""
+
+    path: str
+    options: str  # JSON storage options (they travel to worker processes in memory only)
+    stage: str
+    source: str | None
+    seq: str
+    i: int
+
+    def __call__(self) -> Loaded:
+        store, scenes, map_labels = _store_readers(self.path, self.options)
+        seq, i, stage, source = self.seq, self.i, self.stage, self.source
+        if stage == "raw" or source == "scan":
+            pts, lab = store.read_raw(seq, i)
+            return pts[:, :3], pts[:, 3], lab, None, None
+        if stage == "gt":
+            if seq not in map_labels:
+                map_labels[seq] = store.read_map(seq)[1]
+            _, gidx = store.read_crop_index(seq, i)
+            return store.read_gt(seq, i), None, map_labels[seq][gidx].astype(np.uint32), None, None
+        if stage == "scene":
+            sc = scenes.scene(seq, i)
+            return sc.xyz, sc.intensity, sc.labels, None, sc.source
+        if source == "scene":
+            return run_scene(scenes, stage[4:], seq, i)
+        if source == "fused":
+            return fused_scene(store, stage[4:], seq, i)
+        return store.read_run(stage[4:], seq, i), None, None, None, None
+
+
 def _store_plans(path, stage: str | None, sequences: list[str] | None, source: str | None = None,
                  storage_options: dict | None = None) -> list[SequencePlan]:
     from lidpm_data.store import open_store
@@ -176,33 +233,10 @@ def _store_plans(path, stage: str | None, sequences: list[str] | None, source: s
         raise DataError(path, f"unknown stage {stage!r}; valid: {STORE_STAGES}")
     if not keys:
         raise DataError(path, f"no scan of stage {stage!r} is built in sequences {', '.join(seqs) or 'none'}")
-    map_labels: dict[str, np.ndarray] = {}
-    scenes = None
-    if stage == "scene" or (is_run and source == "scene"):
-        from .scenes import StoreScenes
+    options = json.dumps(storage_options or {}, sort_keys=True)
 
-        scenes = StoreScenes(store)
-
-    def loader(seq: str, i: int) -> Callable[[], Loaded]:
-        def load() -> Loaded:
-            if stage == "raw" or (is_run and source == "scan"):
-                pts, lab = store.read_raw(seq, i)
-                return pts[:, :3], pts[:, 3], lab, None, None
-            if stage == "gt":
-                if seq not in map_labels:
-                    map_labels[seq] = store.read_map(seq)[1]
-                _, gidx = store.read_crop_index(seq, i)
-                return store.read_gt(seq, i), None, map_labels[seq][gidx].astype(np.uint32), None, None
-            if stage == "scene":
-                sc = scenes.scene(seq, i)
-                return sc.xyz, sc.intensity, sc.labels, None, sc.source
-            if source == "scene":
-                return run_scene(scenes, stage[4:], seq, i)
-            if source == "fused":
-                return fused_scene(store, stage[4:], seq, i)
-            return store.read_run(stage[4:], seq, i), None, None, None, None
-
-        return load
+    def loader(seq: str, i: int) -> StoreLoad:
+        return StoreLoad(str(path), options, stage, source if is_run else None, seq, i)
 
     plans = []
     for seq in sorted({k[0] for k in keys}):
@@ -238,20 +272,20 @@ def plan_inputs(path: str | Path, sequences: list[str] | None = None, stage: str
         raise DataError(path, "--stage and --source apply to a build store input only")
     if path.is_file():
         cloud_format(path)  # raises for unknown suffixes
-        return [SequencePlan("00", [ScanRef(file_scan_ids([path])[0], path, _cloud_loader(path))], from_files=True)]
+        return [SequencePlan("00", [ScanRef(file_scan_ids([path])[0], path, CloudLoad(path))], from_files=True)]
     if any((path / d).is_dir() for d in ("sequences", "dataset/sequences", "velodyne")):
         seqs = kitti.select_sequences(kitti.list_sequences(path), sequences, path)
         plans = []
         for s in seqs:
             seq = kitti.open_sequence(path, s)
-            refs = [ScanRef(seq.scan_ids[i], seq.scan_path(i), _kitti_loader(seq, i)) for i in range(len(seq))]
+            refs = [ScanRef(seq.scan_ids[i], seq.scan_path(i), KittiLoad(str(path), s, i)) for i in range(len(seq))]
             plans.append(SequencePlan(s, refs, seq.poses, seq.tr))
         return plans
     files = cloud_files(path)
     if not files:
         raise DataError(path, f"no point-cloud files ({', '.join(SUFFIXES)}) and no SemanticKITTI tree here\n"
                               f"{kitti.EXPECTED_TREE}")
-    refs = [ScanRef(i, f, _cloud_loader(f)) for i, f in zip(file_scan_ids(files), files, strict=True)]
+    refs = [ScanRef(i, f, CloudLoad(f)) for i, f in zip(file_scan_ids(files), files, strict=True)]
     return [SequencePlan("00", refs, from_files=True)]
 
 
@@ -285,41 +319,64 @@ def _check_out(out: Path, plans: list[SequencePlan], source: Path, overwrite: bo
             raise DataError(target, "exists; pass --overwrite to replace it")
 
 
-def _resample_scan(plan: SequencePlan, i: int, ref: ScanRef, sensor: Sensor, config: ResampleConfig):
-    """(result, source labels or None) of scan ``i`` of ``plan``; errors name the scan's file."""
-    xyz, inten, lab, secondary, tags = ref.load()
+def _resample_scan(sequence: str, i: int, load: Callable[[], Loaded], source, sensor: Sensor,
+                   config: ResampleConfig):
+    """(result, source labels or None) of scan ``i`` of a sequence; errors name the scan's file. A module-level
+    function of picklable arguments: worker processes run it."""
+    xyz, inten, lab, secondary, tags = load()
     try:
-        res = resample(xyz, sensor, config, intensity=inten, labels=lab, seed=scan_seed(config.seed, plan.sequence, i),
+        res = resample(xyz, sensor, config, intensity=inten, labels=lab, seed=scan_seed(config.seed, sequence, i),
                        secondary=secondary)
     except DataError as exc:
-        raise DataError(ref.source, exc.problem) from None
+        raise DataError(source, exc.problem) from None
     if tags is not None:
         res.source = np.asarray(tags, np.uint8)[res.source_index]
     return res, lab
 
 
+def _resample_task(args) -> tuple:
+    return _resample_scan(*args)
+
+
+#: ``workers=None`` resimulates in one process per core from this many scans on (a worker starts in ~1-2 s).
+AUTO_WORKERS_MIN = 16
+
+
 def _resampled(plans: list[SequencePlan], sensor: Sensor, config: ResampleConfig, summary: ResampleSummary,
-               progress: Progress | None, finished: Callable[[SequencePlan, ScanRef], dict | None] | None = None):
+               progress: Progress | None, finished: Callable[[SequencePlan, ScanRef], dict | None] | None = None,
+               workers: int | None = 1):
     """Per sequence plan, ``(plan, scans)`` where ``scans`` yields ``(ref, result, source labels or None)``.
     Each sequence is tallied into ``summary`` (points, per-ring counts, labels) once its scans are consumed;
     its scans must all have labels or none; ``progress`` hears of every finished scan. ``finished(plan, ref)``:
     the record of a scan an interrupted run already wrote (``{points, rings, labels, origin}``), yielded as
-    ``(ref, None, record)`` instead of being resampled again."""
+    ``(ref, None, record)`` instead of being resampled again. ``workers``: processes that resimulate the scans
+    (results still come in order; None = one per core from :data:`AUTO_WORKERS_MIN` scans on)."""
     total = sum(len(p.scans) for p in plans)
     done = 0
+    if workers is None:
+        workers = (os.cpu_count() or 1) if total >= AUTO_WORKERS_MIN else 1
+    pool = None
+    if workers > 1 and total > 1:
+        from .workers import process_pool
+
+        os.environ.setdefault("OMP_NUM_THREADS", "1")
+        pool = process_pool(workers)
 
     def scans(plan: SequencePlan):
         nonlocal done
         rings = np.zeros(sensor.n_beams, np.int64)
         n_points = 0
         labelled: set[bool] = set()
-        for i, ref in enumerate(plan.scans):
-            rec = finished(plan, ref) if finished is not None else None
+        recs = [finished(plan, ref) if finished is not None else None for ref in plan.scans]
+        todo = [(plan.sequence, i, ref.load, ref.source, sensor, config)
+                for i, (ref, rec) in enumerate(zip(plan.scans, recs, strict=True)) if rec is None]
+        results = pool.map(_resample_task, todo, chunksize=1) if pool is not None else map(_resample_task, todo)
+        for ref, rec in zip(plan.scans, recs, strict=True):
             if rec is not None:
                 res, lab = None, rec
                 labelled.add(bool(rec["labels"]))
             else:
-                res, lab = _resample_scan(plan, i, ref, sensor, config)
+                res, lab = next(results)
                 labelled.add(lab is not None)
             if len(labelled) > 1:
                 raise DataError(ref.source, "some scans of this input have labels and others not")
@@ -336,8 +393,12 @@ def _resampled(plans: list[SequencePlan], sensor: Sensor, config: ResampleConfig
         summary.sequences[plan.sequence] = {"scans": len(plan.scans), "points": n_points,
                                             "rings": rings.tolist(), "labels": labelled == {True}}
 
-    for plan in plans:
-        yield plan, scans(plan)
+    try:
+        for plan in plans:
+            yield plan, scans(plan)
+    finally:
+        if pool is not None:
+            pool.shutdown(wait=True, cancel_futures=True)
 
 
 def default_store_name(sensor: Sensor, stage: str, source: str | None = None) -> str:
@@ -357,6 +418,7 @@ def resample_to_store(
     progress: Progress | None = None,
     overwrite: bool = False,
     storage_options: dict | None = None,
+    workers: int | None = 1,
 ) -> ResampleSummary:
     """Resample the scans of a store stage (``plans`` from :func:`plan_inputs` on that store) into the store's
     set ``resampled/NAME`` (layout in :mod:`lidpm_data.store`): per scan the points in the new sensor frame
@@ -367,11 +429,11 @@ def resample_to_store(
     loc = Location(store_path, storage_options)
     with naming_path(str(loc)), writer_lock(loc, "lidpm-data resample"):
         return _resample_to_store(store_path, plans, name, sensor, config, stage, progress, overwrite,
-                                  storage_options)
+                                  storage_options, workers)
 
 
 def _resample_to_store(store_path, plans, name, sensor, config, stage, progress, overwrite,
-                       storage_options: dict | None = None) -> ResampleSummary:
+                       storage_options: dict | None = None, workers: int | None = 1) -> ResampleSummary:
     from lidpm_data.store import open_store
 
     store = open_store(store_path, mode="a", storage_options=storage_options)
@@ -383,7 +445,7 @@ def _resample_to_store(store_path, plans, name, sensor, config, stage, progress,
     t0 = time.perf_counter()
     ok = False
     try:
-        for plan, scans in _resampled(plans, sensor, config, summary, progress):
+        for plan, scans in _resampled(plans, sensor, config, summary, progress, workers=workers):
             for ref, res, lab in scans:
                 if ref.index is None:
                     raise DataError(ref.source, "resampling into a store needs a build store as the input")
@@ -418,8 +480,10 @@ def resample_to_kitti(
     config: ResampleConfig,
     progress: Progress | None = None,
     overwrite: bool = False,
+    workers: int | None = 1,
 ) -> ResampleSummary:
-    """Resample every scan of ``plans`` and write ``out/sequences/SS`` (see the module docstring).
+    """Resample every scan of ``plans`` and write ``out/sequences/SS`` (see the module docstring); ``workers``
+    processes resimulate the scans (None = one per core for 16 scans or more).
 
     Resumable: the scans go into ``out/.resample-tmp/SS`` first, each with a done record written after its
     files, and the sequences are renamed into place at the end. After an interruption (``kill -9``, an OS
@@ -451,7 +515,7 @@ def resample_to_kitti(
                 return _read_json(tmp_root / plan.sequence / ".done" / f"{ref.scan_id}.json") or None
 
             try:
-                for plan, scans in _resampled(plans, sensor, config, summary, progress, finished):
+                for plan, scans in _resampled(plans, sensor, config, summary, progress, finished, workers):
                     folder = tmp_root / plan.sequence
                     sources = []
                     origin = None

@@ -36,9 +36,11 @@ def register(app: typer.Typer) -> None:
         sequences: str = typer.Option("all", "--sequences", "-s", help="SemanticKITTI or store input: "
                                                                         "comma-separated ids, or 'all'."),
         stage: str = typer.Option(None, "--stage", help="Store input: raw (ingested scans), gt (ground-truth "
-                                                        "crops) or run:NAME (a completion run)."),
-        source: str = typer.Option(None, "--source", help="With --stage run:NAME: fused (default: the raw scan "
-                                   "plus the completed points where it saw nothing), completion or scan."),
+                                                        "crops), scene (each scan plus the drive's map around it: "
+                                                        "no model) or run:NAME (a completion run)."),
+        source: str = typer.Option(None, "--source", help="With --stage run:NAME: scene (default: the scan, the "
+                                   "drive's map and the completed points where no scan saw anything), fused (the "
+                                   "raw scan plus the completed points where it saw nothing), completion or scan."),
         mesh: str = typer.Option("ball_pivoting", "--mesh", rich_help_panel="Raycast options",
                                  help="Surface reconstruction: ball_pivoting or poisson (fills holes; better "
                                       "for sparse raw scans)."),
@@ -47,6 +49,8 @@ def register(app: typer.Typer) -> None:
         max_hit_distance: float = typer.Option(0.3, "--max-hit-distance", min=0.01, rich_help_panel="Raycast options",
                                                help="Drop hits further than this (+1 cm per metre of range) from "
                                                     "every input point (m)."),
+        workers: int = typer.Option(None, "--workers", "-j", min=1, help="[Optional] processes resimulating the "
+                                    "scans (default: one per core for 16 scans or more, else 1)."),
         overwrite: bool = typer.Option(False, "--overwrite", help="Replace existing OUT/sequences/SS folders (or "
                                        "the store's set of that name)."),
         storage: str = storage_options_option(),
@@ -60,6 +64,7 @@ def register(app: typer.Typer) -> None:
           $ lidpm-data resample scan.ply --sensor 32beam --out resampled
           $ lidpm-data resample ~/data/SemanticKITTI --sequences 08 --sensor kitti64-32 --out kitti32
           $ lidpm-data resample completed/ --sensor vlp16 --method raycast --out vlp16
+          $ lidpm-data resample store.zarr --stage scene --sensor 32beam --out scene32      # no model
           $ lidpm-data resample store.zarr --stage run:lidpm --sensor 32beam --out completed32
           $ lidpm-data resample store.zarr --stage run:lidpm --source completion --sensor 32beam --out c32
           $ lidpm-data resample store.zarr --stage gt --sequences 08 --sensor 16beam --out gt16
@@ -109,9 +114,10 @@ def register(app: typer.Typer) -> None:
             if into_store:
                 what = stage if source is None else f"{stage} ({source})"
                 summary = resample_to_store(input, plans, set_name, target, cfg, what, progress=step,
-                                            overwrite=overwrite, storage_options=opts)
+                                            overwrite=overwrite, storage_options=opts, workers=workers)
             else:
-                summary = resample_to_kitti(input, plans, out, target, cfg, progress=step, overwrite=overwrite)
+                summary = resample_to_kitti(input, plans, out, target, cfg, progress=step, overwrite=overwrite,
+                                            workers=workers)
         from lidpm_data.storage import display_url
 
         where = f"{display_url(input)}:resampled/{set_name}" if into_store else str(out)

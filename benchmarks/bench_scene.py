@@ -1,0 +1,80 @@
+"""Speed of scene resimulation without a model (``lidpm-data resample STORE --stage scene``) on full-density scans.
+
+Builds (once, cached in ``--work``) a store of a synthetic HDL-64E drive at the sensor's full 2048 columns
+(~120K points a scan), then times, in one run and on the same machine, the resimulation of ``--scans`` scans
+into an HDL-32E KITTI tree through the command's own code path (``plan_inputs`` + ``resample_to_kitti``):
+
+* the scene source (the scan plus the drive's map around it) with 1 and with ``--workers`` processes;
+* the raw scan alone (``resample`` of the scan files), the baseline a user has without any map.
+
+Prints scans/s for each and their ratios. Run::
+
+    .venv/bin/python benchmarks/bench_scene.py                      # 40-scan world, 32 scans timed
+    .venv/bin/python benchmarks/bench_scene.py --scans 16 --workers 2
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shutil
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+
+def main() -> None:
+    from lidpm_data.resample import ResampleConfig
+    from lidpm_data.sensors import get_sensor
+    from lidpm_data.synth import SynthConfig, generate_world
+    from pipelines.build import build
+    from pipelines.resampling import plan_inputs, resample_to_kitti
+
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--world-scans", type=int, default=40)
+    ap.add_argument("--scans", type=int, default=32, help="scans timed (the first ones of the drive)")
+    ap.add_argument("--workers", type=int, default=os.cpu_count() or 2)
+    ap.add_argument("--seed", type=int, default=7)
+    ap.add_argument("--work", type=Path, default=Path("/tmp/lidpm_bench_scene"))
+    args = ap.parse_args()
+    args.work.mkdir(parents=True, exist_ok=True)
+    world = args.work / f"world_s{args.seed}_n{args.world_scans}"
+    if not (world / "sequences/00/synth/config.json").is_file():
+        generate_world(world, SynthConfig(n_scans=args.world_scans, seed=args.seed, sensor="hdl64e"))
+    store = args.work / f"store_s{args.seed}_n{args.world_scans}.zarr"
+    if not (store / ".built").is_file():
+        build(world, store, until="map", scheduler="threads")
+        (store / ".built").write_text("")
+    sensor = get_sensor("hdl32e")
+    cfg = ResampleConfig()
+    rates = {}
+
+    def run(name: str, source, plans, workers: int) -> None:
+        for plan in plans:
+            plan.scans = plan.scans[: args.scans]
+        n = sum(len(p.scans) for p in plans)
+        out = args.work / f"out_{name}"
+        shutil.rmtree(out, ignore_errors=True)
+        t0 = time.perf_counter()
+        resample_to_kitti(source, plans, out, sensor, cfg, workers=workers)
+        dt = time.perf_counter() - t0
+        rates[name] = n / dt
+        print(f"{name:22s} {n} scans in {dt:6.1f} s = {n / dt:5.2f} scans/s", flush=True)
+
+    run("raw scans, 1 process", world, plan_inputs(world), 1)
+    run(f"raw scans, {args.workers} processes", world, plan_inputs(world), args.workers)
+    run("scene, 1 process", store, plan_inputs(store, stage="scene"), 1)
+    run(f"scene, {args.workers} processes", store, plan_inputs(store, stage="scene"), args.workers)
+    load = os.getloadavg()[0]
+    print(f"\nscene with {args.workers} processes: {rates[f'scene, {args.workers} processes']:.2f} scans/s "
+          f"(target 10); {rates[f'scene, {args.workers} processes'] / rates['scene, 1 process']:.2f} x one "
+          f"process; {rates[f'scene, {args.workers} processes'] / rates[f'raw scans, {args.workers} processes']:.2f}"
+          f" x the raw scans' rate; load average {load:.1f}")
+
+
+if __name__ == "__main__":
+    main()
