@@ -67,16 +67,14 @@ class RangeImage:
         above = below - 1
         inside = (above >= 0) & (below < k)
         col = columns(p, w)
-        flat = self.rho.reshape(-1)
+        flat = self.nearest3().reshape(-1)
+        return rho, inside, flat[np.clip(above, 0, k - 1) * w + col], flat[np.clip(below, 0, k - 1) * w + col]
 
-        def nearest(row: np.ndarray) -> np.ndarray:
-            base = np.clip(row, 0, k - 1) * w
-            out = flat[base + col]
-            np.minimum(out, flat[base + (col - 1) % w], out=out)
-            np.minimum(out, flat[base + (col + 1) % w], out=out)
-            return out
-
-        return rho, inside, nearest(above), nearest(below)
+    def nearest3(self) -> np.ndarray:
+        """Per cell, the nearest return of the cell and its two neighbouring columns (computed once)."""
+        if getattr(self, "_near3", None) is None:
+            self._near3 = np.minimum(np.minimum(self.rho, np.roll(self.rho, 1, axis=1)), np.roll(self.rho, -1, axis=1))
+        return self._near3
 
     def free(self, points: np.ndarray, margin: float = 0.3, margin_per_m: float = 0.01) -> np.ndarray:
         """True for the points (this sensor's frame) in the space the scan observed as empty (module

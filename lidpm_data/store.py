@@ -1113,6 +1113,11 @@ class Store:
             mrec = self.map_record(s)
             row["map"] = self._map_status(s, self.build_config)
             row["map_points"] = int(mrec.get("counts", {}).get("points", 0)) if mrec.get("done") else 0
+            row["map_dynamic"] = mrec.get("dynamic", "labels") if mrec.get("done") else "-"
+            row["map_deskewed"] = bool(mrec.get("deskewed", False)) if mrec.get("done") else None
+            how = self.sequence_attrs(s).get("pose_source", "")
+            row["poses"] = f"{how.get('method')} {how.get('version', '')}".strip() if isinstance(how, dict) else \
+                str(how).split(" (")[0]
             rows.append(row)
         return rows
 

@@ -49,6 +49,13 @@ def register(app: typer.Typer) -> None:
                            f"{r['crop_input_points'] / per:,.0f}", f"{r['crop_gt_points'] / per:,.0f}")
         console.print(stages)
         console.print(points)
+        drive = Table(title="how each map was made")
+        for col in ("seq", "poses", "moving things removed by", "deskewed"):
+            drive.add_column(col)
+        for r in st.summary():
+            drive.add_row(r["sequence"], r["poses"], r["map_dynamic"],
+                          "-" if r["map_deskewed"] is None else ("yes" if r["map_deskewed"] else "no"))
+        console.print(drive)
         for s in st.sequences:
             for i in range(st.n_scans(s)):
                 b = st.bad(s, i)
@@ -64,6 +71,10 @@ def register(app: typer.Typer) -> None:
             console.print(rt)
         else:
             console.print("runs: none")
+        scenes = [name for name in runs if st.scene_keys(name)]
+        if scenes:
+            console.print("sequence scenes (resample --stage run:NAME): " + ", ".join(
+                f"{name} ({len(st.scene_keys(name))} scans)" for name in scenes))
         sets = st.resampled_names()
         if sets:
             rs = Table(title="resampled (lidpm-data resample STORE --stage ...)")

@@ -1,0 +1,94 @@
+"""Quality of the label-free map (``map_dynamic: visibility``) against the labelled one, on synthetic drives.
+
+For each world (``--worlds``: sensor and seed) three maps are built from the same scans and poses: ``labels``
+(SemanticKITTI's rule, what LiDiff/LiDPM train on), ``visibility`` (the same scans without the labels/ folder)
+and ``none`` (no dynamic-point removal at all). Reported:
+
+* **kept**: the fraction of the labelled map's points with a label-free map point within 0.2 m (the static
+  world the visibility test keeps; target >= 95 %);
+* **extra**: the fraction of the label-free map's points farther than 0.3 m from the labelled map (what it
+  keeps that the labels would not: movers' trails, target <= 2 %);
+* **trail**: map points inside any moving object's box at any scan's time (the exact tracks of the world),
+  for each map, and the fraction of the unfiltered map's trail the visibility test removes.
+
+Run::
+
+    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_labelfree_map.py
+    .venv/bin/python benchmarks/bench_labelfree_map.py --worlds hdl64e:13
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+
+def in_tracks(points: np.ndarray, truth, pad: float = 0.05) -> np.ndarray:
+    """True for the world points inside a moving object's box (grown by ``pad``) at any scan's time."""
+    inside = np.zeros(len(points), bool)
+    for i in range(truth.n_scans):
+        for b in truth.moving_boxes(i):
+            c, s = np.cos(-b.yaw), np.sin(-b.yaw)
+            d = points - b.center
+            local = np.stack([c * d[:, 0] - s * d[:, 1], s * d[:, 0] + c * d[:, 1], d[:, 2]], axis=1)
+            inside |= (np.abs(local) <= b.half_extents + pad).all(axis=1)
+    return inside
+
+
+def main() -> None:
+    from scipy.spatial import cKDTree
+
+    from lidpm_data.build_config import BuildConfig
+    from lidpm_data.store import open_store
+    from lidpm_data.synth import SynthConfig, generate_world, load_truth
+    from pipelines.build import build
+
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--worlds", default="hdl64e:7,hdl32e:7,hdl64e:13", help="SENSOR:SEED, comma-separated")
+    ap.add_argument("--world-scans", type=int, default=40)
+    ap.add_argument("--work", type=Path, default=Path("/tmp/lidpm_fidelity"))
+    args = ap.parse_args()
+    print("| world | map | points | kept (labelled within 0.2 m) | extra (> 0.3 m from labelled) | trail points |")
+    print("|---|---|---|---|---|---|")
+    for spec in args.worlds.split(","):
+        sensor, seed = spec.split(":")
+        root = args.work / f"world_{sensor}_s{seed}_n{args.world_scans}"
+        if not (root / "sequences/00/synth/config.json").is_file():
+            generate_world(root, SynthConfig(n_scans=args.world_scans, seed=int(seed), sensor=sensor))
+        bare = args.work / f"{root.name}_nolabels"
+        seq = bare / "sequences" / "00"
+        if not seq.is_dir():
+            seq.mkdir(parents=True)
+            for name in ("velodyne", "synth", "poses.txt", "calib.txt"):
+                (seq / name).symlink_to((root / "sequences/00" / name).resolve())
+        truth = load_truth(root / "sequences/00")
+        maps = {}
+        for mode, tree in (("labels", root), ("visibility", bare), ("none", bare)):
+            store = args.work / f"store_{root.name}_{mode}.zarr"
+            if not (store / ".built").is_file():
+                t0 = time.perf_counter()
+                build(tree, store, until="map", scheduler="threads", config=BuildConfig(map_dynamic=mode))
+                (store / ".built").write_text("")
+                print(f"built {store.name} in {time.perf_counter() - t0:.0f} s", flush=True)
+            maps[mode] = open_store(store).read_map("00")[0].astype(np.float64)
+        ref = cKDTree(maps["labels"])
+        trails = {m: int(in_tracks(p, truth).sum()) for m, p in maps.items()}
+        for mode, pts in maps.items():
+            kept = float((cKDTree(pts).query(maps["labels"])[0] < 0.2).mean())
+            extra = float((ref.query(pts)[0] > 0.3).mean())
+            print(f"| {sensor} seed {seed} | {mode} | {len(pts):,} | {100 * kept:.1f} % | {100 * extra:.2f} % | "
+                  f"{trails[mode]:,} |", flush=True)
+        removed = 1 - trails["visibility"] / max(trails["none"], 1)
+        print(f"| {sensor} seed {seed} | visibility removes | | | | {100 * removed:.1f} % of the trail |")
+
+
+if __name__ == "__main__":
+    main()
