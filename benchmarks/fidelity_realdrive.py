@@ -108,7 +108,7 @@ def main() -> None:
             if variant == args.variants.split(",")[0]:
                 out["raw"] = resample(even[:, :3], sensor, ResampleConfig()).xyz
                 out["raw-nearest"] = resample(even[:, :3], sensor, ResampleConfig(surface="nearest")).xyz
-            sc = scenes.scene("00", i)
+            sc = scenes.scene("00", i, same_origin=True)
             t0 = time.perf_counter()
             out[f"scene[{variant}]"] = resample(sc.xyz, sensor, ResampleConfig(), secondary=scene_ranks(sc)).xyz
             seconds = time.perf_counter() - t0

@@ -278,12 +278,13 @@ def main() -> None:
                 fz = fuse(pts[:, :3], comp[i], fcfg, labels=lab)
                 srcs["completion"] = (comp[i], None, {})
                 srcs["fused"] = (fz.xyz, ~fz.observed, {})
+            here = not any(offset)  # the new sensor at the scan's origin: hidden map points left out
             for b, sc_src in scenes.items():
                 if "scene-nocomp" in sources:
-                    sc = sc_src.scene("00", i)
+                    sc = sc_src.scene("00", i, same_origin=here)
                     srcs[f"scene-nocomp[{b}]"] = (sc.xyz, scene_ranks(sc), {})
                 if "scene" in sources and i in comp:
-                    sc = sc_src.scene("00", i, completion=comp[i])
+                    sc = sc_src.scene("00", i, completion=comp[i], same_origin=here)
                     srcs[f"scene[{b}]"] = (sc.xyz, scene_ranks(sc), {}, sc.stats)
             for name, spec in srcs.items():
                 if name.split("[")[0] not in sources:

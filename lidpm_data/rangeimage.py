@@ -85,6 +85,16 @@ class RangeImage:
         reach = rho + margin + margin_per_m * rho
         return inside & (ra > reach) & (rb > reach) & np.isfinite(ra) & np.isfinite(rb)
 
+    def hidden(self, points: np.ndarray, margin: float = 0.5, margin_per_m: float = 0.02) -> np.ndarray:
+        """True for the points behind what the scan saw: both bracketing rays (over the point's column and its
+        neighbours) returned nearer than the point by more than ``margin + margin_per_m * rho``. From this
+        sensor's origin nothing reaches them."""
+        if len(points) == 0:
+            return np.zeros(0, bool)
+        rho, inside, ra, rb = self._bracket(points)
+        lead = rho - margin - margin_per_m * rho
+        return inside & (ra < lead) & (rb < lead)
+
     def unanswered(self, points: np.ndarray) -> np.ndarray:
         """True for the points inside the field of view toward which neither bracketing ray returned anything in
         the point's column or its neighbours: the scan looked that way and got no return (sky, the car's own

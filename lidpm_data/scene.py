@@ -56,6 +56,10 @@ class SceneConfig(BaseModel):
     drop_unanswered: bool = Field(True, description="leave out the map points toward which the scan's own rays got "
                                                     "no return (the car's body blocking the lowest lasers, "
                                                     "surfaces that absorb the laser): the new sensor gets none there")
+    occluded_margin: float = Field(
+        0.5, ge=0, description="for a new sensor at the scan's own origin, map points this far (plus 2 %) behind the "
+                               "returns of both rays of the scan that bracket them (and their neighbours) are "
+                               "left out: no ray from there can reach them (about 40 % of a street's map)")
     map_surfel_radius: float | None = Field(
         None, ge=0, description="z-buffer disk radius of map points (m); None = the resampling's surfel radius")
     completed_surfel_radius: float | None = Field(

@@ -149,16 +149,16 @@ def fused_scene(store, run: str, seq: str, i: int) -> Loaded:
     return fz.xyz, fz.intensity, fz.labels, ~fz.observed, None
 
 
-def run_scene(scenes, run: str, seq: str, i: int) -> Loaded:
+def run_scene(scenes, run: str, seq: str, i: int, same_origin: bool = False) -> Loaded:
     """The sequence scene of a run's scan: the stored one, or (runs made without scenes) built now from the
-    store's map and the run's completion."""
+    store's map and the run's completion (``same_origin``: for a sensor at the scan's origin)."""
     from .scenes import scene_ranks
 
     store = scenes.store
     if (seq, i) in set(store.scene_keys(run)):
-        sc = scenes.stored_scene(run, seq, i)
+        sc = scenes.stored_scene(run, seq, i, same_origin)
     else:
-        sc = scenes.scene(seq, i, completion=store.read_run(run, seq, i))
+        sc = scenes.scene(seq, i, completion=store.read_run(run, seq, i), same_origin=same_origin)
     return sc.xyz, sc.intensity, sc.labels, scene_ranks(sc), sc.source
 
 
@@ -183,6 +183,7 @@ class StoreLoad:
     source: str | None
     seq: str
     i: int
+    same_origin: bool = False  # scenes for a sensor at the scan's own origin (hidden map points left out)
 
     def __call__(self) -> Loaded:
         store, scenes, map_labels = _store_readers(self.path, self.options)
@@ -196,10 +197,10 @@ class StoreLoad:
             _, gidx = store.read_crop_index(seq, i)
             return store.read_gt(seq, i), None, map_labels[seq][gidx].astype(np.uint32), None, None
         if stage == "scene":
-            sc = scenes.scene(seq, i)
+            sc = scenes.scene(seq, i, same_origin=self.same_origin)
             return sc.xyz, sc.intensity, sc.labels, None, sc.source
         if source == "scene":
-            return run_scene(scenes, stage[4:], seq, i)
+            return run_scene(scenes, stage[4:], seq, i, self.same_origin)
         if source == "fused":
             return fused_scene(store, stage[4:], seq, i)
         return store.read_run(stage[4:], seq, i), None, None, None, None
@@ -338,6 +339,14 @@ def _resample_task(args) -> tuple:
     return _resample_scan(*args)
 
 
+def _for_origin(load, same_origin: bool):
+    """A store loader told whether the new sensor sits at the scan's origin (scenes then leave out the map
+    points hidden behind what the scan saw); other loaders as they are."""
+    import dataclasses
+
+    return dataclasses.replace(load, same_origin=same_origin) if isinstance(load, StoreLoad) else load
+
+
 #: ``workers=None`` resimulates in one process per core from this many scans on (a worker starts in ~1-2 s).
 AUTO_WORKERS_MIN = 16
 
@@ -353,6 +362,8 @@ def _resampled(plans: list[SequencePlan], sensor: Sensor, config: ResampleConfig
     (results still come in order; None = one per core from :data:`AUTO_WORKERS_MIN` scans on)."""
     total = sum(len(p.scans) for p in plans)
     done = 0
+    offset = config.mount_offset if config.mount_offset is not None else sensor.mount_offset
+    here = float(np.linalg.norm(offset)) < 0.05  # the new sensor sits where the scan's sensor was
     if workers is None:
         workers = (os.cpu_count() or 1) if total >= AUTO_WORKERS_MIN else 1
     pool = None
@@ -368,7 +379,7 @@ def _resampled(plans: list[SequencePlan], sensor: Sensor, config: ResampleConfig
         n_points = 0
         labelled: set[bool] = set()
         recs = [finished(plan, ref) if finished is not None else None for ref in plan.scans]
-        todo = [(plan.sequence, i, ref.load, ref.source, sensor, config)
+        todo = [(plan.sequence, i, _for_origin(ref.load, here), ref.source, sensor, config)
                 for i, (ref, rec) in enumerate(zip(plan.scans, recs, strict=True)) if rec is None]
         results = pool.map(_resample_task, todo, chunksize=1) if pool is not None else map(_resample_task, todo)
         for ref, rec in zip(plan.scans, recs, strict=True):

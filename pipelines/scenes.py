@@ -72,9 +72,10 @@ class StoreScenes:
         return v
 
     # ------------------------------------------------------------------ one scene
-    def scene(self, seq: str, i: int, completion: np.ndarray | None = None) -> Scene:
+    def scene(self, seq: str, i: int, completion: np.ndarray | None = None, same_origin: bool = False) -> Scene:
         """The scene of scan ``(seq, i)``; with ``completion`` (the scan's frame), its completed points where no
-        scan of the window observed anything."""
+        scan of the window observed anything. ``same_origin``: the scene is for a sensor at the scan's own
+        origin, so the map points hidden behind what the scan saw are left out (``cfg.occluded_margin``)."""
         from lidpm_data.scene import build_scene, map_in_scan
         from lidpm_data.visibility import ScanView
 
@@ -88,10 +89,12 @@ class StoreScenes:
             local = map_in_scan(world, pose, own.motion, own.sweep)
         else:
             local = map_in_scan(world, pose)
-        if self.cfg.drop_unanswered:
-            answered = ~own.image.unanswered(local)
-            local, map_labels = local[answered], map_labels[answered]
-            map_inten = None if map_inten is None else map_inten[answered]
+        drop = own.image.unanswered(local) if self.cfg.drop_unanswered else np.zeros(len(local), bool)
+        if same_origin and self.cfg.occluded_margin > 0:
+            drop |= own.image.hidden(local, self.cfg.occluded_margin)
+        if drop.any():
+            local, map_labels = local[~drop], map_labels[~drop]
+            map_inten = None if map_inten is None else map_inten[~drop]
         views = []
         if completion is not None and self.cfg.window:
             done = set(self.store.map_scans(seq))
@@ -103,10 +106,10 @@ class StoreScenes:
                          own_view=ScanView(own.image, np.eye(4)), views=views, scan_pose=pose)
         return sc
 
-    def stored_scene(self, run: str, seq: str, i: int) -> Scene:
+    def stored_scene(self, run: str, seq: str, i: int, same_origin: bool = False) -> Scene:
         """The scene of a run's scan from its stored completed part (see :meth:`Store.read_scene`)."""
         arrays, attrs = self.store.read_scene(run, seq, i)
-        base = self.scene(seq, i)
+        base = self.scene(seq, i, same_origin=same_origin)
         comp = arrays["completed"]
         n = len(comp)
         src = np.concatenate([base.source, np.full(n, COMPLETED, np.uint8)])

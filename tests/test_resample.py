@@ -634,7 +634,7 @@ def test_cli_store_stages(tmp_path, small_store):
     scene = _run(small_store, "--stage", "run:toy", "--sensor", "32beam", "--out", tmp_path / "scene")
     assert scene.exit_code == 0, scene.output
     s_seq = kitti.open_sequence(tmp_path / "scene", "00")
-    xyz, inten, lab, ranks, source = run_scene(StoreScenes(store), "toy", "00", 1)
+    xyz, inten, lab, ranks, source = run_scene(StoreScenes(store), "toy", "00", 1, same_origin=True)
     expect = zbuffer(xyz, SENSORS["hdl32e"], intensity=inten, labels=lab, secondary=ranks)
     got, got_lab = s_seq.read(0)
     np.testing.assert_array_equal(got, expect.as_kitti())
