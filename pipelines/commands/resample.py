@@ -27,6 +27,9 @@ def register(app: typer.Typer) -> None:
         surfel_radius: float = typer.Option(0.05, "--surfel-radius", min=0.0,
                                             help="zbuffer: radius (m) of the disk each point covers; 0 = plain "
                                                  "projection."),
+        surface: str = typer.Option("interpolate", "--surface", help="zbuffer: a cell's range interpolated at the "
+                                    "ray between the front surface's points nearest to it (interpolate) or the "
+                                    "nearest point's own (nearest: short on grazing ground)."),
         ray_drop: float = typer.Option(0.0, "--ray-drop", min=0.0, max=0.999,
                                        help="[Optional] probability that a ray returns nothing."),
         seed: int = typer.Option(0, "--seed", help="Seed of the ray drop (combined with sequence and scan index)."),
@@ -88,7 +91,8 @@ def register(app: typer.Typer) -> None:
 
         target = get_sensor(sensor)
         try:
-            cfg = ResampleConfig(method=method, surfel_radius=surfel_radius, ray_drop=ray_drop, seed=seed,
+            cfg = ResampleConfig(method=method, surfel_radius=surfel_radius, surface=surface, ray_drop=ray_drop,
+                                 seed=seed,
                                  mount_offset=parse_mount_offset(mount_offset), mesh=mesh, voxel_size=voxel_size,
                                  max_hit_distance=max_hit_distance)
         except ValidationError as exc:
