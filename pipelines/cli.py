@@ -24,6 +24,7 @@ COMMANDS = [
     "model_summary",
     "import_checkpoint",
     "complete",
+    "generate",
     "evaluate",
     "resample",
 ]

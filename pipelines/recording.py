@@ -254,3 +254,52 @@ def log_train_preview(rec, step: int, preview: dict) -> None:
     log_points(rec, TRAIN_ENTITIES["gt"], preview["gt"], colour=(80, 255, 120), radius=0.02)
     log_points(rec, TRAIN_ENTITIES["scan"], preview["scan"], colour=(255, 80, 80), radius=0.05)
     rec.log(TRAIN_ENTITIES["t"], rr.TextDocument(f"t = {preview['t']}"))
+
+
+#: Entity paths written by :func:`record_generation` (the sensor frame, under ``world/ego/lidar/generation``).
+GENERATE_ENTITIES = {
+    "name": "world/ego/lidar/generation/name",
+    "start": "world/ego/lidar/generation/start",
+    "diffusion": "world/ego/lidar/generation/diffusion",
+    "diffusion_t": "world/ego/lidar/generation/diffusion_t",
+    "unrefined": "world/ego/lidar/generation/unrefined",
+    "scene": "world/ego/lidar/generation/scene",
+    "resampled": "world/ego/lidar/generation/resampled/{sensor}",
+}
+
+
+def record_generation(path: str | Path, scenes, resampled: dict[str, dict[str, np.ndarray]] | None = None
+                      ) -> dict[str, int]:
+    """Record a generation run (``path``: an .rrd path or an open stream): per scene on the ``scene`` timeline
+    (its index) the layout's start cloud (label colours), the diffusion output it refined (when refined), the
+    generated scene and each resampled scan (``resampled``: sensor -> {scene name: points}); every recorded
+    diffusion step on the ``diffusion_step`` timeline. Returns rows per kind."""
+    import rerun as rr
+
+    counts = dict.fromkeys(GENERATE_ENTITIES, 0)
+    with _Target(path) as rec:
+        for s in scenes:
+            rec.set_time("scene", sequence=s.index)
+            rec.log(GENERATE_ENTITIES["name"], rr.TextDocument(f"scene {s.name} (seed {s.seed})"))
+            log_points(rec, GENERATE_ENTITIES["start"], s.start, s.start_labels, radius=0.06)
+            log_points(rec, GENERATE_ENTITIES["scene"], s.points, colour=(80, 200, 255), radius=0.03)
+            counts["name"] += 1
+            counts["start"] += 1
+            counts["scene"] += 1
+            if s.diffusion is not s.points:
+                log_points(rec, GENERATE_ENTITIES["unrefined"], s.diffusion, colour=(200, 200, 255), radius=0.03)
+                counts["unrefined"] += 1
+            for step, (t, x) in enumerate(zip(s.step_ts, s.steps, strict=True)):
+                rec.set_time("diffusion_step", sequence=step)
+                rec.log(GENERATE_ENTITIES["diffusion"], rr.Points3D(x, radii=0.02, colors=[(200, 200, 255)]))
+                rec.log(GENERATE_ENTITIES["diffusion_t"], rr.TextDocument(f"t = {t}"))
+                counts["diffusion"] += 1
+                counts["diffusion_t"] += 1
+            rec.reset_time()
+            rec.set_time("scene", sequence=s.index)
+            for sensor, clouds in (resampled or {}).items():
+                if s.name in clouds:
+                    log_points(rec, GENERATE_ENTITIES["resampled"].format(sensor=sensor), clouds[s.name],
+                               colour=(255, 200, 0), radius=0.04)
+                    counts["resampled"] += 1
+    return counts
