@@ -3,10 +3,11 @@
 A :class:`Layout` is a set of road centre lines (polylines in the sensor frame: x forward, y left, metres; the
 sensor at the origin, 1.73 m above the road by default). Every road gets the synthetic world's cross-section
 (:mod:`lidpm_data.synth.street`): a road of ``road_width`` at ``ground_z``, a parking strip on each side at the
-same height, a curb, a sidewalk ``curb`` higher, then lots: a building façade set back from the sidewalk, or open
-terrain; optionally street-light poles at the kerb side of the sidewalks and parked cars (boxes) in the parking
-strips. Where roads meet (a crossing, a turn's inner side), every point belongs to its nearest road, so façades
-stop at the bisector of two streets and never stand on a road.
+same height, a curb, a sidewalk ``curb`` higher, then lots: a building façade set back from the sidewalk (up to
+the height a car's lidar sees of it, ``seen_height``), or open terrain; optionally street-light poles at the
+kerb side of the sidewalks and parked cars (boxes) in the parking strips. Where roads meet (a crossing, a
+turn's inner side), every point belongs to its nearest road, so façades stop at the bisector of two streets
+and never stand on a road.
 
 Named layouts (:func:`named_layout`; the sensor drives in the right lane, the road centre ``lane_offset`` to
 its left, as in the synthetic world):
@@ -71,6 +72,12 @@ class LayoutConfig(BaseModel):
     building_prob: float = Field(0.7, ge=0, le=1, description="share of lots with a building façade")
     setback: tuple[float, float] = Field((0.5, 4.0), description="façade behind the sidewalk (m), uniform")
     facade_height: tuple[float, float] = Field((5.0, 18.0), description="façade height (m), uniform")
+    seen_height: tuple[float, float] = Field(
+        (3.0, 5.0), description="façades and poles are sampled up to a height drawn from this range (m above the "
+                                "sidewalk) or their own, whichever is lower: LiDPM's scenes are maps of what the "
+                                "lidar saw, and a sensor 1.73 m up whose top beam points 2° up sees no higher "
+                                "within 50 m (the synthetic world's GT scenes hold 90 % of their building points "
+                                "below 3.4 m)")
     lot_length: tuple[float, float] = Field((8.0, 22.0), description="lot length along the road (m)")
     terrain_depth: float = Field(20.0, ge=0, description="open lots: terrain this far behind the sidewalk (m; the "
                                                         "synthetic world's street ends 22-32 m from its centre)")
@@ -86,7 +93,7 @@ class LayoutConfig(BaseModel):
 
     @model_validator(mode="after")
     def _ranges(self) -> LayoutConfig:
-        for name in ("setback", "facade_height", "lot_length", "pole_spacing", "pole_height"):
+        for name in ("setback", "facade_height", "seen_height", "lot_length", "pole_spacing", "pole_height"):
             lo, hi = getattr(self, name)
             if not 0 <= lo <= hi:
                 raise ValueError(f"{name}: need 0 <= low <= high, got ({lo}, {hi})")
@@ -246,7 +253,7 @@ class _Lot:
     s0: float
     s1: float
     front: float  # 0: open terrain; else the façade's distance from the centre line
-    height: float
+    height: float  # the sampled (seen) height
 
 
 def _lots(line: _Line, cfg: LayoutConfig, rng: np.random.Generator) -> list[_Lot]:
@@ -256,7 +263,8 @@ def _lots(line: _Line, cfg: LayoutConfig, rng: np.random.Generator) -> list[_Lot
         n = rng.uniform(*cfg.lot_length)
         built = rng.random() < cfg.building_prob
         front = cfg.frontage + rng.uniform(*cfg.setback) if built else 0.0
-        lots.append(_Lot(s, s + n, front, rng.uniform(*cfg.facade_height) if built else 0.0))
+        height = min(rng.uniform(*cfg.facade_height), rng.uniform(*cfg.seen_height))
+        lots.append(_Lot(s, s + n, front, height if built else 0.0))
         s += n + (rng.uniform(0.5, 4.0) if rng.random() < 0.5 else 0.0)
     return lots
 
@@ -287,7 +295,8 @@ class _Street:
             for side in (-1, 1):
                 s = rng.uniform(3.0, 15.0)
                 while s < line.length:
-                    out.append((s, side, rng.uniform(*self.cfg.pole_height)))
+                    height = min(rng.uniform(*self.cfg.pole_height), rng.uniform(*self.cfg.seen_height))
+                    out.append((s, side, height))
                     s += rng.uniform(*self.cfg.pole_spacing)
         return out
 
