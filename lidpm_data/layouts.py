@@ -411,7 +411,7 @@ def _car_boxes(st: _Street) -> list[tuple[np.ndarray, float, float, float, float
             centre = line.at(np.array([s]), side * (0.5 * cfg.road_width + 0.5 * cfg.parking_width))
             heading = float(line.heading(np.array([s]))[0])
             corners = _box_corners(centre[0], heading, length, width)
-            road, dist = st.nearest(corners)[:2]
+            road = st.nearest(corners)[0]
             if (road == r).all() and (st.min_distance(corners) > 0.5 * cfg.road_width).all():
                 out.append((centre[0], heading, length, width, height))
     return out

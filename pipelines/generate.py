@@ -88,6 +88,7 @@ class Scene:
     refine_seconds: float = 0.0
     steps: list[np.ndarray] = field(default_factory=list)  # recorded x_t (for rerun)
     step_ts: list[int] = field(default_factory=list)
+    refined: bool = False  # ``points`` is the refinement network's output of ``diffusion``
 
     @property
     def name(self) -> str:
@@ -184,14 +185,15 @@ def generate_scene(cfg: GenerateConfig, index: int, record_steps: int = 0,
         out = x0[0].float().cpu().numpy()
         diffused = postprocess(out, unique, cfg.max_range) if cfg.postprocess else np.ascontiguousarray(out)
         final, t_refine = diffused, 0.0
-        if cfg.refine is not None and len(diffused):
+        refined = cfg.refine is not None and len(diffused) > 0
+        if refined:
             t_ref = time.perf_counter()
             final = model.refine([diffused])[0]
             if cfg.postprocess:
                 final = postprocess(final, unique, cfg.max_range)
             t_refine = time.perf_counter() - t_ref
     return Scene(index, torch_seed, unique, labels, diffused, final, len(out), time.perf_counter() - t_start,
-                 t_refine, [x for _, x in snaps], [t for t, _ in snaps])
+                 t_refine, [x for _, x in snaps], [t for t, _ in snaps], refined)
 
 
 # ----------------------------------------------------------------------------- checks before any work
@@ -199,11 +201,12 @@ def resolve_config(cfg: GenerateConfig) -> GenerateConfig:
     """Check everything a run needs before anything is written, and fill in the model's budgets: the layout
     (file), the sensors, the checkpoints, the formulation, t0 against the steps the model was trained on, the
     solver steps and the point budget. One error (a DataError or the model's CheckpointError) per problem."""
+    from lidpm_data.layouts import LAYOUT_NAMES
     from lidpm_data.sensors import get_sensor
     from lidpm_model.errors import CheckpointError
 
     layout_path = cfg.layout
-    if cfg.layout not in ("straight", "crossing", "turn"):
+    if cfg.layout not in LAYOUT_NAMES:
         layout_path = str(Path(cfg.layout).absolute())
     resolve_layout(layout_path, cfg.params)
     for s in cfg.resample:

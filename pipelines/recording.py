@@ -286,7 +286,7 @@ def record_generation(path: str | Path, scenes, resampled: dict[str, dict[str, n
             counts["name"] += 1
             counts["start"] += 1
             counts["scene"] += 1
-            if s.diffusion is not s.points:
+            if s.refined:
                 log_points(rec, GENERATE_ENTITIES["unrefined"], s.diffusion, colour=(200, 200, 255), radius=0.03)
                 counts["unrefined"] += 1
             for step, (t, x) in enumerate(zip(s.step_ts, s.steps, strict=True)):

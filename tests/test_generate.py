@@ -270,7 +270,8 @@ def test_record_generation_logs_every_part(tmp_path):
 
     rng = np.random.default_rng(0)
     pts = rng.normal(size=(50, 3)).astype(np.float32)
-    scene = Scene(3, 7, pts, np.full(50, ROAD, np.uint32), pts[:40], pts, 50, 1.0, 0.1, [pts, pts], [299, 15])
+    scene = Scene(3, 7, pts, np.full(50, ROAD, np.uint32), pts[:40], pts, 50, 1.0, 0.1, [pts, pts], [299, 15],
+                  refined=True)
     counts = record_generation(tmp_path / "r.rrd", [scene], {"hdl32e": {"000003": pts[:10]}})
     assert counts == {"name": 1, "start": 1, "diffusion": 2, "diffusion_t": 2, "unrefined": 1, "scene": 1,
                       "resampled": 1}
