@@ -43,7 +43,8 @@ from lidpm_data.resample import ResampleConfig, resample  # noqa: E402
 from lidpm_data.rings import ordered_ring_ids, recover_rings  # noqa: E402
 
 DRIVE = Path(__file__).resolve().parents[2] / "shared/data/SFND_Lidar_Obstacle_Detection/src/sensors/data/pcd/data_1"
-VARIANTS = {"default": {}, "no-deskew": {"deskew": "off"}, "no-visibility": {"map_dynamic": "none"}}
+VARIANTS = {"default": {}, "no-deskew": {"deskew": "off"}, "no-visibility": {"map_dynamic": "none"},
+            "min-seen-2": {"visibility_min_seen": 2}}
 
 
 def score(pred: np.ndarray, true: np.ndarray, max_range: float = 48.0) -> dict:
@@ -77,7 +78,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--drive", type=Path, default=DRIVE, help="folder of the drive's .pcd files")
     ap.add_argument("--frames", default="5,10,15", help="frames whose odd rings are the truth")
-    ap.add_argument("--variants", default="default,no-deskew,no-visibility", help=", ".join(VARIANTS))
+    ap.add_argument("--variants", default="default,no-deskew,no-visibility,min-seen-2", help=", ".join(VARIANTS))
     ap.add_argument("--work", type=Path, default=Path("/tmp/lidpm_realdrive"))
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args()

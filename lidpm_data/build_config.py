@@ -30,7 +30,7 @@ def _f(default, stage: str | None, description: str, **kw):
 #: them: labelled SemanticKITTI scans are motion-compensated already).
 LEGACY_VALUES: dict[str, object] = {"fps_method": "exact", "map_dynamic": "auto", "deskew": "auto",
                                     "visibility_window": 10, "visibility_margin": 0.3,
-                                    "visibility_margin_per_m": 0.01, "visibility_min_seen": 2,
+                                    "visibility_margin_per_m": 0.01, "visibility_min_seen": 1,
                                     "sweep_direction": "file", "sweep_start_deg": None}
 #: How the map drops moving things: by the labels (252-259 and the unlabelled ids), by visibility (another scan
 #: saw through the point), both, or neither.
@@ -60,7 +60,7 @@ class BuildConfig(BaseModel):
     visibility_margin: float = _f(0.3, "map", "visibility: a ray sees through a point when it returns at least "
                                   "this much beyond it (m)", ge=0)
     visibility_margin_per_m: float = _f(0.01, "map", "visibility: extra margin per metre of distance", ge=0)
-    visibility_min_seen: int = _f(2, "map", "visibility: a point is dynamic when this many scans saw through it",
+    visibility_min_seen: int = _f(1, "map", "visibility: a point is dynamic when this many scans saw through it",
                                   ge=1)
     deskew: Literal["auto", "on", "off"] = _f(
         "auto", "map", "undo the sweep's motion distortion before scans enter the map (constant velocity between "

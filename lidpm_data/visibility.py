@@ -36,7 +36,7 @@ class VisibilityConfig(BaseModel):
     window: int = Field(10, ge=1, description="scans on either side whose range images test a scan's points")
     margin: float = Field(0.3, ge=0, description="a ray must return this much beyond a point to see through it (m)")
     margin_per_m: float = Field(0.01, ge=0, description="extra margin per metre of distance from the sensor")
-    min_seen: int = Field(2, ge=1, description="a point is dynamic when at least this many scans saw through it")
+    min_seen: int = Field(1, ge=1, description="a point is dynamic when at least this many scans saw through it")
 
 
 @dataclass
