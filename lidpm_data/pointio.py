@@ -36,8 +36,9 @@ class Cloud:
         return np.concatenate([self.xyz, inten[:, None]], axis=1).astype(np.float32)
 
 
-def cloud_format(path: str | Path) -> str:
-    name = Path(path).name.lower()
+def cloud_format(path) -> str:
+    """The format of a cloud file from its name (a local path, a string or a remote path: anything with a name)."""
+    name = (path.name if hasattr(path, "name") else Path(path).name).lower()
     if name.endswith(".pcd.bin"):
         return "nuscenes"
     for suf, fmt in ((".bin", "kitti"), (".ply", "ply"), (".pcd", "pcd"), (".npy", "npy")):

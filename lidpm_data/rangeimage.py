@@ -95,6 +95,15 @@ class RangeImage:
         lead = rho - margin - margin_per_m * rho
         return inside & (ra < lead) & (rb < lead)
 
+    def unanswered_or_hidden(self, points: np.ndarray, margin: float = 0.5, margin_per_m: float = 0.02,
+                             ) -> tuple[np.ndarray, np.ndarray]:
+        """(:meth:`unanswered`, :meth:`hidden`) of the same points, bracketed once."""
+        if len(points) == 0:
+            return np.zeros(0, bool), np.zeros(0, bool)
+        rho, inside, ra, rb = self._bracket(points)
+        lead = rho - margin - margin_per_m * rho
+        return inside & np.isinf(ra) & np.isinf(rb), inside & (ra < lead) & (rb < lead)
+
     def unanswered(self, points: np.ndarray) -> np.ndarray:
         """True for the points inside the field of view toward which neither bracketing ray returned anything in
         the point's column or its neighbours: the scan looked that way and got no return (sky, the car's own

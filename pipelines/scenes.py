@@ -89,9 +89,10 @@ class StoreScenes:
             local = map_in_scan(world, pose, own.motion, own.sweep)
         else:
             local = map_in_scan(world, pose)
-        drop = own.image.unanswered(local) if self.cfg.drop_unanswered else np.zeros(len(local), bool)
+        unanswered, hidden = own.image.unanswered_or_hidden(local, self.cfg.occluded_margin)
+        drop = unanswered if self.cfg.drop_unanswered else np.zeros(len(local), bool)
         if same_origin and self.cfg.occluded_margin > 0:
-            drop |= own.image.hidden(local, self.cfg.occluded_margin)
+            drop |= hidden
         if drop.any():
             local, map_labels = local[~drop], map_labels[~drop]
             map_inten = None if map_inten is None else map_inten[~drop]

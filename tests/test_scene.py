@@ -54,10 +54,10 @@ def test_build_scene_keeps_every_observed_point_and_says_where_each_came_from():
 def test_map_points_the_scan_measured_itself_are_left_out():
     scan = _ring_scan()
     twins = scan[::10].copy()  # the same surface, in the same 10 cm voxels
-    sc = build_scene(scan, twins, SceneConfig())
+    sc = build_scene(scan, twins, SceneConfig(explained_voxel=0.1))
     assert sc.stats["explained"] == len(twins) and sc.counts()["map"] == 0
-    keep = build_scene(scan, twins, SceneConfig(explained_voxel=0))
-    assert keep.counts()["map"] == len(twins)
+    keep = build_scene(scan, twins, SceneConfig())  # the default keeps the other scans' points of the same surface
+    assert keep.stats["explained"] == 0 and keep.counts()["map"] == len(twins)
 
 
 def test_completed_points_rank_after_measured_ones():
