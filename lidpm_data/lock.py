@@ -12,13 +12,22 @@ The lock is per open file description: a child started by ``fork`` would share i
 files close-on-exec and the local dask pools start workers by ``spawn``, so only the command that took the
 lock holds it. Workers write under their driver's lock.
 
-On object storage (an fsspec URL, no ``flock``) the same node holds a lease instead (:class:`LeaseLock`):
-the holder's details plus a token and the time it last renewed the lease, renewed by a background thread
-every ``ttl / 3`` seconds (``LIDPM_LOCK_TTL``, default 60). A newcomer is refused while the lease is younger
-than ``ttl``; a holder killed with ``kill -9`` stops renewing, and its lease may be taken over ``ttl``
-seconds later. Two writers starting within the same fraction of a second could both write a lease: each
-reads the node back after a short pause and only the one whose token is there goes on (object stores give
-read-after-write consistency), which narrows that race to the pause; it does not replace a conditional put.
+On object storage (an fsspec URL, no ``flock``) the same node holds a lease: the holder's details plus a
+token and the time it last renewed it, renewed by a background thread every ``ttl / 3`` seconds
+(``LIDPM_LOCK_TTL``, default 60). A newcomer is refused while the lease is younger than ``ttl``; a holder
+killed with ``kill -9`` stops renewing, and its lease may be taken over ``ttl`` seconds later.
+
+How the lease is written depends on the endpoint (:class:`ConditionalLock`, for S3 and S3-compatible
+servers): every write of the lock object is a **conditional PUT** — created with ``If-None-Match: *`` (only
+if absent), taken over, renewed and released with ``If-Match: <the ETag read>`` (only if nobody wrote it
+since) — so of two writers that read the same state, exactly one write succeeds and the other gets
+``412 Precondition Failed``. Whether the endpoint honours the conditions is checked at each acquisition: a
+PUT with an ``If-Match`` that matches nothing must be refused. Where it is not (an endpoint that ignores or
+rejects conditional headers, or a filesystem other than S3: :class:`LeaseLock`), the lease is written
+unconditionally and each writer reads it back after a short pause, only the one whose token is there going
+on: that narrows the race of two writers starting together to the pause, it does not close it. The kind a
+store got (``flock``, ``conditional-put`` or ``lease``) stays in the lock node (``lock`` attribute) and
+``lidpm-data info`` prints it.
 """
 
 from __future__ import annotations
@@ -55,7 +64,7 @@ def holder(folder: str | Path) -> dict:
 def _write_holder(node: Path, info: dict, create: bool = False) -> None:
     """Write the lock node's ``zarr.json`` atomically; ``create``: only if it does not exist yet (a holder's
     details are never overwritten by a newcomer creating the node)."""
-    meta = {"zarr_format": 3, "node_type": "group", "attributes": {"writer": info}}
+    meta = {"zarr_format": 3, "node_type": "group", "attributes": {"writer": info, "lock": "flock"}}
     tmp = node / f".zarr.json.{os.getpid()}.partial"
     try:
         tmp.write_text(json.dumps(meta, indent=2))
@@ -170,12 +179,15 @@ class LeaseLock:
     """The writer lock of a folder on object storage (a :class:`~lidpm_data.storage.Location`): a lease in
     ``FOLDER/.lidpm-writer.lock/zarr.json``, renewed while held (see the module docstring)."""
 
+    kind = "lease"
+
     def __init__(self, loc, command: str, ttl: float | None = None, settle: float = 0.3):
         self.loc = loc
         self.command = command
         self.ttl = _lease_ttl() if ttl is None else float(ttl)
         self.settle = settle
         self.token: str | None = None
+        self.lost: str | None = None  # why the lock was lost while held (another writer took it over)
         self._stop = None
         self._thread = None
 
@@ -189,39 +201,61 @@ class LeaseLock:
             return {}
         return dict(meta.get("attributes", {}).get("writer") or {})
 
+    def _body(self, info: dict) -> bytes:
+        return json.dumps({"zarr_format": 3, "node_type": "group", "attributes": {"writer": info, "lock": self.kind}},
+                          separators=(",", ":")).encode()
+
     def _write(self, info: dict) -> None:
-        self.loc.write_json(self._node(), {"zarr_format": 3, "node_type": "group", "attributes": {"writer": info}})
+        self.loc.write_bytes(self._node(), self._body(info))
 
-    def acquire(self) -> LeaseLock:
-        import secrets
-        import threading
+    def _mine(self, token: str) -> dict:
+        now = time.time()
+        return {"pid": os.getpid(), "host": socket.gethostname(), "command": self.command, "since": now,
+                "renewed": now, "token": token}
 
-        key = self.loc.url
-        if key in _HELD:
-            _HELD[key] += 1
-            self.token = ""
-            return self
-        info = self._read()
+    def _refuse_if_held(self, info: dict) -> None:
+        """StoreLocked when ``info`` is a live lease (renewed less than ``ttl`` ago)."""
         if info.get("token") and time.time() - float(info.get("renewed", 0)) < self.ttl:
             raise StoreLocked(str(self.loc), f"another writer is working on it: {_describe(info)} (lease renewed "
                                              f"{time.time() - float(info['renewed']):.0f} s ago); wait for it "
                                              "to finish (readers need no lock)")
-        token = secrets.token_hex(8)
-        now = time.time()
-        mine = {"pid": os.getpid(), "host": socket.gethostname(), "command": self.command, "since": now,
-                "renewed": now, "token": token}
-        self._write(mine)
-        time.sleep(self.settle)
-        got = self._read()
-        if got.get("token") != token:  # another writer wrote its lease at the same moment, after ours
-            raise StoreLocked(str(self.loc), f"another writer is working on it: {_describe(got)}; wait for it "
-                                             "to finish (readers need no lock)")
-        self.token = token
+
+    def _start_renewing(self, mine: dict) -> None:
+        import threading
+
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._renew, args=(mine,), daemon=True, name="lidpm-lease")
         self._thread.start()
-        _HELD[key] = 1
+        _HELD[self.loc.url] = 1
+
+    def _reentered(self) -> bool:
+        """This process already holds the lock of this folder (the demo's build, then its completion)."""
+        if self.loc.url in _HELD:
+            _HELD[self.loc.url] += 1
+            self.token = ""
+            return True
+        return False
+
+    def acquire(self) -> LeaseLock:
+        import secrets
+
+        if self._reentered():
+            return self
+        self._refuse_if_held(self._read())
+        mine = self._mine(secrets.token_hex(8))
+        self._write(mine)
+        self._settle_and_check(mine)
         return self
+
+    def _settle_and_check(self, mine: dict) -> None:
+        """The unconditional lease's guard: read it back after a pause; go on only if our token is there."""
+        time.sleep(self.settle)
+        got = self._read()
+        if got.get("token") != mine["token"]:  # another writer wrote its lease at the same moment, after ours
+            raise StoreLocked(str(self.loc), f"another writer is working on it: {_describe(got)}; wait for it "
+                                             "to finish (readers need no lock)")
+        self.token = mine["token"]
+        self._start_renewing(mine)
 
     def _renew(self, mine: dict) -> None:
         while not self._stop.wait(self.ttl / 3):
@@ -229,19 +263,25 @@ class LeaseLock:
                 self._write({**mine, "renewed": time.time()})
 
     def release(self) -> None:
+        token = self._stop_holding()
+        if token:
+            with contextlib.suppress(Exception):
+                if self._read().get("token") == token:
+                    self._write({})
+
+    def _stop_holding(self) -> str | None:
+        """Forget the lock (stop renewing); the token to clear, or None when this was a nested hold."""
         if self.token is None:
-            return
+            return None
         token, self.token = self.token, None
         key = self.loc.url
         _HELD[key] = _HELD.get(key, 1) - 1
         if _HELD[key] > 0 or token == "":
-            return
+            return None
         _HELD.pop(key, None)
         self._stop.set()
         self._thread.join(timeout=10)
-        with contextlib.suppress(Exception):
-            if self._read().get("token") == token:
-                self._write({})
+        return token
 
     @property
     def held(self) -> bool:
@@ -254,15 +294,189 @@ class LeaseLock:
         self.release()
 
 
+class _Precondition(Exception):
+    """The endpoint refused a conditional write (412 Precondition Failed or 409 ConditionalRequestConflict)."""
+
+
+#: An ETag no object has (a quoted MD5-sized string of zeros): a PUT conditioned on it must be refused.
+_NO_ETAG = '"' + "0" * 32 + '"'
+#: Error codes of an endpoint that does not implement a conditional header.
+_UNSUPPORTED = {"NotImplemented", "InvalidArgument", "InvalidRequest", "InvalidHeader", "AccessDenied"}
+
+
+def _s3_error(exc: BaseException) -> tuple[str, int]:
+    """(S3 error code, HTTP status) of an exception from s3fs (its cause is botocore's ClientError)."""
+    for e in (exc, exc.__cause__):
+        resp = getattr(e, "response", None)
+        if isinstance(resp, dict):
+            return (str(resp.get("Error", {}).get("Code", "")),
+                    int(resp.get("ResponseMetadata", {}).get("HTTPStatusCode", 0) or 0))
+    return "", 0
+
+
+class ConditionalLock(LeaseLock):
+    """The writer lock on S3 or an S3-compatible endpoint: the lease of :class:`LeaseLock`, every write of it
+    a conditional PUT (``If-None-Match: *`` to create, ``If-Match: ETag`` to take over, renew and release),
+    so exactly one of two writers racing for it gets it. When the endpoint does not honour the conditions
+    (checked on each acquisition), it is the unconditional lease, and :attr:`kind` says so."""
+
+    kind = "conditional-put"
+
+    def __init__(self, loc, command: str, ttl: float | None = None, settle: float = 0.3):
+        super().__init__(loc, command, ttl, settle)
+        self._etag: str | None = None
+
+    # ---------------------------------------------------------------- S3 calls (through s3fs's client)
+    def _key(self) -> tuple[str, str]:
+        bucket, key, _ = self.loc.fs.split_path(self.loc._full(self._node()))
+        return bucket, key
+
+    def _get(self) -> tuple[bytes | None, str | None]:
+        """(bytes, ETag) of the lock object in one GET; (None, None) when absent."""
+        from fsspec.asyn import sync
+
+        fs = self.loc.fs
+        bucket, key = self._key()
+
+        async def get():
+            resp = await fs._call_s3("get_object", Bucket=bucket, Key=key)
+            body = resp["Body"]
+            try:
+                return await body.read(), resp.get("ETag")
+            finally:
+                body.close()
+
+        try:
+            return sync(fs.loop, get)
+        except FileNotFoundError:
+            return None, None
+        except OSError as exc:
+            raise DataError(self.loc.where(self._node()), f"storage error: {exc}") from None
+
+    def _put(self, data: bytes, *, if_match: str | None = None, create: bool = False) -> str:
+        """A conditional PUT; the new ETag. :class:`_Precondition` when the condition failed, FileNotFoundError
+        when ``if_match`` names an object that is gone."""
+        cond = {"IfNoneMatch": "*"} if create else {"IfMatch": if_match} if if_match else {}
+        bucket, key = self._key()
+        try:
+            resp = self.loc.fs.call_s3("put_object", Bucket=bucket, Key=key, Body=data, **cond)
+        except FileExistsError:  # s3fs's name for a failed If-None-Match
+            raise _Precondition() from None
+        except FileNotFoundError:
+            raise
+        except OSError as exc:
+            code, status = _s3_error(exc)
+            if code in ("PreconditionFailed", "ConditionalRequestConflict") or status in (409, 412):
+                raise _Precondition() from None
+            raise
+        return str(resp.get("ETag") or "")
+
+    @staticmethod
+    def _holder(data: bytes | None) -> dict:
+        try:
+            return dict(json.loads(data).get("attributes", {}).get("writer") or {}) if data else {}
+        except (ValueError, AttributeError):
+            return {}
+
+    def _honours_conditions(self, data: bytes) -> bool:
+        """Whether the endpoint refuses a PUT whose ``If-Match`` matches nothing (``data``: the bytes the
+        object holds now, so an endpoint that ignores the header rewrites them unchanged)."""
+        try:
+            self._put(data, if_match=_NO_ETAG)
+        except (_Precondition, FileNotFoundError):
+            return True
+        except OSError as exc:
+            if _s3_error(exc)[0] in _UNSUPPORTED or _s3_error(exc)[1] in (400, 501):
+                return False
+            raise DataError(self.loc.where(self._node()), f"storage error: {exc}") from None
+        return False
+
+    # ---------------------------------------------------------------- the lock
+    def acquire(self) -> ConditionalLock:
+        import secrets
+
+        if self._reentered():
+            return self
+        mine = self._mine(secrets.token_hex(8))
+        body = self._body(mine)
+        for _ in range(3):  # a 412 from a release or renewal just before ours: look again
+            data, etag = self._get()
+            self._refuse_if_held(self._holder(data))
+            try:
+                self._put(body, create=etag is None, if_match=etag)
+            except (_Precondition, FileNotFoundError):
+                continue
+            except OSError as exc:
+                code, status = _s3_error(exc)
+                if code in _UNSUPPORTED or status in (400, 501):  # rejects the header: the plain lease
+                    return self._as_lease(mine)
+                raise DataError(self.loc.where(self._node()), f"storage error: {exc}") from None
+            if not self._honours_conditions(body):  # our PUT was unconditional: the plain lease's guard
+                return self._as_lease(mine, written=True)
+            got, self._etag = self._get()
+            if self._holder(got).get("token") != mine["token"]:  # an endpoint that checks and writes in two steps
+                continue
+            self.token = mine["token"]
+            self._start_renewing(mine)
+            return self
+        raise StoreLocked(str(self.loc), f"another writer is working on it: {_describe(self._holder(self._get()[0]))}"
+                                         "; wait for it to finish (readers need no lock)")
+
+    def _as_lease(self, mine: dict, written: bool = False) -> ConditionalLock:
+        """Fall back to the unconditional lease (this endpoint does not honour conditional writes);
+        ``written``: our lease is already there (rewritten now, to name the kind)."""
+        self.kind = "lease"
+        if not written:
+            self._refuse_if_held(self._read())
+        self._write(mine)
+        self._settle_and_check(mine)
+        return self
+
+    def _renew(self, mine: dict) -> None:
+        if self.kind != "conditional-put":
+            return super()._renew(mine)
+        while not self._stop.wait(self.ttl / 3):
+            body = self._body({**mine, "renewed": time.time()})
+            try:
+                self._etag = self._put(body, if_match=self._etag)
+            except (_Precondition, FileNotFoundError):
+                data, etag = self._get_quietly()
+                if self._holder(data).get("token") == mine["token"]:  # our own earlier try went through
+                    self._etag = etag
+                    continue
+                if data is not None or etag is not None:
+                    self.lost = (f"another writer took the lock over ({_describe(self._holder(data))}) after this "
+                                 f"one could not renew it for {self.ttl:.0f} s")
+                    return
+            except Exception:  # noqa: BLE001  (a missed renewal is retried; the lease lasts ttl)
+                continue
+
+    def _get_quietly(self) -> tuple[bytes | None, str | None]:
+        try:
+            return self._get()
+        except DataError:
+            return None, None
+
+    def release(self) -> None:
+        if self.kind != "conditional-put":
+            return super().release()
+        if self._stop_holding() and self._etag and not self.lost:  # the renewals have stopped: the ETag is final
+            with contextlib.suppress(Exception):  # a failed release leaves a lease that expires after ttl
+                self._put(self._body({}), if_match=self._etag)
+
+
 def _lock_for(folder, command: str):
     """A :class:`WriterLock` for a local folder (a path, a ``file://`` URL or a local Location), a
     :class:`LeaseLock` for an fsspec URL or a remote Location."""
     from .storage import Location, is_url
 
+    if not isinstance(folder, Location) and is_url(folder):
+        folder = Location(str(folder))
     if isinstance(folder, Location):
-        return WriterLock(folder.local, command) if folder.is_local else LeaseLock(folder, command)
-    if is_url(folder):
-        return LeaseLock(Location(str(folder)), command)
+        if folder.is_local:
+            return WriterLock(folder.local, command)
+        s3 = hasattr(folder.fs, "_call_s3") and hasattr(folder.fs, "split_path")  # s3fs: conditional PUTs
+        return ConditionalLock(folder, command) if s3 else LeaseLock(folder, command)
     from .storage import local_path
 
     return WriterLock(local_path(folder), command)
@@ -278,6 +492,37 @@ def writer_lock(folder, command: str | None = None) -> Iterator[WriterLock | Lea
         yield lock
     finally:
         lock.release()
+    lost = getattr(lock, "lost", None)
+    if lost:
+        raise StoreLocked(str(getattr(lock, "loc", folder)), f"lost the writer lock while writing: {lost}; what "
+                                                             "both wrote may be mixed: rerun the command")
+
+
+_KINDS = {"flock": "flock (an OS lock on the lock folder; released when its holder exits)",
+          "conditional-put": "conditional put (a lease created and renewed with If-None-Match / If-Match: "
+                             "one writer of any two)",
+          "lease": "lease (this endpoint does not honour conditional writes: written unconditionally and read "
+                   "back, which narrows but does not close the race of two writers starting together)"}
+
+
+def describe_lock(state: dict) -> str:
+    """One line for ``info``: the kind of writer lock and its holder (:func:`lock_state`'s answer)."""
+    kind = _KINDS.get(state.get("kind"), "none taken yet" if not state.get("kind") else str(state.get("kind")))
+    writer = state.get("writer") or {}
+    return f"{kind}; " + (f"held by {_describe(writer)}" if writer else "free")
+
+
+def lock_state(folder, storage_options: dict | None = None) -> dict:
+    """What the lock node of ``folder`` says: ``{"kind": flock | conditional-put | lease | None, "writer":
+    holder details ({} when free)}`` (a reader's view: one small read, no lock taken)."""
+    from .storage import Location
+
+    loc = folder if isinstance(folder, Location) else Location(folder, storage_options)
+    try:
+        attrs = loc.read_json(f"{LOCK_NAME}/zarr.json").get("attributes", {})
+    except DataError:
+        return {"kind": None, "writer": {}}
+    return {"kind": attrs.get("lock"), "writer": dict(attrs.get("writer") or {})}
 
 
 def remove_if_only_lock(folder: str | Path) -> None:

@@ -120,8 +120,9 @@ def test_build_info_resample_train_on_s3(s3, tmp_path):
 
 
 def test_one_writer_per_store_on_s3_a_lease_that_expires_when_its_holder_dies(s3, tmp_path, monkeypatch):
-    """No flock on object storage: the writer lock is a renewed lease. A second writer is refused in one line
-    naming the holder; a holder killed with kill -9 stops renewing and its lease is taken over after the TTL."""
+    """No flock on object storage: the writer lock is a renewed lease, written with conditional PUTs where the
+    endpoint honours them (moto does). A second writer is refused in one line naming the holder; a holder
+    killed with kill -9 stops renewing and its lease is taken over after the TTL."""
     endpoint, fs = s3
     data = tiny_world(tmp_path / "data", n_scans=2, n_points=1000)
     opts = json.dumps({"endpoint_url": endpoint})
@@ -147,7 +148,101 @@ def test_one_writer_per_store_on_s3_a_lease_that_expires_when_its_holder_dies(s3
     assert res.exit_code == 0, res.output
     lease = json.loads(fs.cat_file("lidpm/locked.zarr/.lidpm-writer.lock/zarr.json"))
     assert lease["attributes"]["writer"] == {}  # released: no stale holder
+    assert lease["attributes"]["lock"] == "conditional-put"
+    res = run("info", "s3://lidpm/locked.zarr", "--storage-options", opts, "--no-config")
+    assert res.exit_code == 0 and "writer lock: conditional put" in res.output, res.output
     _no_secrets(fs, "lidpm/locked.zarr", endpoint)
+
+
+_RACER = """
+import sys, time
+from lidpm_data.lock import StoreLocked, writer_lock
+from lidpm_data.storage import Location
+loc = Location(sys.argv[1], {"endpoint_url": sys.argv[2]})
+loc.exists("warm-up")  # the S3 client is set up before the start
+print("ready", flush=True)
+time.sleep(max(0.0, float(sys.stdin.readline()) - time.time()))
+began = time.time()
+try:
+    with writer_lock(loc, "racer") as lock:
+        print("got", lock.kind, began, flush=True)
+        time.sleep(3)
+except StoreLocked as exc:
+    print("refused", began, exc.problem, flush=True)
+"""
+
+
+def _race(endpoint: str, urls: list[str]) -> list[list[str]]:
+    """Two writer processes per URL; once all are ready (imports done, S3 client set up) they all call
+    ``writer_lock`` at the same moment. Per URL: the output lines of both after "ready"."""
+    procs = [[subprocess.Popen([sys.executable, "-c", _RACER, url, endpoint], cwd=ROOT, stdin=subprocess.PIPE,
+                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True) for _ in range(2)]
+             for url in urls]
+    flat = [p for pair in procs for p in pair]
+    for p in flat:
+        assert p.stdout.readline().strip() == "ready"
+    start = time.time() + 0.5
+    for p in flat:
+        p.stdin.write(f"{start}\n")
+        p.stdin.flush()
+    return [[p.communicate(timeout=120)[0].strip() for p in pair] for pair in procs]
+
+
+def test_conditional_put_lock_lets_exactly_one_of_two_racing_writers_in(s3):
+    """10 pairs of writers started together on the local S3 server: in each pair exactly one takes the lock
+    and the other is refused in one line. Five race for a store without a lock object (If-None-Match: *),
+    five for one a writer has released (If-Match on the ETag both read)."""
+    from lidpm_data.lock import lock_state, writer_lock
+    from lidpm_data.storage import Location
+
+    endpoint, fs = s3
+    opts = {"endpoint_url": endpoint}
+    urls = [f"s3://lidpm/race{k}.zarr" for k in range(10)]
+    for url in urls[5:]:
+        with writer_lock(Location(url, opts), "earlier writer"):
+            pass
+    results = _race(endpoint, urls[:5]) + _race(endpoint, urls[5:])
+    for url, pair in zip(urls, results, strict=True):
+        assert sorted(t.split()[0] for t in pair if t) == ["got", "refused"], (url, pair)
+        got, refused = sorted(pair)
+        assert got.split()[1] == "conditional-put"
+        assert "another writer is working on it" in refused and "(racer)" in refused
+        assert len(refused.splitlines()) == 1  # one line, no traceback
+        assert abs(float(got.split()[2]) - float(refused.split()[1])) < 1.0, pair  # they did start together
+        assert lock_state(Location(url, opts)) == {"kind": "conditional-put", "writer": {}}
+
+
+def test_lock_falls_back_to_the_lease_where_the_endpoint_ignores_conditions(s3, tmp_path):
+    """Behind a proxy that drops If-Match / If-None-Match (an S3-compatible server that ignores them), the
+    probe PUT is not refused: the lock is the unconditional lease with its read-back guard, and says so."""
+    from _s3tools import header_stripping_proxy
+
+    from lidpm_data.lock import StoreLocked, lock_state, writer_lock
+    from lidpm_data.storage import Location
+
+    endpoint, fs = s3
+    data = tiny_world(tmp_path / "data", n_scans=2, n_points=1000)
+    with header_stripping_proxy(endpoint) as proxy:
+        url = "s3://lidpm/plain.zarr"
+        code = ("import time\nfrom lidpm_data.lock import writer_lock\nfrom lidpm_data.storage import Location\n"
+                f"with writer_lock(Location({url!r}, {{'endpoint_url': {proxy!r}}}), 'lease-holder') as lk:\n"
+                "    print(lk.kind, flush=True)\n    time.sleep(120)\n")
+        holder = subprocess.Popen([sys.executable, "-c", code], cwd=ROOT, stdout=subprocess.PIPE, text=True)
+        try:
+            assert holder.stdout.readline().strip() == "lease"
+            with pytest.raises(StoreLocked) as info:
+                with writer_lock(Location(url, {"endpoint_url": proxy}), "second"):
+                    pass
+            assert f"pid {holder.pid}" in str(info.value) and "lease-holder" in str(info.value)
+        finally:
+            holder.send_signal(signal.SIGTERM)
+            holder.wait()
+        opts = json.dumps({"endpoint_url": proxy})
+        res = run("build", data, "s3://lidpm/plain2.zarr", "--storage-options", opts, "-c", _small_cfg(tmp_path))
+        assert res.exit_code == 0, res.output
+        res = run("info", "s3://lidpm/plain2.zarr", "--storage-options", opts, "--no-config")
+        assert res.exit_code == 0 and "writer lock: lease" in res.output, res.output
+    assert lock_state(Location("s3://lidpm/plain2.zarr", {"endpoint_url": endpoint}))["kind"] == "lease"
 
 
 def _small_cfg(tmp_path):
