@@ -245,9 +245,10 @@ def model_point_budget(checkpoint: str) -> int:
     return int(TrainConfig(**dict(load_checkpoint(checkpoint)["config"])).resolved().n_cond)
 
 
-def complete_batch(scans: list[ScanInput], cfg: CompleteConfig, record_steps: int = 0,
+def complete_batch(scans: list[ScanInput], cfg: CompleteConfig, record=None,
                    on_step: Callable[[int, int], None] | None = None) -> list[Completion]:
-    """Complete scans of equal size in one batch (a dask task: pure inputs, returns arrays)."""
+    """Complete scans of equal size in one batch (a dask task: pure inputs, returns arrays). ``record``: a
+    :class:`pipelines.recording.Detail` saying which x_t snapshots to keep for a recording (None: none)."""
     import time
 
     import torch
@@ -279,7 +280,7 @@ def complete_batch(scans: list[ScanInput], cfg: CompleteConfig, record_steps: in
         return net.predict_eps(x, t, feats, guidance=guidance)
 
     n_steps = cfg.t0 if cfg.sampler == "ddpm" else steps
-    keep = set(np.linspace(0, n_steps - 1, min(record_steps, n_steps)).round().astype(int).tolist())
+    keep = record.snapshots(n_steps) if record is not None else set()
     snaps: list[tuple[int, np.ndarray]] = []
 
     def callback(info: dict) -> None:
@@ -524,7 +525,9 @@ def _run_completion(
     config = {"kind": "lidpm-completion", "lidpm_version": __version__, "input": str(input_path),
               "run": run_name if store_mode else None, **cfg.model_dump()}
 
-    record = 20 if rerun is not None else 0
+    from .recording import detail_of
+
+    record = detail_of(rerun) if rerun is not None else None  # which diffusion snapshots the recording keeps
     groups = batches(inputs, cfg.batch_size)
     done = 0
     completions: list[Completion] = []

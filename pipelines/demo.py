@@ -30,6 +30,9 @@ class DemoConfig(BaseModel):
                                                  "with the bundled diffusion model")
     resample: str = "32beam"
     rerun: bool = True
+    rerun_steps: str = Field("decimated", description="--rerun-steps: decimated (the completed scans only, every "
+                                                       "4th diffusion step and the last, compact), N or all "
+                                                       "(every scan and step, exact)")
 
 
 @dataclass
@@ -46,10 +49,12 @@ def run_demo(out: str | Path, cfg: DemoConfig = DemoConfig(),
     from lidpm_data.store import open_store
     from lidpm_data.synth import SynthConfig, generate_world
 
+    from . import recording
     from .build import build
     from .complete import CompleteConfig, default_checkpoint, resolve_refine, run_completion
     from .report import evaluate_store
 
+    detail = recording.Detail.parse(cfg.rerun_steps)  # a bad value fails before any work
     out = Path(out)
     if out.exists() and not (out / "demo.json").is_file():
         if any(out.iterdir()):
@@ -84,20 +89,19 @@ def run_demo(out: str | Path, cfg: DemoConfig = DemoConfig(),
     res.seconds["build"] = time.perf_counter() - t
     res.paths["store"] = store_path
 
+    n = cfg.n_scans
+    picks = sorted({round(k * (n - 1) / max(cfg.complete_scans - 1, 1)) for k in range(cfg.complete_scans)})
     rec = None
     if cfg.rerun:
-        from . import recording
-
         res.paths["recording"] = out / "demo.rrd"
-        rec = recording.open_recording(res.paths["recording"])
+        rec = recording.Recording(res.paths["recording"], detail)
     try:
         if rec is not None:
-            t = time.perf_counter()
-            recording.record_build(open_store(store_path), rec)
+            t = time.perf_counter()  # a compact recording shows the build of the completed scans only
+            recording.record_build(open_store(store_path), rec,
+                                   None if rec.detail.full else [("00", i) for i in picks])
             res.seconds["rerun (build)"] = time.perf_counter() - t
 
-        n = cfg.n_scans
-        picks = sorted({round(k * (n - 1) / max(cfg.complete_scans - 1, 1)) for k in range(cfg.complete_scans)})
         t = time.perf_counter()
         comp = run_completion(store_path, CompleteConfig(checkpoint=checkpoint, seed=cfg.seed, refine=refine),
                               run_name="demo", out=out, scans=set(picks), resample=[cfg.resample], rerun=rec,
@@ -108,7 +112,7 @@ def run_demo(out: str | Path, cfg: DemoConfig = DemoConfig(),
             res.paths[f"resampled {name}"] = Path(root)
     finally:
         if rec is not None:
-            recording.close_recording(rec)
+            rec.close()
 
     t = time.perf_counter()
     ev = evaluate_store(store_path, "demo", ["scan", "fused", "input"], out / "report",

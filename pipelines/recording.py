@@ -8,25 +8,106 @@ other on it, so several sequences fit in one recording).
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterable
+import contextlib
+from collections.abc import Callable, Iterable, Iterator
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from lidpm_data.errors import DataError
+
 APP_ID = "lidpm"
 
-#: Entity paths written by :func:`record_build`.
-BUILD_ENTITIES = {
-    "map": "world/map/{seq}",
-    "trajectory": "world/trajectory/{seq}",
-    "ego": "world/ego",
-    "raw": "world/ego/lidar/raw",
-    "input": "world/ego/lidar/input",
-    "gt": "world/ego/lidar/gt",
-    "sample_scan": "world/ego/lidar/sample/scan",
-    "sample_gt": "world/ego/lidar/sample/gt",
-    "disc": "world/ego/lidar/sample/disc",
-}
+
+#: Default of ``--rerun-steps``: every 4th recorded diffusion step and the last.
+DEFAULT_STEP_EVERY = 4
+#: Grid (m) the positions of a compact recording are rounded to (at most 3.9 mm off, under the lidar's noise).
+#: Rerun stores positions as float32 only (a float16 array is cast); values on a 1/128 m grid have zero low
+#: mantissa bits, which the recording's LZ4 compression packs to about 60 % of the exact values.
+POSITION_STEP = 1 / 128
+#: Most diffusion snapshots a completion keeps for a recording (DDPM's 300 steps: evenly spaced).
+MAX_SNAPSHOTS = 20
+
+
+@dataclass(frozen=True)
+class Detail:
+    """How much a recording keeps. The default (``compact``): every ``every``-th diffusion snapshot and the
+    last, positions on the :data:`POSITION_STEP` grid, each cloud logged once (no copy of a cloud another
+    entity already shows on the same tick: the fused scene's observed part is the raw scan, the ground-truth
+    crop is part of the static map). ``full`` (``--rerun-steps all``): every snapshot, exact positions and
+    every entity, as recordings were before."""
+
+    every: int = DEFAULT_STEP_EVERY
+    full: bool = False
+
+    @classmethod
+    def parse(cls, text: str | int | None) -> Detail:
+        """``--rerun-steps``: ``all`` (the full recording), ``decimated`` (the default) or N (every N-th
+        snapshot and the last, compact otherwise)."""
+        if text is None or str(text).strip().lower() in ("", "decimated"):
+            return cls()
+        t = str(text).strip().lower()
+        if t == "all":
+            return cls(every=1, full=True)
+        if t.isdigit() and int(t) >= 1:
+            return cls(every=int(t))
+        raise DataError(None, f"--rerun-steps {text!r}: use all, decimated or a step interval N >= 1")
+
+    def snapshots(self, n_steps: int) -> set[int]:
+        """Indices (0-based) of the sampler steps whose x_t a completion keeps: up to :data:`MAX_SNAPSHOTS`
+        evenly spaced steps, then every ``every``-th of them and the last."""
+        if n_steps <= 0:
+            return set()
+        picked = np.unique(np.linspace(0, n_steps - 1, min(MAX_SNAPSHOTS, n_steps)).round().astype(int)).tolist()
+        return set(picked[::self.every]) | {picked[-1]}
+
+    def positions(self, points: np.ndarray) -> np.ndarray:
+        """(N, 3) float32 positions as logged (rounded to the grid unless ``full``)."""
+        pts = np.asarray(points, dtype=np.float32)[:, :3]
+        if self.full:
+            return pts
+        return (np.round(pts / POSITION_STEP) * POSITION_STEP).astype(np.float32)
+
+
+COMPACT = Detail()
+FULL = Detail(every=1, full=True)
+
+
+class Recording:
+    """An .rrd recording (a path, opened on first use and closed by :meth:`close`, or an open stream, left
+    open) with its :class:`Detail`; pass it as ``rerun=`` to :func:`pipelines.complete.run_completion` or to
+    the ``record_*`` functions. It remembers which (entity, scan tick) it has logged, so one cloud is not
+    logged twice on a tick."""
+
+    def __init__(self, target, detail: Detail = COMPACT):
+        self.detail = detail
+        self.path = Path(target) if isinstance(target, (str, Path)) else None
+        self._stream = None if self.path is not None else target
+        self.logged: set[tuple[str, int]] = set()
+
+    @property
+    def stream(self):
+        if self._stream is None:
+            self._stream = open_recording(self.path)
+        return self._stream
+
+    def close(self) -> None:
+        """Flush and close a recording this object opened (a stream it was given stays open)."""
+        if self.path is not None and self._stream is not None:
+            close_recording(self._stream)
+            self._stream = None
+
+    def __enter__(self) -> Recording:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def detail_of(target, default: Detail = COMPACT) -> Detail:
+    """The :class:`Detail` of a ``rerun=`` argument (a :class:`Recording`'s own, else ``default``)."""
+    return target.detail if isinstance(target, Recording) else default
 
 
 def open_recording(path: str | Path, app_id: str = APP_ID):
@@ -44,20 +125,15 @@ def close_recording(rec) -> None:
     rec.disconnect()
 
 
-class _Target:
-    """``with _Target(path_or_stream) as rec``: opens and closes a recording for a path; an open stream (for one
-    recording of several stages) is used as it is and left open."""
-
-    def __init__(self, target):
-        self.owned = isinstance(target, (str, Path))
-        self.rec = open_recording(target) if self.owned else target
-
-    def __enter__(self):
-        return self.rec
-
-    def __exit__(self, *exc) -> None:
-        if self.owned:
-            close_recording(self.rec)
+@contextlib.contextmanager
+def _target(target, default: Detail) -> Iterator[Recording]:
+    """``with _target(rerun, default) as r``: a :class:`Recording` for a path (closed at the end), an open
+    stream (left open) or a :class:`Recording` (used as it is)."""
+    if isinstance(target, Recording):
+        yield target
+        return
+    with Recording(target, default) as r:
+        yield r
 
 
 def scan_offsets(store, sequences) -> dict[str, int]:
@@ -69,7 +145,7 @@ def scan_offsets(store, sequences) -> dict[str, int]:
     return offsets
 
 
-def _label_colours(labels: np.ndarray | None, n: int) -> np.ndarray | None:
+def _label_colours(labels: np.ndarray | None) -> np.ndarray | None:
     if labels is None:
         return None
     from lidpm_data.labels import colour_lut
@@ -78,15 +154,15 @@ def _label_colours(labels: np.ndarray | None, n: int) -> np.ndarray | None:
 
 
 def log_points(rec, entity: str, points: np.ndarray, labels: np.ndarray | None = None,
-               colour: tuple[int, int, int] | None = None, radius: float = 0.03, static: bool = False) -> None:
-    """A cloud coloured by SemanticKITTI label (RGB) or with one colour."""
+               colour: tuple[int, int, int] | None = None, radius: float = 0.03, static: bool = False,
+               detail: Detail = FULL) -> None:
+    """A cloud coloured by SemanticKITTI label (RGB) or with one colour (positions as ``detail`` logs them)."""
     import rerun as rr
 
-    pts = np.asarray(points, dtype=np.float32)[:, :3]
-    colours = _label_colours(labels, len(pts))
+    colours = _label_colours(labels)
     if colours is None and colour is not None:
         colours = [colour]  # one colour for the whole cloud
-    rec.log(entity, rr.Points3D(pts, colors=colours, radii=radius), static=static)
+    rec.log(entity, rr.Points3D(detail.positions(points), colors=colours, radii=radius), static=static)
 
 
 def log_pose(rec, entity: str, pose: np.ndarray) -> None:
@@ -104,39 +180,18 @@ def log_trajectory(rec, entity: str, poses: np.ndarray) -> None:
             static=True)
 
 
-def record_build(store, path: str | Path, keys: Iterable[tuple[str, int]] | None = None,
-                 on_scan: Callable[[str, int], None] | None = None) -> dict[str, int]:
-    """Record a built store: per sequence its map and trajectory (static), per scan on the ``scan``
-    timeline the pose, the raw scan (label colours), the cropped input, the ground-truth crop, the samples and
-    the ground disc. ``keys`` defaults to every sampled scan. Returns {entity kind: rows logged}."""
-    keys = sorted(store.scan_keys("sample") if keys is None else keys)
-    counts = dict.fromkeys(BUILD_ENTITIES, 0)
-    with _Target(path) as rec:
-        seen = scan_offsets(store, {s for s, _ in keys})
-        for seq in seen:
-            pts, labels = store.read_map(seq)
-            log_points(rec, BUILD_ENTITIES["map"].format(seq=seq), pts, labels, radius=0.04, static=True)
-            log_trajectory(rec, BUILD_ENTITIES["trajectory"].format(seq=seq), store.poses(seq))
-            counts["map"] += 1
-            counts["trajectory"] += 1
-        for seq, i in keys:
-            rec.set_time("scan", sequence=seen[seq] + int(i))
-            log_pose(rec, BUILD_ENTITIES["ego"], store.pose(seq, i))
-            raw, labels = store.read_raw(seq, i)
-            log_points(rec, BUILD_ENTITIES["raw"], raw, labels, radius=0.03)
-            log_points(rec, BUILD_ENTITIES["input"], store.read_input(seq, i), colour=(230, 230, 230), radius=0.03)
-            log_points(rec, BUILD_ENTITIES["gt"], store.read_gt(seq, i), colour=(80, 160, 255), radius=0.03)
-            samples = store.read_samples(seq, i)
-            log_points(rec, BUILD_ENTITIES["sample_scan"], samples["scan"], colour=(255, 80, 80), radius=0.05)
-            log_points(rec, BUILD_ENTITIES["sample_gt"], samples["gt"], colour=(80, 220, 120), radius=0.03)
-            log_points(rec, BUILD_ENTITIES["disc"], samples["disc"], colour=(255, 170, 0), radius=0.05)
-            for k in ("ego", "raw", "input", "gt", "sample_scan", "sample_gt", "disc"):
-                counts[k] += 1
-            if on_scan is not None:
-                on_scan(seq, i)
-    return counts
-
-
+#: Entity paths written by :func:`record_build`.
+BUILD_ENTITIES = {
+    "map": "world/map/{seq}",
+    "trajectory": "world/trajectory/{seq}",
+    "ego": "world/ego",
+    "raw": "world/ego/lidar/raw",
+    "input": "world/ego/lidar/input",
+    "gt": "world/ego/lidar/gt",
+    "sample_scan": "world/ego/lidar/sample/scan",
+    "sample_gt": "world/ego/lidar/sample/gt",
+    "disc": "world/ego/lidar/sample/disc",
+}
 #: Entity paths written by :func:`record_completion` (in the lidar frame under ``world/ego/lidar``).
 COMPLETE_ENTITIES = {
     "ego": "world/ego",
@@ -149,22 +204,85 @@ COMPLETE_ENTITIES = {
     "unrefined": "world/ego/lidar/completion/unrefined",
     "resampled": "world/ego/lidar/completion/resampled/{sensor}",
 }
+#: How each kind of cloud is drawn: (colour or None for label colours, radius in m).
+STYLES: dict[str, tuple[tuple[int, int, int] | None, float]] = {
+    "map": (None, 0.04), "raw": (None, 0.03), "input": ((230, 230, 230), 0.03), "gt": ((80, 160, 255), 0.03),
+    "sample_scan": ((255, 80, 80), 0.05), "sample_gt": ((80, 220, 120), 0.03), "disc": ((255, 170, 0), 0.05),
+    "condition": ((255, 80, 80), 0.05), "start": ((160, 160, 160), 0.02), "diffusion": ((200, 200, 255), 0.02),
+    "completed": ((80, 200, 255), 0.03), "fused_observed": ((230, 230, 230), 0.03),
+    "fused_added": ((80, 255, 120), 0.03), "unrefined": ((200, 200, 255), 0.03), "resampled": ((255, 200, 0), 0.04),
+}
+#: What a compact recording leaves out: copies of clouds it already holds (the cropped input is part of the
+#: raw scan, the ground-truth crop and its sample are parts of the static map).
+COMPACT_SKIPS = {"input", "gt", "sample_gt"}
 
 
-def record_completion(path: str | Path, inputs, completions, store=None,
+def _log_kind(r: Recording, kinds: dict[str, str], kind: str, points: np.ndarray, counts: dict[str, int],
+              labels: np.ndarray | None = None, static: bool = False, tick: int | None = None, **fmt) -> None:
+    """Log one cloud of ``kind`` (entity ``kinds[kind]`` formatted with ``fmt``, drawn as :data:`STYLES`
+    says), count it, and note (entity, tick) as logged."""
+    colour, radius = STYLES[kind]
+    entity = kinds[kind].format(**fmt)
+    log_points(r.stream, entity, points, labels, colour=colour, radius=radius, static=static, detail=r.detail)
+    counts[kind] = counts.get(kind, 0) + 1
+    if tick is not None:
+        r.logged.add((entity, tick))
+
+
+def record_build(store, path, keys: Iterable[tuple[str, int]] | None = None,
+                 on_scan: Callable[[str, int], None] | None = None) -> dict[str, int]:
+    """Record a built store (``path``: an .rrd path, an open stream or a :class:`Recording`; a path or a stream
+    gets the full detail): per sequence its map and trajectory (static), per scan on the ``scan`` timeline
+    the pose, the raw scan (label colours), the cropped input, the ground-truth crop, the samples and the
+    ground disc (a compact :class:`Recording` leaves out :data:`COMPACT_SKIPS`). ``keys`` defaults to every
+    sampled scan. Returns {entity kind: rows logged}."""
+    keys = sorted(store.scan_keys("sample") if keys is None else keys)
+    counts = dict.fromkeys(BUILD_ENTITIES, 0)
+    with _target(path, FULL) as r:
+        skip = set() if r.detail.full else COMPACT_SKIPS
+        seen = scan_offsets(store, {s for s, _ in keys})
+        for seq in seen:
+            pts, labels = store.read_map(seq)
+            _log_kind(r, BUILD_ENTITIES, "map", pts, counts, labels, static=True, seq=seq)
+            log_trajectory(r.stream, BUILD_ENTITIES["trajectory"].format(seq=seq), store.poses(seq))
+            counts["trajectory"] += 1
+        for seq, i in keys:
+            tick = seen[seq] + int(i)
+            r.stream.set_time("scan", sequence=tick)
+            log_pose(r.stream, BUILD_ENTITIES["ego"], store.pose(seq, i))
+            counts["ego"] += 1
+            raw, labels = store.read_raw(seq, i)
+            _log_kind(r, BUILD_ENTITIES, "raw", raw, counts, labels, tick=tick)
+            if "input" not in skip:
+                _log_kind(r, BUILD_ENTITIES, "input", store.read_input(seq, i), counts, tick=tick)
+            if "gt" not in skip:
+                _log_kind(r, BUILD_ENTITIES, "gt", store.read_gt(seq, i), counts, tick=tick)
+            samples = store.read_samples(seq, i)
+            for kind, part in (("sample_scan", "scan"), ("sample_gt", "gt"), ("disc", "disc")):
+                if kind not in skip:
+                    _log_kind(r, BUILD_ENTITIES, kind, samples[part], counts, tick=tick)
+            if on_scan is not None:
+                on_scan(seq, i)
+    return counts
+
+
+def record_completion(path, inputs, completions, store=None,
                       resampled: dict[str, dict[str, np.ndarray]] | None = None,
                       fused: dict | None = None) -> dict[str, int]:
-    """Record a completion run (``path``: an .rrd path or an open stream): per scan on the ``scan`` timeline
-    the condition, the start cloud, the completed scene, the fused scene (``fused``: scan key -> (points,
-    observed flags); observed and added points as two entities) and each resampled scan; every recorded
-    diffusion step on the ``diffusion_step`` timeline. ``resampled`` maps sensor -> {scan name: points} in the
-    order of ``completions``. Returns rows per kind."""
+    """Record a completion run (``path``: an .rrd path, an open stream or a :class:`Recording`; a path or a
+    stream gets the compact detail): per scan on the ``scan`` timeline the condition, the start cloud, the
+    completed scene, the unrefined diffusion output of a refined scan, the fused scene (``fused``: scan key
+    -> (points, observed flags); observed and added points as two entities, the observed part left out of a
+    compact recording that shows the raw scan on the same tick) and each resampled scan; the diffusion
+    snapshots a completion kept (:meth:`Detail.snapshots`) on the ``diffusion_step`` timeline. ``resampled``
+    maps sensor -> {scan name: points} in the order of ``completions``. Returns rows per kind."""
     import rerun as rr
 
     counts = dict.fromkeys(COMPLETE_ENTITIES, 0)
     by_key = {s.key: s for s in inputs}
     offsets = scan_offsets(store, {c.key[0] for c in completions}) if store is not None else {}
-    with _Target(path) as rec:
+    with _target(path, COMPACT) as r:
+        rec = r.stream
         for k, c in enumerate(completions):
             s = by_key[c.key]
             tick = offsets[c.key[0]] + c.key[1] if store is not None else k  # a store scan keeps its build time
@@ -173,37 +291,26 @@ def record_completion(path: str | Path, inputs, completions, store=None,
             if store is not None:
                 log_pose(rec, COMPLETE_ENTITIES["ego"], store.pose(*c.key))
                 counts["ego"] += 1
-            log_points(rec, COMPLETE_ENTITIES["condition"], s.cond, colour=(255, 80, 80), radius=0.05)
-            log_points(rec, COMPLETE_ENTITIES["start"], s.start, colour=(160, 160, 160), radius=0.02)
-            log_points(rec, COMPLETE_ENTITIES["completed"], c.points, colour=(80, 200, 255), radius=0.03)
-            counts["condition"] += 1
-            counts["start"] += 1
-            counts["completed"] += 1
+            _log_kind(r, COMPLETE_ENTITIES, "condition", s.cond, counts, tick=tick)
+            _log_kind(r, COMPLETE_ENTITIES, "start", s.start, counts, tick=tick)
+            _log_kind(r, COMPLETE_ENTITIES, "completed", c.points, counts, tick=tick)
             if fused is not None and c.key in fused:
                 xyz, observed = fused[c.key]
-                log_points(rec, COMPLETE_ENTITIES["fused_observed"], xyz[observed], colour=(230, 230, 230),
-                           radius=0.03)
-                log_points(rec, COMPLETE_ENTITIES["fused_added"], xyz[~observed], colour=(80, 255, 120),
-                           radius=0.03)
-                counts["fused_observed"] += 1
-                counts["fused_added"] += 1
+                if r.detail.full or (BUILD_ENTITIES["raw"], tick) not in r.logged:
+                    _log_kind(r, COMPLETE_ENTITIES, "fused_observed", xyz[observed], counts, tick=tick)
+                _log_kind(r, COMPLETE_ENTITIES, "fused_added", xyz[~observed], counts, tick=tick)
             if getattr(c, "diffusion_points", None) is not None:  # refined: the diffusion output it started from
-                log_points(rec, COMPLETE_ENTITIES["unrefined"], c.diffusion_points, colour=(200, 200, 255),
-                           radius=0.03)
-                counts["unrefined"] += 1
+                _log_kind(r, COMPLETE_ENTITIES, "unrefined", c.diffusion_points, counts, tick=tick)
             for step, (t, x) in enumerate(zip(c.step_ts, c.steps, strict=True)):
                 rec.set_time("diffusion_step", sequence=step)
-                rec.log(COMPLETE_ENTITIES["diffusion"], rr.Points3D(x, radii=0.02, colors=[(200, 200, 255)]))
+                _log_kind(r, COMPLETE_ENTITIES, "diffusion", x, counts)
                 rec.log("world/ego/lidar/completion/diffusion_t", rr.TextDocument(f"t = {t}"))
-                counts["diffusion"] += 1
             rec.reset_time()
             rec.set_time("scan", sequence=tick)
             for sensor, clouds in (resampled or {}).items():
                 names = list(clouds)
                 if k < len(names):
-                    log_points(rec, COMPLETE_ENTITIES["resampled"].format(sensor=sensor), clouds[names[k]],
-                               colour=(255, 200, 0), radius=0.04)
-                    counts["resampled"] += 1
+                    _log_kind(r, COMPLETE_ENTITIES, "resampled", clouds[names[k]], counts, tick=tick, sensor=sensor)
     return counts
 
 

@@ -58,8 +58,12 @@ def register(app: typer.Typer) -> None:
         mount_offset: str = typer.Option(None, "--mount-offset", help="[Optional] X,Y,Z of the resimulated "
                                          "sensor in the scan's frame (m), e.g. 0,0,0.5 (default: the scan's "
                                          "sensor origin)."),
-        rerun: Path = typer.Option(None, "--rerun", help="[Optional] record input, start cloud, every diffusion "
-                                   "step, completion and resampled scans to this .rrd file."),
+        rerun: Path = typer.Option(None, "--rerun", help="[Optional] record input, start cloud, diffusion "
+                                   "steps, completion, fused scene and resampled scans to this .rrd file."),
+        rerun_steps: str = typer.Option("decimated", "--rerun-steps", help="With --rerun: decimated (every 4th "
+                                        "diffusion step and the last, positions on a 1/128 m grid, each cloud "
+                                        "once), N (every N-th step) or all (every step, exact positions, every "
+                                        "entity)."),
         storage: str = storage_options_option(),
     ) -> None:
         """Complete lidar scans with LiDPM (DPM-Solver++ from t0 = 300, CFG γ = 6) and resimulate other sensors.
@@ -73,6 +77,7 @@ def register(app: typer.Typer) -> None:
           $ lidpm-data complete scans/ --out out/ --checkpoint run/last.pt --sampler ddpm --device cuda
           $ lidpm-data complete scan.bin --out out/ --checkpoint lidpm.pt  # imported official weights
           $ lidpm-data complete kitti.zarr --run unrefined --refine none
+          $ lidpm-data complete kitti.zarr --scans 0-2 --rerun c.rrd --rerun-steps all   # every step, exact
           $ lidpm-data complete s3://bucket/kitti.zarr --run lidpm --scheduler tcp://10.0.0.5:8786
         """
         from lidpm_data.errors import DataError
@@ -105,11 +110,18 @@ def register(app: typer.Typer) -> None:
         except ValueError as exc:  # pydantic's ValidationError: its first problem, in one line
             raise DataError(None, validation_line(exc) if hasattr(exc, "errors") else f"bad option: {exc}") from None
         sensors = [s.strip() for s in resample.split(",") if s.strip()] if resample else []
-        with StageProgress() as on_progress:
-            result = run_completion(input, cfg, run_name=run, out=out, sequences=parse_sequences(sequences),
-                                    scans=parse_scan_selection(scans), scheduler=scheduler, workers=workers,
-                                    resample=sensors, resample_method=resample_method, rerun=rerun,
-                                    on_progress=on_progress, storage_options=storage_options(storage))
+        from ..recording import Detail, Recording
+
+        recording = Recording(rerun, Detail.parse(rerun_steps)) if rerun is not None else None
+        try:
+            with StageProgress() as on_progress:
+                result = run_completion(input, cfg, run_name=run, out=out, sequences=parse_sequences(sequences),
+                                        scans=parse_scan_selection(scans), scheduler=scheduler, workers=workers,
+                                        resample=sensors, resample_method=resample_method, rerun=recording,
+                                        on_progress=on_progress, storage_options=storage_options(storage))
+        finally:
+            if recording is not None:
+                recording.close()  # opened only once the completion logs to it
         n = len(result.completions)
         per_scan = sum(c.seconds for c in result.completions) / max(n, 1)
         n_steps = result.config["steps"] if cfg.sampler == "dpm-solver" else cfg.t0

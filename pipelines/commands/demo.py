@@ -20,6 +20,9 @@ def register(app: typer.Typer) -> None:
                                         "model (trained on synthetic data only)."),
         seed: int = typer.Option(0, "--seed"),
         no_rerun: bool = typer.Option(False, "--no-rerun", help="Skip the .rrd recording."),
+        rerun_steps: str = typer.Option("decimated", "--rerun-steps", help="decimated (the completed scans, every "
+                                        "4th diffusion step and the last, compact: a few MB a scan), N (every "
+                                        "N-th step) or all (every scan and step, exact positions)."),
     ) -> None:
         """Run the whole tool on the embedded synthetic world and summarize what it wrote and measured.
 
@@ -41,7 +44,8 @@ def register(app: typer.Typer) -> None:
 
         try:
             cfg = DemoConfig(n_scans=scans, complete_scans=complete_scans, seed=seed,
-                             checkpoint=str(checkpoint) if checkpoint is not None else None, rerun=not no_rerun)
+                             checkpoint=str(checkpoint) if checkpoint is not None else None, rerun=not no_rerun,
+                             rerun_steps=rerun_steps)
         except ValidationError as exc:
             raise DataError(None, validation_line(exc, {"n_scans": "--scans", "complete_scans": "--complete"})) \
                 from None
