@@ -243,94 +243,176 @@ def store_cases(st: Any, run: str, keys: Sequence[tuple[str, int]], baselines: S
 # ------------------------------------------------------------------------------------------------------ drawing
 
 
-def _bev_counts(points: np.ndarray) -> np.ndarray:
-    """(200, 200) occupied 0.5 m voxels per column (the BEV-JSD histogram), indexed [ix, iy]."""
-    return M.SparseHistogram.of(points, M.JSD_VOXEL).bev().to_dense(bev=True)
+BEV_VOXEL = 0.25
+"""Cell size (m) of the pictures' bird's-eye views: occupied 0.25 m voxels per column (a car spans ~18 x 7 cells)."""
+PANEL_INCHES = 5.6
+"""Side of one panel of a per-scan picture: 560 px at :data:`PICTURE_DPI`."""
+PICTURE_DPI = 100
+ERROR_COLOURS = {"TP (both)": (0.6, 0.6, 0.6), "FP (prediction only)": (0.85, 0.1, 0.1),
+                 "FN (GT only)": (0.1, 0.3, 0.9)}
 
 
-def draw_scan(case: ScanCase, results: Mapping[str, M.ScanMetrics], path: Path, dpi: int = 80) -> Path:
-    """One PNG: GT BEV, then per method its prediction BEV and an error map (TP grey, FP red, FN blue)."""
+def _bev_counts(points: np.ndarray, voxel: float = BEV_VOXEL) -> np.ndarray:
+    """(n, n) occupied ``voxel`` cells per (x, y) column over [-50, 50] m, indexed [ix, iy]."""
+    return M.SparseHistogram.of(points, voxel).bev().to_dense(bev=True)
+
+
+def _error_rgb(gt_bev: np.ndarray, bev: np.ndarray) -> np.ndarray:
+    g, p = gt_bev > 0, bev > 0
+    err = np.ones((*g.shape, 3))
+    tp, fp, fn = ERROR_COLOURS.values()
+    err[g & p] = tp
+    err[~g & p] = fp
+    err[g & ~p] = fn
+    return err
+
+
+def scan_figure(case: ScanCase, results: Mapping[str, M.ScanMetrics]):
+    """The per-scan figure, a grid of square panels of :data:`PANEL_INCHES` (about 560 px): the ground truth
+    beside a key (the scores of this scan, the colour bar of the counts, the legend of the error colours),
+    then one row per method — its prediction (occupied cells per column, on the ground truth's colour scale)
+    beside its error map (TP grey, FP red, FN blue)."""
     from matplotlib.colors import LogNorm
     from matplotlib.figure import Figure
+    from matplotlib.patches import Patch
+    from matplotlib.ticker import FuncFormatter, NullFormatter
 
     R = M.MAX_RANGE
     extent = (-R, R, -R, R)
     gt_bev = _bev_counts(case.gt)
-    vmax = max(1.0, float(gt_bev.max()))
-    panels = [("GT", gt_bev, None)]
-    for m, r in results.items():
-        bev = _bev_counts(case.predictions[m])
-        vmax = max(vmax, float(bev.max()))
-        panels.append((f"{m}: prediction", bev, None))
-        g, p = gt_bev > 0, bev > 0
-        err = np.ones((*g.shape, 3))
-        err[g & p] = (0.6, 0.6, 0.6)
-        err[~g & p] = (0.85, 0.1, 0.1)
-        err[g & ~p] = (0.1, 0.3, 0.9)
+    bevs = {m: _bev_counts(case.predictions[m]) for m in results}
+    vmax = max([1.0, float(gt_bev.max()), *(float(b.max()) for b in bevs.values())])
+    norm = LogNorm(vmin=1, vmax=max(vmax, 2.0))
+    P, left, gap, right, top, above, below = PANEL_INCHES, 0.9, 1.0, 0.4, 0.7, 0.45, 0.6
+    rows = 1 + len(results)
+    width, height = left + 2 * P + gap + right, top + rows * (above + P + below)
+    fig = Figure(figsize=(width, height), dpi=PICTURE_DPI)
+
+    def panel(row: int, col: int):  # fixed sizes in inches, so every panel is P x P whatever the rows
+        x0 = left + col * (P + gap)
+        y0 = height - top - row * (above + P + below) - above - P
+        return fig.add_axes((x0 / width, y0 / height, P / width, P / height))
+
+    def counts(ax, bev: np.ndarray, title: str):
+        im = ax.imshow(np.ma.masked_equal(bev.T, 0), origin="lower", extent=extent, cmap="viridis", norm=norm,
+                       interpolation="nearest")
+        _frame(ax, title)
+        return im
+
+    im = counts(panel(0, 0), gt_bev, f"ground truth ({len(case.gt):,} points)")
+    key = panel(0, 1)
+    key.axis("off")
+    key.set_title("this scan")
+    cols = ["cd", "iou_0.5", "iou_0.2", "fscore"]
+    cells = [[m] + [format_value(k, r.metrics()[k]) for k in cols] for m, r in results.items()]
+    tab = key.table(cellText=cells, colLabels=["method", "CD (m)", "IoU 0.5 (%)", "IoU 0.2 (%)", "F-score"],
+                    bbox=(0.0, 0.58, 1.0, 0.4), cellLoc="center")
+    tab.auto_set_font_size(False)
+    tab.set_fontsize(11)
+    cax = key.inset_axes((0.05, 0.42, 0.9, 0.05))
+    bar = fig.colorbar(im, cax=cax, orientation="horizontal")
+    bar.set_label(f"prediction and ground truth: occupied {BEV_VOXEL:g} m voxels per column")
+    bar.ax.xaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
+    bar.ax.xaxis.set_minor_formatter(NullFormatter())
+    key.legend(handles=[Patch(color=c, label=n) for n, c in ERROR_COLOURS.items()], loc="lower center",
+               title="error maps: occupied columns", ncols=1)
+    for k, (m, r) in enumerate(results.items(), start=1):
         met = r.metrics()
-        panels.append((f"{m}: error  CD {format_value('cd', met['cd'])} m, "
-                       f"IoU0.5 {format_value('iou_0.5', met['iou_0.5'])}%", None, err))
-    fig = Figure(figsize=(3.6 * len(panels), 4.1))
-    axes = fig.subplots(1, len(panels), squeeze=False)[0]
-    norm = LogNorm(vmin=1, vmax=vmax)
-    for ax, (title, counts, rgb) in zip(axes, panels, strict=True):
-        if rgb is None:
-            img = np.ma.masked_equal(counts.T, 0)
-            ax.imshow(img, origin="lower", extent=extent, cmap="viridis", norm=norm, interpolation="nearest")
-        else:
-            ax.imshow(np.transpose(rgb, (1, 0, 2)), origin="lower", extent=extent, interpolation="nearest")
-        ax.plot(0, 0, marker="^", color="k", markersize=4)
-        ax.set_title(title, fontsize=8)
-        ax.set_xlabel("x (m)", fontsize=7)
-        ax.tick_params(labelsize=6)
-    axes[0].set_ylabel("y (m)", fontsize=7)
-    fig.suptitle(f"scan {case.name}: occupied 0.5 m voxels per column (BEV)", fontsize=9)
-    fig.tight_layout()
-    fig.savefig(path, dpi=dpi)
+        counts(panel(k, 0), bevs[m], f"{m}: prediction ({r.n_pred:,} points)")
+        ax = panel(k, 1)
+        ax.imshow(np.transpose(_error_rgb(gt_bev, bevs[m]), (1, 0, 2)), origin="lower", extent=extent,
+                  interpolation="nearest")
+        _frame(ax, f"{m}: error   CD {format_value('cd', met['cd'])} m, "
+                   f"IoU 0.5 {format_value('iou_0.5', met['iou_0.5'])} %")
+    fig.suptitle(f"scan {case.name}: bird's-eye view, {BEV_VOXEL:g} m cells, sensor at the triangle", fontsize=15,
+                 y=1 - 0.25 / height)
+    return fig
+
+
+def _frame(ax, title: str) -> None:
+    ax.plot(0, 0, marker="^", color="k", markersize=7)
+    ax.set_title(title)
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+
+
+def draw_scan(case: ScanCase, results: Mapping[str, M.ScanMetrics], path: Path) -> Path:
+    """:func:`scan_figure` as a PNG."""
+    with _readable():
+        scan_figure(case, results).savefig(path)
     return path
 
 
-def draw_summary(ev: Evaluation, path: Path, dpi: int = 90) -> Path:
-    """Dataset bars per method, per-scan Chamfer distance and the mean precision / recall / F-score curves."""
+def _readable():
+    """Matplotlib settings of every report picture: fonts that read at 100 % zoom (12 px and more)."""
+    import matplotlib
+
+    return matplotlib.rc_context({"font.size": 12, "axes.titlesize": 13, "axes.labelsize": 12,
+                                  "xtick.labelsize": 11, "ytick.labelsize": 11, "legend.fontsize": 11,
+                                  "legend.title_fontsize": 11})
+
+
+def draw_summary(ev: Evaluation, path: Path) -> Path:
+    """:func:`summary_figure` as a PNG."""
+    with _readable():
+        summary_figure(ev).savefig(path)
+    return path
+
+
+def summary_figure(ev: Evaluation):
+    """Dataset bars per method (values written on them), per-scan Chamfer distance and the mean precision /
+    recall / F-score curves (colour: method; line style: P, R, F), at sizes readable at 100 %."""
     from matplotlib.figure import Figure
+    from matplotlib.lines import Line2D
+    from matplotlib.ticker import MaxNLocator
 
     summ = ev.summary()
-    fig = Figure(figsize=(12, 8))
+    fig = Figure(figsize=(16, 11), dpi=PICTURE_DPI, layout="constrained")
     (a1, a2), (a3, a4) = fig.subplots(2, 2)
     width = 0.8 / max(1, len(ev.methods))
     pct_keys = ["iou_0.5", "iou_0.2", "iou_0.1", "precision", "recall", "fscore"]
     low_keys = ["cd", "jsd_3d", "jsd_bev"]
+    label_size = 10 if len(ev.methods) <= 3 else 9
     for j, m in enumerate(ev.methods):
         s = summ[m]
-        vals = [100 * s[k] if k.startswith("iou_") else s[k] for k in pct_keys]
+        vals = np.nan_to_num([100 * s[k] if k.startswith("iou_") else s[k] for k in pct_keys])
         color = f"C{j}"
-        a1.bar(np.arange(len(pct_keys)) + j * width, np.nan_to_num(vals), width, label=m, color=color)
-        a2.bar(np.arange(len(low_keys)) + j * width, np.nan_to_num([s[k] for k in low_keys]), width, label=m,
-               color=color)
+        bars = a1.bar(np.arange(len(pct_keys)) + j * width, vals, width, label=m, color=color)
+        a1.bar_label(bars, fmt="%.1f", fontsize=label_size, padding=2, rotation=90)
+        bars = a2.bar(np.arange(len(low_keys)) + j * width, np.nan_to_num([s[k] for k in low_keys]), width,
+                      label=m, color=color)
+        a2.bar_label(bars, fmt="%.3f", fontsize=label_size, padding=2, rotation=90)
         cds = [r.results[m].cd for r in ev.records]
-        a3.plot(np.arange(len(cds)), cds, marker="." if len(cds) < 50 else None, lw=1, label=m, color=color)
+        a3.plot(np.arange(len(cds)), cds, marker="o" if len(cds) < 50 else None, lw=1.5, label=m, color=color)
         curves = ev.accumulators[m].mean_curves()
-        for c, style, name in zip(curves, ("-", "--", ":"), ("P", "R", "F"), strict=True):
-            a4.plot(M.PR_THRESHOLDS * 100, c, style, label=f"{m} {name}", color=color)
+        for c, style in zip(curves, ("-", "--", ":"), strict=True):
+            a4.plot(M.PR_THRESHOLDS * 100, c, style, lw=2, color=color)
     a1.set_xticks(np.arange(len(pct_keys)) + width * (len(ev.methods) - 1) / 2, [TITLES[k] for k in pct_keys])
     a1.set_ylabel("% (higher is better)")
-    a1.set_title("IoU (global over scans) and P/R/F (Simpson AUC)")
+    a1.set_title("IoU (global over scans) and precision / recall / F-score (Simpson AUC)")
     a2.set_xticks(np.arange(len(low_keys)) + width * (len(ev.methods) - 1) / 2,
                   ["CD (m)", "JSD 3D", "JSD BEV"])
-    a2.set_title("lower is better")
-    a3.set_xlabel("scan (position in run)")
+    a2.set_title("Chamfer distance and Jensen-Shannon distances (lower is better)")
+    a3.xaxis.set_major_locator(MaxNLocator(integer=True))
+    a3.set_xlabel("scan (position in the run)")
     a3.set_ylabel("Chamfer distance (m)")
-    a3.set_title("per-scan Chamfer distance")
-    a4.set_xlabel("threshold tau (cm)")
+    a3.set_title("per-scan Chamfer distance (lower is better)")
+    a4.set_xlabel("distance threshold tau (cm)")
     a4.set_ylabel("%")
-    a4.set_title("precision / recall / F-score, mean over scans")
+    a4.set_title("precision / recall / F-score against tau, mean over scans")
+    methods = [Line2D([], [], color=f"C{j}", lw=3, label=m) for j, m in enumerate(ev.methods)]
+    styles = [Line2D([], [], color="k", ls=ls, lw=2, label=n)
+              for ls, n in (("-", "precision"), ("--", "recall"), (":", "F-score"))]
+    first = a4.legend(handles=methods, loc="upper left", title="method")
+    a4.add_artist(first)
+    a4.legend(handles=styles, loc="lower right", title="curve")
+    for ax in (a1, a2, a3):
+        ax.legend(loc="best")
     for ax in (a1, a2, a3, a4):
-        ax.legend(fontsize=7)
         ax.grid(alpha=0.3)
-    fig.suptitle(f"{len(ev.records)} scans", fontsize=10)
-    fig.tight_layout()
-    fig.savefig(path, dpi=dpi)
-    return path
+        ax.margins(y=0.15)
+    fig.suptitle(f"{len(ev.records)} scans, methods: {', '.join(ev.methods)}", fontsize=15)
+    return fig
 
 
 # ------------------------------------------------------------------------------------------------------ writing
