@@ -43,6 +43,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 from .errors import DataError
+from .storage import StorageError, storage_problem
 
 LOCK_NAME = ".lidpm-writer.lock"
 _HELD: dict[str, int] = {}  # folders this process holds the lock of -> nesting depth (re-entrant per process)
@@ -161,11 +162,46 @@ class WriterLock:
         self.release()
 
 
+def _may_live(info: dict) -> bool:
+    """False only for a holder on this host whose process no longer exists, or this process itself (asked
+    only when it does not hold the lock: a lease of its own is a leftover of a release that failed)."""
+    if info.get("host") != socket.gethostname() or not isinstance(info.get("pid"), int):
+        return True
+    if info["pid"] == os.getpid():
+        return False
+    try:
+        os.kill(info["pid"], 0)
+    except ProcessLookupError:
+        return False
+    except OSError:  # EPERM: it exists, as another user
+        return True
+    return True
+
+
 def command_line() -> str:
     """A short description of this process's command, for the lock file."""
     argv = [Path(sys.argv[0]).name] + sys.argv[1:] if sys.argv and sys.argv[0] else ["python"]
     text = " ".join(argv)
     return text if len(text) <= 200 else text[:197] + "..."
+
+
+#: Seconds a release waits for the store (a renewal in flight, the release's own write) before the command
+#: goes on without it: a lease left behind is taken over at once from this host (its pid is gone), after the
+#: TTL from another.
+RELEASE_WAIT = 5.0
+
+
+def _bounded(fn, seconds: float = RELEASE_WAIT) -> None:
+    """Run ``fn`` (a best-effort write to the store) for at most ``seconds``; its errors are dropped."""
+    import threading
+
+    def run() -> None:
+        with contextlib.suppress(Exception):
+            fn()
+
+    t = threading.Thread(target=run, daemon=True, name="lidpm-lock-release")
+    t.start()
+    t.join(seconds)
 
 
 def _lease_ttl() -> float:
@@ -214,8 +250,10 @@ class LeaseLock:
                 "renewed": now, "token": token}
 
     def _refuse_if_held(self, info: dict) -> None:
-        """StoreLocked when ``info`` is a live lease (renewed less than ``ttl`` ago)."""
-        if info.get("token") and time.time() - float(info.get("renewed", 0)) < self.ttl:
+        """StoreLocked when ``info`` is a live lease: renewed less than ``ttl`` ago, by a process that is not
+        known to be dead (a holder on this host whose pid is gone left it behind: a command that stopped on a
+        storage error could not clear it)."""
+        if info.get("token") and time.time() - float(info.get("renewed", 0)) < self.ttl and _may_live(info):
             raise StoreLocked(str(self.loc), f"another writer is working on it: {_describe(info)} (lease renewed "
                                              f"{time.time() - float(info['renewed']):.0f} s ago); wait for it "
                                              "to finish (readers need no lock)")
@@ -265,9 +303,11 @@ class LeaseLock:
     def release(self) -> None:
         token = self._stop_holding()
         if token:
-            with contextlib.suppress(Exception):
+            def clear() -> None:
                 if self._read().get("token") == token:
                     self._write({})
+
+            _bounded(clear)
 
     def _stop_holding(self) -> str | None:
         """Forget the lock (stop renewing); the token to clear, or None when this was a nested hold."""
@@ -280,7 +320,7 @@ class LeaseLock:
             return None
         _HELD.pop(key, None)
         self._stop.set()
-        self._thread.join(timeout=10)
+        self._thread.join(timeout=RELEASE_WAIT)  # a renewal stuck on an unresponsive store is left behind
         return token
 
     @property
@@ -351,7 +391,7 @@ class ConditionalLock(LeaseLock):
         except FileNotFoundError:
             return None, None
         except OSError as exc:
-            raise DataError(self.loc.where(self._node()), f"storage error: {exc}") from None
+            raise StorageError(self.loc.where(self._node()), storage_problem(exc)) from None
 
     def _put(self, data: bytes, *, if_match: str | None = None, create: bool = False) -> str:
         """A conditional PUT; the new ETag. :class:`_Precondition` when the condition failed, FileNotFoundError
@@ -388,7 +428,7 @@ class ConditionalLock(LeaseLock):
         except OSError as exc:
             if _s3_error(exc)[0] in _UNSUPPORTED or _s3_error(exc)[1] in (400, 501):
                 return False
-            raise DataError(self.loc.where(self._node()), f"storage error: {exc}") from None
+            raise StorageError(self.loc.where(self._node()), storage_problem(exc)) from None
         return False
 
     # ---------------------------------------------------------------- the lock
@@ -410,7 +450,7 @@ class ConditionalLock(LeaseLock):
                 code, status = _s3_error(exc)
                 if code in _UNSUPPORTED or status in (400, 501):  # rejects the header: the plain lease
                     return self._as_lease(mine)
-                raise DataError(self.loc.where(self._node()), f"storage error: {exc}") from None
+                raise StorageError(self.loc.where(self._node()), storage_problem(exc)) from None
             if not self._honours_conditions(body):  # our PUT was unconditional: the plain lease's guard
                 return self._as_lease(mine, written=True)
             got, self._etag = self._get()
@@ -460,9 +500,8 @@ class ConditionalLock(LeaseLock):
     def release(self) -> None:
         if self.kind != "conditional-put":
             return super().release()
-        if self._stop_holding() and self._etag and not self.lost:  # the renewals have stopped: the ETag is final
-            with contextlib.suppress(Exception):  # a failed release leaves a lease that expires after ttl
-                self._put(self._body({}), if_match=self._etag)
+        if self._stop_holding() and self._etag and not self.lost:
+            _bounded(lambda: self._put(self._body({}), if_match=self._etag))
 
 
 def _lock_for(folder, command: str):

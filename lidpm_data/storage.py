@@ -14,10 +14,12 @@ URLs); they travel to dask workers only inside pickled task arguments.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import posixpath
 import re
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -76,13 +78,31 @@ def config_storage_options(path: str | Path | None) -> dict:
     return dict(opts)
 
 
+#: Client settings lidpm gives S3 (``s3://``, ``s3a://``) unless the storage options set them: every request
+#: times out after ``connect_timeout`` / ``read_timeout`` seconds and botocore retries a failed one (timeouts,
+#: dropped connections, HTTP 5xx, throttling) ``max_attempts - 1`` times with exponential backoff and jitter
+#: (``standard`` mode: a random wait of up to 1, 2, 4 s before the retries). s3fs retries timeouts and
+#: dropped connections once more around that, 5 attempts in all (waits 0.1 x 1.7^k s): a request gives up
+#: after about 20 tries and 10 minutes at worst, and a store stalled for a few minutes is waited out.
+S3_CLIENT = {"connect_timeout": 10, "read_timeout": 30, "retries": {"mode": "standard", "max_attempts": 4}}
+
+
+def client_options(url: str, storage_options: dict | None = None) -> dict:
+    """The storage options a filesystem of ``url`` is created with: the given ones over lidpm's defaults
+    (:data:`S3_CLIENT` for S3; no listings cache anywhere)."""
+    # no listings cache: zarr writes through its own filesystem instance, and a cached listing of a folder
+    # would hide an object written since (fsspec answers "missing" from a parent listing it holds)
+    opts = {"use_listings_cache": False, **(storage_options or {})}
+    if str(url).split("://", 1)[0] in ("s3", "s3a"):
+        opts["config_kwargs"] = {**S3_CLIENT, **dict(opts.get("config_kwargs") or {})}
+    return opts
+
+
 def filesystem(url: str, storage_options: dict | None = None):
     """(fsspec filesystem, path inside it) of a URL; a clear error when its package is missing."""
     import fsspec
 
-    # no listings cache: zarr writes through its own filesystem instance, and a cached listing of a folder
-    # would hide an object written since (fsspec answers "missing" from a parent listing it holds)
-    opts = {"use_listings_cache": False, **(storage_options or {})}
+    opts = client_options(url, storage_options)
     try:
         fs, path = fsspec.core.url_to_fs(url, **opts)
     except ImportError:
@@ -94,8 +114,58 @@ def filesystem(url: str, storage_options: dict | None = None):
     return fs, path.rstrip("/")
 
 
+class StorageError(DataError):
+    """A storage service's or the network's error that outlasted the client's retries (:data:`S3_CLIENT`)."""
+
+
 def _os_error(where: str, exc: Exception) -> DataError:
-    return DataError(where, f"storage error: {type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}")
+    return StorageError(where, storage_problem(exc))
+
+
+_ENDPOINT = re.compile(r"\b[a-zA-Z][a-zA-Z0-9+.-]*://[^/\s\"']+")
+#: Modules whose exceptions are a storage service's or the network's, not lidpm's.
+_TRANSPORT_MODULES = ("botocore", "aiobotocore", "aiohttp", "s3fs", "gcsfs", "adlfs", "urllib3", "fsspec")
+
+
+def storage_problem(exc: BaseException) -> str:
+    """``storage error: TYPE: first line of the message`` with endpoints (``scheme://host:port``) left out."""
+    text = str(exc).splitlines()[0] if str(exc).strip() else ""
+    return f"storage error: {type(exc).__name__}: {_ENDPOINT.sub('<endpoint>', text)}".rstrip(": ")
+
+
+def is_transport_error(exc: BaseException) -> bool:
+    """An error of the storage service or the network (a timeout, a dropped connection, a refused request
+    that the client's retries did not get through), as opposed to bad input or a bug."""
+    import asyncio
+
+    for e in (exc, exc.__cause__, exc.__context__):
+        if e is None or isinstance(e, DataError):
+            continue
+        if isinstance(e, (TimeoutError, asyncio.TimeoutError, ConnectionError)):
+            return True
+        if type(e).__module__.split(".")[0] in _TRANSPORT_MODULES:
+            return True
+    return False
+
+
+_RESUME = "; what was finished is kept: run the command again to resume"
+
+
+@contextlib.contextmanager
+def remote_errors(where: str) -> Iterator[None]:
+    """For a command that writes ``where`` (a store): a storage service's or the network's error raised
+    inside (after the client's retries, see :data:`S3_CLIENT`) becomes one :class:`StorageError` naming the
+    object (or else ``where``) and the error, and saying that a rerun resumes."""
+    try:
+        yield
+    except StorageError as exc:
+        raise StorageError(exc.path if exc.path is not None else where, exc.problem + _RESUME) from None
+    except DataError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - re-raised unless it is the storage's
+        if not is_transport_error(exc):
+            raise
+        raise StorageError(where, storage_problem(exc) + _RESUME) from None
 
 
 class Location:
@@ -281,8 +351,8 @@ class Location:
             return zarr.storage.LocalStore(self.local, read_only=read_only)
         self.fs  # noqa: B018  (a clear error when the protocol's package is missing)
         # zarr's own (asynchronous) filesystem instance: the synchronous one above runs on fsspec's loop
-        return zarr.storage.FsspecStore.from_url(self.url, storage_options=self.storage_options,
-                                                 read_only=read_only)
+        opts = client_options(self.url, self.storage_options)
+        return zarr.storage.FsspecStore.from_url(self.url, storage_options=opts, read_only=read_only)
 
 
 class RemotePath:

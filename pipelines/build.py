@@ -485,7 +485,7 @@ def build(dataset: str | Path, store_path: str | Path, *, sequences: list[str] |
     (:mod:`lidpm_data.lock`)."""
     from lidpm_data import kitti
     from lidpm_data.lock import LOCK_NAME, remove_if_only_lock, writer_lock
-    from lidpm_data.storage import Location, as_path
+    from lidpm_data.storage import Location, as_path, remote_errors
     from lidpm_data.store import is_store
 
     progress = progress or (lambda stage, adv, total: None)
@@ -519,7 +519,7 @@ def build(dataset: str | Path, store_path: str | Path, *, sequences: list[str] |
     try:
         if loc.is_local:
             loc.local.mkdir(parents=True, exist_ok=True)
-        with naming_path(where), writer_lock(loc, "lidpm-data build"):
+        with remote_errors(str(where)), naming_path(where), writer_lock(loc, "lidpm-data build"):
             return _build_locked(dataset, loc, seqs, seq_objs, runner, config, force, forced, last, skip_bad,
                                  progress)
     finally:

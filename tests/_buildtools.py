@@ -130,9 +130,10 @@ def write_v1_copy(src: Path, dst: Path) -> None:
 
 
 def _no_sources(obj):
-    """``obj`` without the keys that name where the data came from (a local folder or a URL)."""
+    """``obj`` without the keys that name where the data came from (a local folder or a URL) and without the
+    kind of writer lock (``flock`` locally, a conditional-put lease on object storage)."""
     if isinstance(obj, dict):
-        return {k: _no_sources(v) for k, v in obj.items() if k not in ("source", "source_root")}
+        return {k: _no_sources(v) for k, v in obj.items() if k not in ("source", "source_root", "lock")}
     return obj
 
 

@@ -7,6 +7,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import signal
 import socket
 import subprocess
 import sys
@@ -60,6 +61,13 @@ def s3_env(endpoint: str | None = None) -> dict[str, str]:
 @contextlib.contextmanager
 def moto_server(tmp: Path):
     """An S3 server on 127.0.0.1 (moto's server mode); yields its endpoint URL."""
+    with moto_process(tmp) as (endpoint, _):
+        yield endpoint
+
+
+@contextlib.contextmanager
+def moto_process(tmp: Path):
+    """:func:`moto_server` yielding (endpoint URL, the server's process), for tests that stop and resume it."""
     port = free_port()
     log = open(tmp / "moto.log", "wb")  # noqa: SIM115
     proc = subprocess.Popen([sys.executable, "-m", "moto.server", "-H", "127.0.0.1", "-p", str(port)],
@@ -69,8 +77,10 @@ def moto_server(tmp: Path):
         import urllib.request
 
         _wait_for(lambda: urllib.request.urlopen(endpoint, timeout=1).status == 200, "moto server", 60, proc)
-        yield endpoint
+        yield endpoint, proc
     finally:
+        if proc.poll() is None:
+            os.kill(proc.pid, signal.SIGCONT)  # a stopped server cannot terminate
         stop(proc)
         log.close()
 
@@ -118,9 +128,12 @@ def dask_cluster(tmp: Path, n_workers: int, env: dict[str, str]):
 
 
 @contextlib.contextmanager
-def header_stripping_proxy(upstream: str, strip: tuple[str, ...] = ("if-match", "if-none-match")):
-    """An HTTP proxy on 127.0.0.1 in front of ``upstream`` that drops the ``strip`` request headers: an S3
-    endpoint that ignores conditional writes (as some S3-compatible servers do). Yields its endpoint URL."""
+def s3_proxy(upstream: str, strip: tuple[str, ...] = (), drop_every: int = 0):
+    """An HTTP proxy on 127.0.0.1 in front of ``upstream``. ``strip``: request headers it drops (with
+    ``if-match`` / ``if-none-match``: an S3 endpoint that ignores conditional writes, as some S3-compatible
+    servers do). ``drop_every``: every n-th request loses its connection without an answer — one time before
+    it reaches the server, the next time after the server applied it (a response lost on the way back).
+    Yields (endpoint URL, counters {"requests", "dropped"})."""
     import http.client
     import threading
     from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
@@ -128,6 +141,9 @@ def header_stripping_proxy(upstream: str, strip: tuple[str, ...] = ("if-match", 
 
     target = urlsplit(upstream)
     hop = {"connection", "keep-alive", "proxy-connection", "transfer-encoding", "te", "trailer", "upgrade"}
+    dropped = {h.lower() for h in strip} | hop | {"expect"}
+    counts = {"requests": 0, "dropped": 0}
+    lock = threading.Lock()
 
     class Handler(BaseHTTPRequestHandler):
         protocol_version = "HTTP/1.1"
@@ -135,7 +151,15 @@ def header_stripping_proxy(upstream: str, strip: tuple[str, ...] = ("if-match", 
         def _forward(self) -> None:
             n = int(self.headers.get("Content-Length") or 0)
             body = self.rfile.read(n) if n else None
-            headers = {k: v for k, v in self.headers.items() if k.lower() not in set(strip) | hop | {"expect"}}
+            with lock:
+                counts["requests"] += 1
+                drop = drop_every > 0 and counts["requests"] % drop_every == 0
+                counts["dropped"] += drop
+                after = drop and counts["dropped"] % 2 == 0
+            if drop and not after:
+                self.close_connection = True  # dropped on the way in: the server never sees it
+                return
+            headers = {k: v for k, v in self.headers.items() if k.lower() not in dropped}
             conn = http.client.HTTPConnection(target.hostname, target.port, timeout=60)
             try:
                 conn.request(self.command, self.path, body=body, headers=headers)
@@ -143,6 +167,9 @@ def header_stripping_proxy(upstream: str, strip: tuple[str, ...] = ("if-match", 
                 data = resp.read()
             finally:
                 conn.close()
+            if after:
+                self.close_connection = True  # applied, but the answer is lost
+                return
             self.send_response(resp.status, resp.reason)
             for k, v in resp.getheaders():
                 if k.lower() not in hop | {"content-length"}:
@@ -161,7 +188,7 @@ def header_stripping_proxy(upstream: str, strip: tuple[str, ...] = ("if-match", 
     thread = threading.Thread(target=server.serve_forever, daemon=True)
     thread.start()
     try:
-        yield f"http://127.0.0.1:{server.server_address[1]}"
+        yield f"http://127.0.0.1:{server.server_address[1]}", counts
     finally:
         server.shutdown()
         server.server_close()

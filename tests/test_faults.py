@@ -6,6 +6,9 @@
   uninterrupted run gives (resample keeps its finished scans);
 - a full disk (a small tmpfs where the machine allows mounting one, and an injected ``ENOSPC``): one line
   naming the path and the errno, exit 2, nothing zarr trips over, and a rerun after freeing space is exact;
+- object storage (a local S3 server): stopped mid-build for longer than the client's timeouts, then resumed
+  (the build waits it out, or stops in one line, exit 2; a rerun is exact either way), and connections
+  dropped before and after the server applied a request (retried; the store is exact);
 - truncated or header-overcounting .ply / .pcd and truncated .bin files: refused with exit 2;
 - one-line messages (no traceback, never torch's ``weights_only=False`` advice) for the cases users hit.
 
@@ -14,7 +17,9 @@ Small synthetic worlds, few kill points, every wait bounded.
 
 from __future__ import annotations
 
+import contextlib
 import errno
+import json
 import os
 import shutil
 import signal
@@ -186,6 +191,116 @@ def test_file_completion_takes_its_output_folders_lock(tmp_path):
         assert res.returncode == 2, res.stderr
         assert f"pid {os.getpid()}" in res.stderr and "someone else" in res.stderr and "another writer" in res.stderr
     assert [p.name for p in out.iterdir()] == [LOCK_NAME]  # nothing written
+
+
+# ----------------------------------------------------------------------------- object storage: stalls and drops
+@pytest.fixture
+def s3_server(tmp_path):
+    """(endpoint, the server's process, s3fs filesystem) of a local S3 server of this test alone."""
+    pytest.importorskip("s3fs")
+    pytest.importorskip("moto")
+    import s3fs
+    from _s3tools import moto_process, s3_env
+
+    with pytest.MonkeyPatch.context() as mp, moto_process(tmp_path) as (endpoint, server):
+        for k, v in s3_env().items():
+            mp.setenv(k, v)
+        fs = s3fs.S3FileSystem(endpoint_url=endpoint, skip_instance_cache=True)
+        fs.mkdir("lidpm")
+        yield endpoint, server, fs
+
+
+def _s3_copy(fs, key: str, local: Path) -> Path:
+    fs.invalidate_cache()
+    fs.get(f"{key}/", str(local) + "/", recursive=True)
+    return local
+
+
+#: Client settings of the stall test and how long the server stays stopped: timeouts far shorter than the
+#: stall; "gives-up" also without botocore's retries, and the server stays stopped until the build gives up.
+_STALL_CLIENTS = {"waited-out": ({"connect_timeout": 2, "read_timeout": 2}, 10.0),
+                  "gives-up": ({"connect_timeout": 1, "read_timeout": 1,
+                                "retries": {"mode": "standard", "max_attempts": 1}}, 180.0)}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("case", list(_STALL_CLIENTS))
+def test_stalled_object_store_mid_build_then_an_exact_rerun(world, tmp_path, s3_server, case):
+    """The local S3 server stopped (SIGSTOP) in the middle of crop + sample for longer than the client's
+    timeouts, then resumed (SIGCONT). With the retries the stall is waited out and the build finishes; with
+    too few it stops with one line naming the store and the error, exit 2. Either way a rerun gives a store
+    identical to a local build, and nothing prints a traceback."""
+    from _s3tools import s3_env
+
+    root, cfg, ref = world
+    endpoint, server, fs = s3_server
+    client, stall = _STALL_CLIENTS[case]
+    opts = json.dumps({"endpoint_url": endpoint, "config_kwargs": client})
+    url = "s3://lidpm/stalled.zarr"
+    cmd = _cmd("build", str(root), url, "-c", str(cfg), "--scheduler", "synchronous", "--storage-options", opts)
+    env = {**ENV, **s3_env(), "LIDPM_RECORD_FLUSH_SECONDS": "0"}
+    proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+    def crops() -> int:
+        fs.invalidate_cache()
+        try:
+            return len(json.loads(fs.cat_file("lidpm/stalled.zarr/sequences/00/records/crop/zarr.json")
+                                  )["attributes"]["scans"])
+        except (FileNotFoundError, ValueError, KeyError):
+            return 0
+
+    t0 = time.time()
+    while crops() < 3 and proc.poll() is None and time.time() - t0 < 240:
+        time.sleep(0.05)
+    assert proc.poll() is None, proc.communicate()[1]
+    os.kill(server.pid, signal.SIGSTOP)
+    t0 = time.time()
+    try:
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            proc.wait(timeout=stall)
+    finally:
+        os.kill(server.pid, signal.SIGCONT)
+    stalled = time.time() - t0
+    out, err = proc.communicate(timeout=300)
+    assert "Traceback" not in out + err
+    if case == "waited-out":
+        assert proc.returncode == 0, err
+    else:
+        assert proc.returncode == 2, out + err
+        assert stalled < stall  # it gave up while the server was stopped
+        line = _error_line(err)
+        assert url in line and "storage error" in line and "run the command again" in line
+        assert endpoint not in line and "127.0.0.1" not in line
+    rerun = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+    assert rerun.returncode == 0, rerun.stderr
+    assert "Traceback" not in rerun.stdout + rerun.stderr
+    if case == "waited-out":
+        assert "nothing to do" in rerun.stdout
+    assert_same_store(ref, _s3_copy(fs, "lidpm/stalled.zarr", tmp_path / "copy.zarr"), sources=False)
+
+
+@pytest.mark.slow
+def test_dropped_connections_are_retried_and_the_store_is_exact(world, tmp_path, s3_server):
+    """Every 6th request to the store loses its connection, half of them after the server applied it (the
+    answer lost): the client's retries carry the build (writer lock included) to a store identical to a
+    local build."""
+    from _s3tools import s3_env, s3_proxy
+
+    root, cfg, ref = world
+    endpoint, _, fs = s3_server
+    with s3_proxy(endpoint, drop_every=6) as (proxy, counts):
+        res = subprocess.run(_cmd("build", str(root), "s3://lidpm/dropped.zarr", "-c", str(cfg), "--scheduler",
+                                  "synchronous", "--storage-options", json.dumps({"endpoint_url": proxy})),
+                             cwd=ROOT, env={**ENV, **s3_env()}, capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr
+    assert "Traceback" not in res.stdout + res.stderr
+    assert counts["dropped"] >= 10, counts
+    assert_same_store(ref, _s3_copy(fs, "lidpm/dropped.zarr", tmp_path / "copy.zarr"), sources=False)
+    from lidpm_data.lock import lock_state
+    from lidpm_data.storage import Location
+
+    assert lock_state(Location("s3://lidpm/dropped.zarr", {"endpoint_url": endpoint})) == {
+        "kind": "conditional-put", "writer": {}}
 
 
 # ----------------------------------------------------------------------------- kill -9: no orphans, exact resume

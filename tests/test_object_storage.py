@@ -122,7 +122,8 @@ def test_build_info_resample_train_on_s3(s3, tmp_path):
 def test_one_writer_per_store_on_s3_a_lease_that_expires_when_its_holder_dies(s3, tmp_path, monkeypatch):
     """No flock on object storage: the writer lock is a renewed lease, written with conditional PUTs where the
     endpoint honours them (moto does). A second writer is refused in one line naming the holder; a holder
-    killed with kill -9 stops renewing and its lease is taken over after the TTL."""
+    killed with kill -9 on this machine is seen dead (its pid is gone) and its lease taken over at once; one
+    of another machine only when it is older than the TTL."""
     endpoint, fs = s3
     data = tiny_world(tmp_path / "data", n_scans=2, n_points=1000)
     opts = json.dumps({"endpoint_url": endpoint})
@@ -143,9 +144,17 @@ def test_one_writer_per_store_on_s3_a_lease_that_expires_when_its_holder_dies(s3
     finally:
         holder.send_signal(signal.SIGKILL)
         holder.wait()
-    time.sleep(3.5)  # the dead holder's lease runs out
     res = run("build", data, "s3://lidpm/locked.zarr", "--storage-options", opts, "-c", _small_cfg(tmp_path))
-    assert res.exit_code == 0, res.output
+    assert res.exit_code == 0, res.output  # the holder's pid is gone: no wait for its lease to run out
+    node = "lidpm/locked.zarr/.lidpm-writer.lock/zarr.json"
+    for age, code in ((0.5, 2), (3.5, 0)):  # a holder on another machine: its lease lasts the TTL (3 s here)
+        lease = {"pid": 1, "host": "elsewhere", "command": "far", "since": time.time() - age,
+                 "renewed": time.time() - age, "token": "f" * 16}
+        fs.pipe_file(node, json.dumps({"zarr_format": 3, "node_type": "group",
+                                       "attributes": {"writer": lease, "lock": "conditional-put"}}).encode())
+        res = run("build", data, "s3://lidpm/locked.zarr", "--storage-options", opts, "-c", _small_cfg(tmp_path))
+        assert res.exit_code == code, res.output
+        assert code == 0 or "pid 1 on elsewhere (far)" in res.output
     lease = json.loads(fs.cat_file("lidpm/locked.zarr/.lidpm-writer.lock/zarr.json"))
     assert lease["attributes"]["writer"] == {}  # released: no stale holder
     assert lease["attributes"]["lock"] == "conditional-put"
@@ -215,14 +224,14 @@ def test_conditional_put_lock_lets_exactly_one_of_two_racing_writers_in(s3):
 def test_lock_falls_back_to_the_lease_where_the_endpoint_ignores_conditions(s3, tmp_path):
     """Behind a proxy that drops If-Match / If-None-Match (an S3-compatible server that ignores them), the
     probe PUT is not refused: the lock is the unconditional lease with its read-back guard, and says so."""
-    from _s3tools import header_stripping_proxy
+    from _s3tools import s3_proxy
 
     from lidpm_data.lock import StoreLocked, lock_state, writer_lock
     from lidpm_data.storage import Location
 
     endpoint, fs = s3
     data = tiny_world(tmp_path / "data", n_scans=2, n_points=1000)
-    with header_stripping_proxy(endpoint) as proxy:
+    with s3_proxy(endpoint, strip=("if-match", "if-none-match")) as (proxy, _):
         url = "s3://lidpm/plain.zarr"
         code = ("import time\nfrom lidpm_data.lock import writer_lock\nfrom lidpm_data.storage import Location\n"
                 f"with writer_lock(Location({url!r}, {{'endpoint_url': {proxy!r}}}), 'lease-holder') as lk:\n"

@@ -19,7 +19,8 @@ err_console = Console(stderr=True)
 
 def user_errors(fn: F) -> F:
     """Decorate a command so bad input (a ``LidpmError`` of lidpm_data or a ``LidpmModelError`` of
-    lidpm_model) prints one red line and exits 2."""
+    lidpm_model), the machine's refusals (:data:`OS_ERRORS`) and a storage service's errors that outlasted
+    the client's retries print one red line and exit 2."""
 
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
@@ -31,15 +32,25 @@ def user_errors(fn: F) -> F:
         except (LidpmError, LidpmModelError) as exc:
             lines = str(exc).splitlines() or [type(exc).__name__]
         except OSError as exc:
-            if exc.errno not in OS_ERRORS:
+            from lidpm_data.storage import is_transport_error, storage_problem
+
+            if exc.errno in OS_ERRORS:
+                lines = [os_error_line(exc)]
+            elif is_transport_error(exc):  # the storage service's, after the client's retries
+                lines = [storage_problem(exc)]
+            else:
                 raise
-            lines = [os_error_line(exc)]
         except Exception as exc:  # noqa: BLE001 - re-raised unless a settings model refused the options
             from pydantic import ValidationError
 
-            if not isinstance(exc, ValidationError):
+            from lidpm_data.storage import is_transport_error, storage_problem
+
+            if isinstance(exc, ValidationError):
+                lines = [validation_line(exc)]
+            elif is_transport_error(exc):
+                lines = [storage_problem(exc)]
+            else:
                 raise
-            lines = [validation_line(exc)]
         err_console.print(f"[bold red]error:[/] {lines[0]}", markup=True, highlight=False, soft_wrap=True)
         for extra in lines[1:]:  # e.g. the expected dataset tree
             err_console.print(extra, markup=False, highlight=False, soft_wrap=True)
