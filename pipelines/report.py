@@ -400,18 +400,15 @@ def summary_figure(ev: Evaluation):
     a4.set_xlabel("distance threshold tau (cm)")
     a4.set_ylabel("%")
     a4.set_title("precision / recall / F-score against tau, mean over scans")
-    methods = [Line2D([], [], color=f"C{j}", lw=3, label=m) for j, m in enumerate(ev.methods)]
+    methods = [Line2D([], [], color=f"C{j}", lw=6, label=m) for j, m in enumerate(ev.methods)]
     styles = [Line2D([], [], color="k", ls=ls, lw=2, label=n)
               for ls, n in (("-", "precision"), ("--", "recall"), (":", "F-score"))]
-    first = a4.legend(handles=methods, loc="upper left", title="method")
-    a4.add_artist(first)
+    fig.legend(handles=methods, loc="outside upper center", ncols=len(methods),
+               title=f"evaluation over {len(ev.records)} scans; colour = method", title_fontsize=13)
     a4.legend(handles=styles, loc="lower right", title="curve")
-    for ax in (a1, a2, a3):
-        ax.legend(loc="best")
     for ax in (a1, a2, a3, a4):
         ax.grid(alpha=0.3)
         ax.margins(y=0.15)
-    fig.suptitle(f"{len(ev.records)} scans, methods: {', '.join(ev.methods)}", fontsize=15)
     return fig
 
 

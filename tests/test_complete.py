@@ -122,7 +122,7 @@ def test_file_completion_with_resampling_and_rerun(small_store, checkpoint, tmp_
     base = "/world/ego/lidar/completion"
     assert rows[f"{base}/completed"] == 2 and rows[f"{base}/condition"] == 2 and rows[f"{base}/start"] == 2
     assert rows[f"{base}/fused/observed"] == 2 and rows[f"{base}/fused/added"] == 2
-    assert rows[f"{base}/diffusion"] == 2 * 5  # every step of both scans
+    assert rows[f"{base}/diffusion"] == 2 * 2  # the compact default: steps 0 and 4 (the last) of 5, both scans
     assert rows[f"{base}/resampled/hdl32e"] == 2
     assert {"scan", "diffusion_step"} <= timelines
 

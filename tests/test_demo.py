@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
 
@@ -28,9 +31,18 @@ def test_demo_end_to_end(tmp_path):
     from rerun.chunk import RrdReader
 
     paths = {c.entity_path for c in RrdReader(str(out / "demo.rrd")).stream().to_chunks()}
-    assert {"/world/ego/lidar/raw", "/world/ego/lidar/gt", "/world/ego/lidar/completion/completed",
+    assert {"/world/ego/lidar/raw", "/world/map/00", "/world/ego/lidar/completion/completed",
             "/world/ego/lidar/completion/diffusion", "/world/ego/lidar/completion/resampled/hdl32e",
-            "/world/ego/lidar/completion/fused/observed", "/world/ego/lidar/completion/fused/added"} <= paths
+            "/world/ego/lidar/completion/fused/added"} <= paths
+    # compact: the fused scene's observed part is the raw scan, logged once; the GT crop is part of the map
+    assert not {"/world/ego/lidar/completion/fused/observed", "/world/ego/lidar/gt"} & paths
+    rerun_cli = Path(sys.executable).with_name("rerun")
+    if rerun_cli.is_file():
+        res_v = subprocess.run([str(rerun_cli), "rrd", "verify", str(out / "demo.rrd")], capture_output=True,
+                               text=True, timeout=120, env={"RERUN_ANALYTICS": "0", "PATH": str(rerun_cli.parent)})
+        assert res_v.returncode == 0 and "verified without error" in res_v.stdout + res_v.stderr
+    # one completed scan of the 4: its build, map and completion in a few MB (the 12-scan demo: ~15 MB)
+    assert (out / "demo.rrd").stat().st_size < 8e6
     # a second run into the same folder starts clean; a foreign non-empty folder is refused
     (tmp_path / "other").mkdir()
     (tmp_path / "other" / "keep.txt").write_text("x")

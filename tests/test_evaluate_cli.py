@@ -345,3 +345,57 @@ def test_store_mode_on_a_built_store(synth_world, tmp_path):
     ref = M.evaluate_pair(M.crop_prediction(np.tile(fps_sample(st.read_input(seq, i), 500), (10, 1))),
                           M.ground_truth_for_scan(st.read_map(seq)[0], st.pose(seq, i), st.read_raw(seq, i)[0][:, :3]))
     assert ev.records[0].results["input"].row()["cd"] == pytest.approx(ref["cd"], rel=1e-9)
+
+
+def test_scan_picture_is_a_grid_of_large_panels_with_colour_bar_and_legend(tmp_path):
+    """One figure per scan: the GT beside a key (scores table, colour bar, error legend), then one row per
+    method with its prediction beside its error map; every panel at least 500 px a side, text at least 10 pt."""
+    rng = np.random.default_rng(5)
+    case = fake_cases(rng, 1)[0]
+    case.predictions["scan"] = case.gt[::3]
+    gt = M.PreparedCloud(case.gt, "gt")
+    results = {m: M.MetricsAccumulator().update(p, gt) for m, p in case.predictions.items()}
+    with R._readable():
+        fig = R.scan_figure(case, results)
+        fig.canvas.draw()
+    panels = [ax for ax in fig.axes if ax.get_title()]
+    titles = [ax.get_title() for ax in panels]
+    assert len(panels) == 2 * (1 + len(results))  # GT + key, then prediction + error per method
+    assert titles[0].startswith("ground truth") and titles[1] == "this scan"
+    for m in results:
+        assert f"{m}: prediction ({len(case.predictions[m]):,} points)" in titles
+        assert any(t.startswith(f"{m}: error") for t in titles)
+    for ax in panels:
+        box = ax.get_window_extent()
+        assert box.width >= 500 and box.height >= 500, (ax.get_title(), box.width, box.height)
+    key = panels[1]
+    assert [t.get_text() for t in key.get_legend().get_texts()] == list(R.ERROR_COLOURS)
+    every = [a for ax in fig.axes for a in (ax, *ax.child_axes)]
+    bars = [ax for ax in every if "voxels per column" in ax.get_xlabel()]
+    assert len(bars) == 1  # the colour bar of the count images, inside the key
+    texts = [t for ax in every for t in [*ax.texts, ax.title, ax.xaxis.label] if t.get_text()]
+    assert min(t.get_fontsize() for t in texts) >= 10
+    path = R.draw_scan(case, results, tmp_path / "s.png")
+    from PIL import Image
+
+    w, h = Image.open(path).size
+    assert w >= 1000 and h >= 500 * (1 + len(results))
+
+
+def test_summary_picture_fonts_readable_at_100_percent(tmp_path):
+    cases = fake_cases(np.random.default_rng(6), 3)
+    ev = R.run_evaluation(cases, [R.MODEL, "input"])
+    with R._readable():
+        fig = R.summary_figure(ev)
+        fig.canvas.draw()
+    assert tuple(fig.get_size_inches() * fig.dpi) == (1600, 1100)
+    texts = [t for ax in fig.axes for t in [ax.title, ax.xaxis.label, ax.yaxis.label, *ax.get_xticklabels(),
+                                             *ax.texts] if t.get_text()]
+    assert min(t.get_fontsize() for t in texts) >= 9  # the values written on the bars; the rest 11 pt and more
+    assert min(t.get_fontsize() for t in texts if t not in [x for ax in fig.axes for x in ax.texts]) >= 11
+    legend = fig.legends[0]
+    assert [t.get_text() for t in legend.get_texts()] == [R.MODEL, "input"]
+    labels = [t.get_text() for ax in fig.axes for t in ax.texts]  # every bar carries its value
+    assert len(labels) == 2 * (6 + 3)
+    R.draw_summary(ev, tmp_path / "summary.png")
+    assert is_png(tmp_path / "summary.png")
