@@ -11,7 +11,8 @@ Layout (any of the three roots is accepted by :func:`find_sequences`)::
         calib.txt              lines "KEY: 12 floats"; only Tr (velodyne -> camera-0) is used
 
 Lidar-frame poses are ``inv(Tr) @ P @ Tr``; without calib.txt the raw poses are used.
-Non-finite coordinates are refused (a :class:`DataError` naming the file and the count).
+Non-finite coordinates, and coordinates beyond :data:`MAX_COORDINATE`, are refused (a :class:`DataError`
+naming the file and the count).
 """
 
 from __future__ import annotations
@@ -53,10 +54,25 @@ def read_bin(path: str | Path, columns: int = 4) -> np.ndarray:
     if len(data) % row:
         raise DataError(path, f"size {len(data)} bytes is not a multiple of {row} (float32 x {columns} per point)")
     pts = np.frombuffer(data, dtype=np.float32).reshape(-1, columns).copy()
-    bad = ~np.isfinite(pts[:, :3]).all(axis=1)
-    if bad.any():
-        raise DataError(path, f"{int(bad.sum())} of {len(pts)} points have NaN/Inf coordinates")
+    check_coordinates(path, pts[:, :3])
     return pts
+
+
+#: Largest coordinate magnitude (m) read: beyond it float32 cannot hold a centimetre, and squared ranges
+#: of such points overflow; no lidar scan or map reaches it.
+MAX_COORDINATE = 1e8
+
+
+def check_coordinates(path, xyz: np.ndarray) -> None:
+    """A :class:`DataError` naming the file when points have NaN/Inf coordinates or lie beyond
+    :data:`MAX_COORDINATE` (a damaged file)."""
+    bad = ~np.isfinite(xyz).all(axis=1)
+    if bad.any():
+        raise DataError(path, f"{int(bad.sum())} of {len(xyz)} points have NaN/Inf coordinates")
+    far = (np.abs(xyz) > MAX_COORDINATE).any(axis=1)
+    if far.any():
+        raise DataError(path, f"{int(far.sum())} of {len(xyz)} points lie beyond {MAX_COORDINATE:.0e} m "
+                              "(not a lidar cloud: a damaged file?)")
 
 
 def read_label(path: str | Path, n_points: int | None = None) -> np.ndarray:

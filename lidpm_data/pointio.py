@@ -1,7 +1,9 @@
-"""Point-cloud files other than a SemanticKITTI tree: .ply, .pcd (open3d), .npy, nuScenes .pcd.bin, KITTI .bin.
+"""Point-cloud files other than a SemanticKITTI tree: .ply, .pcd, .npy, nuScenes .pcd.bin, KITTI .bin.
 
-:func:`read_cloud` returns a :class:`Cloud` whatever the format; :func:`write_cloud` picks the writer
-from the suffix. Non-finite coordinates are refused with a :class:`DataError` naming the file.
+:func:`read_cloud` returns a :class:`Cloud` whatever the format (.ply and .pcd decoded by
+:mod:`lidpm_data.plypcd`, which checks the whole file against its header); :func:`write_cloud` picks the writer
+from the suffix (open3d for .ply / .pcd). Non-finite coordinates, and coordinates beyond
+:data:`~lidpm_data.kitti.MAX_COORDINATE`, are refused with a :class:`DataError` naming the file.
 """
 
 from __future__ import annotations
@@ -13,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import DataError
-from .kitti import read_bin, write_bin
+from .kitti import check_coordinates, read_bin, write_bin
 
 SUFFIXES = (".bin", ".pcd.bin", ".ply", ".pcd", ".npy")
 
@@ -46,136 +48,8 @@ def cloud_format(path: str | Path) -> str:
     raise DataError(path, f"unknown point-cloud format; supported: {', '.join(SUFFIXES)}")
 
 
-def _check_finite(path: Path, xyz: np.ndarray) -> None:
-    bad = ~np.isfinite(xyz).all(axis=1)
-    if bad.any():
-        raise DataError(path, f"{int(bad.sum())} of {len(xyz)} points have NaN/Inf coordinates")
-
-
-_PLY_SIZES = {"char": 1, "uchar": 1, "int8": 1, "uint8": 1, "short": 2, "ushort": 2, "int16": 2, "uint16": 2,
-              "int": 4, "uint": 4, "int32": 4, "uint32": 4, "float": 4, "float32": 4, "double": 8, "float64": 8}
-_MAX_HEADER = 1 << 16
-
-
-def _header(path: Path, data: bytes, end: bytes, kind: str) -> tuple[list[str], int]:
-    """(header lines, byte offset of the data) of a PLY / PCD file; a DataError when there is none."""
-    stop = data.find(end, 0, _MAX_HEADER) if end else -1
-    if stop < 0:
-        raise DataError(path, f"not a {kind} file (no header end found)")
-    eol = data.find(b"\n", stop + len(end))
-    offset = len(data) if eol < 0 else eol + 1
-    return data[:offset].decode("ascii", "replace").splitlines(), offset
-
-
-def _count_lines(body: bytes) -> int:
-    return sum(1 for ln in body.splitlines() if ln.strip())
-
-
-def expected_points(path: str | Path) -> int:
-    """The number of points the header of a .ply / .pcd file announces, after checking that the file holds
-    that much data: a truncated file, or a header that counts more points than the data has, is refused
-    (open3d reads such files with a warning and returns zeros or garbage for the missing points)."""
-    path = Path(path)
-    fmt = cloud_format(path)
-    data = path.read_bytes()
-    if fmt == "ply":
-        return _ply_points(path, data)
-    if fmt == "pcd":
-        return _pcd_points(path, data)
-    raise DataError(path, "not a .ply or .pcd file")
-
-
-def _ply_points(path: Path, data: bytes) -> int:
-    if not data.startswith(b"ply"):
-        raise DataError(path, "not a PLY file (no 'ply' magic)")
-    lines, offset = _header(path, data, b"end_header", "PLY")
-    fmt, elements = None, []  # [name, count, row bytes or None (list properties)]
-    for ln in lines:
-        tok = ln.split()
-        if not tok:
-            continue
-        if tok[0] == "format" and len(tok) >= 2:
-            fmt = tok[1]
-        elif tok[0] == "element" and len(tok) == 3 and tok[2].isdigit():
-            elements.append([tok[1], int(tok[2]), 0])
-        elif tok[0] == "property" and elements and elements[-1][2] is not None:
-            if len(tok) >= 2 and tok[1] == "list":
-                elements[-1][2] = None
-            elif len(tok) >= 3 and tok[1] in _PLY_SIZES:
-                elements[-1][2] += _PLY_SIZES[tok[1]]
-            else:
-                raise DataError(path, f"PLY header: unknown property line {ln.strip()!r}")
-    vertex = next((e for e in elements if e[0] == "vertex"), None)
-    if fmt not in ("ascii", "binary_little_endian", "binary_big_endian") or vertex is None:
-        raise DataError(path, "PLY header without a format line or a vertex element")
-    n = vertex[1]
-    body = len(data) - offset
-    if fmt == "ascii":
-        have = _count_lines(data[offset:])
-        need = sum(e[1] for e in elements)
-        if have < need:
-            raise DataError(path, f"truncated: the PLY header announces {need} data lines, the file holds {have}")
-        return n
-    need = 0
-    for name, count, row in elements:  # fixed-size elements up to the vertex data must be complete
-        if row is None:
-            break
-        need += count * row
-        if name == "vertex":
-            break
-    else:
-        need = -1
-    if need >= 0 and body < need:
-        raise DataError(path, f"truncated: the PLY header announces {n} points ({need} bytes of data), "
-                              f"the file holds {body} bytes")
-    if all(e[2] is not None for e in elements):
-        total = sum(e[1] * e[2] for e in elements)
-        if body < total:
-            raise DataError(path, f"truncated: the PLY header announces {total} bytes of data, the file holds {body}")
-    return n
-
-
-def _pcd_points(path: Path, data: bytes) -> int:
-    import struct
-
-    head = data[:_MAX_HEADER]
-    at = head.find(b"\nDATA ")
-    if at < 0 and not head.startswith(b"DATA "):
-        raise DataError(path, "not a PCD file (no DATA line in the header)")
-    lines, offset = _header(path, data, b"DATA " if at < 0 else b"\nDATA ", "PCD")
-    fields: dict[str, list[str]] = {}
-    for ln in lines:
-        tok = ln.split()
-        if tok and not tok[0].startswith("#"):
-            fields[tok[0].upper()] = tok[1:]
-    try:
-        sizes = [int(v) for v in fields["SIZE"]]
-        counts = [int(v) for v in fields.get("COUNT", ["1"] * len(sizes))]
-        n = int(fields["POINTS"][0]) if "POINTS" in fields else \
-            int(fields["WIDTH"][0]) * int(fields.get("HEIGHT", ["1"])[0])
-        mode = fields["DATA"][0].lower()
-    except (KeyError, IndexError, ValueError):
-        raise DataError(path, "PCD header lacks SIZE, POINTS/WIDTH or DATA") from None
-    row = sum(s * c for s, c in zip(sizes, counts, strict=False))
-    body = len(data) - offset
-    if mode == "ascii":
-        have = _count_lines(data[offset:])
-        if have < n:
-            raise DataError(path, f"truncated: the PCD header announces {n} points, the file holds {have} lines")
-    elif mode == "binary":
-        if body < n * row:
-            raise DataError(path, f"truncated: the PCD header announces {n} points ({n * row} bytes), "
-                                  f"the file holds {body} bytes")
-    elif mode == "binary_compressed":
-        if body < 8:
-            raise DataError(path, "truncated: no compressed-size words after the PCD header")
-        packed, unpacked = struct.unpack("<II", data[offset:offset + 8])
-        if body - 8 < packed or unpacked != n * row:
-            raise DataError(path, f"truncated or inconsistent compressed PCD data ({body - 8} of {packed} bytes, "
-                                  f"{unpacked} unpacked for {n} points of {row} bytes)")
-    else:
-        raise DataError(path, f"PCD DATA {mode!r}: expected ascii, binary or binary_compressed")
-    return n
+#: Property names a .ply / .pcd may give the intensity (the first present is used).
+INTENSITY_NAMES = ("intensity", "intensities", "remission", "reflectance")
 
 
 def read_cloud(path: str | Path) -> Cloud:
@@ -189,39 +63,93 @@ def read_cloud(path: str | Path) -> Cloud:
         return Cloud(pts[:, :3].copy(), pts[:, 3].copy())
     if fmt == "nuscenes":
         pts = read_bin(path, 5)
-        return Cloud(pts[:, :3].copy(), pts[:, 3].copy(), pts[:, 4].astype(np.int32))
+        return Cloud(pts[:, :3].copy(), pts[:, 3].copy(), _ring(path, pts[:, 4]))
     if fmt == "npy":
-        try:
-            arr = np.load(path, allow_pickle=False)
-        except Exception as exc:  # noqa: BLE001
-            raise DataError(path, f"not a readable .npy array: {exc}") from None
-        if arr.ndim != 2 or arr.shape[1] < 3:
-            raise DataError(path, f"array of shape {arr.shape}; expected N x 3 or more columns")
-        xyz = np.ascontiguousarray(arr[:, :3], dtype=np.float32)
-        _check_finite(path, xyz)
-        inten = arr[:, 3].astype(np.float32) if arr.shape[1] > 3 else None
-        ring = arr[:, 4].astype(np.int32) if arr.shape[1] > 4 else None
-        return Cloud(xyz, inten, ring)
-    import open3d as o3d
+        return _read_npy(path)
+    from .plypcd import decode_pcd, decode_ply
 
-    n = expected_points(path)  # the data must be all there before open3d is trusted with it
-    pcd = o3d.t.io.read_point_cloud(str(path))
-    if "positions" not in pcd.point:
-        if n == 0:
-            return Cloud(np.zeros((0, 3), np.float32))
-        raise DataError(path, f"no point positions could be read (empty or malformed .{fmt} file)")
-    xyz = pcd.point.positions.numpy().astype(np.float32)
-    if len(xyz) != n:
-        raise DataError(path, f"the header announces {n} points, open3d read {len(xyz)}")
-    _check_finite(path, xyz)
-    inten = None
-    for key in ("intensity", "intensities", "remission", "reflectance"):
-        if key in pcd.point:
-            inten = pcd.point[key].numpy().reshape(-1).astype(np.float32)
-            break
-    ring = pcd.point["ring"].numpy().reshape(-1).astype(np.int32) if "ring" in pcd.point else None
-    label = pcd.point["label"].numpy().reshape(-1).astype(np.uint32) if "label" in pcd.point else None
+    cols = (decode_ply if fmt == "ply" else decode_pcd)(path, path.read_bytes())
+    missing = [c for c in "xyz" if c not in cols or cols[c].ndim != 1]
+    if missing:
+        raise DataError(path, f"no {', '.join(missing)} {'property' if fmt == 'ply' else 'field'} (found "
+                              f"{', '.join(k for k in cols if not k.startswith('_pad')) or 'none'})")
+    with np.errstate(over="ignore", invalid="ignore"):  # float64 beyond float32: inf, refused below
+        xyz = np.stack([cols["x"], cols["y"], cols["z"]], axis=1).astype(np.float32)
+    check_coordinates(path, xyz)
+    inten = next((cols[k] for k in INTENSITY_NAMES if k in cols and cols[k].ndim == 1), None)
+    if inten is not None:
+        inten = _finite_column(path, inten, "intensity")
+    ring = _ring(path, cols["ring"]) if "ring" in cols and cols["ring"].ndim == 1 else None
+    label = _label(path, cols["label"]) if "label" in cols and cols["label"].ndim == 1 else None
     return Cloud(xyz, inten, ring, label)
+
+
+def _read_npy(path: Path) -> Cloud:
+    """A 2-D numeric ``.npy`` array: its header is read and checked against the file's size before any data
+    (a damaged header could otherwise ask numpy for terabytes, or print numpy's own warnings)."""
+    import warnings
+
+    from numpy.lib import format as npf
+
+    with open(path, "rb") as fh:
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")  # e.g. numpy's "created on Python 2" note
+                version = npf.read_magic(fh)
+                read = npf.read_array_header_1_0 if version == (1, 0) else npf.read_array_header_2_0
+                shape, fortran, dtype = read(fh)
+        except Exception as exc:  # noqa: BLE001 - numpy parses the header with ast / tokenize: any error
+            text = str(exc).splitlines()[0] if str(exc).strip() else type(exc).__name__
+            raise DataError(path, f"not a readable .npy array (header: {text[:120]})") from None
+        offset = fh.tell()
+        size = path.stat().st_size - offset
+        if len(shape) != 2 or shape[1] < 3:
+            raise DataError(path, f"array of shape {shape}; expected N x 3 or more columns")
+        if dtype.hasobject or dtype.kind not in "fiu":
+            raise DataError(path, f"array of dtype {dtype}; expected numbers (float or integer)")
+        need = shape[0] * shape[1] * dtype.itemsize
+        if size != need:
+            raise DataError(path, f"{'truncated' if size < need else 'extra bytes'}: the .npy header announces "
+                                  f"{shape} {dtype} ({need} bytes), the file holds {size}")
+        arr = np.frombuffer(fh.read(need), dtype=dtype).reshape(shape, order="F" if fortran else "C")
+    with np.errstate(over="ignore", invalid="ignore"):
+        xyz = np.ascontiguousarray(arr[:, :3], dtype=np.float32)
+    check_coordinates(path, xyz)
+    inten = _finite_column(path, arr[:, 3], "intensity") if arr.shape[1] > 3 else None
+    ring = _ring(path, arr[:, 4]) if arr.shape[1] > 4 else None
+    return Cloud(xyz, inten, ring)
+
+
+def _finite_column(path: Path, values: np.ndarray, what: str) -> np.ndarray:
+    with np.errstate(over="ignore", invalid="ignore"):
+        out = np.asarray(values).reshape(-1).astype(np.float32)
+    bad = ~np.isfinite(out)
+    if bad.any():
+        raise DataError(path, f"{int(bad.sum())} of {len(out)} points have a NaN/Inf or out-of-range {what}")
+    return out
+
+
+def _ring(path: Path, values: np.ndarray) -> np.ndarray:
+    """Ring ids: whole numbers in 0..65535 (a lidar has at most a few hundred beams)."""
+    v = np.asarray(values).reshape(-1)
+    with np.errstate(invalid="ignore"):
+        ok = np.isfinite(v) & (v >= 0) & (v <= 65535) & (v == np.round(v)) if v.dtype.kind == "f" else \
+            (v >= 0) & (v <= 65535)
+    if not ok.all():
+        raise DataError(path, f"{int((~ok).sum())} of {len(v)} ring ids are not whole numbers in 0..65535")
+    return v.astype(np.int32)
+
+
+def _label(path: Path, values: np.ndarray) -> np.ndarray:
+    """SemanticKITTI labels (32 bits; a PLY stores them as int32, so negative values are the same bits)."""
+    v = np.asarray(values).reshape(-1)
+    if v.dtype.kind == "f":
+        with np.errstate(invalid="ignore"):
+            ok = np.isfinite(v) & (v == np.round(v)) & (v >= -(1 << 31)) & (v < (1 << 32))
+        if not ok.all():
+            raise DataError(path, f"{int((~ok).sum())} of {len(v)} labels are not 32-bit integers")
+        v = v.astype(np.int64)
+    return (v.astype(np.int64) & 0xFFFF_FFFF).astype(np.uint32)
 
 
 def write_cloud(path: str | Path, cloud: Cloud | np.ndarray) -> Path:

@@ -10,6 +10,8 @@
   (the build waits it out, or stops in one line, exit 2; a rerun is exact either way), and connections
   dropped before and after the server applied a request (retried; the store is exact);
 - truncated or header-overcounting .ply / .pcd and truncated .bin files: refused with exit 2;
+- a few hundred seeded mutations of every readable format: read exactly or refused in one line, silently,
+  in-process and through ``resample`` / ``check``;
 - one-line messages (no traceback, never torch's ``weights_only=False`` advice) for the cases users hit.
 
 Small synthetic worlds, few kill points, every wait bounded.
@@ -502,6 +504,127 @@ def test_damaged_cloud_files_are_refused(tmp_path, suffix, damage):
 
 
 # ----------------------------------------------------------------------------- one-line messages
+# ----------------------------------------------------------------------------- fuzzed readers
+def _read_case(fmt: str, path: Path):
+    """(result or None, DataError or None, text written to the terminal, warnings) of reading one file."""
+    from _fuzz import fd_output
+
+    from lidpm_data import kitti
+    from lidpm_data.pointio import read_cloud
+
+    result = error = None
+    with warnings.catch_warnings(record=True) as caught, fd_output() as out:
+        warnings.simplefilter("always")
+        try:
+            result = kitti.read_label(path) if fmt == "label" else read_cloud(path)
+        except DataError as exc:
+            error = exc
+    return result, error, out[0], [str(w.message) for w in caught]
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_fuzzed_cloud_files_are_read_exactly_or_refused_in_one_line(tmp_path, seed):
+    """A few hundred damaged copies of small valid .bin / .label / .npy / .ply (binary, ascii) / .pcd (binary,
+    ascii, compressed) files, read in-process: each is refused with one DataError line naming the file, or
+    accepted with exactly what the file encodes (x, y, z against an independent ``struct`` / ``float``
+    decoding, or open3d's reader where that one does not decode the file); never another exception, a
+    warning, a hang (a watchdog kills a case after 30 s) or a library's message on the terminal."""
+    import faulthandler
+
+    from _fuzz import FORMATS, base_files, mutate, reference_xyz
+
+    rng = np.random.default_rng(seed)
+    bases = base_files(tmp_path / "base", rng)
+    outcome = {"accepted": 0, "refused": 0}
+    for fmt, base in bases.items():
+        data0 = base.read_bytes()
+        for k in range(25):
+            data, what = mutate(data0, rng)
+            path = tmp_path / f"{fmt}-{k}{FORMATS[fmt]}"
+            path.write_bytes(data)
+            case = f"{fmt} case {k} ({what})"
+            faulthandler.dump_traceback_later(30, exit=True)
+            try:
+                result, error, printed, caught = _read_case(fmt, path)
+            finally:
+                faulthandler.cancel_dump_traceback_later()
+            assert printed == "" and caught == [], (case, printed, caught)
+            if error is not None:
+                assert str(path) in str(error) and "\n" not in str(error), (case, str(error))
+                outcome["refused"] += 1
+                continue
+            outcome["accepted"] += 1
+            if fmt == "bin":
+                np.testing.assert_array_equal(result.as_kitti(), np.frombuffer(data, np.float32).reshape(-1, 4))
+            elif fmt == "label":
+                np.testing.assert_array_equal(result, np.frombuffer(data, np.uint32))
+            elif fmt == "npy":
+                import io
+
+                np.testing.assert_array_equal(result.xyz, np.load(io.BytesIO(data))[:, :3].astype(np.float32))
+            else:
+                status, ref = reference_xyz(data)
+                assert status != "invalid", (case, ref)
+                if status == "unknown":  # e.g. compressed PCD: open3d's reader, when it reads it without a word
+                    import open3d as o3d
+                    from _fuzz import fd_output
+
+                    with fd_output() as o3d_out:
+                        pcd = o3d.t.io.read_point_cloud(str(path))
+                    if o3d_out[0].strip() or "positions" not in pcd.point:
+                        continue
+                    ref = pcd.point.positions.numpy()
+                np.testing.assert_array_equal(result.xyz, ref, err_msg=case)
+            assert np.isfinite(result.xyz if fmt != "label" else result.astype(float)).all()
+    assert outcome["accepted"] >= 20 and outcome["refused"] >= 100, outcome  # both sides were exercised
+
+
+def test_fuzzed_files_through_resample_and_check(tmp_path):
+    """Damaged files through the commands: ``resample FILE`` and ``check TREE`` exit 0, or 2 with one line on
+    stderr naming the file; nothing else on the terminal (no traceback, no open3d / RPly / numpy message).
+    In-process under a file-descriptor capture, and three cases as real processes."""
+    from _fuzz import FORMATS, base_files, fd_output, mutate
+
+    from lidpm_data import kitti
+
+    rng = np.random.default_rng(7)
+    bases = base_files(tmp_path / "base", rng, n=400)
+    noise = ("Traceback", "RPly", "Open3D", "Warning", "warning")
+    cases = []
+    for fmt in ("ply-binary", "ply-ascii", "pcd-binary", "pcd-ascii", "pcd-compressed", "npy", "bin"):
+        for k in range(3):
+            data, what = mutate(bases[fmt].read_bytes(), rng) if k else (bases[fmt].read_bytes(), "valid")
+            path = tmp_path / "in" / f"{fmt}-{k}{FORMATS[fmt]}"
+            path.parent.mkdir(exist_ok=True)
+            path.write_bytes(data)
+            cases.append((["resample", str(path), "--sensor", "16beam", "--out", str(tmp_path / f"o-{fmt}-{k}")],
+                          path, what))
+    for k in range(4):  # a SemanticKITTI tree with a damaged scan or label
+        root = tmp_path / f"tree{k}"
+        pts = rng.normal(0, 10, (400, 4)).astype(np.float32)
+        lab = rng.integers(0, 260, 400).astype(np.uint32)
+        kitti.write_sequence(root, "00", [pts, pts], [lab, lab], lidar_pose=np.stack([np.eye(4)] * 2))
+        target = root / "sequences/00" / ("velodyne/000001.bin" if k % 2 else "labels/000001.label")
+        data, what = mutate(target.read_bytes(), rng)
+        target.write_bytes(data)
+        cases.append((["check", str(root)], target, what))
+    for args, path, what in cases:
+        with fd_output() as out:
+            res = _cli(*args)
+        printed = out[0] + res.stdout + (res.stderr or "")
+        assert res.exit_code in (0, 2), (args, what, printed)
+        assert not any(word in printed for word in noise), (args, what, printed)
+        if res.exit_code == 2:
+            line = _error_line(res)
+            assert str(path) in line or path.name in line, (what, line)
+    for args, _, what in cases[1::9][:3]:  # real processes: what C libraries print reaches the terminal
+        proc = subprocess.run(_cmd(*args), env=ENV, capture_output=True, text=True, timeout=300)
+        assert proc.returncode in (0, 2), (args, what, proc.stderr)
+        assert not any(word in proc.stdout + proc.stderr for word in noise), (args, what, proc.stdout, proc.stderr)
+        if proc.returncode == 2:
+            _error_line(proc.stderr)
+
+
 def test_messages_are_one_line_naming_the_file(world, tmp_path):
     root, cfg, ref = world
     cases = []
