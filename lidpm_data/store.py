@@ -58,7 +58,7 @@ import hashlib
 import json
 import os
 import time
-from collections.abc import Callable
+from collections.abc import Callable, MutableMapping
 from pathlib import Path
 from typing import Any
 
@@ -208,7 +208,7 @@ class Store:
         self._direct: dict[str, dict] = {}
         self._poses: dict[str, np.ndarray] = {}
         self._seq_attrs: dict[str, dict] = {}
-        self._records: dict[tuple[str, str], dict[str, dict]] = {}
+        self._records: dict[tuple[str, str], MutableMapping[str, dict]] = {}
         self._dirty: set[tuple[str, str]] = set()
         self._records_groups: set[str] = set()
         self._flushed_at = time.monotonic()
@@ -263,12 +263,19 @@ class Store:
         return s
 
     # ------------------------------------------------------------------ records
-    def _stage_records(self, seq: str, stage: str) -> dict[str, dict]:
-        """{scan name: record} of one stage of one sequence (read once per Store object)."""
+    def _stage_records(self, seq: str, stage: str) -> MutableMapping[str, dict]:
+        """{scan name: record} of one stage of one sequence (read once per Store object): plain dicts for a
+        reader, :class:`~lidpm_data.records.EncodedRecords` (about 0.2 KB a record) for a writer, which keeps
+        them for the whole build."""
         key = (seq, stage)
         if key not in self._records:
-            meta = self.loc.read_json(records_key(seq, stage))
-            self._records[key] = dict(meta.get("attributes", {}).get("scans", {}))
+            scans = dict(self.loc.read_json(records_key(seq, stage)).get("attributes", {}).get("scans", {}))
+            if self.mode == "r":
+                self._records[key] = scans
+            else:
+                from .records import EncodedRecords
+
+                self._records[key] = EncodedRecords(scans)
         return self._records[key]
 
     def put_record(self, seq: str, stage: str, i: int, record: dict | None) -> None:
@@ -293,8 +300,9 @@ class Store:
                 if not self.loc.isfile(f"sequences/{seq}/records/zarr.json"):
                     self.loc.write_json(f"sequences/{seq}/records/zarr.json", _EMPTY_GROUP)
                 self._records_groups.add(seq)
-            self.loc.write_json(records_key(seq, stage), {**_EMPTY_GROUP, "attributes": {
-                "scans": dict(sorted(self._records[(seq, stage)].items()))}})
+            scans = self._records[(seq, stage)].encode()  # the records in scan order, as json.dumps writes them
+            self.loc.write_bytes(records_key(seq, stage),
+                                 b'{"attributes":{"scans":' + scans + b'},"zarr_format":3,"node_type":"group"}')
         self._dirty.clear()
         self._flushed_at = time.monotonic()
 

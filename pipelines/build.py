@@ -121,16 +121,19 @@ class Runner:
         self.close()
 
     def run(self, items: list, on_item: Callable[[int, Any], None] | None = None,
-            watch: list[tuple[Any, Callable[[], None]]] | None = None, gil_bound: bool = False) -> list:
+            watch: list[tuple[Any, Callable[[], None]]] | None = None, gil_bound: bool = False,
+            keep: bool = True) -> list:
         """Compute ``items``; ``on_item(k, result)`` as each finishes; for each ``(delayed, callback)`` in
         ``watch`` (intermediate tasks of the same graphs) the callback runs when that task finishes.
         ``gil_bound``: the tasks hold the GIL much of the time (fpsample), so ``auto`` runs them in processes
-        when there are enough of them to pay for the workers' start-up."""
+        when there are enough of them to pay for the workers' start-up. ``keep=False``: the results are only
+        handed to ``on_item`` (dict results are emptied after it, so the scheduler, which holds every output
+        until the end, keeps nothing of them) and the list returned holds None."""
         if not items:
             return []
         watch = watch or []
         if self.client is not None:
-            return self._run_distributed(items, on_item, watch)
+            return self._run_distributed(items, on_item, watch, keep)
         import dask
         from dask.callbacks import Callback
 
@@ -142,6 +145,8 @@ class Runner:
                 hooks[key]()
             if on_item is not None and key in index:
                 on_item(index[key], result)
+                if not keep and isinstance(result, dict):
+                    result.clear()  # handed over: the scheduler's reference to it holds nothing now
 
         scheduler = self.scheduler
         if scheduler == "auto":
@@ -157,12 +162,13 @@ class Runner:
             pool = kw["pool"] = process_pool(self.workers)  # its workers die with this process (kill -9)
         try:
             with Callback(posttask=posttask):
-                return list(dask.compute(*items, scheduler=scheduler, **kw))
+                out = list(dask.compute(*items, scheduler=scheduler, **kw))
+            return out if keep else [None] * len(out)
         finally:
             if pool is not None:
                 pool.shutdown(wait=True, cancel_futures=True)
 
-    def _run_distributed(self, items, on_item, watch) -> list:
+    def _run_distributed(self, items, on_item, watch, keep: bool = True) -> list:
         from distributed import as_completed
 
         futures = self.client.compute(list(items) + [d for d, _ in watch])
@@ -176,9 +182,13 @@ class Runner:
                 fut.release()  # the reduction keeps what it still needs; we hold nothing
                 continue
             k = index[fut.key]
-            results[k] = fut.result()
+            result = fut.result()
             if on_item is not None:
-                on_item(k, results[k])
+                on_item(k, result)
+            if keep:
+                results[k] = result
+            else:
+                fut.release()
         return results
 
 
@@ -685,7 +695,7 @@ def _run_stages(runner: Runner, reps: dict[str, StageReport], items: list, kinds
         if out is None:
             return
         if out["status"] == "bad":
-            bad.append(out)
+            bad.append(dict(out))  # the runner empties the result after this
         elif out["status"] == "current":
             reps[stage].already += 1
         else:
@@ -703,7 +713,7 @@ def _run_stages(runner: Runner, reps: dict[str, StageReport], items: list, kinds
         else:
             count(kinds[k], out)
 
-    runner.run(items, on_item=on_item, gil_bound="sample" in reps)
+    runner.run(items, on_item=on_item, gil_bound="sample" in reps, keep=False)  # the records are stored as they come
     for rep in reps.values():
         rep.seconds = time.perf_counter() - t0
     bad.sort(key=lambda b: (b["seq"], b["i"]))

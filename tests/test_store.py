@@ -327,3 +327,46 @@ def test_map_chunks_and_cached_reads_equal_zarr(tmp_path, monkeypatch):
         np.testing.assert_array_equal(a, b)
         np.testing.assert_array_equal(ra, rb)
         np.testing.assert_array_equal(a, pts[ra])
+
+
+def test_encoded_records_behave_as_the_dict_and_write_the_same_bytes():
+    """The writer's records (:class:`EncodedRecords`): the same mapping as a dict through sets, deletes and
+    merges, the same JSON as ``json.dumps(dict(sorted(...)))``, in a fraction of the dict's memory."""
+    import json
+    import sys
+
+    from lidpm_data.records import EncodedRecords
+
+    rng = np.random.default_rng(4)
+    def rec(i):
+        return {"params": "ab" * 10, "inputs": {"raw": f"{i:020x}", "map": "cd" * 10}, "digest": f"{i * 7:020x}",
+                "counts": {"input": int(i), "gt": int(3 * i)}, "done": True}
+
+    ref = {f"{i:06d}": rec(i) for i in rng.permutation(300)}
+    enc = EncodedRecords(ref)
+    for step in range(400):
+        i = int(rng.integers(0, 400))
+        name = f"{i:06d}"
+        if rng.random() < 0.2 and name in ref:
+            del ref[name]
+            del enc[name]
+        else:
+            ref[name] = rec(i + step)
+            enc[name] = rec(i + step)
+        if step % 97 == 0:
+            enc.encode()  # a flush in the middle
+        assert (name in enc) == (name in ref) and enc.get(name) == ref.get(name)
+    assert dict(enc) == ref and len(enc) == len(ref) and list(enc) == sorted(ref)
+    assert enc.encode() == json.dumps(dict(sorted(ref.items())), separators=(",", ":")).encode()
+    as_dicts = sys.getsizeof(ref) + sum(sys.getsizeof(k) + _deep_size(v) for k, v in ref.items())
+    assert enc.nbytes < 0.3 * as_dicts, (enc.nbytes, as_dicts)
+    enc.clear()
+    assert len(enc) == 0 and enc.encode() == b"{}"
+
+
+def _deep_size(obj) -> int:
+    import sys
+
+    if isinstance(obj, dict):
+        return sys.getsizeof(obj) + sum(sys.getsizeof(k) + _deep_size(v) for k, v in obj.items())
+    return sys.getsizeof(obj)
