@@ -7,8 +7,6 @@ affected outputs stale. Load from YAML with :meth:`BuildConfig.from_yaml`; unkno
 
 from __future__ import annotations
 
-import hashlib
-import json
 from pathlib import Path
 from typing import Literal
 
@@ -16,17 +14,16 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 
 from .errors import DataError
 
-#: Stages in dependency order. ``raw`` copies scans into the store, ``map`` aggregates each sequence,
-#: ``crop`` cuts the input scan and the ground truth of every scan, ``sample`` draws the fixed-size clouds.
-STAGES: tuple[str, ...] = ("raw", "map", "crop", "sample")
+# STAGES (in dependency order: raw copies the scans, map aggregates each sequence, crop cuts the input and
+# the ground truth of every scan, sample draws the fixed-size clouds) and LEGACY_VALUES live beside the
+# digests, which readers compute without pydantic
+from .stage_digests import LEGACY_VALUES, STAGES, digest_params  # noqa: F401
 
 
 def _f(default, stage: str | None, description: str, **kw):
     return Field(default, description=description, json_schema_extra={"stage": stage}, **kw)
 
 
-#: Fields added after the first stores were written, with the value that reproduces what those stores did.
-LEGACY_VALUES: dict[str, object] = {"fps_method": "exact"}
 
 
 class BuildConfig(BaseModel):
@@ -89,9 +86,7 @@ class BuildConfig(BaseModel):
     def stage_digest(self, stage: str) -> str:
         """Digest of :meth:`stage_params`. A field added after stores existed is left out while it has the
         value that reproduces the older behaviour, so those stores' records stay current."""
-        params = {k: v for k, v in self.stage_params(stage).items() if LEGACY_VALUES.get(k, object()) != v}
-        text = json.dumps(params, sort_keys=True)
-        return hashlib.blake2b(text.encode(), digest_size=8).hexdigest()
+        return digest_params(self.stage_params(stage))
 
     def changed_stages(self, other: BuildConfig) -> dict[str, list[str]]:
         """{stage: [changed fields]} between ``self`` and ``other``."""

@@ -248,6 +248,26 @@ class Location:
         except OSError as exc:
             raise _os_error(self.where(rel), exc) from None
 
+    def read_many(self, rels: list[str]) -> dict[str, bytes | None]:
+        """:meth:`read_bytes` of several objects; on object storage the requests go out together."""
+        if self.local is not None or len(rels) < 2:
+            return {rel: self.read_bytes(rel) for rel in rels}
+        full = {self._full(rel): rel for rel in rels}
+        try:
+            got = self.fs.cat(list(full), on_error="return")
+        except OSError as exc:
+            raise _os_error(self.where(rels[0]), exc) from None
+        out: dict[str, bytes | None] = {}
+        for path, rel in full.items():
+            data = got.get(path) if isinstance(got, dict) else None
+            if isinstance(data, FileNotFoundError) or data is None:
+                out[rel] = None
+            elif isinstance(data, BaseException):
+                raise _os_error(self.where(rel), data)
+            else:
+                out[rel] = data
+        return out
+
     def read_json(self, rel: str) -> dict:
         """A JSON object ({} when absent); a :class:`DataError` naming it when unreadable."""
         data = self.read_bytes(rel)

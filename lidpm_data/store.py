@@ -212,6 +212,7 @@ class Store:
         self._dirty: set[tuple[str, str]] = set()
         self._records_groups: set[str] = set()
         self._flushed_at = time.monotonic()
+        self._digests: dict[str, str] | None = None
 
     # ------------------------------------------------------------------ small helpers
     def _zstore_rw(self):
@@ -269,14 +270,31 @@ class Store:
         them for the whole build."""
         key = (seq, stage)
         if key not in self._records:
-            scans = dict(self.loc.read_json(records_key(seq, stage)).get("attributes", {}).get("scans", {}))
+            self._load_records([key], {records_key(seq, stage): self.loc.read_bytes(records_key(seq, stage))})
+        return self._records[key]
+
+    def _prefetch_records(self, keys: list[tuple[str, str]]) -> None:
+        """Read the records objects of ``keys`` ((sequence, stage) pairs) not read yet, in one go (on object
+        storage the requests go out together)."""
+        keys = [k for k in keys if k not in self._records]
+        if keys:
+            self._load_records(keys, self.loc.read_many([records_key(*k) for k in keys]))
+
+    def _load_records(self, keys: list[tuple[str, str]], data: dict[str, bytes | None]) -> None:
+        for seq, stage in keys:
+            rel = records_key(seq, stage)
+            raw = data.get(rel)
+            try:
+                meta = json.loads(raw) if raw else {}
+            except ValueError as exc:
+                raise DataError(self.loc.where(rel), f"unreadable metadata: {exc}") from None
+            scans = dict(meta.get("attributes", {}).get("scans", {}))
             if self.mode == "r":
-                self._records[key] = scans
+                self._records[(seq, stage)] = scans
             else:
                 from .records import EncodedRecords
 
-                self._records[key] = EncodedRecords(scans)
-        return self._records[key]
+                self._records[(seq, stage)] = EncodedRecords(scans)
 
     def put_record(self, seq: str, stage: str, i: int, record: dict | None) -> None:
         """Set (``None``: drop) one scan's record of ``stage`` (``map``: ``i`` = 0; ``bad``: the bad mark).
@@ -316,6 +334,18 @@ class Store:
         from .build_config import BuildConfig
 
         return BuildConfig.from_store(self.config)
+
+    def stage_digests(self) -> dict[str, str]:
+        """{stage: digest of its parameters} of the store's config (without pydantic for a config this version
+        wrote; cached per Store object)."""
+        if self._digests is None:
+            from .stage_digests import stored_digests
+
+            self._digests = stored_digests(self.config)
+            if self._digests is None:
+                cfg = self.build_config
+                self._digests = {st: cfg.stage_digest(st) for st in ("map", *SCAN_STAGES)}
+        return self._digests
 
     @property
     def attrs(self) -> dict:
@@ -374,28 +404,26 @@ class Store:
 
     def status(self, seq: str, stage: str) -> dict[int, str]:
         """Per scan of ``seq``: "done", "stale" (outputs from other params/inputs), "missing" or "bad"."""
-        from .build_config import BuildConfig
-
-        cfg = BuildConfig.from_store(self.config)
+        digests = self.stage_digests()
         seq = self._seq(seq)
         n = self.n_scans(seq)
         if stage == "map":
-            return {0: self._map_status(seq, cfg)}
+            return {0: self._map_status(seq)}
         if stage not in SCAN_STAGES:
             raise DataError(None, f"unknown stage {stage!r}; stages: map, {', '.join(SCAN_STAGES)}")
-        map_state = self._map_status(seq, cfg) if stage != "raw" else "done"
+        map_state = self._map_status(seq) if stage != "raw" else "done"
         map_digest = self.map_record(seq).get("digest")
-        params = {st: cfg.stage_digest(st) for st in SCAN_STAGES}
+        params = {st: digests[st] for st in SCAN_STAGES}
         chain = SCAN_STAGES[: SCAN_STAGES.index(stage) + 1]
         recs = {st: self._stage_records(seq, st) for st in chain}
         bad = self._stage_records(seq, "bad")
         return {i: self._state(scan_name(i), chain, recs, bad, params, map_state, map_digest) for i in range(n)}
 
-    def _map_status(self, seq: str, cfg) -> str:
+    def _map_status(self, seq: str) -> str:
         rec = self.map_record(seq)
         if not rec.get("done"):
             return "missing"
-        if rec.get("params") != cfg.stage_digest("map"):
+        if rec.get("params") != self.stage_digests()["map"]:
             return "stale"
         raw, bad = self._stage_records(seq, "raw"), self._stage_records(seq, "bad")
         raw_digests = []
@@ -415,9 +443,8 @@ class Store:
         """:meth:`status` of one scan. ``map_current``: the caller knows the map is built and current, which
         saves checking every raw record of the sequence."""
         seq, i = self._check_scan(seq, i)
-        cfg = self.build_config
-        map_state = "done" if map_current or stage == "raw" else self._map_status(seq, cfg)
-        params = {st: cfg.stage_digest(st) for st in SCAN_STAGES}
+        map_state = "done" if map_current or stage == "raw" else self._map_status(seq)
+        params = {st: self.stage_digests()[st] for st in SCAN_STAGES}
         chain = SCAN_STAGES[: SCAN_STAGES.index(stage) + 1]
         recs = {st: self._stage_records(seq, st) for st in chain}
         return self._state(scan_name(i), chain, recs, self._stage_records(seq, "bad"), params, map_state,
@@ -853,6 +880,7 @@ class Store:
         self._require_writable()
         self._root.update_attributes(attrs)
         self._attrs.update(attrs)
+        self._digests = None  # the config may have changed
 
     def _drop_consolidated(self) -> None:
         """Remove zarr's consolidated metadata from the root before adding nodes outside a build (runs,
@@ -1050,6 +1078,7 @@ class Store:
     def summary(self) -> list[dict]:
         """Per sequence: scan counts per stage state, point counts, map size."""
         rows = []
+        self._prefetch_records([(s, st) for s in self.sequences for st in (*SCAN_STAGES, "map", "bad")])
         for s in self.sequences:
             n = self.n_scans(s)
             row: dict[str, Any] = {"sequence": s, "n_scans": n}
@@ -1063,7 +1092,7 @@ class Store:
             row["crop_input_points"] = sum(int(r.get("counts", {}).get("input", 0)) for r in crop)
             row["crop_gt_points"] = sum(int(r.get("counts", {}).get("gt", 0)) for r in crop)
             mrec = self.map_record(s)
-            row["map"] = self._map_status(s, self.build_config)
+            row["map"] = self._map_status(s)
             row["map_points"] = int(mrec.get("counts", {}).get("points", 0)) if mrec.get("done") else 0
             rows.append(row)
         return rows

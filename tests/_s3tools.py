@@ -192,3 +192,37 @@ def s3_proxy(upstream: str, strip: tuple[str, ...] = (), drop_every: int = 0):
     finally:
         server.shutdown()
         server.server_close()
+
+
+_RACER = """
+import sys, time
+from lidpm_data.lock import StoreLocked, writer_lock
+from lidpm_data.storage import Location
+loc = Location(sys.argv[1], {"endpoint_url": sys.argv[2]})
+loc.exists("warm-up")  # the S3 client is set up before the start
+print("ready", flush=True)
+time.sleep(max(0.0, float(sys.stdin.readline()) - time.time()))
+began = time.time()
+try:
+    with writer_lock(loc, "racer") as lock:
+        print("got", lock.kind, began, flush=True)
+        time.sleep(3)
+except StoreLocked as exc:
+    print("refused", began, exc.problem, flush=True)
+"""
+
+
+def race_writers(endpoint: str, urls: list[str]) -> list[list[str]]:
+    """Two writer processes per URL; once all are ready (imports done, S3 client set up) they all call
+    ``writer_lock`` at the same moment. Per URL: the output lines of both after "ready"."""
+    procs = [[subprocess.Popen([sys.executable, "-c", _RACER, url, endpoint], cwd=ROOT, stdin=subprocess.PIPE,
+                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True) for _ in range(2)]
+             for url in urls]
+    flat = [p for pair in procs for p in pair]
+    for p in flat:
+        assert p.stdout.readline().strip() == "ready"
+    start = time.time() + 0.5
+    for p in flat:
+        p.stdin.write(f"{start}\n")
+        p.stdin.flush()
+    return [[p.communicate(timeout=120)[0].strip() for p in pair] for pair in procs]

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 import yaml
 from _buildtools import SMALL, assert_same_store, tiny_world
-from _s3tools import KEY, ROOT, SECRET, dask_cluster, moto_server, s3_env
+from _s3tools import KEY, ROOT, SECRET, dask_cluster, moto_server, race_writers, s3_env
 from typer.testing import CliRunner
 
 from lidpm_data.build_config import BuildConfig
@@ -163,40 +163,6 @@ def test_one_writer_per_store_on_s3_a_lease_that_expires_when_its_holder_dies(s3
     _no_secrets(fs, "lidpm/locked.zarr", endpoint)
 
 
-_RACER = """
-import sys, time
-from lidpm_data.lock import StoreLocked, writer_lock
-from lidpm_data.storage import Location
-loc = Location(sys.argv[1], {"endpoint_url": sys.argv[2]})
-loc.exists("warm-up")  # the S3 client is set up before the start
-print("ready", flush=True)
-time.sleep(max(0.0, float(sys.stdin.readline()) - time.time()))
-began = time.time()
-try:
-    with writer_lock(loc, "racer") as lock:
-        print("got", lock.kind, began, flush=True)
-        time.sleep(3)
-except StoreLocked as exc:
-    print("refused", began, exc.problem, flush=True)
-"""
-
-
-def _race(endpoint: str, urls: list[str]) -> list[list[str]]:
-    """Two writer processes per URL; once all are ready (imports done, S3 client set up) they all call
-    ``writer_lock`` at the same moment. Per URL: the output lines of both after "ready"."""
-    procs = [[subprocess.Popen([sys.executable, "-c", _RACER, url, endpoint], cwd=ROOT, stdin=subprocess.PIPE,
-                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True) for _ in range(2)]
-             for url in urls]
-    flat = [p for pair in procs for p in pair]
-    for p in flat:
-        assert p.stdout.readline().strip() == "ready"
-    start = time.time() + 0.5
-    for p in flat:
-        p.stdin.write(f"{start}\n")
-        p.stdin.flush()
-    return [[p.communicate(timeout=120)[0].strip() for p in pair] for pair in procs]
-
-
 def test_conditional_put_lock_lets_exactly_one_of_two_racing_writers_in(s3):
     """10 pairs of writers started together on the local S3 server: in each pair exactly one takes the lock
     and the other is refused in one line. Five race for a store without a lock object (If-None-Match: *),
@@ -210,7 +176,7 @@ def test_conditional_put_lock_lets_exactly_one_of_two_racing_writers_in(s3):
     for url in urls[5:]:
         with writer_lock(Location(url, opts), "earlier writer"):
             pass
-    results = _race(endpoint, urls[:5]) + _race(endpoint, urls[5:])
+    results = race_writers(endpoint, urls[:5]) + race_writers(endpoint, urls[5:])
     for url, pair in zip(urls, results, strict=True):
         assert sorted(t.split()[0] for t in pair if t) == ["got", "refused"], (url, pair)
         got, refused = sorted(pair)

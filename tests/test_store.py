@@ -370,3 +370,18 @@ def _deep_size(obj) -> int:
     if isinstance(obj, dict):
         return sys.getsizeof(obj) + sum(sys.getsizeof(k) + _deep_size(v) for k, v in obj.items())
     return sys.getsizeof(obj)
+
+
+def test_stage_digests_without_pydantic_equal_the_models():
+    """``lidpm-data info`` computes the stage digests of a stored config without building the pydantic model:
+    the same digests, for the defaults and for a changed config; an older config (fields missing) defers to
+    the model."""
+    from lidpm_data.build_config import BuildConfig
+    from lidpm_data.stage_digests import FIELD_STAGES, stored_digests
+
+    assert FIELD_STAGES == {k: BuildConfig.stage_of(k) for k in BuildConfig.model_fields}
+    for cfg in (BuildConfig(), BuildConfig(**SMALL), BuildConfig(map_voxel=0.2, fps_method="exact", seed=3)):
+        light = stored_digests(cfg.model_dump())
+        assert light == {st: cfg.stage_digest(st) for st in ("raw", "map", "crop", "sample")}
+    old = {k: v for k, v in BuildConfig().model_dump().items() if k != "fps_method"}
+    assert stored_digests(old) is None
