@@ -107,12 +107,16 @@ def child_build(args) -> dict:
 
     cfg = BuildConfig(**json.loads(args.config))
     opts = json.loads(args.storage_options) if args.storage_options else None
-    peak = {"now": 0.0}
+    import psutil
+
+    peak = {"now": 0.0, "driver": 0.0}
+    me = psutil.Process(os.getpid())
     stop = threading.Event()
 
     def sample() -> None:
         while not stop.is_set():
             peak["now"] = max(peak["now"], _tree_rss_mb(os.getpid()))
+            peak["driver"] = max(peak["driver"], me.memory_info().rss / 2 ** 20)
             time.sleep(0.2)
 
     threading.Thread(target=sample, daemon=True).start()
@@ -123,7 +127,8 @@ def child_build(args) -> dict:
         done[stage] = done.get(stage, 0) + adv
         q = quarters.setdefault(stage, [])
         if total and done[stage] >= (len(q) + 1) * total / 4:
-            q.append([done[stage], round(peak["now"], 1)])  # the peak so far, at each quarter of the stage
+            # the peak so far (driver + workers, and the driver alone), at each quarter of the stage
+            q.append([done[stage], round(peak["now"], 1), round(peak["driver"], 1)])
 
     t0 = time.perf_counter()
     kw = {"storage_options": opts} if opts else {}
@@ -226,6 +231,17 @@ def _requests(log: Path) -> int:
         return 0
 
 
+def rss_growth(quarters: dict) -> dict:
+    """KB of peak RSS per scan from the first to the last quarter of each stage (what the driver accumulates
+    per scan while a stage runs)."""
+    out = {}
+    for stage, q in quarters.items():
+        if len(q) >= 2 and q[-1][0] > q[0][0]:
+            per = [round((q[-1][c] - q[0][c]) * 1024 / (q[-1][0] - q[0][0]), 3) for c in range(1, len(q[0]))]
+            out[stage] = dict(zip(("all", "driver"), per, strict=False))
+    return out
+
+
 def rates(build_out: dict, n_scans: int) -> dict:
     """Scans per second of each stage (the map: the scans it aggregated over its time)."""
     out = {}
@@ -285,12 +301,13 @@ def main() -> None:
     else:
         shutil.rmtree(store, ignore_errors=True)
         b = _child("build", dataset=data, store=store, config=cfg, scheduler="auto", workers=args.workers)
-        results["local_build"] = {**b, "rates": rates(b, args.scans)}
+        results["local_build"] = {**b, "rates": rates(b, args.scans), "rss_kb_per_scan": rss_growth(b["rss_quarters"])}
     results["local_objects"] = store_objects(store, args.scans)
     results["local_open"] = _child("open", store=store)
     print(json.dumps({k: results[k] for k in ("local_objects", "local_open")}, indent=1), flush=True)
     print("local build scans/s:", {k: round(v, 1) for k, v in results["local_build"]["rates"].items()},
-          "peak RSS by quarter:", results["local_build"]["rss_quarters"], flush=True)
+          "peak RSS by quarter:", results["local_build"]["rss_quarters"],
+          "growth KB/scan:", results["local_build"].get("rss_kb_per_scan"), flush=True)
 
     def save() -> None:  # after each part: a later failure keeps what was measured
         if args.json:
@@ -345,12 +362,26 @@ def main() -> None:
             cli = subprocess.run([sys.executable, "-m", "pipelines", "info", "s3://bench/store.zarr", "--no-config",
                                   "--storage-options", opts], capture_output=True, text=True,
                                  env={**os.environ, "PYTHONPATH": str(ROOT)})
-            t0, before = time.perf_counter(), _requests(moto_log)
-            cli = subprocess.run([sys.executable, "-m", "pipelines", "info", "s3://bench/store.zarr", "--no-config",
-                                  "--storage-options", opts], capture_output=True, text=True,
-                                 env={**os.environ, "PYTHONPATH": str(ROOT)})
-            results["s3_info_cli_s"] = time.perf_counter() - t0
-            results["s3_info_cli_requests"] = _requests(moto_log) - before
+            walls = []
+            for _ in range(3):  # a fresh interpreter each time: imports, the S3 client, then info itself
+                t0, before = time.perf_counter(), _requests(moto_log)
+                cli = subprocess.run([sys.executable, "-m", "pipelines", "info", "s3://bench/store.zarr",
+                                      "--no-config", "--storage-options", opts], capture_output=True, text=True,
+                                     env={**os.environ, "PYTHONPATH": str(ROOT)})
+                walls.append(time.perf_counter() - t0)
+                results["s3_info_cli_requests"] = _requests(moto_log) - before
+            results["s3_info_cli_s"] = sorted(walls)[1]  # the median of three
+            results["s3_info_cli_runs_s"] = walls
+            t0 = time.perf_counter()
+            subprocess.run([sys.executable, "-c", "pass"], env={**os.environ, "PYTHONPATH": str(ROOT)}, check=True)
+            results["python_start_s"] = time.perf_counter() - t0
+            t0 = time.perf_counter()
+            subprocess.run([sys.executable, "-c", "import pipelines.cli, pipelines.commands.info, lidpm_data.store, "
+                            "s3fs"], env={**os.environ, "PYTHONPATH": str(ROOT)}, check=True)
+            results["info_imports_s"] = time.perf_counter() - t0
+            print(f"info command on S3: {walls} s (median {results['s3_info_cli_s']:.2f} s), "
+                  f"{results['s3_info_cli_requests']} requests; python start {results['python_start_s']:.2f} s, "
+                  f"with info's imports {results['info_imports_s']:.2f} s", flush=True)
             assert cli.returncode == 0, cli.stderr
             if args.s3_build_scans:
                 m = args.s3_build_scans

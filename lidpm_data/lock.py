@@ -537,11 +537,9 @@ def writer_lock(folder, command: str | None = None) -> Iterator[WriterLock | Lea
                                                              "both wrote may be mixed: rerun the command")
 
 
-_KINDS = {"flock": "flock (an OS lock on the lock folder; released when its holder exits)",
-          "conditional-put": "conditional put (a lease created and renewed with If-None-Match / If-Match: "
-                             "one writer of any two)",
-          "lease": "lease (this endpoint does not honour conditional writes: written unconditionally and read "
-                   "back, which narrows but does not close the race of two writers starting together)"}
+_KINDS = {"flock": "flock (an OS lock)",
+          "conditional-put": "conditional put (a lease written with If-None-Match / If-Match)",
+          "lease": "lease (written unconditionally: the endpoint ignores conditional writes)"}
 
 
 def describe_lock(state: dict) -> str:

@@ -1,11 +1,13 @@
 """Stage records as the process driving a build keeps them: encoded, one stage of one sequence at a time.
 
-A records object of a store holds ``{"scans": {"000123": record, ...}}`` (see :mod:`lidpm_data.store`). As
-Python dicts a record takes about 1.5 KB; :class:`EncodedRecords` keeps the JSON text of the whole ``scans``
-mapping in one buffer (about 0.2 KB a record, what the object holds) with the byte span of each record, and
-decodes a record only when it is read. Records set since the last :meth:`EncodedRecords.encode` wait in a
-small dict, already encoded; :meth:`~EncodedRecords.encode` merges them and returns the bytes to write. Keys are
-scan names (``%06d`` of the scan index), as everywhere in the store.
+A records object of a store is the ``zarr.json`` of an empty group holding ``{"scans": {"000123": record,
+...}}`` in its attributes (see :mod:`lidpm_data.store`). As Python dicts a record takes about 1.5 KB;
+:class:`EncodedRecords` keeps the object's bytes themselves in one buffer (about 0.2 KB a record) with the byte
+span of each record, decodes a record only when it is read, and edits the buffer in place: a record set or
+removed waits (encoded) until :meth:`EncodedRecords.object_bytes`, which splices it in at its place in scan
+order. The buffer is then written as it is — the same bytes ``json.dumps`` writes for the dict with sorted keys,
+compact — so the driver's memory holds each record once, without a second copy at each flush.
+Keys are scan names (``%06d`` of the scan index), as everywhere in the store.
 """
 
 from __future__ import annotations
@@ -15,10 +17,12 @@ from collections.abc import Iterator, Mapping, MutableMapping
 
 import numpy as np
 
+PREFIX = b'{"attributes":{"scans":{'
+SUFFIX = b'}},"zarr_format":3,"node_type":"group"}'
 _ABSENT = -1
 
 
-def _index(name: str) -> int:
+def _index(name: object) -> int:
     if not (isinstance(name, str) and name.isdigit()):
         raise KeyError(name)
     return int(name)
@@ -29,20 +33,28 @@ def _dumps(record: dict) -> bytes:
 
 
 class EncodedRecords(MutableMapping):
-    """``{scan name: record}`` of one stage of one sequence, kept as the JSON the records object holds."""
+    """``{scan name: record}`` of one stage of one sequence, kept as the bytes of its records object."""
 
     def __init__(self, scans: Mapping[str, dict] | None = None):
-        self._blob = bytearray(b"{}")
-        self._start = np.full(0, _ABSENT, np.int64)  # byte span of each record's value in the buffer
-        self._end = np.full(0, _ABSENT, np.int64)
+        self._blob = bytearray(PREFIX)
+        items = sorted((_index(k), _dumps(v)) for k, v in (scans or {}).items())
+        cap = items[-1][0] + 1 if items else 0
+        # per scan index: where its pair ("000123":{...}) starts, and where its value starts and ends
+        self._pair, self._start, self._end = (np.full(cap, _ABSENT, np.int64) for _ in range(3))
+        for k, (i, value) in enumerate(items):
+            if k:
+                self._blob += b","
+            self._pair[i] = len(self._blob)
+            self._blob += b'"%06d":' % i
+            self._start[i] = len(self._blob)
+            self._blob += value
+            self._end[i] = len(self._blob)
+        self._blob += SUFFIX
         self._pending: dict[int, bytes | None] = {}
-        if scans:
-            self._pending = {_index(k): _dumps(v) for k, v in scans.items()}
-            self.encode()
 
     # ------------------------------------------------------------------ the mapping
     def _stored(self, i: int) -> bool:
-        return i < len(self._start) and self._start[i] != _ABSENT
+        return i < len(self._pair) and self._pair[i] != _ABSENT
 
     def __getitem__(self, name: str) -> dict:
         i = _index(name)
@@ -59,14 +71,13 @@ class EncodedRecords(MutableMapping):
         self._pending[_index(name)] = _dumps(record)
 
     def __delitem__(self, name: str) -> None:
-        i = _index(name)
         if name not in self:
             raise KeyError(name)
-        self._pending[i] = None
+        self._pending[_index(name)] = None
 
     def __contains__(self, name: object) -> bool:
         try:
-            i = _index(name)  # type: ignore[arg-type]
+            i = _index(name)
         except KeyError:
             return False
         if i in self._pending:
@@ -74,13 +85,13 @@ class EncodedRecords(MutableMapping):
         return self._stored(i)
 
     def _indices(self) -> list[int]:
-        stored = set(np.flatnonzero(self._start != _ABSENT).tolist())
+        present = set(np.flatnonzero(self._pair != _ABSENT).tolist())
         for i, v in self._pending.items():
             if v is None:
-                stored.discard(i)
+                present.discard(i)
             else:
-                stored.add(i)
-        return sorted(stored)
+                present.add(i)
+        return sorted(present)
 
     def __iter__(self) -> Iterator[str]:
         return (f"{i:06d}" for i in self._indices())
@@ -89,36 +100,72 @@ class EncodedRecords(MutableMapping):
         return len(self._indices())
 
     def clear(self) -> None:
-        self._blob = bytearray(b"{}")
-        self._start = np.full(0, _ABSENT, np.int64)
-        self._end = np.full(0, _ABSENT, np.int64)
-        self._pending = {}
+        self.__init__()
 
-    # ------------------------------------------------------------------ encoding
+    # ------------------------------------------------------------------ the buffer
     @property
     def nbytes(self) -> int:
         """Bytes held (the buffer, the spans and the pending records)."""
-        return len(self._blob) + self._start.nbytes + self._end.nbytes + sum(
-            len(v) for v in self._pending.values() if v is not None)
+        return len(self._blob) + 3 * self._pair.nbytes + sum(len(v) for v in self._pending.values() if v)
 
-    def encode(self) -> bytes:
-        """The JSON of the mapping, records in scan order (what ``json.dumps(dict(sorted(...)))`` writes,
-        compact); the pending records are merged into the buffer first."""
-        if self._pending:
-            indices = self._indices()
-            cap = (indices[-1] + 1) if indices else 0
-            start, end = np.full(cap, _ABSENT, np.int64), np.full(cap, _ABSENT, np.int64)
-            out = bytearray(b"{")
-            view = memoryview(self._blob)
-            for i in indices:
-                if len(out) > 1:
-                    out += b","
-                out += b'"%06d":' % i
-                start[i] = len(out)
-                value = self._pending.get(i)
-                out += value if value is not None else view[self._start[i]:self._end[i]]
-                end[i] = len(out)
-            out += b"}"
-            view.release()
-            self._blob, self._start, self._end, self._pending = out, start, end, {}
-        return bytes(self._blob)
+    def object_bytes(self) -> bytearray:
+        """The records object (``zarr.json``), the pending records spliced in first. The buffer itself, not a
+        copy: write it before the next change."""
+        for i in sorted(self._pending):
+            value = self._pending[i]
+            if value is None:
+                self._remove(i)
+            elif self._stored(i):
+                self._splice(int(self._start[i]), int(self._end[i]), value, int(self._start[i]) + 1)
+            else:
+                self._insert(i, value)
+        self._pending = {}
+        return self._blob
+
+    def _splice(self, a: int, b: int, data: bytes, first: int) -> None:
+        """Replace ``blob[a:b]`` by ``data`` and move every span at ``first`` or beyond."""
+        self._blob[a:b] = data
+        delta = len(data) - (b - a)
+        if delta:
+            for arr in (self._pair, self._start, self._end):
+                arr[arr >= first] += delta
+
+    def _neighbours(self, i: int) -> tuple[int | None, int | None]:
+        """The stored scan indices just before and just after ``i``."""
+        before = np.flatnonzero(self._pair[:min(i, len(self._pair))] != _ABSENT)
+        after = np.flatnonzero(self._pair[i + 1:] != _ABSENT)
+        return (int(before[-1]) if len(before) else None), (int(after[0]) + i + 1 if len(after) else None)
+
+    def _insert(self, i: int, value: bytes) -> None:
+        if i >= len(self._pair):
+            grow = max(i + 1, 2 * len(self._pair)) - len(self._pair)
+            self._pair, self._start, self._end = (np.concatenate([a, np.full(grow, _ABSENT, np.int64)])
+                                                  for a in (self._pair, self._start, self._end))
+        before, after = self._neighbours(i)
+        key = b'"%06d":' % i
+        if after is not None:  # in front of the next pair: "key":value,
+            at = int(self._pair[after])
+            self._splice(at, at, key + value + b",", at)
+            self._pair[i], self._start[i] = at, at + len(key)
+        elif before is not None:  # after the last pair: ,"key":value
+            at = int(self._end[before])
+            self._splice(at, at, b"," + key + value, at + 1)  # the last value still ends at ``at``
+            self._pair[i], self._start[i] = at + 1, at + 1 + len(key)
+        else:  # the only pair
+            at = len(PREFIX)
+            self._splice(at, at, key + value, at)
+            self._pair[i], self._start[i] = at, at + len(key)
+        self._end[i] = self._start[i] + len(value)
+
+    def _remove(self, i: int) -> None:
+        if not self._stored(i):
+            return
+        before, after = self._neighbours(i)
+        if after is not None:  # the pair and its comma
+            a, b = int(self._pair[i]), int(self._pair[after])
+        elif before is not None:  # the comma before it and the pair
+            a, b = int(self._end[before]), int(self._end[i])
+        else:
+            a, b = int(self._pair[i]), int(self._end[i])
+        self._pair[i] = self._start[i] = self._end[i] = _ABSENT
+        self._splice(a, b, b"", b)

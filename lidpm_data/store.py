@@ -213,6 +213,8 @@ class Store:
         self._records_groups: set[str] = set()
         self._flushed_at = time.monotonic()
         self._digests: dict[str, str] | None = None
+        self._map_states: dict[str, str] = {}  # per sequence (see _map_status)
+        self._scan_names: dict[str, list[str]] = {}
 
     # ------------------------------------------------------------------ small helpers
     def _zstore_rw(self):
@@ -308,6 +310,8 @@ class Store:
         else:
             recs[name] = {**record, "done": True} if stage != "bad" else dict(record)
         self._dirty.add((seq, stage))
+        if stage in ("raw", "map", "bad"):
+            self._map_states.pop(seq, None)
         if time.monotonic() - self._flushed_at >= _flush_seconds():
             self.flush_records()
 
@@ -318,9 +322,8 @@ class Store:
                 if not self.loc.isfile(f"sequences/{seq}/records/zarr.json"):
                     self.loc.write_json(f"sequences/{seq}/records/zarr.json", _EMPTY_GROUP)
                 self._records_groups.add(seq)
-            scans = self._records[(seq, stage)].encode()  # the records in scan order, as json.dumps writes them
-            self.loc.write_bytes(records_key(seq, stage),
-                                 b'{"attributes":{"scans":' + scans + b'},"zarr_format":3,"node_type":"group"}')
+            # the object's bytes as json.dumps writes them (records in scan order), kept as they are written
+            self.loc.write_bytes(records_key(seq, stage), self._records[(seq, stage)].object_bytes())
         self._dirty.clear()
         self._flushed_at = time.monotonic()
 
@@ -411,15 +414,50 @@ class Store:
             return {0: self._map_status(seq)}
         if stage not in SCAN_STAGES:
             raise DataError(None, f"unknown stage {stage!r}; stages: map, {', '.join(SCAN_STAGES)}")
-        map_state = self._map_status(seq) if stage != "raw" else "done"
+        del digests, n
+        return dict(enumerate(self._scan_states(seq, SCAN_STAGES[: SCAN_STAGES.index(stage) + 1])[stage]))
+
+    def _scan_states(self, seq: str, stages: tuple[str, ...] = SCAN_STAGES) -> dict[str, list[str]]:
+        """{stage: the state of every scan of ``seq``} for ``stages`` (a prefix of the chain raw, crop,
+        sample) in one pass over the records: what :meth:`_state` says scan by scan."""
+        digests = self.stage_digests()
+        map_done = self._map_status(seq) == "done" if len(stages) > 1 else True
         map_digest = self.map_record(seq).get("digest")
-        params = {st: digests[st] for st in SCAN_STAGES}
-        chain = SCAN_STAGES[: SCAN_STAGES.index(stage) + 1]
-        recs = {st: self._stage_records(seq, st) for st in chain}
+        recs = [self._stage_records(seq, st) for st in stages]
         bad = self._stage_records(seq, "bad")
-        return {i: self._state(scan_name(i), chain, recs, bad, params, map_state, map_digest) for i in range(n)}
+        out: dict[str, list[str]] = {st: [] for st in stages}
+        lists = [out[st] for st in stages]
+        empty: dict = {}
+        for name in self._names(seq):
+            if bad.get(name):
+                for lst in lists:
+                    lst.append("bad")
+                continue
+            current, upstream = True, empty  # upstream: the digest the next stage's inputs must name
+            for k, st in enumerate(stages):
+                rec = recs[k].get(name) or empty
+                done = bool(rec.get("done"))
+                want = {} if st == "raw" else {"raw": upstream, "map": map_digest} if st == "crop" else \
+                    {"crop": upstream}
+                current = current and done and rec.get("params") == digests[st] and rec.get("inputs", empty) == want
+                upstream = rec.get("digest")
+                lists[k].append("missing" if not done else
+                                "done" if current and (st == "raw" or map_done) else "stale")
+        return out
+
+    def _names(self, seq: str) -> list[str]:
+        """The scan names of ``seq`` (``000000``, ...), made once per Store object."""
+        if seq not in self._scan_names:
+            self._scan_names[seq] = [scan_name(i) for i in range(self.n_scans(seq))]
+        return self._scan_names[seq]
 
     def _map_status(self, seq: str) -> str:
+        """The map's state; remembered until a raw, map or bad record of ``seq`` (or the config) changes."""
+        if seq not in self._map_states:
+            self._map_states[seq] = self._compute_map_status(seq)
+        return self._map_states[seq]
+
+    def _compute_map_status(self, seq: str) -> str:
         rec = self.map_record(seq)
         if not rec.get("done"):
             return "missing"
@@ -427,8 +465,7 @@ class Store:
             return "stale"
         raw, bad = self._stage_records(seq, "raw"), self._stage_records(seq, "bad")
         raw_digests = []
-        for i in range(self.n_scans(seq)):
-            name = scan_name(i)
+        for i, name in enumerate(self._names(seq)):
             if (bad.get(name) or {}).get("stage") == "raw":
                 continue
             r = raw.get(name, {})
@@ -881,6 +918,7 @@ class Store:
         self._root.update_attributes(attrs)
         self._attrs.update(attrs)
         self._digests = None  # the config may have changed
+        self._map_states.clear()
 
     def _drop_consolidated(self) -> None:
         """Remove zarr's consolidated metadata from the root before adding nodes outside a build (runs,
@@ -930,6 +968,8 @@ class Store:
                 nodes.pop(k)
             self.loc.write_bytes("zarr.json", json.dumps(root, indent=2).encode())
         self._attrs = root.get("attributes", self._attrs)
+        self._digests = None
+        self._map_states.clear()
 
     def init_sequence(self, seq: str, scan_ids: list[str], poses: np.ndarray, tr: np.ndarray | None,
                       source: str, max_points: int = 1) -> None:
@@ -940,6 +980,8 @@ class Store:
         self._require_writable()
         self._poses.pop(seq, None)
         self._seq_attrs.pop(seq, None)
+        self._scan_names.pop(seq, None)
+        self._map_states.pop(seq, None)
         rel = f"sequences/{seq}"
         old = self.loc.read_json(f"{rel}/zarr.json").get("attributes", {})
         if old:
@@ -972,6 +1014,7 @@ class Store:
 
     def _drop_records(self, seq: str, stage: str) -> None:
         recs = self._stage_records(seq, stage)
+        self._map_states.pop(seq, None)
         if recs:
             recs.clear()
             self._dirty.add((seq, stage))
@@ -1082,10 +1125,9 @@ class Store:
         for s in self.sequences:
             n = self.n_scans(s)
             row: dict[str, Any] = {"sequence": s, "n_scans": n}
-            for st in SCAN_STAGES:
-                states = self.status(s, st)
-                row[st] = sum(v == "done" for v in states.values())
-                row[f"{st}_stale"] = sum(v == "stale" for v in states.values())
+            for st, states in self._scan_states(s).items():
+                row[st] = states.count("done")
+                row[f"{st}_stale"] = states.count("stale")
             row["bad"] = len(self._stage_records(s, "bad"))
             raw, crop = self._stage_records(s, "raw").values(), self._stage_records(s, "crop").values()
             row["raw_points"] = sum(int(r.get("counts", {}).get("points", 0)) for r in raw)

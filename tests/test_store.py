@@ -353,15 +353,23 @@ def test_encoded_records_behave_as_the_dict_and_write_the_same_bytes():
         else:
             ref[name] = rec(i + step)
             enc[name] = rec(i + step)
-        if step % 97 == 0:
-            enc.encode()  # a flush in the middle
+        if step % 37 == 0:  # a flush in the middle: the buffer is the object json.dumps writes
+            assert bytes(enc.object_bytes()) == json.dumps({"attributes": {"scans": dict(sorted(ref.items()))},
+                                                            "zarr_format": 3, "node_type": "group"},
+                                                           separators=(",", ":")).encode()
+            assert dict(enc) == ref  # every record decoded from its span in the buffer
         assert (name in enc) == (name in ref) and enc.get(name) == ref.get(name)
     assert dict(enc) == ref and len(enc) == len(ref) and list(enc) == sorted(ref)
-    assert enc.encode() == json.dumps(dict(sorted(ref.items())), separators=(",", ":")).encode()
+    assert json.loads(enc.object_bytes())["attributes"]["scans"] == ref
     as_dicts = sys.getsizeof(ref) + sum(sys.getsizeof(k) + _deep_size(v) for k, v in ref.items())
     assert enc.nbytes < 0.3 * as_dicts, (enc.nbytes, as_dicts)
+    for name in list(ref):  # remove them all, one by one
+        del enc[name]
+        enc.object_bytes()
+    assert json.loads(enc.object_bytes()) == {"attributes": {"scans": {}}, "zarr_format": 3, "node_type": "group"}
+    enc["000007"] = rec(7)
     enc.clear()
-    assert len(enc) == 0 and enc.encode() == b"{}"
+    assert len(enc) == 0 and json.loads(enc.object_bytes())["attributes"]["scans"] == {}
 
 
 def _deep_size(obj) -> int:
@@ -385,3 +393,48 @@ def test_stage_digests_without_pydantic_equal_the_models():
         assert light == {st: cfg.stage_digest(st) for st in ("raw", "map", "crop", "sample")}
     old = {k: v for k, v in BuildConfig().model_dump().items() if k != "fps_method"}
     assert stored_digests(old) is None
+
+
+def test_info_imports_nothing_heavy(tmp_path):
+    """``lidpm-data info`` reads JSON objects only: no zarr, dask, torch, open3d, rerun, matplotlib (pydantic:
+    typer imports it itself; the time on a 10,000-scan store on S3 is ``benchmarks/bench_scale.py``'s
+    business)."""
+    import subprocess
+    import sys
+
+    root = tiny_world(tmp_path / "data", n_scans=2, n_points=1500)
+    build(root, tmp_path / "s.zarr", config=BuildConfig(**SMALL))
+    heavy = ("zarr", "dask", "torch", "open3d", "rerun", "matplotlib", "scipy", "numcodecs")
+    code = ("import sys\nsys.argv = ['lidpm-data', 'info', sys.argv[1], '--no-config']\n"
+            "from pipelines.cli import main\ntry:\n    main()\n"
+            "except SystemExit as exc:\n    assert not exc.code, exc.code\n"
+            f"print(sorted(m for m in {heavy!r} if m in sys.modules), file=sys.stderr)\n")
+    res = subprocess.run([sys.executable, "-c", code, str(tmp_path / "s.zarr")], capture_output=True, text=True,
+                         timeout=120)
+    assert res.returncode == 0, res.stderr
+    assert "writer lock: flock" in res.stdout and "2/2" in res.stdout
+    assert res.stderr.strip().splitlines()[-1] == "[]", res.stderr
+
+
+def test_one_pass_states_equal_the_per_scan_states(tmp_path):
+    """``status`` (one pass over a sequence's records, what ``info`` uses) says what ``scan_status`` says scan
+    by scan, with every kind of state present: done, missing, stale by params, by inputs and by the map, bad."""
+    root = tiny_world(tmp_path / "data", n_scans=8, n_points=1500)
+    out = tmp_path / "s.zarr"
+    build(root, out, config=BuildConfig(**SMALL))
+    st = open_store(out, "a")
+    st.put_record("00", "crop", 1, None)  # crop missing: sample stale
+    st.put_record("00", "sample", 2, None)  # sample missing
+    st.put_record("00", "raw", 3, {**st.scan_record("00", 3, "raw"), "params": "other"})  # raw stale
+    st.put_record("00", "crop", 4, {**st.scan_record("00", 4, "crop"), "inputs": {"raw": "x", "map": "y"}})
+    st.mark_bad("00", 5, "crop", None, "test")
+    st.flush_records()
+    for store in (st, open_store(out)):  # the writer's encoded records and a reader's dicts
+        for stage in ("raw", "crop", "sample"):
+            states = store.status("00", stage)
+            assert states == {i: store.scan_status("00", i, stage) for i in range(8)}, stage
+        assert {v for stage in ("raw", "crop", "sample") for v in store.status("00", stage).values()} == {
+            "done", "missing", "stale", "bad"}
+    st.put_record("00", "map", 0, {**st.map_record("00"), "params": "other"})  # a stale map: all crops stale
+    assert set(st.status("00", "crop").values()) <= {"stale", "missing", "bad"}
+    assert st.status("00", "crop") == {i: st.scan_status("00", i, "crop") for i in range(8)}
