@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import DataError
+from .names import normalize_sequence_id  # noqa: F401  (re-exported: kitti.normalize_sequence_id)
 from .storage import RemotePath, as_path, file_size
 
 EXPECTED_TREE = """expected a SemanticKITTI tree:
@@ -35,14 +36,6 @@ EXPECTED_TREE = """expected a SemanticKITTI tree:
 
 _SEQ_RE = re.compile(r"^\d{2,}$")
 _SCAN_RE = re.compile(r"^(\d+)\.bin$")
-
-
-def normalize_sequence_id(seq: str | int) -> str:
-    """Two-digit sequence ids everywhere: 8 -> '08', '8' -> '08', '08' -> '08'."""
-    text = str(seq).strip()
-    if not text.isdigit():
-        raise DataError(None, f"sequence id {seq!r} is not a number")
-    return f"{int(text):02d}"
 
 
 # ----------------------------------------------------------------------------- readers

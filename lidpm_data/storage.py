@@ -85,16 +85,20 @@ def config_storage_options(path: str | Path | None) -> dict:
 #: dropped connections once more around that, 5 attempts in all (waits 0.1 x 1.7^k s): a request gives up
 #: after about 20 tries and 10 minutes at worst, and a store stalled for a few minutes is waited out.
 S3_CLIENT = {"connect_timeout": 10, "read_timeout": 30, "retries": {"mode": "standard", "max_attempts": 4}}
+#: s3fs settings lidpm gives S3 unless the storage options set them: ``max_concurrency`` 1 reads an object
+#: with one GET (s3fs's default, 10, first asks for the object's size with a HEAD to split big objects into
+#: parallel ranged GETs: a second request for every read of lidpm's objects, which are a few MB at most).
+S3_FILESYSTEM = {"max_concurrency": 1}
 
 
 def client_options(url: str, storage_options: dict | None = None) -> dict:
     """The storage options a filesystem of ``url`` is created with: the given ones over lidpm's defaults
-    (:data:`S3_CLIENT` for S3; no listings cache anywhere)."""
+    (:data:`S3_CLIENT` and :data:`S3_FILESYSTEM` for S3; no listings cache anywhere)."""
     # no listings cache: zarr writes through its own filesystem instance, and a cached listing of a folder
     # would hide an object written since (fsspec answers "missing" from a parent listing it holds)
     opts = {"use_listings_cache": False, **(storage_options or {})}
     if str(url).split("://", 1)[0] in ("s3", "s3a"):
-        opts["config_kwargs"] = {**S3_CLIENT, **dict(opts.get("config_kwargs") or {})}
+        opts = {**S3_FILESYSTEM, **opts, "config_kwargs": {**S3_CLIENT, **dict(opts.get("config_kwargs") or {})}}
     return opts
 
 

@@ -62,10 +62,12 @@ from collections.abc import Callable, MutableMapping
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from .errors import DataError
+from .lazy import LazyModule
+from .names import normalize_sequence_id, scan_name  # noqa: F401  (scan_name: re-exported)
 from .storage import Location
+
+np = LazyModule("numpy")  # imported on first use: info reads JSON only
 
 FORMAT_NAME = "lidpm-store"
 FORMAT_VERSION = 2
@@ -164,10 +166,6 @@ RUN_STAGES = ("final", "diffusion", "refined")
 """Clouds of a completion run: what it delivers, the diffusion output, the refined cloud."""
 
 
-def scan_name(i: int) -> str:
-    return f"{int(i):06d}"
-
-
 def _chunk_key(i: int, ndim: int) -> str:
     return "c/" + "/".join([str(int(i))] + ["0"] * (ndim - 1))
 
@@ -214,6 +212,7 @@ class Store:
         self._flushed_at = time.monotonic()
         self._digests: dict[str, str] | None = None
         self._map_states: dict[str, str] = {}  # per sequence (see _map_status)
+        self._top: set[str] | None = None  # a reader's listing of the store's top level
         self._scan_names: dict[str, list[str]] = {}
 
     # ------------------------------------------------------------------ small helpers
@@ -258,8 +257,6 @@ class Store:
         return seq, int(i)
 
     def _seq(self, seq: str | int) -> str:
-        from .kitti import normalize_sequence_id
-
         s = normalize_sequence_id(seq)
         if s not in self.sequences:
             raise DataError(self.path, f"no sequence {s} in the store (has {', '.join(self.sequences) or 'none'})")
@@ -428,18 +425,29 @@ class Store:
         out: dict[str, list[str]] = {st: [] for st in stages}
         lists = [out[st] for st in stages]
         empty: dict = {}
+        params = [digests[st] for st in stages]
+
+        def inputs_ok(st: str, inputs, upstream) -> bool:  # ``inputs == want`` of _state, without a dict
+            if not isinstance(inputs, dict):
+                return False
+            if st == "raw":
+                return not inputs
+            if st == "crop":
+                return len(inputs) == 2 and inputs.get("raw", empty) == upstream and \
+                    inputs.get("map", empty) == map_digest
+            return len(inputs) == 1 and inputs.get("crop", empty) == upstream
+
         for name in self._names(seq):
-            if bad.get(name):
+            if name in bad and bad[name]:
                 for lst in lists:
                     lst.append("bad")
                 continue
-            current, upstream = True, empty  # upstream: the digest the next stage's inputs must name
+            current, upstream = True, None  # upstream: the digest the next stage's inputs must name
             for k, st in enumerate(stages):
                 rec = recs[k].get(name) or empty
                 done = bool(rec.get("done"))
-                want = {} if st == "raw" else {"raw": upstream, "map": map_digest} if st == "crop" else \
-                    {"crop": upstream}
-                current = current and done and rec.get("params") == digests[st] and rec.get("inputs", empty) == want
+                current = current and done and rec.get("params") == params[k] and \
+                    inputs_ok(st, rec.get("inputs", empty), upstream)
                 upstream = rec.get("digest")
                 lists[k].append("missing" if not done else
                                 "done" if current and (st == "raw" or map_done) else "stale")
@@ -677,6 +685,11 @@ class Store:
 
     # ------------------------------------------------------------------ per-scan groups (runs, resampled)
     def _child_groups(self, rel: str) -> list[str]:
+        if self.mode == "r":  # a reader lists the store's top level once: no request for an absent runs/
+            if self._top is None:
+                self._top = set(self.loc.listdir(""))
+            if rel.split("/")[0] not in self._top:
+                return []
         return [n for n in self.loc.listdir(rel) if self.loc.isfile(f"{rel}/{n}/zarr.json")]
 
     def _done_scans(self, rel: str) -> list[tuple[str, int]]:

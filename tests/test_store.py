@@ -396,7 +396,7 @@ def test_stage_digests_without_pydantic_equal_the_models():
 
 
 def test_info_imports_nothing_heavy(tmp_path):
-    """``lidpm-data info`` reads JSON objects only: no zarr, dask, torch, open3d, rerun, matplotlib (pydantic:
+    """``lidpm-data info`` reads JSON objects only: no numpy, zarr, dask, torch, open3d, rerun, matplotlib (pydantic:
     typer imports it itself; the time on a 10,000-scan store on S3 is ``benchmarks/bench_scale.py``'s
     business)."""
     import subprocess
@@ -404,7 +404,7 @@ def test_info_imports_nothing_heavy(tmp_path):
 
     root = tiny_world(tmp_path / "data", n_scans=2, n_points=1500)
     build(root, tmp_path / "s.zarr", config=BuildConfig(**SMALL))
-    heavy = ("zarr", "dask", "torch", "open3d", "rerun", "matplotlib", "scipy", "numcodecs")
+    heavy = ("numpy", "zarr", "dask", "torch", "open3d", "rerun", "matplotlib", "scipy", "numcodecs")
     code = ("import sys\nsys.argv = ['lidpm-data', 'info', sys.argv[1], '--no-config']\n"
             "from pipelines.cli import main\ntry:\n    main()\n"
             "except SystemExit as exc:\n    assert not exc.code, exc.code\n"
