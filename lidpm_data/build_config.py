@@ -7,8 +7,6 @@ affected outputs stale. Load from YAML with :meth:`BuildConfig.from_yaml`; unkno
 
 from __future__ import annotations
 
-import hashlib
-import json
 from pathlib import Path
 from typing import Literal
 
@@ -16,22 +14,16 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 
 from .errors import DataError
 
-#: Stages in dependency order. ``raw`` copies scans into the store, ``map`` aggregates each sequence,
-#: ``crop`` cuts the input scan and the ground truth of every scan, ``sample`` draws the fixed-size clouds.
-STAGES: tuple[str, ...] = ("raw", "map", "crop", "sample")
+# STAGES (in dependency order: raw copies the scans, map aggregates each sequence, crop cuts the input and
+# the ground truth of every scan, sample draws the fixed-size clouds) and LEGACY_VALUES live beside the
+# digests, which readers compute without pydantic
+from .stage_digests import LEGACY_VALUES, STAGES, digest_params  # noqa: F401
 
 
 def _f(default, stage: str | None, description: str, **kw):
     return Field(default, description=description, json_schema_extra={"stage": stage}, **kw)
 
 
-#: Fields added after the first stores were written, with the value that reproduces what those stores did
-#: (every store before the label-free map was built from labels, without deskewing, which ``auto`` still does for
-#: them: labelled SemanticKITTI scans are motion-compensated already).
-LEGACY_VALUES: dict[str, object] = {"fps_method": "exact", "map_dynamic": "auto", "deskew": "auto",
-                                    "visibility_window": 10, "visibility_margin": 0.3,
-                                    "visibility_margin_per_m": 0.01, "visibility_min_seen": 1,
-                                    "sweep_direction": "file", "sweep_start_deg": None}
 #: How the map drops moving things: by the labels (252-259 and the unlabelled ids), by visibility (another scan
 #: saw through the point), both, or neither.
 DYNAMIC_MODES = ("labels", "visibility", "both", "none")
@@ -116,10 +108,7 @@ class BuildConfig(BaseModel):
     def stage_digest(self, stage: str) -> str:
         """Digest of :meth:`stage_params`. A field added after stores existed is left out while it has the
         value that reproduces the older behaviour, so those stores' records stay current."""
-        params = {k: v for k, v in self.stage_params(stage).items()
-                  if k not in LEGACY_VALUES or LEGACY_VALUES[k] != v}
-        text = json.dumps(params, sort_keys=True)
-        return hashlib.blake2b(text.encode(), digest_size=8).hexdigest()
+        return digest_params(self.stage_params(stage))
 
     def changed_stages(self, other: BuildConfig) -> dict[str, list[str]]:
         """{stage: [changed fields]} between ``self`` and ``other``."""

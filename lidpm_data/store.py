@@ -63,14 +63,16 @@ import hashlib
 import json
 import os
 import time
-from collections.abc import Callable
+from collections.abc import Callable, MutableMapping
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from .errors import DataError
+from .lazy import LazyModule
+from .names import normalize_sequence_id, scan_name  # noqa: F401  (scan_name: re-exported)
 from .storage import Location
+
+np = LazyModule("numpy")  # imported on first use: info reads JSON only
 
 FORMAT_NAME = "lidpm-store"
 FORMAT_VERSION = 2
@@ -169,10 +171,6 @@ RUN_STAGES = ("final", "diffusion", "refined")
 """Clouds of a completion run: what it delivers, the diffusion output, the refined cloud."""
 
 
-def scan_name(i: int) -> str:
-    return f"{int(i):06d}"
-
-
 def _chunk_key(i: int, ndim: int) -> str:
     return "c/" + "/".join([str(int(i))] + ["0"] * (ndim - 1))
 
@@ -213,10 +211,14 @@ class Store:
         self._direct: dict[str, dict] = {}
         self._poses: dict[str, np.ndarray] = {}
         self._seq_attrs: dict[str, dict] = {}
-        self._records: dict[tuple[str, str], dict[str, dict]] = {}
+        self._records: dict[tuple[str, str], MutableMapping[str, dict]] = {}
         self._dirty: set[tuple[str, str]] = set()
         self._records_groups: set[str] = set()
         self._flushed_at = time.monotonic()
+        self._digests: dict[str, str] | None = None
+        self._map_states: dict[str, str] = {}  # per sequence (see _map_status)
+        self._top: set[str] | None = None  # a reader's listing of the store's top level
+        self._scan_names: dict[str, list[str]] = {}
 
     # ------------------------------------------------------------------ small helpers
     def _zstore_rw(self):
@@ -260,21 +262,43 @@ class Store:
         return seq, int(i)
 
     def _seq(self, seq: str | int) -> str:
-        from .kitti import normalize_sequence_id
-
         s = normalize_sequence_id(seq)
         if s not in self.sequences:
             raise DataError(self.path, f"no sequence {s} in the store (has {', '.join(self.sequences) or 'none'})")
         return s
 
     # ------------------------------------------------------------------ records
-    def _stage_records(self, seq: str, stage: str) -> dict[str, dict]:
-        """{scan name: record} of one stage of one sequence (read once per Store object)."""
+    def _stage_records(self, seq: str, stage: str) -> MutableMapping[str, dict]:
+        """{scan name: record} of one stage of one sequence (read once per Store object): plain dicts for a
+        reader, :class:`~lidpm_data.records.EncodedRecords` (about 0.2 KB a record) for a writer, which keeps
+        them for the whole build."""
         key = (seq, stage)
         if key not in self._records:
-            meta = self.loc.read_json(records_key(seq, stage))
-            self._records[key] = dict(meta.get("attributes", {}).get("scans", {}))
+            self._load_records([key], {records_key(seq, stage): self.loc.read_bytes(records_key(seq, stage))})
         return self._records[key]
+
+    def _prefetch_records(self, keys: list[tuple[str, str]]) -> None:
+        """Read the records objects of ``keys`` ((sequence, stage) pairs) not read yet, in one go (on object
+        storage the requests go out together)."""
+        keys = [k for k in keys if k not in self._records]
+        if keys:
+            self._load_records(keys, self.loc.read_many([records_key(*k) for k in keys]))
+
+    def _load_records(self, keys: list[tuple[str, str]], data: dict[str, bytes | None]) -> None:
+        for seq, stage in keys:
+            rel = records_key(seq, stage)
+            raw = data.get(rel)
+            try:
+                meta = json.loads(raw) if raw else {}
+            except ValueError as exc:
+                raise DataError(self.loc.where(rel), f"unreadable metadata: {exc}") from None
+            scans = dict(meta.get("attributes", {}).get("scans", {}))
+            if self.mode == "r":
+                self._records[(seq, stage)] = scans
+            else:
+                from .records import EncodedRecords
+
+                self._records[(seq, stage)] = EncodedRecords(scans)
 
     def put_record(self, seq: str, stage: str, i: int, record: dict | None) -> None:
         """Set (``None``: drop) one scan's record of ``stage`` (``map``: ``i`` = 0; ``bad``: the bad mark).
@@ -288,6 +312,8 @@ class Store:
         else:
             recs[name] = {**record, "done": True} if stage != "bad" else dict(record)
         self._dirty.add((seq, stage))
+        if stage in ("raw", "map", "bad"):
+            self._map_states.pop(seq, None)
         if time.monotonic() - self._flushed_at >= _flush_seconds():
             self.flush_records()
 
@@ -298,8 +324,8 @@ class Store:
                 if not self.loc.isfile(f"sequences/{seq}/records/zarr.json"):
                     self.loc.write_json(f"sequences/{seq}/records/zarr.json", _EMPTY_GROUP)
                 self._records_groups.add(seq)
-            self.loc.write_json(records_key(seq, stage), {**_EMPTY_GROUP, "attributes": {
-                "scans": dict(sorted(self._records[(seq, stage)].items()))}})
+            # the object's bytes as json.dumps writes them (records in scan order), kept as they are written
+            self.loc.write_bytes(records_key(seq, stage), self._records[(seq, stage)].object_bytes())
         self._dirty.clear()
         self._flushed_at = time.monotonic()
 
@@ -313,6 +339,18 @@ class Store:
         from .build_config import BuildConfig
 
         return BuildConfig.from_store(self.config)
+
+    def stage_digests(self) -> dict[str, str]:
+        """{stage: digest of its parameters} of the store's config (without pydantic for a config this version
+        wrote; cached per Store object)."""
+        if self._digests is None:
+            from .stage_digests import stored_digests
+
+            self._digests = stored_digests(self.config)
+            if self._digests is None:
+                cfg = self.build_config
+                self._digests = {st: cfg.stage_digest(st) for st in ("map", *SCAN_STAGES)}
+        return self._digests
 
     @property
     def attrs(self) -> dict:
@@ -371,33 +409,76 @@ class Store:
 
     def status(self, seq: str, stage: str) -> dict[int, str]:
         """Per scan of ``seq``: "done", "stale" (outputs from other params/inputs), "missing" or "bad"."""
-        from .build_config import BuildConfig
-
-        cfg = BuildConfig.from_store(self.config)
+        digests = self.stage_digests()
         seq = self._seq(seq)
         n = self.n_scans(seq)
         if stage == "map":
-            return {0: self._map_status(seq, cfg)}
+            return {0: self._map_status(seq)}
         if stage not in SCAN_STAGES:
             raise DataError(None, f"unknown stage {stage!r}; stages: map, {', '.join(SCAN_STAGES)}")
-        map_state = self._map_status(seq, cfg) if stage != "raw" else "done"
-        map_digest = self.map_record(seq).get("digest")
-        params = {st: cfg.stage_digest(st) for st in SCAN_STAGES}
-        chain = SCAN_STAGES[: SCAN_STAGES.index(stage) + 1]
-        recs = {st: self._stage_records(seq, st) for st in chain}
-        bad = self._stage_records(seq, "bad")
-        return {i: self._state(scan_name(i), chain, recs, bad, params, map_state, map_digest) for i in range(n)}
+        del digests, n
+        return dict(enumerate(self._scan_states(seq, SCAN_STAGES[: SCAN_STAGES.index(stage) + 1])[stage]))
 
-    def _map_status(self, seq: str, cfg) -> str:
+    def _scan_states(self, seq: str, stages: tuple[str, ...] = SCAN_STAGES) -> dict[str, list[str]]:
+        """{stage: the state of every scan of ``seq``} for ``stages`` (a prefix of the chain raw, crop,
+        sample) in one pass over the records: what :meth:`_state` says scan by scan."""
+        digests = self.stage_digests()
+        map_done = self._map_status(seq) == "done" if len(stages) > 1 else True
+        map_digest = self.map_record(seq).get("digest")
+        recs = [self._stage_records(seq, st) for st in stages]
+        bad = self._stage_records(seq, "bad")
+        out: dict[str, list[str]] = {st: [] for st in stages}
+        lists = [out[st] for st in stages]
+        empty: dict = {}
+        params = [digests[st] for st in stages]
+
+        def inputs_ok(st: str, inputs, upstream) -> bool:  # ``inputs == want`` of _state, without a dict
+            if not isinstance(inputs, dict):
+                return False
+            if st == "raw":
+                return not inputs
+            if st == "crop":
+                return len(inputs) == 2 and inputs.get("raw", empty) == upstream and \
+                    inputs.get("map", empty) == map_digest
+            return len(inputs) == 1 and inputs.get("crop", empty) == upstream
+
+        for name in self._names(seq):
+            if name in bad and bad[name]:
+                for lst in lists:
+                    lst.append("bad")
+                continue
+            current, upstream = True, None  # upstream: the digest the next stage's inputs must name
+            for k, st in enumerate(stages):
+                rec = recs[k].get(name) or empty
+                done = bool(rec.get("done"))
+                current = current and done and rec.get("params") == params[k] and \
+                    inputs_ok(st, rec.get("inputs", empty), upstream)
+                upstream = rec.get("digest")
+                lists[k].append("missing" if not done else
+                                "done" if current and (st == "raw" or map_done) else "stale")
+        return out
+
+    def _names(self, seq: str) -> list[str]:
+        """The scan names of ``seq`` (``000000``, ...), made once per Store object."""
+        if seq not in self._scan_names:
+            self._scan_names[seq] = [scan_name(i) for i in range(self.n_scans(seq))]
+        return self._scan_names[seq]
+
+    def _map_status(self, seq: str) -> str:
+        """The map's state; remembered until a raw, map or bad record of ``seq`` (or the config) changes."""
+        if seq not in self._map_states:
+            self._map_states[seq] = self._compute_map_status(seq)
+        return self._map_states[seq]
+
+    def _compute_map_status(self, seq: str) -> str:
         rec = self.map_record(seq)
         if not rec.get("done"):
             return "missing"
-        if rec.get("params") != cfg.stage_digest("map"):
+        if rec.get("params") != self.stage_digests()["map"]:
             return "stale"
         raw, bad = self._stage_records(seq, "raw"), self._stage_records(seq, "bad")
         raw_digests = []
-        for i in range(self.n_scans(seq)):
-            name = scan_name(i)
+        for i, name in enumerate(self._names(seq)):
             if (bad.get(name) or {}).get("stage") == "raw":
                 continue
             r = raw.get(name, {})
@@ -412,9 +493,8 @@ class Store:
         """:meth:`status` of one scan. ``map_current``: the caller knows the map is built and current, which
         saves checking every raw record of the sequence."""
         seq, i = self._check_scan(seq, i)
-        cfg = self.build_config
-        map_state = "done" if map_current or stage == "raw" else self._map_status(seq, cfg)
-        params = {st: cfg.stage_digest(st) for st in SCAN_STAGES}
+        map_state = "done" if map_current or stage == "raw" else self._map_status(seq)
+        params = {st: self.stage_digests()[st] for st in SCAN_STAGES}
         chain = SCAN_STAGES[: SCAN_STAGES.index(stage) + 1]
         recs = {st: self._stage_records(seq, st) for st in chain}
         return self._state(scan_name(i), chain, recs, self._stage_records(seq, "bad"), params, map_state,
@@ -619,6 +699,11 @@ class Store:
 
     # ------------------------------------------------------------------ per-scan groups (runs, resampled)
     def _child_groups(self, rel: str) -> list[str]:
+        if self.mode == "r":  # a reader lists the store's top level once: no request for an absent runs/
+            if self._top is None:
+                self._top = set(self.loc.listdir(""))
+            if rel.split("/")[0] not in self._top:
+                return []
         return [n for n in self.loc.listdir(rel) if self.loc.isfile(f"{rel}/{n}/zarr.json")]
 
     def _done_scans(self, rel: str) -> list[tuple[str, int]]:
@@ -897,6 +982,8 @@ class Store:
         self._require_writable()
         self._root.update_attributes(attrs)
         self._attrs.update(attrs)
+        self._digests = None  # the config may have changed
+        self._map_states.clear()
 
     def _drop_consolidated(self) -> None:
         """Remove zarr's consolidated metadata from the root before adding nodes outside a build (runs,
@@ -946,6 +1033,8 @@ class Store:
                 nodes.pop(k)
             self.loc.write_bytes("zarr.json", json.dumps(root, indent=2).encode())
         self._attrs = root.get("attributes", self._attrs)
+        self._digests = None
+        self._map_states.clear()
 
     def init_sequence(self, seq: str, scan_ids: list[str], poses: np.ndarray, tr: np.ndarray | None,
                       source: str, max_points: int = 1, pose_source: dict | None = None) -> None:
@@ -957,6 +1046,8 @@ class Store:
         self._require_writable()
         self._poses.pop(seq, None)
         self._seq_attrs.pop(seq, None)
+        self._scan_names.pop(seq, None)
+        self._map_states.pop(seq, None)
         rel = f"sequences/{seq}"
         old = self.loc.read_json(f"{rel}/zarr.json").get("attributes", {})
         if old:
@@ -990,6 +1081,7 @@ class Store:
 
     def _drop_records(self, seq: str, stage: str) -> None:
         recs = self._stage_records(seq, stage)
+        self._map_states.pop(seq, None)
         if recs:
             recs.clear()
             self._dirty.add((seq, stage))
@@ -1098,20 +1190,20 @@ class Store:
     def summary(self) -> list[dict]:
         """Per sequence: scan counts per stage state, point counts, map size."""
         rows = []
+        self._prefetch_records([(s, st) for s in self.sequences for st in (*SCAN_STAGES, "map", "bad")])
         for s in self.sequences:
             n = self.n_scans(s)
             row: dict[str, Any] = {"sequence": s, "n_scans": n}
-            for st in SCAN_STAGES:
-                states = self.status(s, st)
-                row[st] = sum(v == "done" for v in states.values())
-                row[f"{st}_stale"] = sum(v == "stale" for v in states.values())
+            for st, states in self._scan_states(s).items():
+                row[st] = states.count("done")
+                row[f"{st}_stale"] = states.count("stale")
             row["bad"] = len(self._stage_records(s, "bad"))
             raw, crop = self._stage_records(s, "raw").values(), self._stage_records(s, "crop").values()
             row["raw_points"] = sum(int(r.get("counts", {}).get("points", 0)) for r in raw)
             row["crop_input_points"] = sum(int(r.get("counts", {}).get("input", 0)) for r in crop)
             row["crop_gt_points"] = sum(int(r.get("counts", {}).get("gt", 0)) for r in crop)
             mrec = self.map_record(s)
-            row["map"] = self._map_status(s, self.build_config)
+            row["map"] = self._map_status(s)
             row["map_points"] = int(mrec.get("counts", {}).get("points", 0)) if mrec.get("done") else 0
             row["map_dynamic"] = mrec.get("dynamic", "labels") if mrec.get("done") else "-"
             row["map_deskewed"] = bool(mrec.get("deskewed", False)) if mrec.get("done") else None

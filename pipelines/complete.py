@@ -201,9 +201,10 @@ def refine_clouds(clouds: list[np.ndarray], conds: list[np.ndarray], cfg: Comple
             for r, cond in zip(refined, conds, strict=True)]
 
 
-def complete_batch(scans: list[ScanInput], cfg: CompleteConfig, record_steps: int = 0,
+def complete_batch(scans: list[ScanInput], cfg: CompleteConfig, record=None,
                    on_step: Callable[[int, int], None] | None = None) -> list[Completion]:
-    """Complete scans of equal size in one batch (a dask task: pure inputs, returns arrays)."""
+    """Complete scans of equal size in one batch (a dask task: pure inputs, returns arrays). ``record``: a
+    :class:`pipelines.recording.Detail` saying which x_t snapshots to keep for a recording (None: none)."""
     import time
 
     import torch
@@ -215,7 +216,7 @@ def complete_batch(scans: list[ScanInput], cfg: CompleteConfig, record_steps: in
     x_init = torch.from_numpy(np.stack([s.start for s in scans])).to(device)
     gens = [torch.Generator(device=device).manual_seed(s.seed & 0x7FFF_FFFF_FFFF_FFFF) for s in scans]
     n_steps = model.steps_for(cfg.sampler, cfg.t0, cfg.steps)
-    keep = set(np.linspace(0, n_steps - 1, min(record_steps, n_steps)).round().astype(int).tolist())
+    keep = record.snapshots(n_steps) if record is not None else set()
     snaps: list[tuple[int, np.ndarray]] = []
 
     def callback(info: dict) -> None:
@@ -455,7 +456,9 @@ def _run_completion(
     config = {"kind": "lidpm-completion", "lidpm_version": __version__, "input": str(input_path),
               "run": run_name if store_mode else None, **cfg.model_dump()}
 
-    record = 20 if rerun is not None else 0
+    from .recording import detail_of
+
+    record = detail_of(rerun) if rerun is not None else None  # which diffusion snapshots the recording keeps
     groups = batches(inputs, cfg.batch_size)
     done = 0
     completions: list[Completion] = []

@@ -6,7 +6,12 @@
   uninterrupted run gives (resample keeps its finished scans);
 - a full disk (a small tmpfs where the machine allows mounting one, and an injected ``ENOSPC``): one line
   naming the path and the errno, exit 2, nothing zarr trips over, and a rerun after freeing space is exact;
+- object storage (a local S3 server): stopped mid-build for longer than the client's timeouts, then resumed
+  (the build waits it out, or stops in one line, exit 2; a rerun is exact either way), and connections
+  dropped before and after the server applied a request (retried; the store is exact);
 - truncated or header-overcounting .ply / .pcd and truncated .bin files: refused with exit 2;
+- a few hundred seeded mutations of every readable format: read exactly or refused in one line, silently,
+  in-process and through ``resample`` / ``check``;
 - one-line messages (no traceback, never torch's ``weights_only=False`` advice) for the cases users hit.
 
 Small synthetic worlds, few kill points, every wait bounded.
@@ -14,7 +19,9 @@ Small synthetic worlds, few kill points, every wait bounded.
 
 from __future__ import annotations
 
+import contextlib
 import errno
+import json
 import os
 import shutil
 import signal
@@ -186,6 +193,116 @@ def test_file_completion_takes_its_output_folders_lock(tmp_path):
         assert res.returncode == 2, res.stderr
         assert f"pid {os.getpid()}" in res.stderr and "someone else" in res.stderr and "another writer" in res.stderr
     assert [p.name for p in out.iterdir()] == [LOCK_NAME]  # nothing written
+
+
+# ----------------------------------------------------------------------------- object storage: stalls and drops
+@pytest.fixture
+def s3_server(tmp_path):
+    """(endpoint, the server's process, s3fs filesystem) of a local S3 server of this test alone."""
+    pytest.importorskip("s3fs")
+    pytest.importorskip("moto")
+    import s3fs
+    from _s3tools import moto_process, s3_env
+
+    with pytest.MonkeyPatch.context() as mp, moto_process(tmp_path) as (endpoint, server):
+        for k, v in s3_env().items():
+            mp.setenv(k, v)
+        fs = s3fs.S3FileSystem(endpoint_url=endpoint, skip_instance_cache=True)
+        fs.mkdir("lidpm")
+        yield endpoint, server, fs
+
+
+def _s3_copy(fs, key: str, local: Path) -> Path:
+    fs.invalidate_cache()
+    fs.get(f"{key}/", str(local) + "/", recursive=True)
+    return local
+
+
+#: Client settings of the stall test and how long the server stays stopped: timeouts far shorter than the
+#: stall; "gives-up" also without botocore's retries, and the server stays stopped until the build gives up.
+_STALL_CLIENTS = {"waited-out": ({"connect_timeout": 2, "read_timeout": 2}, 10.0),
+                  "gives-up": ({"connect_timeout": 1, "read_timeout": 1,
+                                "retries": {"mode": "standard", "max_attempts": 1}}, 180.0)}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("case", list(_STALL_CLIENTS))
+def test_stalled_object_store_mid_build_then_an_exact_rerun(world, tmp_path, s3_server, case):
+    """The local S3 server stopped (SIGSTOP) in the middle of crop + sample for longer than the client's
+    timeouts, then resumed (SIGCONT). With the retries the stall is waited out and the build finishes; with
+    too few it stops with one line naming the store and the error, exit 2. Either way a rerun gives a store
+    identical to a local build, and nothing prints a traceback."""
+    from _s3tools import s3_env
+
+    root, cfg, ref = world
+    endpoint, server, fs = s3_server
+    client, stall = _STALL_CLIENTS[case]
+    opts = json.dumps({"endpoint_url": endpoint, "config_kwargs": client})
+    url = "s3://lidpm/stalled.zarr"
+    cmd = _cmd("build", str(root), url, "-c", str(cfg), "--scheduler", "synchronous", "--storage-options", opts)
+    env = {**ENV, **s3_env(), "LIDPM_RECORD_FLUSH_SECONDS": "0"}
+    proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+    def crops() -> int:
+        fs.invalidate_cache()
+        try:
+            return len(json.loads(fs.cat_file("lidpm/stalled.zarr/sequences/00/records/crop/zarr.json")
+                                  )["attributes"]["scans"])
+        except (FileNotFoundError, ValueError, KeyError):
+            return 0
+
+    t0 = time.time()
+    while crops() < 3 and proc.poll() is None and time.time() - t0 < 240:
+        time.sleep(0.05)
+    assert proc.poll() is None, proc.communicate()[1]
+    os.kill(server.pid, signal.SIGSTOP)
+    t0 = time.time()
+    try:
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            proc.wait(timeout=stall)
+    finally:
+        os.kill(server.pid, signal.SIGCONT)
+    stalled = time.time() - t0
+    out, err = proc.communicate(timeout=300)
+    assert "Traceback" not in out + err
+    if case == "waited-out":
+        assert proc.returncode == 0, err
+    else:
+        assert proc.returncode == 2, out + err
+        assert stalled < stall  # it gave up while the server was stopped
+        line = _error_line(err)
+        assert url in line and "storage error" in line and "run the command again" in line
+        assert endpoint not in line and "127.0.0.1" not in line
+    rerun = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+    assert rerun.returncode == 0, rerun.stderr
+    assert "Traceback" not in rerun.stdout + rerun.stderr
+    if case == "waited-out":
+        assert "nothing to do" in rerun.stdout
+    assert_same_store(ref, _s3_copy(fs, "lidpm/stalled.zarr", tmp_path / "copy.zarr"), sources=False)
+
+
+@pytest.mark.slow
+def test_dropped_connections_are_retried_and_the_store_is_exact(world, tmp_path, s3_server):
+    """Every 6th request to the store loses its connection, half of them after the server applied it (the
+    answer lost): the client's retries carry the build (writer lock included) to a store identical to a
+    local build."""
+    from _s3tools import s3_env, s3_proxy
+
+    root, cfg, ref = world
+    endpoint, _, fs = s3_server
+    with s3_proxy(endpoint, drop_every=6) as (proxy, counts):
+        res = subprocess.run(_cmd("build", str(root), "s3://lidpm/dropped.zarr", "-c", str(cfg), "--scheduler",
+                                  "synchronous", "--storage-options", json.dumps({"endpoint_url": proxy})),
+                             cwd=ROOT, env={**ENV, **s3_env()}, capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr
+    assert "Traceback" not in res.stdout + res.stderr
+    assert counts["dropped"] >= 10, counts
+    assert_same_store(ref, _s3_copy(fs, "lidpm/dropped.zarr", tmp_path / "copy.zarr"), sources=False)
+    from lidpm_data.lock import lock_state
+    from lidpm_data.storage import Location
+
+    assert lock_state(Location("s3://lidpm/dropped.zarr", {"endpoint_url": endpoint})) == {
+        "kind": "conditional-put", "writer": {}}
 
 
 # ----------------------------------------------------------------------------- kill -9: no orphans, exact resume
@@ -387,6 +504,127 @@ def test_damaged_cloud_files_are_refused(tmp_path, suffix, damage):
 
 
 # ----------------------------------------------------------------------------- one-line messages
+# ----------------------------------------------------------------------------- fuzzed readers
+def _read_case(fmt: str, path: Path):
+    """(result or None, DataError or None, text written to the terminal, warnings) of reading one file."""
+    from _fuzz import fd_output
+
+    from lidpm_data import kitti
+    from lidpm_data.pointio import read_cloud
+
+    result = error = None
+    with warnings.catch_warnings(record=True) as caught, fd_output() as out:
+        warnings.simplefilter("always")
+        try:
+            result = kitti.read_label(path) if fmt == "label" else read_cloud(path)
+        except DataError as exc:
+            error = exc
+    return result, error, out[0], [str(w.message) for w in caught]
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_fuzzed_cloud_files_are_read_exactly_or_refused_in_one_line(tmp_path, seed):
+    """A few hundred damaged copies of small valid .bin / .label / .npy / .ply (binary, ascii) / .pcd (binary,
+    ascii, compressed) files, read in-process: each is refused with one DataError line naming the file, or
+    accepted with exactly what the file encodes (x, y, z against an independent ``struct`` / ``float``
+    decoding, or open3d's reader where that one does not decode the file); never another exception, a
+    warning, a hang (a watchdog kills a case after 30 s) or a library's message on the terminal."""
+    import faulthandler
+
+    from _fuzz import FORMATS, base_files, mutate, reference_xyz
+
+    rng = np.random.default_rng(seed)
+    bases = base_files(tmp_path / "base", rng)
+    outcome = {"accepted": 0, "refused": 0}
+    for fmt, base in bases.items():
+        data0 = base.read_bytes()
+        for k in range(25):
+            data, what = mutate(data0, rng)
+            path = tmp_path / f"{fmt}-{k}{FORMATS[fmt]}"
+            path.write_bytes(data)
+            case = f"{fmt} case {k} ({what})"
+            faulthandler.dump_traceback_later(30, exit=True)
+            try:
+                result, error, printed, caught = _read_case(fmt, path)
+            finally:
+                faulthandler.cancel_dump_traceback_later()
+            assert printed == "" and caught == [], (case, printed, caught)
+            if error is not None:
+                assert str(path) in str(error) and "\n" not in str(error), (case, str(error))
+                outcome["refused"] += 1
+                continue
+            outcome["accepted"] += 1
+            if fmt == "bin":
+                np.testing.assert_array_equal(result.as_kitti(), np.frombuffer(data, np.float32).reshape(-1, 4))
+            elif fmt == "label":
+                np.testing.assert_array_equal(result, np.frombuffer(data, np.uint32))
+            elif fmt == "npy":
+                import io
+
+                np.testing.assert_array_equal(result.xyz, np.load(io.BytesIO(data))[:, :3].astype(np.float32))
+            else:
+                status, ref = reference_xyz(data)
+                assert status != "invalid", (case, ref)
+                if status == "unknown":  # e.g. compressed PCD: open3d's reader, when it reads it without a word
+                    import open3d as o3d
+                    from _fuzz import fd_output
+
+                    with fd_output() as o3d_out:
+                        pcd = o3d.t.io.read_point_cloud(str(path))
+                    if o3d_out[0].strip() or "positions" not in pcd.point:
+                        continue
+                    ref = pcd.point.positions.numpy()
+                np.testing.assert_array_equal(result.xyz, ref, err_msg=case)
+            assert np.isfinite(result.xyz if fmt != "label" else result.astype(float)).all()
+    assert outcome["accepted"] >= 20 and outcome["refused"] >= 100, outcome  # both sides were exercised
+
+
+def test_fuzzed_files_through_resample_and_check(tmp_path):
+    """Damaged files through the commands: ``resample FILE`` and ``check TREE`` exit 0, or 2 with one line on
+    stderr naming the file; nothing else on the terminal (no traceback, no open3d / RPly / numpy message).
+    In-process under a file-descriptor capture, and three cases as real processes."""
+    from _fuzz import FORMATS, base_files, fd_output, mutate
+
+    from lidpm_data import kitti
+
+    rng = np.random.default_rng(7)
+    bases = base_files(tmp_path / "base", rng, n=400)
+    noise = ("Traceback", "RPly", "Open3D", "Warning", "warning")
+    cases = []
+    for fmt in ("ply-binary", "ply-ascii", "pcd-binary", "pcd-ascii", "pcd-compressed", "npy", "bin"):
+        for k in range(3):
+            data, what = mutate(bases[fmt].read_bytes(), rng) if k else (bases[fmt].read_bytes(), "valid")
+            path = tmp_path / "in" / f"{fmt}-{k}{FORMATS[fmt]}"
+            path.parent.mkdir(exist_ok=True)
+            path.write_bytes(data)
+            cases.append((["resample", str(path), "--sensor", "16beam", "--out", str(tmp_path / f"o-{fmt}-{k}")],
+                          path, what))
+    for k in range(4):  # a SemanticKITTI tree with a damaged scan or label
+        root = tmp_path / f"tree{k}"
+        pts = rng.normal(0, 10, (400, 4)).astype(np.float32)
+        lab = rng.integers(0, 260, 400).astype(np.uint32)
+        kitti.write_sequence(root, "00", [pts, pts], [lab, lab], lidar_pose=np.stack([np.eye(4)] * 2))
+        target = root / "sequences/00" / ("velodyne/000001.bin" if k % 2 else "labels/000001.label")
+        data, what = mutate(target.read_bytes(), rng)
+        target.write_bytes(data)
+        cases.append((["check", str(root)], target, what))
+    for args, path, what in cases:
+        with fd_output() as out:
+            res = _cli(*args)
+        printed = out[0] + res.stdout + (res.stderr or "")
+        assert res.exit_code in (0, 2), (args, what, printed)
+        assert not any(word in printed for word in noise), (args, what, printed)
+        if res.exit_code == 2:
+            line = _error_line(res)
+            assert str(path) in line or path.name in line, (what, line)
+    for args, _, what in cases[1::9][:3]:  # real processes: what C libraries print reaches the terminal
+        proc = subprocess.run(_cmd(*args), env=ENV, capture_output=True, text=True, timeout=300)
+        assert proc.returncode in (0, 2), (args, what, proc.stderr)
+        assert not any(word in proc.stdout + proc.stderr for word in noise), (args, what, proc.stdout, proc.stderr)
+        if proc.returncode == 2:
+            _error_line(proc.stderr)
+
+
 def test_messages_are_one_line_naming_the_file(world, tmp_path):
     root, cfg, ref = world
     cases = []

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 import yaml
 from _buildtools import SMALL, assert_same_store, tiny_world
-from _s3tools import KEY, ROOT, SECRET, dask_cluster, moto_server, s3_env
+from _s3tools import KEY, ROOT, SECRET, dask_cluster, moto_server, race_writers, s3_env
 from typer.testing import CliRunner
 
 from lidpm_data.build_config import BuildConfig
@@ -120,8 +120,10 @@ def test_build_info_resample_train_on_s3(s3, tmp_path):
 
 
 def test_one_writer_per_store_on_s3_a_lease_that_expires_when_its_holder_dies(s3, tmp_path, monkeypatch):
-    """No flock on object storage: the writer lock is a renewed lease. A second writer is refused in one line
-    naming the holder; a holder killed with kill -9 stops renewing and its lease is taken over after the TTL."""
+    """No flock on object storage: the writer lock is a renewed lease, written with conditional PUTs where the
+    endpoint honours them (moto does). A second writer is refused in one line naming the holder; a holder
+    killed with kill -9 on this machine is seen dead (its pid is gone) and its lease taken over at once; one
+    of another machine only when it is older than the TTL."""
     endpoint, fs = s3
     data = tiny_world(tmp_path / "data", n_scans=2, n_points=1000)
     opts = json.dumps({"endpoint_url": endpoint})
@@ -142,12 +144,80 @@ def test_one_writer_per_store_on_s3_a_lease_that_expires_when_its_holder_dies(s3
     finally:
         holder.send_signal(signal.SIGKILL)
         holder.wait()
-    time.sleep(3.5)  # the dead holder's lease runs out
     res = run("build", data, "s3://lidpm/locked.zarr", "--storage-options", opts, "-c", _small_cfg(tmp_path))
-    assert res.exit_code == 0, res.output
+    assert res.exit_code == 0, res.output  # the holder's pid is gone: no wait for its lease to run out
+    node = "lidpm/locked.zarr/.lidpm-writer.lock/zarr.json"
+    for age, code in ((0.5, 2), (3.5, 0)):  # a holder on another machine: its lease lasts the TTL (3 s here)
+        lease = {"pid": 1, "host": "elsewhere", "command": "far", "since": time.time() - age,
+                 "renewed": time.time() - age, "token": "f" * 16}
+        fs.pipe_file(node, json.dumps({"zarr_format": 3, "node_type": "group",
+                                       "attributes": {"writer": lease, "lock": "conditional-put"}}).encode())
+        res = run("build", data, "s3://lidpm/locked.zarr", "--storage-options", opts, "-c", _small_cfg(tmp_path))
+        assert res.exit_code == code, res.output
+        assert code == 0 or "pid 1 on elsewhere (far)" in res.output
     lease = json.loads(fs.cat_file("lidpm/locked.zarr/.lidpm-writer.lock/zarr.json"))
     assert lease["attributes"]["writer"] == {}  # released: no stale holder
+    assert lease["attributes"]["lock"] == "conditional-put"
+    res = run("info", "s3://lidpm/locked.zarr", "--storage-options", opts, "--no-config")
+    assert res.exit_code == 0 and "writer lock: conditional put" in res.output, res.output
     _no_secrets(fs, "lidpm/locked.zarr", endpoint)
+
+
+def test_conditional_put_lock_lets_exactly_one_of_two_racing_writers_in(s3):
+    """10 pairs of writers started together on the local S3 server: in each pair exactly one takes the lock
+    and the other is refused in one line. Five race for a store without a lock object (If-None-Match: *),
+    five for one a writer has released (If-Match on the ETag both read)."""
+    from lidpm_data.lock import lock_state, writer_lock
+    from lidpm_data.storage import Location
+
+    endpoint, fs = s3
+    opts = {"endpoint_url": endpoint}
+    urls = [f"s3://lidpm/race{k}.zarr" for k in range(10)]
+    for url in urls[5:]:
+        with writer_lock(Location(url, opts), "earlier writer"):
+            pass
+    results = race_writers(endpoint, urls[:5]) + race_writers(endpoint, urls[5:])
+    for url, pair in zip(urls, results, strict=True):
+        assert sorted(t.split()[0] for t in pair if t) == ["got", "refused"], (url, pair)
+        got, refused = sorted(pair)
+        assert got.split()[1] == "conditional-put"
+        assert "another writer is working on it" in refused and "(racer)" in refused
+        assert len(refused.splitlines()) == 1  # one line, no traceback
+        assert abs(float(got.split()[2]) - float(refused.split()[1])) < 1.0, pair  # they did start together
+        assert lock_state(Location(url, opts)) == {"kind": "conditional-put", "writer": {}}
+
+
+def test_lock_falls_back_to_the_lease_where_the_endpoint_ignores_conditions(s3, tmp_path):
+    """Behind a proxy that drops If-Match / If-None-Match (an S3-compatible server that ignores them), the
+    probe PUT is not refused: the lock is the unconditional lease with its read-back guard, and says so."""
+    from _s3tools import s3_proxy
+
+    from lidpm_data.lock import StoreLocked, lock_state, writer_lock
+    from lidpm_data.storage import Location
+
+    endpoint, fs = s3
+    data = tiny_world(tmp_path / "data", n_scans=2, n_points=1000)
+    with s3_proxy(endpoint, strip=("if-match", "if-none-match")) as (proxy, _):
+        url = "s3://lidpm/plain.zarr"
+        code = ("import time\nfrom lidpm_data.lock import writer_lock\nfrom lidpm_data.storage import Location\n"
+                f"with writer_lock(Location({url!r}, {{'endpoint_url': {proxy!r}}}), 'lease-holder') as lk:\n"
+                "    print(lk.kind, flush=True)\n    time.sleep(120)\n")
+        holder = subprocess.Popen([sys.executable, "-c", code], cwd=ROOT, stdout=subprocess.PIPE, text=True)
+        try:
+            assert holder.stdout.readline().strip() == "lease"
+            with pytest.raises(StoreLocked) as info:
+                with writer_lock(Location(url, {"endpoint_url": proxy}), "second"):
+                    pass
+            assert f"pid {holder.pid}" in str(info.value) and "lease-holder" in str(info.value)
+        finally:
+            holder.send_signal(signal.SIGTERM)
+            holder.wait()
+        opts = json.dumps({"endpoint_url": proxy})
+        res = run("build", data, "s3://lidpm/plain2.zarr", "--storage-options", opts, "-c", _small_cfg(tmp_path))
+        assert res.exit_code == 0, res.output
+        res = run("info", "s3://lidpm/plain2.zarr", "--storage-options", opts, "--no-config")
+        assert res.exit_code == 0 and "writer lock: lease" in res.output, res.output
+    assert lock_state(Location("s3://lidpm/plain2.zarr", {"endpoint_url": endpoint}))["kind"] == "lease"
 
 
 def _small_cfg(tmp_path):

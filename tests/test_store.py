@@ -327,3 +327,114 @@ def test_map_chunks_and_cached_reads_equal_zarr(tmp_path, monkeypatch):
         np.testing.assert_array_equal(a, b)
         np.testing.assert_array_equal(ra, rb)
         np.testing.assert_array_equal(a, pts[ra])
+
+
+def test_encoded_records_behave_as_the_dict_and_write_the_same_bytes():
+    """The writer's records (:class:`EncodedRecords`): the same mapping as a dict through sets, deletes and
+    merges, the same JSON as ``json.dumps(dict(sorted(...)))``, in a fraction of the dict's memory."""
+    import json
+    import sys
+
+    from lidpm_data.records import EncodedRecords
+
+    rng = np.random.default_rng(4)
+    def rec(i):
+        return {"params": "ab" * 10, "inputs": {"raw": f"{i:020x}", "map": "cd" * 10}, "digest": f"{i * 7:020x}",
+                "counts": {"input": int(i), "gt": int(3 * i)}, "done": True}
+
+    ref = {f"{i:06d}": rec(i) for i in rng.permutation(300)}
+    enc = EncodedRecords(ref)
+    for step in range(400):
+        i = int(rng.integers(0, 400))
+        name = f"{i:06d}"
+        if rng.random() < 0.2 and name in ref:
+            del ref[name]
+            del enc[name]
+        else:
+            ref[name] = rec(i + step)
+            enc[name] = rec(i + step)
+        if step % 37 == 0:  # a flush in the middle: the buffer is the object json.dumps writes
+            assert bytes(enc.object_bytes()) == json.dumps({"attributes": {"scans": dict(sorted(ref.items()))},
+                                                            "zarr_format": 3, "node_type": "group"},
+                                                           separators=(",", ":")).encode()
+            assert dict(enc) == ref  # every record decoded from its span in the buffer
+        assert (name in enc) == (name in ref) and enc.get(name) == ref.get(name)
+    assert dict(enc) == ref and len(enc) == len(ref) and list(enc) == sorted(ref)
+    assert json.loads(enc.object_bytes())["attributes"]["scans"] == ref
+    as_dicts = sys.getsizeof(ref) + sum(sys.getsizeof(k) + _deep_size(v) for k, v in ref.items())
+    assert enc.nbytes < 0.3 * as_dicts, (enc.nbytes, as_dicts)
+    for name in list(ref):  # remove them all, one by one
+        del enc[name]
+        enc.object_bytes()
+    assert json.loads(enc.object_bytes()) == {"attributes": {"scans": {}}, "zarr_format": 3, "node_type": "group"}
+    enc["000007"] = rec(7)
+    enc.clear()
+    assert len(enc) == 0 and json.loads(enc.object_bytes())["attributes"]["scans"] == {}
+
+
+def _deep_size(obj) -> int:
+    import sys
+
+    if isinstance(obj, dict):
+        return sys.getsizeof(obj) + sum(sys.getsizeof(k) + _deep_size(v) for k, v in obj.items())
+    return sys.getsizeof(obj)
+
+
+def test_stage_digests_without_pydantic_equal_the_models():
+    """``lidpm-data info`` computes the stage digests of a stored config without building the pydantic model:
+    the same digests, for the defaults and for a changed config; an older config (fields missing) defers to
+    the model."""
+    from lidpm_data.build_config import BuildConfig
+    from lidpm_data.stage_digests import FIELD_STAGES, stored_digests
+
+    assert FIELD_STAGES == {k: BuildConfig.stage_of(k) for k in BuildConfig.model_fields}
+    for cfg in (BuildConfig(), BuildConfig(**SMALL), BuildConfig(map_voxel=0.2, fps_method="exact", seed=3)):
+        light = stored_digests(cfg.model_dump())
+        assert light == {st: cfg.stage_digest(st) for st in ("raw", "map", "crop", "sample")}
+    old = {k: v for k, v in BuildConfig().model_dump().items() if k != "fps_method"}
+    assert stored_digests(old) is None
+
+
+def test_info_imports_nothing_heavy(tmp_path):
+    """``lidpm-data info`` reads JSON objects only: no numpy, zarr, dask, torch, open3d, rerun, matplotlib (pydantic:
+    typer imports it itself; the time on a 10,000-scan store on S3 is ``benchmarks/bench_scale.py``'s
+    business)."""
+    import subprocess
+    import sys
+
+    root = tiny_world(tmp_path / "data", n_scans=2, n_points=1500)
+    build(root, tmp_path / "s.zarr", config=BuildConfig(**SMALL))
+    heavy = ("numpy", "zarr", "dask", "torch", "open3d", "rerun", "matplotlib", "scipy", "numcodecs")
+    code = ("import sys\nsys.argv = ['lidpm-data', 'info', sys.argv[1], '--no-config']\n"
+            "from pipelines.cli import main\ntry:\n    main()\n"
+            "except SystemExit as exc:\n    assert not exc.code, exc.code\n"
+            f"print(sorted(m for m in {heavy!r} if m in sys.modules), file=sys.stderr)\n")
+    res = subprocess.run([sys.executable, "-c", code, str(tmp_path / "s.zarr")], capture_output=True, text=True,
+                         timeout=120)
+    assert res.returncode == 0, res.stderr
+    assert "writer lock: flock" in res.stdout and "2/2" in res.stdout
+    assert res.stderr.strip().splitlines()[-1] == "[]", res.stderr
+
+
+def test_one_pass_states_equal_the_per_scan_states(tmp_path):
+    """``status`` (one pass over a sequence's records, what ``info`` uses) says what ``scan_status`` says scan
+    by scan, with every kind of state present: done, missing, stale by params, by inputs and by the map, bad."""
+    root = tiny_world(tmp_path / "data", n_scans=8, n_points=1500)
+    out = tmp_path / "s.zarr"
+    build(root, out, config=BuildConfig(**SMALL))
+    st = open_store(out, "a")
+    st.put_record("00", "crop", 1, None)  # crop missing: sample stale
+    st.put_record("00", "sample", 2, None)  # sample missing
+    st.put_record("00", "raw", 3, {**st.scan_record("00", 3, "raw"), "params": "other"})  # raw stale
+    st.put_record("00", "crop", 4, {**st.scan_record("00", 4, "crop"), "inputs": {"raw": "x", "map": "y"}})
+    st.mark_bad("00", 5, "crop", None, "test")
+    st.flush_records()
+    for store in (st, open_store(out)):  # the writer's encoded records and a reader's dicts
+        for stage in ("raw", "crop", "sample"):
+            states = store.status("00", stage)
+            assert states == {i: store.scan_status("00", i, stage) for i in range(8)}, stage
+        assert {v for stage in ("raw", "crop", "sample") for v in store.status("00", stage).values()} == {
+            "done", "missing", "stale", "bad"}
+    st.put_record("00", "map", 0, {**st.map_record("00"), "params": "other"})  # a stale map: all crops stale
+    assert set(st.status("00", "crop").values()) <= {"stale", "missing", "bad"}
+    assert st.status("00", "crop") == {i: st.scan_status("00", i, "crop") for i in range(8)}
