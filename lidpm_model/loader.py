@@ -38,7 +38,7 @@ from torch import nn
 from .card import ModelCard
 from .checkpoint import check_checkpoint, network_from_checkpoint, read_checkpoint
 from .errors import CheckpointError, SamplingError
-from .samplers import Generators, StepCallback, sample_ddpm, sample_dpm_solver, sample_lidiff
+from .samplers import DEFAULT_SOLVER, Generators, StepCallback, sample_ddpm, sample_dpm_solver, sample_lidiff
 
 SAMPLERS = ("dpm-solver", "ddpm")
 MAX_REACH = 1e4  # metres: a sample beyond this has diverged (the network only ever saw points within 50 m)
@@ -153,13 +153,15 @@ class CompletionModel:
         return eps_fn
 
     def sample(self, x_init: torch.Tensor, cond: torch.Tensor | None = None, *, guidance: float = 6.0,
-               sampler: str = "dpm-solver", t0: int = 300, steps: int | None = None, generator: Generators = None,
-               callback: StepCallback | None = None, max_reach: float = MAX_REACH) -> torch.Tensor:
+               sampler: str = "dpm-solver", t0: int = 300, steps: int | None = None, solver: str = DEFAULT_SOLVER,
+               generator: Generators = None, callback: StepCallback | None = None,
+               max_reach: float = MAX_REACH) -> torch.Tensor:
         """Denoise the start clouds ``x_init [B, N, 3]`` (on the model's device) on the card's schedule.
 
         ``cond [B, M, 3]``: the condition scans (None with ``guidance=0.0``: unconditional generation). LiDPM
         models start from ``x_init`` noised to t0 − 1 (DPM-Solver with ``steps``, default 20, or DDPM's t0
-        steps); LiDiff models run LiDiff's loop (``steps``, default 50, from t = T − 1; t0 unused). ``generator``:
+        steps); LiDiff models run LiDiff's loop (``steps``, default 50, from t = T − 1; t0 unused). ``solver``: the
+        multistep solver of both (:data:`lidpm_model.samplers.SOLVERS`; default the paper's). ``generator``:
         one per cloud makes each result independent of the batch. ``callback(info)`` after every step (see
         :mod:`lidpm_model.samplers`). :meth:`~lidpm_model.card.ModelCard.check_start_step` is the caller's."""
         self.check_sampler(sampler)
@@ -169,10 +171,11 @@ class CompletionModel:
         schedule = self.card.schedule
         n = self.steps_for(sampler, t0, steps)
         if self.card.formulation == "lidiff":  # LiDiff's own loop, on the schedule of its hyper-parameters
-            return sample_lidiff(eps_fn, x_init, n, schedule, generator=generator, callback=callback)
+            return sample_lidiff(eps_fn, x_init, n, schedule, generator=generator, callback=callback, solver=solver)
         if sampler == "ddpm":
             return sample_ddpm(eps_fn, x_init, t0, schedule, generator=generator, callback=callback)
-        return sample_dpm_solver(eps_fn, x_init, t0, n, schedule, generator=generator, callback=callback)
+        return sample_dpm_solver(eps_fn, x_init, t0, n, schedule, generator=generator, callback=callback,
+                                 solver=solver)
 
     def refine(self, clouds: Sequence[np.ndarray]) -> list[np.ndarray]:
         """The refiner's k× clouds (see :class:`Refiner`); an error without a refiner."""

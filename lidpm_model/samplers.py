@@ -1,4 +1,4 @@
-"""Samplers for LiDPM completion: DDPM ancestral and DPM-Solver++ (diffusers), started at an intermediate step.
+"""Samplers for LiDPM completion: DDPM ancestral and multistep solvers (diffusers), started at an intermediate step.
 
 Both follow k-diffusion's shape — a pure function taking a noise predictor, the start cloud and a per-step
 ``callback`` — and leave the schedule to small functions. The predictor ``eps_fn(x_t, t)`` receives the
@@ -11,7 +11,9 @@ LiDPM's two inference scripts, re-implemented from their description (reference.
   σ_t² = β_t (fewer steps need the solver; LiDPM issue #6).
 * :func:`sample_dpm_solver` — diffusers' ``DPMSolverMultistepScheduler`` (sde-dpmsolver++, order 2) rebuilt on the
   *truncated* schedule linspace(β_start, β_{t0}, t0), ``set_timesteps(steps)`` → 299, 284, …, 15 for t0 = 300 and
-  20 steps; the scheduler's integer t goes to the network unchanged.
+  20 steps; the scheduler's integer t goes to the network unchanged. ``solver`` swaps the scheduler for another
+  multistep solver on the same schedule and timesteps (:data:`SOLVERS`: DPM-Solver++ 2M / 3M, SDE or ODE, and
+  UniPC), diffusers' defaults otherwise (lower-order final steps, final σ = 0).
 
 LiDiff's own sampler (reference.md §4.5), for LiDiff's weights ("local" formulation):
 
@@ -96,34 +98,64 @@ def sample_ddpm(
     return x
 
 
-def dpm_solver_scheduler(t0: int = 300, steps: int = 20, schedule: Schedule = Schedule()):
-    """LiDPM's DPM-Solver++: the scheduler rebuilt on the truncated schedule linspace(β_start, β_{t0}, t0)."""
-    if not 1 <= steps <= t0:
-        raise ValueError(f"steps must be in 1..t0={t0}, got {steps}")
-    betas = schedule.betas().float()
-    return _sde_dpmsolver(t0, schedule.beta_start, float(betas[min(t0, schedule.t_steps - 1)]), steps)
+SOLVERS: dict[str, tuple[str, str | None, int]] = {
+    "dpm++2m-sde": ("dpm", "sde-dpmsolver++", 2),  # LiDPM's and LiDiff's
+    "dpm++2m": ("dpm", "dpmsolver++", 2),
+    "dpm++3m-sde": ("dpm", "sde-dpmsolver++", 3),
+    "dpm++3m": ("dpm", "dpmsolver++", 3),
+    "unipc": ("unipc", None, 2),  # UniPC-bh2 predictor-corrector (an ODE solver)
+}
+"""Solver name -> (scheduler family, DPM-Solver algorithm type, order). SDE solvers draw noise every step."""
+DEFAULT_SOLVER = "dpm++2m-sde"
 
 
-def _sde_dpmsolver(t_steps: int, beta_start: float, beta_end: float, steps: int):
-    """diffusers' ``DPMSolverMultistepScheduler`` (sde-dpmsolver++, order 2, ε prediction) on the linear schedule
-    β_start → β_end over ``t_steps``, set to ``steps`` timesteps."""
-    from diffusers import DPMSolverMultistepScheduler
+def is_stochastic(solver: str) -> bool:
+    """Whether ``solver`` draws fresh noise at each step (the SDE variants)."""
+    return _solver(solver)[1] == "sde-dpmsolver++"
 
-    sched = DPMSolverMultistepScheduler(
-        num_train_timesteps=t_steps,
-        beta_start=beta_start,
-        beta_end=beta_end,
-        beta_schedule="linear",
-        algorithm_type="sde-dpmsolver++",
-        solver_order=2,
-        prediction_type="epsilon",
-    )
+
+def _solver(solver: str) -> tuple[str, str | None, int]:
+    if solver not in SOLVERS:
+        raise ValueError(f"unknown solver {solver!r}; choose one of {', '.join(SOLVERS)}")
+    return SOLVERS[solver]
+
+
+def multistep_scheduler(n_train: int, beta_start: float, beta_end: float, steps: int, solver: str = DEFAULT_SOLVER):
+    """A diffusers multistep scheduler of ``solver`` on linspace(beta_start, beta_end, n_train), ``steps`` steps."""
+    family, algorithm, order = _solver(solver)
+    common = dict(num_train_timesteps=n_train, beta_start=beta_start, beta_end=beta_end, beta_schedule="linear",
+                  solver_order=order, prediction_type="epsilon")
+    if family == "unipc":
+        from diffusers import UniPCMultistepScheduler
+
+        sched = UniPCMultistepScheduler(**common)
+    else:
+        from diffusers import DPMSolverMultistepScheduler
+
+        sched = DPMSolverMultistepScheduler(algorithm_type=algorithm, **common)
     sched.set_timesteps(steps)
     return sched
 
 
-def dpm_solver_timesteps(t0: int = 300, steps: int = 20) -> list[int]:
-    return [int(t) for t in dpm_solver_scheduler(t0, steps).timesteps]
+def dpm_solver_scheduler(t0: int = 300, steps: int = 20, schedule: Schedule = Schedule(),
+                         solver: str = DEFAULT_SOLVER):
+    """LiDPM's DPM-Solver++ (or another ``solver``): the scheduler rebuilt on the truncated schedule
+    linspace(β_start, β_{t0}, t0)."""
+    if not 1 <= steps <= t0:
+        raise ValueError(f"steps must be in 1..t0={t0}, got {steps}")
+    betas = schedule.betas().float()
+    beta_end = float(betas[min(t0, schedule.t_steps - 1)])
+    return multistep_scheduler(t0, schedule.beta_start, beta_end, steps, solver)
+
+
+def _step(sched, solver: str, eps: torch.Tensor, t: int, x: torch.Tensor, generator: Generators) -> torch.Tensor:
+    if is_stochastic(solver):
+        return sched.step(eps, t, x, generator=generator).prev_sample
+    return sched.step(eps, t, x).prev_sample
+
+
+def dpm_solver_timesteps(t0: int = 300, steps: int = 20, solver: str = DEFAULT_SOLVER) -> list[int]:
+    return [int(t) for t in dpm_solver_scheduler(t0, steps, solver=solver).timesteps]
 
 
 @torch.no_grad()
@@ -135,10 +167,12 @@ def sample_dpm_solver(
     schedule: Schedule = Schedule(),
     generator: Generators = None,
     callback: StepCallback | None = None,
+    solver: str = DEFAULT_SOLVER,
 ) -> torch.Tensor:
-    """DPM-Solver++ (SDE, order 2) from q'(x_init, t0−1) on the truncated schedule, ``steps`` network calls."""
+    """DPM-Solver++ (SDE, order 2; or ``solver``) from q'(x_init, t0−1) on the truncated schedule, ``steps``
+    network calls."""
     _check_start(x_init, t0, schedule)
-    sched = dpm_solver_scheduler(t0, steps, schedule)
+    sched = dpm_solver_scheduler(t0, steps, schedule, solver)
     timesteps = [int(t) for t in sched.timesteps]
     noise = _noise_like(x_init, generator)
     x = sched.add_noise(x_init, noise, torch.tensor([timesteps[0]]))
@@ -147,17 +181,17 @@ def sample_dpm_solver(
         eps = eps_fn(x, t)
         a_bar = float(abar[t])
         x0_pred = (x - math.sqrt(1 - a_bar) * eps) / math.sqrt(a_bar)
-        x = sched.step(eps, t, x, generator=generator).prev_sample
+        x = _step(sched, solver, eps, t, x, generator)
         if callback is not None:
             callback({"i": i, "t": t, "x": x, "x0_pred": x0_pred, "n_steps": len(timesteps)})
     return x
 
 
-def lidiff_scheduler(steps: int = 50, schedule: Schedule = Schedule()):
-    """LiDiff's DPM-Solver++ (sde-dpmsolver++, order 2) on the full training schedule, ``steps`` timesteps."""
+def lidiff_scheduler(steps: int = 50, schedule: Schedule = Schedule(), solver: str = DEFAULT_SOLVER):
+    """LiDiff's DPM-Solver++ (sde-dpmsolver++, order 2; or ``solver``) on the full training schedule."""
     if not 1 <= steps <= schedule.t_steps:
         raise ValueError(f"steps must be in 1..{schedule.t_steps}, got {steps}")
-    return _sde_dpmsolver(schedule.t_steps, schedule.beta_start, schedule.beta_end, steps)
+    return multistep_scheduler(schedule.t_steps, schedule.beta_start, schedule.beta_end, steps, solver)
 
 
 @torch.no_grad()
@@ -168,18 +202,19 @@ def sample_lidiff(
     schedule: Schedule = Schedule(),
     generator: Generators = None,
     callback: StepCallback | None = None,
+    solver: str = DEFAULT_SOLVER,
 ) -> torch.Tensor:
     """LiDiff's completion loop: x = x_init + N(0, I) at t = T−1, then ``steps`` solver steps on the offsets
     x − x_init, x_init added back after each (the VP solver sees the offset as a sample whose x_0 ≈ 0)."""
     _check_start(x_init, schedule.t_steps, schedule)
-    sched = lidiff_scheduler(steps, schedule)
+    sched = lidiff_scheduler(steps, schedule, solver)
     timesteps = [int(t) for t in sched.timesteps]
     x = x_init + _noise_like(x_init, generator)
     abar = schedule.alphas_cumprod()
     for i, t in enumerate(timesteps):
         eps = eps_fn(x, t)
         x0_pred = x - math.sqrt(1 - float(abar[t])) * eps  # local formulation: x_t = x_0 + σ_t ε
-        x = x_init + sched.step(eps, t, x - x_init, generator=generator).prev_sample
+        x = x_init + _step(sched, solver, eps, t, x - x_init, generator)
         if callback is not None:
             callback({"i": i, "t": t, "x": x, "x0_pred": x0_pred, "n_steps": len(timesteps)})
     return x

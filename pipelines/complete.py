@@ -61,6 +61,9 @@ class CompleteConfig(BaseModel):
     sampler: Literal["dpm-solver", "ddpm"] = "dpm-solver"
     steps: int | None = Field(None, ge=1, description="DPM-Solver steps (default: 20, LiDiff weights 50; DDPM "
                                                      "always takes t0 steps)")
+    solver: Literal["dpm++2m-sde", "dpm++2m", "dpm++3m-sde", "dpm++3m", "unipc"] = Field(
+        "dpm++2m-sde", description="multistep solver of the dpm-solver sampler (lidpm_model.samplers.SOLVERS; "
+                                   "the paper's: DPM-Solver++ 2M SDE)")
     t0: int = Field(300, ge=1, le=1000, description="start step: the scan is noised to t0 - 1")
     guidance: float = Field(6.0, ge=0, description="classifier-free guidance scale γ (0 = unconditional)")
     seed: int = 0
@@ -225,7 +228,7 @@ def complete_batch(scans: list[ScanInput], cfg: CompleteConfig, record_steps: in
             on_step(info["i"] + 1, n_steps)
 
     x0 = model.sample(x_init, cond, guidance=cfg.guidance, sampler=cfg.sampler, t0=cfg.t0, steps=cfg.steps,
-                      generator=gens, callback=callback)
+                      solver=cfg.solver, generator=gens, callback=callback)
     out_all = x0.float().cpu().numpy()
     diffused = [postprocess(out_all[b], s.cond, cfg.max_range) if cfg.postprocess else out_all[b]
                 for b, s in enumerate(scans)]

@@ -9,10 +9,12 @@ import torch
 
 from lidpm_model.diffusion import Schedule
 from lidpm_model.samplers import (
-        cfg_combine,
+    SOLVERS,
+    cfg_combine,
     dpm_solver_scheduler,
     dpm_solver_timesteps,
     guided,
+    is_stochastic,
     sample_ddpm,
     sample_dpm_solver,
     sample_lidiff,
@@ -128,3 +130,51 @@ def test_per_sample_generators_make_results_batch_independent(sampler):
     both = run(x_init, [7, 8])
     assert torch.allclose(both[0:1], run(x_init[0:1], [7]), atol=1e-6)
     assert torch.allclose(both[1:2], run(x_init[1:2], [8]), atol=1e-6)
+
+
+def _gaussian_eps(mean: float, std: float, abar: torch.Tensor, seen: list):
+    """Exact ε of data N(mean, std²): x_t ~ N(√ᾱ mean, ᾱ std² + 1 − ᾱ), ε = √(1−ᾱ)(x − √ᾱ mean) / var. Records
+    the first x it is called with (the sampler's x_t0)."""
+
+    def eps_fn(x, t):
+        if not seen:
+            seen.append((x.clone(), t))
+        a = float(abar[t])
+        var = a * std**2 + 1 - a
+        return math.sqrt(1 - a) * (x - math.sqrt(a) * mean) / var
+
+    return eps_fn
+
+
+@pytest.mark.parametrize("solver", list(SOLVERS))
+def test_solvers_sample_a_gaussian_and_odes_follow_its_flow(solver):
+    """Every solver on the truncated schedule, with the exact ε of Gaussian data and a start drawn from that
+    data: the samples have the data's mean and std. The ODE solvers must also land each point where the
+    probability-flow ODE takes it (x0 = mean + std·z for x_t0 = √ᾱ mean + √var·z), closer at 20 steps than at 4;
+    the SDE solvers must not (their noise moves points off the flow).
+
+    diffusers' third-order SDE update (added in diffusers PR #9104) over-disperses: std +12 % at 20 steps and
+    still +4 % at 299 (measured with this test's setup), so its bound is loose; the others are within 2 % at 20."""
+    mean, std = 2.0, 0.5
+    x_init = mean + std * torch.randn(1, 20_000, 3, generator=torch.Generator().manual_seed(5), dtype=torch.float64)
+    errors = {}
+    for steps in (4, 20):
+        abar = dpm_solver_scheduler(300, steps, solver=solver).alphas_cumprod.double()
+        seen: list = []
+        out = sample_dpm_solver(_gaussian_eps(mean, std, abar, seen), x_init, 300, steps,
+                                generator=torch.Generator().manual_seed(6), solver=solver)
+        tol = 0.15 if solver == "dpm++3m-sde" else (0.05 if steps == 4 else 0.02)
+        assert abs(float(out.mean()) - mean) < 0.01 and abs(float(out.std()) / std - 1) < tol, (steps, out.std())
+        x_t, t = seen[0]
+        a = float(abar[t])
+        flow = mean + std * (x_t - math.sqrt(a) * mean) / math.sqrt(a * std**2 + 1 - a)
+        errors[steps] = float((out - flow).abs().mean())
+    if is_stochastic(solver):
+        assert errors[20] > 0.05 * std
+    else:
+        assert errors[20] < errors[4] and errors[20] < 5e-3 * std, errors
+
+
+def test_unknown_solver_is_refused():
+    with pytest.raises(ValueError, match="unknown solver 'euler'.*unipc"):
+        dpm_solver_scheduler(300, 20, solver="euler")

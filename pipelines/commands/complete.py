@@ -38,6 +38,8 @@ def register(app: typer.Typer) -> None:
         scans: str = typer.Option(None, "--scans", "-n", help="[Optional] scan indices, e.g. 0,5,10-20."),
         sampler: str = typer.Option("dpm-solver", "--sampler", help="dpm-solver (20 steps) or ddpm (t0 steps)."),
         steps: int = typer.Option(None, "--steps", "-T", help="DPM-Solver steps (default: 20; LiDiff weights: 50)."),
+        solver: str = typer.Option("dpm++2m-sde", "--solver", help="Multistep solver of --sampler dpm-solver: "
+                                   "dpm++2m-sde (the paper's), dpm++2m, dpm++3m-sde, dpm++3m or unipc."),
         cond_points: int = typer.Option(None, "--cond-points", help="[Optional] condition points per scan "
                                         "(default: the checkpoint's, 18000 for the official models)."),
         t0: int = typer.Option(300, "--t0", help="Start step (the scan is noised to t0 - 1)."),
@@ -101,8 +103,8 @@ def register(app: typer.Typer) -> None:
         ckpt = str(checkpoint) if checkpoint is not None else default_checkpoint()
         refine_ckpt = resolve_refine(refine, None if checkpoint is None else ckpt)
         try:
-            cfg = CompleteConfig(checkpoint=ckpt, sampler=sampler, steps=steps, t0=t0, guidance=guidance, seed=seed,
-                                 batch_size=batch_size, device=device, n_cond=cond_points,
+            cfg = CompleteConfig(checkpoint=ckpt, sampler=sampler, solver=solver, steps=steps, t0=t0, guidance=guidance,
+                                 seed=seed, batch_size=batch_size, device=device, n_cond=cond_points,
                                  refine=refine_ckpt, source=source, mount_offset=parse_mount_offset(mount_offset))
         except ValueError as exc:  # pydantic's ValidationError: its first problem, in one line
             raise DataError(None, validation_line(exc) if hasattr(exc, "errors") else f"bad option: {exc}") from None
