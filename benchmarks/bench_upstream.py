@@ -1,7 +1,7 @@
 """Benchmark: what one scan costs with the official models' size (paper preset, 18K / 180K points).
 
 Measured in one run on a real scan (LiDiff's test scan ``000123.ply`` from ``../shared/data/LiDiff`` when
-present, else a synthetic scene), with untrained networks of the released sizes (speed does not depend on the
+present, else a synthetic HDL-64E scan), with untrained networks of the released sizes (speed does not depend on the
 weights, so this is the cost of completing with the imported official files):
 
 1. LiDPM (InstanceNorm, 32.7 M parameters) through ``pipelines.complete.complete_batch`` (what ``complete``
@@ -28,23 +28,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-
-SCAN = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "LiDiff" / "lidiff" / "Datasets" / "test" / \
-    "000123.ply"
-
-
-def _checkpoint(tmp: Path, norm: str, formulation: str) -> str:
-    from lidpm_model.checkpoint import save_checkpoint
-    from lidpm_model.network import LiDPMNet, NetConfig
-    from lidpm_model.training import TrainConfig
-
-    torch.manual_seed(0)
-    net = LiDPMNet(NetConfig(preset="paper", cr=1.0, norm=norm)).eval()
-    tc = TrainConfig(preset="paper", formulation=formulation).resolved()
-    path = tmp / f"paper_{norm}.pt"
-    save_checkpoint(path, {"format": "lidpm-train-checkpoint", "version": 1, "config": tc.model_dump(),
-                           "net_config": net.config.model_dump(), "model": net.state_dict(), "step": 0})
-    return str(path)
+from paper_size import load_scan, paper_checkpoint
 
 
 def main() -> None:
@@ -58,19 +42,10 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     from pipelines.complete import CompleteConfig, ScanInput, complete_batch, prepare_points, scan_seed
 
-    if SCAN.is_file():
-        import open3d as o3d
-
-        scan = np.asarray(o3d.io.read_point_cloud(str(SCAN)).points, dtype=np.float32)
-        source = SCAN.name
-    else:
-        from lidpm_model.toy import toy_scene
-
-        scan = toy_scene(120_000, seed=2)[0] * 12.0
-        source = "toy scene (x12)"
+    scan, source = load_scan()
     print(f"device {args.device}, torch threads {torch.get_num_threads()}, scan {source} ({len(scan)} points)")
     with tempfile.TemporaryDirectory() as tmp:
-        ckpt = _checkpoint(Path(tmp), "instance", "lidpm")
+        ckpt = paper_checkpoint(Path(tmp), "instance", "lidpm")
         cfg = CompleteConfig(checkpoint=ckpt, device=args.device, n_cond=18_000, steps=max(1, args.steps))
         w, c = time.perf_counter(), time.process_time()
         cond, start = prepare_points(scan, cfg, 18_000, np.random.default_rng(0))
@@ -102,7 +77,7 @@ def main() -> None:
                   f"20 steps): {scan_w:.0f} s wall, {scan_c:.0f} CPU s = {scan_c / pre[1]:.0f}x the no-model "
                   f"baseline")
         if args.lidiff_steps:
-            ckpt_bn = _checkpoint(Path(tmp), "batch", "lidiff")
+            ckpt_bn = paper_checkpoint(Path(tmp), "batch", "lidiff")
             cfg_bn = CompleteConfig(checkpoint=ckpt_bn, device=args.device, n_cond=18_000, steps=args.lidiff_steps,
                                     disc_points=0)
             c2, s2 = prepare_points(scan, cfg_bn, 18_000, np.random.default_rng(0))
