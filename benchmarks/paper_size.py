@@ -35,17 +35,24 @@ def sync(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
+def clock(device: torch.device):
+    """The clock of a timing on ``device``: process CPU time on the CPU (the work itself, whatever else runs on
+    a shared machine; run torch on one thread), wall-clock time after a synchronization on a GPU."""
+    return time.perf_counter if device.type == "cuda" else time.process_time
+
+
 def timed(fn, device: torch.device, repeats: int, warmup: int = 1) -> float:
-    """Median seconds of ``repeats`` calls after ``warmup`` calls."""
+    """Median seconds of ``repeats`` calls after ``warmup`` calls (:func:`clock`)."""
+    now = clock(device)
     for _ in range(warmup):
         fn()
     sync(device)
     ts = []
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0 = now()
         fn()
         sync(device)
-        ts.append(time.perf_counter() - t0)
+        ts.append(now() - t0)
     return statistics.median(ts)
 
 
@@ -118,18 +125,24 @@ def step_input(scan: np.ndarray, n_cond: int, device: torch.device, seed: int = 
     return torch.from_numpy(cond)[None].to(device), x_t
 
 
-def layer_rows(x_t: torch.Tensor, device: torch.device, repeats: int = 3, cr: float = 1.0) -> list[dict]:
-    """Timings of the paper's layers (widths times ``cr``) on the coordinate sets of ``x_t`` (see the module
-    docstring)."""
-    from lidpm_model.conv import StridedConv3d, SubmanifoldConv3d, TransposedConv3d
-    from lidpm_model.sparse import SparseTensor, voxelize
+def layer_rows(x_t: torch.Tensor, device: torch.device, repeats: int = 3, cr: float = 1.0, pkg=None,
+               kinds: tuple[str, ...] = ("subm", "down", "up")) -> list[dict]:
+    """Timings of the paper's layers (widths times ``cr``; of ``kinds``) on the coordinate sets of ``x_t`` (see
+    the module docstring); ``pkg``: another copy of the ``lidpm_model`` package (an older revision, say)."""
+    import importlib
+
+    name = "lidpm_model" if pkg is None else pkg.__name__
+    conv_mod, sparse_mod = (importlib.import_module(f"{name}.{m}") for m in ("conv", "sparse"))
+    StridedConv3d, SubmanifoldConv3d, TransposedConv3d = (  # noqa: N806
+        conv_mod.StridedConv3d, conv_mod.SubmanifoldConv3d, conv_mod.TransposedConv3d)
+    SparseTensor, voxelize = sparse_mod.SparseTensor, sparse_mod.voxelize  # noqa: N806
 
     def scaled(*cs: int) -> tuple[int, ...]:
         return tuple(int(cr * c) for c in cs)
 
-    widths = {s: scaled(*cs) for s, cs in PAPER_WIDTHS.items()}
-    down = [(s, *scaled(ci, co)) for s, ci, co in PAPER_DOWN]
-    up = [(s, *scaled(ci, co)) for s, ci, co in PAPER_UP]
+    widths = {s: scaled(*cs) for s, cs in PAPER_WIDTHS.items()} if "subm" in kinds else {}
+    down = [(s, *scaled(ci, co)) for s, ci, co in PAPER_DOWN] if "down" in kinds else []
+    up = [(s, *scaled(ci, co)) for s, ci, co in PAPER_UP] if "up" in kinds else []
 
     x, _ = voxelize(x_t)
     m = x.manager
@@ -143,10 +156,10 @@ def layer_rows(x_t: torch.Tensor, device: torch.device, repeats: int = 3, cr: fl
                 fresh, _ = voxelize(x_t)
                 fresh.manager.coords(s)
                 sync(device)
-                t0 = time.perf_counter()
+                t0 = clock(device)()
                 fresh.manager.submanifold_map(s)
                 sync(device)
-                return time.perf_counter() - t0
+                return clock(device)() - t0
 
             t_map = statistics.median(build() for _ in range(max(1, repeats)))
             pairs = m.submanifold_map(s).n_pairs()

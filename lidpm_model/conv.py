@@ -8,9 +8,15 @@ MinkowskiEngine state dicts load unchanged. Kernel index ``k`` follows Minkowski
   output on the input coordinates: gather the neighbour rows of a group of offsets -> one mm per offset ->
   one ``index_add`` per group (a custom autograd function that keeps only the input and the kernel).
 * :class:`StridedConv3d` (k=2, s=2): coarse voxel ``q = floor(c / 2s) * 2s`` reads its children
-  ``q + o_k*s``, ``o_k`` in {0, 1}^3. Each child has one slot, so it is one scatter plus one GEMM.
+  ``q + o_k*s``, ``o_k`` in {0, 1}^3.
 * :class:`TransposedConv3d` (k=2, s=2): fine voxel ``q + o_k*s`` receives ``W[k]^T f(q)``; the output is the
   finer coordinate set the manager already holds (the encoder's), as ``MinkowskiConvolutionTranspose``.
+
+  Both stride-2 layers take one of two forms. With many children per coarse voxel: one dense GEMM over all 8
+  child slots of every coarse voxel (missing children are zero rows, or computed and dropped). With few (fewer
+  than :data:`CHILD_FILL` of 8 on average; a noised cloud has 1-4): one GEMM per child index k over the
+  gathered rows of the children present, which does only the needed FLOPs (the dense form does 8 / fill times
+  as many). The two give the same values up to float32 round-off.
 * :class:`PointwiseConv` (k=1, s=1): a matrix product.
 
 Under CUDA autocast the submanifold function computes in the autocast dtype; gradients come back in the
@@ -24,7 +30,10 @@ import math
 import torch
 from torch import nn
 
-from .sparse import CENTER_OFFSET, SparseTensor, SubmanifoldMap
+from .sparse import CENTER_OFFSET, SparseTensor, StrideMap, SubmanifoldMap
+
+CHILD_FILL = 4.0
+"""Stride-2 layers use one GEMM per child index when the coarse voxels hold fewer children than this on average."""
 
 
 def _autocast_dtype(t: torch.Tensor) -> torch.dtype | None:
@@ -102,12 +111,33 @@ def submanifold_conv(x: SparseTensor, kernel: torch.Tensor) -> SparseTensor:
     return x.replace(_SubmanifoldFn.apply(x.feats, kernel, kmap))
 
 
+def _per_child(gathered: torch.Tensor, kernel: torch.Tensor, segments: list[tuple[int, int, int]]) -> torch.Tensor:
+    """``gathered[a:b] @ kernel[k]`` for every child segment ``(k, a, b)``, stacked in segment order."""
+    if not torch.is_grad_enabled() or not (gathered.requires_grad or kernel.requires_grad):
+        if _autocast_dtype(gathered) is None:
+            out = gathered.new_empty(gathered.shape[0], kernel.shape[2])
+            for k, a, b in segments:
+                torch.mm(gathered[a:b], kernel[k], out=out[a:b])
+            return out
+    return torch.cat([gathered[a:b] @ kernel[k] for k, a, b in segments])
+
+
+def _sparse_children(m: StrideMap) -> bool:
+    return m.n_fine < CHILD_FILL * m.n_coarse
+
+
 def strided_conv(x: SparseTensor, kernel: torch.Tensor) -> SparseTensor:
     """k=2, s=2 convolution of ``x`` (stride s) onto the coarse set at stride 2s; ``kernel`` ``(8, C_in, C_out)``."""
     c_in = x.feats.shape[1]
     if kernel.shape[0] != 8 or kernel.shape[1] != c_in:
         raise ValueError(f"kernel {tuple(kernel.shape)} does not fit {x!r}")
     m = x.manager.down_map(x.stride)
+    if _sparse_children(m):  # out(q) = sum over the children present of W[k]^T f(child)
+        rows, parents, segments = m.children()
+        prod = _per_child(x.feats.index_select(0, rows), _match(kernel, x.feats), segments)
+        acc = torch.float32 if prod.dtype in (torch.float16, torch.bfloat16) else prod.dtype  # sum as a GEMM would
+        out = prod.new_zeros(m.n_coarse, kernel.shape[2], dtype=acc).index_add_(0, parents, prod.to(acc))
+        return SparseTensor(out.to(prod.dtype), 2 * x.stride, x.manager)
     buf = x.feats.new_zeros(m.n_coarse * 8, c_in).index_copy(0, m.slot, x.feats)
     w = _match(kernel.reshape(8 * c_in, kernel.shape[2]), buf)
     out = buf.reshape(m.n_coarse, 8 * c_in) @ w
@@ -122,6 +152,11 @@ def transposed_conv(x: SparseTensor, kernel: torch.Tensor) -> SparseTensor:
     if kernel.shape[0] != 8 or kernel.shape[1] != c_in:
         raise ValueError(f"kernel {tuple(kernel.shape)} does not fit {x!r}")
     m = x.manager.down_map(x.stride // 2)
+    if _sparse_children(m):  # each fine voxel: W[k]^T f(parent), computed for the children present only
+        rows, parents, segments = m.children()
+        prod = _per_child(x.feats.index_select(0, parents), _match(kernel, x.feats), segments)
+        out = prod.new_empty(m.n_fine, c_out).index_copy_(0, rows, prod)
+        return SparseTensor(out, x.stride // 2, x.manager)
     w = _match(kernel.permute(1, 0, 2).reshape(c_in, 8 * c_out), x.feats)
     children = (x.feats @ w).reshape(m.n_coarse * 8, c_out)
     return SparseTensor(children.index_select(0, m.slot), x.stride // 2, x.manager)

@@ -26,7 +26,7 @@ Everything is built with torch tensor ops on the device of the input coordinates
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
 
@@ -99,12 +99,30 @@ class SubmanifoldMap:
 
 @dataclass
 class StrideMap:
-    """Fine (stride s) -> coarse (stride 2s) map: ``parent[i]`` coarse row, ``slot[i] = 8*parent[i] + k``."""
+    """Fine (stride s) -> coarse (stride 2s) map: ``parent[i]`` coarse row, ``slot[i] = 8*parent[i] + k``.
+
+    :meth:`children` groups the fine rows by their child index k (for one GEMM per k)."""
 
     parent: torch.Tensor
     slot: torch.Tensor
     n_fine: int
     n_coarse: int
+    _children: tuple | None = field(default=None, repr=False)
+
+    def children(self) -> tuple[torch.Tensor, torch.Tensor, list[tuple[int, int, int]]]:
+        """``(rows, parents, segments)``: the fine rows ordered by child index k (stable), their coarse rows,
+        and ``segments[j] = (k, start, end)`` of each k present."""
+        if self._children is None:
+            k = self.slot - 8 * self.parent
+            order = torch.argsort(k, stable=True)
+            counts = torch.bincount(k, minlength=8).tolist()
+            segments, start = [], 0
+            for kk, c in enumerate(counts):
+                if c:
+                    segments.append((kk, start, start + int(c)))
+                    start += int(c)
+            self._children = (order, self.parent[order], segments)
+        return self._children
 
 
 class CoordinateManager:

@@ -211,6 +211,10 @@ def complete_batch(scans: list[ScanInput], cfg: CompleteConfig, record_steps: in
 
     import torch
 
+    if cfg.device == "cpu":  # large activations reuse the process's memory (lidpm_model.cpu_memory)
+        from lidpm_model.cpu_memory import keep_freed_memory
+
+        keep_freed_memory()
     t_start = time.perf_counter()
     model = completion_model(cfg)
     device = model.device

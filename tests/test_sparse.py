@@ -119,8 +119,17 @@ def test_submanifold_matches_dense_conv3d(stride, chunk, monkeypatch):
     assert_same_grads(out.feats, ref, [feats, conv.kernel])
 
 
+@pytest.fixture(params=["dense", "per-child"])
+def child_form(request, monkeypatch):
+    """Both forms of the stride-2 layers: one GEMM over all 8 child slots, or one GEMM per child index."""
+    import lidpm_model.conv as conv
+
+    monkeypatch.setattr(conv, "CHILD_FILL", 0.0 if request.param == "dense" else 9.0)
+    return request.param
+
+
 @pytest.mark.parametrize("stride", [1, 2])
-def test_strided_matches_dense_conv3d(stride):
+def test_strided_matches_dense_conv3d(stride, child_form):
     x, feats = make_input(3 + stride, 3, stride)
     conv = StridedConv3d(3, 6).double()
     out = conv(x)
@@ -139,7 +148,7 @@ def test_strided_matches_dense_conv3d(stride):
 
 
 @pytest.mark.parametrize("stride", [2, 4])
-def test_transposed_matches_dense_conv_transpose3d(stride):
+def test_transposed_matches_dense_conv_transpose3d(stride, child_form):
     x, feats = make_input(5 + stride, 4, stride)
     conv = TransposedConv3d(4, 3).double()
     out = conv(x)
