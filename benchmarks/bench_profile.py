@@ -113,15 +113,21 @@ def stage_of(event) -> str:
     return "elementwise + other ops"
 
 
-def profile_step(scan, n_cond: int, preset: str = "paper") -> dict:
+def profile_step(scan, n_cond: int, preset: str = "paper", warmup: int = 1, default_malloc: bool = False) -> dict:
+    """The profile of one guided step after ``warmup`` unprofiled ones, with glibc's malloc set up as
+    ``complete`` sets it (:func:`lidpm_model.cpu_memory.keep_freed_memory`) unless ``default_malloc``."""
+    from lidpm_model.cpu_memory import keep_freed_memory
     from lidpm_model.network import LiDPMNet
 
+    kept = False if default_malloc else keep_freed_memory()
     device = torch.device("cpu")
     cond_pts, x_t = step_input(scan, n_cond, device)
     torch.manual_seed(0)
     net = LiDPMNet(preset).eval()
     with torch.no_grad():
         cond = net.encode_condition(cond_pts)
+        for _ in range(warmup):
+            net.predict_eps(x_t, 299, cond, guidance=6.0)
         with staged(), torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU]) as prof:
             wall, cpu = time.perf_counter(), time.process_time()
             net.predict_eps(x_t, 299, cond, guidance=6.0)
@@ -139,12 +145,14 @@ def profile_step(scan, n_cond: int, preset: str = "paper") -> dict:
     per["outside ops (Python)"] = max(0.0, wall - sum(per.values()))
     top = {s: sorted(v.items(), key=lambda kv: -kv[1])[:4] for s, v in ops.items()}
     return {"points": int(x_t.shape[1]), "cond_points": int(cond_pts.shape[1]), "wall_s": wall, "cpu_s": cpu,
+            "warmup": warmup, "keep_freed_memory": kept,
             "stages": dict(sorted(per.items(), key=lambda kv: -kv[1])), "top_ops": top}
 
 
 def print_profile(p: dict) -> None:
     print(f"guided step at {p['points']:,} points ({p['cond_points']:,} condition): {p['wall_s']:.1f} s wall, "
-          f"{p['cpu_s']:.1f} CPU s (profiled)")
+          f"{p['cpu_s']:.1f} CPU s (profiled; after {p['warmup']} unprofiled; freed memory kept: "
+          f"{p['keep_freed_memory']})")
     print("| stage | seconds | share | largest ops |")
     print("|---|---|---|---|")
     for stage, sec in p["stages"].items():
@@ -243,6 +251,8 @@ def main() -> None:
     ap.add_argument("--scan", type=Path, default=None)
     ap.add_argument("--repeats", type=int, default=3, help="layer timing repeats (median)")
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--warmup", type=int, default=1, help="unprofiled guided steps before the profiled one")
+    ap.add_argument("--default-malloc", action="store_true", help="profile without keep_freed_memory")
     ap.add_argument("--base", default="main", help="git revision of the 'before' code (compare)")
     ap.add_argument("--compare-repeats", type=int, default=2, help="processes of each variant (compare)")
     ap.add_argument("--worker-steps", type=int, default=2, help="guided steps per process (the last is compared)")
@@ -264,7 +274,7 @@ def main() -> None:
         if args.json:
             args.json.write_text(json.dumps(out, indent=1))
     if "profile" in sections:
-        out["profile"] = profile_step(scan, args.n_cond)
+        out["profile"] = profile_step(scan, args.n_cond, warmup=args.warmup, default_malloc=args.default_malloc)
         print_profile(out["profile"])
         if args.json:
             args.json.write_text(json.dumps(out, indent=1))

@@ -33,24 +33,40 @@ class SparseInstanceNorm(nn.Module):
 
 def instance_norm(feats: torch.Tensor, slices: list[tuple[int, int]], weight: torch.Tensor | None,
                   bias: torch.Tensor | None, eps: float = 1e-5) -> torch.Tensor:
-    """Normalize rows ``feats [N, C]`` per sample; sample ``b`` owns rows ``slices[b] = (start, end)``."""
+    """Normalize rows ``feats [N, C]`` per sample; sample ``b`` owns rows ``slices[b] = (start, end)``.
+
+    Without autograd (inference) every sample is written into one output in place: the same operations, so the
+    same values, without the temporaries and the final concatenation."""
     dtype = feats.dtype
     with torch.autocast(feats.device.type, enabled=False):
         x = feats.float() if dtype in (torch.float16, torch.bfloat16) else feats
         w = None if weight is None else weight.to(x.dtype)
         b = None if bias is None else bias.to(x.dtype)
+        in_place = not torch.is_grad_enabled() or not any(t is not None and t.requires_grad for t in (x, w, b))
+        y = torch.empty_like(x) if in_place else None
         parts = []
         for start, end in slices:
             xs = x[start:end]
             if end - start <= 1:  # empty, or one voxel: passes through (MinkIN)
-                parts.append(xs)
+                if in_place:
+                    y[start:end] = xs
+                else:
+                    parts.append(xs)
                 continue
-            centred = xs - xs.mean(0)
+            mean = xs.mean(0)
+            centred = torch.sub(xs, mean, out=y[start:end]) if in_place else xs - mean
             scale = torch.rsqrt((centred * centred).mean(0) + eps)  # biased variance, as InstanceNorm1d
             if w is not None:
                 scale = scale * w
-            parts.append(torch.addcmul(b, centred, scale) if b is not None else centred * scale)
-        y = parts[0] if len(parts) == 1 else torch.cat(parts)
+            if in_place:
+                if b is not None:
+                    torch.addcmul(b, centred, scale, out=centred)
+                else:
+                    centred.mul_(scale)
+            else:
+                parts.append(torch.addcmul(b, centred, scale) if b is not None else centred * scale)
+        if not in_place:
+            y = parts[0] if len(parts) == 1 else torch.cat(parts)
     return y.to(dtype)
 
 
