@@ -187,7 +187,7 @@ def step_worker(args) -> None:
     scan, _ = load_scan(args.scan)
     cond_pts, x_t = step_input(scan, args.n_cond, torch.device("cpu"))
     torch.manual_seed(0)
-    net = LiDPMNet("paper").eval()
+    net = LiDPMNet(args.preset).eval()
     cpu = []
     with torch.no_grad():
         cond = net.encode_condition(cond_pts)
@@ -201,7 +201,7 @@ def step_worker(args) -> None:
     print(json.dumps({"cpu_s": cpu, "peak_rss_gib": peak}))
 
 
-def compare(scan_arg, n_cond: int, rev: str, repeats: int, steps: int) -> dict:
+def compare(scan_arg, n_cond: int, rev: str, repeats: int, steps: int, preset: str = "paper") -> dict:
     """``step_worker`` of both variants, alternately (before, after, after, before, ...), and the stride-2 layers
     of both codes in this process (default malloc: the FLOPs alone)."""
     runs: dict[str, list[dict]] = {"before": [], "after": []}
@@ -211,7 +211,7 @@ def compare(scan_arg, n_cond: int, rev: str, repeats: int, steps: int) -> dict:
             for name in (("before", "after") if r % 2 == 0 else ("after", "before")):
                 out = Path(tmp) / f"{name}.pt"
                 cmd = [sys.executable, __file__, "--worker", name, "--base", rev, "--n-cond", str(n_cond),
-                       "--worker-steps", str(steps), "--worker-out", str(out), "--threads", "1"]
+                       "--worker-steps", str(steps), "--worker-out", str(out), "--threads", "1", "--preset", preset]
                 if scan_arg is not None:
                     cmd += ["--scan", str(scan_arg)]
                 done = subprocess.run(cmd, capture_output=True, text=True, check=True)
@@ -224,9 +224,10 @@ def compare(scan_arg, n_cond: int, rev: str, repeats: int, steps: int) -> dict:
     scan, _ = load_scan(scan_arg)
     _, x_t = step_input(scan, n_cond, torch.device("cpu"))
     cpu = torch.device("cpu")
-    layers = {"before": layer_rows(x_t, cpu, 2, pkg=base, kinds=("down", "up")),
-              "after": layer_rows(x_t, cpu, 2, kinds=("down", "up"))}
-    return {"base": rev, "points": int(x_t.shape[1]), "runs": runs, "before_s": last["before"],
+    cr = importlib.import_module("lidpm_model.network").PRESETS[preset].cr
+    layers = {"before": layer_rows(x_t, cpu, 2, cr, pkg=base, kinds=("down", "up")),
+              "after": layer_rows(x_t, cpu, 2, cr, kinds=("down", "up"))}
+    return {"base": rev, "preset": preset, "points": int(x_t.shape[1]), "runs": runs, "before_s": last["before"],
             "after_s": last["after"], "ratio": last["before"] / last["after"],
             "max_abs_diff": float((eps["after"] - eps["before"]).abs().max()),
             "max_abs_eps": float(eps["before"].abs().max()), "layers": layers}
@@ -234,9 +235,9 @@ def compare(scan_arg, n_cond: int, rev: str, repeats: int, steps: int) -> dict:
 
 def print_compare(c: dict) -> None:
     n = len(c["runs"]["after"])
-    print(f"guided step at {c['points']:,} points, CPU s of a process's last step (median of {n} processes): "
-          f"before ({c['base']}) {c['before_s']:.1f}, after {c['after_s']:.1f} -> {c['ratio']:.2f}x; outputs differ "
-          f"by {c['max_abs_diff']:.2e} at most (|eps| <= {c['max_abs_eps']:.2f})")
+    print(f"{c['preset']} guided step at {c['points']:,} points, CPU s of a process's last step (median of {n} "
+          f"processes): before ({c['base']}) {c['before_s']:.2f}, after {c['after_s']:.2f} -> {c['ratio']:.2f}x; "
+          f"outputs differ by {c['max_abs_diff']:.2e} at most (|eps| <= {c['max_abs_eps']:.2f})")
     print("| layer | stride | before | after | before / after |")
     print("|---|---|---|---|---|")
     for b, a in zip(c["layers"]["before"], c["layers"]["after"], strict=True):
@@ -248,6 +249,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--sections", default="profile,layers")
     ap.add_argument("--n-cond", type=int, default=18_000, help="condition points (points = 10x); 18000 = paper")
+    ap.add_argument("--preset", default="paper", help="network preset of the profile and compare sections")
     ap.add_argument("--scan", type=Path, default=None)
     ap.add_argument("--repeats", type=int, default=3, help="layer timing repeats (median)")
     ap.add_argument("--threads", type=int, default=1)
@@ -274,12 +276,13 @@ def main() -> None:
         if args.json:
             args.json.write_text(json.dumps(out, indent=1))
     if "profile" in sections:
-        out["profile"] = profile_step(scan, args.n_cond, warmup=args.warmup, default_malloc=args.default_malloc)
+        out["profile"] = profile_step(scan, args.n_cond, args.preset, args.warmup, args.default_malloc)
         print_profile(out["profile"])
         if args.json:
             args.json.write_text(json.dumps(out, indent=1))
     if "compare" in sections:
-        out["compare"] = compare(args.scan, args.n_cond, args.base, args.compare_repeats, args.worker_steps)
+        out["compare"] = compare(args.scan, args.n_cond, args.base, args.compare_repeats, args.worker_steps,
+                                 args.preset)
         print_compare(out["compare"])
     if args.json:
         args.json.write_text(json.dumps(out, indent=1))

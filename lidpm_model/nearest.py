@@ -78,6 +78,9 @@ def _kdtree(query: torch.Tensor, target: torch.Tensor, batch_size: int,
                                   strict=True):
         if q1 == q0:
             continue
+        if t1 - t0 == 1:  # one candidate (the null condition of guidance): every voxel matches it
+            out[q0:q1] = t0
+            continue
         out[q0:q1] = _kdtree_sample(q[q0:q1], t[t0:t1], prio[t0:t1], cKDTree(t[t0:t1])) + t0
     return torch.from_numpy(out)
 
