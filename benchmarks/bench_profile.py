@@ -172,14 +172,19 @@ def load_revision(rev: str):
     return importlib.import_module("lidpm_model_base")
 
 
+VARIANTS = ("before", "after", "after-default-malloc")
+
+
 def step_worker(args) -> None:
     """One variant of ``compare`` in its own process: the code of ``--base`` with glibc's default malloc
-    (``before``), or this code as ``complete`` runs it (``after``: :func:`lidpm_model.cpu_memory.keep_freed_memory`
-    applied). Times ``--worker-steps`` guided steps on the same weights and input, saves the last ε̂."""
-    if args.worker == "after":
+    (``before``), this code as ``complete`` runs it (``after``: :func:`lidpm_model.cpu_memory.keep_freed_memory`
+    applied), or this code with the default malloc (``after-default-malloc``, the code changes alone). Times
+    ``--worker-steps`` guided steps on the same weights and input, saves the last ε̂."""
+    if args.worker.startswith("after"):
         from lidpm_model.cpu_memory import keep_freed_memory
 
-        keep_freed_memory()
+        if args.worker == "after":
+            keep_freed_memory()
         from lidpm_model.network import LiDPMNet
     else:
         load_revision(args.base)
@@ -201,14 +206,15 @@ def step_worker(args) -> None:
     print(json.dumps({"cpu_s": cpu, "peak_rss_gib": peak}))
 
 
-def compare(scan_arg, n_cond: int, rev: str, repeats: int, steps: int, preset: str = "paper") -> dict:
-    """``step_worker`` of both variants, alternately (before, after, after, before, ...), and the stride-2 layers
-    of both codes in this process (default malloc: the FLOPs alone)."""
-    runs: dict[str, list[dict]] = {"before": [], "after": []}
+def compare(scan_arg, n_cond: int, rev: str, repeats: int, steps: int, preset: str = "paper",
+            variants: tuple[str, ...] = VARIANTS[:2]) -> dict:
+    """``step_worker`` of each variant, in alternating order (before, after, after, before, ...), and the
+    stride-2 layers of both codes in this process (default malloc: the FLOPs alone)."""
+    runs: dict[str, list[dict]] = {v: [] for v in variants}
     eps = {}
     with tempfile.TemporaryDirectory() as tmp:
         for r in range(repeats):
-            for name in (("before", "after") if r % 2 == 0 else ("after", "before")):
+            for name in (variants if r % 2 == 0 else variants[::-1]):
                 out = Path(tmp) / f"{name}.pt"
                 cmd = [sys.executable, __file__, "--worker", name, "--base", rev, "--n-cond", str(n_cond),
                        "--worker-steps", str(steps), "--worker-out", str(out), "--threads", "1", "--preset", preset]
@@ -227,8 +233,8 @@ def compare(scan_arg, n_cond: int, rev: str, repeats: int, steps: int, preset: s
     cr = importlib.import_module("lidpm_model.network").PRESETS[preset].cr
     layers = {"before": layer_rows(x_t, cpu, 2, cr, pkg=base, kinds=("down", "up")),
               "after": layer_rows(x_t, cpu, 2, cr, kinds=("down", "up"))}
-    return {"base": rev, "preset": preset, "points": int(x_t.shape[1]), "runs": runs, "before_s": last["before"],
-            "after_s": last["after"], "ratio": last["before"] / last["after"],
+    return {"base": rev, "preset": preset, "points": int(x_t.shape[1]), "runs": runs, "last_s": last,
+            "before_s": last["before"], "after_s": last["after"], "ratio": last["before"] / last["after"],
             "max_abs_diff": float((eps["after"] - eps["before"]).abs().max()),
             "max_abs_eps": float(eps["before"].abs().max()), "layers": layers}
 
@@ -238,6 +244,9 @@ def print_compare(c: dict) -> None:
     print(f"{c['preset']} guided step at {c['points']:,} points, CPU s of a process's last step (median of {n} "
           f"processes): before ({c['base']}) {c['before_s']:.2f}, after {c['after_s']:.2f} -> {c['ratio']:.2f}x; "
           f"outputs differ by {c['max_abs_diff']:.2e} at most (|eps| <= {c['max_abs_eps']:.2f})")
+    for name, sec in c["last_s"].items():
+        if name not in ("before", "after"):
+            print(f"  {name}: {sec:.2f} CPU s -> before / {name} {c['before_s'] / sec:.2f}x")
     print("| layer | stride | before | after | before / after |")
     print("|---|---|---|---|---|")
     for b, a in zip(c["layers"]["before"], c["layers"]["after"], strict=True):
@@ -258,7 +267,8 @@ def main() -> None:
     ap.add_argument("--base", default="main", help="git revision of the 'before' code (compare)")
     ap.add_argument("--compare-repeats", type=int, default=2, help="processes of each variant (compare)")
     ap.add_argument("--worker-steps", type=int, default=2, help="guided steps per process (the last is compared)")
-    ap.add_argument("--worker", choices=("before", "after"), default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--variants", default="before,after", help=f"compare: of {', '.join(VARIANTS)}")
+    ap.add_argument("--worker", choices=VARIANTS, default=None, help=argparse.SUPPRESS)
     ap.add_argument("--worker-out", type=Path, default=None, help=argparse.SUPPRESS)
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args()
@@ -282,7 +292,7 @@ def main() -> None:
             args.json.write_text(json.dumps(out, indent=1))
     if "compare" in sections:
         out["compare"] = compare(args.scan, args.n_cond, args.base, args.compare_repeats, args.worker_steps,
-                                 args.preset)
+                                 args.preset, tuple(args.variants.split(",")))
         print_compare(out["compare"])
     if args.json:
         args.json.write_text(json.dumps(out, indent=1))

@@ -16,7 +16,8 @@ the bundled tiny diffusion model + the bundled refine-tiny model by default, γ 
 
 Worlds: ``hdl64e`` (targets 64to32, 32up, 64fwd) and ``hdl32e`` (target 32to64), seed 7, 40 scans, scans 4, 8,
 ..., 32. Completions are cached in ``--work`` per (world, setting, scan), so a killed run resumes where it
-stopped. Settings run cheapest first; each prints its row when its scans are done::
+stopped. The paper's setting runs first (the reference of the last column), then the others cheapest first; each
+prints its row when its scans are done::
 
     OMP_NUM_THREADS=1 nice -n 10 .venv/bin/python benchmarks/bench_steps.py --json steps.json --plot steps.png
     .venv/bin/python benchmarks/bench_steps.py --worlds hdl64e --scans 8,16 --settings dpm++2m-sde:4,dpm++2m-sde:20
@@ -252,7 +253,7 @@ def main() -> None:
     import diffusers  # noqa: F401  (its import is not a completion's cost either)
 
     settings = [Setting.parse(s) for s in (args.settings.split(",") if args.settings else default_settings())]
-    settings.sort(key=lambda s: (s.calls(args.t0), s.seed))
+    settings.sort(key=lambda s: (s.name != PAPER, s.calls(args.t0), s.seed))  # the reference first, then cheapest
     scans = [int(v) for v in args.scans.split(",")]
     wanted = args.targets.split(",")
     args.work.mkdir(parents=True, exist_ok=True)

@@ -9,7 +9,8 @@ the weights, so untrained networks of the released sizes cost what the imported 
 For every stride the paper network works at, and every width it uses there, one 3x3x3 submanifold layer
 C -> C is timed, and so is a dense ``[pairs, C] @ [C, C]`` product (the FLOPs of the layer without its gathers and
 scatters: the rate a gather-GEMM-scatter layer can at best reach on this device). The stride-2 down and up
-layers between the strides are timed too. FLOPs = 2 · pairs · C_in · C_out (pairs include the centre).
+layers between the strides are timed too. FLOPs = 2 · pairs · C_in · C_out (pairs include the centre; a stride-2
+layer has one pair per fine voxel: the FLOPs it needs, whatever form computes it).
 """
 
 from __future__ import annotations
@@ -185,7 +186,7 @@ def layer_rows(x_t: torch.Tensor, device: torch.device, repeats: int = 3, cr: fl
             h = SparseTensor(torch.randn(m.count(s), ci, device=device), s, m)
             t_conv = timed(lambda conv=conv, h=h: conv(h), device, repeats)
             fine = m.count(s // 2)
-            flops = 2.0 * m.count(s) * 8 * ci * co
+            flops = 2.0 * fine * ci * co  # the children present (a dense form computes all 8 slots)
             rows.append({"layer": f"up 2x2x2 {ci}->{co}", "stride": s, "voxels": fine, "pairs": fine,
                          "seconds": t_conv, "gflops": flops / t_conv / 1e9})
     return rows
