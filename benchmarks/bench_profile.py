@@ -6,7 +6,8 @@
    (kernel maps = the coordinate sets, stride and submanifold maps; voxelization; the nearest-condition match;
    instance norms; the per-voxel condition gates), else its kind (GEMMs = mm / addmm / linear, gathers =
    index_select / index, scatters = index_add / index_copy, elementwise = the rest). The step's time outside any op
-   (Python, the KD-tree in the match is inside its stage) is the remainder.
+   (Python, the KD-tree in the match is inside its stage) is the remainder. Then the step's GEMMs by weight
+   shape: their achieved GFLOP/s against a dense matmul of the same shape on this core.
 2. ``layers``: ``paper_size.layer_rows`` on the same coordinate sets: per stride and width, the submanifold layer's
    GFLOP/s against a dense ``[pairs, C] @ [C, C]`` of the same FLOPs (the roofline of a gather-GEMM-scatter).
 3. ``compare``: this code as ``complete`` runs it against ``lidpm_model`` of ``--base`` (a git revision, default
@@ -128,7 +129,8 @@ def profile_step(scan, n_cond: int, preset: str = "paper", warmup: int = 1, defa
         cond = net.encode_condition(cond_pts)
         for _ in range(warmup):
             net.predict_eps(x_t, 299, cond, guidance=6.0)
-        with staged(), torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU]) as prof:
+        with staged(), torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU], record_shapes=True,
+                                              with_flops=True) as prof:
             wall, cpu = time.perf_counter(), time.process_time()
             net.predict_eps(x_t, 299, cond, guidance=6.0)
             wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
@@ -143,10 +145,39 @@ def profile_step(scan, n_cond: int, preset: str = "paper", warmup: int = 1, defa
         per[stage] += sec
         ops[stage][ev.name] += sec
     per["outside ops (Python)"] = max(0.0, wall - sum(per.values()))
+    gemm: dict[str, list[float]] = defaultdict(lambda: [0.0, 0.0, 0])  # "K x N" -> seconds, FLOPs, calls
+    for ev in prof.events():
+        if ev.name == "aten::mm" and len(ev.input_shapes) >= 2 and len(ev.input_shapes[1]) == 2:  # also out=
+            row = gemm["{} x {}".format(*ev.input_shapes[1])]
+            row[0] += ev.self_cpu_time_total / 1e6
+            row[1] += ev.flops
+            row[2] += 1
     top = {s: sorted(v.items(), key=lambda kv: -kv[1])[:4] for s, v in ops.items()}
     return {"points": int(x_t.shape[1]), "cond_points": int(cond_pts.shape[1]), "wall_s": wall, "cpu_s": cpu,
             "warmup": warmup, "keep_freed_memory": kept,
-            "stages": dict(sorted(per.items(), key=lambda kv: -kv[1])), "top_ops": top}
+            "stages": dict(sorted(per.items(), key=lambda kv: -kv[1])), "top_ops": top,
+            "gemm_by_shape": dict(sorted(gemm.items(), key=lambda kv: -kv[1][0]))}
+
+
+def print_gemms(p: dict, device: torch.device) -> None:
+    """The step's GEMMs by weight shape (K x N): achieved GFLOP/s against a dense matmul of the same K, N and
+    as many rows as all the calls together (at most 2M) on this core. The profiler's times are wall-clock, so
+    on a shared machine they are scaled by the step's CPU / wall time before the comparison with the dense
+    product's CPU time."""
+    from paper_size import timed
+
+    busy = p["cpu_s"] / p["wall_s"]
+    print(f"| GEMM K x N | calls | GFLOP | seconds (profiled x {busy:.2f}) | GFLOP/s | dense [rows, K] @ [K, N] "
+          "GFLOP/s | ratio |")
+    print("|---|---|---|---|---|---|---|")
+    for shape, (sec, flops, calls) in list(p["gemm_by_shape"].items())[:8]:
+        k, n = (int(v) for v in shape.split(" x "))
+        rows = max(1, min(int(flops / (2 * k * n)), 2_000_000))
+        a, w = torch.randn(rows, k), torch.randn(k, n)
+        dense = 2.0 * rows * k * n / timed(lambda a=a, w=w: a @ w, device, 2) / 1e9
+        rate = flops / (sec * busy) / 1e9
+        print(f"| {shape} | {calls} | {flops / 1e9:.0f} | {sec * busy:.1f} | {rate:.1f} | {dense:.1f} | "
+              f"{rate / dense:.2f} |", flush=True)
 
 
 def print_profile(p: dict) -> None:
@@ -288,6 +319,7 @@ def main() -> None:
     if "profile" in sections:
         out["profile"] = profile_step(scan, args.n_cond, args.preset, args.warmup, args.default_malloc)
         print_profile(out["profile"])
+        print_gemms(out["profile"], torch.device("cpu"))
         if args.json:
             args.json.write_text(json.dumps(out, indent=1))
     if "compare" in sections:

@@ -239,7 +239,16 @@ def main() -> None:
     ap.add_argument("--work", type=Path, default=Path("/tmp/lidpm_fidelity"), help="worlds + completions cache")
     ap.add_argument("--json", type=Path, default=None)
     ap.add_argument("--plot", type=Path, default=None)
+    ap.add_argument("--report", default=None, help="comma list of --json files of earlier runs (e.g. settings "
+                                                   "split over two processes): print their table and plot only")
     args = ap.parse_args()
+    if args.report:
+        rows = [r for f in args.report.split(",") for r in json.loads(Path(f).read_text())]
+        rows.sort(key=lambda r: (r["world"], r["setting"] != PAPER, r["steps"], r["seed"]))
+        print_table(rows)
+        if args.plot:
+            plot(rows, args.plot)
+        return
     import torch
 
     from pipelines.complete import default_checkpoint, load_model, load_refine_model, resolve_refine
