@@ -129,10 +129,10 @@ def complete_scan(case: WorldCase, i: int, setting: Setting, args, cache: Path) 
         return {k: z[k] for k in z.files}
     import torch
 
-    from pipelines.complete import CompleteConfig, complete_batch, file_inputs, model_point_budget
+    from pipelines.complete import CompleteConfig, complete_batch, completion_model, file_inputs
 
     cfg = CompleteConfig(checkpoint=args.ckpt, refine=args.refine_ckpt, t0=args.t0, **setting.options())
-    inp = file_inputs([case.velodyne / f"{i:06d}.bin"], cfg, cfg.n_cond or model_point_budget(args.ckpt))
+    inp = file_inputs([case.velodyne / f"{i:06d}.bin"], cfg, cfg.n_cond or completion_model(cfg).card.n_cond)
     with torch.no_grad():
         wall, cpu = time.perf_counter(), time.process_time()
         done = complete_batch(inp, cfg)[0]
@@ -251,14 +251,12 @@ def main() -> None:
         return
     import torch
 
-    from pipelines.complete import default_checkpoint, load_model, load_refine_model, resolve_refine
+    from pipelines.complete import CompleteConfig, completion_model, default_checkpoint, resolve_refine
 
     torch.set_num_threads(args.threads)
     args.ckpt = args.checkpoint or default_checkpoint()
     args.refine_ckpt = resolve_refine(args.refine, args.checkpoint)
-    load_model(args.ckpt, "cpu")  # cached per process: not timed with the first scan
-    if args.refine_ckpt:
-        load_refine_model(args.refine_ckpt, "cpu")
+    completion_model(CompleteConfig(checkpoint=args.ckpt, refine=args.refine_ckpt))  # loaded once per process
     import diffusers  # noqa: F401  (its import is not a completion's cost either)
 
     settings = [Setting.parse(s) for s in (args.settings.split(",") if args.settings else default_settings())]
