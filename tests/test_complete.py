@@ -148,6 +148,10 @@ def test_cli_errors(small_store, checkpoint, tmp_path):
     assert res.exit_code == 2 and "run name '../up'" in res.output
     res = _cli("complete", small_store, "--checkpoint", checkpoint, "--sampler", "euler")
     assert res.exit_code == 2 and "--sampler" in res.output
+    res = _cli("complete", small_store, "--checkpoint", checkpoint, "--solver", "euler")
+    assert res.exit_code == 2 and "solver" in res.output and "unipc" in res.output
+    res = _cli("complete", small_store, "--checkpoint", checkpoint, "--fast", "--steps", "4")
+    assert res.exit_code == 2 and "--fast sets the solver and its steps" in res.output
 
 
 def test_cli_store_run(small_store, checkpoint):
@@ -157,6 +161,14 @@ def test_cli_store_run(small_store, checkpoint):
     from lidpm_data.store import open_store
 
     assert open_store(small_store).run_keys("cli") == [("00", 0)]
+    from pipelines.commands.complete import FAST
+
+    res = _cli("complete", small_store, "--checkpoint", checkpoint, "--scans", "0", "--run", "fast", "--fast")
+    assert res.exit_code == 0, res.output
+    assert f"({FAST['solver']}, {FAST['steps']} steps" in res.output
+    res = _cli("complete", small_store, "--checkpoint", checkpoint, "--scans", "0", "--run", "unipc", "--solver",
+               "unipc", "--steps", "2")
+    assert res.exit_code == 0 and "(unipc, 2 steps" in res.output, res.output
 
 
 def test_dask_scheduler_gives_the_same_run(small_store, checkpoint):

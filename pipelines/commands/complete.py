@@ -17,6 +17,10 @@ from ._common import (
     validation_line,
 )
 
+#: ``--fast``: the cheapest solver setting within 1 % of the paper's 20-step completion CD at least 2x cheaper
+#: (benchmarks/bench_steps.py on the fidelity matrix's synthetic world; benchmarks/RESULTS.md, "steps and solvers")
+FAST = {"solver": "dpm++2m-sde", "steps": 6, "note": "3.1x cheaper, completion CD +0.3 %"}
+
 
 def register(app: typer.Typer) -> None:
     @app.command("complete")
@@ -38,8 +42,10 @@ def register(app: typer.Typer) -> None:
         scans: str = typer.Option(None, "--scans", "-n", help="[Optional] scan indices, e.g. 0,5,10-20."),
         sampler: str = typer.Option("dpm-solver", "--sampler", help="dpm-solver (20 steps) or ddpm (t0 steps)."),
         steps: int = typer.Option(None, "--steps", "-T", help="DPM-Solver steps (default: 20; LiDiff weights: 50)."),
-        solver: str = typer.Option("dpm++2m-sde", "--solver", help="Multistep solver of --sampler dpm-solver: "
-                                   "dpm++2m-sde (the paper's), dpm++2m, dpm++3m-sde, dpm++3m or unipc."),
+        solver: str = typer.Option(None, "--solver", help="Multistep solver of --sampler dpm-solver: "
+                                   "dpm++2m-sde (the paper's; default), dpm++2m, dpm++3m-sde, dpm++3m or unipc."),
+        fast: bool = typer.Option(False, "--fast", help=f"The fast preset: {FAST['solver']} in {FAST['steps']} "
+                                  f"steps instead of 20 ({FAST['note']}; benchmarks/RESULTS.md)."),
         cond_points: int = typer.Option(None, "--cond-points", help="[Optional] condition points per scan "
                                         "(default: the checkpoint's, 18000 for the official models)."),
         t0: int = typer.Option(300, "--t0", help="Start step (the scan is noised to t0 - 1)."),
@@ -91,6 +97,10 @@ def register(app: typer.Typer) -> None:
 
         if sampler not in ("dpm-solver", "ddpm"):
             raise DataError(None, f"--sampler {sampler!r}: use dpm-solver or ddpm")
+        if fast:
+            if steps is not None or solver is not None or sampler != "dpm-solver":
+                raise DataError(None, "--fast sets the solver and its steps: give --fast or --steps/--solver/--sampler")
+            solver, steps = FAST["solver"], FAST["steps"]
         if resample_method not in ("zbuffer", "raycast"):
             raise DataError(None, f"--resample-method {resample_method!r}: use zbuffer or raycast")
         if source not in ("auto", "scene", "fused", "completion", "scan"):
@@ -103,8 +113,8 @@ def register(app: typer.Typer) -> None:
         ckpt = str(checkpoint) if checkpoint is not None else default_checkpoint()
         refine_ckpt = resolve_refine(refine, None if checkpoint is None else ckpt)
         try:
-            cfg = CompleteConfig(checkpoint=ckpt, sampler=sampler, solver=solver, steps=steps, t0=t0, guidance=guidance,
-                                 seed=seed, batch_size=batch_size, device=device, n_cond=cond_points,
+            cfg = CompleteConfig(checkpoint=ckpt, sampler=sampler, solver=solver or "dpm++2m-sde", steps=steps, t0=t0,
+                                 guidance=guidance, seed=seed, batch_size=batch_size, device=device, n_cond=cond_points,
                                  refine=refine_ckpt, source=source, mount_offset=parse_mount_offset(mount_offset))
         except ValueError as exc:  # pydantic's ValidationError: its first problem, in one line
             raise DataError(None, validation_line(exc) if hasattr(exc, "errors") else f"bad option: {exc}") from None
@@ -120,7 +130,8 @@ def register(app: typer.Typer) -> None:
         refined = "" if cfg.refine is None else (
             f", refined 6x ({sum(c.refine_seconds for c in result.completions) / max(n, 1):.1f} s/scan)")
         console.print(f"completed {n} scan(s), {per_scan:.1f} s/scan, {result.seconds:.1f} s in all "
-                      f"({cfg.sampler}, {n_steps} steps, γ={cfg.guidance}{refined})")
+                      f"({cfg.solver if cfg.sampler == 'dpm-solver' else 'ddpm'}, {n_steps} steps, "
+                      f"γ={cfg.guidance}{refined})")
         for f in result.fused:
             if f["azimuth_coverage"] < cfg.min_azimuth_coverage:
                 console.print(f"[yellow]note[/]: {f['name']} covers {100 * f['azimuth_coverage']:.0f} % of the "
