@@ -16,7 +16,8 @@ the bundled tiny diffusion model + the bundled refine-tiny model by default, γ 
 
 Worlds: ``hdl64e`` (targets 64to32, 32up, 64fwd) and ``hdl32e`` (target 32to64), seed 7, 40 scans, scans 4, 8,
 ..., 32. Completions are cached in ``--work`` per (world, setting, scan), so a killed run resumes where it
-stopped. The paper's setting runs first (the reference of the last column), then the others cheapest first; each
+stopped (``--cached-only`` scores what the cache holds, e.g. settings run on fewer scans). The paper's setting
+runs first (the reference of the last column), then the others cheapest first; each
 prints its row when its scans are done::
 
     OMP_NUM_THREADS=1 nice -n 10 .venv/bin/python benchmarks/bench_steps.py --json steps.json --plot steps.png
@@ -121,12 +122,15 @@ class WorldCase:
         self.max_range = max_range
 
 
-def complete_scan(case: WorldCase, i: int, setting: Setting, args, cache: Path) -> dict:
-    """The refined and unrefined completion of scan ``i`` with ``setting`` and their seconds (cached)."""
+def complete_scan(case: WorldCase, i: int, setting: Setting, args, cache: Path) -> dict | None:
+    """The refined and unrefined completion of scan ``i`` with ``setting`` and their seconds (cached; None when
+    it is not cached and ``--cached-only``)."""
     path = cache / f"{i:06d}.npz"
     if path.is_file():
         z = np.load(path)
         return {k: z[k] for k in z.files}
+    if args.cached_only:
+        return None
     import torch
 
     from pipelines.complete import CompleteConfig, complete_batch, completion_model, file_inputs
@@ -147,14 +151,18 @@ def complete_scan(case: WorldCase, i: int, setting: Setting, args, cache: Path) 
     return out
 
 
-def evaluate(case: WorldCase, setting: Setting, args) -> dict:
-    """The row of one (world, setting): means over the world's scans."""
+def evaluate(case: WorldCase, setting: Setting, args) -> dict | None:
+    """The row of one (world, setting): means over the world's scans (those cached, with ``--cached-only``;
+    None if there is none)."""
     cache = args.work / "steps" / f"{case.root.name}_{Path(args.ckpt).stem}" / setting.name.replace(":", "_")
     refined, unrefined = MetricsAccumulator(), MetricsAccumulator()
     resim: dict[str, list[float]] = {t: [] for t in case.targets}
-    walls, cpus = [], []
+    walls, cpus, done = [], [], []
     for i, (pts, lab) in case.scans.items():
         c = complete_scan(case, i, setting, args, cache)
+        if c is None:
+            continue
+        done.append(i)
         walls.append(float(c["wall"]))
         cpus.append(float(c["cpu"]))
         refined.update(crop_prediction(c["refined"]), case.gt[i])
@@ -166,24 +174,51 @@ def evaluate(case: WorldCase, setting: Setting, args) -> dict:
             res = resample(fz.xyz, sensor, ResampleConfig(method="zbuffer", mount_offset=offset),
                            secondary=~fz.observed)
             resim[target].append(score(res, case.true[target, i], args.range)["cd"])
+    if not done:
+        return None
     s, u = refined.summary(), unrefined.summary()
     return {"world": case.root.name, "setting": setting.name, "solver": setting.solver,
-            "steps": setting.calls(args.t0), "seed": setting.seed, "scans": len(case.scans),
+            "steps": setting.calls(args.t0), "seed": setting.seed, "scans": done,
             "cd": s["cd"], "cd_std": s["cd_std"], "iou_0.2": s["iou_0.2"], "cd_unrefined": u["cd"],
             "resim_cd": {t: float(np.mean(v)) for t, v in resim.items()},
             "wall": float(np.mean(walls)), "cpu": float(np.mean(cpus)),
-            "per_scan_cd": [m.cd for m in refined.scans]}
+            "per_scan_cd": [m.cd for m in refined.scans],
+            "per_scan_iou_counts": [[m.counts[0.2].tp, m.counts[0.2].fp, m.counts[0.2].fn] for m in refined.scans],
+            "per_scan_resim": {t: v for t, v in resim.items()}}
+
+
+def relative(row: dict, rows: list[dict]) -> dict[str, float]:
+    """The row against the paper setting on the same scans: CD ratio, IoU 0.2 difference, resimulation CD ratio
+    (mean of the targets); NaN without the reference."""
+    ref = next((p for p in rows if p["world"] == row["world"] and p["setting"] == PAPER), None)
+    nan = {"cd": float("nan"), "iou": float("nan"), "resim": float("nan")}
+    if ref is None or not set(row["scans"]) <= set(ref["scans"]):
+        return nan
+    at = [ref["scans"].index(i) for i in row["scans"]]
+
+    def iou(counts: list[list[int]]) -> float:
+        tp, fp, fn = np.sum(counts, axis=0)
+        return float(tp / (tp + fp + fn + 1e-15))
+
+    resim = [np.mean(row["per_scan_resim"][t]) / np.mean([ref["per_scan_resim"][t][k] for k in at])
+             for t in row["per_scan_resim"]]
+    return {"cd": float(np.mean(row["per_scan_cd"]) / np.mean([ref["per_scan_cd"][k] for k in at])),
+            "iou": iou(row["per_scan_iou_counts"]) - iou([ref["per_scan_iou_counts"][k] for k in at]),
+            "resim": float(np.mean(resim))}
 
 
 def print_table(rows: list[dict]) -> None:
-    print("\n| world | setting | network calls | CD (m) | IoU 0.2 | CD unrefined | resim CD (fused, zbuffer) | "
-          "s/scan wall | CPU s/scan | CD / 20-step CD |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+    print("\n| world | setting | network calls | scans | CPU s/scan | s/scan wall | CD (m) | CD / 20-step | IoU 0.2 | "
+          "IoU - 20-step | CD unrefined | resim CD (fused, zbuffer) | resim / 20-step |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
-        ref = next((p["cd"] for p in rows if p["world"] == r["world"] and p["setting"] == PAPER), float("nan"))
+        rel = relative(r, rows)
         resim = ", ".join(f"{t} {v:.3f}" for t, v in r["resim_cd"].items())
-        print(f"| {r['world']} | {r['setting']} | {r['steps']} | {r['cd']:.4f} | {r['iou_0.2']:.4f} | "
-              f"{r['cd_unrefined']:.4f} | {resim} | {r['wall']:.1f} | {r['cpu']:.1f} | {r['cd'] / ref:.3f} |")
+        cells = [r["world"], r["setting"], r["steps"], len(r["scans"]), f"{r['cpu']:.1f}", f"{r['wall']:.1f}",
+                 f"{r['cd']:.4f}", f"{rel['cd']:.3f}", f"{r['iou_0.2']:.4f}", f"{rel['iou']:+.4f}",
+                 f"{r['cd_unrefined']:.4f}", resim, f"{rel['resim']:.3f}"]
+        print("| " + " | ".join(str(c) for c in cells) + " |")
+    print("(ratios and differences against the 20-step paper setting on the same scans)")
 
 
 def plot(rows: list[dict], path: Path) -> None:
@@ -193,10 +228,11 @@ def plot(rows: list[dict], path: Path) -> None:
     import matplotlib.pyplot as plt
 
     worlds = list(dict.fromkeys(r["world"] for r in rows))
-    panels = [("cd", "completion CD (m)"), ("iou_0.2", "completion IoU 0.2"), ("resim", "resimulation CD (m)")]
+    panels = [("cd", "completion CD / 20-step CD"), ("iou", "completion IoU 0.2 - 20-step IoU"),
+              ("resim", "resimulation CD / 20-step")]
     fig, axes = plt.subplots(len(worlds), len(panels), figsize=(5 * len(panels), 3.6 * len(worlds)), squeeze=False)
     def value(r: dict, key: str) -> float:
-        return float(np.mean(list(r["resim_cd"].values()))) if key == "resim" else r[key]
+        return relative(r, rows)[key]
 
     for w, wname in enumerate(worlds):
         mine = [r for r in rows if r["world"] == wname]
@@ -214,7 +250,10 @@ def plot(rows: list[dict], path: Path) -> None:
             ax.set_xticks(ticks, [str(t) for t in ticks])
             ax.minorticks_off()
             ax.set_xlabel("network calls per scan (log)")
-            ax.set_ylabel(label if key != "resim" else f"{label}, mean of targets")
+            ax.set_ylabel(label if key != "resim" else f"{label} (mean of targets)")
+            ax.axhline(1.0 if key != "iou" else 0.0, color="grey", linewidth=0.8)
+            if key == "cd":
+                ax.axhline(1.01, color="grey", linewidth=0.8, linestyle=":")
             ax.set_title(wname)
             ax.grid(alpha=0.3)
         axes[w][0].legend(fontsize=8)
@@ -239,6 +278,8 @@ def main() -> None:
     ap.add_argument("--work", type=Path, default=Path("/tmp/lidpm_fidelity"), help="worlds + completions cache")
     ap.add_argument("--json", type=Path, default=None)
     ap.add_argument("--plot", type=Path, default=None)
+    ap.add_argument("--cached-only", action="store_true", help="score the cached completions only (a setting "
+                                                               "with none is left out)")
     ap.add_argument("--report", default=None, help="comma list of --json files of earlier runs (e.g. settings "
                                                    "split over two processes): print their table and plot only")
     args = ap.parse_args()
@@ -273,8 +314,11 @@ def main() -> None:
               f"({time.perf_counter() - t:.0f} s to prepare)", flush=True)
         for setting in settings:
             row = evaluate(case, setting, args)
+            if row is None:
+                continue
             rows.append(row)
-            print(f"{row['world']} {row['setting']:16s} calls {row['steps']:3d} CD {row['cd']:.4f} "
+            print(f"{row['world']} {row['setting']:16s} calls {row['steps']:3d} scans {len(row['scans'])} "
+                  f"CD {row['cd']:.4f} "
                   f"IoU0.2 {row['iou_0.2']:.4f} resim " + " ".join(f"{k} {v:.3f}" for k, v in row["resim_cd"].items())
                   + f" | {row['wall']:.1f} s wall, {row['cpu']:.1f} CPU s per scan", flush=True)
             if args.json:
