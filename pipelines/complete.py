@@ -472,6 +472,7 @@ def _run_completion(
     outputs: list[str] = []
     fused_stats: list[dict] = []
     fused_clouds: dict[tuple[str, int], tuple[np.ndarray, np.ndarray]] = {}  # for the recording only
+    scene_clouds: dict[tuple[str, int], tuple[np.ndarray, np.ndarray]] = {}
     if store_mode:
         store.create_run(run_name, config)
     else:
@@ -503,6 +504,8 @@ def _run_completion(
                 store.write_scene(run_name, c.key[0], c.key[1], sc.xyz[added],
                                   None if sc.labels is None else sc.labels[added],
                                   None if sc.intensity is None else sc.intensity[added], sc.stats)
+                if rerun is not None:
+                    scene_clouds[c.key] = (sc.xyz, sc.source)
             outputs.append(f"{input_path}:runs/{run_name}/{c.key[0]}/{c.key[1]:06d}")
         else:
             from lidpm_data.kitti import write_bin
@@ -552,7 +555,7 @@ def _run_completion(
         from .recording import record_completion
 
         record_completion(rerun, inputs, completions, store if store_mode else None, resampled_clouds(result),
-                          fused_clouds)
+                          fused_clouds, scene_clouds)
     return result
 
 

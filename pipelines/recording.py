@@ -201,6 +201,9 @@ COMPLETE_ENTITIES = {
     "completed": "world/ego/lidar/completion/completed",
     "fused_observed": "world/ego/lidar/completion/fused/observed",
     "fused_added": "world/ego/lidar/completion/fused/added",
+    "scene_observed": "world/ego/lidar/completion/scene/observed",
+    "scene_map": "world/ego/lidar/completion/scene/map",
+    "scene_completed": "world/ego/lidar/completion/scene/completed",
     "unrefined": "world/ego/lidar/completion/unrefined",
     "resampled": "world/ego/lidar/completion/resampled/{sensor}",
 }
@@ -210,7 +213,9 @@ STYLES: dict[str, tuple[tuple[int, int, int] | None, float]] = {
     "sample_scan": ((255, 80, 80), 0.05), "sample_gt": ((80, 220, 120), 0.03), "disc": ((255, 170, 0), 0.05),
     "condition": ((255, 80, 80), 0.05), "start": ((160, 160, 160), 0.02), "diffusion": ((200, 200, 255), 0.02),
     "completed": ((80, 200, 255), 0.03), "fused_observed": ((230, 230, 230), 0.03),
-    "fused_added": ((80, 255, 120), 0.03), "unrefined": ((200, 200, 255), 0.03), "resampled": ((255, 200, 0), 0.04),
+    "fused_added": ((80, 255, 120), 0.03), "scene_observed": ((230, 230, 230), 0.03),
+    "scene_map": ((255, 140, 60), 0.03), "scene_completed": ((80, 255, 120), 0.03),
+    "unrefined": ((200, 200, 255), 0.03), "resampled": ((255, 200, 0), 0.04),
 }
 #: What a compact recording leaves out: copies of clouds it already holds (the cropped input is part of the
 #: raw scan, the ground-truth crop and its sample are parts of the static map).
@@ -268,12 +273,14 @@ def record_build(store, path, keys: Iterable[tuple[str, int]] | None = None,
 
 def record_completion(path, inputs, completions, store=None,
                       resampled: dict[str, dict[str, np.ndarray]] | None = None,
-                      fused: dict | None = None) -> dict[str, int]:
+                      fused: dict | None = None, scenes: dict | None = None) -> dict[str, int]:
     """Record a completion run (``path``: an .rrd path, an open stream or a :class:`Recording`; a path or a
     stream gets the compact detail): per scan on the ``scan`` timeline the condition, the start cloud, the
     completed scene, the unrefined diffusion output of a refined scan, the fused scene (``fused``: scan key
     -> (points, observed flags); observed and added points as two entities, the observed part left out of a
-    compact recording that shows the raw scan on the same tick) and each resampled scan; the diffusion
+    compact recording that shows the raw scan on the same tick), the sequence scene (``scenes``: scan key ->
+    (points, provenance: 0 the scan, 1 the drive's map, 2 completed); one entity per part, the scan's part left
+    out as the fused scene's) and each resampled scan; the diffusion
     snapshots a completion kept (:meth:`Detail.snapshots`) on the ``diffusion_step`` timeline. ``resampled``
     maps sensor -> {scan name: points} in the order of ``completions``. Returns rows per kind."""
     import rerun as rr
@@ -299,6 +306,12 @@ def record_completion(path, inputs, completions, store=None,
                 if r.detail.full or (BUILD_ENTITIES["raw"], tick) not in r.logged:
                     _log_kind(r, COMPLETE_ENTITIES, "fused_observed", xyz[observed], counts, tick=tick)
                 _log_kind(r, COMPLETE_ENTITIES, "fused_added", xyz[~observed], counts, tick=tick)
+            if scenes is not None and c.key in scenes:
+                xyz, source = scenes[c.key]
+                for part, kind in enumerate(("scene_observed", "scene_map", "scene_completed")):
+                    if part == 0 and not r.detail.full and (BUILD_ENTITIES["raw"], tick) in r.logged:
+                        continue
+                    _log_kind(r, COMPLETE_ENTITIES, kind, xyz[source == part], counts, tick=tick)
             if getattr(c, "diffusion_points", None) is not None:  # refined: the diffusion output it started from
                 _log_kind(r, COMPLETE_ENTITIES, "unrefined", c.diffusion_points, counts, tick=tick)
             for step, (t, x) in enumerate(zip(c.step_ts, c.steps, strict=True)):

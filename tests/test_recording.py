@@ -120,13 +120,22 @@ def test_build_and_completion_in_one_recording(store, tmp_path, detail):
     path = tmp_path / f"{detail}.rrd"
     comps = [_kept(c, d) for _, c in made]
     fused = {c.key: _fused(store, c, 50) for c in comps}
+    scenes = {}  # the scan, 40 map points and the completion, as pipelines.scenes builds them
+    for c in comps:
+        raw = store.read_raw(*c.key)[0][:, :3]
+        xyz = np.concatenate([raw, store.read_map(c.key[0])[0][:40], c.points]).astype(np.float32)
+        scenes[c.key] = (xyz, np.repeat(np.array([0, 1, 2], np.uint8), [len(raw), 40, len(c.points)]))
     with R.Recording(path, d) as rec:
         build_counts = R.record_build(store, rec, [c.key for c in comps])
-        counts = R.record_completion(rec, [s for s, _ in made], comps, store, fused=fused)
+        counts = R.record_completion(rec, [s for s, _ in made], comps, store, fused=fused, scenes=scenes)
     _verify(path)
     rows, clouds = _read(path)
     assert rows[f"{BASE}/completed"] == 2 and rows[f"{BASE}/condition"] == 2 and rows[f"{BASE}/start"] == 2
     assert rows[f"{BASE}/fused/added"] == 2 and rows["/world/ego/lidar/raw"] == 2
+    assert rows[f"{BASE}/scene/map"] == 2 and rows[f"{BASE}/scene/completed"] == 2
+    for got, c in zip(clouds[f"{BASE}/scene/map"], comps, strict=True):
+        np.testing.assert_array_equal(got, d.positions(scenes[c.key][0][scenes[c.key][1] == 1]))
+    assert (f"{BASE}/scene/observed" in rows) == (detail == "full")  # else the raw scan on the same tick
     if detail == "compact":
         assert rows[f"{BASE}/diffusion"] == 2 * 6  # steps 0, 4, 8, 12, 16 and 19 of 20
         assert f"{BASE}/fused/observed" not in rows  # the raw scan is on the same tick already
