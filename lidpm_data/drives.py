@@ -61,9 +61,9 @@ def point_count(path: Path) -> int:
             return int(np.load(path, mmap_mode="r", allow_pickle=False).shape[0])
         except Exception as exc:  # noqa: BLE001 - any unreadable header is the file's problem
             raise DataError(path, f"not a readable .npy array: {exc}") from None
-    from .pointio import expected_points
+    from .plypcd import pcd_points, ply_points
 
-    return expected_points(path)
+    return (ply_points if fmt == "ply" else pcd_points)(path, Path(path).read_bytes())
 
 
 @dataclass
