@@ -858,30 +858,40 @@ class Store:
     def read_fused(self, name: str, seq: str, i: int) -> tuple[dict[str, np.ndarray], dict]:
         """``({"points", "labels"?, "intensity"?}, attrs)`` of the fused scene of run ``name``'s scan;
         ``attrs["observed"]`` rows come first and are the raw scan's."""
-        seq, i = self._check_scan(seq, i)
-        rel = f"fused/{name}/{seq}/{scan_name(i)}"
-        attrs = self.loc.read_json(f"{rel}/zarr.json").get("attributes", {})
-        if not attrs.get("done"):
-            raise DataError(self.path, f"run {name!r} has no fused scene {seq}/{scan_name(i)}")
-        out = {k: self._group_array(rel, k) for k in ("points", "labels", "intensity")}
-        return {k: v for k, v in out.items() if v is not None}, {k: v for k, v in attrs.items() if k != "done"}
+        return self._read_scan_group("fused", "fused scene", name, seq, i, ("points", "labels", "intensity"))
 
     def write_fused(self, name: str, seq: str, i: int, points: np.ndarray, labels: np.ndarray | None,
                     intensity: np.ndarray | None, attrs: dict) -> None:
         """The fused scene of run ``name``'s scan; visible only once fully written (record last)."""
+        self._write_scan_group("fused", name, seq, i, "points", points, labels, intensity, attrs)
+
+    def _read_scan_group(self, kind: str, what: str, name: str, seq: str, i: int, parts: tuple[str, ...]
+                         ) -> tuple[dict[str, np.ndarray], dict]:
+        """The arrays ``parts`` (those present) of the per-scan group ``KIND/NAME/SS/NNNNNN`` and its attributes."""
+        seq, i = self._check_scan(seq, i)
+        rel = f"{kind}/{name}/{seq}/{scan_name(i)}"
+        attrs = self.loc.read_json(f"{rel}/zarr.json").get("attributes", {})
+        if not attrs.get("done"):
+            raise DataError(self.path, f"run {name!r} has no {what} {seq}/{scan_name(i)}")
+        out = {k: self._group_array(rel, k) for k in parts}
+        return {k: v for k, v in out.items() if v is not None}, {k: v for k, v in attrs.items() if k != "done"}
+
+    def _write_scan_group(self, kind: str, name: str, seq: str, i: int, key: str, points: np.ndarray,
+                          labels: np.ndarray | None, intensity: np.ndarray | None, attrs: dict) -> None:
+        """Points (as ``key``), labels and intensity of one scan under ``KIND/NAME/SS/NNNNNN`` (record last)."""
         import zarr
 
         self._require_writable()
         seq, i = self._check_scan(seq, i)
-        if not self.loc.isfile(f"fused/{name}/{seq}/zarr.json"):
+        if not self.loc.isfile(f"{kind}/{name}/{seq}/zarr.json"):
             self._drop_consolidated()
-            zarr.open_group(self._zstore_rw(), path=f"fused/{name}/{seq}", mode="a")
-        arrays = {"points": (np.asarray(points, np.float32), "float")}
+            zarr.open_group(self._zstore_rw(), path=f"{kind}/{name}/{seq}", mode="a")
+        arrays = {key: (np.asarray(points, np.float32).reshape(-1, 3), "float")}
         if labels is not None:
             arrays["labels"] = (np.asarray(labels, np.uint32), "int")
         if intensity is not None:
             arrays["intensity"] = (np.asarray(intensity, np.float32), "float")
-        self._write_group(f"fused/{name}/{seq}/{scan_name(i)}", arrays, attrs)
+        self._write_group(f"{kind}/{name}/{seq}/{scan_name(i)}", arrays, attrs)
 
     # ------------------------------------------------------------------ sequence scenes of a run
     def scene_keys(self, name: str) -> list[tuple[str, int]]:
@@ -892,30 +902,12 @@ class Store:
         """``({"completed": (K, 3), "labels"?, "intensity"?}, attrs)``: the completed points run ``name``'s scan
         adds to its sequence scene (the scan and the map part are the store's own), and the scene's counts and
         settings (``lidpm_data.scene``)."""
-        seq, i = self._check_scan(seq, i)
-        rel = f"scenes/{name}/{seq}/{scan_name(i)}"
-        attrs = self.loc.read_json(f"{rel}/zarr.json").get("attributes", {})
-        if not attrs.get("done"):
-            raise DataError(self.path, f"run {name!r} has no scene {seq}/{scan_name(i)}")
-        out = {k: self._group_array(rel, k) for k in ("completed", "labels", "intensity")}
-        return {k: v for k, v in out.items() if v is not None}, {k: v for k, v in attrs.items() if k != "done"}
+        return self._read_scan_group("scenes", "scene", name, seq, i, ("completed", "labels", "intensity"))
 
     def write_scene(self, name: str, seq: str, i: int, completed: np.ndarray, labels: np.ndarray | None,
                     intensity: np.ndarray | None, attrs: dict) -> None:
         """The completed part of run ``name``'s scan's scene; visible only once fully written (record last)."""
-        import zarr
-
-        self._require_writable()
-        seq, i = self._check_scan(seq, i)
-        if not self.loc.isfile(f"scenes/{name}/{seq}/zarr.json"):
-            self._drop_consolidated()
-            zarr.open_group(self._zstore_rw(), path=f"scenes/{name}/{seq}", mode="a")
-        arrays = {"completed": (np.asarray(completed, np.float32).reshape(-1, 3), "float")}
-        if labels is not None:
-            arrays["labels"] = (np.asarray(labels, np.uint32), "int")
-        if intensity is not None:
-            arrays["intensity"] = (np.asarray(intensity, np.float32), "float")
-        self._write_group(f"scenes/{name}/{seq}/{scan_name(i)}", arrays, attrs)
+        self._write_scan_group("scenes", name, seq, i, "completed", completed, labels, intensity, attrs)
 
     # ------------------------------------------------------------------ resampled scans (new sensors)
     def resampled_names(self) -> list[str]:
