@@ -1,4 +1,4 @@
-# lidpm — two commands: `make demo` (main job on the embedded synthetic world) and `make test`.
+# lidpm — `make demo` (main job on the embedded synthetic world), `make test` (quick), `make test-all` (CI).
 PYTHON ?= python3
 VENV ?= .venv
 TORCH_SPEC ?= torch==2.13.0
@@ -7,7 +7,7 @@ STAMP := $(VENV)/.lidpm-installed
 # torch's OpenMP threads spin while waiting; on a busy 2-core machine that slows every step many times over.
 export OMP_WAIT_POLICY ?= PASSIVE
 
-.PHONY: demo test setup lint bench clean
+.PHONY: demo test test-all setup lint bench clean
 
 $(STAMP): pyproject.toml
 	@bash scripts/ensure_system_deps.sh
@@ -22,9 +22,15 @@ setup: $(STAMP)
 demo: $(STAMP)
 	$(BIN)/lidpm-data demo --out demo_out
 
+# the quick suite (a few minutes): everything but the tests marked slow (end-to-end runs, fault injection)
 test: $(STAMP)
 	$(BIN)/ruff check .
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -m "not slow"
+
+# every test (what CI runs)
+test-all: $(STAMP)
+	$(BIN)/ruff check .
+	$(BIN)/python -m pytest -q --durations=25
 
 lint: $(STAMP)
 	$(BIN)/ruff check .
