@@ -22,9 +22,12 @@ Layout (format ``lidpm-store`` version 2)::
     |   +-- records/{raw,crop,sample,map,bad}/  stage records of every scan (written by the driver): groups
     |   |                                whose attributes hold ``{"scans": {"000123": record}}`` (not in the
     |   |                                consolidated metadata: they are read where needed)
+    +-- runs/NAME/             the run's config in its attrs (``config``)
+    +-- runs/NAME/SS/          the scan records of the run's sequence SS in its attrs (``{"scans": {"000123":
+    |                          {"run": ..., "fused": ..., "scene": ...}}}``: one record per scan, one part per
+    |                          output written, see "Runs and resampled sets" below)
     +-- runs/NAME/SS/NNNNNN    (K, 3) f32      completion runs (attrs: done, the run's own, ``stage: refined``
-    |                                          when it is the refinement network's output; run config in
-    |                                          the run group's attrs)
+    |                                          when it is the refinement network's output)
     +-- runs/NAME/SS/NNNNNN.diffusion (K', 3)  beside a refined cloud: the diffusion output it refines
     +-- fused/NAME/SS/NNNNNN/  points (N, 3) f32, labels (N,) u32, intensity (N,) f32: the fused scene of run
     |                          NAME (lidpm_data.fusion): the raw scan (rows 0..observed-1) plus the completed
@@ -32,6 +35,9 @@ Layout (format ``lidpm-store`` version 2)::
     +-- scenes/NAME/SS/NNNNNN/ completed (K, 3) f32, labels (K,) u32, intensity (K,) f32: the completed points
     |                          run NAME adds to the scan's sequence scene (lidpm_data.scene: the raw scan, the
     |                          map around it, then these); attrs: done, observed, map, completed, near, free
+    +-- resampled/NAME/            the set's settings in its attrs (``config``)
+    +-- resampled/NAME/SS/         the scan records of the set's sequence SS in its attrs (``{"scans": {"000123":
+    |                              {"scan": {origin, points, rings, labels}}}}``)
     +-- resampled/NAME/SS/NNNNNN/  points (N, 4) f32, ring (N,) u8, labels (N,) u32, source (N,) u8 (a scene's
     |                              0 observed / 1 map / 2 completed); attrs: done, origin
     +-- .lidpm-writer.lock/        the writer lock (lidpm_data.lock): an empty group naming its holder
@@ -52,6 +58,16 @@ of ``records/``) stores it once the rows are written, so a scan is never visible
 written. The driver writes the records of a sequence's stage every couple of seconds and at the end of a
 stage (``LIDPM_RECORD_FLUSH_SECONDS``); after a kill, scans whose records were not yet written are
 simply computed again. Each records file is replaced in one atomic write (a rename, or one PUT).
+
+Runs and resampled sets keep their scan records as the build's stages do: one object per set and sequence
+(the ``zarr.json`` of ``runs/NAME/SS`` or ``resampled/NAME/SS``), written by the process that writes the
+scans (:meth:`Store.write_run`, :meth:`Store.write_fused`, :meth:`Store.write_scene`, :meth:`Store.write_resampled`
+add their part of the scan's record once the scan's arrays are whole; ``flush=False`` defers the write to
+:meth:`Store.flush_records`, as the completion driver does). Before a scan's output is written again its record
+goes first, and is written out first: a scan is never listed while half written. Listing a run
+(:meth:`Store.run_keys`, ``info``) reads one object per sequence, not one per scan. Runs and sets written before
+these records (the done mark in each scan's own ``zarr.json``) are still read, by listing their scans; a writer
+converts a sequence's records the first time it writes there.
 
 Version-1 stores (one group per scan and stage, ~18 files per scan) are not read: :class:`Store` names the
 command that converts them in place, ``lidpm-data migrate STORE`` (:func:`migrate_v1`).
@@ -168,6 +184,9 @@ def _array_metadata(kind: str, dtype: np.dtype, shape: tuple, chunks: tuple) -> 
 
 
 RUN_STAGES = ("final", "diffusion", "refined")
+#: The per-scan sets of a store (a run, a resampled set): {kind: {record part: folder of its per-scan nodes}};
+#: a run's first part, ``run`` (the completion), is what the others are made from.
+SET_PARTS = {"runs": {"run": "runs", "fused": "fused", "scene": "scenes"}, "resampled": {"scan": "resampled"}}
 """Clouds of a completion run: what it delivers, the diffusion output, the refined cloud."""
 
 
@@ -219,6 +238,10 @@ class Store:
         self._map_states: dict[str, str] = {}  # per sequence (see _map_status)
         self._top: set[str] | None = None  # a reader's listing of the store's top level
         self._scan_names: dict[str, list[str]] = {}
+        self._sets: dict[str, MutableMapping[str, dict]] = {}  # "runs/NAME/SS" -> {scan name: record}
+        self._sets_dirty: set[str] = set()
+        self._sets_unwritten: set[str] = set()  # absent or in the per-scan (done mark) form on disk
+        self._child_names: dict[str, list[str]] = {}  # a reader's run and set names
 
     # ------------------------------------------------------------------ small helpers
     def _zstore_rw(self):
@@ -327,6 +350,10 @@ class Store:
             # the object's bytes as json.dumps writes them (records in scan order), kept as they are written
             self.loc.write_bytes(records_key(seq, stage), self._records[(seq, stage)].object_bytes())
         self._dirty.clear()
+        for rel in sorted(self._sets_dirty):  # the scan records of runs and resampled sets, per sequence
+            self.loc.write_bytes(f"{rel}/zarr.json", self._sets[rel].object_bytes())
+            self._sets_unwritten.discard(rel)
+        self._sets_dirty.clear()
         self._flushed_at = time.monotonic()
 
     # ------------------------------------------------------------------ read API
@@ -700,22 +727,120 @@ class Store:
     # ------------------------------------------------------------------ per-scan groups (runs, resampled)
     def _child_groups(self, rel: str) -> list[str]:
         if self.mode == "r":  # a reader lists the store's top level once: no request for an absent runs/
+            if rel in self._child_names:
+                return self._child_names[rel]
             if self._top is None:
                 self._top = set(self.loc.listdir(""))
             if rel.split("/")[0] not in self._top:
                 return []
-        return [n for n in self.loc.listdir(rel) if self.loc.isfile(f"{rel}/{n}/zarr.json")]
+        names = [n for n in self.loc.listdir(rel) if self.loc.isfile(f"{rel}/{n}/zarr.json")]
+        if self.mode == "r":
+            self._child_names[rel] = names
+        return names
 
-    def _done_scans(self, rel: str) -> list[tuple[str, int]]:
-        """(sequence, scan) of every ``rel/SS/NNNNNN`` node whose attributes say done."""
-        out = []
-        for s in self.loc.listdir(rel):
-            if s == "zarr.json":
-                continue
-            for a in self.loc.listdir(f"{rel}/{s}"):
-                if a.isdigit() and self.loc.read_json(f"{rel}/{s}/{a}/zarr.json").get("attributes", {}).get("done"):
-                    out.append((s, int(a)))
+    # ------------------------------------------------------------------ scan records of runs and resampled sets
+    def _set_records(self, kind: str, name: str, seq: str) -> MutableMapping[str, dict]:
+        """{scan name: record} of set ``KIND/NAME``'s sequence ``seq`` (read once per Store object)."""
+        rel = f"{kind}/{name}/{seq}"
+        if rel not in self._sets:
+            self._load_sets(kind, name, [seq], {f"{rel}/zarr.json": self.loc.read_bytes(f"{rel}/zarr.json")})
+        return self._sets[rel]
+
+    def set_scans(self, kind: str, name: str) -> dict[tuple[str, int], dict]:
+        """{(sequence, scan): record} of every scan with a record in set ``KIND/NAME`` (``runs`` or ``resampled``;
+        the objects of all sequences read in one go). A record holds one entry per part written (SET_PARTS)."""
+        todo = [s for s in self.sequences if f"{kind}/{name}/{s}" not in self._sets]
+        if todo:
+            keys = [f"{kind}/{name}/{s}/zarr.json" for s in todo]
+            self._load_sets(kind, name, todo, self.loc.read_many(keys))
+        return {(s, int(a)): dict(rec) for s in self.sequences
+                for a, rec in self._sets[f"{kind}/{name}/{s}"].items()}
+
+    def _load_sets(self, kind: str, name: str, seqs: list[str], data: dict[str, bytes | None]) -> None:
+        for seq in seqs:
+            rel = f"{kind}/{name}/{seq}"
+            raw = data.get(f"{rel}/zarr.json")
+            try:
+                attrs = json.loads(raw).get("attributes", {}) if raw else {}
+            except ValueError as exc:
+                raise DataError(self.loc.where(f"{rel}/zarr.json"), f"unreadable metadata: {exc}") from None
+            if "scans" in attrs:
+                scans = dict(attrs["scans"])
+            else:  # absent, or a set written before these records: the done marks of its scans
+                scans = self._legacy_set_records(kind, name, seq) if raw else {}
+                self._sets_unwritten.add(rel)
+            if self.mode == "r":
+                self._sets[rel] = scans
+            else:
+                from .records import EncodedRecords
+
+                self._sets[rel] = EncodedRecords(scans)
+
+    def _legacy_set_records(self, kind: str, name: str, seq: str) -> dict[str, dict]:
+        """The records of a sequence of a set written with a done mark in each scan's own ``zarr.json``."""
+        out: dict[str, dict] = {}
+        for part, folder in SET_PARTS[kind].items():
+            rel = f"{folder}/{name}/{seq}"
+            names = [a for a in self.loc.listdir(rel) if a.isdigit()]
+            metas = self.loc.read_many([f"{rel}/{a}/zarr.json" for a in names])
+            for a in names:
+                raw = metas.get(f"{rel}/{a}/zarr.json")
+                attrs = json.loads(raw).get("attributes", {}) if raw else {}
+                if attrs.get("done"):
+                    out.setdefault(a, {})[part] = {k: v for k, v in attrs.items() if k != "done"}
         return out
+
+    def _begin_part(self, kind: str, name: str, seq: str, i: int, part: str) -> None:
+        """Before scan ``i``'s ``part`` is written: its record loses that part (a run's ``run`` part: the whole
+        record, the others are made from it), and that is written out at once, as is a sequence's records object
+        that is absent or still in the per-scan form: a kill while the part is written leaves it unlisted."""
+        rel = f"{kind}/{name}/{seq}"
+        recs = self._set_records(kind, name, seq)
+        key = scan_name(i)
+        rec = recs.get(key)
+        if rec is not None and part in rec:
+            rest = {} if part == next(iter(SET_PARTS[kind])) else {k: v for k, v in rec.items() if k != part}
+            if rest:
+                recs[key] = rest
+            else:
+                del recs[key]
+            self._sets_dirty.add(rel)
+        if rel in self._sets_unwritten:
+            self._sets_dirty.add(rel)
+        if self._sets_dirty:
+            self.flush_records()
+
+    def _end_part(self, kind: str, name: str, seq: str, i: int, part: str, attrs: dict, flush: bool) -> None:
+        """Scan ``i``'s ``part`` is whole: add it to the scan's record (written out now, or with ``flush=False``
+        by the next :meth:`flush_records`, at the latest a couple of seconds later with the next part)."""
+        rel = f"{kind}/{name}/{seq}"
+        recs = self._set_records(kind, name, seq)
+        key = scan_name(i)
+        recs[key] = {**recs.get(key, {}), part: attrs}
+        self._sets_dirty.add(rel)
+        if flush or time.monotonic() - self._flushed_at >= _flush_seconds():
+            self.flush_records()
+
+    def forget_scans(self, kind: str, name: str, keys: list[tuple[str, int]]) -> None:
+        """Drop the records of ``keys`` in set ``KIND/NAME`` and write that out (before they are written again:
+        ``complete --force``, a scan a killed run left half done)."""
+        self._require_writable()
+        for seq, i in keys:
+            recs = self._set_records(kind, name, seq)
+            if scan_name(i) in recs:
+                del recs[scan_name(i)]
+                self._sets_dirty.add(f"{kind}/{name}/{seq}")
+        self.flush_records()
+
+    def _keys_with(self, kind: str, name: str, part: str) -> list[tuple[str, int]]:
+        return sorted(k for k, rec in self.set_scans(kind, name).items() if part in rec)
+
+    def _drop_sets(self, kind: str, name: str) -> None:
+        """Forget the cached records of a removed set."""
+        for rel in [r for r in self._sets if r.startswith(f"{kind}/{name}/")]:
+            self._sets.pop(rel)
+            self._sets_dirty.discard(rel)
+            self._sets_unwritten.discard(rel)
 
     def _group_array(self, rel: str, name: str) -> np.ndarray | None:
         """Array ``name`` of the per-scan group ``rel`` (None when absent): a single-chunk little-endian Blosc
@@ -784,7 +909,7 @@ class Store:
     def run_keys(self, name: str) -> list[tuple[str, int]]:
         """(sequence, scan) of every completed scan of run ``name``."""
         self.run_config(name)
-        return self._done_scans(f"runs/{name}")
+        return self._keys_with("runs", name, "run")
 
     def read_run(self, name: str, seq: str, i: int, stage: str = "final") -> np.ndarray:
         """A completed cloud (K, 3) of run ``name``. ``stage``: ``final`` (what the run delivers: the refined
@@ -807,11 +932,10 @@ class Store:
 
     def run_attrs(self, name: str, seq: str, i: int) -> dict:
         seq, i = self._check_scan(seq, i)
-        attrs = self.loc.read_json(f"runs/{name}/{seq}/{scan_name(i)}/zarr.json").get("attributes", {})
-        return {k: v for k, v in attrs.items() if k != "done"}
+        return dict(self._set_records("runs", name, seq).get(scan_name(i), {}).get("run", {}))
 
     def create_run(self, name: str, config: dict | None = None) -> None:
-        """Create run ``name`` (or update its config)."""
+        """Create run ``name`` (or update its config; its scans stay)."""
         import zarr
 
         self._require_writable()
@@ -822,10 +946,11 @@ class Store:
             g.update_attributes({"config": config})
 
     def write_run(self, name: str, seq: str, i: int, points: np.ndarray, attrs: dict | None = None,
-                  diffusion: np.ndarray | None = None) -> None:
-        """Store one completed cloud (K, 3) float32; visible to readers only once fully written. ``diffusion``:
-        the diffusion output that ``points`` refines (kept beside it, written first; ``read_run(...,
-        stage='diffusion')``), which marks ``points`` as a refined cloud."""
+                  diffusion: np.ndarray | None = None, flush: bool = True) -> None:
+        """Store one completed cloud (K, 3) float32; listed only once fully written (the scan's record, which
+        loses its fused scene and scene until they are written again). ``diffusion``: the diffusion output that
+        ``points`` refines (kept beside it, written first; ``read_run(..., stage='diffusion')``), which marks
+        ``points`` as a refined cloud. ``flush=False``: the record waits for :meth:`flush_records`."""
         self._require_writable()
         seq, i = self._check_scan(seq, i)
         clouds = [points] if diffusion is None else [points, diffusion]
@@ -836,13 +961,15 @@ class Store:
         if name not in self.run_names():
             self.create_run(name, {})
         rel = f"runs/{name}/{seq}/{scan_name(i)}"
-        self.loc.remove(f"{rel}/zarr.json")  # the done mark goes first
+        self._begin_part("runs", name, seq, i, "run")  # the record goes first
+        self.loc.remove(f"{rel}/zarr.json")  # then the done mark
         extra = {}
         if diffusion is not None:
             self._write_run_array(f"{rel}.diffusion", clouds[1])
             extra = {"stage": "refined"}
         arr = self._write_run_array(rel, clouds[0])
-        arr.update_attributes({**(attrs or {}), **extra, "done": True})  # last: the scan becomes visible only now
+        arr.update_attributes({**(attrs or {}), **extra, "done": True})
+        self._end_part("runs", name, seq, i, "run", {**(attrs or {}), **extra}, flush)  # last: listed only now
 
     def _write_run_array(self, rel: str, pts: np.ndarray):
         self._arrays.pop(rel, None)
@@ -853,7 +980,7 @@ class Store:
 
     def fused_keys(self, name: str) -> list[tuple[str, int]]:
         """(sequence, scan) of every fused scene stored for run ``name`` (none for runs made before fusion)."""
-        return self._done_scans(f"fused/{name}")
+        return self._keys_with("runs", name, "fused")
 
     def read_fused(self, name: str, seq: str, i: int) -> tuple[dict[str, np.ndarray], dict]:
         """``({"points", "labels"?, "intensity"?}, attrs)`` of the fused scene of run ``name``'s scan;
@@ -861,9 +988,9 @@ class Store:
         return self._read_scan_group("fused", "fused scene", name, seq, i, ("points", "labels", "intensity"))
 
     def write_fused(self, name: str, seq: str, i: int, points: np.ndarray, labels: np.ndarray | None,
-                    intensity: np.ndarray | None, attrs: dict) -> None:
-        """The fused scene of run ``name``'s scan; visible only once fully written (record last)."""
-        self._write_scan_group("fused", name, seq, i, "points", points, labels, intensity, attrs)
+                    intensity: np.ndarray | None, attrs: dict, flush: bool = True) -> None:
+        """The fused scene of run ``name``'s scan; listed only once fully written (record last)."""
+        self._write_scan_group("fused", name, seq, i, "points", points, labels, intensity, attrs, flush)
 
     def _read_scan_group(self, kind: str, what: str, name: str, seq: str, i: int, parts: tuple[str, ...]
                          ) -> tuple[dict[str, np.ndarray], dict]:
@@ -877,12 +1004,15 @@ class Store:
         return {k: v for k, v in out.items() if v is not None}, {k: v for k, v in attrs.items() if k != "done"}
 
     def _write_scan_group(self, kind: str, name: str, seq: str, i: int, key: str, points: np.ndarray,
-                          labels: np.ndarray | None, intensity: np.ndarray | None, attrs: dict) -> None:
+                          labels: np.ndarray | None, intensity: np.ndarray | None, attrs: dict,
+                          flush: bool = True) -> None:
         """Points (as ``key``), labels and intensity of one scan under ``KIND/NAME/SS/NNNNNN`` (record last)."""
         import zarr
 
         self._require_writable()
         seq, i = self._check_scan(seq, i)
+        part = {"fused": "fused", "scenes": "scene"}[kind]
+        self._begin_part("runs", name, seq, i, part)
         if not self.loc.isfile(f"{kind}/{name}/{seq}/zarr.json"):
             self._drop_consolidated()
             zarr.open_group(self._zstore_rw(), path=f"{kind}/{name}/{seq}", mode="a")
@@ -892,11 +1022,12 @@ class Store:
         if intensity is not None:
             arrays["intensity"] = (np.asarray(intensity, np.float32), "float")
         self._write_group(f"{kind}/{name}/{seq}/{scan_name(i)}", arrays, attrs)
+        self._end_part("runs", name, seq, i, part, dict(attrs), flush)
 
     # ------------------------------------------------------------------ sequence scenes of a run
     def scene_keys(self, name: str) -> list[tuple[str, int]]:
         """(sequence, scan) of every scene stored for run ``name``."""
-        return self._done_scans(f"scenes/{name}")
+        return self._keys_with("runs", name, "scene")
 
     def read_scene(self, name: str, seq: str, i: int) -> tuple[dict[str, np.ndarray], dict]:
         """``({"completed": (K, 3), "labels"?, "intensity"?}, attrs)``: the completed points run ``name``'s scan
@@ -905,9 +1036,9 @@ class Store:
         return self._read_scan_group("scenes", "scene", name, seq, i, ("completed", "labels", "intensity"))
 
     def write_scene(self, name: str, seq: str, i: int, completed: np.ndarray, labels: np.ndarray | None,
-                    intensity: np.ndarray | None, attrs: dict) -> None:
-        """The completed part of run ``name``'s scan's scene; visible only once fully written (record last)."""
-        self._write_scan_group("scenes", name, seq, i, "completed", completed, labels, intensity, attrs)
+                    intensity: np.ndarray | None, attrs: dict, flush: bool = True) -> None:
+        """The completed part of run ``name``'s scan's scene; listed only once fully written (record last)."""
+        self._write_scan_group("scenes", name, seq, i, "completed", completed, labels, intensity, attrs, flush)
 
     # ------------------------------------------------------------------ resampled scans (new sensors)
     def resampled_names(self) -> list[str]:
@@ -922,7 +1053,12 @@ class Store:
     def resampled_keys(self, name: str) -> list[tuple[str, int]]:
         """(sequence, scan) of every finished scan of resampled set ``name``."""
         self.resampled_config(name)
-        return self._done_scans(f"resampled/{name}")
+        return self._keys_with("resampled", name, "scan")
+
+    def resampled_scans(self, name: str) -> dict[tuple[str, int], dict]:
+        """{(sequence, scan): the scan's attrs (origin, points; rings and labels since records)} of every
+        finished scan of resampled set ``name``."""
+        return {k: rec["scan"] for k, rec in self.set_scans("resampled", name).items() if "scan" in rec}
 
     def read_resampled(self, name: str, seq: str, i: int) -> dict[str, np.ndarray]:
         """``{"points": (N, 4) f32 x, y, z, intensity (new sensor frame), "ring": (N,) u8, "labels": (N,) u32}``
@@ -944,30 +1080,30 @@ class Store:
             if not overwrite:
                 raise DataError(self.path, f"resampled set {name!r} exists; pass --overwrite to replace it")
             self._remove_group(f"resampled/{name}")
+            self._drop_sets("resampled", name)
         self._drop_consolidated()
         zarr.create_group(self._zstore_rw(), path=f"resampled/{name}", attributes={"config": config})
 
     def remove_resampled(self, name: str) -> None:
         self._require_writable()
         self._remove_group(f"resampled/{name}")
+        self._drop_sets("resampled", name)
 
     def write_resampled(self, name: str, seq: str, i: int, points: np.ndarray, ring: np.ndarray,
                         labels: np.ndarray | None, attrs: dict | None = None, source: np.ndarray | None = None,
-                        ) -> None:
-        """One resampled scan of set ``name``; visible only once fully written (record last). ``source``: where
+                        flush: bool = True) -> None:
+        """One resampled scan of set ``name``; listed only once fully written (record last). ``source``: where
         each point came from when a scene was resimulated (0 observed, 1 map, 2 completed)."""
-        import zarr
-
         self._require_writable()
         seq, i = self._check_scan(seq, i)
-        if not self.loc.isfile(f"resampled/{name}/{seq}/zarr.json"):
-            zarr.open_group(self._zstore_rw(), path=f"resampled/{name}/{seq}", mode="a")
+        self._begin_part("resampled", name, seq, i, "scan")  # also writes the sequence's group, its records
         arrays = {"points": (np.asarray(points, np.float32), "float"), "ring": (np.asarray(ring, np.uint8), "int")}
         if labels is not None:
             arrays["labels"] = (np.asarray(labels, np.uint32), "int")
         if source is not None:
             arrays["source"] = (np.asarray(source, np.uint8), "int")
         self._write_group(f"resampled/{name}/{seq}/{scan_name(i)}", arrays, attrs or {})
+        self._end_part("resampled", name, seq, i, "scan", dict(attrs or {}), flush)
 
     # ------------------------------------------------------------------ writer API (used by the build)
     def write_root_attrs(self, **attrs) -> None:
@@ -1018,8 +1154,11 @@ class Store:
         nodes = (root.get("consolidated_metadata") or {}).get("metadata") or {}
         from .lock import LOCK_NAME
 
-        # the records (~0.5 KB per scan and stage) are read where needed; the lock node changes with its holder
-        drop = [k for k in nodes if "/records/" in k or k.split("/")[0] == LOCK_NAME]
+        # the records (~0.5 KB per scan and stage) are read where needed, as are the nodes of runs and resampled
+        # sets below the set itself (their scan records, their scans); the lock node changes with its holder
+        sets = {"runs", "fused", "scenes", "resampled"}
+        drop = [k for k in nodes if "/records/" in k or k.split("/")[0] == LOCK_NAME
+                or (k.split("/")[0] in sets and k.count("/") >= 2)]
         if drop:
             for k in drop:
                 nodes.pop(k)

@@ -307,6 +307,7 @@ class CompleteResult:
     seconds: float
     config: dict
     fused: list[dict] = field(default_factory=list)  # per scan: the fusion's counts and the azimuth coverage
+    skipped: list[tuple[str, int]] = field(default_factory=list)  # store scans the run had already finished
 
 
 def parse_scan_selection(text: str | None) -> set[int] | None:
@@ -404,11 +405,16 @@ def _run_completion(
     rerun=None,
     on_progress: Callable[[str, int, int], None] | None = None,
     storage_options: dict | None = None,
+    force: bool = False,
 ) -> CompleteResult:
     """Complete a store (results become the store run ``run_name``) or point-cloud files (written under
     ``out`` as ``ply/NAME.ply`` and ``velodyne/NAME.bin``), then optionally resimulate each completion
     with other sensors (``resample``: names of :mod:`lidpm_data.sensors`). ``rerun``: an .rrd path or an open
-    recording stream (see :mod:`pipelines.recording`)."""
+    recording stream (see :mod:`pipelines.recording`).
+
+    A store run resumes: the selected scans the run already finished (:func:`resume_keys`) are skipped when
+    its stored config is this one (up to :data:`RESUME_IGNORED`); another config is refused in one line unless
+    ``force``, which recomputes every selected scan."""
     import json
     import os
     import time
@@ -451,7 +457,11 @@ def _run_completion(
         raise DataError(input_path, "--source scene needs a build store input (its map); files resimulate the "
                                     "fused scene")
     cfg = cfg.model_copy(update=update)
+    config = {"kind": "lidpm-completion", "lidpm_version": __version__, "input": str(input_path),
+              "run": run_name if store_mode else None, **cfg.model_dump(), "models": model_digests(cfg)}
+    skipped: list[tuple[str, int]] = []
     if store_mode:
+        keys, skipped = resume_keys(store, run_name, config, keys, force)
         inputs = store_inputs(store, keys, cfg, n_cond)
     else:
         if out is None:
@@ -460,8 +470,6 @@ def _run_completion(
         if scans is not None:
             files = [f for k, f in enumerate(files) if k in scans]
         inputs = file_inputs(files, cfg, n_cond)
-    config = {"kind": "lidpm-completion", "lidpm_version": __version__, "input": str(input_path),
-              "run": run_name if store_mode else None, **cfg.model_dump()}
 
     from .recording import detail_of
 
@@ -496,14 +504,15 @@ def _run_completion(
         if store_mode:
             if c.diffusion_points is not None:
                 attrs.update(diffusion_points=len(c.diffusion_points), refine_seconds=round(c.refine_seconds, 3))
-            store.write_run(run_name, c.key[0], c.key[1], c.points, attrs, diffusion=c.diffusion_points)
-            store.write_fused(run_name, c.key[0], c.key[1], fz.xyz, fz.labels, fz.intensity, fz.stats)
+            # the scan's records are written by the driver (this process) every couple of seconds and at the end
+            store.write_run(run_name, c.key[0], c.key[1], c.points, attrs, diffusion=c.diffusion_points, flush=False)
+            store.write_fused(run_name, c.key[0], c.key[1], fz.xyz, fz.labels, fz.intensity, fz.stats, flush=False)
             if scenes is not None:
                 sc = scenes.scene(c.key[0], c.key[1], completion=c.points)
                 added = sc.source == 2
                 store.write_scene(run_name, c.key[0], c.key[1], sc.xyz[added],
                                   None if sc.labels is None else sc.labels[added],
-                                  None if sc.intensity is None else sc.intensity[added], sc.stats)
+                                  None if sc.intensity is None else sc.intensity[added], sc.stats, flush=False)
                 if rerun is not None:
                     scene_clouds[c.key] = (sc.xyz, sc.source)
             outputs.append(f"{input_path}:runs/{run_name}/{c.key[0]}/{c.key[1]:06d}")
@@ -530,33 +539,107 @@ def _run_completion(
     if scheduler == "auto":  # CPU: one single-threaded process per core (torch's threads gain nothing here)
         many = cfg.device == "cpu" and len(groups) > 1 and (workers or os.cpu_count() or 1) > 1
         scheduler = "processes" if many else "synchronous"
-    if scheduler == "synchronous" or len(groups) == 1:
-        for g in groups:
-            for c in complete_batch(g, cfg, record):
-                write(c)
-                completions.append(c)
-    else:
-        import dask
+    try:
+        if scheduler == "synchronous" or len(groups) <= 1:
+            for g in groups:
+                for c in complete_batch(g, cfg, record):
+                    write(c)
+                    completions.append(c)
+        else:
+            import dask
 
-        if scheduler == "processes" and cfg.device != "cpu":
-            raise DataError(None, "--scheduler processes runs on CPU; use synchronous with --device cuda")
-        tasks = [dask.delayed(complete_batch, pure=False)(g, cfg, record) for g in groups]
-        os.environ.setdefault("OMP_NUM_THREADS", "1")
-        with Runner(scheduler, workers) as runner:
-            for res in runner.run(tasks, on_item=lambda k, r: [write(c) for c in r]):
-                completions.extend(res)
+            if scheduler == "processes" and cfg.device != "cpu":
+                raise DataError(None, "--scheduler processes runs on CPU; use synchronous with --device cuda")
+            tasks = [dask.delayed(complete_batch, pure=False)(g, cfg, record) for g in groups]
+            os.environ.setdefault("OMP_NUM_THREADS", "1")
+            with Runner(scheduler, workers) as runner:
+                for res in runner.run(tasks, on_item=lambda k, r: [write(c) for c in r]):
+                    completions.extend(res)
+    finally:
+        if store_mode:
+            store.flush_records()  # the finished scans' records (an interrupted run keeps them for a rerun)
 
     resampled: dict[str, str] = {}
     for sensor in sensors:
         resampled[sensor.name] = _resample_outputs(input_path, store_mode, run_name, out, sensor, resample_method,
                                                    cfg, on_progress, {c.name for c in completions}, storage_options)
-    result = CompleteResult(completions, outputs, resampled, time.perf_counter() - t_run, config, fused_stats)
+    result = CompleteResult(completions, outputs, resampled, time.perf_counter() - t_run, config, fused_stats,
+                            skipped)
     if rerun is not None:
         from .recording import record_completion
 
         record_completion(rerun, inputs, completions, store if store_mode else None, resampled_clouds(result),
                           fused_clouds, scene_clouds)
     return result
+
+
+#: Config fields a resumed run may change: they cannot change a stored result (the version; where the store is;
+#: how scans are batched and on which device, which the results do not depend on up to float rounding; what
+#: --resample resimulates and from where, which is recomputed on every --resample). A source that writes
+#: sequence scenes still counts a scan as finished only once its scene is there (:func:`resume_keys`).
+RESUME_IGNORED = ("lidpm_version", "input", "run", "batch_size", "device", "mount_offset", "source")
+
+
+def model_digests(cfg: CompleteConfig) -> dict[str, str | None]:
+    """Content digests of the checkpoint files (``checkpoint``, ``refine``): a resumed run compares what the
+    model is, not where its file lies."""
+    import hashlib
+
+    def digest(path: str | None) -> str | None:
+        if path is None:
+            return None
+        with open(path, "rb") as f:
+            return hashlib.file_digest(f, lambda: hashlib.blake2b(digest_size=16)).hexdigest()
+
+    return {"checkpoint": digest(cfg.checkpoint), "refine": digest(cfg.refine)}
+
+
+def config_differences(stored: dict, config: dict) -> list[str]:
+    """The fields (``fusion.near_radius`` for nested ones) in which two run configs differ, leaving out
+    :data:`RESUME_IGNORED` and, when both name their models' digests, the checkpoint paths."""
+    import json
+
+    config = json.loads(json.dumps(config))  # as stored: tuples become lists
+    ignored = set(RESUME_IGNORED)
+    if stored.get("models") and config.get("models"):
+        ignored |= {"checkpoint", "refine"}
+    out = []
+    for key in sorted(set(stored) | set(config)):
+        if key in ignored:
+            continue
+        a, b = stored.get(key), config.get(key)
+        if isinstance(a, dict) and isinstance(b, dict):
+            out.extend(f"{key}.{k}" for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k))
+        elif a != b:
+            out.append(key)
+    return out
+
+
+def resume_keys(store, run_name: str, config: dict, keys: list[tuple[str, int]], force: bool = False
+                ) -> tuple[list[tuple[str, int]], list[tuple[str, int]]]:
+    """(scans to complete, scans skipped) of the selection ``keys`` for run ``run_name``: a scan is finished
+    when its record holds every part the run writes (the completion, the fused scene, and the sequence scene
+    when ``config['source']`` is ``scene``). A run that holds scans made with another config is refused (one
+    line naming the fields) unless ``force``; ``force`` recomputes every selected scan. The records of the
+    scans to compute go first (one write), so none is listed while it is written again."""
+    if run_name not in store.run_names():
+        return keys, []
+    records = store.set_scans("runs", run_name)
+    if force:
+        store.forget_scans("runs", run_name, [k for k in keys if k in records])
+        return keys, []
+    if records:
+        differ = config_differences(store.run_config(run_name), config)
+        if differ:
+            shown = ", ".join(differ[:6]) + (f" and {len(differ) - 6} more" if len(differ) > 6 else "")
+            raise DataError(store.path, f"run {run_name!r} was made with other settings ({shown}); --force "
+                                        "recomputes the selected scans, or choose another --run")
+    need = ("run", "fused") + (("scene",) if config.get("source") == "scene" else ())
+    done = [k for k in keys if all(p in records.get(k, {}) for p in need)]
+    finished = set(done)
+    todo = [k for k in keys if k not in finished]
+    store.forget_scans("runs", run_name, [k for k in todo if k in records])  # half done by a killed run
+    return todo, done
 
 
 def fuse_with_scan(c: Completion, scan: ScanInput, cfg: CompleteConfig, store=None):

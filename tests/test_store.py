@@ -157,14 +157,31 @@ def test_runs_round_trip_and_read_only(tmp_path, built):
     assert ro.run_config("r1") == {"sampler": "dpm-solver", "steps": 20}
     np.testing.assert_array_equal(ro.read_run("r1", "00", 2), pts)
     assert ro.run_attrs("r1", "00", 2) == {"seconds": 1.5}
-    # a cloud whose done mark is missing (a killed writer) is not listed and cannot be read
+    # the run's scan records are one object per sequence: a scan whose record was not written (a killed
+    # writer) is not listed
+    records = store / "runs/r1/00/zarr.json"
+    d = json.loads(records.read_text())
+    assert sorted(d["attributes"]["scans"]) == ["000000", "000002"]
+    d["attributes"]["scans"].pop("000000")
+    records.write_text(json.dumps(d))
+    assert open_store(store).run_keys("r1") == [("00", 2)]
+    # a run written before these records (a done mark in each scan's own zarr.json) is still read ...
+    records.write_text(json.dumps({"attributes": {}, "zarr_format": 3, "node_type": "group"}))
+    legacy = open_store(store)
+    assert legacy.run_keys("r1") == [("00", 0), ("00", 2)] and legacy.run_attrs("r1", "00", 2) == {"seconds": 1.5}
+    # ... where a cloud whose done mark is missing (a killed writer) is not listed and cannot be read
     meta = store / "runs/r1/00/000000/zarr.json"
     d = json.loads(meta.read_text())
     d["attributes"].pop("done")
     meta.write_text(json.dumps(d))
+    ro = open_store(store)
     assert ro.run_keys("r1") == [("00", 2)]
     with pytest.raises(DataError, match="no completed scan"):
         ro.read_run("r1", "00", 0)
+    # a writer converts the sequence's records the first time it writes there
+    open_store(store, mode="a").write_run("r1", "00", 1, pts[:20], {"seconds": 2.0})
+    assert sorted(json.loads(records.read_text())["attributes"]["scans"]) == ["000001", "000002"]
+    assert open_store(store).run_keys("r1") == [("00", 1), ("00", 2)]
     with pytest.raises(DataError, match="no run named"):
         ro.run_config("r2")
     with pytest.raises(DataError, match="run name"):

@@ -37,7 +37,10 @@ def register(app: typer.Typer) -> None:
                                    "diffusion model, none with --checkpoint."),
         out: Path = typer.Option(None, "--out", "-o", help="Output folder (needed for file inputs; for a store, "
                                  "where resampled trees go)."),
-        run: str = typer.Option("lidpm", "--run", help="Store input: name of the completion run."),
+        run: str = typer.Option("lidpm", "--run", help="Store input: name of the completion run; a rerun skips "
+                                "the scans it finished (same settings)."),
+        force: bool = typer.Option(False, "--force", help="Store input: recompute the selected scans even when "
+                                   "the run finished them, or was made with other settings."),
         sequences: str = typer.Option("all", "--sequences", "-s", help="Store input: sequence ids or 'all'."),
         scans: str = typer.Option(None, "--scans", "-n", help="[Optional] scan indices, e.g. 0,5,10-20."),
         sampler: str = typer.Option("dpm-solver", "--sampler", help="dpm-solver (20 steps) or ddpm (t0 steps)."),
@@ -87,6 +90,7 @@ def register(app: typer.Typer) -> None:
           $ lidpm-data complete scans/ --out out/ --checkpoint run/last.pt --sampler ddpm --device cuda
           $ lidpm-data complete scan.bin --out out/ --checkpoint lidpm.pt  # imported official weights
           $ lidpm-data complete kitti.zarr --run unrefined --refine none
+          $ lidpm-data complete kitti.zarr --run lidpm --scans 0-99 --force   # recompute finished scans
           $ lidpm-data complete kitti.zarr --scans 0-2 --rerun c.rrd --rerun-steps all   # every step, exact
           $ lidpm-data complete s3://bucket/kitti.zarr --run lidpm --scheduler tcp://10.0.0.5:8786
         """
@@ -132,7 +136,8 @@ def register(app: typer.Typer) -> None:
                 result = run_completion(input, cfg, run_name=run, out=out, sequences=parse_sequences(sequences),
                                         scans=parse_scan_selection(scans), scheduler=scheduler, workers=workers,
                                         resample=sensors, resample_method=resample_method, rerun=recording,
-                                        on_progress=on_progress, storage_options=storage_options(storage))
+                                        on_progress=on_progress, storage_options=storage_options(storage),
+                                        force=force)
         finally:
             if recording is not None:
                 recording.close()  # opened only once the completion logs to it
@@ -141,7 +146,8 @@ def register(app: typer.Typer) -> None:
         n_steps = result.config["steps"] if cfg.sampler == "dpm-solver" else cfg.t0
         refined = "" if cfg.refine is None else (
             f", refined 6x ({sum(c.refine_seconds for c in result.completions) / max(n, 1):.1f} s/scan)")
-        console.print(f"completed {n} scan(s), {per_scan:.1f} s/scan, {result.seconds:.1f} s in all "
+        skipped = f", skipped {len(result.skipped)} the run had finished" if result.skipped else ""
+        console.print(f"completed {n} scan(s){skipped}, {per_scan:.1f} s/scan, {result.seconds:.1f} s in all "
                       f"({cfg.solver if cfg.sampler == 'dpm-solver' else 'ddpm'}, {n_steps} steps, "
                       f"γ={cfg.guidance}{refined})")
         for f in result.fused:
