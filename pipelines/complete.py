@@ -597,22 +597,12 @@ def model_digests(cfg: CompleteConfig) -> dict[str, str | None]:
 def config_differences(stored: dict, config: dict) -> list[str]:
     """The fields (``fusion.near_radius`` for nested ones) in which two run configs differ, leaving out
     :data:`RESUME_IGNORED` and, when both name their models' digests, the checkpoint paths."""
-    import json
+    from .resume import config_differences as differences
 
-    config = json.loads(json.dumps(config))  # as stored: tuples become lists
     ignored = set(RESUME_IGNORED)
     if stored.get("models") and config.get("models"):
         ignored |= {"checkpoint", "refine"}
-    out = []
-    for key in sorted(set(stored) | set(config)):
-        if key in ignored:
-            continue
-        a, b = stored.get(key), config.get(key)
-        if isinstance(a, dict) and isinstance(b, dict):
-            out.extend(f"{key}.{k}" for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k))
-        elif a != b:
-            out.append(key)
-    return out
+    return differences(stored, config, ignored)
 
 
 def resume_keys(store, run_name: str, config: dict, keys: list[tuple[str, int]], force: bool = False
@@ -631,9 +621,10 @@ def resume_keys(store, run_name: str, config: dict, keys: list[tuple[str, int]],
     if records:
         differ = config_differences(store.run_config(run_name), config)
         if differ:
-            shown = ", ".join(differ[:6]) + (f" and {len(differ) - 6} more" if len(differ) > 6 else "")
-            raise DataError(store.path, f"run {run_name!r} was made with other settings ({shown}); --force "
-                                        "recomputes the selected scans, or choose another --run")
+            from .resume import fields_text
+
+            raise DataError(store.path, f"run {run_name!r} was made with other settings ({fields_text(differ)}); "
+                                        "--force recomputes the selected scans, or choose another --run")
     need = ("run", "fused") + (("scene",) if config.get("source") == "scene" else ())
     done = [k for k in keys if all(p in records.get(k, {}) for p in need)]
     finished = set(done)

@@ -75,6 +75,7 @@ class SequencePlan:
 class ResampleSummary:
     sequences: dict[str, dict] = field(default_factory=dict)  # seq -> {scans, points, rings (per-ring counts)}
     seconds: float = 0.0
+    kept: int = 0  # scans an earlier, interrupted run of the same job had finished (not resimulated again)
 
     @property
     def n_scans(self) -> int:
@@ -433,7 +434,11 @@ def resample_to_store(
 ) -> ResampleSummary:
     """Resample the scans of a store stage (``plans`` from :func:`plan_inputs` on that store) into the store's
     set ``resampled/NAME`` (layout in :mod:`lidpm_data.store`): per scan the points in the new sensor frame
-    with intensity, the ring ids and the carried labels. A failing scan removes the whole set again."""
+    with intensity, the ring ids and the carried labels. Resumable: a rerun into an existing set made with the
+    same settings (sensor, resampling config, source stage) keeps its finished scans (records written by this
+    process, as :mod:`lidpm_data.store` describes) and resimulates the others; other settings are refused
+    unless ``overwrite``. Bad input (a DataError) removes a set this call made; an interruption keeps what
+    finished."""
     from lidpm_data.lock import writer_lock
     from lidpm_data.storage import Location
 
@@ -447,26 +452,45 @@ def _resample_to_store(store_path, plans, name, sensor, config, stage, progress,
                        storage_options: dict | None = None, workers: int | None = 1) -> ResampleSummary:
     from lidpm_data.store import open_store
 
+    from .resume import config_differences, fields_text
+
     store = open_store(store_path, mode="a", storage_options=storage_options)
     meta = {"kind": "lidpm.resample", "lidpm_version": __version__, "source_stage": stage,
             "config": config.model_dump(), "sensor": sensor.model_dump(),
             "frame": "points in the new sensor frame: source frame shifted by -origin, axes parallel"}
-    store.create_resampled(name, meta, overwrite=overwrite)
+    finished: dict[tuple[str, int], dict] = {}
+    created = overwrite or name not in store.resampled_names()
+    if created:
+        store.create_resampled(name, meta, overwrite=overwrite)
+    else:  # a rerun: the set's finished scans stay when it was made with these settings
+        differ = config_differences(store.resampled_config(name), meta, {"lidpm_version"})
+        if differ:
+            raise DataError(store.path, f"resampled set {name!r} exists with other settings ({fields_text(differ)});"
+                                        " pass --overwrite to replace it, or --name another set")
+        finished = {k: rec for k, rec in store.resampled_scans(name).items() if "rings" in rec}
+
+    def done(plan: SequencePlan, ref: ScanRef) -> dict | None:
+        return finished.get((plan.sequence, ref.index))
+
     summary = ResampleSummary()
     t0 = time.perf_counter()
-    ok = False
     try:
-        for plan, scans in _resampled(plans, sensor, config, summary, progress, workers=workers):
+        for plan, scans in _resampled(plans, sensor, config, summary, progress, done, workers=workers):
             for ref, res, lab in scans:
                 if ref.index is None:
                     raise DataError(ref.source, "resampling into a store needs a build store as the input")
+                if res is None:  # finished by an earlier run of this set
+                    summary.kept += 1
+                    continue
                 store.write_resampled(name, plan.sequence, ref.index, res.as_kitti(), res.ring,
-                                      res.label if lab is not None else None,
-                                      {"origin": [float(v) for v in res.origin], "points": len(res)}, res.source)
-        ok = True
-    finally:
-        if not ok:
+                                      res.label if lab is not None else None, _scan_record(res, lab), res.source,
+                                      flush=False)
+    except DataError:
+        if created:  # bad input fails a rerun the same way: a set made now goes again
             store.remove_resampled(name)
+        raise
+    finally:  # the finished scans' records (written by this process; after an interruption a rerun keeps them)
+        store.flush_records()
     summary.seconds = time.perf_counter() - t0
     return summary
 
@@ -533,6 +557,7 @@ def resample_to_kitti(
                     for ref, res, lab in scans:
                         if res is None:  # finished by an interrupted run
                             origin = np.asarray(lab["origin"], np.float64)
+                            summary.kept += 1
                         else:
                             origin = res.origin
                             if lab is not None:

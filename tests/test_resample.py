@@ -676,8 +676,14 @@ def test_cli_store_stage_into_the_store(tmp_path, small_store):
         np.testing.assert_array_equal(got["labels"], lab)
         elev = np.arctan2(pts[:, 2].astype(np.float64), np.hypot(pts[:, 0], pts[:, 1]).astype(np.float64))
         np.testing.assert_array_equal(got["ring"], SENSORS["hdl32e"].ring_of_row(SENSORS["hdl32e"].nearest_row(elev)))
+    # the same command again resumes the set: every scan finished, none resimulated, none rewritten
+    stamps = {p: p.stat().st_mtime_ns for p in (store_path / "resampled/hdl32e_raw/00").rglob("*") if p.is_file()}
     again = _run(store_path, "--stage", "raw", "--sensor", "32beam")
-    assert again.exit_code == 2 and "--overwrite" in again.output
+    assert again.exit_code == 0 and "3 kept from an earlier run" in again.output, again.output
+    assert {p: p.stat().st_mtime_ns for p in stamps} == stamps
+    other = _run(store_path, "--stage", "raw", "--sensor", "32beam", "--ray-drop", "0.1")
+    assert other.exit_code == 2 and "config.ray_drop" in other.output and "--overwrite" in other.output
+    assert len(other.output.strip().splitlines()) == 1
     named = _run(store_path, "--stage", "run:toy", "--source", "completion", "--sensor", "16beam", "--name", "toy16")
     assert named.exit_code == 0, named.output
     toy = open_store(store_path).read_resampled("toy16", "00", 1)

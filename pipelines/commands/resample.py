@@ -55,7 +55,8 @@ def register(app: typer.Typer) -> None:
         workers: int = typer.Option(None, "--workers", "-j", min=1, help="[Optional] processes resimulating the "
                                     "scans (default: one per core for 16 scans or more, else 1)."),
         overwrite: bool = typer.Option(False, "--overwrite", help="Replace existing OUT/sequences/SS folders (or "
-                                       "the store's set of that name)."),
+                                       "the store's set of that name; a rerun with the same settings into the "
+                                       "store resumes the set without it)."),
         storage: str = storage_options_option(),
     ) -> None:
         """Re-simulate point clouds as another lidar would see them and write a SemanticKITTI tree
@@ -135,4 +136,5 @@ def register(app: typer.Typer) -> None:
                           "yes" if info["labels"] else "no")
         console.print(table)
         rate = summary.n_scans / summary.seconds if summary.seconds > 0 else float("inf")
-        console.print(f"[green]ok[/]: {summary.n_scans} scan(s) in {summary.seconds:.1f} s ({rate:.1f} scans/s)")
+        kept = f", {summary.kept} kept from an earlier run" if summary.kept else ""
+        console.print(f"[green]ok[/]: {summary.n_scans} scan(s){kept} in {summary.seconds:.1f} s ({rate:.1f} scans/s)")
