@@ -596,12 +596,12 @@ def model_digests(cfg: CompleteConfig) -> dict[str, str | None]:
 
 def config_differences(stored: dict, config: dict) -> list[str]:
     """The fields (``fusion.near_radius`` for nested ones) in which two run configs differ, leaving out
-    :data:`RESUME_IGNORED` and, when both name their models' digests, the checkpoint paths."""
+    :data:`RESUME_IGNORED` and, when both name their models' digests, the checkpoint paths (a run stored
+    before the digests is compared by the paths)."""
     from .resume import config_differences as differences
 
     ignored = set(RESUME_IGNORED)
-    if stored.get("models") and config.get("models"):
-        ignored |= {"checkpoint", "refine"}
+    ignored |= {"checkpoint", "refine"} if stored.get("models") and config.get("models") else {"models"}
     return differences(stored, config, ignored)
 
 

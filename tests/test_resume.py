@@ -183,3 +183,19 @@ def test_run_records_are_one_object_per_sequence_and_info_reads_no_scan(store, c
     assert res.exit_code == 0 and re.search(r"probe.*\b3\b", res.output), res.output
     per_scan = [r for r in read if re.match(r"(runs|fused|scenes)/probe/00/\d{6}", r)]
     assert per_scan == [] and sum(r.startswith(("runs", "fused", "scenes")) for r in read) <= 8, read
+
+
+def test_config_differences_leave_out_what_cannot_change_a_result():
+    from pipelines.complete import config_differences
+
+    old = {"checkpoint": "/a.pt", "steps": 20, "fusion": {"near": 0.1}, "device": "cpu", "batch_size": 1,
+           "lidpm_version": "0.1", "input": "/old/place.zarr", "mount_offset": None, "source": "scene"}
+    now = {**old, "device": "cuda", "batch_size": 8, "lidpm_version": "0.2", "input": "/new/place.zarr",
+           "mount_offset": (1.0, 0.0, 0.0), "source": "completion", "models": {"checkpoint": "d1", "refine": None}}
+    assert config_differences(old, now) == []  # a run stored before the digests: compared by the paths
+    assert config_differences(old, {**now, "checkpoint": "/b.pt"}) == ["checkpoint"]
+    digested = {**old, "models": {"checkpoint": "d1", "refine": None}}
+    assert config_differences(digested, {**now, "checkpoint": "/b.pt"}) == []  # same file, elsewhere
+    assert config_differences(digested, {**now, "models": {"checkpoint": "d2", "refine": None}}) == [
+        "models.checkpoint"]
+    assert config_differences(digested, {**now, "steps": 5, "fusion": {"near": 0.2}}) == ["fusion.near", "steps"]
