@@ -279,9 +279,10 @@ def record_completion(path, inputs, completions, store=None,
     completed scene, the unrefined diffusion output of a refined scan, the fused scene (``fused``: scan key
     -> (points, observed flags); observed and added points as two entities, the observed part left out of a
     compact recording that shows the raw scan on the same tick), the sequence scene (``scenes``: scan key ->
-    (points, provenance: 0 the scan, 1 the drive's map, 2 completed); one entity per part, the scan's part left
-    out as the fused scene's) and each resampled scan; the diffusion
-    snapshots a completion kept (:meth:`Detail.snapshots`) on the ``diffusion_step`` timeline. ``resampled``
+    (points, provenance: 0 the scan, 1 the drive's map, 2 completed); one entity per part; a compact recording
+    leaves out the map part, a piece of the static map it holds, and the scan's part beside the raw scan) and
+    each resampled scan; the diffusion snapshots a completion kept (:meth:`Detail.snapshots`) on the
+    ``diffusion_step`` timeline. ``resampled``
     maps sensor -> {scan name: points} in the order of ``completions``. Returns rows per kind."""
     import rerun as rr
 
@@ -309,8 +310,8 @@ def record_completion(path, inputs, completions, store=None,
             if scenes is not None and c.key in scenes:
                 xyz, source = scenes[c.key]
                 for part, kind in enumerate(("scene_observed", "scene_map", "scene_completed")):
-                    if part == 0 and not r.detail.full and (BUILD_ENTITIES["raw"], tick) in r.logged:
-                        continue
+                    if not r.detail.full and (part == 1 or (part == 0 and (BUILD_ENTITIES["raw"], tick) in r.logged)):
+                        continue  # compact: the map part is a piece of the static map, the scan's part the raw scan
                     _log_kind(r, COMPLETE_ENTITIES, kind, xyz[source == part], counts, tick=tick)
             if getattr(c, "diffusion_points", None) is not None:  # refined: the diffusion output it started from
                 _log_kind(r, COMPLETE_ENTITIES, "unrefined", c.diffusion_points, counts, tick=tick)

@@ -132,10 +132,15 @@ def test_build_and_completion_in_one_recording(store, tmp_path, detail):
     rows, clouds = _read(path)
     assert rows[f"{BASE}/completed"] == 2 and rows[f"{BASE}/condition"] == 2 and rows[f"{BASE}/start"] == 2
     assert rows[f"{BASE}/fused/added"] == 2 and rows["/world/ego/lidar/raw"] == 2
-    assert rows[f"{BASE}/scene/map"] == 2 and rows[f"{BASE}/scene/completed"] == 2
-    for got, c in zip(clouds[f"{BASE}/scene/map"], comps, strict=True):
-        np.testing.assert_array_equal(got, d.positions(scenes[c.key][0][scenes[c.key][1] == 1]))
-    assert (f"{BASE}/scene/observed" in rows) == (detail == "full")  # else the raw scan on the same tick
+    assert rows[f"{BASE}/scene/completed"] == 2
+    for got, c in zip(clouds[f"{BASE}/scene/completed"], comps, strict=True):
+        np.testing.assert_array_equal(got, d.positions(scenes[c.key][0][scenes[c.key][1] == 2]))
+    # compact: the scan's part is the raw scan on the same tick, the map part a piece of the static map
+    assert (f"{BASE}/scene/observed" in rows) == (detail == "full")
+    assert (f"{BASE}/scene/map" in rows) == (detail == "full")
+    if detail == "full":
+        for got, c in zip(clouds[f"{BASE}/scene/map"], comps, strict=True):
+            np.testing.assert_array_equal(got, scenes[c.key][0][scenes[c.key][1] == 1])
     if detail == "compact":
         assert rows[f"{BASE}/diffusion"] == 2 * 6  # steps 0, 4, 8, 12, 16 and 19 of 20
         assert f"{BASE}/fused/observed" not in rows  # the raw scan is on the same tick already
