@@ -1,0 +1,566 @@
+"""Downstream proof: does a dataset made by lidpm train a better segmentation network for the new sensor?
+
+A synthetic world is a labelled mesh, so the same drive can be scanned, at the same poses and times, by the
+source sensor (HDL-64E: the world's own scans) and by the target sensor (HDL-32E, same mount, the same range
+noise and ray drop), labels from the hit triangles. Training sets, all of the same scans (the same poses) of
+the training sequences, their labels carried as lidpm carries them, and the same training budget:
+
+* ``source``: the 64-beam scans as they are;
+* ``raw``: each 64-beam scan resimulated alone as a 32-beam scan (``lidpm-data resample TREE --sensor 32beam``);
+* ``fused``: the bundled model's completion of the scan fused with it, resimulated
+  (``lidpm-data complete STORE --run NAME --resample 32beam --source fused``);
+* ``scene``: the scan plus the drive's map around it, no model (``lidpm-data resample STORE --stage scene``);
+* ``scene-comp``: the same plus the completed points where no scan of the drive saw anything (the default
+  source of ``complete --resample`` on a store);
+* ``target``: the true 32-beam scans of those poses (the ceiling).
+
+Test set: true 32-beam scans of other sequences (other streets) that no training set saw. The instrument is
+the small sparse UNet of :mod:`segnet` (same recipe for every set); the score is the mIoU over the
+SemanticKITTI learning classes present in the test set (points within 50 m), mean +- std over the training
+seeds, with per-class IoU.
+
+A label-free proxy (what can be measured on a real drive without labels): for every training set, its
+distance to the target scans of the same poses in statistics that need no labels — the per-ring point-count
+error, the range histogram, the histogram of occupied neighbours per 0.2 m voxel, and the Frechet distance of
+the per-voxel features of the ``source``-trained network. On the synthetic world the ranking they give is
+compared with the mIoU ranking (how far the proxy can be trusted); on the real drive of ``../shared/data``
+(even rings = the dataset, odd rings = the truth, as ``fidelity_realdrive.py``) they are measured for the even
+rings as they are, the even rings resimulated alone, and the store's scene resimulated.
+
+Everything is cached in ``--work`` (worlds, store, completions, the training sets, every trained run), so an
+interrupted run goes on where it stopped. Run::
+
+    OMP_NUM_THREADS=1 nice -n 10 .venv/bin/python benchmarks/bench_downstream.py --quick
+    OMP_NUM_THREADS=1 nice -n 10 .venv/bin/python benchmarks/bench_downstream.py --quick --world-seed 11
+    OMP_NUM_THREADS=1 nice -n 10 .venv/bin/python benchmarks/bench_downstream.py --json downstream.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+import segnet  # noqa: E402
+
+SETS = ("source", "raw", "fused", "scene", "scene-comp", "target")
+SOURCE_SENSOR, TARGET_SENSOR = "hdl64e", "hdl32e"
+RUN = "down"  # the completion run's name in the training store
+
+
+@dataclass(frozen=True)
+class Mode:
+    train_seqs: tuple[str, ...]
+    test_seqs: tuple[str, ...]
+    world_scans: int  # scans of every sequence (1 m apart)
+    train_every: int  # training scans: every k-th scan of the training sequences
+    test_every: int
+    steps: int
+    batch: int  # scans per optimizer step
+    seeds: int
+
+
+MODES = {
+    "quick": Mode(("00",), ("01",), 24, 3, 2, 200, 1, 2),
+    "full": Mode(("00", "02"), ("01", "03"), 40, 4, 2, 800, 2, 3),
+}
+
+
+def log(text: str) -> None:
+    print(f"[{time.strftime('%H:%M:%S')}] {text}", flush=True)
+
+
+# ----------------------------------------------------------------------------- worlds and scans
+def world(root: Path, seqs: tuple[str, ...], n_scans: int, seed: int, n_azimuth: int | None = None) -> Path:
+    from lidpm_data.synth import SynthConfig, generate_world
+
+    if not all((root / "sequences" / s / "synth" / "config.json").is_file() for s in seqs):
+        generate_world(root, SynthConfig(sequences=list(seqs), n_scans=n_scans, seed=seed, sensor=SOURCE_SENSOR,
+                                         n_azimuth=n_azimuth))
+    return root
+
+
+def target_scan(truth, i: int, sensor, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """The scan the target sensor records at scan ``i``'s pose and time: the static mesh plus the moving objects
+    where they are then, the world's range noise and ray drop; (N, 4) points in its frame and raw labels."""
+    from lidpm_data.synth.mesh import LabelledMesh
+    from lidpm_data.synth.scanner import scan_mesh
+
+    cfg = truth.config
+    v, f, lab, inst = truth.mesh_at(i, with_instances=True)
+    seq = int(truth.meta["sequence"])
+    return scan_mesh(LabelledMesh(v, f, lab, inst), sensor, truth.lidar_poses[i],
+                     np.random.default_rng([seed, seq, 1000 + i]), None, cfg.range_noise, cfg.drop_prob)
+
+
+def learning(raw_labels: np.ndarray) -> np.ndarray:
+    from lidpm_data.labels import learning_lut
+
+    return learning_lut()[np.asarray(raw_labels, np.uint32) & 0xFFFF]
+
+
+Keys = list[tuple[str, int]]
+
+
+def save_set(path: Path, scans: list[segnet.Scan]) -> None:
+    arrays = {}
+    for k, s in enumerate(scans):
+        arrays[f"x{k}"] = s.xyz.astype(np.float32)
+        arrays[f"l{k}"] = s.labels.astype(np.uint8)
+    tmp = path.with_name(path.stem + ".tmp.npz")
+    np.savez(tmp, **arrays)
+    os.replace(tmp, path)
+
+
+def load_set(path: Path) -> list[segnet.Scan]:
+    with np.load(path) as z:
+        n = len([k for k in z.files if k.startswith("x")])
+        return [segnet.Scan(z[f"x{k}"], z[f"l{k}"].astype(np.int64)) for k in range(n)]
+
+
+def read_tree(root: Path, keys: Keys) -> list[segnet.Scan]:
+    """Scans (by store index = file stem) of a resampled SemanticKITTI tree, learning classes."""
+    from lidpm_data import kitti
+
+    out, seqs = [], {}
+    for seq, i in keys:
+        if seq not in seqs:
+            seqs[seq] = kitti.open_sequence(root, seq)
+        s = seqs[seq]
+        pts, lab = s.read(s.scan_ids.index(f"{i:06d}"))
+        out.append(segnet.Scan(pts[:, :3], learning(lab)))
+    return out
+
+
+def resampled(source, plans, keys: Keys, out: Path, workers: int) -> list[segnet.Scan]:
+    """Resimulate the plans' scans of ``keys`` as target-sensor scans into ``out`` (as ``lidpm-data resample``
+    does) and read them back."""
+    from lidpm_data.resample import ResampleConfig
+    from lidpm_data.sensors import get_sensor
+    from pipelines.resampling import resample_to_kitti
+
+    want = {(s, f"{i:06d}") for s, i in keys}
+    for plan in plans:
+        plan.scans = [r for r in plan.scans if (plan.sequence, r.scan_id) in want]
+    plans = [p for p in plans if p.scans]
+    resample_to_kitti(source, plans, out, get_sensor(TARGET_SENSOR), ResampleConfig(), overwrite=True,
+                      workers=workers)
+    return read_tree(out, keys)
+
+
+def completion_run(store: Path, keys: Keys, workers: int) -> None:
+    """The bundled model's completions of the training scans (with the bundled refinement, as ``complete``
+    defaults to), stored as the run ``RUN`` with their fused scenes and scenes."""
+    from lidpm_data.store import open_store
+    from pipelines.complete import CompleteConfig, default_checkpoint, resolve_refine, run_completion
+
+    st = open_store(store)
+    if RUN in st.run_names() and set(keys) <= set(st.run_keys(RUN)):
+        return
+    cfg = CompleteConfig(checkpoint=default_checkpoint(), refine=resolve_refine(None, None))
+    t0 = time.perf_counter()
+    seqs = sorted({s for s, _ in keys})
+    run_completion(store, cfg, run_name=RUN, sequences=seqs, scans={i for _, i in keys},
+                   scheduler="processes" if workers > 1 else "synchronous", workers=workers)
+    log(f"completed {len(keys)} scans in {time.perf_counter() - t0:.0f} s")
+
+
+def training_sets(work: Path, mode: Mode, world_seed: int, names: list[str], workers: int) -> dict[str, Path]:
+    """Every training set (cached as ``work/sets/NAME.npz``) and the test set; {name: path}."""
+    from lidpm_data import kitti
+    from lidpm_data.sensors import get_sensor
+    from lidpm_data.synth import load_truth
+    from pipelines.build import build
+    from pipelines.resampling import plan_inputs
+
+    sets = work / "sets"
+    sets.mkdir(parents=True, exist_ok=True)
+    paths = {n: sets / f"{n}.npz" for n in [*names, "test"]}
+    train_root = world(work / "world_train", mode.train_seqs, mode.world_scans, world_seed)
+    keys = [(s, i) for s in mode.train_seqs for i in range(0, mode.world_scans, mode.train_every)]
+    sensor = get_sensor(TARGET_SENSOR)
+    t0 = time.perf_counter()
+    if not paths["test"].is_file():  # the test streets: only their meshes and poses are used
+        test_root = world(work / "world_test", mode.test_seqs, mode.world_scans, world_seed, n_azimuth=64)
+        scans = []
+        for s in mode.test_seqs:
+            truth = load_truth(test_root / "sequences" / s)
+            for i in range(0, mode.world_scans, mode.test_every):
+                pts, lab = target_scan(truth, i, sensor, world_seed)
+                scans.append(segnet.Scan(pts[:, :3], learning(lab)))
+        save_set(paths["test"], scans)
+    if "source" in names and not paths["source"].is_file():
+        scans = []
+        for s, i in keys:
+            pts, lab = kitti.open_sequence(train_root, s).read(i)
+            scans.append(segnet.Scan(pts[:, :3], learning(lab)))
+        save_set(paths["source"], scans)
+    if "target" in names and not paths["target"].is_file():
+        scans = []
+        for s, i in keys:
+            pts, lab = target_scan(load_truth(train_root / "sequences" / s), i, sensor, world_seed)
+            scans.append(segnet.Scan(pts[:, :3], learning(lab)))
+        save_set(paths["target"], scans)
+    if "raw" in names and not paths["raw"].is_file():
+        save_set(paths["raw"], resampled(train_root, plan_inputs(train_root), keys, work / "tree_raw", workers))
+    store = work / "store.zarr"
+    if {"fused", "scene", "scene-comp"} & set(names) and not (store / ".built").is_file():
+        b0 = time.perf_counter()
+        build(train_root, store, scheduler="threads")
+        (store / ".built").write_text("")
+        log(f"built the training store in {time.perf_counter() - b0:.0f} s")
+    if "scene" in names and not paths["scene"].is_file():
+        save_set(paths["scene"], resampled(store, plan_inputs(store, stage="scene"), keys, work / "tree_scene",
+                                           workers))
+    for name, source in (("fused", "fused"), ("scene-comp", "scene")):
+        if name in names and not paths[name].is_file():
+            completion_run(store, keys, workers)
+            plans = plan_inputs(store, stage=f"run:{RUN}", source=source)
+            save_set(paths[name], resampled(store, plans, keys, work / f"tree_{name}", workers))
+    log(f"training sets ready ({len(keys)} scans each) in {time.perf_counter() - t0:.0f} s")
+    return paths
+
+
+# ----------------------------------------------------------------------------- training runs
+def run_job(args: tuple) -> dict:
+    """Train on one set with one seed, score on the test set; cached as JSON with the weights beside it."""
+    import torch
+
+    name, seed, set_path, test_path, cfg_json, out = args
+    out = Path(out)
+    if out.is_file():
+        return json.loads(out.read_text())
+    torch.set_num_threads(1)
+    cfg = segnet.SegNetConfig.model_validate_json(cfg_json)
+    net, info = segnet.train(load_set(Path(set_path)), cfg, seed)
+    conf = segnet.confusion(net, load_set(Path(test_path)))
+    iou = {str(k): v for k, v in segnet.iou_per_class(conf).items()}
+    res = {"set": name, "seed": seed, "miou": float(np.mean(list(iou.values()))), "iou": iou,
+           "confusion": conf.tolist(), "train_seconds": info["seconds"],
+           "final_loss": float(np.mean(info["losses"][-20:]))}
+    torch.save(net.state_dict(), out.with_suffix(".pt"))
+    tmp = out.with_name(out.name + ".tmp")
+    tmp.write_text(json.dumps(res))
+    os.replace(tmp, out)
+    log(f"{name:10s} seed {seed}: mIoU {100 * res['miou']:.1f} (train {info['seconds']:.0f} s, "
+        f"loss {res['final_loss']:.3f})")
+    return res
+
+
+def train_all(work: Path, paths: dict[str, Path], names: list[str], seeds: int, cfg: segnet.SegNetConfig,
+              workers: int) -> list[dict]:
+    runs = work / f"runs_{cfg_tag(cfg)}"
+    runs.mkdir(parents=True, exist_ok=True)
+    (runs / "segnet.json").write_text(cfg.model_dump_json(indent=1))
+    jobs = [(n, s, str(paths[n]), str(paths["test"]), cfg.model_dump_json(), str(runs / f"{n}_s{s}.json"))
+            for s in range(seeds) for n in names]
+    if workers <= 1:
+        return [run_job(j) for j in jobs]
+    from pipelines.workers import process_pool
+
+    with process_pool(workers) as pool:
+        return list(pool.map(run_job, jobs))
+
+
+def cfg_tag(cfg: segnet.SegNetConfig) -> str:
+    import hashlib
+
+    return hashlib.sha1(cfg.model_dump_json().encode()).hexdigest()[:8]
+
+
+# ----------------------------------------------------------------------------- label-free statistics
+def nearest_rows(xyz: np.ndarray, beams) -> np.ndarray:
+    """Row (0 = top) of the target ring whose ray passes nearest to each point (:class:`lidpm_data.rings.Beams`
+    cones: a laser's height included)."""
+    rho = np.hypot(xyz[:, 0], xyz[:, 1]).astype(np.float64)
+    z = xyz[:, 2].astype(np.float64)
+    k = beams.n_beams
+    count = beams.rows_above(rho, z)
+    up, dn = np.clip(count - 1, 0, k - 1), np.clip(count, 0, k - 1)
+    zu = rho * beams.tan_e[up] + beams.height[up]
+    zd = rho * beams.tan_e[dn] + beams.height[dn]
+    return np.where(np.abs(z - zu) <= np.abs(z - zd), up, dn)
+
+
+RANGE_EDGES = np.arange(0.0, 50.0 + 1e-9, 1.0)
+
+
+def neighbour_counts(xyz: np.ndarray, voxel: float = 0.2) -> np.ndarray:
+    """Occupied 26-neighbours (0..26) of every occupied ``voxel`` cell."""
+    keys = np.unique(np.floor(xyz / voxel).astype(np.int64), axis=0)
+    packed = (keys[:, 0] + (1 << 20)) * (1 << 42) + (keys[:, 1] + (1 << 20)) * (1 << 21) + (keys[:, 2] + (1 << 20))
+    order = np.sort(packed)
+    n = np.zeros(len(keys), np.int64)
+    for dx in (-1, 0, 1):
+        for dy in (-1, 0, 1):
+            for dz in (-1, 0, 1):
+                if dx == dy == dz == 0:
+                    continue
+                q = packed + dx * (1 << 42) + dy * (1 << 21) + dz
+                pos = np.minimum(np.searchsorted(order, q), len(order) - 1)
+                n += order[pos] == q
+    return n
+
+
+def frechet(a: np.ndarray, b: np.ndarray) -> float:
+    """Frechet distance between Gaussians fitted to the rows of ``a`` and ``b``."""
+    from scipy.linalg import sqrtm
+
+    ma, mb = a.mean(0), b.mean(0)
+    eye = 1e-6 * np.eye(a.shape[1])  # dead (ReLU) channels leave the covariances singular
+    ca, cb = np.cov(a, rowvar=False) + eye, np.cov(b, rowvar=False) + eye
+    root = sqrtm(ca @ cb)
+    return float(((ma - mb) ** 2).sum() + np.trace(ca + cb - 2 * np.real(root)))
+
+
+def voxel_features(net, xyz: np.ndarray) -> np.ndarray:
+    """The network's last per-voxel features (the head's input) of one scan within its range."""
+    import torch
+
+    pts = torch.as_tensor(xyz[segnet.in_range(xyz, net.cfg.max_range), :3].astype(np.float32))
+    feats = {}
+    hook = net.head.register_forward_hook(lambda m, i, o: feats.setdefault("x", i[0].detach()))
+    with torch.no_grad():
+        x, _ = segnet.voxelize([pts], net.cfg.voxel_size, features=[segnet.point_features(pts)])
+        net(x)
+    hook.remove()
+    return feats["x"].numpy()
+
+
+def labelfree(clouds: list[np.ndarray], truth: list[np.ndarray], beams: list, net, max_range: float = 50.0,
+              feature_rows: int = 4000, seed: int = 0) -> dict[str, float]:
+    """Label-free distances of ``clouds`` to ``truth`` (the same poses, pairwise): per-ring point-count error
+    (mean over rings with >= 50 true points of |count / true - 1|, per scan, averaged), the Jensen-Shannon
+    divergence of the pooled range histograms (1 m bins) and of the occupied-neighbour histograms (0.2 m
+    voxels), the points ratio, and the Frechet distance of ``net``'s per-voxel features (a random
+    ``feature_rows`` voxels per scan)."""
+    from scipy.spatial.distance import jensenshannon
+
+    rng = np.random.default_rng(seed)
+    ring_err, n_ratio = [], []
+    rh = [np.zeros(len(RANGE_EDGES) - 1), np.zeros(len(RANGE_EDGES) - 1)]
+    nh = [np.zeros(27), np.zeros(27)]
+    fa, fb = [], []
+    for c, t, b in zip(clouds, truth, beams, strict=True):
+        c = c[segnet.in_range(c, max_range), :3]
+        t = t[segnet.in_range(t, max_range), :3]
+        tc = np.bincount(nearest_rows(t, b), minlength=b.n_beams)
+        cc = np.bincount(nearest_rows(c, b), minlength=b.n_beams)
+        ok = tc >= 50
+        ring_err.append(float(np.abs(cc[ok] / tc[ok] - 1).mean()))
+        n_ratio.append(len(c) / len(t))
+        for h, p in zip(rh, (c, t), strict=True):
+            h += np.histogram(np.linalg.norm(p, axis=1), RANGE_EDGES)[0]
+        for h, p in zip(nh, (c, t), strict=True):
+            h += np.bincount(neighbour_counts(p), minlength=27)
+        if net is not None:
+            for f, p in zip((fa, fb), (c, t), strict=True):
+                v = voxel_features(net, p)
+                f.append(v[rng.choice(len(v), min(feature_rows, len(v)), replace=False)])
+    out = {"ring_err": float(np.mean(ring_err)), "points_ratio": float(np.mean(n_ratio)),
+           "range_jsd": float(jensenshannon(rh[0], rh[1])), "neigh_jsd": float(jensenshannon(nh[0], nh[1]))}
+    if net is not None:
+        out["feature_fd"] = frechet(np.concatenate(fa), np.concatenate(fb))
+    return out
+
+
+PROXIES = ("ring_err", "range_jsd", "neigh_jsd", "feature_fd")
+
+
+def load_net(path: Path, cfg: segnet.SegNetConfig):
+    import torch
+
+    net = segnet.SegNet(cfg)
+    net.load_state_dict(torch.load(path, weights_only=True))
+    return net.eval()
+
+
+def synthetic_proxy(paths: dict[str, Path], names: list[str], net) -> dict[str, dict[str, float]]:
+    from lidpm_data.rings import Beams
+    from lidpm_data.sensors import get_sensor
+
+    target = [s.xyz for s in load_set(paths["target"])]
+    beams = [Beams.of_sensor(get_sensor(TARGET_SENSOR))] * len(target)
+    return {n: labelfree([s.xyz for s in load_set(paths[n])], target, beams, net) for n in names if n != "target"}
+
+
+def realdrive_proxy(work: Path, net, frames: list[int]) -> dict[str, dict[str, float]] | None:
+    """The proxies on the real drive: even rings = the dataset (built with KISS-ICP poses), odd rings = the
+    truth and the target sensor (their own cones); sources as in ``fidelity_realdrive.py``."""
+    import glob
+
+    from fidelity_realdrive import DRIVE, split_drive
+
+    from lidpm_data.resample import ResampleConfig, resample
+    from lidpm_data.rings import recover_rings
+    from lidpm_data.store import open_store
+    from pipelines.build import build
+    from pipelines.scenes import StoreScenes, scene_ranks
+
+    files = sorted(glob.glob(str(DRIVE / "*.pcd")))
+    if not files:
+        log(f"no real drive in {DRIVE}: label-free proxy on real data skipped")
+        return None
+    work.mkdir(parents=True, exist_ok=True)
+    folder, odd = split_drive(files, work)
+    store = work / "store.zarr"
+    if not (store / ".built").is_file():
+        t0 = time.perf_counter()
+        build(folder, store, poses="kiss-icp", until="map", scheduler="threads")
+        (store / ".built").write_text("")
+        log(f"built the real drive's store in {time.perf_counter() - t0:.0f} s")
+    st = open_store(store)
+    scenes = StoreScenes(st)
+    clouds: dict[str, list[np.ndarray]] = {"source": [], "raw": [], "scene": []}
+    truth, beams = [], []
+    for i in frames:
+        rings = recover_rings(odd[i])
+        sensor = rings.beams.as_sensor("odd rings")
+        even = st.read_raw("00", i)[0][:, :3]
+        sc = scenes.scene("00", i, same_origin=True)
+        clouds["source"].append(even)
+        clouds["raw"].append(resample(even, sensor, ResampleConfig()).xyz)
+        clouds["scene"].append(resample(sc.xyz, sensor, ResampleConfig(), secondary=scene_ranks(sc)).xyz)
+        truth.append(odd[i])
+        beams.append(rings.beams)
+    return {n: labelfree(c, truth, beams, net) for n, c in clouds.items()}
+
+
+def spearman(a: list[float], b: list[float]) -> float:
+    from scipy.stats import spearmanr
+
+    return float(spearmanr(a, b).statistic)
+
+
+# ----------------------------------------------------------------------------- report
+def summarize(runs: list[dict], names: list[str]) -> dict:
+    from lidpm_data.labels import label_table
+
+    table = label_table()
+    names_of = {int(c): table["labels"][str(raw)]["name"] for c, raw in table["learning_inv"].items()}
+    out = {"miou": {}, "miou_std": {}, "per_class": {}, "seeds": {}}
+    for n in names:
+        sel = [r for r in runs if r["set"] == n]
+        m = [100 * r["miou"] for r in sel]
+        out["miou"][n] = float(np.mean(m))
+        out["miou_std"][n] = float(np.std(m))
+        out["seeds"][n] = m
+        classes = sorted({int(k) for r in sel for k in r["iou"]})
+        out["per_class"][n] = {names_of.get(c, str(c)): float(np.mean([100 * r["iou"].get(str(c), 0.0) for r in sel]))
+                               for c in classes}
+    return out
+
+
+def print_report(summary: dict, names: list[str], proxy: dict | None, real: dict | None) -> list[str]:
+    lines = ["| training set | mIoU (mean ± std) | per seed |", "|---|---|---|"]
+    for n in names:
+        seeds = ", ".join(f"{v:.1f}" for v in summary["seeds"][n])
+        lines.append(f"| {n} | {summary['miou'][n]:.1f} ± {summary['miou_std'][n]:.1f} | {seeds} |")
+    classes = list(summary["per_class"][names[0]])
+    lines += ["", "| class | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
+    for c in classes:
+        lines.append(f"| {c} | " + " | ".join(f"{summary['per_class'][n].get(c, float('nan')):.1f}" for n in names)
+                     + " |")
+    if proxy:
+        keys = [k for k in PROXIES if k in next(iter(proxy.values()))]
+        lines += ["", "| training set vs target (same poses) | " + " | ".join(keys) + " | points ratio | mIoU |",
+                  "|---|" + "---|" * (len(keys) + 2)]
+        for n, v in proxy.items():
+            lines.append(f"| {n} | " + " | ".join(f"{v[k]:.4f}" for k in keys)
+                         + f" | {v['points_ratio']:.2f} | {summary['miou'][n]:.1f} |")
+        sets = list(proxy)
+        lines.append("")
+        for k in keys:
+            rho = spearman([proxy[n][k] for n in sets], [summary["miou"][n] for n in sets])
+            lines.append(f"Spearman(proxy {k}, mIoU) over {len(sets)} sets: {rho:+.2f} (-1 = the proxy ranks "
+                         f"the sets exactly as mIoU does)")
+    if real:
+        keys = [k for k in PROXIES if k in next(iter(real.values()))]
+        lines += ["", "| real drive: source vs odd-ring truth | " + " | ".join(keys) + " | points ratio |",
+                  "|---|" + "---|" * (len(keys) + 1)]
+        for n, v in real.items():
+            lines.append(f"| {n} | " + " | ".join(f"{v[k]:.4f}" for k in keys) + f" | {v['points_ratio']:.2f} |")
+    return lines
+
+
+def criteria(summary: dict) -> list[str]:
+    m = summary["miou"]
+    out = []
+    if "target" in m and "source" in m:
+        out.append(f"{'PASS' if m['target'] > m['source'] else 'FAIL'} target {m['target']:.1f} > source "
+                   f"{m['source']:.1f} (the sensor gap is real on this world)")
+    if {"scene", "raw"} <= set(m):
+        out.append(f"{'PASS' if m['scene'] >= m['raw'] + 2 else 'FAIL'} scene {m['scene']:.1f} >= raw "
+                   f"{m['raw']:.1f} + 2")
+    if {"scene", "target"} <= set(m):
+        out.append(f"{'PASS' if m['scene'] >= 0.85 * m['target'] else 'FAIL'} scene {m['scene']:.1f} >= 85 % of "
+                   f"target {m['target']:.1f} ({100 * m['scene'] / m['target']:.0f} %)")
+    ranked = sorted((n for n in ("raw", "scene", "target") if n in m), key=lambda n: -m[n])
+    out.append(f"ranking of raw, scene, target: {' > '.join(ranked)}")
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--quick", action="store_true", help="one training sequence of 24 scans (8 training scans), "
+                                                         "200 steps of one scan, two seeds: ~35 min on one core")
+    ap.add_argument("--world-seed", type=int, default=7, help="seed of the synthetic worlds (no bundled model was "
+                                                               "trained on 7)")
+    ap.add_argument("--sets", default=",".join(SETS), help=f"comma list of {', '.join(SETS)}")
+    ap.add_argument("--seeds", type=int, default=None, help="training seeds (default 3, --quick 2)")
+    ap.add_argument("--steps", type=int, default=None, help="optimizer steps per training (default 800, --quick 200)")
+    ap.add_argument("--workers", type=int, default=1, help="processes (trainings, completions, resampling)")
+    ap.add_argument("--real-frames", default="2,5,8,11,14,17", help="real-drive frames of the label-free proxy "
+                                                                   "('' = skip the real drive)")
+    ap.add_argument("--work", type=Path, default=Path("/tmp/lidpm_down"), help="cache of everything")
+    ap.add_argument("--json", type=Path, default=None, help="write the results here")
+    args = ap.parse_args()
+    t_start = time.perf_counter()
+    mode_name = "quick" if args.quick else "full"
+    mode = MODES[mode_name]
+    names = [n for n in args.sets.split(",") if n]
+    bad = [n for n in names if n not in SETS]
+    if bad:
+        raise SystemExit(f"unknown training sets {bad}; valid: {', '.join(SETS)}")
+    seeds = args.seeds or mode.seeds
+    cfg = segnet.SegNetConfig(steps=args.steps or mode.steps, batch=mode.batch)
+    work = args.work / f"{mode_name}_w{args.world_seed}"
+    log(f"{mode_name} mode, world seed {args.world_seed}, sets {', '.join(names)}, {seeds} seed(s), "
+        f"{cfg.steps} steps; work {work}")
+    paths = training_sets(work, mode, args.world_seed, names, args.workers)
+    t_data = time.perf_counter() - t_start
+    runs = train_all(work, paths, names, seeds, cfg, args.workers)
+    t_train = time.perf_counter() - t_start - t_data
+    summary = summarize(runs, names)
+    net = None
+    if "source" in names:
+        net = load_net(work / f"runs_{cfg_tag(cfg)}" / "source_s0.pt", cfg)
+    proxy = synthetic_proxy(paths, names, net) if "target" in names else None
+    frames = [int(v) for v in args.real_frames.split(",") if v.strip()]
+    real = realdrive_proxy(args.work / "realdrive", net, frames) if frames else None
+    seconds = time.perf_counter() - t_start
+    lines = print_report(summary, names, proxy, real)
+    lines += ["", *criteria(summary),
+              f"time: {seconds:.0f} s in all (data {t_data:.0f} s, training and tests {t_train:.0f} s, proxies "
+              f"{seconds - t_data - t_train:.0f} s), load average {os.getloadavg()[0]:.1f}"]
+    print("\n" + "\n".join(lines))
+    if args.json:
+        doc = {**summary, "runs": [{k: v for k, v in r.items() if k != "confusion"} for r in runs],
+               "labelfree": proxy, "realdrive": real, "mode": mode_name, "world_seed": args.world_seed,
+               "segnet": cfg.model_dump(), "mode_settings": mode.__dict__, "seconds": seconds,
+               "seconds_data": t_data, "seconds_training": t_train, "report": lines}
+        args.json.write_text(json.dumps(doc, indent=1))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,97 @@
+"""The downstream benchmark's instrument (benchmarks/segnet.py): it learns a constructed two-class case, its
+confusion matrix and IoU agree with a direct count, and the benchmark's two sensors see the same world."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+
+import segnet  # noqa: E402
+
+CAR, ROAD, BUILDING = 1, 9, 13  # learning classes
+
+
+def _two_class_cloud(seed: int = 0) -> segnet.Scan:
+    """A road plane 1.7 m below the sensor and a car-sized box standing on it, 8 m ahead."""
+    rng = np.random.default_rng(seed)
+    road = np.column_stack([rng.uniform(-15, 15, (800, 2)), rng.normal(-1.7, 0.01, 800)])
+    box = rng.uniform([6.0, -1.0, -1.7], [10.0, 1.0, -0.2], (300, 3))
+    road = road[~((road[:, 0] > 5.5) & (road[:, 0] < 10.5) & (np.abs(road[:, 1]) < 1.5))]
+    xyz = np.concatenate([road, box]).astype(np.float32)
+    return segnet.Scan(xyz, np.r_[np.full(len(road), ROAD), np.full(len(box), CAR)].astype(np.int64))
+
+
+SMALL = segnet.SegNetConfig(channels=(8, 16, 24), voxel_size=0.4, steps=30, batch=1, lr=5e-3, augment=False)
+
+
+def test_training_learns_a_two_class_scene():
+    scan = _two_class_cloud()
+    net, info = segnet.train([scan], SMALL, seed=0)
+    assert info["losses"][-1] < 0.5 * info["losses"][0]
+    pred = segnet.predict(net, scan.xyz)
+    assert (pred == scan.labels).mean() > 0.95
+    iou = segnet.iou_per_class(segnet.confusion(net, [scan]))
+    assert set(iou) == {CAR, ROAD}  # only the classes present in the truth
+    assert min(iou.values()) > 0.8
+
+
+def test_confusion_and_iou_match_a_direct_count():
+    rng = np.random.default_rng(3)
+    scans = []
+    for k in range(2):
+        s = _two_class_cloud(k)
+        lab = s.labels.copy()
+        lab[rng.random(len(lab)) < 0.1] = 0  # ignored points
+        lab[rng.random(len(lab)) < 0.1] = BUILDING
+        far = rng.uniform(60, 80, (50, 3)).astype(np.float32)  # beyond max_range: left out
+        scans.append(segnet.Scan(np.concatenate([s.xyz, far]), np.r_[lab, np.full(50, CAR)]))
+    net = segnet.SegNet(SMALL.model_copy(update={"n_classes": 20})).eval()
+    conf = segnet.confusion(net, scans)
+    truth, pred = [], []
+    for s in scans:
+        p = segnet.predict(net, s.xyz)
+        near = np.linalg.norm(s.xyz, axis=1) < SMALL.max_range
+        assert (p[~near] == 0).all() and (p[near] != 0).all()
+        keep = near & (s.labels != 0)
+        truth.append(s.labels[keep])
+        pred.append(p[keep])
+    truth, pred = np.concatenate(truth), np.concatenate(pred)
+    assert conf.sum() == len(truth)
+    for t in range(20):
+        for q in range(20):
+            assert conf[t, q] == np.sum((truth == t) & (pred == q))
+    iou = segnet.iou_per_class(conf)
+    assert set(iou) == {CAR, ROAD, BUILDING}
+    for c, v in iou.items():
+        union = np.sum((truth == c) | (pred == c))
+        assert v == pytest.approx(np.sum((truth == c) & (pred == c)) / union)
+
+
+def test_source_and_target_scans_of_one_pose_see_the_same_world(tmp_path):
+    """The 64-beam scan the world wrote and the 32-beam scan the benchmark casts at the same pose and time: where
+    a target point lies on (within 3 cm of) a source point, both carry the same label."""
+    import bench_downstream as bd
+    from scipy.spatial import cKDTree
+
+    from lidpm_data import kitti
+    from lidpm_data.sensors import get_sensor
+    from lidpm_data.synth import load_truth
+
+    root = bd.world(tmp_path / "w", ("00",), 3, seed=5, n_azimuth=720)
+    truth = load_truth(root / "sequences" / "00")
+    src, src_lab = kitti.open_sequence(root, "00").read(2)
+    tgt, tgt_lab = bd.target_scan(truth, 2, get_sensor(bd.TARGET_SENSOR), seed=5)
+    assert len(tgt) > 5000
+    d, j = cKDTree(src[:, :3]).query(tgt[:, :3])
+    close = d < 0.03
+    assert close.sum() > 200
+    agree = bd.learning(tgt_lab[close]) == bd.learning(src_lab[j[close]])
+    assert agree.mean() > 0.97
+    # the target sensor's own elevations: its rings are not the source's
+    el = np.degrees(np.arctan2(tgt[:, 2], np.hypot(tgt[:, 0], tgt[:, 1])))
+    assert el.max() > 5.0 > np.degrees(np.arctan2(src[:, 2], np.hypot(src[:, 0], src[:, 1]))).max()
