@@ -31,8 +31,13 @@ Everything is cached in ``--work`` (worlds, store, completions, the training set
 interrupted run goes on where it stopped. Run::
 
     OMP_NUM_THREADS=1 nice -n 10 .venv/bin/python benchmarks/bench_downstream.py --quick
-    OMP_NUM_THREADS=1 nice -n 10 .venv/bin/python benchmarks/bench_downstream.py --quick --world-seed 11
+    OMP_NUM_THREADS=1 nice -n 10 .venv/bin/python benchmarks/bench_downstream.py --quick --world-seed 11 \
+        --sets raw,scene,target --real-frames ''
     OMP_NUM_THREADS=1 nice -n 10 .venv/bin/python benchmarks/bench_downstream.py --json downstream.json
+
+Measured on one core of a loaded 2-core box (load ~5): ``--quick`` 49 min (12 min of data, of which 11 min the
+eight completions; 12 trainings of 1.5-5 min). The full mode (20 training scans, 800 steps of two scans, three
+seeds, 18 trainings) was not run; at that speed it needs several hours.
 """
 
 from __future__ import annotations
@@ -513,7 +518,7 @@ def criteria(summary: dict) -> list[str]:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="one training sequence of 24 scans (8 training scans), "
-                                                         "200 steps of one scan, two seeds: ~35 min on one core")
+                                                         "200 steps of one scan, two seeds: ~50 min on one core")
     ap.add_argument("--world-seed", type=int, default=7, help="seed of the synthetic worlds (no bundled model was "
                                                                "trained on 7)")
     ap.add_argument("--sets", default=",".join(SETS), help=f"comma list of {', '.join(SETS)}")
