@@ -485,7 +485,7 @@ def print_report(summary: dict, names: list[str], proxy: dict | None, real: dict
                          + f" | {v['points_ratio']:.2f} | {summary['miou'][n]:.1f} |")
         sets = list(proxy)
         lines.append("")
-        for k in keys:
+        for k in keys if len(sets) >= 3 else []:  # a rank correlation of two sets says nothing
             rho = spearman([proxy[n][k] for n in sets], [summary["miou"][n] for n in sets])
             lines.append(f"Spearman(proxy {k}, mIoU) over {len(sets)} sets: {rho:+.2f} (-1 = the proxy ranks "
                          f"the sets exactly as mIoU does)")
