@@ -14,6 +14,8 @@ What a model is (its card) is :mod:`lidpm_model.card`'s; a model loaded once for
 
 from __future__ import annotations
 
+import hashlib
+import io
 import pickle
 import re
 from pathlib import Path
@@ -54,14 +56,41 @@ def read_checkpoint(path: str | Path) -> object:
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(path, "no such checkpoint file")
-    with open(path, "rb") as f:
-        if is_lightning_file(f):  # an official LiDPM/LiDiff .ckpt: converted in memory, same checks as the import
-            return import_checkpoint(path, file=f).payload
-        f.seek(0)
-        try:
-            return torch.load(f, map_location="cpu", weights_only=True)
-        except Exception as exc:  # torch raises RuntimeError/EOFError/UnpicklingError/... for damaged files
-            raise CheckpointError(path, load_problem(exc)) from None
+    key = _file_key(path)
+    with open(path, "rb") as file:
+        f = io.BytesIO(file.read())
+    _DIGESTS[key] = _digest(f.getbuffer())  # what the file holds, known without opening it again
+    if is_lightning_file(f):  # an official LiDPM/LiDiff .ckpt: converted in memory, same checks as the import
+        return import_checkpoint(path, file=f).payload
+    f.seek(0)
+    try:
+        return torch.load(f, map_location="cpu", weights_only=True)
+    except Exception as exc:  # torch raises RuntimeError/EOFError/UnpicklingError/... for damaged files
+        raise CheckpointError(path, load_problem(exc)) from None
+
+
+#: Content digests of the checkpoint files this process has read, by (path, mtime, size).
+_DIGESTS: dict[tuple[str, int, int], str] = {}
+
+
+def _file_key(path: Path) -> tuple[str, int, int]:
+    st = path.stat()
+    return str(path.resolve()), st.st_mtime_ns, st.st_size
+
+
+def _digest(data) -> str:
+    return hashlib.blake2b(data, digest_size=16).hexdigest()
+
+
+def file_digest(path: str | Path) -> str:
+    """A content digest of a checkpoint file (blake2b, 16 bytes, hex): what a model is, wherever its file lies.
+    A file :func:`read_checkpoint` has read in this process (unchanged since) is not opened again."""
+    path = Path(path)
+    key = _file_key(path)
+    if key not in _DIGESTS:
+        with open(path, "rb") as f:
+            _DIGESTS[key] = hashlib.file_digest(f, lambda: hashlib.blake2b(digest_size=16)).hexdigest()
+    return _DIGESTS[key]
 
 
 def check_checkpoint(ckpt: object, path: str | Path | None, preset: str | None = None,

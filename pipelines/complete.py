@@ -583,15 +583,10 @@ RESUME_IGNORED = ("lidpm_version", "input", "run", "batch_size", "device", "moun
 def model_digests(cfg: CompleteConfig) -> dict[str, str | None]:
     """Content digests of the checkpoint files (``checkpoint``, ``refine``): a resumed run compares what the
     model is, not where its file lies."""
-    import hashlib
+    from lidpm_model.checkpoint import file_digest
 
-    def digest(path: str | None) -> str | None:
-        if path is None:
-            return None
-        with open(path, "rb") as f:
-            return hashlib.file_digest(f, lambda: hashlib.blake2b(digest_size=16)).hexdigest()
-
-    return {"checkpoint": digest(cfg.checkpoint), "refine": digest(cfg.refine)}
+    return {k: None if p is None else file_digest(p) for k, p in (("checkpoint", cfg.checkpoint),
+                                                                   ("refine", cfg.refine))}
 
 
 def config_differences(stored: dict, config: dict) -> list[str]:
