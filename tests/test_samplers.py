@@ -81,10 +81,12 @@ def test_perfect_predictor_recovers_x0_ddpm():
 
 
 def test_cfg_combination():
-    eps_c, eps_u = torch.randn(4, 3), torch.randn(4, 3)
-    assert torch.allclose(cfg_combine(eps_c, eps_u, 6.0), eps_u + 6.0 * (eps_c - eps_u))
+    g = torch.Generator().manual_seed(0)
+    eps_c, eps_u = torch.randn(4, 3, generator=g), torch.randn(4, 3, generator=g)
+    # float32 rounding of u + g (c - u) is ~1e-7 absolute: an element of c near 0 fails a purely relative check
+    assert torch.allclose(cfg_combine(eps_c, eps_u, 6.0), eps_u + 6.0 * (eps_c - eps_u), atol=1e-6)
     assert torch.equal(cfg_combine(eps_c, eps_u, 0.0), eps_u)
-    assert torch.allclose(cfg_combine(eps_c, eps_u, 1.0), eps_c)
+    assert torch.allclose(cfg_combine(eps_c, eps_u, 1.0), eps_c, atol=1e-6)
     fn = guided(lambda x, t: (x * 2, x), 6.0)
     x = torch.ones(1, 2, 3)
     assert torch.allclose(fn(x, 5), x + 6.0 * x)
