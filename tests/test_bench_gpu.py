@@ -13,6 +13,7 @@ BENCH = Path(__file__).resolve().parents[1] / "benchmarks"
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
+@pytest.mark.slow
 def test_bench_gpu_quick_on_cpu_runs_every_section(tmp_path):
     sys.path.insert(0, str(BENCH))
     try:

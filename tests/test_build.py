@@ -91,6 +91,7 @@ def test_map_is_a_deduplicated_subset_of_the_static_input(which, request):
     assert not np.isin(labels, list(MOVING_CLASSES) + [0, 1]).any()
 
 
+@pytest.mark.slow
 def test_no_moving_object_in_the_map_or_any_ground_truth(synth_store):
     from lidpm_data.synth import load_truth
 

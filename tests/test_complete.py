@@ -69,6 +69,7 @@ def test_postprocess_window():
     np.testing.assert_array_equal(out, pts[[0, 4]])
 
 
+@pytest.mark.slow
 def test_store_completion_deterministic_and_batch_independent(small_store, checkpoint, tmp_path):
     from lidpm_data.store import open_store
 
@@ -86,6 +87,7 @@ def test_store_completion_deterministic_and_batch_independent(small_store, check
     assert [c.key for c in r1.completions] == [c.key for c in r2.completions] == [c.key for c in r3.completions]
 
 
+@pytest.mark.slow
 def test_file_completion_with_resampling_and_rerun(small_store, checkpoint, tmp_path):
     from lidpm_data import kitti
     from lidpm_data.sensors import get_sensor
@@ -171,6 +173,7 @@ def test_cli_store_run(small_store, checkpoint):
     assert res.exit_code == 0 and "(unipc, 2 steps" in res.output, res.output
 
 
+@pytest.mark.slow
 def test_dask_scheduler_gives_the_same_run(small_store, checkpoint):
     from lidpm_data.store import open_store
 

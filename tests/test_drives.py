@@ -49,6 +49,7 @@ def test_a_drive_without_poses_is_refused_naming_the_option(drive, tmp_path):
     assert not (tmp_path / "s.zarr").exists()
 
 
+@pytest.mark.slow
 def test_kiss_icp_recovers_the_poses_of_a_short_drive(drive, tmp_path):
     """KISS-ICP registered forward and backward: the store's poses match the true ones to centimetres per step
     (a feature-poor synthetic street drifts along itself by about 1 % of the distance), and the store records
@@ -77,6 +78,7 @@ def test_kiss_icp_recovers_the_poses_of_a_short_drive(drive, tmp_path):
     assert again.exit_code == 0 and "nothing to do" in again.output
 
 
+@pytest.mark.slow
 def test_build_a_folder_of_pcd_files(drive, tmp_path):
     """A folder of consecutive .pcd files is one sequence (00), in natural name order, with intensities; with
     poses estimated it builds a label-free store whose raw scans are the files' points."""

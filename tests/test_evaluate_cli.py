@@ -284,6 +284,7 @@ def test_store_cases_with_map_index_equal_full_map():
         np.testing.assert_array_equal(np.unique(ca.gt, axis=0), np.unique(cb.gt, axis=0))
 
 
+@pytest.mark.slow
 def test_store_mode_cli(tmp_path, monkeypatch):
     """The command end to end on the fake store (open_store patched in, whether or not lidpm_data.store exists)."""
     import sys

@@ -356,6 +356,7 @@ def _tree_files(root: Path) -> dict[str, bytes]:
             if p.is_file() and LOCK_NAME not in p.parts}
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("kill_after", [3, 11])
 def test_kill_resample_resumes_keeping_finished_scans(world, tmp_path, kill_after):
     root, _, _ = world
@@ -726,6 +727,7 @@ def test_store_dataerror_for_a_regular_file(tmp_path):
 
 
 # ----------------------------------------------------------------------------- SemanticKITTI-complete outputs
+@pytest.mark.slow
 def test_resampled_tree_of_a_sparse_run_is_a_standard_sequence(world, tmp_path):
     from lidpm_data import kitti
 

@@ -56,6 +56,7 @@ def _no_secrets(fs, prefix: str, endpoint: str) -> None:
             assert secret.encode() not in data, (path, secret)
 
 
+@pytest.mark.slow
 def test_build_info_resample_train_on_s3(s3, tmp_path):
     endpoint, fs = s3
     data = tiny_world(tmp_path / "data", n_scans=4, n_points=1500)
@@ -119,6 +120,7 @@ def test_build_info_resample_train_on_s3(s3, tmp_path):
             assert SECRET not in f.read_text() and endpoint not in f.read_text()
 
 
+@pytest.mark.slow
 def test_one_writer_per_store_on_s3_a_lease_that_expires_when_its_holder_dies(s3, tmp_path, monkeypatch):
     """No flock on object storage: the writer lock is a renewed lease, written with conditional PUTs where the
     endpoint honours them (moto does). A second writer is refused in one line naming the holder; a holder
@@ -163,6 +165,7 @@ def test_one_writer_per_store_on_s3_a_lease_that_expires_when_its_holder_dies(s3
     _no_secrets(fs, "lidpm/locked.zarr", endpoint)
 
 
+@pytest.mark.slow
 def test_conditional_put_lock_lets_exactly_one_of_two_racing_writers_in(s3):
     """10 pairs of writers started together on the local S3 server: in each pair exactly one takes the lock
     and the other is refused in one line. Five race for a store without a lock object (If-None-Match: *),
@@ -187,6 +190,7 @@ def test_conditional_put_lock_lets_exactly_one_of_two_racing_writers_in(s3):
         assert lock_state(Location(url, opts)) == {"kind": "conditional-put", "writer": {}}
 
 
+@pytest.mark.slow
 def test_lock_falls_back_to_the_lease_where_the_endpoint_ignores_conditions(s3, tmp_path):
     """Behind a proxy that drops If-Match / If-None-Match (an S3-compatible server that ignores them), the
     probe PUT is not refused: the lock is the unconditional lease with its read-back guard, and says so."""

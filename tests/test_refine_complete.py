@@ -48,6 +48,7 @@ def checkpoints(tmp_path_factory, small_store) -> dict[str, str]:
     return {"diffusion": str(diff.checkpoint), "refine": str(ref.checkpoint), "identity": str(d / "identity.pt")}
 
 
+@pytest.mark.slow
 def test_refined_run_keeps_both_clouds_and_identity_refinement(small_store, checkpoints, tmp_path):
     from lidpm_data.store import open_store
 
@@ -83,6 +84,7 @@ def _cli(*args):
     return CliRunner().invoke(app, [str(a) for a in args])
 
 
+@pytest.mark.slow
 def test_cli_refine_options_evaluate_stages_and_files(small_store, checkpoints, tmp_path):
     base = ["complete", small_store, "--checkpoint", checkpoints["diffusion"], "--scans", "0", "--steps", "2"]
     res = _cli(*base, "--run", "cli_ref", "--refine", checkpoints["refine"])

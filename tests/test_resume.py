@@ -67,6 +67,7 @@ run_completion(sys.argv[1], CompleteConfig(checkpoint=sys.argv[2], steps=2), run
 """
 
 
+@pytest.mark.slow
 def test_killed_run_resumes_without_recomputing_finished_scans(store, checkpoint, counted, tmp_path):  # noqa: F811
     env = {**os.environ, "LIDPM_RECORD_FLUSH_SECONDS": "0", "OMP_NUM_THREADS": "1",
            "PYTHONPATH": os.pathsep.join([str(Path(__file__).parents[1]), os.environ.get("PYTHONPATH", "")])}
