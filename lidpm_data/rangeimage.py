@@ -85,30 +85,16 @@ class RangeImage:
         reach = rho + margin + margin_per_m * rho
         return inside & (ra > reach) & (rb > reach) & np.isfinite(ra) & np.isfinite(rb)
 
-    def hidden(self, points: np.ndarray, margin: float = 0.5, margin_per_m: float = 0.02) -> np.ndarray:
-        """True for the points behind what the scan saw: both bracketing rays (over the point's column and its
-        neighbours) returned nearer than the point by more than ``margin + margin_per_m * rho``. From this
-        sensor's origin nothing reaches them."""
-        if len(points) == 0:
-            return np.zeros(0, bool)
-        rho, inside, ra, rb = self._bracket(points)
-        lead = rho - margin - margin_per_m * rho
-        return inside & (ra < lead) & (rb < lead)
-
     def unanswered_or_hidden(self, points: np.ndarray, margin: float = 0.5, margin_per_m: float = 0.02,
                              ) -> tuple[np.ndarray, np.ndarray]:
-        """(:meth:`unanswered`, :meth:`hidden`) of the same points, bracketed once."""
+        """Two masks of the points (this sensor's frame), bracketed once. ``unanswered``: inside the field of
+        view, and neither bracketing ray returned anything in the point's column or its neighbours: the scan
+        looked that way and got no return (sky, the car's own body blocking the lowest lasers, a surface that
+        absorbs the laser). ``hidden``: behind what the scan saw, both bracketing rays (over the point's column
+        and its neighbours) returned nearer than the point by more than ``margin + margin_per_m * rho``; from
+        this sensor's origin nothing reaches them."""
         if len(points) == 0:
             return np.zeros(0, bool), np.zeros(0, bool)
         rho, inside, ra, rb = self._bracket(points)
         lead = rho - margin - margin_per_m * rho
         return inside & np.isinf(ra) & np.isinf(rb), inside & (ra < lead) & (rb < lead)
-
-    def unanswered(self, points: np.ndarray) -> np.ndarray:
-        """True for the points inside the field of view toward which neither bracketing ray returned anything in
-        the point's column or its neighbours: the scan looked that way and got no return (sky, the car's own
-        body blocking the lowest lasers, a surface that absorbs the laser)."""
-        if len(points) == 0:
-            return np.zeros(0, bool)
-        _, inside, ra, rb = self._bracket(points)
-        return inside & np.isinf(ra) & np.isinf(rb)
