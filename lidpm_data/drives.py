@@ -61,9 +61,11 @@ def point_count(path: Path) -> int:
             return int(np.load(path, mmap_mode="r", allow_pickle=False).shape[0])
         except Exception as exc:  # noqa: BLE001 - any unreadable header is the file's problem
             raise DataError(path, f"not a readable .npy array: {exc}") from None
-    from .plypcd import pcd_points, ply_points
+    from .plypcd import MAX_HEADER, pcd_points, ply_points
 
-    return (ply_points if fmt == "ply" else pcd_points)(path, Path(path).read_bytes())
+    with open(path, "rb") as f:  # the count is in the header: the points are read (and checked) with the scan
+        head = f.read(MAX_HEADER + 1024)
+    return (ply_points if fmt == "ply" else pcd_points)(path, head)
 
 
 @dataclass
