@@ -71,22 +71,12 @@ class Beams:
         are sorted top to bottom wherever the model is used (beyond a couple of metres); the count is found
         among the rays' slopes with the mean laser height, then corrected by the exact heights of the rows next
         to it."""
-        rho = np.asarray(rho, np.float64)
-        z = np.asarray(z, np.float64)
-        k = self.n_beams
-        safe = np.maximum(rho, 1e-6)
-        mean_h = float(self.height.mean())
-        # rows at or above = rows whose slope >= (z - h) / rho; tan_e is descending: search its negation
-        count = np.searchsorted(-self.tan_e, -(z - mean_h) / safe, side="right")
-        for _ in range(3):  # heights differ between rows by centimetres: a step or two at most
-            up = np.clip(count - 1, 0, k - 1)  # the last row counted: it must pass at or above the point
-            wrong_up = (count > 0) & (rho * self.tan_e[up] + self.height[up] < z)
-            dn = np.clip(count, 0, k - 1)  # the first row not counted: it must pass below the point
-            wrong_dn = (count < k) & (rho * self.tan_e[dn] + self.height[dn] >= z)
-            if not (wrong_up.any() or wrong_dn.any()):
-                break
-            count = count - wrong_up + wrong_dn
-        return count
+        from .kernels import rows_above
+
+        rho = np.ascontiguousarray(rho, np.float64).reshape(-1)
+        z = np.ascontiguousarray(z, np.float64).reshape(-1)
+        return rows_above(rho, z, np.ascontiguousarray(self.tan_e, np.float64),
+                          np.ascontiguousarray(self.height, np.float64), float(self.height.mean()), 3)
 
     def as_sensor(self, name: str = "scan", heights: bool = True, max_range: float = 120.0):
         """The :class:`~lidpm_data.sensors.Sensor` of these rings: each ring's cone as a beam elevation and the

@@ -28,9 +28,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from .deskew import Sweep, reskew
 from .errors import DataError
-from .geometry import invert_pose, transform
+from .geometry import transform
 from .visibility import ScanView, seen_through
 
 OBSERVED, MAP, COMPLETED = 0, 1, 2
@@ -92,17 +91,6 @@ class Scene:
         return np.asarray(radii, np.float32)[self.source]
 
 
-def map_in_scan(map_world: np.ndarray, pose: np.ndarray, motion: np.ndarray | None = None,
-                sweep: Sweep | None = None) -> np.ndarray:
-    """Map points (world) in the scan's sensor frame: at the scan's reference time, or, for a scan measured over
-    a moving sweep (``motion`` over one sweep, ``sweep`` resolved from the scan), at the time its sweep passed
-    each point. float32."""
-    local = transform(map_world, invert_pose(pose))
-    if motion is not None:
-        local = reskew(local, motion, sweep)
-    return local.astype(np.float32)
-
-
 def _near(points: np.ndarray, reference: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
     """(within ``radius`` of a reference point, index of the nearest reference point) per point."""
     from scipy.spatial import cKDTree
@@ -127,10 +115,10 @@ def build_scene(
     views: Sequence[ScanView] = (),
     scan_pose: np.ndarray | None = None,
 ) -> Scene:
-    """The scene of one scan (module docstring). ``map_local``: the map around the scan in its frame
-    (:func:`map_in_scan`); ``completion`` (scan frame) with ``own_view`` (the scan's own range image, identity
-    pose) and ``views`` (the window's scans, world poses; ``scan_pose`` places the completion in the world) for
-    its free-space test."""
+    """The scene of one scan (module docstring). ``map_local``: the map around the scan in its frame (placed
+    in the scan's own sweep when the scan was measured over a moving sweep); ``completion`` (scan frame) with
+    ``own_view`` (the scan's own range image, identity pose) and ``views`` (the window's scans, world poses;
+    ``scan_pose`` places the completion in the world) for its free-space test."""
     cfg = cfg or SceneConfig()
     obs = np.asarray(scan_xyz, np.float32)[:, :3]
     if len(obs) == 0:

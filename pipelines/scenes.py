@@ -39,12 +39,16 @@ class StoreScenes:
         return self._maps[seq]
 
     def map_near(self, seq: str, pose: np.ndarray):
-        """(world points, labels, intensities or None) of the map within ``cfg.radius`` (x/y) of the pose."""
+        """(rows of the map within ``cfg.radius`` (x/y) of the pose, those points in the pose's frame (float64),
+        labels, intensities or None)."""
+        from lidpm_data.geometry import invert_pose
+        from lidpm_data.kernels import near_in_frame
+
         pts, labels, inten, index, _ = self._map(seq)
-        ranges = index.ranges_near(pose[:3, 3], self.cfg.radius)
-        rows = np.concatenate([np.arange(s, e) for s, e in ranges]) if ranges else np.zeros(0, np.int64)
-        near = rows[np.hypot(pts[rows, 0] - pose[0, 3], pts[rows, 1] - pose[1, 3]) < self.cfg.radius]
-        return pts[near], labels[near], None if inten is None else inten[near]
+        ranges = np.asarray(index.ranges_near(pose[:3, 3], self.cfg.radius), np.int64).reshape(-1, 2)
+        near, local = near_in_frame(pts, ranges[:, 0].copy(), ranges[:, 1].copy(), float(pose[0, 3]),
+                                    float(pose[1, 3]), float(self.cfg.radius), invert_pose(pose))
+        return near, local, labels[near], None if inten is None else inten[near]
 
     def deskewed(self, seq: str) -> bool:
         return self._map(seq)[4]
@@ -76,7 +80,8 @@ class StoreScenes:
         """The scene of scan ``(seq, i)``; with ``completion`` (the scan's frame), its completed points where no
         scan of the window observed anything. ``same_origin``: the scene is for a sensor at the scan's own
         origin, so the map points hidden behind what the scan saw are left out (``cfg.occluded_margin``)."""
-        from lidpm_data.scene import build_scene, map_in_scan
+        from lidpm_data.deskew import reskew
+        from lidpm_data.scene import build_scene
         from lidpm_data.visibility import ScanView
 
         raw, labels = self.store.read_raw(seq, i)
@@ -84,11 +89,10 @@ class StoreScenes:
         poses = self.store.poses(seq)
         pose = poses[i]
         own = self.view(seq, i, xyz)
-        world, map_labels, map_inten = self.map_near(seq, pose)
-        if own.motion is not None:
-            local = map_in_scan(world, pose, own.motion, own.sweep)
-        else:
-            local = map_in_scan(world, pose)
+        _, local, map_labels, map_inten = self.map_near(seq, pose)
+        if own.motion is not None:  # the map placed in the scan's own sweep
+            local = reskew(local, own.motion, own.sweep)
+        local = local.astype(np.float32)
         unanswered, hidden = own.image.unanswered_or_hidden(local, self.cfg.occluded_margin)
         drop = unanswered if self.cfg.drop_unanswered else np.zeros(len(local), bool)
         if same_origin and self.cfg.occluded_margin > 0:

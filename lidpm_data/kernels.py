@@ -1,0 +1,316 @@
+"""Compiled inner loops (numba) of the z-buffer and of range-image lookups.
+
+**Z-buffer.** :func:`lidpm_data.resample.zbuffer` states the rule and computes each point's range, elevation,
+azimuth and footprint with numpy; the loops here carry out the rest point by point instead of one numpy array
+per (point, row, column) entry and a sort of all of them, which on a sequence scene (a scan plus the drive's
+map, ~350K points) cost ~0.25 s a scan:
+
+1. :func:`rows`: each point's nearest row and the rows its footprint covers;
+2. :func:`splat`: each cell's best key (``[uncovered flag | rank | float32 range bits | point]``, the smallest
+   wins), keeping every entry (cell, key, elevation and azimuth offset from the ray) when asked;
+3. :func:`front_surface` (``surface="interpolate"``): per cell the entries of the winning class (footprint flag
+   and rank), sorted by range, cut at the first gap in range larger than ``gap_m + gap_rel * range``; of those
+   the entry nearest to the ray from below and from above, whose ranges are interpolated linearly in elevation.
+
+The arithmetic is the numpy formulation's, operation by operation in float32; the sensor's tables come in as
+float64 so comparisons against them are exact, and the results are bit for bit those of the numpy version
+(``tests/_zbuffer_numpy.py``).
+
+**Rings.** :func:`rows_above`: for points in a scan's frame, how many of the scan's rings pass at or above each
+one (:meth:`lidpm_data.rings.Beams.rows_above`; the range image's free-space and occlusion tests).
+
+Everything is compiled on first use and cached on disk (``cache=True``).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+NO_WINNER = np.iinfo(np.int64).max
+_CLASS_SHIFT = 60
+_UNCOVERED = np.int64(1) << 62
+_POINT_MASK = 0x1FFFFFFF
+
+
+@njit(cache=True, inline="always")
+def _count_below(v, x, strict):
+    """Number of values of ascending ``v`` below ``x`` (``strict``) or at most ``x``: numpy's
+    ``searchsorted(v, x, 'left' / 'right')``."""
+    lo, hi = 0, v.shape[0]
+    while lo < hi:
+        mid = (lo + hi) >> 1
+        if v[mid] < x or (not strict and v[mid] == x):
+            lo = mid + 1
+        else:
+            hi = mid
+    return lo
+
+
+@njit(cache=True, inline="always")
+def _nearest(e, mids, h, top, bottom):
+    if e > top or e < bottom:
+        return -1
+    return h - 1 - _count_below(mids, np.float64(e), True)
+
+
+@njit(cache=True)
+def nearest_rows(e, mids, h, top, bottom):
+    """The nearest row of each elevation (:meth:`~lidpm_data.sensors.Sensor.nearest_row`), -1 outside the
+    field of view (``top``/``bottom``, float32)."""
+    out = np.empty(e.shape[0], np.int32)
+    for i in range(e.shape[0]):
+        out[i] = _nearest(e[i], mids, h, top, bottom)
+    return out
+
+
+@njit(cache=True)
+def rows(r, e, a, el_asc, mids, top, bottom, min_range, max_range):
+    """Per point (range ``r``, elevation ``e`` and footprint half-angle ``a``, float32): the nearest row
+    ``near`` (-1 outside the field of view) and the first and last row ``r0``/``r1`` to visit (``r1 < r0``:
+    none): the nearest row united with every row inside ``[e - a, e + a]``. Rows count from the top beam;
+    ``el_asc``: the beams' elevations ascending, ``mids`` their midpoints (float64), ``top``/``bottom`` the
+    field of view's limits (float32)."""
+    n = r.shape[0]
+    h = el_asc.shape[0]
+    near = np.empty(n, np.int32)
+    r0 = np.empty(n, np.int32)
+    r1 = np.empty(n, np.int32)
+    for i in range(n):
+        ei, ai, ri = e[i], a[i], r[i]
+        ni = _nearest(ei, mids, h, top, bottom)
+        near[i] = ni
+        lo = h - _count_below(el_asc, np.float64(np.float32(ei + ai)), False)
+        hi = h - 1 - _count_below(el_asc, np.float64(np.float32(ei - ai)), True)
+        if lo > hi:
+            lo = ni
+            hi = ni
+        elif ni >= 0:
+            lo = min(lo, ni)
+            hi = max(hi, ni)
+        if not (ri >= min_range and ri <= max_range and ri > 0) or lo < 0:
+            lo, hi = 0, -1
+        r0[i] = lo
+        r1[i] = hi
+    return near, r0, r1
+
+
+@njit(cache=True)
+def splat(r, e, az, a, cos_e, near, r0, r1, rank, el, az_off, scale, w, prefer_footprint, keep_entries):
+    """(each cell's best key, :data:`NO_WINNER` where nothing landed; and with ``keep_entries`` every entry:
+    cell, key, elevation offset ``de`` and azimuth offset ``da`` of the point from the cell's ray (radians)).
+    ``rank``: per point (uint8) or empty; ``el``/``az_off``: each row's elevation and azimuth offset
+    (float32); ``scale``: columns per radian."""
+    h = el.shape[0]
+    best = np.full(h * w, NO_WINNER, np.int64)
+    has_rank = rank.shape[0] > 0
+    rbits = r.view(np.int32)  # positive float32: its bits order like the value
+    cap = 16 + 2 * r.shape[0] if keep_entries else 0
+    n_ent = 0
+    ent_cell = np.empty(cap, np.int32)
+    ent_key = np.empty(cap, np.int64)
+    ent_de = np.empty(cap, np.float32)
+    ent_da = np.empty(cap, np.float32)
+    half_pixel = np.float32(0.5)
+    for i in range(r.shape[0]):
+        base = (np.int64(rbits[i]) << 29) | i
+        if has_rank:
+            base |= np.int64(rank[i]) << _CLASS_SHIFT
+        ei, ai, ci = e[i], a[i], cos_e[i]
+        if ci < np.float32(0.05):
+            ci = np.float32(0.05)
+        for row in range(r0[i], r1[i] + 1):
+            # the chord of the footprint disk along this beam, in columns, plus the point's own bin
+            de = np.float32(el[row] - ei)
+            ch = np.float32(ai * ai - de * de)
+            if ch < 0:
+                ch = np.float32(0.0)
+            chord = np.float32(np.float32(np.sqrt(ch)) / ci)
+            u = np.float32(np.float32(np.float32(np.float32(np.pi) - np.float32(az[i] - az_off[row])) * scale)
+                           - half_pixel)
+            half = np.float32(chord * scale)
+            f0 = np.int64(np.ceil(np.float32(u - half)))  # columns whose ray crosses the disk: f0..f1
+            f1 = np.int64(np.floor(np.float32(u + half)))
+            c0, c1 = f0, f1
+            if row == near[i]:
+                cn = np.int64(np.floor(np.float32(u + half_pixel)))
+                c0, c1 = min(f0, cn), max(f1, cn)
+            nc = min(max(c1 - c0 + 1, 0), w)
+            in_disk = abs(de) <= ai
+            if keep_entries and n_ent + nc > cap:
+                cap = 2 * cap + nc
+                ent_cell = _grow(ent_cell, cap)
+                ent_key = _grow(ent_key, cap)
+                ent_de = _grow(ent_de, cap)
+                ent_da = _grow(ent_da, cap)
+            for k in range(nc):
+                cu = c0 + k
+                key = base
+                if prefer_footprint and not (in_disk and cu >= f0 and cu <= f1):
+                    key |= _UNCOVERED
+                cell = row * w + (cu % w)
+                if key < best[cell]:
+                    best[cell] = key
+                if keep_entries:
+                    ent_cell[n_ent] = cell
+                    ent_key[n_ent] = key
+                    ent_de[n_ent] = de
+                    ent_da[n_ent] = np.float32(np.float32(np.float32(u - np.float32(cu)) * cos_e[i]) / scale)
+                    n_ent += 1
+    return best, ent_cell[:n_ent], ent_key[:n_ent], ent_de[:n_ent], ent_da[:n_ent]
+
+
+@njit(cache=True)
+def _grow(arr, cap):
+    out = np.empty(cap, arr.dtype)
+    out[:arr.shape[0]] = arr
+    return out
+
+
+@njit(cache=True, inline="always")
+def _by_range(g_r, s, t, out):
+    """``out[:t - s]`` = indices ``s..t-1`` ordered by ``g_r`` (stable insertion sort: a cell holds a few)."""
+    for m in range(t - s):
+        j = s + m
+        v = g_r[j]
+        k = m
+        while k > 0 and g_r[out[k - 1]] > v:
+            out[k] = out[k - 1]
+            k -= 1
+        out[k] = j
+
+
+@njit(cache=True)
+def front_surface(best, ent_cell, ent_key, ent_de, ent_da, r, gap_m, gap_rel):
+    """(filled cells ascending, the entry nearer to the ray per cell, interpolated range per cell) from
+    :func:`splat`'s entries."""
+    ncell = best.shape[0]
+    class_mask = np.int64(0x7) << _CLASS_SHIFT
+    start = np.zeros(ncell + 1, np.int64)
+    same = np.empty(ent_cell.shape[0], np.bool_)
+    for j in range(ent_cell.shape[0]):
+        c = ent_cell[j]
+        same[j] = (ent_key[j] & class_mask) == (best[c] & class_mask)
+        if same[j]:
+            start[c + 1] += 1
+    for c in range(ncell):
+        start[c + 1] += start[c]
+    fill = start[:-1].copy()
+    g_r = np.empty(start[ncell], np.float32)
+    g_j = np.empty(start[ncell], np.int64)
+    for j in range(ent_cell.shape[0]):  # gathered per cell in entry order (points ascending)
+        if same[j]:
+            c = ent_cell[j]
+            g_j[fill[c]] = j
+            g_r[fill[c]] = r[ent_key[j] & _POINT_MASK]
+            fill[c] += 1
+    n_out = 0
+    for c in range(ncell):
+        if best[c] != NO_WINNER:
+            n_out += 1
+    cells = np.empty(n_out, np.int64)
+    winner = np.empty(n_out, np.int64)
+    rng = np.empty(n_out, np.float64)
+    order = np.empty(64, np.int64)
+    inf = np.float32(np.inf)
+    o = 0
+    for c in range(ncell):
+        if best[c] == NO_WINNER:
+            continue
+        s, t = start[c], start[c + 1]
+        if t - s > order.shape[0]:
+            order = np.empty(2 * (t - s), np.int64)
+        if t - s > 64:
+            order[:t - s] = np.argsort(g_r[s:t], kind="mergesort") + s
+        else:
+            _by_range(g_r, s, t, order)
+        lo_ang, hi_ang = inf, inf
+        lo_p, hi_p = -1, -1
+        lo_off, hi_off = 0.0, 0.0
+        prev = 0.0
+        for m in range(t - s):
+            rj = np.float64(g_r[order[m]])
+            if m > 0 and rj - prev > gap_m + gap_rel * prev:
+                break  # behind the first gap: occluded
+            prev = rj
+            j = g_j[order[m]]
+            de, da, pj = ent_de[j], ent_da[j], ent_key[j] & _POINT_MASK
+            ang = np.float32(np.sqrt(np.float32(np.float32(de * de) + np.float32(da * da))))
+            if de >= 0:  # the ray passes above the entry
+                if ang < lo_ang or (ang == lo_ang and pj < lo_p):
+                    lo_ang, lo_p, lo_off = ang, pj, abs(np.float64(de))
+            elif ang < hi_ang or (ang == hi_ang and pj < hi_p):
+                hi_ang, hi_p, hi_off = ang, pj, abs(np.float64(de))
+        has_lo, has_hi = lo_p >= 0, hi_p >= 0
+        if has_lo and has_hi:
+            span = lo_off + hi_off
+            w_lo = hi_off / span if span > 0 else 0.5
+        else:
+            w_lo = 1.0 if has_lo else 0.0
+        r_lo = np.float64(r[lo_p]) if has_lo else 0.0
+        r_hi = np.float64(r[hi_p]) if has_hi else 0.0
+        rng[o] = w_lo * r_lo + (1.0 - w_lo) * r_hi
+        winner[o] = lo_p if lo_ang <= hi_ang else hi_p
+        cells[o] = c
+        o += 1
+    return cells, winner, rng
+
+
+@njit(cache=True, inline="always")
+def _rows_above(ri, zi, tan_e, height, mean_h, max_steps):
+    k = tan_e.shape[0]
+    x = -(zi - mean_h) / max(ri, 1e-6)
+    lo, hi = 0, k  # rows whose slope >= (z - h) / rho = count of -tan_e <= x
+    while lo < hi:
+        mid = (lo + hi) >> 1
+        if -tan_e[mid] <= x:
+            lo = mid + 1
+        else:
+            hi = mid
+    count = lo
+    for _ in range(max_steps):  # heights differ between rows by centimetres: a step or two at most
+        up = min(max(count - 1, 0), k - 1)  # the last row counted: it must pass at or above the point
+        dn = min(count, k - 1)  # the first row not counted: it must pass below the point
+        wrong_up = count > 0 and ri * tan_e[up] + height[up] < zi
+        wrong_dn = count < k and ri * tan_e[dn] + height[dn] >= zi
+        if not (wrong_up or wrong_dn):
+            break
+        count = count - int(wrong_up) + int(wrong_dn)
+    return count
+
+
+@njit(cache=True)
+def rows_above(rho, z, tan_e, height, mean_h, max_steps):
+    """Per point (horizontal distance ``rho`` and height ``z``, float64), the number of rows whose ray passes
+    at or above it (:meth:`~lidpm_data.rings.Beams.rows_above`): found among the rows' slopes (``tan_e``,
+    descending) with the mean laser height ``mean_h``, then moved by the exact heights of the rows next to it,
+    at most ``max_steps`` times."""
+    out = np.empty(rho.shape[0], np.int64)
+    for i in range(rho.shape[0]):
+        out[i] = _rows_above(rho[i], z[i], tan_e, height, mean_h, max_steps)
+    return out
+
+
+@njit(cache=True)
+def near_in_frame(pts, starts, stops, cx, cy, radius, pose):
+    """The points of the row ranges ``[starts[j], stops[j])`` of ``pts`` (float32 (M, 3)) within ``radius``
+    (x/y) of ``(cx, cy)``: their row numbers and ``pose @ [p, 1]`` (float64, evaluated per output column as
+    ``r0 * x + r1 * y + r2 * z + t``, like :func:`lidpm_data.geometry.transform`)."""
+    total = 0
+    for j in range(starts.shape[0]):
+        total += stops[j] - starts[j]
+    index = np.empty(total, np.int64)
+    n = 0
+    for j in range(starts.shape[0]):
+        for i in range(starts[j], stops[j]):
+            if np.hypot(np.float64(pts[i, 0]) - cx, np.float64(pts[i, 1]) - cy) < radius:
+                index[n] = i
+                n += 1
+    out = np.empty((n, 3), np.float64)
+    for m in range(n):
+        i = index[m]
+        x, y, z = np.float64(pts[i, 0]), np.float64(pts[i, 1]), np.float64(pts[i, 2])
+        for k in range(3):
+            out[m, k] = pose[k, 0] * x + pose[k, 1] * y + pose[k, 2] * z + pose[k, 3]
+    return index[:n], out
+

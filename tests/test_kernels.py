@@ -1,0 +1,96 @@
+"""The compiled loops (lidpm_data.kernels) against independent numpy formulations of the same rules."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from _zbuffer_numpy import zbuffer_numpy
+
+from lidpm_data.geometry import invert_pose, transform
+from lidpm_data.kernels import near_in_frame
+from lidpm_data.resample import zbuffer
+from lidpm_data.sensors import Sensor, get_sensor
+
+FIELDS = ("xyz", "row", "col", "source_index", "label", "intensity", "ring")
+
+
+def _street(rng: np.random.Generator, n: int) -> np.ndarray:
+    """Ground, two facades, a car-sized box and scattered clutter around the origin (float32)."""
+    k = n // 4
+    ground = np.c_[rng.uniform(-60, 60, (k, 2)), rng.normal(-1.73, 0.02, k)]
+    facade = np.c_[rng.uniform(-60, 60, k), np.where(rng.random(k) < 0.5, -8.0, 9.0) + rng.normal(0, 0.03, k),
+                   rng.uniform(-1.7, 8.0, k)]
+    car = np.c_[rng.uniform(3, 7.5, k), rng.uniform(-2.5, -0.8, k), rng.uniform(-1.7, -0.2, k)]
+    clutter = rng.uniform([-40, -40, -2], [40, 40, 4], (n - 3 * k, 3))
+    return np.concatenate([ground, facade, car, clutter]).astype(np.float32)
+
+
+def _assert_same(ref, new) -> None:
+    assert len(ref) == len(new) > 0
+    for f in FIELDS:
+        a, b = getattr(ref, f), getattr(new, f)
+        if a is None:
+            assert b is None, f
+        else:
+            np.testing.assert_array_equal(a, b, err_msg=f)
+
+
+SENSORS = {
+    "hdl32e": get_sensor("hdl32e"),
+    "hdl64e": get_sensor("hdl64e"),
+    "vlp16": get_sensor("vlp16"),
+    # lasers above the origin and per-beam azimuth offsets: every branch of the rule
+    "lifted": Sensor(name="lifted", elevation_deg=(8.0, 3.0, 0.5, -2.0, -7.5, -15.0), n_azimuth=900,
+                     beam_height_m=(0.2, 0.18, 0.15, 0.13, 0.12, 0.1),
+                     azimuth_offset_deg=(-1.5, 0.5, -0.5, 1.5, -2.5, 2.5), max_range=90.0),
+    "one-beam": Sensor(name="one-beam", elevation_deg=(-5.0,), n_azimuth=720),
+}
+
+
+@pytest.mark.parametrize("name", sorted(SENSORS))
+@pytest.mark.parametrize("surface", ["interpolate", "nearest"])
+def test_zbuffer_is_bit_identical_to_the_numpy_formulation(name, surface):
+    rng = np.random.default_rng(3)
+    xyz = _street(rng, 40_000)
+    sensor = SENSORS[name]
+    labels = rng.integers(0, 260, len(xyz)).astype(np.uint32)
+    inten = rng.random(len(xyz)).astype(np.float32)
+    ranks = rng.integers(0, 4, len(xyz)).astype(np.uint8)
+    radii = rng.uniform(0.0, 0.3, len(xyz)).astype(np.float32)
+    cases = [dict(), dict(secondary=ranks), dict(secondary=ranks > 1, surfel_radius=radii),
+             dict(prefer_footprint=False, surfel_radius=0.0), dict(origin=(1.5, -0.5, 0.3), ray_drop=0.2, seed=4)]
+    for kw in cases:
+        ref = zbuffer_numpy(xyz, sensor, labels=labels, intensity=inten, surface=surface, **kw)
+        new = zbuffer(xyz, sensor, labels=labels, intensity=inten, surface=surface, **kw)
+        _assert_same(ref, new)
+
+
+def test_zbuffer_handles_empty_and_out_of_range_inputs():
+    sensor = get_sensor("hdl32e")
+    for xyz in (np.zeros((0, 3), np.float32), np.array([[0, 0, 0], [500, 0, 0]], np.float32)):
+        ref, new = zbuffer_numpy(xyz, sensor), zbuffer(xyz, sensor)
+        assert len(ref) == len(new) == 0
+
+
+def test_zbuffer_on_a_real_scan_matches(shared_data):
+    from lidpm_data.pointio import read_cloud
+
+    xyz = read_cloud(shared_data / "LiDiff/lidiff/Datasets/test/000123.ply").xyz  # a full HDL-64E scan
+    for name in ("hdl32e", "vlp16"):
+        _assert_same(zbuffer_numpy(xyz, get_sensor(name)), zbuffer(xyz, get_sensor(name)))
+
+
+def test_near_in_frame_matches_the_numpy_crop_and_transform():
+    rng = np.random.default_rng(5)
+    pts = rng.uniform(-300, 300, (50_000, 3)).astype(np.float32)
+    yaw = 0.7
+    pose = np.eye(4)
+    pose[:2, :2] = [[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]]
+    pose[:3, 3] = (40.0, -25.0, 1.8)
+    ranges = np.array([[0, 1000], [5000, 20000], [30000, 50000]], np.int64)
+    idx, local = near_in_frame(pts, ranges[:, 0].copy(), ranges[:, 1].copy(), 40.0, -25.0, 120.0, invert_pose(pose))
+    rows = np.concatenate([np.arange(s, e) for s, e in ranges])
+    ref = rows[np.hypot(pts[rows, 0] - pose[0, 3], pts[rows, 1] - pose[1, 3]) < 120.0]
+    np.testing.assert_array_equal(idx, ref)
+    np.testing.assert_array_equal(local, transform(pts[ref], invert_pose(pose)))
+    assert 0 < len(idx) < len(rows)
