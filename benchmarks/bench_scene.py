@@ -7,7 +7,9 @@ into an HDL-32E KITTI tree through the command's own code path (``plan_inputs`` 
 * the scene source (the scan plus the drive's map around it) with 1 and with ``--workers`` processes;
 * the raw scan alone (``resample`` of the scan files), the baseline a user has without any map.
 
-Prints scans/s for each and their ratios. Run::
+Each is run twice, on a quarter of the scans and on all of them: prints scans/s of each run and the steady rate
+(the extra scans over the extra time, without the workers' start-up and the map's first read), and their
+ratios. Run::
 
     .venv/bin/python benchmarks/bench_scene.py                      # 40-scan world, 32 scans timed
     .venv/bin/python benchmarks/bench_scene.py --scans 16 --workers 2
@@ -53,28 +55,36 @@ def main() -> None:
     cfg = ResampleConfig()
     rates = {}
 
-    def run(name: str, source, plans, workers: int) -> None:
+    def timed(name: str, source, plans, workers: int, n_scans: int) -> tuple[int, float]:
         for plan in plans:
-            plan.scans = plan.scans[: args.scans]
+            plan.scans = plan.scans[:n_scans]
         n = sum(len(p.scans) for p in plans)
         out = args.work / f"out_{name}"
         shutil.rmtree(out, ignore_errors=True)
         t0 = time.perf_counter()
         resample_to_kitti(source, plans, out, sensor, cfg, workers=workers)
-        dt = time.perf_counter() - t0
-        rates[name] = n / dt
-        print(f"{name:22s} {n} scans in {dt:6.1f} s = {n / dt:5.2f} scans/s", flush=True)
+        return n, time.perf_counter() - t0
 
-    run("raw scans, 1 process", world, plan_inputs(world), 1)
-    run(f"raw scans, {args.workers} processes", world, plan_inputs(world), args.workers)
-    run("scene, 1 process", store, plan_inputs(store, stage="scene"), 1)
-    run(f"scene, {args.workers} processes", store, plan_inputs(store, stage="scene"), args.workers)
+    def run(name: str, source, stage: str | None, workers: int) -> None:
+        """Whole runs of a quarter of the scans and of all of them: the rate of each, and the steady rate
+        (the extra scans over the extra time: what a long dataset sees once the workers are up)."""
+        few, dt_few = timed(name, source, plan_inputs(source, stage=stage), workers, max(1, args.scans // 4))
+        n, dt = timed(name, source, plan_inputs(source, stage=stage), workers, args.scans)
+        steady = (n - few) / max(dt - dt_few, 1e-9)
+        rates[name] = steady
+        print(f"{name:22s} {n} scans in {dt:6.1f} s = {n / dt:5.2f} scans/s; {few} scans in {dt_few:5.1f} s; "
+              f"steady {steady:5.2f} scans/s", flush=True)
+
+    run("raw scans, 1 process", world, None, 1)
+    run(f"raw scans, {args.workers} processes", world, None, args.workers)
+    run("scene, 1 process", store, "scene", 1)
+    run(f"scene, {args.workers} processes", store, "scene", args.workers)
     load = os.getloadavg()[0]
-    print(f"\nscene with {args.workers} processes: {rates[f'scene, {args.workers} processes']:.2f} scans/s "
-          f"(target 10); {rates[f'scene, {args.workers} processes'] / rates['scene, 1 process']:.2f} x one "
-          f"process; {rates[f'scene, {args.workers} processes'] / rates[f'raw scans, {args.workers} processes']:.2f}"
-          f" x the raw scans' rate; load average {load:.1f}")
-
+    many = f"scene, {args.workers} processes"
+    print(f"\nsteady rates: scene with {args.workers} processes {rates[many]:.2f} scans/s (target 10); "
+          f"{rates[many] / rates['scene, 1 process']:.2f} x one process; "
+          f"{rates[many] / rates[f'raw scans, {args.workers} processes']:.2f} x the raw scans' rate; "
+          f"load average {load:.1f}")
 
 if __name__ == "__main__":
     main()

@@ -33,7 +33,7 @@ _UNCOVERED = np.int64(1) << 62
 _POINT_MASK = 0x1FFFFFFF
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def _count_below(v, x, strict):
     """Number of values of ascending ``v`` below ``x`` (``strict``) or at most ``x``: numpy's
     ``searchsorted(v, x, 'left' / 'right')``."""
@@ -47,14 +47,14 @@ def _count_below(v, x, strict):
     return lo
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def _nearest(e, mids, h, top, bottom):
     if e > top or e < bottom:
         return -1
     return h - 1 - _count_below(mids, np.float64(e), True)
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def nearest_rows(e, mids, h, top, bottom):
     """The nearest row of each elevation (:meth:`~lidpm_data.sensors.Sensor.nearest_row`), -1 outside the
     field of view (``top``/``bottom``, float32)."""
@@ -64,7 +64,7 @@ def nearest_rows(e, mids, h, top, bottom):
     return out
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def rows(r, e, a, el_asc, mids, top, bottom, min_range, max_range):
     """Per point (range ``r``, elevation ``e`` and footprint half-angle ``a``, float32): the nearest row
     ``near`` (-1 outside the field of view) and the first and last row ``r0``/``r1`` to visit (``r1 < r0``:
@@ -95,7 +95,7 @@ def rows(r, e, a, el_asc, mids, top, bottom, min_range, max_range):
     return near, r0, r1
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def splat(r, e, az, a, cos_e, near, r0, r1, rank, el, az_off, scale, w, prefer_footprint, keep_entries):
     """(each cell's best key, :data:`NO_WINNER` where nothing landed; and with ``keep_entries`` every entry:
     cell, key, elevation offset ``de`` and azimuth offset ``da`` of the point from the cell's ray (radians)).
@@ -143,12 +143,16 @@ def splat(r, e, az, a, cos_e, near, r0, r1, rank, el, az_off, scale, w, prefer_f
                 ent_key = _grow(ent_key, cap)
                 ent_de = _grow(ent_de, cap)
                 ent_da = _grow(ent_da, cap)
+            row_start = row * w
             for k in range(nc):
                 cu = c0 + k
                 key = base
                 if prefer_footprint and not (in_disk and cu >= f0 and cu <= f1):
                     key |= _UNCOVERED
-                cell = row * w + (cu % w)
+                col = cu + w if cu < 0 else (cu - w if cu >= w else cu)
+                if col < 0 or col >= w:  # large per-beam azimuth offsets
+                    col = cu % w
+                cell = row_start + col
                 if key < best[cell]:
                     best[cell] = key
                 if keep_entries:
@@ -160,14 +164,14 @@ def splat(r, e, az, a, cos_e, near, r0, r1, rank, el, az_off, scale, w, prefer_f
     return best, ent_cell[:n_ent], ent_key[:n_ent], ent_de[:n_ent], ent_da[:n_ent]
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _grow(arr, cap):
     out = np.empty(cap, arr.dtype)
     out[:arr.shape[0]] = arr
     return out
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def _by_range(g_r, s, t, out):
     """``out[:t - s]`` = indices ``s..t-1`` ordered by ``g_r`` (stable insertion sort: a cell holds a few)."""
     for m in range(t - s):
@@ -180,7 +184,7 @@ def _by_range(g_r, s, t, out):
         out[k] = j
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def front_surface(best, ent_cell, ent_key, ent_de, ent_da, r, gap_m, gap_rel):
     """(filled cells ascending, the entry nearer to the ray per cell, interpolated range per cell) from
     :func:`splat`'s entries."""
@@ -256,7 +260,7 @@ def front_surface(best, ent_cell, ent_key, ent_de, ent_da, r, gap_m, gap_rel):
     return cells, winner, rng
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def _rows_above(ri, zi, tan_e, height, mean_h, max_steps):
     k = tan_e.shape[0]
     x = -(zi - mean_h) / max(ri, 1e-6)
@@ -279,7 +283,7 @@ def _rows_above(ri, zi, tan_e, height, mean_h, max_steps):
     return count
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def rows_above(rho, z, tan_e, height, mean_h, max_steps):
     """Per point (horizontal distance ``rho`` and height ``z``, float64), the number of rows whose ray passes
     at or above it (:meth:`~lidpm_data.rings.Beams.rows_above`): found among the rows' slopes (``tan_e``,
@@ -291,7 +295,7 @@ def rows_above(rho, z, tan_e, height, mean_h, max_steps):
     return out
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def near_in_frame(pts, starts, stops, cx, cy, radius, pose):
     """The points of the row ranges ``[starts[j], stops[j])`` of ``pts`` (float32 (M, 3)) within ``radius``
     (x/y) of ``(cx, cy)``: their row numbers and ``pose @ [p, 1]`` (float64, evaluated per output column as
