@@ -83,10 +83,10 @@ from collections.abc import Callable, MutableMapping
 from pathlib import Path
 from typing import Any
 
-from .errors import DataError
-from .lazy import LazyModule
-from .names import normalize_sequence_id, scan_name  # noqa: F401  (scan_name: re-exported)
-from .storage import Location
+from ..errors import DataError
+from ..lazy import LazyModule
+from ..names import normalize_sequence_id, scan_name  # noqa: F401  (scan_name: re-exported)
+from ..storage import Location
 
 np = LazyModule("numpy")  # imported on first use: info reads JSON only
 
@@ -319,7 +319,7 @@ class Store:
             if self.mode == "r":
                 self._records[(seq, stage)] = scans
             else:
-                from .records import EncodedRecords
+                from ..records import EncodedRecords
 
                 self._records[(seq, stage)] = EncodedRecords(scans)
 
@@ -363,7 +363,7 @@ class Store:
 
     @property
     def build_config(self):
-        from .build_config import BuildConfig
+        from ..build_config import BuildConfig
 
         return BuildConfig.from_store(self.config)
 
@@ -371,7 +371,7 @@ class Store:
         """{stage: digest of its parameters} of the store's config (without pydantic for a config this version
         wrote; cached per Store object)."""
         if self._digests is None:
-            from .stage_digests import stored_digests
+            from ..stage_digests import stored_digests
 
             self._digests = stored_digests(self.config)
             if self._digests is None:
@@ -637,7 +637,7 @@ class Store:
 
     def read_gt(self, seq: str, i: int) -> np.ndarray:
         """The ground-truth crop, float32 (M, 3), in the lidar frame of scan ``i``."""
-        from .geometry import to_lidar
+        from ..geometry import to_lidar
 
         _, gidx = self.read_crop_index(seq, i)
         pts = take_rows(self._array(f"sequences/{seq}/map/points"), gidx)
@@ -667,7 +667,7 @@ class Store:
         return np.asarray(arr[:] if rows is None else take_rows(arr, np.asarray(rows, np.int64)), np.float32)
 
     def map_index(self, seq: str):
-        from .geometry import CellIndex
+        from ..geometry import CellIndex
 
         seq = self._seq(seq)
         return CellIndex(float(self.map_record(seq)["cell"]),
@@ -772,7 +772,7 @@ class Store:
             if self.mode == "r":
                 self._sets[rel] = scans
             else:
-                from .records import EncodedRecords
+                from ..records import EncodedRecords
 
                 self._sets[rel] = EncodedRecords(scans)
 
@@ -1152,7 +1152,7 @@ class Store:
             zarr.consolidate_metadata(self._zstore_rw())
         root = self.loc.read_json("zarr.json")
         nodes = (root.get("consolidated_metadata") or {}).get("metadata") or {}
-        from .lock import LOCK_NAME
+        from ..lock import LOCK_NAME
 
         # the records (~0.5 KB per scan and stage) are read where needed, as are the nodes of runs and resampled
         # sets below the set itself (their scan records, their scans); the lock node changes with its holder
@@ -1386,7 +1386,7 @@ def create_store(path: str | Path | Location, config: dict, source_root: str | N
     """Create a new empty store at ``path`` (must not exist, or be an empty folder)."""
     import zarr
 
-    from .lock import LOCK_NAME
+    from ..lock import LOCK_NAME
 
     loc = Location(path, storage_options)
     where = loc.local if loc.is_local else str(loc)
