@@ -325,7 +325,7 @@ def test_store_from_before_fps_method_stays_done(tmp_path, built):
 def test_map_chunks_and_cached_reads_equal_zarr(tmp_path, monkeypatch):
     """The direct chunk reader (what crops use, with a per-process cache) gives exactly zarr's rows, on a
     map of many chunks, for ranges that cross chunk edges."""
-    import lidpm_data.store as S
+    from lidpm_data.store import layout as S
 
     monkeypatch.setattr(S, "MAP_CHUNK", 1000)
     root = tiny_world(tmp_path / "w", n_scans=3)
