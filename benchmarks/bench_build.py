@@ -74,7 +74,8 @@ def child_map_prefix(args) -> dict:
     from dask import delayed
 
     from lidpm_data.build_config import BuildConfig
-    from pipelines.build import Runner, task_map_leaf, task_map_merge
+    from pipelines.build import task_map_leaf, task_map_merge
+    from pipelines.runner import Runner
 
     base = _rss_mb()
     cfg = BuildConfig()

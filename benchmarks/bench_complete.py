@@ -106,7 +106,7 @@ def main() -> None:
         if args.parallel_scans and args.device == "cpu":
             import os
 
-            from pipelines.build import Runner
+            from pipelines.runner import Runner
 
             os.environ["OMP_NUM_THREADS"] = "1"  # what `complete --scheduler auto` gives its workers
             items = []

@@ -361,8 +361,8 @@ def run_completion(input_path: str | Path, cfg: CompleteConfig, **kw) -> Complet
     from lidpm_data.lock import writer_lock
     from lidpm_data.storage import Location, is_url
 
-    from .build import Runner
     from .resampling import is_store
+    from .runner import Runner
 
     remote = is_url(input_path)
     input_path = str(input_path) if remote else Path(input_path).absolute()
@@ -423,8 +423,8 @@ def _run_completion(
     from lidpm_data.storage import is_url
 
     from . import __version__
-    from .build import Runner
     from .resampling import is_store
+    from .runner import Runner
 
     t_run = time.perf_counter()
     remote = is_url(input_path)  # a URL input is a store (s3://bucket/kitti.zarr)

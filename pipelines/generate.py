@@ -265,7 +265,7 @@ def run_generation(cfg: GenerateConfig, out: str | Path, *, scheduler: str = "au
     written under its writer lock. ``rerun``: an .rrd path (start cloud, steps, result, resampled scans)."""
     from lidpm_data.lock import remove_if_only_lock, writer_lock
 
-    from .build import Runner
+    from .runner import Runner
 
     t_run = time.perf_counter()
     out = Path(out).absolute()
@@ -310,7 +310,7 @@ def _run_locked(cfg: GenerateConfig, out: Path, scheduler: str, workers: int | N
     from lidpm_data import kitti
     from lidpm_data.pointio import Cloud, write_cloud
 
-    from .build import Runner
+    from .runner import Runner
 
     _write_json(out / CONFIG_NAME, _config_doc(cfg, [], {}))
     velodyne = out / "sequences" / SEQUENCE / "velodyne"

@@ -22,6 +22,7 @@ from lidpm_data.build_config import BuildConfig
 from lidpm_data.labels import MOVING_CLASSES, static_mask
 from lidpm_data.store import open_store
 from pipelines import build as B
+from pipelines import runner as R
 from pipelines.cli import app
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -164,7 +165,7 @@ def test_equal_stores_on_every_scheduler(tiny, tmp_path, monkeypatch):
 
     root, ref = tiny
     cfg = BuildConfig(**SMALL, map_chunk_scans=2)  # a deeper reduction tree; the map must not change
-    monkeypatch.setattr(B, "AUTO_PROCESSES_MIN", 2)  # auto: crop + sample of this small world in processes
+    monkeypatch.setattr(R, "AUTO_PROCESSES_MIN", 2)  # auto: crop + sample of this small world in processes
     for sched in ("threads", "processes", "auto"):
         out = tmp_path / f"{sched}.zarr"
         B.build(root, out, config=cfg, scheduler=sched, workers=2)
