@@ -91,6 +91,9 @@ def test_the_checker_sees_circles_and_deferred_imports():
     assert "lidpm_model.loader" in known and "lidpm_model.checkpoint" in edges["lidpm_model.loader"]
     # pipelines/complete.py imports lidpm_model only inside functions: those count
     assert "lidpm_model.loader" in edges["pipelines.complete"]
+    # ``from . import layout`` inside the store package is an edge to that module, not to the package itself
+    assert "lidpm_data.store.layout" in edges["lidpm_data.store.scans"]
+    assert "lidpm_data.store" not in edges["lidpm_data.store.scans"]
 
 
 @pytest.mark.parametrize("package", PACKAGES)
