@@ -44,11 +44,18 @@ def file_scan_ids(files: list[Path]) -> list[str]:
 
 def read_scan_points(path) -> np.ndarray:
     """One scan file as float32 (N, 4): x, y, z, intensity (0 where the file has none)."""
+    return read_scan(path)[0]
+
+
+def read_scan(path) -> tuple[np.ndarray, np.ndarray | None]:
+    """One scan file as float32 (N, 4) (x, y, z, intensity, 0 where the file has none) and its ring ids when
+    the file has them (nuScenes ``.pcd.bin``, clouds with a ring field), else None."""
     if cloud_format(path) == "kitti":
-        return kitti.read_bin(path)
+        return kitti.read_bin(path), None
     if isinstance(path, RemotePath):
         raise DataError(path, "only KITTI .bin scans can be read from object storage")
-    return read_cloud(path).as_kitti()
+    cloud = read_cloud(path)
+    return cloud.as_kitti(), cloud.ring
 
 
 def point_count(path: Path) -> int:

@@ -81,11 +81,11 @@ def _bad(seq: str, i: int, stage: str, exc: DataError) -> dict:
 def task_raw(store, seq: str, i: int, scan_path, label_path) -> dict:
     """Read one scan (and labels), check it, write its raw rows; the result carries the stage record."""
     from lidpm_data import kitti
-    from lidpm_data.drives import read_scan_points
-    from lidpm_data.store import Store, digest_arrays
+    from lidpm_data.drives import read_scan
+    from lidpm_data.store import Store, digest_arrays, kept_rings
 
     try:
-        pts = read_scan_points(scan_path)
+        pts, file_rings = read_scan(scan_path)
         if len(pts) == 0:
             raise DataError(scan_path, "empty scan (0 bytes, no points)")
         labels = None
@@ -103,9 +103,10 @@ def task_raw(store, seq: str, i: int, scan_path, label_path) -> dict:
     arrays = {"points": pts.astype(np.float32)}
     if labels is not None:
         arrays["labels"] = labels.astype(np.uint32)
-    st.write_stage_rows(seq, i, "raw", arrays)
+    ring_rows, ring_counts = kept_rings(pts, file_rings)  # kept for the scan's range images (scenes, maps)
+    st.write_stage_rows(seq, i, "raw", {**arrays, **ring_rows})
     record = {"params": cfg.stage_digest("raw"), "inputs": {}, "digest": digest_arrays(pts, labels),
-              "counts": {"points": int(len(pts)), **({} if labels is not None else {"labels": 0})},
+              "counts": {"points": int(len(pts)), **({} if labels is not None else {"labels": 0}), **ring_counts},
               "source": str(scan_path)}
     return {"status": "done", "seq": seq, "i": i, "points": int(len(pts)), "record": record}
 
@@ -117,7 +118,7 @@ def _scan_view(st, seq: str, j: int, counts: dict, poses: np.ndarray, deskewed: 
     from lidpm_data.visibility import ScanView
 
     xyz = st.read_stage(seq, j, "raw", counts)["points"][:, :3]
-    image = RangeImage.from_points(xyz)
+    image = RangeImage.from_points(xyz, st.read_rings(seq, j, counts))
     if not deskewed:
         return ScanView(image, poses[j])
     return ScanView(image, poses[j], scan_motion(poses, j), sweep.resolved(xyz))

@@ -65,11 +65,11 @@ class StoreScenes:
             return self._views[key]
         xyz = self.store.read_raw(seq, j)[0][:, :3] if raw_xyz is None else raw_xyz
         poses = self.store.poses(seq)
+        image = RangeImage.from_points(xyz, self.store.read_rings(seq, j))  # rings kept by the build, if any
         if self.deskewed(seq):
-            v = ScanView(RangeImage.from_points(xyz), poses[j], scan_motion(poses, j),
-                         self.build_cfg.sweep().resolved(xyz))
+            v = ScanView(image, poses[j], scan_motion(poses, j), self.build_cfg.sweep().resolved(xyz))
         else:
-            v = ScanView(RangeImage.from_points(xyz), poses[j])
+            v = ScanView(image, poses[j])
         self._views[key] = v
         while len(self._views) > 2 * self.cfg.window + 3:
             self._views.popitem(last=False)

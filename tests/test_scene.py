@@ -144,3 +144,32 @@ def test_value_the_store_scene_beats_resampling_the_raw_scan(value_world):
             assert cd < 0.9 * cd_raw and cov > cov_raw + 0.05, (mode, i, cd, cd_raw, cov, cov_raw)
             src = np.fromfile(base / f"scene32_{mode}" / "sequences/00/source" / f"{i:06d}.bin", np.uint8)
             assert len(src) == len(tree.read_scan(k)) and (src == MAP).mean() > 0.05  # the map fills rays
+
+
+def test_the_build_keeps_each_scans_rings_and_scenes_read_them(tmp_path, monkeypatch):
+    """`build` keeps every scan's recovered rings beside its points (range images need no second recovery): they
+    equal a fresh recovery from the raw scan, and a scene made from them equals one made without them (a store
+    built before rings were kept)."""
+    from lidpm_data.rings import recover_rings
+    from lidpm_data.store import Store, open_store
+    from lidpm_data.synth import SynthConfig, generate_world
+    from pipelines.build import build
+    from pipelines.scenes import StoreScenes
+
+    root = generate_world(tmp_path / "world", SynthConfig(n_scans=4, seed=3, n_azimuth=512))
+    store = tmp_path / "s.zarr"
+    build(root, store, until="map", scheduler="threads")
+    st = open_store(store)
+    for i in range(4):
+        kept, fresh = st.read_rings("00", i), recover_rings(st.read_raw("00", i)[0][:, :3])
+        np.testing.assert_array_equal(kept.row, fresh.row)
+        np.testing.assert_array_equal(kept.beams.tan_e, fresh.beams.tan_e)
+        np.testing.assert_array_equal(kept.beams.height, fresh.beams.height)
+        assert (kept.beams.n_azimuth, kept.beams.source, kept.as_recorded) == \
+               (fresh.beams.n_azimuth, fresh.beams.source, fresh.as_recorded) == (512, "point order", True)
+    with_rings = StoreScenes(st).scene("00", 2, same_origin=True)
+    monkeypatch.setattr(Store, "read_rings", lambda self, seq, i, counts=None: None)
+    without = StoreScenes(open_store(store)).scene("00", 2, same_origin=True)
+    for name in ("xyz", "source", "labels", "intensity"):
+        np.testing.assert_array_equal(getattr(with_rings, name), getattr(without, name))
+    assert with_rings.counts()["map"] > 0

@@ -90,18 +90,20 @@ def test_layout_matches_the_documented_tree(built):
 
 
 def test_few_objects_per_scan(tmp_path):
-    """raw + crop + sample hold 4 objects per scan, whatever the number of scans; records are one object per
-    sequence and stage."""
-    counts = {}
+    """raw + crop + sample hold 4 objects per scan (6 with kept rings), whatever the number of scans; records
+    are one object per sequence and stage."""
+    counts, ringed = {}, {}
     for n in (3, 6):
         root = tiny_world(tmp_path / f"w{n}", n_scans=n, n_points=1500)
         store = tmp_path / f"s{n}.zarr"
         build(root, store, config=BuildConfig(**SMALL))
         counts[n] = sum(1 for p in store.rglob("*") if p.is_file())
+        st = open_store(store)
+        ringed[n] = sum(st.read_rings("00", i) is not None for i in range(n))
         chunks = [p for p in store.rglob("*") if p.is_file() and "/c/" in str(p.relative_to(store))
                   and p.relative_to(store).parts[2] in ("raw", "crop", "sample")]
-        assert len(chunks) == 4 * n
-    assert counts[6] - counts[3] == 4 * 3  # 4 objects per added scan, nothing else grows
+        assert len(chunks) == 4 * n + 2 * ringed[n]
+    assert counts[6] - counts[3] == 4 * 3 + 2 * (ringed[6] - ringed[3])  # per added scan, nothing else grows
 
 
 def test_read_api(built):

@@ -12,6 +12,10 @@ Layout (format ``lidpm-store`` version 2)::
     |   +-- calib_tr     (4, 4) f64      velodyne -> camera Tr (identity when the source had no calib.txt)
     |   +-- raw/points   (S, R, 4) f32   scan i in row i: x, y, z, remission; R = the most points of any scan
     |   +-- raw/labels   (S, R) u32      (absent without labels); rows past the scan's count are 0
+    |   +-- raw/ring     (S, R) i16      each point's ring row (-1: none), raw/beams (S, 256, 2) f64 each
+    |   |                                ring's cone (tan of its slope, laser height): the scan's recovered
+    |   |                                rings (lidpm_data.rings), kept for its range images; the record's
+    |   |                                counts say how many (``beams``; absent in stores built before)
     |   +-- crop/index   (S, C) u32      row i: the input crop (rows of raw), then the ground truth (rows of
     |   |                                the map); C = R + map points; sharded: one object per scan
     |   +-- sample/points (S, n_scan + n_gt + n_disc, 3) f32   row i: FPS scan, ground truth, disc (lidar frame)
@@ -42,9 +46,9 @@ Layout (format ``lidpm-store`` version 2)::
     |                              0 observed / 1 map / 2 completed); attrs: done, origin
     +-- .lidpm-writer.lock/        the writer lock (lidpm_data.lock): an empty group naming its holder
 
-Objects per scan: one each in raw/points, raw/labels, crop/index and sample/points (4), whatever the number
-of scans; the records of a sequence are one object per stage. Every row is one chunk (crop/index: one
-shard), so concurrent workers never write the same object, and the row counts live in the records
+Objects per scan: one each in raw/points, raw/labels, raw/ring, raw/beams, crop/index and sample/points (6),
+whatever the number of scans; the records of a sequence are one object per stage. Every row is one chunk
+(crop/index: one shard), so concurrent workers never write the same object, and the row counts live in the records
 (``counts``): ``raw/points[i, :n]`` with ``n = records/raw`` attrs ``["scans"]["%06d" % i]["counts"]["points"]``.
 Plain ``zarr.open_group(STORE)`` and ``dask.array.from_zarr(STORE, component="sequences/00/sample/points")``
 read it.
@@ -98,10 +102,11 @@ from .layout import (
     records_key,
 )
 from .migrate import migrate_v1
+from .scans import kept_rings
 from .stage_records import digest_arrays, digest_json
 
 __all__ = [
     "CROP_INNER", "FORMAT_NAME", "FORMAT_VERSION", "MAP_CHUNK", "RUN_STAGES", "SCAN_STAGES", "SET_PARTS",
     "STAGE_LAYOUT", "Store", "check_run_name", "create_store", "digest_arrays", "digest_json", "is_store",
-    "migrate_v1", "open_store", "records_key", "scan_name", "take_rows",
+    "migrate_v1", "open_store", "kept_rings", "records_key", "scan_name", "take_rows",
 ]

@@ -11,6 +11,7 @@ from ..names import scan_name
 from ..storage import Location
 from .core import Store
 from .layout import FORMAT_NAME, FORMAT_VERSION, SCAN_STAGES
+from .scans import kept_rings
 
 np = LazyModule("numpy")  # imported on first use
 
@@ -67,9 +68,13 @@ def migrate_v1(path: str | Path | Location, storage_options: dict | None = None,
                 names = {"raw": ("points", "labels"), "crop": ("input_index", "gt_index"),
                          "sample": ("scan", "gt", "disc")}[stage]
                 arrays = {k: st._group_array(g, k) for k in names}
-                st.write_stage_rows(seq, i, stage, {k: v for k, v in arrays.items() if v is not None})
-                if stage == "raw" and arrays["labels"] is None:
-                    rec = {**rec, "counts": {**rec.get("counts", {}), "labels": 0}}
+                rows = {k: v for k, v in arrays.items() if v is not None}
+                if stage == "raw":  # the rings a build keeps now, recovered as the build recovers them
+                    ring_rows, ring_counts = kept_rings(arrays["points"])
+                    rows.update(ring_rows)
+                    rec = {**rec, "counts": {**rec.get("counts", {}), **ring_counts,
+                                             **({"labels": 0} if arrays["labels"] is None else {})}}
+                st.write_stage_rows(seq, i, stage, rows)
                 st.put_record(seq, stage, i, rec)
             moved += 1
             if progress is not None:

@@ -11,7 +11,7 @@ from ..errors import DataError
 from ..lazy import LazyModule
 from . import layout
 from .arrays import direct_layout, take_rows
-from .layout import STAGE_LAYOUT
+from .layout import MAX_RINGS, RING_SOURCES, STAGE_LAYOUT
 
 np = LazyModule("numpy")  # imported on first use: info reads JSON only
 
@@ -73,6 +73,24 @@ class ScanReads:
         d = self.read_stage(seq, i, "raw")
         labels = d.get("labels")
         return d["points"].astype(np.float32, copy=False), None if labels is None else labels.astype(np.uint32)
+
+    def read_rings(self, seq: str, i: int, counts: dict | None = None):
+        """The scan's recovered rings (:class:`lidpm_data.rings.Rings`) as the build kept them (``counts``: the
+        raw record's, default read from it), or None: a store made before rings were kept, or a scan whose rings
+        could not be recovered."""
+        from ..rings import Beams, Rings
+
+        seq, i = self._check_scan(seq, i)
+        if counts is None:
+            counts = self._require_done(seq, i, "raw").get("counts", {})
+        k = int(counts.get("beams", 0))
+        if not k:
+            return None
+        row = self._read_row(f"sequences/{seq}/raw/ring", i, int(counts["points"])).astype(np.int32)
+        cone = self._read_row(f"sequences/{seq}/raw/beams", i, k).astype(np.float64)
+        beams = Beams(np.ascontiguousarray(cone[:, 0]), np.ascontiguousarray(cone[:, 1]),
+                      int(counts["ring_columns"]), RING_SOURCES[int(counts["ring_source"])])
+        return Rings(row, beams, bool(counts["ring_recorded"]))
 
     def read_crop_index(self, seq: str, i: int) -> tuple[np.ndarray, np.ndarray]:
         seq, i = self._check_scan(seq, i)
@@ -174,3 +192,23 @@ class ScanReads:
             block = np.asarray(arr[lo:hi], np.float32)
             parts.extend(block[s - lo:e - lo] for s, e in members)
         return np.concatenate(parts), rows
+
+
+
+def kept_rings(xyz, ring=None) -> tuple[dict, dict]:
+    """The rows and record counts of a scan's rings as the raw stage keeps them (:meth:`ScanReads.read_rings`):
+    ``({"ring": (N,) i16, "beams": (K, 2) f64}, {"beams", "ring_columns", "ring_source", "ring_recorded"})``, or
+    two empty dicts when the rings cannot be recovered (no ring structure: the scan is still a scan) or are too
+    many to keep. ``ring``: the file's ring ids, if it has them."""
+    from ..rings import recover_rings
+
+    try:
+        rings = recover_rings(np.asarray(xyz)[:, :3], ring)
+    except DataError:
+        return {}, {}
+    b = rings.beams
+    if b.n_beams > MAX_RINGS:
+        return {}, {}
+    arrays = {"ring": rings.row.astype(np.int16), "beams": np.stack([b.tan_e, b.height], axis=1)}
+    return arrays, {"beams": b.n_beams, "ring_columns": int(b.n_azimuth), "ring_source": RING_SOURCES.index(b.source),
+                    "ring_recorded": int(bool(rings.as_recorded))}

@@ -12,7 +12,7 @@ from ..lazy import LazyModule
 from ..names import scan_name
 from . import layout
 from .arrays import blosc, codec
-from .layout import CROP_INNER, STAGE_LAYOUT, chunk_key
+from .layout import CROP_INNER, MAX_RINGS, STAGE_LAYOUT, chunk_key
 
 np = LazyModule("numpy")  # imported on first use: info reads JSON only
 
@@ -118,6 +118,11 @@ class Writer:
                 self._drop_records(seq, st)
             self._create_rows(f"{rel}/raw/points", (n, cap, 4), "float32", "float")
             self._create_rows(f"{rel}/raw/labels", (n, cap), "uint32", "int")
+            self._create_rows(f"{rel}/raw/ring", (n, cap), "int16", "int")
+            self._create_rows(f"{rel}/raw/beams", (n, MAX_RINGS, 2), "float64", "float")
+        elif self._row_capacity(f"{rel}/raw/ring") < cap:  # a store made before rings were kept
+            self._create_rows(f"{rel}/raw/ring", (n, self._row_capacity(f"{rel}/raw/points")), "int16", "int")
+            self._create_rows(f"{rel}/raw/beams", (n, MAX_RINGS, 2), "float64", "float")
 
     def _row_capacity(self, rel: str) -> int:
         meta = self.loc.read_json(f"{rel}/zarr.json")
