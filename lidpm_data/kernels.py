@@ -318,3 +318,28 @@ def near_in_frame(pts, starts, stops, cx, cy, radius, pose):
             out[m, k] = pose[k, 0] * x + pose[k, 1] * y + pose[k, 2] * z + pose[k, 3]
     return index[:n], out
 
+
+
+@njit(cache=True, error_model="numpy")
+def bracket(x, y, z, az, tan_e, height, mean_h, near3, max_steps):
+    """For points in a scan's frame (float64 ``x``, ``y``, ``z`` and their azimuth ``az = arctan2(y, x)``):
+    horizontal distance ``rho``, whether a ring passes above and one below the point (``inside``), and the
+    nearest returns ``near3`` (K, W) of the ring just above and of the ring just below it in the point's column
+    (:meth:`lidpm_data.rangeimage.RangeImage.free` and friends; rows as :func:`rows_above`, the column as
+    :func:`lidpm_data.rangeimage.columns`)."""
+    n = x.shape[0]
+    k, w = near3.shape
+    rho = np.empty(n, np.float64)
+    inside = np.empty(n, np.bool_)
+    ra = np.empty(n, np.float32)
+    rb = np.empty(n, np.float32)
+    per_rad = w / (2 * np.pi)
+    for i in range(n):
+        ri = np.hypot(x[i], y[i])
+        below = _rows_above(ri, z[i], tan_e, height, mean_h, max_steps)
+        col = min(max(np.int64(np.floor((np.pi - az[i]) * per_rad)), 0), w - 1)
+        rho[i] = ri
+        inside[i] = below >= 1 and below < k
+        ra[i] = near3[min(max(below - 1, 0), k - 1), col]
+        rb[i] = near3[min(max(below, 0), k - 1), col]
+    return rho, inside, ra, rb

@@ -58,17 +58,14 @@ class RangeImage:
 
     def _bracket(self, points: np.ndarray):
         """(horizontal distance, inside the field of view, nearest return of the ray above and of the ray below
-        over the point's column and its two neighbours) per point."""
+        over the point's column and its two neighbours) per point (:func:`lidpm_data.kernels.bracket`)."""
+        from .kernels import bracket
+
         p = np.asarray(points)
-        x, y, z = (p[:, k].astype(np.float64) for k in range(3))
-        rho = np.hypot(x, y)
-        k, w = self.shape
-        below = self.beams.rows_above(rho, z)  # the row just below the point
-        above = below - 1
-        inside = (above >= 0) & (below < k)
-        col = columns(p, w)
-        flat = self.nearest3().reshape(-1)
-        return rho, inside, flat[np.clip(above, 0, k - 1) * w + col], flat[np.clip(below, 0, k - 1) * w + col]
+        x, y, z = (np.ascontiguousarray(p[:, k], np.float64) for k in range(3))
+        b = self.beams
+        return bracket(x, y, z, np.arctan2(y, x), np.asarray(b.tan_e, np.float64), np.asarray(b.height, np.float64),
+                       float(b.height.mean()), self.nearest3(), 3)
 
     def nearest3(self) -> np.ndarray:
         """Per cell, the nearest return of the cell and its two neighbouring columns (computed once)."""

@@ -230,11 +230,14 @@ def zbuffer(
     o = _origin(sensor, origin)
     h, w = sensor.n_beams, sensor.n_azimuth
     f32 = np.float32  # angles in float32 (1e-7 rad) halve the memory traffic; ranges of winners in float64
-    p = np.asarray(xyz, dtype=f32) - o.astype(f32)
+    lift = sensor.beam_height_m is not None  # lasers above the origin: each point seen from its beam's source
+    if o.any() or lift:  # a copy: the origin moves, or z is lowered in place below
+        p = np.asarray(xyz, dtype=f32) - o.astype(f32)
+    else:
+        p = np.asarray(xyz, dtype=f32)
     from . import kernels as K
 
     asc, mids, top, bottom = _kernel_tables(sensor)
-    lift = sensor.beam_height_m is not None  # lasers above the origin: each point seen from its beam's source
     if lift:
         heights = sensor.beam_heights().astype(f32)
         rho = np.hypot(p[:, 0], p[:, 1])

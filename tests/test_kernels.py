@@ -94,3 +94,33 @@ def test_near_in_frame_matches_the_numpy_crop_and_transform():
     np.testing.assert_array_equal(idx, ref)
     np.testing.assert_array_equal(local, transform(pts[ref], invert_pose(pose)))
     assert 0 < len(idx) < len(rows)
+
+
+def test_bracket_matches_a_brute_force_lookup():
+    """The free-space / occlusion lookup: rows by brute force over every ring's height at the point's distance,
+    the column as `columns` numbers them, the nearest return of the column and its neighbours."""
+    from lidpm_data.rangeimage import RangeImage, columns
+    from lidpm_data.rings import Beams
+
+    rng = np.random.default_rng(8)
+    sensor = get_sensor("hdl64e")
+    base = Beams.of_sensor(sensor)
+    beams = Beams(base.tan_e, np.linspace(0.21, 0.12, base.n_beams), 512, "sensor")  # lasers off the origin
+    rho = rng.uniform(2, 60, (beams.n_beams, 512)).astype(np.float32)
+    rho[rng.random(rho.shape) < 0.2] = np.inf
+    img = RangeImage(beams, rho)
+    pts = np.c_[rng.uniform(-50, 50, (20_000, 2)), rng.uniform(-6, 4, 20_000)]
+    pts = pts[np.hypot(pts[:, 0], pts[:, 1]) > 3.0]  # where the rings' heights are in order (the model's use)
+    for p in (pts, pts.astype(np.float32)):
+        r_h, inside, ra, rb = img._bracket(p)
+        x, y, z = (p[:, k].astype(np.float64) for k in range(3))
+        r = np.hypot(x, y)
+        below = (beams.row_heights(r) >= z[:, None]).sum(axis=1)
+        col = columns(p, 512)
+        near3 = np.minimum(np.minimum(rho, np.roll(rho, 1, axis=1)), np.roll(rho, -1, axis=1))
+        k = beams.n_beams
+        np.testing.assert_array_equal(r_h, r)
+        np.testing.assert_array_equal(inside, (below >= 1) & (below < k))
+        np.testing.assert_array_equal(ra, near3[np.clip(below - 1, 0, k - 1), col])
+        np.testing.assert_array_equal(rb, near3[np.clip(below, 0, k - 1), col])
+        assert inside.mean() > 0.2 and np.isfinite(ra).mean() > 0.5
