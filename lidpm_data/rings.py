@@ -206,17 +206,26 @@ class ConeFit:
         return len(self.ids) >= 2 and bool(np.median(self.order_share) >= 0.5)
 
 
-def fit_cones(xyz: np.ndarray, ring: np.ndarray) -> ConeFit:
+def _horizontal(xyz: np.ndarray) -> np.ndarray:
+    p = np.asarray(xyz)
+    return np.hypot(p[:, 0].astype(np.float64), p[:, 1].astype(np.float64))
+
+
+def fit_cones(xyz: np.ndarray, ring: np.ndarray, rho: np.ndarray | None = None) -> ConeFit:
     """The cone of every ring (:class:`ConeFit`): least squares through the ring's points with
     ``rho > FIT_MIN_RHO``, then again without the points further than 4 mean residuals. A ring with fewer than
     20 such points, a standard deviation of distance under 0.5 m, or a fitted height beyond ``MAX_LASER_HEIGHT``
     gets the height of the nearest properly fitted ring and its points' mean slope from there. All per-ring
-    sums are bincounts (no sorting)."""
+    sums are bincounts (no sorting). ``rho``: the points' horizontal distances, when the caller has them."""
     p = np.asarray(xyz)
-    rho = np.hypot(p[:, 0].astype(np.float64), p[:, 1].astype(np.float64))
+    rho = _horizontal(p) if rho is None else rho
     z = p[:, 2].astype(np.float64)
     valid = ring >= 0
-    ids, inv = np.unique(ring[valid], return_inverse=True)
+    present = np.bincount(ring[valid])  # ring ids are small non-negative integers: no sort needed
+    ids = np.flatnonzero(present)
+    lut = np.full(len(present), -1, np.int64)
+    lut[ids] = np.arange(len(ids))
+    inv = lut[ring[valid]]
     k = len(ids)
     r_all, z_all = rho[valid], z[valid]
     use = r_all > FIT_MIN_RHO
@@ -319,12 +328,13 @@ def ordered_ring_ids(xyz: np.ndarray) -> tuple[np.ndarray, ConeFit] | None:
     ring = ring_ids_from_order(p)
     if ring is None:
         return None
-    ring = _repair_seams(p, ring, fit_cones(p, ring))
-    fit = fit_cones(p, ring)
+    rho = _horizontal(p)
+    ring = _repair_seams(p, ring, fit_cones(p, ring, rho), rho)
+    fit = fit_cones(p, ring, rho)
     return (ring, fit) if fit.ordered() else None
 
 
-def _repair_seams(xyz: np.ndarray, ring: np.ndarray, fit: ConeFit, window: int = 64) -> np.ndarray:
+def _repair_seams(xyz: np.ndarray, ring: np.ndarray, fit: ConeFit, rho: np.ndarray, window: int = 64) -> np.ndarray:
     """Ring ids counted by turns misplace the points near a seam: a ring whose first return comes before the
     file's first point (in sweep order: a top ring with no return where the sweep begins) lands in the ring
     before it, and the last points of a ring within the start slack land in the next one. Near each seam (the
@@ -332,7 +342,7 @@ def _repair_seams(xyz: np.ndarray, ring: np.ndarray, fit: ConeFit, window: int =
     fits them much better; the file order keeps each ring contiguous, so only a run of points next to the seam
     moves."""
     p = np.asarray(xyz, np.float64)
-    rho = np.maximum(np.hypot(p[:, 0], p[:, 1]), 1e-6)
+    rho = np.maximum(rho, 1e-6)
     lut = {int(r): k for k, r in enumerate(fit.ids)}
     slope = np.array([fit.tan_e[lut[r]] if r in lut else np.nan for r in range(int(ring.max()) + 2)])
     height = np.array([fit.height[lut[r]] if r in lut else np.nan for r in range(int(ring.max()) + 2)])
