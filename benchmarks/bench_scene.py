@@ -7,9 +7,9 @@ into an HDL-32E KITTI tree through the command's own code path (``plan_inputs`` 
 * the scene source (the scan plus the drive's map around it) with 1 and with ``--workers`` processes;
 * the raw scan alone (``resample`` of the scan files), the baseline a user has without any map.
 
-Each is run twice, on a quarter of the scans and on all of them: prints scans/s of each run and the steady rate
-(the extra scans over the extra time, without the workers' start-up and the map's first read), and their
-ratios. Run::
+Prints scans/s of each run and its steady rate (from the times the scans' results came back: the scans after the
+first quarter over the time they took, without the workers' start-up, the compiled kernels' loading and the
+map's first read), and their ratios. Run::
 
     .venv/bin/python benchmarks/bench_scene.py                      # 40-scan world, 32 scans timed
     .venv/bin/python benchmarks/bench_scene.py --scans 16 --workers 2
@@ -55,25 +55,26 @@ def main() -> None:
     cfg = ResampleConfig()
     rates = {}
 
-    def timed(name: str, source, plans, workers: int, n_scans: int) -> tuple[int, float]:
+    def run(name: str, source, stage: str | None, workers: int) -> None:
+        """One run over ``--scans`` scans: its rate, and the steady rate from the time each scan's result came
+        back (the scans after the first quarter over the time they took: what a long dataset sees once the
+        workers are up and the map is read)."""
+        plans = plan_inputs(source, stage=stage)
         for plan in plans:
-            plan.scans = plan.scans[:n_scans]
+            plan.scans = plan.scans[: args.scans]
         n = sum(len(p.scans) for p in plans)
         out = args.work / f"out_{name}"
         shutil.rmtree(out, ignore_errors=True)
+        stamps: list[float] = []
         t0 = time.perf_counter()
-        resample_to_kitti(source, plans, out, sensor, cfg, workers=workers)
-        return n, time.perf_counter() - t0
-
-    def run(name: str, source, stage: str | None, workers: int) -> None:
-        """Whole runs of a quarter of the scans and of all of them: the rate of each, and the steady rate
-        (the extra scans over the extra time: what a long dataset sees once the workers are up)."""
-        few, dt_few = timed(name, source, plan_inputs(source, stage=stage), workers, max(1, args.scans // 4))
-        n, dt = timed(name, source, plan_inputs(source, stage=stage), workers, args.scans)
-        steady = (n - few) / max(dt - dt_few, 1e-9)
+        resample_to_kitti(source, plans, out, sensor, cfg, workers=workers,
+                          progress=lambda *_: stamps.append(time.perf_counter()))
+        dt = time.perf_counter() - t0
+        first = max(1, n // 4)
+        steady = (n - first) / max(stamps[-1] - stamps[first - 1], 1e-9)
         rates[name] = steady
-        print(f"{name:22s} {n} scans in {dt:6.1f} s = {n / dt:5.2f} scans/s; {few} scans in {dt_few:5.1f} s; "
-              f"steady {steady:5.2f} scans/s", flush=True)
+        print(f"{name:22s} {n} scans in {dt:6.1f} s = {n / dt:5.2f} scans/s (first scan after "
+              f"{stamps[0] - t0:4.1f} s); steady {steady:5.2f} scans/s", flush=True)
 
     run("raw scans, 1 process", world, None, 1)
     run(f"raw scans, {args.workers} processes", world, None, args.workers)
