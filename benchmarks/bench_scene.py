@@ -7,12 +7,13 @@ into an HDL-32E KITTI tree through the command's own code path (``plan_inputs`` 
 * the scene source (the scan plus the drive's map around it) with 1 and with ``--workers`` processes;
 * the raw scan alone (``resample`` of the scan files), the baseline a user has without any map.
 
-Prints scans/s of each run and its steady rate (from the times the scans' results came back: the scans after the
-first quarter over the time they took, without the workers' start-up, the compiled kernels' loading and the
-map's first read), and their ratios. Run::
+First, on one scene, the CPU time of the z-buffer in its numpy formulation against the compiled kernels and of
+the scan's ring recovery against reading the rings the build kept. Then scans/s of each run and its steady rate
+(from the times the scans' results came back: the scans after the first quarter over the time they took, without
+the workers' start-up, the compiled kernels' loading and the map's first read), and their ratios. Run::
 
     .venv/bin/python benchmarks/bench_scene.py                      # 40-scan world, 32 scans timed
-    .venv/bin/python benchmarks/bench_scene.py --scans 16 --workers 2
+    .venv/bin/python benchmarks/bench_scene.py --scans 40 --workers 2
 """
 
 from __future__ import annotations
@@ -76,6 +77,7 @@ def main() -> None:
         print(f"{name:22s} {n} scans in {dt:6.1f} s = {n / dt:5.2f} scans/s (first scan after "
               f"{stamps[0] - t0:4.1f} s); steady {steady:5.2f} scans/s", flush=True)
 
+    parts(store, sensor)
     run("raw scans, 1 process", world, None, 1)
     run(f"raw scans, {args.workers} processes", world, None, args.workers)
     run("scene, 1 process", store, "scene", 1)
@@ -86,6 +88,42 @@ def main() -> None:
           f"{rates[many] / rates['scene, 1 process']:.2f} x one process; "
           f"{rates[many] / rates[f'raw scans, {args.workers} processes']:.2f} x the raw scans' rate; "
           f"load average {load:.1f}")
+
+def parts(store: Path, sensor) -> None:
+    """CPU ms of the two costs this benchmark was cut on, old way against new way, on one scene (min of 5):
+    the z-buffer in its numpy formulation (``tests/_zbuffer_numpy.py``) against the compiled kernels, and the
+    scan's ring recovery against reading the rings the build kept."""
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+    from _zbuffer_numpy import zbuffer_numpy
+
+    from lidpm_data.resample import zbuffer
+    from lidpm_data.rings import recover_rings
+    from lidpm_data.store import open_store
+    from pipelines.scenes import StoreScenes, scene_ranks
+
+    st = open_store(store)
+    seq = st.sequences[0]
+    sc = StoreScenes(st).scene(seq, 5, same_origin=True)
+    ranks = scene_ranks(sc)
+    xyz = st.read_raw(seq, 5)[0][:, :3]
+
+    def cpu_ms(f) -> float:
+        f()
+        best = float("inf")
+        for _ in range(5):
+            t = time.process_time()
+            f()
+            best = min(best, time.process_time() - t)
+        return 1000 * best
+
+    rows = [("z-buffer of the scene", lambda: zbuffer_numpy(sc.xyz, sensor, secondary=ranks),
+             lambda: zbuffer(sc.xyz, sensor, secondary=ranks)),
+            ("the scan's rings", lambda: recover_rings(xyz), lambda: st.read_rings(seq, 5))]
+    print(f"one scene: {len(sc.xyz)} points ({sc.counts()})")
+    for name, old, new in rows:
+        a, b = cpu_ms(old), cpu_ms(new)
+        print(f"{name:22s} before {a:6.1f} CPU ms, now {b:6.1f} CPU ms: {a / b:5.1f} x", flush=True)
+
 
 if __name__ == "__main__":
     main()
