@@ -16,10 +16,14 @@ The arithmetic is the numpy formulation's, operation by operation in float32; th
 float64 so comparisons against them are exact, and the results are bit for bit those of the numpy version
 (``tests/_zbuffer_numpy.py``).
 
-**Rings.** :func:`rows_above`: for points in a scan's frame, how many of the scan's rings pass at or above each
-one (:meth:`lidpm_data.rings.Beams.rows_above`; the range image's free-space and occlusion tests).
+**Rings and range images.** :func:`rows_above`: for points in a scan's frame, how many of the scan's rings pass
+at or above each one (:meth:`lidpm_data.rings.Beams.rows_above`); :func:`bracket`: that, the point's column and
+the nearest returns of the rings just above and below it in one pass (the range image's free-space and occlusion
+tests). **Maps.** :func:`near_in_frame`: the map rows near a pose, in the pose's frame.
 
-Everything is compiled on first use and cached on disk (``cache=True``).
+Everything is compiled on first use (about 20 s the first time on a 2-core machine) and cached on disk
+(``cache=True``, in ``__pycache__`` beside this file or numba's cache directory); each new process then loads
+the compiled code in about a second.
 """
 
 from __future__ import annotations
