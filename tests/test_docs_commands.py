@@ -314,7 +314,7 @@ def test_extractor_finds_lines_continuations_wrappers_and_spans():
     (["train", "s.zarr", "--out", "r", "--max-step", "1"], "No such option: --max-step"),  # a misspelling
     (["import-checkpoint", "--kind", "lidiff-refine", "a.ckpt"], "Missing argument 'out'"),  # a path too few
     (["info", "a.zarr", "b.zarr"], "unexpected extra argument"),
-    (["synth", "out", "--scans", "many"], "Invalid value for '--scans'"),
+    (["synth", "--scans", "out", "2"], "Invalid value for '--scans'"),  # the folder and the count swapped
     (["resample", "STORE", "--stage", "run:NAME"], "Missing option '--sensor'"),
     (["completion", "x.zarr"], "No such command 'completion'"),
     (["--no-such-root-option"], "No such option: --no-such-root-option"),
@@ -353,7 +353,7 @@ def test_placeholders_stand_in_for_paths_that_must_exist(tmp_path):
              store: Path = typer.Option(None, "--store", exists=True, file_okay=False)) -> None:
         pass
 
-    @app.command("other")
+    @app.command("other")  # (two commands: a group, as lidpm-data is)
     def other() -> None:
         pass
 
