@@ -51,6 +51,13 @@ def tiny_world(root: Path, n_scans: int = 6, seq: str = "00", seed: int = 0, n_p
     return root
 
 
+def copy_store(src: Path, folder: Path) -> Path:
+    """A writable copy of the (shared, read-only) store ``src`` in ``folder``, under the same name."""
+    import shutil
+
+    return Path(shutil.copytree(src, Path(folder) / Path(src).name))
+
+
 def store_arrays(path: Path) -> dict[str, np.ndarray]:
     """Every zarr array of a store by path (for exact comparisons)."""
     import zarr

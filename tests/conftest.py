@@ -1,12 +1,31 @@
-"""Shared fixtures. Real lidar files in ../shared/data are optional: tests using them skip when absent."""
+"""Shared fixtures. Real lidar files in ../shared/data are optional: tests using them skip when absent.
+
+Session fixtures build each world, store and checkpoint that several modules use once per pytest process (once
+per worker under pytest-xdist). They are read-only: a test or module that writes to a store works on a copy
+(``_buildtools.copy_store``), and each shared store is checked unchanged at the end of the session."""
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import pytest
 
 SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+
+#: The budgets of the completion modules' store (tiny: each completion well under a second).
+N_COND = 150
+
+
+def pytest_configure(config) -> None:
+    """Under pytest-xdist, torch's intra-op threads split the cores between the workers (two workers on two
+    cores: one thread each) rather than each worker spinning up a thread per core."""
+    workers = os.environ.get("PYTEST_XDIST_WORKER_COUNT")
+    if workers:
+        import torch
+
+        cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+        torch.set_num_threads(max(1, cores // int(workers)))
 
 
 @pytest.fixture(scope="session")
@@ -22,8 +41,71 @@ def synth_world(tmp_path_factory) -> Path:
     Read-only for tests: use ``synth_world / "sequences" / "00"`` and ``load_truth`` on it."""
     from lidpm_data.synth import SynthConfig, generate_world
 
-    return generate_world(tmp_path_factory.mktemp("synth_world"),
+    root = generate_world(tmp_path_factory.mktemp("synth_world"),
                           SynthConfig(sequences=["00"], n_scans=8, n_azimuth=512, seed=0))
+    with _unchanged(root):
+        yield root
+
+
+def _build_read_only(tmp_path_factory, world: Path, name: str, **budgets):
+    from lidpm_data.build_config import BuildConfig
+    from pipelines.build import build
+
+    path = tmp_path_factory.mktemp(name) / "st.zarr"
+    build(world, path, config=BuildConfig(**budgets))
+    return path
+
+
+@pytest.fixture(scope="session")
+def completion_store(tmp_path_factory, synth_world) -> Path:
+    """``synth_world`` built with the completion modules' budgets (150 scan points, 1500 GT, 100 disc points).
+    Read-only: a test that writes runs completes a ``copy_store`` of it."""
+    path = _build_read_only(tmp_path_factory, synth_world, "completion_store", n_scan=N_COND, n_gt=1500, n_disc=100)
+    with _unchanged(path):
+        yield path
+
+
+@pytest.fixture(scope="session")
+def tiny_diffusion(tmp_path_factory, completion_store) -> str:
+    """A 1-step tiny diffusion model (150 condition points, 1500 start points) trained on the first two samples
+    of ``completion_store``; the path of its checkpoint (read-only)."""
+    from lidpm_data.store import open_store
+    from lidpm_model.training import TrainConfig, train
+
+    st = open_store(completion_store)
+    samples = [(st.read_samples(*k)["scan"], st.read_samples(*k)["gt"]) for k in st.scan_keys()[:2]]
+    res = train(TrainConfig(preset="tiny", max_steps=1, n_points=N_COND * 10, n_cond=N_COND), samples,
+                tmp_path_factory.mktemp("tiny_diffusion"))
+    with _unchanged(res.checkpoint):
+        yield str(res.checkpoint)
+
+
+@pytest.fixture(scope="session")
+def training_store(tmp_path_factory, synth_world) -> Path:
+    """``synth_world`` built with the training CLI modules' budgets (100 scan points, 1000 GT, 100 disc points);
+    read-only (training only reads a store)."""
+    path = _build_read_only(tmp_path_factory, synth_world, "training_store", n_scan=100, n_gt=1000, n_disc=100)
+    with _unchanged(path):
+        yield path
+
+
+class _unchanged:
+    """Around a session fixture's value: fails the session's teardown when a test changed, added or removed a
+    file under ``path`` (a shared fixture must stay what every later test expects)."""
+
+    def __init__(self, path) -> None:
+        self.path = Path(path)
+
+    def _listing(self) -> dict[str, tuple[int, int]]:
+        files = [self.path] if self.path.is_file() else sorted(p for p in self.path.rglob("*") if p.is_file())
+        return {str(p): (p.stat().st_size, p.stat().st_mtime_ns) for p in files}
+
+    def __enter__(self):
+        self.before = self._listing()
+
+    def __exit__(self, *exc) -> None:
+        if exc[0] is None:
+            assert self._listing() == self.before, f"a test changed the shared, read-only {self.path}"
 
 
 @pytest.fixture(scope="module")

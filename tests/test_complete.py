@@ -6,6 +6,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from _buildtools import copy_store
 from typer.testing import CliRunner
 
 from lidpm_data import geometry
@@ -17,29 +18,19 @@ from pipelines.complete import (
     start_cloud,
 )
 
-N_COND = 150  # tiny budgets keep each completion well under a second
+N_COND = 150  # tiny budgets keep each completion well under a second (conftest's completion_store)
 
 
 @pytest.fixture(scope="module")
-def small_store(tmp_path_factory, synth_world) -> Path:
-    from lidpm_data.build_config import BuildConfig
-    from pipelines.build import build
-
-    path = tmp_path_factory.mktemp("complete") / "st.zarr"
-    build(synth_world, path, config=BuildConfig(n_scan=N_COND, n_gt=1500, n_disc=100))
-    return path
+def small_store(tmp_path_factory, completion_store) -> Path:
+    """This module's copy of the session's completion store (its tests write runs into it)."""
+    return copy_store(completion_store, tmp_path_factory.mktemp("complete"))
 
 
 @pytest.fixture(scope="module")
-def checkpoint(tmp_path_factory, small_store) -> str:
-    from lidpm_data.store import open_store
-    from lidpm_model.training import TrainConfig, train
-
-    st = open_store(small_store)
-    samples = [(st.read_samples(*k)["scan"], st.read_samples(*k)["gt"]) for k in st.scan_keys()[:2]]
-    res = train(TrainConfig(preset="tiny", max_steps=1, n_points=N_COND * 10, n_cond=N_COND), samples,
-                tmp_path_factory.mktemp("run"))
-    return str(res.checkpoint)
+def checkpoint(tiny_diffusion) -> str:
+    """The session's 1-step tiny diffusion model."""
+    return tiny_diffusion
 
 
 def _cfg(checkpoint, **kw) -> CompleteConfig:

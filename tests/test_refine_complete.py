@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from _buildtools import copy_store
 from typer.testing import CliRunner
 
 from lidpm_data.errors import DataError
@@ -19,33 +20,28 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")
-def small_store(tmp_path_factory, synth_world) -> Path:
-    from lidpm_data.build_config import BuildConfig
-    from pipelines.build import build
-
-    path = tmp_path_factory.mktemp("refcomplete") / "st.zarr"
-    build(synth_world, path, config=BuildConfig(n_scan=N_COND, n_gt=1500, n_disc=100))
-    return path
+def small_store(tmp_path_factory, completion_store) -> Path:
+    """This module's copy of the session's completion store (its tests write runs into it)."""
+    return copy_store(completion_store, tmp_path_factory.mktemp("refcomplete"))
 
 
 @pytest.fixture(scope="module")
-def checkpoints(tmp_path_factory, small_store) -> dict[str, str]:
-    """A 1-step diffusion model, a 1-step refinement model and the latter with zeroed offsets (identity)."""
+def checkpoints(tmp_path_factory, completion_store, tiny_diffusion) -> dict[str, str]:
+    """The session's 1-step diffusion model, a 1-step refinement model (trained on the same two samples) and the
+    latter with zeroed offsets (identity)."""
     from lidpm_data.store import open_store
     from lidpm_model.checkpoint import save_checkpoint
     from lidpm_model.refine_training import RefineTrainConfig, train_refine
-    from lidpm_model.training import TrainConfig, train
 
-    st = open_store(small_store)
+    st = open_store(completion_store)
     samples = [(st.read_samples(*k)["scan"], st.read_samples(*k)["gt"]) for k in st.scan_keys()[:2]]
     d = tmp_path_factory.mktemp("runs")
-    diff = train(TrainConfig(preset="tiny", max_steps=1, n_points=N_COND * 10, n_cond=N_COND), samples, d / "diff")
     ref = train_refine(RefineTrainConfig(max_steps=1, n_points=N_COND * 10), samples, d / "ref")
     raw = torch.load(ref.checkpoint, weights_only=True)
     raw["model"]["model_refine.last.2.weight"].zero_()
     raw["model"]["model_refine.last.2.bias"].zero_()
     save_checkpoint(d / "identity.pt", raw)
-    return {"diffusion": str(diff.checkpoint), "refine": str(ref.checkpoint), "identity": str(d / "identity.pt")}
+    return {"diffusion": tiny_diffusion, "refine": str(ref.checkpoint), "identity": str(d / "identity.pt")}
 
 
 @pytest.mark.slow

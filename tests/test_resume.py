@@ -14,7 +14,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from test_complete import checkpoint, small_store  # noqa: F401  (module fixtures: a small store, a 1-step model)
 from typer.testing import CliRunner
 
 import pipelines.complete as complete_mod
@@ -26,9 +25,16 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture
-def store(small_store, tmp_path) -> Path:  # noqa: F811
+def checkpoint(tiny_diffusion) -> str:
+    """The session's 1-step tiny diffusion model."""
+    return tiny_diffusion
+
+
+@pytest.fixture
+def store(completion_store, tmp_path) -> Path:
+    """A copy of the session's completion store for each test (they write runs)."""
     path = tmp_path / "st.zarr"
-    shutil.copytree(small_store, path)
+    shutil.copytree(completion_store, path)
     return path
 
 

@@ -17,13 +17,9 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")
-def store(tmp_path_factory, synth_world) -> Path:
-    from lidpm_data.build_config import BuildConfig
-    from pipelines.build import build
-
-    path = tmp_path_factory.mktemp("train_cli") / "st.zarr"
-    build(synth_world, path, config=BuildConfig(n_scan=N_COND, n_gt=1000, n_disc=100))
-    return path
+def store(training_store) -> Path:
+    """The session's training store (synth_world, 100 scan / 1000 GT / 100 disc points; training only reads it)."""
+    return training_store
 
 
 def run(*args):
