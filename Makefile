@@ -22,15 +22,21 @@ setup: $(STAMP)
 demo: $(STAMP)
 	$(BIN)/lidpm-data demo --out demo_out
 
-# the quick suite (a few minutes): everything but the tests marked slow (end-to-end runs, fault injection)
+# pytest-xdist processes of the test commands (2: one per core of a 2-core machine); worksteal evens out the
+# long tests. TEST_WORKERS=0 runs the suite in this process.
+TEST_WORKERS ?= 2
+PYTEST := $(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist worksteal
+
+# the quick suite (under 3 minutes on 2 cores): everything but the tests marked slow (end-to-end runs, fault
+# injection)
 test: $(STAMP)
 	$(BIN)/ruff check .
-	$(BIN)/python -m pytest -q -m "not slow"
+	$(PYTEST) -m "not slow"
 
 # every test (what CI runs)
 test-all: $(STAMP)
 	$(BIN)/ruff check .
-	$(BIN)/python -m pytest -q --durations=25
+	$(PYTEST) --durations=25
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

@@ -57,6 +57,27 @@ def _build_read_only(tmp_path_factory, world: Path, name: str, **budgets):
 
 
 @pytest.fixture(scope="session")
+def kill_world(tmp_path_factory) -> tuple[Path, Path, Path]:
+    """(root, build config file, reference store): a 16-scan tiny world (6000 points a scan, _buildtools), its
+    SMALL budgets as a ``-c`` file and a clean synchronous build of it. What the kill/resume and fault tests
+    interrupt, resume and compare with; read-only."""
+    import yaml
+    from _buildtools import SMALL, tiny_world
+
+    from lidpm_data.build_config import BuildConfig
+    from pipelines.build import build
+
+    base = tmp_path_factory.mktemp("kill_world")
+    root = tiny_world(base / "data", n_scans=16, n_points=6000)
+    cfg = base / "build.yaml"
+    cfg.write_text(yaml.safe_dump(SMALL))
+    ref = base / "ref.zarr"
+    build(root, ref, config=BuildConfig(**SMALL), scheduler="synchronous")
+    with _unchanged(root), _unchanged(ref), _unchanged(cfg):
+        yield root, cfg, ref
+
+
+@pytest.fixture(scope="session")
 def completion_store(tmp_path_factory, synth_world) -> Path:
     """``synth_world`` built with the completion modules' budgets (150 scan points, 1500 GT, 100 disc points).
     Read-only: a test that writes runs completes a ``copy_store`` of it."""
@@ -90,22 +111,26 @@ def training_store(tmp_path_factory, synth_world) -> Path:
 
 
 class _unchanged:
-    """Around a session fixture's value: fails the session's teardown when a test changed, added or removed a
-    file under ``path`` (a shared fixture must stay what every later test expects)."""
+    """Around a session fixture's value: fails the session's teardown when a test changed the content of, added or
+    removed a file under ``path`` (a shared fixture must stay what every later test expects)."""
 
     def __init__(self, path) -> None:
         self.path = Path(path)
 
-    def _listing(self) -> dict[str, tuple[int, int]]:
+    def _listing(self) -> dict[str, str]:
+        import hashlib
+
         files = [self.path] if self.path.is_file() else sorted(p for p in self.path.rglob("*") if p.is_file())
-        return {str(p): (p.stat().st_size, p.stat().st_mtime_ns) for p in files}
+        return {str(p): hashlib.sha1(p.read_bytes()).hexdigest() for p in files}
 
     def __enter__(self):
         self.before = self._listing()
 
     def __exit__(self, *exc) -> None:
         if exc[0] is None:
-            assert self._listing() == self.before, f"a test changed the shared, read-only {self.path}"
+            after = self._listing()
+            changed = sorted(k for k in after.keys() | self.before.keys() if after.get(k) != self.before.get(k))
+            assert not changed, f"a test changed the shared, read-only {self.path}: {changed[:5]}"
 
 
 @pytest.fixture(scope="module")

@@ -191,11 +191,8 @@ def _write_cfg(path: Path, **extra) -> Path:
 
 @pytest.mark.slow
 @pytest.mark.parametrize("kill_at", ["crop", "sample"])
-def test_sigkill_then_resume_equals_uninterrupted(tmp_path, kill_at):
-    root = tiny_world(tmp_path / "data", n_scans=16, n_points=8000)
-    cfg = _write_cfg(tmp_path / "build.yaml")
-    ref = tmp_path / "ref.zarr"
-    B.build(root, ref, config=BuildConfig.from_yaml(cfg))
+def test_sigkill_then_resume_equals_uninterrupted(tmp_path, kill_at, kill_world):
+    root, cfg, ref = kill_world  # 16 scans, the SMALL budgets, a clean build (shared with the fault suite)
     out = tmp_path / "killed.zarr"
     cmd = [sys.executable, "-m", "pipelines", "build", str(root), str(out), "--scheduler", "synchronous",
            "-c", str(cfg)]

@@ -34,15 +34,12 @@ from pathlib import Path
 import numpy as np
 import psutil
 import pytest
-import yaml
-from _buildtools import SMALL, assert_same_store, store_arrays, tiny_world
+from _buildtools import SMALL, assert_same_store, store_arrays
 from typer.testing import CliRunner
 
-from lidpm_data.build_config import BuildConfig
 from lidpm_data.errors import DataError
 from lidpm_data.lock import LOCK_NAME, StoreLocked, holder, writer_lock
 from lidpm_data.store import open_store
-from pipelines import build as B
 from pipelines.cli import app
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -106,15 +103,9 @@ def _recorded(store: Path, stage: str, i: int) -> bool:
 
 
 @pytest.fixture(scope="module")
-def world(tmp_path_factory):
-    """A 16-scan tiny world, its build config and a clean reference store."""
-    base = tmp_path_factory.mktemp("faults")
-    root = tiny_world(base / "data", n_scans=16, n_points=6000)
-    cfg = base / "build.yaml"
-    cfg.write_text(yaml.safe_dump(SMALL))
-    ref = base / "ref.zarr"
-    B.build(root, ref, config=BuildConfig(**SMALL), scheduler="synchronous")
-    return root, cfg, ref
+def world(kill_world):
+    """The session's 16-scan tiny world, its build config and a clean reference store (read-only)."""
+    return kill_world
 
 
 # ----------------------------------------------------------------------------- one writer per store
