@@ -18,8 +18,15 @@ N_COND = 150
 
 
 def pytest_configure(config) -> None:
-    """Under pytest-xdist, torch's intra-op threads split the cores between the workers (two workers on two
-    cores: one thread each) rather than each worker spinning up a thread per core."""
+    """The commands' rich consoles are made when ``pipelines`` is first imported and keep for good a COLUMNS
+    (or LINES) found in the environment then; without one they size each print from the terminal or from the
+    COLUMNS a test hands to ``CliRunner.invoke(..., env=...)``. pytest-xdist workers start with COLUMNS=80 and
+    LINES=24: drop them (and a caller's), so wide tables print as wide in a worker as in a serial run.
+
+    Under pytest-xdist, torch's intra-op threads split the cores between the workers (two workers on two cores:
+    one thread each) rather than each worker spinning up a thread per core."""
+    for name in ("COLUMNS", "LINES"):
+        os.environ.pop(name, None)
     workers = os.environ.get("PYTEST_XDIST_WORKER_COUNT")
     if workers:
         import torch

@@ -201,16 +201,10 @@ def test_nuscenes_sweep_rings_match_the_hdl32e_table(shared_data):
     assert np.abs(medians - measured).max() < 0.1
 
 
-def test_sensors_command_lists_everything(monkeypatch):
-    from rich.console import Console
-
-    import pipelines.commands.sensors as sensors_cmd
+def test_sensors_command_lists_everything():
     from pipelines.cli import app
 
-    # a table 250 columns wide whatever this process's terminal: the commands' console reads its size once, from
-    # the terminal or COLUMNS (pytest-xdist workers have no terminal and COLUMNS=80)
-    monkeypatch.setattr(sensors_cmd, "console", Console(width=250))
-    res = CliRunner().invoke(app, ["sensors"])
+    res = CliRunner().invoke(app, ["sensors"], env={"COLUMNS": "250"})
     assert res.exit_code == 0, res.output
     for name in sensor_names():
         assert name in res.output
