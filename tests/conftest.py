@@ -54,7 +54,8 @@ def synth_world(tmp_path_factory) -> Path:
         yield root
 
 
-def _build_read_only(tmp_path_factory, world: Path, name: str, **budgets):
+def _build_store(tmp_path_factory, world: Path, name: str, **budgets) -> Path:
+    """``world`` built into a new folder ``name`` of the session's temporary folder with these budgets."""
     from lidpm_data.build_config import BuildConfig
     from pipelines.build import build
 
@@ -88,7 +89,7 @@ def kill_world(tmp_path_factory) -> tuple[Path, Path, Path]:
 def completion_store(tmp_path_factory, synth_world) -> Path:
     """``synth_world`` built with the completion modules' budgets (150 scan points, 1500 GT, 100 disc points).
     Read-only: a test that writes runs completes a ``copy_store`` of it."""
-    path = _build_read_only(tmp_path_factory, synth_world, "completion_store", n_scan=N_COND, n_gt=1500, n_disc=100)
+    path = _build_store(tmp_path_factory, synth_world, "completion_store", n_scan=N_COND, n_gt=1500, n_disc=100)
     with _unchanged(path):
         yield path
 
@@ -112,7 +113,7 @@ def tiny_diffusion(tmp_path_factory, completion_store) -> str:
 def training_store(tmp_path_factory, synth_world) -> Path:
     """``synth_world`` built with the training CLI modules' budgets (100 scan points, 1000 GT, 100 disc points);
     read-only (training only reads a store)."""
-    path = _build_read_only(tmp_path_factory, synth_world, "training_store", n_scan=100, n_gt=1000, n_disc=100)
+    path = _build_store(tmp_path_factory, synth_world, "training_store", n_scan=100, n_gt=1000, n_disc=100)
     with _unchanged(path):
         yield path
 
