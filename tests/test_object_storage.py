@@ -76,9 +76,11 @@ def test_build_info_resample_train_on_s3(s3, tmp_path):
     assert st.attrs["source_root"] == "s3://lidpm/ds1"
     assert st.scan_record("00", 1, "raw")["source"] == "s3://lidpm/ds1/sequences/00/velodyne/000001.bin"
     _no_secrets(fs, "lidpm/s1.zarr", endpoint)
-    # an object count that does not grow with anything but the scans: 4 per scan for raw + crop + sample
+    # an object count that does not grow with anything but the scans: 4 per scan for raw + crop + sample, 2 more
+    # for a scan whose rings the build kept
     per_scan = [p for p in fs.find("lidpm/s1.zarr") if "/c/" in p and p.split("/")[4] in ("raw", "crop", "sample")]
-    assert len(per_scan) == 4 * 4
+    ringed = sum(st.read_rings("00", i) is not None for i in range(4))
+    assert len(per_scan) == 4 * 4 + 2 * ringed
     res = run("info", "s3://lidpm/s1.zarr", "--storage-options", opts)
     assert res.exit_code == 0, res.output
     assert "lidpm-store v2" in res.output and "4/4" in res.output
