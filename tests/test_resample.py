@@ -285,6 +285,7 @@ def test_cast_mesh_equals_the_synthetic_scanner(tmp_path):
         np.testing.assert_array_equal(res.label, lab & 0xFFFF)
 
 
+@pytest.mark.slow  # meshes a cloud with open3d: ~5-9 s each
 def test_raycast_of_dense_samples_reproduces_the_exact_scan():
     v, f, labels = _street()
     truth = cast_mesh(v, f, SMALL32, face_labels=labels)
@@ -304,6 +305,7 @@ def test_raycast_of_dense_samples_reproduces_the_exact_scan():
     assert np.mean(res.label[i_res] == truth.label[i_true]) > 0.95
 
 
+@pytest.mark.slow  # meshes a cloud with open3d: ~5-9 s each
 def test_raycast_drops_hits_far_from_the_input():
     # half a ground plane and one wall: Poisson closes the surface far beyond the samples
     rng = np.random.default_rng(7)
@@ -322,6 +324,7 @@ def test_raycast_drops_hits_far_from_the_input():
     _check_on_rings(strict, SMALL32)
 
 
+@pytest.mark.slow  # meshes a cloud with open3d: ~5-9 s each
 def test_raycast_carries_labels_and_intensity_of_the_nearest_source_point():
     v, f, labels = _street()
     xyz, lab = _sample(v, f, labels, 150_000, np.random.default_rng(8))
@@ -340,6 +343,7 @@ def test_raycast_carries_labels_and_intensity_of_the_nearest_source_point():
     assert not dropped & set(map(tuple, np.c_[res.row, res.col]))
 
 
+@pytest.mark.slow  # meshes a cloud with open3d: ~5-9 s each
 def test_raycast_with_a_mount_offset_sees_from_the_new_origin():
     v, f, labels = _street()
     xyz, lab = _sample(v, f, labels, 150_000, np.random.default_rng(9))
