@@ -4,8 +4,6 @@ entries. An independent formulation of the same rule, kept for the tests that co
 
 from __future__ import annotations
 
-from typing import Literal
-
 import numpy as np
 
 from lidpm_data.errors import DataError
@@ -84,50 +82,13 @@ def _expand(counts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 
-def zbuffer_numpy(
-    xyz: np.ndarray,
-    sensor: Sensor,
-    *,
-    surfel_radius: float | np.ndarray = 0.05,
-    origin=None,
-    intensity: np.ndarray | None = None,
-    labels: np.ndarray | None = None,
-    ray_drop: float = 0.0,
-    seed: int = 0,
-    prefer_footprint: bool = True,
-    secondary: np.ndarray | None = None,
-    surface: Literal["nearest", "interpolate"] = "interpolate",
-    surface_gap: tuple[float, float] = (0.3, 0.05),
-) -> ResampleResult:
-    """Project points into ``sensor``'s range image with surfel splatting; the nearest point wins each cell
-    (see the module docstring for the rule; ``prefer_footprint=False`` ignores whether a disk covers the ray).
-    ``secondary`` ranks the points: a bool per point (True = secondary), or a priority 0-3 per point (0 first).
-    A point wins a cell only where no point of a better rank covers it with its disk (a fused scene's completed
-    points never take a cell an observed point covers). ``surfel_radius``: one radius, or one per point.
-
-    ``surface``: the range a cell returns. ``nearest`` keeps the winning (nearest) point's own range. With
-    ``interpolate``, the cell's front surface is the entries of the winner's class (footprint flag and rank)
-    from the nearest one back to the first gap in range larger than ``surface_gap = (metres, fraction of the
-    range)`` (what is behind such a gap is occluded), and the range is interpolated, linearly in elevation, at
-    the ray between the front entry nearest to the ray from below and the one from above (the nearer one alone
-    where only one side has entries). On grazing surfaces
-    (ground, facades) the nearest entry is the one furthest toward the sensor within the cell, so ``nearest``
-    returns short; ``interpolate`` puts the return where the ray meets the sampled surface. Labels and
-    intensity come from the entry nearer to the ray."""
+def zbuffer_numpy(xyz, sensor: Sensor, *, surfel_radius=0.05, origin=None, intensity=None, labels=None,
+                  ray_drop: float = 0.0, seed: int = 0, prefer_footprint: bool = True, secondary=None,
+                  surface: str = "interpolate", surface_gap: tuple[float, float] = (0.3, 0.05)) -> ResampleResult:
+    """:func:`lidpm_data.resample.zbuffer`'s rule (its docstring) on valid inputs, every step an array."""
     xyz = _check_inputs(xyz, intensity, labels)
-    if secondary is not None:
-        secondary = np.asarray(secondary)
-        if len(secondary) != len(xyz):
-            raise DataError(None, f"{len(secondary)} secondary flags for {len(xyz)} points")
-        if secondary.dtype != bool and (secondary.min(initial=0) < 0 or secondary.max(initial=0) > 3):
-            raise DataError(None, "z-buffer priorities must be 0-3")
-    if len(xyz) >= 1 << 29:
-        raise DataError(None, f"{len(xyz)} points: the z-buffer takes at most 2^29")
+    secondary = None if secondary is None else np.asarray(secondary)
     radius = np.asarray(surfel_radius, dtype=np.float32)
-    if radius.ndim and len(radius) != len(xyz):
-        raise DataError(None, f"{len(radius)} surfel radii for {len(xyz)} points")
-    if (radius < 0).any():
-        raise DataError(None, f"surfel radius must be >= 0, got {float(radius.min())}")
     o = _origin(sensor, origin)
     h, w = sensor.n_beams, sensor.n_azimuth
     f32 = np.float32  # angles in float32 (1e-7 rad) halve the memory traffic; ranges of winners in float64
