@@ -136,6 +136,17 @@ def _kernel_tables(sensor: Sensor) -> tuple[np.ndarray, np.ndarray, float, float
     return asc, mids, float(asc[-1] + above[0]), float(asc[0] - below[-1])
 
 
+def _point_angles(p: np.ndarray, radius: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Range, elevation, azimuth and footprint half-angle (capped at :data:`MAX_FOOTPRINT_DEG`) of points in the
+    sensor's frame (float32 in, float32 out)."""
+    r = np.sqrt(np.einsum("ij,ij->i", p, p))
+    e = np.arctan2(p[:, 2], np.hypot(p[:, 0], p[:, 1]))
+    az = np.arctan2(p[:, 1], p[:, 0])
+    with np.errstate(divide="ignore"):
+        a = np.minimum(np.arctan(radius / r), np.float32(np.deg2rad(MAX_FOOTPRINT_DEG)))
+    return r, e, az, a
+
+
 def _origin(sensor: Sensor, origin) -> np.ndarray:
     o = np.asarray(sensor.mount_offset if origin is None else origin, dtype=np.float64).reshape(-1)
     if o.shape != (3,) or not np.isfinite(o).all():
@@ -246,11 +257,7 @@ def zbuffer(
             row0 = K.nearest_rows(np.arctan2(p[:, 2] - src, rho), mids, h, f32(top), f32(bottom))
             src = heights[np.where(row0 >= 0, row0, np.where(p[:, 2] - src > 0, 0, h - 1))]
         p[:, 2] -= src
-    r = np.sqrt(np.einsum("ij,ij->i", p, p))
-    e = np.arctan2(p[:, 2], np.hypot(p[:, 0], p[:, 1]))
-    az = np.arctan2(p[:, 1], p[:, 0])
-    with np.errstate(divide="ignore"):
-        a = np.minimum(np.arctan(radius / r), f32(np.deg2rad(MAX_FOOTPRINT_DEG)))
+    r, e, az, a = _point_angles(p, radius)
     if surface not in ("nearest", "interpolate"):
         raise DataError(None, f"unknown surface rule {surface!r}; valid: nearest, interpolate")
     # every (point, row, column) entry: the nearest beam (within half a gap) united with every beam inside the

@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 
 from lidpm_data.errors import DataError
-from lidpm_data.resample import MAX_FOOTPRINT_DEG, ResampleResult, _check_inputs, _origin, _result
+from lidpm_data.resample import ResampleResult, _check_inputs, _origin, _point_angles, _result
 from lidpm_data.sensors import Sensor
 
 _NO_WINNER = np.iinfo(np.int64).max
@@ -102,11 +102,7 @@ def zbuffer_numpy(xyz, sensor: Sensor, *, surfel_radius=0.05, origin=None, inten
             row0 = _nearest_rows(sensor, np.arctan2(p[:, 2] - src, rho))
             src = heights[np.where(row0 >= 0, row0, np.where(p[:, 2] - src > 0, 0, h - 1))]
         p[:, 2] -= src
-    r = np.sqrt(np.einsum("ij,ij->i", p, p))
-    e = np.arctan2(p[:, 2], np.hypot(p[:, 0], p[:, 1]))
-    az = np.arctan2(p[:, 1], p[:, 0])
-    with np.errstate(divide="ignore"):
-        a = np.minimum(np.arctan(radius / r), f32(np.deg2rad(MAX_FOOTPRINT_DEG)))
+    r, e, az, a = _point_angles(p, radius)  # the same numpy in both: what the kernels replaced comes after
     in_range = (r >= sensor.min_range) & (r <= sensor.max_range) & (r > 0)
 
     # rows: the nearest beam (within half a gap) united with every beam inside the footprint [e - a, e + a]
