@@ -193,6 +193,23 @@ def child_open(args) -> dict:
             "sample_done": rows[0]["sample"], "points": int(sum(len(v) for v in s.values()))}
 
 
+def child_run(args) -> dict:
+    """Write a completion run ``bench`` of ``--run-scans`` scans (small clouds: what is measured is the run's
+    bookkeeping, one records object per sequence, not its points) into the local store."""
+    from lidpm_data.store import open_store
+
+    st = open_store(args.store, mode="a")
+    seq = st.sequences[0]
+    n = min(args.run_scans, st.n_scans(seq))
+    rng = np.random.default_rng(0)
+    t0 = time.perf_counter()
+    st.create_run("bench", {"bench_scale": True, "points": 64})
+    for i in range(n):
+        st.write_run("bench", seq, i, rng.normal(size=(64, 3)).astype(np.float32), {"seconds": 0.0}, flush=False)
+    st.flush_records()
+    return {"run_scans": n, "seconds": time.perf_counter() - t0}
+
+
 def _child(mode: str, src: Path = ROOT, **kw) -> dict:
     cmd = [sys.executable, str(HERE), "--child", mode]
     for k, v in kw.items():
@@ -217,8 +234,10 @@ def store_objects(store: Path, n_scans: int) -> dict:
 
 
 def _is_row(rel: Path) -> bool:
-    """A scan's row object (raw/crop/sample chunk): what ``info`` never reads."""
+    """A scan's own object (a raw/crop/sample chunk, a run's cloud): what ``info`` never reads."""
     parts = rel.parts
+    if len(parts) > 4 and parts[0] == "runs":  # runs/NAME/SEQ/SCAN/...; the run's records are runs/NAME/SEQ/zarr.json
+        return True
     return len(parts) > 4 and parts[0] == "sequences" and parts[2] in ("raw", "crop", "sample") and parts[4] == "c"
 
 
@@ -264,6 +283,9 @@ def main() -> None:
     ap.add_argument("--s3-metadata-only", action="store_true",
                     help="upload every object but the scans' rows (what info reads; the upload of 4 objects per "
                          "scan to moto is the slow part)")
+    ap.add_argument("--run-scans", type=int, default=None,
+                    help="scans of a completion run written into the store before the S3 part (default: --scans; "
+                         "0: none): what info reads of a large run")
     ap.add_argument("--full-density", type=int, default=100, help="full-density scans for per-scan costs (0: skip)")
     ap.add_argument("--work", type=Path, default=None, help="work folder (default $LIDPM_CACHE/bench-scale)")
     ap.add_argument("--json", type=Path, default=None, help="also write the results here")
@@ -279,7 +301,7 @@ def main() -> None:
     ap.add_argument("--storage-options", default=None)
     args = ap.parse_args()
     if args.child:
-        fn = {"build": child_build, "open": child_open, "stage_cpu": child_stage_cpu}[args.child]
+        fn = {"build": child_build, "open": child_open, "stage_cpu": child_stage_cpu, "run": child_run}[args.child]
         print(json.dumps(fn(args)))
         return
 
@@ -302,6 +324,10 @@ def main() -> None:
         shutil.rmtree(store, ignore_errors=True)
         b = _child("build", dataset=data, store=store, config=cfg, scheduler="auto", workers=args.workers)
         results["local_build"] = {**b, "rates": rates(b, args.scans), "rss_kb_per_scan": rss_growth(b["rss_quarters"])}
+    n_run = args.scans if args.run_scans is None else args.run_scans
+    if n_run and not (store / "runs/bench/zarr.json").is_file():
+        results["local_run"] = _child("run", store=store, run_scans=n_run)
+        print("run written:", results["local_run"], flush=True)
     results["local_objects"] = store_objects(store, args.scans)
     results["local_open"] = _child("open", store=store)
     print(json.dumps({k: results[k] for k in ("local_objects", "local_open")}, indent=1), flush=True)

@@ -7,8 +7,10 @@ into an HDL-32E KITTI tree through the command's own code path (``plan_inputs`` 
 * the scene source (the scan plus the drive's map around it) with 1 and with ``--workers`` processes;
 * the raw scan alone (``resample`` of the scan files), the baseline a user has without any map.
 
-First, on one scene, the CPU time of the z-buffer in its numpy formulation against the compiled kernels and of
-the scan's ring recovery against reading the rings the build kept. Then scans/s of each run and its steady rate
+First, on one scene, the CPU time of each cut, old way against new way: the z-buffer in its numpy formulation
+against the compiled kernels, the scan's ring recovery against reading the rings the build kept, the map's
+visibility from the scan as numpy masks over a binary row search against the slope table and one compiled pass,
+and the scan's range image by ``np.minimum.at`` against its kernel. Then scans/s of each run and its steady rate
 (from the times the scans' results came back: the scans after the first quarter over the time they took, without
 the workers' start-up, the compiled kernels' loading and the map's first read), and their ratios. Run::
 
@@ -77,25 +79,46 @@ def main() -> None:
         print(f"{name:22s} {n} scans in {dt:6.1f} s = {n / dt:5.2f} scans/s (first scan after "
               f"{stamps[0] - t0:4.1f} s); steady {steady:5.2f} scans/s", flush=True)
 
+    speed = [machine_ms()]
     parts(store, sensor)
     run("raw scans, 1 process", world, None, 1)
     run(f"raw scans, {args.workers} processes", world, None, args.workers)
     run("scene, 1 process", store, "scene", 1)
     run(f"scene, {args.workers} processes", store, "scene", args.workers)
     load = os.getloadavg()[0]
+    speed.append(machine_ms())
+    print(f"machine speed reference (numpy sort of 2M floats): {speed[0]:.1f} ms at the start, {speed[1]:.1f} ms at "
+          "the end")
     many = f"scene, {args.workers} processes"
     print(f"\nsteady rates: scene with {args.workers} processes {rates[many]:.2f} scans/s (target 10); "
           f"{rates[many] / rates['scene, 1 process']:.2f} x one process; "
           f"{rates[many] / rates[f'raw scans, {args.workers} processes']:.2f} x the raw scans' rate; "
           f"load average {load:.1f}")
 
+def machine_ms() -> float:
+    """A fixed piece of work (numpy sorting 2M floats, best of 5) in ms: this shared machine's speed drifts by
+    tens of percent over minutes, so each run prints it at its start and end."""
+    import numpy as np
+
+    a = np.random.default_rng(0).random(2_000_000)
+    best = float("inf")
+    for _ in range(5):
+        t = time.perf_counter()
+        np.sort(a)
+        best = min(best, time.perf_counter() - t)
+    return 1000 * best
+
+
 def parts(store: Path, sensor) -> None:
     """CPU ms of the two costs this benchmark was cut on, old way against new way, on one scene (min of 5):
     the z-buffer in its numpy formulation (``tests/_zbuffer_numpy.py``) against the compiled kernels, and the
     scan's ring recovery against reading the rings the build kept."""
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+    import numpy as np
     from _zbuffer_numpy import zbuffer_numpy
 
+    from lidpm_data.kernels import bracket
+    from lidpm_data.rangeimage import RangeImage, columns
     from lidpm_data.resample import zbuffer
     from lidpm_data.rings import recover_rings
     from lidpm_data.store import open_store
@@ -119,7 +142,41 @@ def parts(store: Path, sensor) -> None:
     rows = [("z-buffer of the scene", lambda: zbuffer_numpy(sc.xyz, sensor, secondary=ranks),
              lambda: zbuffer(sc.xyz, sensor, secondary=ranks)),
             ("the scan's rings", lambda: recover_rings(xyz), lambda: st.read_rings(seq, 5))]
-    print(f"one scene: {len(sc.xyz)} points ({sc.counts()})")
+    # the map's visibility from the scan (the scene's largest cost after the z-buffer): the numpy masks over the
+    # bracket lookups with the binary row search (a slope table of scale -1), against the slope table and one
+    # compiled pass that keeps the visible points; the scan's range image by np.minimum.at against the kernel
+    scenes = StoreScenes(st)
+    pose = st.poses(seq)[5]
+    own = scenes.view(seq, 5)
+    rings = st.read_rings(seq, 5)
+    near, local = scenes.map_rows_near(seq, pose)
+
+    def masks_binary_search():
+        p = local.astype(np.float32)
+        b, img = own.image.beams, own.image
+        rho, inside, ra, rb = bracket(p, np.arctan2(p[:, 1], p[:, 0], dtype=np.float64), *b.kernel_tables(),
+                                      img.nearest3(), 3, np.zeros(1, np.int64), 0.0, -1.0)
+        lead = rho - 0.5 - 0.02 * rho
+        drop = (inside & np.isinf(ra) & np.isinf(rb)) | (inside & (ra < lead) & (rb < lead))
+        return near[~drop], p[~drop]
+
+    def image_minimum_at():
+        rho = np.hypot(xyz[:, 0].astype(np.float64), xyz[:, 1].astype(np.float64))
+        ok = (rings.row >= 0) & (rho > 1.0)
+        w = rings.beams.n_azimuth
+        img = np.full(rings.beams.n_beams * w, np.inf, np.float32)
+        np.minimum.at(img, rings.row[ok].astype(np.int64) * w + columns(xyz[ok], w), rho[ok].astype(np.float32))
+        return img
+
+    def visible():
+        kept, pts = own.image.visible(local, 0.5)
+        return near[kept], pts
+
+    a, b = masks_binary_search(), visible()
+    assert all(np.array_equal(x, y) for x, y in zip(a, b, strict=True)), "the two map visibility paths differ"
+    rows += [("the map's visibility", masks_binary_search, visible),
+             ("the scan's range image", image_minimum_at, lambda: RangeImage.from_points(xyz, rings))]
+    print(f"one scene: {len(sc.xyz)} points ({sc.counts()}); the map around the scan {len(local)} points")
     for name, old, new in rows:
         a, b = cpu_ms(old), cpu_ms(new)
         print(f"{name:22s} before {a:6.1f} CPU ms, now {b:6.1f} CPU ms: {a / b:5.1f} x", flush=True)

@@ -264,18 +264,57 @@ def front_surface(best, ent_cell, ent_key, ent_de, ent_da, r, gap_m, gap_rel):
     return cells, winner, rng
 
 
+#: Bins of the slope table that starts the row search (:func:`slope_table`): about 60 per row of a 64-beam scan.
+SLOPE_BINS = 4096
+
+
+def slope_table(tan_e: np.ndarray, bins: int = SLOPE_BINS) -> tuple[np.ndarray, float, float]:
+    """(counts, first slope, bins per unit slope): ``counts[b]`` rows whose ``-tan_e`` is at most the start of
+    bin ``b``, the starting guess of :func:`_count_rows`. Rows whose slopes are not in order (never from
+    :mod:`lidpm_data.rings`) get a scale of -1: the search is then the binary search it replaces."""
+    s = -np.asarray(tan_e, np.float64)
+    if len(s) == 0 or not (np.diff(s) >= 0).all() or not np.isfinite(s).all():
+        return np.zeros(1, np.int64), 0.0, -1.0
+    lo, span = float(s[0]), float(s[-1] - s[0])
+    scale = bins / span if span > 0 else 0.0
+    edges = lo + np.arange(bins + 2) / scale if scale > 0 else np.full(1, lo)
+    return np.searchsorted(s, edges, side="right").astype(np.int64), lo, scale
+
+
 @njit(cache=True, error_model="numpy", inline="always")
-def _rows_above(ri, zi, tan_e, height, mean_h, max_steps):
+def _count_rows(x, tan_e, counts, lo, scale):
+    """Rows whose ``-tan_e`` is at most ``x`` (``tan_e`` descending): the slope table's count at ``x``'s bin,
+    moved to the exact count (it is only a starting guess, so the result is the binary search's)."""
+    k = tan_e.shape[0]
+    if scale < 0:
+        lo_i, hi_i = 0, k
+        while lo_i < hi_i:
+            mid = (lo_i + hi_i) >> 1
+            if -tan_e[mid] <= x:
+                lo_i = mid + 1
+            else:
+                hi_i = mid
+        return lo_i
+    f = (x - lo) * scale
+    last = counts.shape[0] - 1
+    if not (f >= 0):  # below the first slope, or NaN
+        c = 0
+    elif f >= last:
+        c = counts[last]
+    else:
+        c = counts[np.int64(f)]
+    while c > 0 and -tan_e[c - 1] > x:
+        c -= 1
+    while c < k and -tan_e[c] <= x:
+        c += 1
+    return c
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _rows_above(ri, zi, tan_e, height, mean_h, max_steps, counts, lo, scale):
     k = tan_e.shape[0]
     x = -(zi - mean_h) / max(ri, 1e-6)
-    lo, hi = 0, k  # rows whose slope >= (z - h) / rho = count of -tan_e <= x
-    while lo < hi:
-        mid = (lo + hi) >> 1
-        if -tan_e[mid] <= x:
-            lo = mid + 1
-        else:
-            hi = mid
-    count = lo
+    count = _count_rows(x, tan_e, counts, lo, scale)  # rows whose slope >= (z - h) / rho
     for _ in range(max_steps):  # heights differ between rows by centimetres: a step or two at most
         up = min(max(count - 1, 0), k - 1)  # the last row counted: it must pass at or above the point
         dn = min(count, k - 1)  # the first row not counted: it must pass below the point
@@ -288,14 +327,14 @@ def _rows_above(ri, zi, tan_e, height, mean_h, max_steps):
 
 
 @njit(cache=True, error_model="numpy")
-def rows_above(rho, z, tan_e, height, mean_h, max_steps):
+def rows_above(rho, z, tan_e, height, mean_h, max_steps, counts, lo, scale):
     """Per point (horizontal distance ``rho`` and height ``z``, float64), the number of rows whose ray passes
     at or above it (:meth:`~lidpm_data.rings.Beams.rows_above`): found among the rows' slopes (``tan_e``,
-    descending) with the mean laser height ``mean_h``, then moved by the exact heights of the rows next to it,
-    at most ``max_steps`` times."""
+    descending; ``counts, lo, scale``: their :func:`slope_table`) with the mean laser height ``mean_h``, then
+    moved by the exact heights of the rows next to it, at most ``max_steps`` times."""
     out = np.empty(rho.shape[0], np.int64)
     for i in range(rho.shape[0]):
-        out[i] = _rows_above(rho[i], z[i], tan_e, height, mean_h, max_steps)
+        out[i] = _rows_above(rho[i], z[i], tan_e, height, mean_h, max_steps, counts, lo, scale)
     return out
 
 
@@ -325,13 +364,14 @@ def near_in_frame(pts, starts, stops, cx, cy, radius, pose):
 
 
 @njit(cache=True, error_model="numpy")
-def bracket(x, y, z, az, tan_e, height, mean_h, near3, max_steps):
-    """For points in a scan's frame (float64 ``x``, ``y``, ``z`` and their azimuth ``az = arctan2(y, x)``):
+def bracket(p, az, tan_e, height, mean_h, near3, max_steps, counts, lo, scale):
+    """For points ``p`` (N, 3) in a scan's frame (float32 or float64, taken as float64) and their azimuth
+    ``az = arctan2(y, x)`` (float64):
     horizontal distance ``rho``, whether a ring passes above and one below the point (``inside``), and the
     nearest returns ``near3`` (K, W) of the ring just above and of the ring just below it in the point's column
     (:meth:`lidpm_data.rangeimage.RangeImage.free` and friends; rows as :func:`rows_above`, the column as
     :func:`lidpm_data.rangeimage.columns`)."""
-    n = x.shape[0]
+    n = p.shape[0]
     k, w = near3.shape
     rho = np.empty(n, np.float64)
     inside = np.empty(n, np.bool_)
@@ -339,11 +379,64 @@ def bracket(x, y, z, az, tan_e, height, mean_h, near3, max_steps):
     rb = np.empty(n, np.float32)
     per_rad = w / (2 * np.pi)
     for i in range(n):
-        ri = np.hypot(x[i], y[i])
-        below = _rows_above(ri, z[i], tan_e, height, mean_h, max_steps)
+        ri, zi = np.hypot(np.float64(p[i, 0]), np.float64(p[i, 1])), np.float64(p[i, 2])
+        # the rows passing at or above the point: _rows_above written out (as an inlined function ~25 % slower)
+        count = _count_rows(-(zi - mean_h) / max(ri, 1e-6), tan_e, counts, lo, scale)
+        for _ in range(max_steps):
+            up, dn = min(max(count - 1, 0), k - 1), min(count, k - 1)
+            wrong_up = count > 0 and ri * tan_e[up] + height[up] < zi
+            wrong_dn = count < k and ri * tan_e[dn] + height[dn] >= zi
+            if not (wrong_up or wrong_dn):
+                break
+            count = count - int(wrong_up) + int(wrong_dn)
         col = min(max(np.int64(np.floor((np.pi - az[i]) * per_rad)), 0), w - 1)
         rho[i] = ri
-        inside[i] = below >= 1 and below < k
-        ra[i] = near3[min(max(below - 1, 0), k - 1), col]
-        rb[i] = near3[min(max(below, 0), k - 1), col]
+        inside[i] = count >= 1 and count < k
+        ra[i] = near3[min(max(count - 1, 0), k - 1), col]
+        rb[i] = near3[min(max(count, 0), k - 1), col]
     return rho, inside, ra, rb
+
+
+@njit(cache=True, error_model="numpy")
+def nearest_returns(p, az, row, n_rows, w, min_range):
+    """The range image (``n_rows`` x ``w`` float32, ``inf`` = no return) of points ``p`` (N, 3) with their
+    azimuths ``az = arctan2(y, x)`` (float64) and ring rows ``row`` (-1 = none): per cell the smallest
+    horizontal distance (float64, stored as float32) of the points farther than ``min_range``; columns as
+    :func:`lidpm_data.rangeimage.columns` numbers them."""
+    img = np.full((n_rows, w), np.inf, np.float32)
+    per_rad = w / (2 * np.pi)
+    for i in range(p.shape[0]):
+        if row[i] < 0:
+            continue
+        ri = np.hypot(np.float64(p[i, 0]), np.float64(p[i, 1]))
+        if not ri > min_range:
+            continue
+        col = min(max(np.int64(np.floor((np.pi - az[i]) * per_rad)), 0), w - 1)
+        v = np.float32(ri)
+        if v < img[row[i], col]:
+            img[row[i], col] = v
+    return img
+
+
+@njit(cache=True, error_model="numpy")
+def keep_visible(p, rho, inside, ra, rb, margin, margin_per_m, drop_unanswered, drop_hidden):
+    """(row numbers kept, those rows of ``p``) of points ``p`` (float32 (N, 3)) with their :func:`bracket`
+    outputs, leaving out ``drop_unanswered`` the unanswered points (inside the field of view, no return on
+    either bracketing ray) and ``drop_hidden`` the hidden ones (both bracketing returns nearer than
+    ``rho - margin - margin_per_m * rho``)."""
+    n = p.shape[0]
+    index = np.empty(n, np.int64)
+    out = np.empty((n, 3), np.float32)
+    m = 0
+    for i in range(n):
+        if inside[i]:
+            if drop_unanswered and np.isinf(ra[i]) and np.isinf(rb[i]):
+                continue
+            lead = rho[i] - margin - margin_per_m * rho[i]
+            if drop_hidden and np.float64(ra[i]) < lead and np.float64(rb[i]) < lead:
+                continue
+        index[m] = i
+        out[m, 0], out[m, 1], out[m, 2] = p[i, 0], p[i, 1], p[i, 2]
+        m += 1
+    return index[:m], out[:m]
+

@@ -20,6 +20,9 @@ import numpy as np
 
 from .rings import Beams, Rings, recover_rings
 
+#: Points this fraction of their distance (plus a margin) behind both bracketing returns are hidden.
+HIDDEN_MARGIN_PER_M = 0.02
+
 
 def columns(xyz: np.ndarray, n_azimuth: int) -> np.ndarray:
     """Column of each point, as :meth:`~lidpm_data.sensors.Sensor.azimuths_rad` numbers them (from +pi,
@@ -42,15 +45,14 @@ class RangeImage:
                     min_range: float = 1.0) -> RangeImage:
         """The range image of a scan in its own sensor frame (``rings``: already recovered; ``ring``: the
         file's ring ids). Points nearer than ``min_range`` (the car itself) are left out."""
+        from .kernels import nearest_returns
+
         p = np.asarray(xyz)[:, :3]
         rings = rings if rings is not None else recover_rings(p, ring)
         beams = rings.beams
-        rho = np.hypot(p[:, 0].astype(np.float64), p[:, 1].astype(np.float64))
-        ok = (rings.row >= 0) & (rho > min_range)
-        w = beams.n_azimuth
-        img = np.full(beams.n_beams * w, np.inf, np.float32)
-        np.minimum.at(img, rings.row[ok].astype(np.int64) * w + columns(p[ok], w), rho[ok].astype(np.float32))
-        return cls(beams, img.reshape(beams.n_beams, w))
+        az = np.arctan2(p[:, 1], p[:, 0], dtype=np.float64)
+        return cls(beams, nearest_returns(p, az, np.ascontiguousarray(rings.row), beams.n_beams, beams.n_azimuth,
+                                          float(min_range)))
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -61,11 +63,15 @@ class RangeImage:
         over the point's column and its two neighbours) per point (:func:`lidpm_data.kernels.bracket`)."""
         from .kernels import bracket
 
-        p = np.asarray(points)
-        x, y, z = (np.ascontiguousarray(p[:, k], np.float64) for k in range(3))
+        p = np.asarray(points)[:, :3]
+        return bracket(p, np.arctan2(p[:, 1], p[:, 0], dtype=np.float64), *self.kernel_args())
+
+    def kernel_args(self) -> tuple:
+        """What the kernels' lookups in this image take (:func:`lidpm_data.kernels.bracket` after the points):
+        the rows' slopes, heights and mean height, :meth:`nearest3`, the height steps allowed and the rows'
+        slope table."""
         b = self.beams
-        return bracket(x, y, z, np.arctan2(y, x), np.asarray(b.tan_e, np.float64), np.asarray(b.height, np.float64),
-                       float(b.height.mean()), self.nearest3(), 3)
+        return (*b.kernel_tables(), self.nearest3(), 3, *b.slope_table)
 
     def nearest3(self) -> np.ndarray:
         """Per cell, the nearest return of the cell and its two neighbouring columns (computed once)."""
@@ -82,7 +88,7 @@ class RangeImage:
         reach = rho + margin + margin_per_m * rho
         return inside & (ra > reach) & (rb > reach) & np.isfinite(ra) & np.isfinite(rb)
 
-    def unanswered_or_hidden(self, points: np.ndarray, margin: float = 0.5, margin_per_m: float = 0.02,
+    def unanswered_or_hidden(self, points: np.ndarray, margin: float = 0.5, margin_per_m: float = HIDDEN_MARGIN_PER_M,
                              ) -> tuple[np.ndarray, np.ndarray]:
         """Two masks of the points (this sensor's frame), bracketed once. ``unanswered``: inside the field of
         view, and neither bracketing ray returned anything in the point's column or its neighbours: the scan
@@ -95,3 +101,14 @@ class RangeImage:
         rho, inside, ra, rb = self._bracket(points)
         lead = rho - margin - margin_per_m * rho
         return inside & np.isinf(ra) & np.isinf(rb), inside & (ra < lead) & (rb < lead)
+
+    def visible(self, points: np.ndarray, margin: float = 0.5, margin_per_m: float = HIDDEN_MARGIN_PER_M,
+                drop_unanswered: bool = True, drop_hidden: bool = True) -> tuple[np.ndarray, np.ndarray]:
+        """(rows kept, those points as float32) of ``points`` (this sensor's frame) without the
+        :meth:`unanswered_or_hidden` ones that ``drop_unanswered`` / ``drop_hidden`` leave out, decided on the
+        points rounded to float32 (:func:`lidpm_data.kernels.keep_visible`: no masks, one copy)."""
+        from .kernels import keep_visible
+
+        p = np.ascontiguousarray(points, np.float32).reshape(-1, 3)
+        return keep_visible(p, *self._bracket(p), float(margin), float(margin_per_m), bool(drop_unanswered),
+                            bool(drop_hidden))

@@ -21,6 +21,7 @@ Everything here is a pure function of numpy arrays.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -75,8 +76,20 @@ class Beams:
 
         rho = np.ascontiguousarray(rho, np.float64).reshape(-1)
         z = np.ascontiguousarray(z, np.float64).reshape(-1)
-        return rows_above(rho, z, np.ascontiguousarray(self.tan_e, np.float64),
-                          np.ascontiguousarray(self.height, np.float64), float(self.height.mean()), 3)
+        return rows_above(rho, z, *self.kernel_tables(), 3, *self.slope_table)
+
+    def kernel_tables(self) -> tuple[np.ndarray, np.ndarray, float]:
+        """The rows' slopes and heights (float64, contiguous) and the mean laser height, as the kernels take
+        them."""
+        return (np.ascontiguousarray(self.tan_e, np.float64), np.ascontiguousarray(self.height, np.float64),
+                float(self.height.mean()))
+
+    @functools.cached_property
+    def slope_table(self) -> tuple[np.ndarray, float, float]:
+        """:func:`lidpm_data.kernels.slope_table` of the rows' slopes (computed once)."""
+        from .kernels import slope_table
+
+        return slope_table(self.tan_e)
 
     def as_sensor(self, name: str = "scan", heights: bool = True, max_range: float = 120.0):
         """The :class:`~lidpm_data.sensors.Sensor` of these rings: each ring's cone as a beam elevation and the

@@ -38,17 +38,31 @@ class StoreScenes:
                                 bool(rec.get("deskewed", False)))}
         return self._maps[seq]
 
-    def map_near(self, seq: str, pose: np.ndarray):
-        """(rows of the map within ``cfg.radius`` (x/y) of the pose, those points in the pose's frame (float64),
-        labels, intensities or None)."""
+    def map_rows_near(self, seq: str, pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(rows of the map within ``cfg.radius`` (x/y) of the pose, those points in the pose's frame
+        (float64))."""
         from lidpm_data.geometry import invert_pose
         from lidpm_data.kernels import near_in_frame
 
-        pts, labels, inten, index, _ = self._map(seq)
+        pts, _, _, index, _ = self._map(seq)
         ranges = np.asarray(index.ranges_near(pose[:3, 3], self.cfg.radius), np.int64).reshape(-1, 2)
-        near, local = near_in_frame(pts, ranges[:, 0].copy(), ranges[:, 1].copy(), float(pose[0, 3]),
-                                    float(pose[1, 3]), float(self.cfg.radius), invert_pose(pose))
-        return near, local, labels[near], None if inten is None else inten[near]
+        return near_in_frame(pts, ranges[:, 0].copy(), ranges[:, 1].copy(), float(pose[0, 3]), float(pose[1, 3]),
+                             float(self.cfg.radius), invert_pose(pose))
+
+    def visible_map(self, seq: str, pose: np.ndarray, own, same_origin: bool) -> tuple[np.ndarray, np.ndarray]:
+        """(rows, points in the scan's frame as float32) of the map around the pose that a sensor at the scan's
+        origin can get a return from: placed in the scan's own sweep when the scan was measured over one, and
+        without the points toward which the scan's own rays (``own``, its :class:`ScanView`) got none nor, for a
+        sensor at the scan's own origin (``same_origin``), those hidden behind what it saw
+        (:meth:`~lidpm_data.rangeimage.RangeImage.visible`)."""
+        from lidpm_data.deskew import reskew
+
+        near, local = self.map_rows_near(seq, pose)
+        if own.motion is not None:
+            local = reskew(local, own.motion, own.sweep)
+        kept, local = own.image.visible(local, self.cfg.occluded_margin, drop_unanswered=self.cfg.drop_unanswered,
+                                        drop_hidden=same_origin and self.cfg.occluded_margin > 0)
+        return near[kept], local
 
     def deskewed(self, seq: str) -> bool:
         return self._map(seq)[4]
@@ -80,7 +94,6 @@ class StoreScenes:
         """The scene of scan ``(seq, i)``; with ``completion`` (the scan's frame), its completed points where no
         scan of the window observed anything. ``same_origin``: the scene is for a sensor at the scan's own
         origin, so the map points hidden behind what the scan saw are left out (``cfg.occluded_margin``)."""
-        from lidpm_data.deskew import reskew
         from lidpm_data.scene import build_scene
         from lidpm_data.visibility import ScanView
 
@@ -89,17 +102,10 @@ class StoreScenes:
         poses = self.store.poses(seq)
         pose = poses[i]
         own = self.view(seq, i, xyz)
-        _, local, map_labels, map_inten = self.map_near(seq, pose)
-        if own.motion is not None:  # the map placed in the scan's own sweep
-            local = reskew(local, own.motion, own.sweep)
-        local = local.astype(np.float32)
-        unanswered, hidden = own.image.unanswered_or_hidden(local, self.cfg.occluded_margin)
-        drop = unanswered if self.cfg.drop_unanswered else np.zeros(len(local), bool)
-        if same_origin and self.cfg.occluded_margin > 0:
-            drop |= hidden
-        if drop.any():
-            local, map_labels = local[~drop], map_labels[~drop]
-            map_inten = None if map_inten is None else map_inten[~drop]
+        rows, local = self.visible_map(seq, pose, own, same_origin)
+        _, all_labels, all_inten, _, _ = self._map(seq)
+        map_labels = all_labels[rows]
+        map_inten = None if all_inten is None else all_inten[rows]
         views = []
         if completion is not None and self.cfg.window:
             done = set(self.store.map_scans(seq))

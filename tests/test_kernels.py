@@ -124,3 +124,53 @@ def test_bracket_matches_a_brute_force_lookup():
         np.testing.assert_array_equal(ra, near3[np.clip(below - 1, 0, k - 1), col])
         np.testing.assert_array_equal(rb, near3[np.clip(below, 0, k - 1), col])
         assert inside.mean() > 0.2 and np.isfinite(ra).mean() > 0.5
+
+
+@pytest.mark.parametrize("drop_unanswered,drop_hidden", [(True, True), (True, False), (False, True)])
+def test_visible_keeps_what_the_masks_keep(drop_unanswered, drop_hidden):
+    """The scene's map visibility in one compiled pass over the bracket lookups (`RangeImage.visible`) keeps
+    exactly the points the numpy statement of the rule keeps: the cropped map rounded to float32, then
+    `unanswered_or_hidden`'s masks."""
+    from lidpm_data.rangeimage import RangeImage
+    from lidpm_data.rings import Beams
+
+    rng = np.random.default_rng(9)
+    base = Beams.of_sensor(get_sensor("hdl64e"))
+    beams = Beams(base.tan_e, np.linspace(0.21, 0.12, base.n_beams), 512, "sensor")
+    rho = rng.uniform(2, 60, (beams.n_beams, 512)).astype(np.float32)
+    rho[rng.random(rho.shape) < 0.2] = np.inf
+    rho[:, 100:180] = rho[:12] = np.inf  # no returns at all there (sky, absorbing surfaces)
+    img = RangeImage(beams, rho)
+    pose = np.eye(4)
+    pose[:2, :2] = [[np.cos(0.4), -np.sin(0.4)], [np.sin(0.4), np.cos(0.4)]]
+    pose[:3, 3] = (10.0, 5.0, 1.7)
+    pts = np.c_[rng.uniform(-60, 80, (40_000, 2)), rng.uniform(-5, 6, 40_000)].astype(np.float32)
+    ranges = np.array([[0, 15_000], [20_000, 40_000]], np.int64)
+    near, local = near_in_frame(pts, ranges[:, 0].copy(), ranges[:, 1].copy(), 10.0, 5.0, 50.0, invert_pose(pose))
+    unanswered, hidden = img.unanswered_or_hidden(local.astype(np.float32), 0.5)
+    drop = (unanswered & drop_unanswered) | (hidden & drop_hidden)
+    assert 0 < drop.sum() < len(drop) and (unanswered & ~hidden).any() and hidden.any()
+    idx, kept = img.visible(local, 0.5, drop_unanswered=drop_unanswered, drop_hidden=drop_hidden)
+    np.testing.assert_array_equal(idx, np.flatnonzero(~drop))
+    np.testing.assert_array_equal(kept, local.astype(np.float32)[~drop])
+
+
+def test_slope_table_search_is_the_binary_search():
+    """The row count from the slope table equals numpy's searchsorted over the slopes for every kind of value
+    (inside, outside, on a slope exactly, NaN, infinities), and rows out of order fall back to the binary search."""
+    from lidpm_data.kernels import rows_above, slope_table
+
+    tan_e = np.tan(get_sensor("hdl64e").elevations_rad())  # top to bottom: descending
+    height = np.zeros_like(tan_e)
+    x = np.r_[np.random.default_rng(3).uniform(-0.6, 0.2, 5000), -tan_e, -tan_e[[0, -1]] + [-1e-12, 1e-12],
+              np.nan, np.inf, -np.inf, -5.0, 5.0]
+    rho = np.ones_like(x)
+    z = -x  # so that -(z - 0) / rho = x
+    want = np.searchsorted(-tan_e, x, side="right")
+    want[np.isnan(x)] = 0
+    for table in (slope_table(tan_e), slope_table(tan_e, 7), (np.zeros(1, np.int64), 0.0, -1.0)):
+        got = rows_above(rho, z, tan_e, height, 0.0, 0, *table)
+        np.testing.assert_array_equal(got, want)
+    shuffled = tan_e.copy()
+    shuffled[[3, 4]] = shuffled[[4, 3]]
+    assert slope_table(shuffled)[2] == -1.0
