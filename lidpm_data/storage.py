@@ -328,18 +328,21 @@ class Location:
         except OSError as exc:
             raise _os_error(self.where(rel), exc) from None
 
-    def listdir(self, rel: str = "") -> list[str]:
-        """Names directly under ``rel`` (files and folders; [] when absent)."""
+    def listdir(self, rel: str = "", folders_only: bool = False) -> list[str]:
+        """Names directly under ``rel`` (files and folders, or ``folders_only``; [] when absent)."""
         if self.local is not None:
             d = self.local / rel
-            return sorted(os.listdir(d)) if d.is_dir() else []
+            if not d.is_dir():
+                return []
+            return sorted(e.name for e in os.scandir(d) if not folders_only or e.is_dir())
         try:
-            items = self.fs.ls(self._full(rel), detail=False, refresh=True)
+            items = self.fs.ls(self._full(rel), detail=True, refresh=True)
         except FileNotFoundError:
             return []
         except OSError as exc:
             raise _os_error(self.where(rel), exc) from None
-        return sorted({posixpath.basename(str(p).rstrip("/")) for p in items} - {""})
+        return sorted({posixpath.basename(str(it["name"]).rstrip("/")) for it in items
+                       if not folders_only or it.get("type") == "directory"} - {""})
 
     def remove(self, rel: str) -> None:
         """Delete a file or a folder tree (nothing when absent)."""

@@ -510,6 +510,7 @@ def _build_locked(dataset, loc, seqs: list[str], seq_objs: dict, runner: Runner,
         st.flush_records()
     st.write_root_attrs(complete=all(v in ("done", "bad") for s in st.sequences  # one status per sequence
                                      for v in st.status(s, "sample").values()))
+    st.write_summaries()  # what info reads instead of every record
     st.consolidate()
     return result
 

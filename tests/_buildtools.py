@@ -137,10 +137,12 @@ def write_v1_copy(src: Path, dst: Path) -> None:
 
 
 def _no_sources(obj):
-    """``obj`` without the keys that name where the data came from (a local folder or a URL) and without the
-    kind of writer lock (``flock`` locally, a conditional-put lease on object storage)."""
+    """``obj`` without the keys that name where the data came from (a local folder or a URL), without the
+    kind of writer lock (``flock`` locally, a conditional-put lease on object storage) and without a summary's
+    fingerprint (a digest of the records, sources included)."""
     if isinstance(obj, dict):
-        return {k: _no_sources(v) for k, v in obj.items() if k not in ("source", "source_root", "lock")}
+        return {k: _no_sources(v) for k, v in obj.items()
+                if k not in ("source", "source_root", "lock", "fingerprint")}
     return obj
 
 

@@ -457,3 +457,37 @@ def test_one_pass_states_equal_the_per_scan_states(tmp_path):
     st.put_record("00", "map", 0, {**st.map_record("00"), "params": "other"})  # a stale map: all crops stale
     assert set(st.status("00", "crop").values()) <= {"stale", "missing", "bad"}
     assert st.status("00", "crop") == {i: st.scan_status("00", i, "crop") for i in range(8)}
+
+
+def test_info_reads_the_build_summary_and_only_while_it_matches(tmp_path, built):
+    """A build leaves one summary object per sequence; ``summary`` (``info``) takes the rows from it without
+    decoding a single record, and they equal the rows computed from the records. Once a record changes (a
+    stale crop written by hand), the stored row no longer matches and the rows come from the records again;
+    ``write_summaries`` after a change (a removed sample record) stores the new rows."""
+    import shutil
+
+    store = tmp_path / "copy.zarr"
+    shutil.copytree(built[1], store)
+    assert (store / "sequences/00/records/summary/zarr.json").is_file()
+    st = open_store(store)
+    rows = st.summary()
+    assert not st._records  # no records object decoded: the rows are the stored ones
+    computed = open_store(store)
+    assert [{**computed._summary_row(s), "poses": r["poses"]} for s, r in zip(computed.sequences, rows,
+                                                                             strict=True)] == rows
+    assert rows[0]["sample"] == 5 and rows[0]["crop_stale"] == 0
+    meta = store / "sequences/00/records/crop/zarr.json"
+    d = json.loads(meta.read_text())
+    d["attributes"]["scans"]["000001"]["inputs"]["map"] = "something-else"
+    meta.write_text(json.dumps(d))
+    st = open_store(store)
+    rows = st.summary()
+    assert st._records  # decoded: the stored row was for other records
+    assert (rows[0]["crop"], rows[0]["crop_stale"], rows[0]["sample"], rows[0]["sample_stale"]) == (4, 1, 4, 1)
+    w = open_store(store, "a")
+    w.put_record("00", "sample", 3, None)
+    w.write_summaries()  # written for the records as they are now
+    st = open_store(store)
+    assert st.summary()[0]["sample"] == 3 and not st._records
+    res = CliRunner().invoke(app, ["info", str(store), "--no-config"], env={"COLUMNS": "160"})
+    assert res.exit_code == 0 and "3/5" in res.output, res.output

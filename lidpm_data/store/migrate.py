@@ -81,6 +81,7 @@ def migrate_v1(path: str | Path | Location, storage_options: dict | None = None,
                 progress(seq, i + 1, n)
         st.flush_records()
     st.write_root_attrs(format_version=FORMAT_VERSION)  # the switch (it drops the stale consolidated metadata)
+    st.write_summaries()
     for seq in st.sequences:
         loc.remove(f"sequences/{seq}/scans")
     st.consolidate()

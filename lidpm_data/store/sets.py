@@ -35,7 +35,7 @@ class SetRecords:
                 self._top = set(self.loc.listdir(""))
             if rel.split("/")[0] not in self._top:
                 return []
-        names = [n for n in self.loc.listdir(rel) if self.loc.isfile(f"{rel}/{n}/zarr.json")]
+        names = [n for n in self.loc.listdir(rel, folders_only=True) if self.loc.isfile(f"{rel}/{n}/zarr.json")]
         if self.mode == "r":
             self._child_names[rel] = names
         return names

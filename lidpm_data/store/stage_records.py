@@ -42,6 +42,15 @@ def digest_arrays(*arrays: np.ndarray | None) -> str:
     return h.hexdigest()
 
 
+#: A sequence's summary row (``records_key(seq, SUMMARY)``) and the records objects it is computed from.
+SUMMARY = "summary"
+SUMMARY_INPUTS = (*SCAN_STAGES, "map", "bad")
+
+
+def _bytes_digest(data: bytes | None) -> str:
+    return "absent" if data is None else hashlib.blake2b(data, digest_size=16).hexdigest()
+
+
 def digest_json(obj: Any) -> str:
     """Digest of a JSON-able value (keys sorted)."""
     return hashlib.blake2b(json.dumps(obj, sort_keys=True).encode(), digest_size=10).hexdigest()
@@ -54,6 +63,8 @@ class StageRecords:
 
     def _init_stage_records(self) -> None:
         self._records: dict[tuple[str, str], MutableMapping[str, dict]] = {}
+        self._records_raw: dict[tuple[str, str], bytes | None] = {}  # read, not decoded yet
+        self._records_digest: dict[tuple[str, str], str] = {}  # of the bytes stored (see _records_fingerprint)
         self._dirty: set[tuple[str, str]] = set()
         self._records_groups: set[str] = set()
         self._flushed_at = time.monotonic()
@@ -72,31 +83,37 @@ class StageRecords:
         them for the whole build."""
         key = (seq, stage)
         if key not in self._records:
-            self._load_records([key], {records_key(seq, stage): self.loc.read_bytes(records_key(seq, stage))})
+            if key not in self._records_raw:
+                self._prefetch_records([key])
+            self._decode_records(key)
         return self._records[key]
 
     def _prefetch_records(self, keys: list[tuple[str, str]]) -> None:
         """Read the records objects of ``keys`` ((sequence, stage) pairs) not read yet, in one go (on object
-        storage the requests go out together)."""
-        keys = [k for k in keys if k not in self._records]
+        storage the requests go out together); decoded when first used."""
+        keys = [k for k in keys if k not in self._records and k not in self._records_raw]
         if keys:
-            self._load_records(keys, self.loc.read_many([records_key(*k) for k in keys]))
+            data = self.loc.read_many([records_key(*k) for k in keys])
+            for k in keys:
+                raw = data.get(records_key(*k))
+                self._records_raw[k] = raw
+                self._records_digest[k] = _bytes_digest(raw)
 
-    def _load_records(self, keys: list[tuple[str, str]], data: dict[str, bytes | None]) -> None:
-        for seq, stage in keys:
-            rel = records_key(seq, stage)
-            raw = data.get(rel)
-            try:
-                meta = json.loads(raw) if raw else {}
-            except ValueError as exc:
-                raise DataError(self.loc.where(rel), f"unreadable metadata: {exc}") from None
-            scans = dict(meta.get("attributes", {}).get("scans", {}))
-            if self.mode == "r":
-                self._records[(seq, stage)] = scans
-            else:
-                from ..records import EncodedRecords
+    def _decode_records(self, key: tuple[str, str]) -> None:
+        seq, stage = key
+        rel = records_key(seq, stage)
+        raw = self._records_raw.pop(key)
+        try:
+            meta = json.loads(raw) if raw else {}
+        except ValueError as exc:
+            raise DataError(self.loc.where(rel), f"unreadable metadata: {exc}") from None
+        scans = dict(meta.get("attributes", {}).get("scans", {}))
+        if self.mode == "r":
+            self._records[key] = scans
+        else:
+            from ..records import EncodedRecords
 
-                self._records[(seq, stage)] = EncodedRecords(scans)
+            self._records[key] = EncodedRecords(scans)
 
     def put_record(self, seq: str, stage: str, i: int, record: dict | None) -> None:
         """Set (``None``: drop) one scan's record of ``stage`` (``map``: ``i`` = 0; ``bad``: the bad mark).
@@ -123,7 +140,9 @@ class StageRecords:
                     self.loc.write_json(f"sequences/{seq}/records/zarr.json", EMPTY_GROUP)
                 self._records_groups.add(seq)
             # the object's bytes as json.dumps writes them (records in scan order), kept as they are written
-            self.loc.write_bytes(records_key(seq, stage), self._records[(seq, stage)].object_bytes())
+            data = self._records[(seq, stage)].object_bytes()
+            self.loc.write_bytes(records_key(seq, stage), data)
+            self._records_digest[(seq, stage)] = _bytes_digest(data)
         self._dirty.clear()
         self._flush_set_records()  # the scan records of runs and resampled sets (:mod:`.sets`)
         self._flushed_at = time.monotonic()
@@ -151,6 +170,11 @@ class StageRecords:
         """``{stage, path, problem}`` when the scan was recorded as bad, else None."""
         b = self._stage_records(seq, "bad").get(scan_name(i))
         return dict(b) if b else None
+
+    def bad_scans(self, seq: str) -> list[tuple[int, dict]]:
+        """(scan, ``{stage, path, problem}``) of every scan of ``seq`` recorded as bad, in scan order."""
+        return sorted((int(name), dict(b)) for name, b in self._stage_records(seq, "bad").items()
+                      if b and name.isdigit())
 
     def raw_bad(self, seq: str, i: int) -> bool:
         """Bad at ingestion (unreadable scan): such scans are left out of the map."""
@@ -290,27 +314,67 @@ class StageRecords:
         return rec
 
     def summary(self) -> list[dict]:
-        """Per sequence: scan counts per stage state, point counts, map size."""
+        """Per sequence: scan counts per stage state, point counts, map size. Taken from the sequence's summary
+        object where the build wrote one for exactly the records and config the store holds now
+        (:meth:`write_summaries`; nothing decoded but it), else computed from the records."""
         rows = []
-        self._prefetch_records([(s, st) for s in self.sequences for st in (*SCAN_STAGES, "map", "bad")])
+        self._prefetch_records([(s, st) for s in self.sequences for st in (*SUMMARY_INPUTS, SUMMARY)])
         for s in self.sequences:
-            n = self.n_scans(s)
-            row: dict[str, Any] = {"sequence": s, "n_scans": n}
-            for st, states in self._scan_states(s).items():
-                row[st] = states.count("done")
-                row[f"{st}_stale"] = states.count("stale")
-            row["bad"] = len(self._stage_records(s, "bad"))
-            raw, crop = self._stage_records(s, "raw").values(), self._stage_records(s, "crop").values()
-            row["raw_points"] = sum(int(r.get("counts", {}).get("points", 0)) for r in raw)
-            row["crop_input_points"] = sum(int(r.get("counts", {}).get("input", 0)) for r in crop)
-            row["crop_gt_points"] = sum(int(r.get("counts", {}).get("gt", 0)) for r in crop)
-            mrec = self.map_record(s)
-            row["map"] = self._map_status(s)
-            row["map_points"] = int(mrec.get("counts", {}).get("points", 0)) if mrec.get("done") else 0
-            row["map_dynamic"] = mrec.get("dynamic", "labels") if mrec.get("done") else "-"
-            row["map_deskewed"] = bool(mrec.get("deskewed", False)) if mrec.get("done") else None
+            row = self._stored_summary_row(s) or self._summary_row(s)
             how = self.sequence_attrs(s).get("pose_source", "")
             row["poses"] = f"{how.get('method')} {how.get('version', '')}".strip() if isinstance(how, dict) else \
                 str(how).split(" (")[0]
             rows.append(row)
         return rows
+
+    def write_summaries(self) -> None:
+        """Write each sequence's summary row with the fingerprint of what it was computed from (the records
+        objects' bytes, the scan count and the config's stage digests), so that :meth:`summary` (``info``) reads
+        one small object instead of decoding every record. A build writes them at its end; a summary that no
+        longer matches the records is ignored."""
+        self._require_writable()
+        self.flush_records()
+        for s in self.sequences:
+            row = self._summary_row(s)
+            fp = self._records_fingerprint(s)
+            self.loc.write_bytes(records_key(s, SUMMARY), json.dumps(
+                {**EMPTY_GROUP, "attributes": {"fingerprint": fp, "row": row}}).encode())
+
+    def _records_fingerprint(self, seq: str) -> str:
+        """Digest of everything a summary row is computed from."""
+        for st in SUMMARY_INPUTS:
+            if (seq, st) not in self._records_digest:
+                self._stage_records(seq, st)  # read (a writer reads lazily)
+        return digest_json({"n": self.n_scans(seq), "digests": self.stage_digests(),
+                            "records": [self._records_digest[(seq, st)] for st in SUMMARY_INPUTS]})
+
+    def _stored_summary_row(self, seq: str) -> dict | None:
+        raw = self._records_raw.get((seq, SUMMARY))
+        if not raw:
+            return None
+        try:
+            attrs = json.loads(raw).get("attributes", {})
+        except ValueError:
+            return None  # unreadable: computed from the records instead
+        if attrs.get("fingerprint") != self._records_fingerprint(seq) or not isinstance(attrs.get("row"), dict):
+            return None
+        return dict(attrs["row"])
+
+    def _summary_row(self, s: str) -> dict[str, Any]:
+        """One sequence's row of :meth:`summary` (without ``poses``), computed from its records."""
+        n = self.n_scans(s)
+        row: dict[str, Any] = {"sequence": s, "n_scans": n}
+        for st, states in self._scan_states(s).items():
+            row[st] = states.count("done")
+            row[f"{st}_stale"] = states.count("stale")
+        row["bad"] = len(self._stage_records(s, "bad"))
+        raw, crop = self._stage_records(s, "raw").values(), self._stage_records(s, "crop").values()
+        row["raw_points"] = sum(int(r.get("counts", {}).get("points", 0)) for r in raw)
+        row["crop_input_points"] = sum(int(r.get("counts", {}).get("input", 0)) for r in crop)
+        row["crop_gt_points"] = sum(int(r.get("counts", {}).get("gt", 0)) for r in crop)
+        mrec = self.map_record(s)
+        row["map"] = self._map_status(s)
+        row["map_points"] = int(mrec.get("counts", {}).get("points", 0)) if mrec.get("done") else 0
+        row["map_dynamic"] = mrec.get("dynamic", "labels") if mrec.get("done") else "-"
+        row["map_deskewed"] = bool(mrec.get("deskewed", False)) if mrec.get("done") else None
+        return row

@@ -36,7 +36,8 @@ def register(app: typer.Typer) -> None:
             stages.add_column(col, justify="left" if col == "seq" else "right")
         for col in ("seq", "raw", "map", "input/scan", "gt crop/scan"):
             points.add_column(col, justify="left" if col == "seq" else "right")
-        for r in st.summary():
+        summary = st.summary()
+        for r in summary:
             n = r["n_scans"]
 
             def cell(stage: str, r=r, n=n) -> str:
@@ -52,15 +53,13 @@ def register(app: typer.Typer) -> None:
         drive = Table(title="how each map was made")
         for col in ("seq", "poses", "moving things removed by", "deskewed"):
             drive.add_column(col)
-        for r in st.summary():
+        for r in summary:
             drive.add_row(r["sequence"], r["poses"], r["map_dynamic"],
                           "-" if r["map_deskewed"] is None else ("yes" if r["map_deskewed"] else "no"))
         console.print(drive)
         for s in st.sequences:
-            for i in range(st.n_scans(s)):
-                b = st.bad(s, i)
-                if b:
-                    console.print(f"[yellow]bad[/] {s}/{i:06d} ({b['stage']}): {b['path']}: {b['problem']}")
+            for i, b in st.bad_scans(s):
+                console.print(f"[yellow]bad[/] {s}/{i:06d} ({b['stage']}): {b['path']}: {b['problem']}")
         runs = st.run_names()
         if runs:
             rt = Table(title="runs")
