@@ -16,6 +16,7 @@ the workers' start-up, the compiled kernels' loading and the map's first read), 
 
     .venv/bin/python benchmarks/bench_scene.py                      # 40-scan world, 32 scans timed
     .venv/bin/python benchmarks/bench_scene.py --scans 40 --workers 2
+    .venv/bin/python benchmarks/bench_scene.py --scans 40 --workers 2 --repeat 3   # the spread in one run
 """
 
 from __future__ import annotations
@@ -45,6 +46,8 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=os.cpu_count() or 2)
     ap.add_argument("--seed", type=int, default=7)
     ap.add_argument("--work", type=Path, default=Path("/tmp/lidpm_bench_scene"))
+    ap.add_argument("--repeat", type=int, default=1, help="run the four timings this many times (the last is "
+                    "summarised, every repeat's scene rate is listed)")
     args = ap.parse_args()
     args.work.mkdir(parents=True, exist_ok=True)
     world = args.work / f"world_s{args.seed}_n{args.world_scans}"
@@ -81,15 +84,23 @@ def main() -> None:
 
     speed = [machine_ms()]
     parts(store, sensor)
-    run("raw scans, 1 process", world, None, 1)
-    run(f"raw scans, {args.workers} processes", world, None, args.workers)
-    run("scene, 1 process", store, "scene", 1)
-    run(f"scene, {args.workers} processes", store, "scene", args.workers)
+    many = f"scene, {args.workers} processes"
+    repeats = []
+    for k in range(args.repeat):  # the whole set again: the machine's speed drifts between runs
+        if k:
+            print(f"-- repeat {k + 1} of {args.repeat}", flush=True)
+        run("raw scans, 1 process", world, None, 1)
+        run(f"raw scans, {args.workers} processes", world, None, args.workers)
+        run("scene, 1 process", store, "scene", 1)
+        run(many, store, "scene", args.workers)
+        repeats.append(rates[many])
+    if args.repeat > 1:
+        print(f"scene with {args.workers} processes, steady, per repeat: "
+              + ", ".join(f"{v:.2f}" for v in repeats) + " scans/s", flush=True)
     load = os.getloadavg()[0]
     speed.append(machine_ms())
     print(f"machine speed reference (numpy sort of 2M floats): {speed[0]:.1f} ms at the start, {speed[1]:.1f} ms at "
           "the end")
-    many = f"scene, {args.workers} processes"
     print(f"\nsteady rates: scene with {args.workers} processes {rates[many]:.2f} scans/s (target 10); "
           f"{rates[many] / rates['scene, 1 process']:.2f} x one process; "
           f"{rates[many] / rates[f'raw scans, {args.workers} processes']:.2f} x the raw scans' rate; "

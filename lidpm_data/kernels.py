@@ -17,9 +17,11 @@ float64 so comparisons against them are exact, and the results are bit for bit t
 (``tests/_zbuffer_numpy.py``).
 
 **Rings and range images.** :func:`rows_above`: for points in a scan's frame, how many of the scan's rings pass
-at or above each one (:meth:`lidpm_data.rings.Beams.rows_above`); :func:`bracket`: that, the point's column and
+at or above each one (:meth:`lidpm_data.rings.Beams.rows_above`), the search started from a table of the rings'
+slopes (:func:`slope_table`; the counts are the binary search's); :func:`bracket`: that, the point's column and
 the nearest returns of the rings just above and below it in one pass (the range image's free-space and occlusion
-tests). **Maps.** :func:`near_in_frame`: the map rows near a pose, in the pose's frame.
+tests); :func:`nearest_returns`: a scan's range image; :func:`keep_visible`: the points the occlusion test keeps,
+compacted. **Maps.** :func:`near_in_frame`: the map rows near a pose, in the pose's frame.
 
 Everything is compiled on first use (about 20 s the first time on a 2-core machine) and cached on disk
 (``cache=True``, in ``__pycache__`` beside this file or numba's cache directory); each new process then loads

@@ -51,7 +51,7 @@ def test_layout_matches_the_documented_tree(built):
     for rel in ("poses", "calib_tr", "map/points", "map/labels", "map/cell_keys", "map/cell_offsets", "raw/points",
                 "raw/labels", "crop/index", "sample/points"):
         assert (store / "sequences/00" / rel / "zarr.json").is_file(), rel
-    for stage in ("raw", "crop", "sample", "map"):
+    for stage in ("raw", "crop", "sample", "map", "summary"):
         assert (store / f"sequences/00/records/{stage}/zarr.json").is_file(), stage
     assert not (store / "sequences/00/scans").exists()
     st = open_store(store)
