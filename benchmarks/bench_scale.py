@@ -289,6 +289,9 @@ def main() -> None:
     ap.add_argument("--full-density", type=int, default=100, help="full-density scans for per-scan costs (0: skip)")
     ap.add_argument("--work", type=Path, default=None, help="work folder (default $LIDPM_CACHE/bench-scale)")
     ap.add_argument("--json", type=Path, default=None, help="also write the results here")
+    ap.add_argument("--info-baseline-src", type=Path, default=None,
+                    help="another lidpm source tree whose info command is timed on the same S3 store, in turn with "
+                         "this one's")
     ap.add_argument("--baseline-src", type=Path, default=None,
                     help="an older lidpm source tree (e.g. `git archive 528889b lidpm_data pipelines`, format 1) "
                          "built on the same dataset in the same run: objects, bytes and scans/s side by side")
@@ -388,16 +391,26 @@ def main() -> None:
             cli = subprocess.run([sys.executable, "-m", "pipelines", "info", "s3://bench/store.zarr", "--no-config",
                                   "--storage-options", opts], capture_output=True, text=True,
                                  env={**os.environ, "PYTHONPATH": str(ROOT)})
-            walls = []
+            trees = [("", ROOT)] + ([("baseline_", args.info_baseline_src)] if args.info_baseline_src else [])
+            walls: dict[str, list[float]] = {name: [] for name, _ in trees}
             for _ in range(3):  # a fresh interpreter each time: imports, the S3 client, then info itself
-                t0, before = time.perf_counter(), _requests(moto_log)
-                cli = subprocess.run([sys.executable, "-m", "pipelines", "info", "s3://bench/store.zarr",
-                                      "--no-config", "--storage-options", opts], capture_output=True, text=True,
-                                     env={**os.environ, "PYTHONPATH": str(ROOT)})
-                walls.append(time.perf_counter() - t0)
-                results["s3_info_cli_requests"] = _requests(moto_log) - before
-            results["s3_info_cli_s"] = sorted(walls)[1]  # the median of three
-            results["s3_info_cli_runs_s"] = walls
+                for name, tree in trees:  # this tree and the baseline's in turn: the machine's drift hits both
+                    t0, before = time.perf_counter(), _requests(moto_log)
+                    cli = subprocess.run([sys.executable, "-m", "pipelines", "info", "s3://bench/store.zarr",
+                                          "--no-config", "--storage-options", opts], capture_output=True,
+                                         text=True, env={**os.environ, "PYTHONPATH": str(tree)})
+                    walls[name].append(time.perf_counter() - t0)
+                    results[f"s3_info_cli_{name}requests"] = _requests(moto_log) - before
+                    assert cli.returncode == 0, cli.stderr
+            for name, _ in trees:
+                results[f"s3_info_cli_{name}s"] = sorted(walls[name])[1]  # the median of three
+                results[f"s3_info_cli_{name}runs_s"] = walls[name]
+            if args.info_baseline_src:
+                print(f"info command on S3 with {args.info_baseline_src}: {walls['baseline_']} s (median "
+                      f"{results['s3_info_cli_baseline_s']:.2f} s), {results['s3_info_cli_baseline_requests']} "
+                      f"requests; this tree / baseline: "
+                      f"{results['s3_info_cli_s'] / results['s3_info_cli_baseline_s']:.2f}", flush=True)
+            walls = walls[""]
             t0 = time.perf_counter()
             subprocess.run([sys.executable, "-c", "pass"], env={**os.environ, "PYTHONPATH": str(ROOT)}, check=True)
             results["python_start_s"] = time.perf_counter() - t0
