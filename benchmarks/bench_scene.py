@@ -106,6 +106,7 @@ def main() -> None:
           f"{rates[many] / rates[f'raw scans, {args.workers} processes']:.2f} x the raw scans' rate; "
           f"load average {load:.1f}")
 
+
 def machine_ms() -> float:
     """A fixed piece of work (numpy sorting 2M floats, best of 5) in ms: this shared machine's speed drifts by
     tens of percent over minutes, so each run prints it at its start and end."""
@@ -121,14 +122,16 @@ def machine_ms() -> float:
 
 
 def parts(store: Path, sensor) -> None:
-    """CPU ms of the two costs this benchmark was cut on, old way against new way, on one scene (min of 5):
-    the z-buffer in its numpy formulation (``tests/_zbuffer_numpy.py``) against the compiled kernels, and the
-    scan's ring recovery against reading the rings the build kept."""
+    """CPU ms of the costs this benchmark was cut on, old way against new way, on one scene (min of 5): the
+    z-buffer in its numpy formulation (``tests/_zbuffer_numpy.py``) against the compiled kernels; the scan's ring
+    recovery against reading the rings the build kept; the map's visibility as numpy masks over a binary row
+    search (``tests/_rangeimage_numpy.py``) against the slope table and one compiled pass; the scan's range image
+    by ``np.minimum.at`` against its kernel."""
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
     import numpy as np
+    from _rangeimage_numpy import unanswered_or_hidden
     from _zbuffer_numpy import zbuffer_numpy
 
-    from lidpm_data.kernels import bracket
     from lidpm_data.rangeimage import RangeImage, columns
     from lidpm_data.resample import zbuffer
     from lidpm_data.rings import recover_rings
@@ -137,7 +140,8 @@ def parts(store: Path, sensor) -> None:
 
     st = open_store(store)
     seq = st.sequences[0]
-    sc = StoreScenes(st).scene(seq, 5, same_origin=True)
+    scenes = StoreScenes(st)
+    sc = scenes.scene(seq, 5, same_origin=True)
     ranks = scene_ranks(sc)
     xyz = st.read_raw(seq, 5)[0][:, :3]
 
@@ -153,10 +157,7 @@ def parts(store: Path, sensor) -> None:
     rows = [("z-buffer of the scene", lambda: zbuffer_numpy(sc.xyz, sensor, secondary=ranks),
              lambda: zbuffer(sc.xyz, sensor, secondary=ranks)),
             ("the scan's rings", lambda: recover_rings(xyz), lambda: st.read_rings(seq, 5))]
-    # the map's visibility from the scan (the scene's largest cost after the z-buffer): the numpy masks over the
-    # bracket lookups with the binary row search (a slope table of scale -1), against the slope table and one
-    # compiled pass that keeps the visible points; the scan's range image by np.minimum.at against the kernel
-    scenes = StoreScenes(st)
+    # the map's visibility from the scan (the scene's largest cost after the z-buffer) and the scan's range image
     pose = st.poses(seq)[5]
     own = scenes.view(seq, 5)
     rings = st.read_rings(seq, 5)
@@ -164,11 +165,8 @@ def parts(store: Path, sensor) -> None:
 
     def masks_binary_search():
         p = local.astype(np.float32)
-        b, img = own.image.beams, own.image
-        rho, inside, ra, rb = bracket(p, np.arctan2(p[:, 1], p[:, 0], dtype=np.float64), *b.kernel_tables(),
-                                      img.nearest3(), 3, np.zeros(1, np.int64), 0.0, -1.0)
-        lead = rho - 0.5 - 0.02 * rho
-        drop = (inside & np.isinf(ra) & np.isinf(rb)) | (inside & (ra < lead) & (rb < lead))
+        unanswered, hidden = unanswered_or_hidden(own.image, p, 0.5, binary_search=True)
+        drop = unanswered | hidden
         return near[~drop], p[~drop]
 
     def image_minimum_at():

@@ -88,25 +88,19 @@ class RangeImage:
         reach = rho + margin + margin_per_m * rho
         return inside & (ra > reach) & (rb > reach) & np.isfinite(ra) & np.isfinite(rb)
 
-    def unanswered_or_hidden(self, points: np.ndarray, margin: float = 0.5, margin_per_m: float = HIDDEN_MARGIN_PER_M,
-                             ) -> tuple[np.ndarray, np.ndarray]:
-        """Two masks of the points (this sensor's frame), bracketed once. ``unanswered``: inside the field of
-        view, and neither bracketing ray returned anything in the point's column or its neighbours: the scan
-        looked that way and got no return (sky, the car's own body blocking the lowest lasers, a surface that
-        absorbs the laser). ``hidden``: behind what the scan saw, both bracketing rays (over the point's column
-        and its neighbours) returned nearer than the point by more than ``margin + margin_per_m * rho``; from
-        this sensor's origin nothing reaches them."""
-        if len(points) == 0:
-            return np.zeros(0, bool), np.zeros(0, bool)
-        rho, inside, ra, rb = self._bracket(points)
-        lead = rho - margin - margin_per_m * rho
-        return inside & np.isinf(ra) & np.isinf(rb), inside & (ra < lead) & (rb < lead)
-
     def visible(self, points: np.ndarray, margin: float = 0.5, margin_per_m: float = HIDDEN_MARGIN_PER_M,
                 drop_unanswered: bool = True, drop_hidden: bool = True) -> tuple[np.ndarray, np.ndarray]:
-        """(rows kept, those points as float32) of ``points`` (this sensor's frame) without the
-        :meth:`unanswered_or_hidden` ones that ``drop_unanswered`` / ``drop_hidden`` leave out, decided on the
-        points rounded to float32 (:func:`lidpm_data.kernels.keep_visible`: no masks, one copy)."""
+        """(rows kept, those points as float32) of ``points`` (this sensor's frame), decided on the points rounded
+        to float32 and bracketed once (:func:`lidpm_data.kernels.keep_visible`: no masks, one copy). Left out:
+
+        * ``drop_unanswered``: the unanswered points, inside the field of view where neither bracketing ray
+          returned anything in the point's column or its neighbours: the scan looked that way and got no return
+          (sky, the car's own body blocking the lowest lasers, a surface that absorbs the laser);
+        * ``drop_hidden``: the hidden points, behind what the scan saw: both bracketing rays (over the point's
+          column and its neighbours) returned nearer than the point by more than ``margin + margin_per_m * rho``;
+          from this sensor's origin nothing reaches them.
+
+        The same rule as numpy masks: ``tests/_rangeimage_numpy.py``."""
         from .kernels import keep_visible
 
         p = np.ascontiguousarray(points, np.float32).reshape(-1, 3)

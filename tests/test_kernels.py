@@ -130,7 +130,9 @@ def test_bracket_matches_a_brute_force_lookup():
 def test_visible_keeps_what_the_masks_keep(drop_unanswered, drop_hidden):
     """The scene's map visibility in one compiled pass over the bracket lookups (`RangeImage.visible`) keeps
     exactly the points the numpy statement of the rule keeps: the cropped map rounded to float32, then
-    `unanswered_or_hidden`'s masks."""
+    `unanswered_or_hidden`'s masks (rows by the plain binary search)."""
+    from _rangeimage_numpy import unanswered_or_hidden
+
     from lidpm_data.rangeimage import RangeImage
     from lidpm_data.rings import Beams
 
@@ -147,7 +149,7 @@ def test_visible_keeps_what_the_masks_keep(drop_unanswered, drop_hidden):
     pts = np.c_[rng.uniform(-60, 80, (40_000, 2)), rng.uniform(-5, 6, 40_000)].astype(np.float32)
     ranges = np.array([[0, 15_000], [20_000, 40_000]], np.int64)
     near, local = near_in_frame(pts, ranges[:, 0].copy(), ranges[:, 1].copy(), 10.0, 5.0, 50.0, invert_pose(pose))
-    unanswered, hidden = img.unanswered_or_hidden(local.astype(np.float32), 0.5)
+    unanswered, hidden = unanswered_or_hidden(img, local.astype(np.float32), 0.5, binary_search=True)
     drop = (unanswered & drop_unanswered) | (hidden & drop_hidden)
     assert 0 < drop.sum() < len(drop) and (unanswered & ~hidden).any() and hidden.any()
     idx, kept = img.visible(local, 0.5, drop_unanswered=drop_unanswered, drop_hidden=drop_hidden)
