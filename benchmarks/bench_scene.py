@@ -17,6 +17,7 @@ the workers' start-up, the compiled kernels' loading and the map's first read), 
     .venv/bin/python benchmarks/bench_scene.py                      # 40-scan world, 32 scans timed
     .venv/bin/python benchmarks/bench_scene.py --scans 40 --workers 2
     .venv/bin/python benchmarks/bench_scene.py --scans 40 --workers 2 --repeat 3   # the spread in one run
+    .venv/bin/python benchmarks/bench_scene.py --store STORE --raw SCANS --scans 22  # a store of a real drive
 """
 
 from __future__ import annotations
@@ -48,15 +49,23 @@ def main() -> None:
     ap.add_argument("--work", type=Path, default=Path("/tmp/lidpm_bench_scene"))
     ap.add_argument("--repeat", type=int, default=1, help="run the four timings this many times (the last is "
                     "summarised, every repeat's scene rate is listed)")
+    ap.add_argument("--store", type=Path, default=None, help="time this built store instead of the synthetic "
+                    "drive's (e.g. the real drive's); with --raw, the scan folder it was built from")
+    ap.add_argument("--raw", type=Path, default=None, help="the scans --store was built from (the raw baseline)")
     args = ap.parse_args()
     args.work.mkdir(parents=True, exist_ok=True)
-    world = args.work / f"world_s{args.seed}_n{args.world_scans}"
-    if not (world / "sequences/00/synth/config.json").is_file():
-        generate_world(world, SynthConfig(n_scans=args.world_scans, seed=args.seed, sensor="hdl64e"))
-    store = args.work / f"store_s{args.seed}_n{args.world_scans}.zarr"
-    if not (store / ".built").is_file():
-        build(world, store, until="map", scheduler="threads")
-        (store / ".built").write_text("")
+    if args.store is not None:
+        if args.raw is None:
+            ap.error("--store needs --raw, the scans it was built from")
+        world, store = args.raw, args.store
+    else:
+        world = args.work / f"world_s{args.seed}_n{args.world_scans}"
+        if not (world / "sequences/00/synth/config.json").is_file():
+            generate_world(world, SynthConfig(n_scans=args.world_scans, seed=args.seed, sensor="hdl64e"))
+        store = args.work / f"store_s{args.seed}_n{args.world_scans}.zarr"
+        if not (store / ".built").is_file():
+            build(world, store, until="map", scheduler="threads")
+            (store / ".built").write_text("")
     sensor = get_sensor("hdl32e")
     cfg = ResampleConfig()
     rates = {}
@@ -83,7 +92,8 @@ def main() -> None:
               f"{stamps[0] - t0:4.1f} s); steady {steady:5.2f} scans/s", flush=True)
 
     speed = [machine_ms()]
-    parts(store, sensor)
+    if args.store is None:  # the one-scene cuts are timed on the synthetic drive (a store may lack kept rings)
+        parts(store, sensor)
     many = f"scene, {args.workers} processes"
     repeats = []
     for k in range(args.repeat):  # the whole set again: the machine's speed drifts between runs
