@@ -77,7 +77,7 @@ class Mode:
 
 MODES = {
     "quick": Mode(("00",), ("01",), 24, 3, 2, 200, 1, 2),
-    "full": Mode(("00", "02"), ("01", "03"), 40, 4, 2, 800, 2, 3),
+    "full": Mode(("00", "02"), ("01", "03"), 40, 4, 2, 600, 2, 3),
 }
 
 
@@ -237,28 +237,53 @@ def training_sets(work: Path, mode: Mode, world_seed: int, names: list[str], wor
 
 
 # ----------------------------------------------------------------------------- training runs
+def in_source_fov(xyz: np.ndarray) -> np.ndarray:
+    """The points whose elevation from the sensor origin lies inside the source sensor's field of view (its top
+    and bottom beam plus half their outer gap): the part of a target scan the source sensor could have seen."""
+    from lidpm_data.sensors import get_sensor
+
+    sensor = get_sensor(SOURCE_SENSOR)
+    el = sensor.elevations_rad()
+    above, below = sensor.half_gaps_rad()
+    e = np.arctan2(xyz[:, 2], np.hypot(xyz[:, 0], xyz[:, 1]))
+    return (e <= el[0] + above[0]) & (e >= el[-1] - below[-1])
+
+
+def score(net, test: list[segnet.Scan]) -> dict:
+    """mIoU and per-class IoU on the whole test scans and on their points inside the source's field of view."""
+    out = {}
+    preds = [segnet.predict(net, t.xyz) for t in test]
+    for tag, masks in (("", None), ("_fov", [in_source_fov(t.xyz) for t in test])):
+        conf = segnet.count_confusion(test, preds, net.cfg.n_classes, net.cfg.max_range, masks)
+        iou = {str(k): v for k, v in segnet.iou_per_class(conf).items()}
+        out |= {f"miou{tag}": float(np.mean(list(iou.values()))), f"iou{tag}": iou, f"confusion{tag}": conf.tolist()}
+    return out
+
+
 def run_job(args: tuple) -> dict:
-    """Train on one set with one seed, score on the test set; cached as JSON with the weights beside it."""
+    """Train on one set with one seed, score on the test set; cached as JSON with the weights beside it (a cached
+    run from before the field-of-view score gets it from its weights)."""
     import torch
 
     name, seed, set_path, test_path, cfg_json, out = args
     out = Path(out)
-    if out.is_file():
-        return json.loads(out.read_text())
     torch.set_num_threads(1)
     cfg = segnet.SegNetConfig.model_validate_json(cfg_json)
-    net, info = segnet.train(load_set(Path(set_path)), cfg, seed)
-    conf = segnet.confusion(net, load_set(Path(test_path)))
-    iou = {str(k): v for k, v in segnet.iou_per_class(conf).items()}
-    res = {"set": name, "seed": seed, "miou": float(np.mean(list(iou.values()))), "iou": iou,
-           "confusion": conf.tolist(), "train_seconds": info["seconds"],
-           "final_loss": float(np.mean(info["losses"][-20:]))}
-    torch.save(net.state_dict(), out.with_suffix(".pt"))
+    if out.is_file():
+        res = json.loads(out.read_text())
+        if "miou_fov" in res:
+            return res
+        res |= score(load_net(out.with_suffix(".pt"), cfg), load_set(Path(test_path)))
+    else:
+        net, info = segnet.train(load_set(Path(set_path)), cfg, seed)
+        res = {"set": name, "seed": seed, **score(net, load_set(Path(test_path))),
+               "train_seconds": info["seconds"], "final_loss": float(np.mean(info["losses"][-20:]))}
+        torch.save(net.state_dict(), out.with_suffix(".pt"))
+        log(f"{name:10s} seed {seed}: mIoU {100 * res['miou']:.1f}, in the source's field of view "
+            f"{100 * res['miou_fov']:.1f} (train {info['seconds']:.0f} s, loss {res['final_loss']:.3f})")
     tmp = out.with_name(out.name + ".tmp")
     tmp.write_text(json.dumps(res))
     os.replace(tmp, out)
-    log(f"{name:10s} seed {seed}: mIoU {100 * res['miou']:.1f} (train {info['seconds']:.0f} s, "
-        f"loss {res['final_loss']:.3f})")
     return res
 
 
@@ -449,33 +474,53 @@ def spearman(a: list[float], b: list[float]) -> float:
 
 # ----------------------------------------------------------------------------- report
 def summarize(runs: list[dict], names: list[str]) -> dict:
+    """mean, std, per seed and per class of the mIoU, for the whole test scans and (``*_fov``) for their points
+    inside the source sensor's field of view."""
     from lidpm_data.labels import label_table
 
     table = label_table()
     names_of = {int(c): table["labels"][str(raw)]["name"] for c, raw in table["learning_inv"].items()}
-    out = {"miou": {}, "miou_std": {}, "per_class": {}, "seeds": {}}
-    for n in names:
-        sel = [r for r in runs if r["set"] == n]
-        m = [100 * r["miou"] for r in sel]
-        out["miou"][n] = float(np.mean(m))
-        out["miou_std"][n] = float(np.std(m))
-        out["seeds"][n] = m
-        classes = sorted({int(k) for r in sel for k in r["iou"]})
-        out["per_class"][n] = {names_of.get(c, str(c)): float(np.mean([100 * r["iou"].get(str(c), 0.0) for r in sel]))
-                               for c in classes}
+    out = {}
+    for tag in ("", "_fov"):
+        part = {"miou": {}, "miou_std": {}, "per_class": {}, "seeds": {}}
+        for n in names:
+            sel = [r for r in runs if r["set"] == n]
+            m = [100 * r[f"miou{tag}"] for r in sel]
+            part["miou"][n] = float(np.mean(m))
+            part["miou_std"][n] = float(np.std(m))
+            part["seeds"][n] = m
+            classes = sorted({int(k) for r in sel for k in r[f"iou{tag}"]})
+            part["per_class"][n] = {names_of.get(c, str(c)): float(np.mean([100 * r[f"iou{tag}"].get(str(c), 0.0)
+                                                                              for r in sel])) for c in classes}
+        out |= {f"{k}{tag}": v for k, v in part.items()}
     return out
 
 
-def print_report(summary: dict, names: list[str], proxy: dict | None, real: dict | None) -> list[str]:
-    lines = ["| training set | mIoU (mean ± std) | per seed |", "|---|---|---|"]
+def fov_share(test_path: Path) -> float:
+    """The fraction of the test scans' labelled points within range that lie outside the source's field of
+    view."""
+    test = load_set(test_path)
+    keep = [segnet.in_range(t.xyz, 50.0) & (t.labels != segnet.IGNORE) for t in test]
+    inside = sum(int((k & in_source_fov(t.xyz)).sum()) for k, t in zip(keep, test, strict=True))
+    return 1.0 - inside / sum(int(k.sum()) for k in keep)
+
+
+def print_report(summary: dict, names: list[str], proxy: dict | None, real: dict | None,
+                 outside: float | None = None) -> list[str]:
+    lines = ["| training set | mIoU (mean ± std) | per seed | in the source's field of view | per seed |",
+             "|---|---|---|---|---|"]
     for n in names:
-        seeds = ", ".join(f"{v:.1f}" for v in summary["seeds"][n])
-        lines.append(f"| {n} | {summary['miou'][n]:.1f} ± {summary['miou_std'][n]:.1f} | {seeds} |")
-    classes = list(summary["per_class"][names[0]])
-    lines += ["", "| class | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
-    for c in classes:
-        lines.append(f"| {c} | " + " | ".join(f"{summary['per_class'][n].get(c, float('nan')):.1f}" for n in names)
-                     + " |")
+        seeds, seeds_fov = (", ".join(f"{v:.1f}" for v in summary[k][n]) for k in ("seeds", "seeds_fov"))
+        lines.append(f"| {n} | {summary['miou'][n]:.1f} ± {summary['miou_std'][n]:.1f} | {seeds} | "
+                     f"{summary['miou_fov'][n]:.1f} ± {summary['miou_std_fov'][n]:.1f} | {seeds_fov} |")
+    if outside is not None:
+        lines.append(f"({100 * outside:.1f} % of the test scans' labelled points within 50 m lie above or below the "
+                     f"{SOURCE_SENSOR}'s field of view.)")
+    for tag, title in (("", "class"), ("_fov", "class, in the source's field of view")):
+        per = summary[f"per_class{tag}"]
+        lines += ["", f"| {title} | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
+        for c in per[names[0]]:
+            lines.append(f"| {c} | " + " | ".join(f"{per[n].get(c, float('nan')):.1f}" for n in names) + " |")
     if proxy:
         keys = [k for k in PROXIES if k in next(iter(proxy.values()))]
         lines += ["", "| training set vs target (same poses) | " + " | ".join(keys) + " | points ratio | mIoU |",
@@ -498,20 +543,35 @@ def print_report(summary: dict, names: list[str], proxy: dict | None, real: dict
     return lines
 
 
+def spread(summary: dict, a: str, b: str) -> str:
+    """The standard error of the difference of two sets' mean mIoU over their training seeds (sample standard
+    deviations), as text; empty with fewer than two seeds."""
+    sa, sb = (np.asarray(summary["seeds"][n], float) for n in (a, b))
+    if min(len(sa), len(sb)) < 2:
+        return ""
+    se = float(np.sqrt(sa.var(ddof=1) / len(sa) + sb.var(ddof=1) / len(sb)))
+    return f", standard error {se:.1f} over the seeds"
+
+
 def criteria(summary: dict) -> list[str]:
-    m = summary["miou"]
+    """The issue's criteria on the whole test scans, then the same comparisons on their points inside the source
+    sensor's field of view (what resimulation can change: no source set holds what the source never looked at)."""
     out = []
-    if "target" in m and "source" in m:
-        out.append(f"{'PASS' if m['target'] > m['source'] else 'FAIL'} target {m['target']:.1f} > source "
-                   f"{m['source']:.1f} (the sensor gap is real on this world)")
-    if {"scene", "raw"} <= set(m):
-        out.append(f"{'PASS' if m['scene'] >= m['raw'] + 2 else 'FAIL'} scene {m['scene']:.1f} >= raw "
-                   f"{m['raw']:.1f} + 2")
-    if {"scene", "target"} <= set(m):
-        out.append(f"{'PASS' if m['scene'] >= 0.85 * m['target'] else 'FAIL'} scene {m['scene']:.1f} >= 85 % of "
-                   f"target {m['target']:.1f} ({100 * m['scene'] / m['target']:.0f} %)")
-    ranked = sorted((n for n in ("raw", "scene", "target") if n in m), key=lambda n: -m[n])
-    out.append(f"ranking of raw, scene, target: {' > '.join(ranked)}")
+    for tag, where in (("", ""), ("_fov", " [in the source's field of view]")):
+        m = summary[f"miou{tag}"]
+        sub = {"seeds": summary[f"seeds{tag}"]}
+        if "target" in m and "source" in m:
+            out.append(f"{'PASS' if m['target'] > m['source'] else 'FAIL'} target {m['target']:.1f} > source "
+                       f"{m['source']:.1f} (the sensor gap is real on this world){where}")
+        if {"scene", "raw"} <= set(m):
+            out.append(f"{'PASS' if m['scene'] >= m['raw'] + 2 else 'FAIL'} scene {m['scene']:.1f} >= raw "
+                       f"{m['raw']:.1f} + 2 (difference {m['scene'] - m['raw']:+.1f}{spread(sub, 'scene', 'raw')})"
+                       f"{where}")
+        if {"scene", "target"} <= set(m):
+            out.append(f"{'PASS' if m['scene'] >= 0.85 * m['target'] else 'FAIL'} scene {m['scene']:.1f} >= 85 % "
+                       f"of target {m['target']:.1f} ({100 * m['scene'] / m['target']:.0f} %){where}")
+        ranked = sorted((n for n in ("raw", "scene", "target") if n in m), key=lambda n: -m[n])
+        out.append(f"ranking of raw, scene, target: {' > '.join(ranked)}{where}")
     return out
 
 
@@ -523,7 +583,7 @@ def main() -> None:
                                                                "trained on 7)")
     ap.add_argument("--sets", default=",".join(SETS), help=f"comma list of {', '.join(SETS)}")
     ap.add_argument("--seeds", type=int, default=None, help="training seeds (default 3, --quick 2)")
-    ap.add_argument("--steps", type=int, default=None, help="optimizer steps per training (default 800, --quick 200)")
+    ap.add_argument("--steps", type=int, default=None, help="optimizer steps per training (default 600, --quick 200)")
     ap.add_argument("--workers", type=int, default=1, help="processes (trainings, completions, resampling)")
     ap.add_argument("--real-frames", default="2,5,8,11,14,17", help="real-drive frames of the label-free proxy "
                                                                    "('' = skip the real drive)")
@@ -554,13 +614,13 @@ def main() -> None:
     frames = [int(v) for v in args.real_frames.split(",") if v.strip()]
     real = realdrive_proxy(args.work / "realdrive", net, frames) if frames else None
     seconds = time.perf_counter() - t_start
-    lines = print_report(summary, names, proxy, real)
+    lines = print_report(summary, names, proxy, real, fov_share(paths["test"]))
     lines += ["", *criteria(summary),
               f"time: {seconds:.0f} s in all (data {t_data:.0f} s, training and tests {t_train:.0f} s, proxies "
               f"{seconds - t_data - t_train:.0f} s), load average {os.getloadavg()[0]:.1f}"]
     print("\n" + "\n".join(lines))
     if args.json:
-        doc = {**summary, "runs": [{k: v for k, v in r.items() if k != "confusion"} for r in runs],
+        doc = {**summary, "runs": [{k: v for k, v in r.items() if not k.startswith("confusion")} for r in runs],
                "labelfree": proxy, "realdrive": real, "mode": mode_name, "world_seed": args.world_seed,
                "segnet": cfg.model_dump(), "mode_settings": mode.__dict__, "seconds": seconds,
                "seconds_data": t_data, "seconds_training": t_train, "report": lines}

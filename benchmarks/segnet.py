@@ -162,13 +162,22 @@ def predict(net: SegNet, xyz: np.ndarray) -> np.ndarray:
     return out
 
 
-def confusion(net: SegNet, scans: Sequence[Scan]) -> np.ndarray:
-    """(C, C) counts, rows = true class, columns = predicted, over the points within range."""
-    c = net.cfg.n_classes
+def confusion(net: SegNet, scans: Sequence[Scan], masks: Sequence[np.ndarray] | None = None) -> np.ndarray:
+    """(C, C) counts, rows = true class, columns = predicted, over the points within range (and, with ``masks``,
+    only the points each scan's mask keeps; the network still sees the whole scan)."""
+    preds = [predict(net, s.xyz) for s in scans]
+    return count_confusion(scans, preds, net.cfg.n_classes, net.cfg.max_range, masks)
+
+
+def count_confusion(scans: Sequence[Scan], preds: Sequence[np.ndarray], n_classes: int, max_range: float,
+                    masks: Sequence[np.ndarray] | None = None) -> np.ndarray:
+    """:func:`confusion` from predictions made once (so that several masks of one test set share them)."""
+    c = n_classes
     conf = np.zeros((c, c), np.int64)
-    for s in scans:
-        pred = predict(net, s.xyz)
-        keep = in_range(s.xyz, net.cfg.max_range) & (s.labels != IGNORE)
+    for k, (s, pred) in enumerate(zip(scans, preds, strict=True)):
+        keep = in_range(s.xyz, max_range) & (s.labels != IGNORE)
+        if masks is not None:
+            keep &= masks[k]
         conf += np.bincount(s.labels[keep] * c + pred[keep], minlength=c * c).reshape(c, c)
     return conf
 

@@ -65,6 +65,12 @@ def test_confusion_and_iou_match_a_direct_count():
     for t in range(20):
         for q in range(20):
             assert conf[t, q] == np.sum((truth == t) & (pred == q))
+    half = [np.arange(len(s.xyz)) % 2 == 0 for s in scans]  # a mask: the network sees all, every 2nd point counts
+    masked = segnet.confusion(net, scans, half)
+    keep_half = np.concatenate([m[(np.linalg.norm(s.xyz, axis=1) < SMALL.max_range) & (s.labels != 0)]
+                                for s, m in zip(scans, half, strict=True)])
+    assert masked.sum() == keep_half.sum()
+    assert (masked == np.bincount(truth[keep_half] * 20 + pred[keep_half], minlength=400).reshape(20, 20)).all()
     iou = segnet.iou_per_class(conf)
     assert set(iou) == {CAR, ROAD, BUILDING}
     for c, v in iou.items():
@@ -95,3 +101,11 @@ def test_source_and_target_scans_of_one_pose_see_the_same_world(tmp_path):
     # the target sensor's own elevations: its rings are not the source's
     el = np.degrees(np.arctan2(tgt[:, 2], np.hypot(tgt[:, 0], tgt[:, 1])))
     assert el.max() > 5.0 > np.degrees(np.arctan2(src[:, 2], np.hypot(src[:, 0], src[:, 1]))).max()
+
+
+def test_the_source_field_of_view_is_the_hdl64e_beams_and_half_their_outer_gap():
+    import bench_downstream as bd
+
+    deg = np.array([2.1, 2.3, 5.0, 10.0, 0.0, -24.8, -25.1, -30.0])
+    xyz = np.column_stack([np.full(len(deg), 20.0), np.zeros(len(deg)), 20.0 * np.tan(np.radians(deg))])
+    assert bd.in_source_fov(xyz).tolist() == [True, False, False, False, True, True, False, False]
