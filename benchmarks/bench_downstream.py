@@ -76,7 +76,7 @@ class Mode:
 
 
 MODES = {
-    "quick": Mode(("00",), ("01",), 24, 3, 2, 200, 1, 2),
+    "quick": Mode(("00",), ("01",), 24, 3, 2, 300, 2, 1),
     "full": Mode(("00", "02"), ("01", "03"), 40, 4, 2, 600, 2, 3),
 }
 
@@ -578,12 +578,12 @@ def criteria(summary: dict) -> list[str]:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="one training sequence of 24 scans (8 training scans), "
-                                                         "200 steps of one scan, two seeds: ~50 min on one core")
+                                                         "300 steps of two scans, one seed")
     ap.add_argument("--world-seed", type=int, default=7, help="seed of the synthetic worlds (no bundled model was "
                                                                "trained on 7)")
     ap.add_argument("--sets", default=",".join(SETS), help=f"comma list of {', '.join(SETS)}")
-    ap.add_argument("--seeds", type=int, default=None, help="training seeds (default 3, --quick 2)")
-    ap.add_argument("--steps", type=int, default=None, help="optimizer steps per training (default 600, --quick 200)")
+    ap.add_argument("--seeds", type=int, default=None, help="training seeds (default 3, --quick 1)")
+    ap.add_argument("--steps", type=int, default=None, help="optimizer steps per training (default 600, --quick 300)")
     ap.add_argument("--workers", type=int, default=1, help="processes (trainings, completions, resampling)")
     ap.add_argument("--real-frames", default="2,5,8,11,14,17", help="real-drive frames of the label-free proxy "
                                                                    "('' = skip the real drive)")
