@@ -17,7 +17,9 @@ the training sequences, their labels carried as lidpm carries them, and the same
 Test set: true 32-beam scans of other sequences (other streets) that no training set saw. The instrument is
 the small sparse UNet of :mod:`segnet` (same recipe for every set); the score is the mIoU over the
 SemanticKITTI learning classes present in the test set (points within 50 m), mean +- std over the training
-seeds, with per-class IoU.
+seeds, with per-class IoU; and the same scores over the test points inside the source sensor's field of view
+(the network still sees the whole scan), which separates what resimulating the pattern changes from what the
+source sensor never looked at.
 
 A label-free proxy (what can be measured on a real drive without labels): for every training set, its
 distance to the target scans of the same poses in statistics that need no labels — the per-ring point-count
@@ -33,11 +35,13 @@ interrupted run goes on where it stopped. Run::
     OMP_NUM_THREADS=1 nice -n 10 .venv/bin/python benchmarks/bench_downstream.py --quick
     OMP_NUM_THREADS=1 nice -n 10 .venv/bin/python benchmarks/bench_downstream.py --quick --world-seed 11 \
         --sets raw,scene,target --real-frames ''
-    OMP_NUM_THREADS=1 nice -n 10 .venv/bin/python benchmarks/bench_downstream.py --json downstream.json
+    OMP_NUM_THREADS=1 nice -n 10 .venv/bin/python benchmarks/bench_downstream.py --sets source,raw,scene,target \
+        --workers 2 --json downstream.json
 
-Measured on one core of a loaded 2-core box (load ~5): ``--quick`` 49 min (12 min of data, of which 11 min the
-eight completions; 12 trainings of 1.5-5 min). The full mode (20 training scans, 800 steps of two scans, three
-seeds, 18 trainings) was not run; at that speed it needs several hours.
+Measured on the 2-core box (``benchmarks/RESULTS.md``): ``--quick --sets raw,scene,target`` 10 min (one other run
+beside it); the full mode with ``--sets source,raw,scene,target --workers 2`` 103 min while sharing the box with
+other runs (trainings 6-40 min each; a 64-beam ``source`` training costs about twice a 32-beam one). ``fused`` and
+``scene-comp`` add the bundled model's completions (about 80 s a scan on one core) and their trainings.
 """
 
 from __future__ import annotations
