@@ -500,11 +500,11 @@ def summarize(runs: list[dict], names: list[str]) -> dict:
     return out
 
 
-def fov_share(test_path: Path) -> float:
-    """The fraction of the test scans' labelled points within range that lie outside the source's field of
-    view."""
+def fov_share(test_path: Path, max_range: float) -> float:
+    """The fraction of the test scans' labelled points within ``max_range`` that lie outside the source's field
+    of view."""
     test = load_set(test_path)
-    keep = [segnet.in_range(t.xyz, 50.0) & (t.labels != segnet.IGNORE) for t in test]
+    keep = [segnet.in_range(t.xyz, max_range) & (t.labels != segnet.IGNORE) for t in test]
     inside = sum(int((k & in_source_fov(t.xyz)).sum()) for k, t in zip(keep, test, strict=True))
     return 1.0 - inside / sum(int(k.sum()) for k in keep)
 
@@ -518,7 +518,7 @@ def print_report(summary: dict, names: list[str], proxy: dict | None, real: dict
         lines.append(f"| {n} | {summary['miou'][n]:.1f} ± {summary['miou_std'][n]:.1f} | {seeds} | "
                      f"{summary['miou_fov'][n]:.1f} ± {summary['miou_std_fov'][n]:.1f} | {seeds_fov} |")
     if outside is not None:
-        lines.append(f"({100 * outside:.1f} % of the test scans' labelled points within 50 m lie above or below the "
+        lines.append(f"({100 * outside:.1f} % of the test scans' labelled points in range lie above or below the "
                      f"{SOURCE_SENSOR}'s field of view.)")
     for tag, title in (("", "class"), ("_fov", "class, in the source's field of view")):
         per = summary[f"per_class{tag}"]
@@ -618,7 +618,7 @@ def main() -> None:
     frames = [int(v) for v in args.real_frames.split(",") if v.strip()]
     real = realdrive_proxy(args.work / "realdrive", net, frames) if frames else None
     seconds = time.perf_counter() - t_start
-    lines = print_report(summary, names, proxy, real, fov_share(paths["test"]))
+    lines = print_report(summary, names, proxy, real, fov_share(paths["test"], cfg.max_range))
     lines += ["", *criteria(summary),
               f"time: {seconds:.0f} s in all (data {t_data:.0f} s, training and tests {t_train:.0f} s, proxies "
               f"{seconds - t_data - t_train:.0f} s), load average {os.getloadavg()[0]:.1f}"]
