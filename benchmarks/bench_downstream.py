@@ -243,14 +243,11 @@ def training_sets(work: Path, mode: Mode, world_seed: int, names: list[str], wor
 # ----------------------------------------------------------------------------- training runs
 def in_source_fov(xyz: np.ndarray) -> np.ndarray:
     """The points whose elevation from the sensor origin lies inside the source sensor's field of view (its top
-    and bottom beam plus half their outer gap): the part of a target scan the source sensor could have seen."""
+    and bottom beam plus half their outer gap, where :meth:`~lidpm_data.sensors.Sensor.nearest_row` finds a
+    row): the part of a target scan the source sensor could have seen."""
     from lidpm_data.sensors import get_sensor
 
-    sensor = get_sensor(SOURCE_SENSOR)
-    el = sensor.elevations_rad()
-    above, below = sensor.half_gaps_rad()
-    e = np.arctan2(xyz[:, 2], np.hypot(xyz[:, 0], xyz[:, 1]))
-    return (e <= el[0] + above[0]) & (e >= el[-1] - below[-1])
+    return get_sensor(SOURCE_SENSOR).nearest_row(np.arctan2(xyz[:, 2], np.hypot(xyz[:, 0], xyz[:, 1]))) >= 0
 
 
 def score(net, test: list[segnet.Scan]) -> dict:
@@ -547,10 +544,10 @@ def print_report(summary: dict, names: list[str], proxy: dict | None, real: dict
     return lines
 
 
-def spread(summary: dict, a: str, b: str) -> str:
-    """The standard error of the difference of two sets' mean mIoU over their training seeds (sample standard
-    deviations), as text; empty with fewer than two seeds."""
-    sa, sb = (np.asarray(summary["seeds"][n], float) for n in (a, b))
+def spread(a: list[float], b: list[float]) -> str:
+    """The standard error of the difference of two sets' mean mIoU over their training seeds (per-seed mIoU
+    ``a`` and ``b``; sample standard deviations), as text; empty with fewer than two seeds."""
+    sa, sb = np.asarray(a, float), np.asarray(b, float)
     if min(len(sa), len(sb)) < 2:
         return ""
     se = float(np.sqrt(sa.var(ddof=1) / len(sa) + sb.var(ddof=1) / len(sb)))
@@ -562,15 +559,14 @@ def criteria(summary: dict) -> list[str]:
     sensor's field of view (what resimulation can change: no source set holds what the source never looked at)."""
     out = []
     for tag, where in (("", ""), ("_fov", " [in the source's field of view]")):
-        m = summary[f"miou{tag}"]
-        sub = {"seeds": summary[f"seeds{tag}"]}
+        m, seeds = summary[f"miou{tag}"], summary[f"seeds{tag}"]
         if "target" in m and "source" in m:
             out.append(f"{'PASS' if m['target'] > m['source'] else 'FAIL'} target {m['target']:.1f} > source "
                        f"{m['source']:.1f} (the sensor gap is real on this world){where}")
         if {"scene", "raw"} <= set(m):
+            se = spread(seeds["scene"], seeds["raw"])
             out.append(f"{'PASS' if m['scene'] >= m['raw'] + 2 else 'FAIL'} scene {m['scene']:.1f} >= raw "
-                       f"{m['raw']:.1f} + 2 (difference {m['scene'] - m['raw']:+.1f}{spread(sub, 'scene', 'raw')})"
-                       f"{where}")
+                       f"{m['raw']:.1f} + 2 (difference {m['scene'] - m['raw']:+.1f}{se}){where}")
         if {"scene", "target"} <= set(m):
             out.append(f"{'PASS' if m['scene'] >= 0.85 * m['target'] else 'FAIL'} scene {m['scene']:.1f} >= 85 % "
                        f"of target {m['target']:.1f} ({100 * m['scene'] / m['target']:.0f} %){where}")
