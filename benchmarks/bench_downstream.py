@@ -30,17 +30,19 @@ compared with the mIoU ranking (how far the proxy can be trusted); on the real d
 rings as they are, the even rings resimulated alone, and the store's scene resimulated.
 
 Everything is cached in ``--work`` (worlds, store, completions, the training sets, every trained run), so an
-interrupted run goes on where it stopped. Run::
+interrupted run goes on where it stopped. ``--quick`` is the full mode cut to what fits in 20 minutes on 2 cores:
+one training street of the full mode's two (40 scans: a shorter drive's map holds too little of what the target
+sensor sees above the source), the full mode's test set (40 scans of two other streets) and its 600 steps of two
+scans, one seed, and the sets ``raw``, ``scene`` and ``target``. Run::
 
-    OMP_NUM_THREADS=1 nice -n 10 .venv/bin/python benchmarks/bench_downstream.py --quick
-    OMP_NUM_THREADS=1 nice -n 10 .venv/bin/python benchmarks/bench_downstream.py --quick --world-seed 11 \
-        --sets raw,scene,target --real-frames ''
-    OMP_NUM_THREADS=1 nice -n 10 .venv/bin/python benchmarks/bench_downstream.py --sets source,raw,scene,target \
+    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_downstream.py --quick --workers 2
+    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_downstream.py --quick --world-seed 11 --real-frames ''
+    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_downstream.py --sets source,raw,scene,target \
         --workers 2 --json downstream.json
 
-Measured on the 2-core box (``benchmarks/RESULTS.md``): ``--quick --sets raw,scene,target`` 10 min (one other run
-beside it); the full mode with ``--sets source,raw,scene,target --workers 2`` 103 min while sharing the box with
-other runs (trainings 6-40 min each; a 64-beam ``source`` training costs about twice a 32-beam one). ``fused`` and
+Measured on the 2-core box (``benchmarks/RESULTS.md``): ``--quick --workers 2`` 15 min alone, from nothing (seed 59);
+the full mode with ``--sets source,raw,scene,target --workers 2`` 103 min while sharing the box with other runs
+(trainings 6-40 min each; a 64-beam ``source`` training costs about twice a 32-beam one). ``fused`` and
 ``scene-comp`` add the bundled model's completions (about 80 s a scan on one core) and their trainings.
 """
 
@@ -63,6 +65,8 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 import segnet  # noqa: E402
 
 SETS = ("source", "raw", "fused", "scene", "scene-comp", "target")
+# what fits in 20 minutes on 2 cores: not the completions (about 80 s a scan), nor a 64-beam training (twice a 32-beam)
+QUICK_SETS = ("raw", "scene", "target")
 SOURCE_SENSOR, TARGET_SENSOR = "hdl64e", "hdl32e"
 RUN = "down"  # the completion run's name in the training store
 
@@ -80,9 +84,22 @@ class Mode:
 
 
 MODES = {
-    "quick": Mode(("00",), ("01",), 24, 3, 2, 300, 2, 1),
+    # the full mode's streets (40 scans: the drive the scene's map is made of), test set and training budget; one
+    # training street and one seed
+    "quick": Mode(("00",), ("01", "03"), 40, 2, 2, 600, 2, 1),
     "full": Mode(("00", "02"), ("01", "03"), 40, 4, 2, 600, 2, 3),
 }
+
+
+def mode_dir(root: Path, name: str, mode: Mode, world_seed: int) -> Path:
+    """The cache of one mode on one world: named by the mode, the world seed and a digest of the mode's data
+    settings (the worlds, store and sets of other streets or scans are never reused; the trained runs inside are
+    keyed by the network's recipe and seed)."""
+    import hashlib
+
+    data = {k: getattr(mode, k) for k in ("train_seqs", "test_seqs", "world_scans", "train_every", "test_every")}
+    digest = hashlib.sha1(json.dumps(data, sort_keys=True).encode()).hexdigest()[:6]
+    return root / f"{name}_w{world_seed}_{digest}"
 
 
 def log(text: str) -> None:
@@ -299,8 +316,11 @@ def train_all(work: Path, paths: dict[str, Path], names: list[str], seeds: int, 
         return [run_job(j) for j in jobs]
     from pipelines.workers import process_pool
 
+    # the largest sets first (a training's cost grows with its points), so that the last job to start is a short one
+    order = sorted(range(len(jobs)), key=lambda k: -paths[jobs[k][0]].stat().st_size)
     with process_pool(workers) as pool:
-        return list(pool.map(run_job, jobs))
+        done = dict(zip(order, pool.map(run_job, [jobs[k] for k in order]), strict=True))
+    return [done[k] for k in range(len(jobs))]
 
 
 def cfg_tag(cfg: segnet.SegNetConfig) -> str:
@@ -577,13 +597,14 @@ def criteria(summary: dict) -> list[str]:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--quick", action="store_true", help="one training sequence of 24 scans (8 training scans), "
-                                                         "300 steps of two scans, one seed")
+    ap.add_argument("--quick", action="store_true", help="one training street of 40 scans (20 training scans), the "
+                                                         "full mode's test set, 600 steps of two scans, one seed")
     ap.add_argument("--world-seed", type=int, default=7, help="seed of the synthetic worlds (no bundled model was "
                                                                "trained on 7)")
-    ap.add_argument("--sets", default=",".join(SETS), help=f"comma list of {', '.join(SETS)}")
+    ap.add_argument("--sets", default=None, help=f"comma list of {', '.join(SETS)} (default: all; --quick: "
+                                                  f"{','.join(QUICK_SETS)}, no completions)")
     ap.add_argument("--seeds", type=int, default=None, help="training seeds (default 3, --quick 1)")
-    ap.add_argument("--steps", type=int, default=None, help="optimizer steps per training (default 600, --quick 300)")
+    ap.add_argument("--steps", type=int, default=None, help="optimizer steps per training (default 600)")
     ap.add_argument("--workers", type=int, default=1, help="processes (trainings, completions, resampling)")
     ap.add_argument("--real-frames", default="2,5,8,11,14,17", help="real-drive frames of the label-free proxy "
                                                                    "('' = skip the real drive)")
@@ -593,13 +614,13 @@ def main() -> None:
     t_start = time.perf_counter()
     mode_name = "quick" if args.quick else "full"
     mode = MODES[mode_name]
-    names = [n for n in args.sets.split(",") if n]
+    names = [n for n in (args.sets or ",".join(QUICK_SETS if args.quick else SETS)).split(",") if n]
     bad = [n for n in names if n not in SETS]
     if bad:
         raise SystemExit(f"unknown training sets {bad}; valid: {', '.join(SETS)}")
     seeds = args.seeds or mode.seeds
     cfg = segnet.SegNetConfig(steps=args.steps or mode.steps, batch=mode.batch)
-    work = args.work / f"{mode_name}_w{args.world_seed}"
+    work = mode_dir(args.work, mode_name, mode, args.world_seed)
     log(f"{mode_name} mode, world seed {args.world_seed}, sets {', '.join(names)}, {seeds} seed(s), "
         f"{cfg.steps} steps; work {work}")
     paths = training_sets(work, mode, args.world_seed, names, args.workers)

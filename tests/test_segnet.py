@@ -109,3 +109,18 @@ def test_the_source_field_of_view_is_the_hdl64e_beams_and_half_their_outer_gap()
     deg = np.array([2.1, 2.3, 5.0, 10.0, 0.0, -24.8, -25.1, -30.0])
     xyz = np.column_stack([np.full(len(deg), 20.0), np.zeros(len(deg)), 20.0 * np.tan(np.radians(deg))])
     assert bd.in_source_fov(xyz).tolist() == [True, False, False, False, True, True, False, False]
+
+
+def test_every_mode_setting_has_its_own_cache(tmp_path):
+    """The benchmark caches worlds, stores and training sets per mode; a changed setting (here the street length)
+    must not pick up the scans of the old one."""
+    import dataclasses
+
+    import bench_downstream as bd
+
+    quick = bd.MODES["quick"]
+    dirs = {bd.mode_dir(tmp_path, "quick", quick, 7), bd.mode_dir(tmp_path, "quick", quick, 11),
+            bd.mode_dir(tmp_path, "quick", dataclasses.replace(quick, world_scans=quick.world_scans + 1), 7),
+            bd.mode_dir(tmp_path, "full", bd.MODES["full"], 7)}
+    assert len(dirs) == 4
+    assert bd.mode_dir(tmp_path, "quick", quick, 7) == bd.mode_dir(tmp_path, "quick", dataclasses.replace(quick), 7)
