@@ -83,6 +83,8 @@ class Mode:
     seeds: int
 
 
+TRAINING_FIELDS = ("steps", "batch", "seeds")  # what the trained runs are keyed by, not the data they train on
+
 MODES = {
     # the full mode's streets (40 scans: the drive the scene's map is made of), test set and training budget; one
     # training street and one seed
@@ -97,7 +99,7 @@ def mode_dir(root: Path, name: str, mode: Mode, world_seed: int) -> Path:
     keyed by the network's recipe and seed)."""
     import hashlib
 
-    data = {k: getattr(mode, k) for k in ("train_seqs", "test_seqs", "world_scans", "train_every", "test_every")}
+    data = {k: v for k, v in mode.__dict__.items() if k not in TRAINING_FIELDS}  # a new field keys the cache too
     digest = hashlib.sha1(json.dumps(data, sort_keys=True).encode()).hexdigest()[:6]
     return root / f"{name}_w{world_seed}_{digest}"
 
