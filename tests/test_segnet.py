@@ -112,15 +112,19 @@ def test_the_source_field_of_view_is_the_hdl64e_beams_and_half_their_outer_gap()
 
 
 def test_every_mode_setting_has_its_own_cache(tmp_path):
-    """The benchmark caches worlds, stores and training sets per mode; a changed setting (here the street length)
-    must not pick up the scans of the old one."""
+    """The benchmark caches worlds, stores and training sets per mode; a changed data setting (any field but the
+    training budget) must not pick up the scans of the old one, and the budget must not throw the data away."""
     import dataclasses
 
     import bench_downstream as bd
 
     quick = bd.MODES["quick"]
-    dirs = {bd.mode_dir(tmp_path, "quick", quick, 7), bd.mode_dir(tmp_path, "quick", quick, 11),
-            bd.mode_dir(tmp_path, "quick", dataclasses.replace(quick, world_scans=quick.world_scans + 1), 7),
-            bd.mode_dir(tmp_path, "full", bd.MODES["full"], 7)}
-    assert len(dirs) == 4
-    assert bd.mode_dir(tmp_path, "quick", quick, 7) == bd.mode_dir(tmp_path, "quick", dataclasses.replace(quick), 7)
+    key = bd.mode_dir(tmp_path, "quick", quick, 7)
+    assert key == bd.mode_dir(tmp_path, "quick", dataclasses.replace(quick), 7)
+    assert key != bd.mode_dir(tmp_path, "quick", quick, 11)
+    assert bd.mode_dir(tmp_path, "full", bd.MODES["full"], 7) not in (key, bd.mode_dir(tmp_path, "full", quick, 7))
+    for field in dataclasses.fields(bd.Mode):
+        value = getattr(quick, field.name)
+        changed = value + ("09",) if isinstance(value, tuple) else value + 1
+        other = bd.mode_dir(tmp_path, "quick", dataclasses.replace(quick, **{field.name: changed}), 7)
+        assert (other == key) == (field.name in bd.TRAINING_FIELDS), field.name
