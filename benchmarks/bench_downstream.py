@@ -51,6 +51,7 @@ the full mode with ``--sets source,raw,scene,target --workers 2`` 103 min while 
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import os
 import sys
@@ -67,7 +68,7 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 import segnet  # noqa: E402
 
 SETS = ("source", "raw", "fused", "scene", "scene-comp", "target")
-# what fits in 20 minutes on 2 cores: not the completions (about 80 s a scan), nor a 64-beam training (twice a 32-beam)
+# what fits in 20 minutes on 2 cores: not the completions (about 32 s a scan), nor a 64-beam training (twice a 32-beam)
 QUICK_SETS = ("raw", "scene", "target")
 SOURCE_SENSOR, TARGET_SENSOR = "hdl64e", "hdl32e"
 RUN = "down"  # the completion run's name in the training store
@@ -99,11 +100,13 @@ def mode_dir(root: Path, name: str, mode: Mode, world_seed: int) -> Path:
     """The cache of one mode on one world: named by the mode, the world seed and a digest of the mode's data
     settings (the worlds, store and sets of other streets or scans are never reused; the trained runs inside are
     keyed by the network's recipe and seed)."""
-    import hashlib
-
     data = {k: v for k, v in mode.__dict__.items() if k not in TRAINING_FIELDS}  # a new field keys the cache too
-    digest = hashlib.sha1(json.dumps(data, sort_keys=True).encode()).hexdigest()[:6]
-    return root / f"{name}_w{world_seed}_{digest}"
+    return root / f"{name}_w{world_seed}_{short_digest(json.dumps(data, sort_keys=True), 6)}"
+
+
+def short_digest(text: str, n: int) -> str:
+    """The first ``n`` hex digits of the SHA-1 of ``text``: the name of a cache keyed by settings."""
+    return hashlib.sha1(text.encode()).hexdigest()[:n]
 
 
 def log(text: str) -> None:
@@ -328,9 +331,7 @@ def train_all(work: Path, paths: dict[str, Path], names: list[str], seeds: int, 
 
 
 def cfg_tag(cfg: segnet.SegNetConfig) -> str:
-    import hashlib
-
-    return hashlib.sha1(cfg.model_dump_json().encode()).hexdigest()[:8]
+    return short_digest(cfg.model_dump_json(), 8)
 
 
 # ----------------------------------------------------------------------------- label-free statistics
