@@ -622,7 +622,9 @@ def main() -> None:
     names = [n for n in (args.sets or ",".join(QUICK_SETS if args.quick else SETS)).split(",") if n]
     bad = [n for n in names if n not in SETS]
     if bad:
-        raise SystemExit(f"unknown training sets {bad}; valid: {', '.join(SETS)}")
+        print(f"bench_downstream.py: --sets: unknown training sets {', '.join(bad)}; valid: {', '.join(SETS)}",
+              file=sys.stderr)
+        raise SystemExit(2)
     seeds = args.seeds or mode.seeds
     cfg = segnet.SegNetConfig(steps=args.steps or mode.steps, batch=mode.batch)
     work = mode_dir(args.work, mode_name, mode, args.world_seed)

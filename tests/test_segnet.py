@@ -128,3 +128,16 @@ def test_every_mode_setting_has_its_own_cache(tmp_path):
         changed = value + ("09",) if isinstance(value, tuple) else value + 1
         other = bd.mode_dir(tmp_path, "quick", dataclasses.replace(quick, **{field.name: changed}), 7)
         assert (other == key) == (field.name in bd.TRAINING_FIELDS), field.name
+
+
+def test_unknown_training_set_is_refused_before_anything_is_written(tmp_path):
+    import subprocess
+
+    bench = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_downstream.py"
+    r = subprocess.run([sys.executable, str(bench), "--quick", "--sets", "raw,bogus", "--work", str(tmp_path / "w")],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2
+    assert r.stderr.strip().splitlines() == [
+        "bench_downstream.py: --sets: unknown training sets bogus; "
+        "valid: source, raw, fused, scene, scene-comp, target"]
+    assert not (tmp_path / "w").exists()
