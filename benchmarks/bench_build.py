@@ -73,7 +73,7 @@ def child_map_prefix(args) -> dict:
     """The map graph over the first ``args.prefix`` scans (nothing written)."""
     from dask import delayed
 
-    from lidpm_data.build_config import BuildConfig
+    from lidpm_data.store.build_config import BuildConfig
     from pipelines.build import task_map_leaf, task_map_merge
     from pipelines.runner import Runner
 
@@ -97,8 +97,8 @@ def child_lidiff(args) -> dict:
     """LiDiff's map_from_scans: after every scan, quantize the whole map again (numpy stand-in for
     ``ME.utils.sparse_quantize(map / 0.1, return_index=True)``: floor keys, first index per voxel)."""
     from lidpm_data import geometry as G
-    from lidpm_data.build_config import BuildConfig
     from lidpm_data.store import open_store
+    from lidpm_data.store.build_config import BuildConfig
 
     base = _rss_mb()
     cfg = BuildConfig()
@@ -170,7 +170,7 @@ def main() -> None:
         return
 
     args.data = world(args.scans)
-    from lidpm_data import kitti
+    from lidpm_data.formats import kitti
 
     seq = kitti.open_sequence(args.data, "00")
     n_points = sum(seq.scan_path(i).stat().st_size // 16 for i in range(len(seq)))

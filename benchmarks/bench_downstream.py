@@ -137,7 +137,7 @@ def target_scan(truth, i: int, sensor, seed: int) -> tuple[np.ndarray, np.ndarra
 
 
 def learning(raw_labels: np.ndarray) -> np.ndarray:
-    from lidpm_data.labels import learning_lut
+    from lidpm_data.formats.labels import learning_lut
 
     return learning_lut()[np.asarray(raw_labels, np.uint32) & 0xFFFF]
 
@@ -163,7 +163,7 @@ def load_set(path: Path) -> list[segnet.Scan]:
 
 def read_tree(root: Path, keys: Keys) -> list[segnet.Scan]:
     """Scans (by store index = file stem) of a resampled SemanticKITTI tree, learning classes."""
-    from lidpm_data import kitti
+    from lidpm_data.formats import kitti
 
     out, seqs = [], {}
     for seq, i in keys:
@@ -178,8 +178,8 @@ def read_tree(root: Path, keys: Keys) -> list[segnet.Scan]:
 def resampled(source, plans, keys: Keys, out: Path, workers: int) -> list[segnet.Scan]:
     """Resimulate the plans' scans of ``keys`` as target-sensor scans into ``out`` (as ``lidpm-data resample``
     does) and read them back."""
-    from lidpm_data.resample import ResampleConfig
     from lidpm_data.sensors import get_sensor
+    from lidpm_data.sensors.resample import ResampleConfig
     from pipelines.resampling import resample_to_kitti
 
     want = {(s, f"{i:06d}") for s, i in keys}
@@ -210,7 +210,7 @@ def completion_run(store: Path, keys: Keys, workers: int) -> None:
 
 def training_sets(work: Path, mode: Mode, world_seed: int, names: list[str], workers: int) -> dict[str, Path]:
     """Every training set (cached as ``work/sets/NAME.npz``) and the test set; {name: path}."""
-    from lidpm_data import kitti
+    from lidpm_data.formats import kitti
     from lidpm_data.sensors import get_sensor
     from lidpm_data.synth import load_truth
     from pipelines.build import build
@@ -336,7 +336,7 @@ def cfg_tag(cfg: segnet.SegNetConfig) -> str:
 
 # ----------------------------------------------------------------------------- label-free statistics
 def nearest_rows(xyz: np.ndarray, beams) -> np.ndarray:
-    """Row (0 = top) of the target ring whose ray passes nearest to each point (:class:`lidpm_data.rings.Beams`
+    """Row (0 = top) of the target ring whose ray passes nearest to each point (:class:`lidpm_data.drive.rings.Beams`
     cones: a laser's height included)."""
     rho = np.hypot(xyz[:, 0], xyz[:, 1]).astype(np.float64)
     z = xyz[:, 2].astype(np.float64)
@@ -442,7 +442,7 @@ def load_net(path: Path, cfg: segnet.SegNetConfig):
 
 
 def synthetic_proxy(paths: dict[str, Path], names: list[str], net) -> dict[str, dict[str, float]]:
-    from lidpm_data.rings import Beams
+    from lidpm_data.drive.rings import Beams
     from lidpm_data.sensors import get_sensor
 
     target = [s.xyz for s in load_set(paths["target"])]
@@ -457,8 +457,8 @@ def realdrive_proxy(work: Path, net, frames: list[int]) -> dict[str, dict[str, f
 
     from fidelity_realdrive import DRIVE, split_drive
 
-    from lidpm_data.resample import ResampleConfig, resample
-    from lidpm_data.rings import recover_rings
+    from lidpm_data.drive.rings import recover_rings
+    from lidpm_data.sensors.resample import ResampleConfig, resample
     from lidpm_data.store import open_store
     from pipelines.build import build
     from pipelines.scenes import StoreScenes, scene_ranks
@@ -502,7 +502,7 @@ def spearman(a: list[float], b: list[float]) -> float:
 def summarize(runs: list[dict], names: list[str]) -> dict:
     """mean, std, per seed and per class of the mIoU, for the whole test scans and (``*_fov``) for their points
     inside the source sensor's field of view."""
-    from lidpm_data.labels import label_table
+    from lidpm_data.formats.labels import label_table
 
     table = label_table()
     names_of = {int(c): table["labels"][str(raw)]["name"] for c, raw in table["learning_inv"].items()}

@@ -104,7 +104,7 @@ def generated(work: Path, layout: str, args) -> Path:
 
 
 def read_ply(path: Path) -> np.ndarray:
-    from lidpm_data.pointio import read_cloud
+    from lidpm_data.formats.pointio import read_cloud
 
     return read_cloud(path).xyz
 
@@ -142,7 +142,7 @@ def equal_count_jsd(clouds, refs, same=False, draws=3) -> tuple[float, float]:
 def dense_layout(out: Path, names: list[str], counts: list[int]) -> list[np.ndarray]:
     """The baseline without a model: each scene's own street (the same lots, poles and cars as its start cloud:
     they are drawn first from the scene's generator) sampled densely by area, cut to ``counts`` random points."""
-    from lidpm_data.layouts import layout_points
+    from lidpm_data.synth.layouts import layout_points
     from pipelines.generate import GenerateConfig, resolve_layout, scene_seeds
 
     doc = json.loads((out / "generate.json").read_text())
@@ -157,8 +157,8 @@ def dense_layout(out: Path, names: list[str], counts: list[int]) -> list[np.ndar
 
 
 def resampled_start(start: list[np.ndarray], seed: int) -> list[np.ndarray]:
-    from lidpm_data.resample import ResampleConfig, resample
     from lidpm_data.sensors import get_sensor
+    from lidpm_data.sensors.resample import ResampleConfig, resample
 
     sensor = get_sensor("hdl64e")
     return [resample(s, sensor, ResampleConfig(seed=seed)).xyz for s in start]
@@ -202,8 +202,8 @@ def picture(path: Path, rows: list[tuple[str, np.ndarray, np.ndarray, np.ndarray
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from lidpm_data.labels import colour_lut
-    from lidpm_data.layouts import BUILDING, CAR, PARKING, POLE, ROAD, SIDEWALK, TERRAIN
+    from lidpm_data.formats.labels import colour_lut
+    from lidpm_data.synth.layouts import BUILDING, CAR, PARKING, POLE, ROAD, SIDEWALK, TERRAIN
 
     lut = colour_lut() / 255.0
     fig, axes = plt.subplots(len(rows), 4, figsize=(16, 4.1 * len(rows)), constrained_layout=True)
@@ -260,7 +260,7 @@ def main() -> None:
     ap.add_argument("--picture", type=Path, default=Path(__file__).resolve().parents[1] / "docs" /
                     "generate_layouts.png")
     args = ap.parse_args()
-    from lidpm_data import kitti
+    from lidpm_data.formats import kitti
     from lidpm_data.store import open_store
 
     args.work.mkdir(parents=True, exist_ok=True)
@@ -279,7 +279,7 @@ def main() -> None:
         out = generated(args.work, layout, args)
         names = sorted(p.stem for p in (out / "ply").glob("*.ply"))[: args.scenes]
         start = [read_ply(out / "start" / f"{n}.ply") for n in names]
-        from lidpm_data.pointio import read_cloud
+        from lidpm_data.formats.pointio import read_cloud
 
         labels = read_cloud(out / "start" / f"{names[0]}.ply").label
         diff = [read_ply(out / "diffusion" / f"{n}.ply") for n in names]

@@ -46,8 +46,8 @@ def in_tracks(points: np.ndarray, truth, pad: float = 0.05) -> np.ndarray:
 def main() -> None:
     from scipy.spatial import cKDTree
 
-    from lidpm_data.build_config import BuildConfig
     from lidpm_data.store import open_store
+    from lidpm_data.store.build_config import BuildConfig
     from lidpm_data.synth import SynthConfig, generate_world, load_truth
     from pipelines.build import build
 

@@ -1,4 +1,4 @@
-"""Reader speed: lidpm's own .ply / .pcd decoders (``lidpm_data.plypcd``) against open3d's reader on the same
+"""Reader speed: lidpm's own .ply / .pcd decoders (``lidpm_data.formats.plypcd``) against open3d's reader on the same
 files, every format open3d writes (ply binary / ascii, pcd binary / ascii / binary_compressed), and that both
 read the same points.
 
@@ -38,7 +38,7 @@ def main() -> None:
     args = ap.parse_args()
     import open3d as o3d
 
-    from lidpm_data.pointio import read_cloud
+    from lidpm_data.formats.pointio import read_cloud
 
     rng = np.random.default_rng(0)
     n = args.points

@@ -25,9 +25,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from lidpm_data import kitti  # noqa: E402
-from lidpm_data.resample import cast_mesh, raycast, reconstruct_mesh, zbuffer  # noqa: E402
+from lidpm_data.formats import kitti  # noqa: E402
 from lidpm_data.sensors import get_sensor  # noqa: E402
+from lidpm_data.sensors.resample import cast_mesh, raycast, reconstruct_mesh, zbuffer  # noqa: E402
 from lidpm_data.synth import SynthConfig, generate_world, load_truth  # noqa: E402
 
 

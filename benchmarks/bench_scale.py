@@ -48,7 +48,7 @@ def make_world(root: Path, n_scans: int, n_points: int, loop: int, seed: int = 0
     """A labelled SemanticKITTI tree: ground (40), walls (50) and parked cars (10) of a 120 m block, a car
     driving loops around it (``loop`` scans per lap), each scan a random ``n_points`` of the world within
     50 m plus a few moving (252) points."""
-    from lidpm_data import kitti
+    from lidpm_data.formats import kitti
 
     if (root / "sequences/00/poses.txt").is_file() and \
             len(list((root / "sequences/00/velodyne").glob("*.bin"))) == n_scans:
@@ -102,7 +102,7 @@ def _tree_rss_mb(pid: int) -> float:
 
 
 def child_build(args) -> dict:
-    from lidpm_data.build_config import BuildConfig
+    from lidpm_data.store.build_config import BuildConfig
     from pipelines.build import build
 
     cfg = BuildConfig(**json.loads(args.config))
@@ -149,7 +149,7 @@ def child_stage_cpu(args) -> dict:
     """CPU seconds of each stage alone (synchronous, one process): the per-scan cost on one core."""
     import resource
 
-    from lidpm_data.build_config import BuildConfig
+    from lidpm_data.store.build_config import BuildConfig
     from pipelines.build import build
 
     cfg = BuildConfig(**json.loads(args.config))
@@ -169,7 +169,7 @@ def child_open(args) -> dict:
     import numcodecs  # noqa: F401  (imports are not what is timed)
     import zarr  # noqa: F401
 
-    from lidpm_data import geometry, kitti  # noqa: F401
+    from lidpm_data.formats import kitti  # noqa: F401
     from lidpm_data.store import open_store
 
     opts = json.loads(args.storage_options) if args.storage_options else None

@@ -35,8 +35,8 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 
 def main() -> None:
-    from lidpm_data.resample import ResampleConfig
     from lidpm_data.sensors import get_sensor
+    from lidpm_data.sensors.resample import ResampleConfig
     from lidpm_data.synth import SynthConfig, generate_world
     from pipelines.build import build
     from pipelines.resampling import plan_inputs, resample_to_kitti
@@ -142,9 +142,9 @@ def parts(store: Path, sensor) -> None:
     from _rangeimage_numpy import unanswered_or_hidden
     from _zbuffer_numpy import zbuffer_numpy
 
-    from lidpm_data.rangeimage import RangeImage, columns
-    from lidpm_data.resample import zbuffer
-    from lidpm_data.rings import recover_rings
+    from lidpm_data.drive.rangeimage import RangeImage, columns
+    from lidpm_data.drive.rings import recover_rings
+    from lidpm_data.sensors.resample import zbuffer
     from lidpm_data.store import open_store
     from pipelines.scenes import StoreScenes, scene_ranks
 

@@ -40,12 +40,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from fidelity_resample import MOVING, TARGETS, score, world  # noqa: E402
 
-from lidpm_data import kitti  # noqa: E402
-from lidpm_data.fusion import fuse  # noqa: E402
+from lidpm_data.drive.fusion import fuse  # noqa: E402
+from lidpm_data.formats import kitti  # noqa: E402
 from lidpm_data.geometry import dedupe  # noqa: E402
 from lidpm_data.metrics import MetricsAccumulator, crop_prediction, ground_truth_for_scan  # noqa: E402
-from lidpm_data.resample import ResampleConfig, cast_mesh, resample  # noqa: E402
 from lidpm_data.sensors import get_sensor  # noqa: E402
+from lidpm_data.sensors.resample import ResampleConfig, cast_mesh, resample  # noqa: E402
 from lidpm_data.synth import load_truth  # noqa: E402
 
 STEP_COUNTS = (4, 6, 8, 10, 12, 20)

@@ -16,9 +16,9 @@ from pathlib import Path
 
 import numpy as np
 
-from lidpm_data import kitti
-from lidpm_data.raycast import cast_sensor, make_scene
+from lidpm_data.formats import kitti
 from lidpm_data.sensors import get_sensor
+from lidpm_data.sensors.raycast import cast_sensor, make_scene
 from lidpm_data.synth import SynthConfig, generate_world, load_truth
 
 

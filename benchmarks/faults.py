@@ -146,9 +146,9 @@ sys.path[:0] = [sys.argv[1], sys.argv[2]]
 import numpy as np
 from pathlib import Path
 from _fuzz import FORMATS, base_files, fd_output, mutate, reference_xyz
-from lidpm_data import kitti
+from lidpm_data.formats import kitti
 from lidpm_data.errors import DataError
-from lidpm_data.pointio import read_cloud
+from lidpm_data.formats.pointio import read_cloud
 tmp, n = Path(sys.argv[3]), int(sys.argv[4])
 rng = np.random.default_rng(0)
 counts = collections.Counter()

@@ -1,12 +1,12 @@
 """Ring-drop on a real drive: resimulating rings a sensor had from the rest of the drive, against its own returns.
 
 The drive in ``../shared/data/SFND_Lidar_Obstacle_Detection`` (22 consecutive KITTI HDL-64E scans, binary PCD in
-sensor order, no poses, no labels) is split by ring (rings from the point order, :mod:`lidpm_data.rings`): the
+sensor order, no poses, no labels) is split by ring (rings from the point order, :mod:`lidpm_data.drive.rings`): the
 **even rings of every scan are the dataset**, written as a folder of KITTI .bin files (the file order kept) and
 built into a store the way a user would (``lidpm-data build FOLDER STORE --poses kiss-icp``: KISS-ICP poses, a
 label-free map by visibility, deskewing when the scans are as recorded). The **odd rings of frames 5, 10 and 15
 are the truth**, and the target sensor is their own beam pattern (each ring's cone, its laser's height
-included: :meth:`lidpm_data.rings.Beams.as_sensor`).
+included: :meth:`lidpm_data.drive.rings.Beams.as_sensor`).
 
 Sources for each truth frame (z-buffer):
 
@@ -35,12 +35,12 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from lidpm_data import kitti  # noqa: E402
-from lidpm_data.build_config import BuildConfig  # noqa: E402
+from lidpm_data.drive.rings import ordered_ring_ids, recover_rings  # noqa: E402
+from lidpm_data.formats import kitti  # noqa: E402
+from lidpm_data.formats.pointio import read_cloud  # noqa: E402
 from lidpm_data.metrics import nn_distances  # noqa: E402
-from lidpm_data.pointio import read_cloud  # noqa: E402
-from lidpm_data.resample import ResampleConfig, resample  # noqa: E402
-from lidpm_data.rings import ordered_ring_ids, recover_rings  # noqa: E402
+from lidpm_data.sensors.resample import ResampleConfig, resample  # noqa: E402
+from lidpm_data.store.build_config import BuildConfig  # noqa: E402
 
 DRIVE = Path(__file__).resolve().parents[2] / "shared/data/SFND_Lidar_Obstacle_Detection/src/sensors/data/pcd/data_1"
 VARIANTS = {"default": {}, "no-deskew": {"deskew": "off"}, "no-visibility": {"map_dynamic": "none"},

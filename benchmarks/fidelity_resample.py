@@ -13,7 +13,7 @@ Sources per scan (``--sources``):
 
 * ``raw``: the whole scan, every point, as ``lidpm-data resample SCAN`` resimulates it (its defaults: z-buffer,
   interpolated front surface); ``raw-nearest``: the same with the nearest-point rule (the earlier default);
-* ``completion``: the model's output alone; ``fused``: :func:`lidpm_data.fusion.fuse` of the scan and the
+* ``completion``: the model's output alone; ``fused``: :func:`lidpm_data.drive.fusion.fuse` of the scan and the
   completion (``complete --resample --source fused``);
 * ``scene-nocomp``: the scan's sequence scene without any model (``resample STORE --stage scene``): the scan plus
   the store's map around it (:mod:`pipelines.scenes`); ``scene``: the same plus the completed points where no
@@ -49,11 +49,11 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from lidpm_data import kitti  # noqa: E402
-from lidpm_data.fusion import FusionConfig, fuse  # noqa: E402
+from lidpm_data.drive.fusion import FusionConfig, fuse  # noqa: E402
+from lidpm_data.formats import kitti  # noqa: E402
 from lidpm_data.metrics import nn_distances  # noqa: E402
-from lidpm_data.resample import ResampleConfig, cast_mesh, resample  # noqa: E402
 from lidpm_data.sensors import get_sensor  # noqa: E402
+from lidpm_data.sensors.resample import ResampleConfig, cast_mesh, resample  # noqa: E402
 from lidpm_data.synth import SynthConfig, generate_world, load_truth  # noqa: E402
 
 MOVING = 252  # raw semantic ids >= 252 are moving objects
@@ -99,7 +99,7 @@ def completions(root: Path, work: Path, scans: list[int], args) -> dict[int, np.
     """{scan: completion} of the world's scan files, computed once per (world, checkpoint, refinement, options).
     A refined completion refines the cached unrefined one (what ``complete`` does: the post-processed diffusion
     output gets its 6x offsets and is post-processed again), so both share one diffusion run."""
-    from lidpm_data.pointio import read_cloud, write_cloud
+    from lidpm_data.formats.pointio import read_cloud, write_cloud
     from pipelines.complete import (
         CompleteConfig,
         completion_model,
@@ -230,7 +230,7 @@ def main() -> None:
     ap.add_argument("--work", type=Path, default=Path("/tmp/lidpm_fidelity"), help="worlds, stores, completions")
     ap.add_argument("--json", type=Path, default=None, help="write every per-scan number here")
     args = ap.parse_args()
-    from lidpm_data.scene import SceneConfig
+    from lidpm_data.drive.scene import SceneConfig
 
     args.work.mkdir(parents=True, exist_ok=True)
     scans = [int(v) for v in args.scans.split(",")]

@@ -64,7 +64,7 @@ def load_scan(path: Path | None = None) -> tuple[np.ndarray, str]:
     if path.suffix == ".npy" and path.is_file():
         return np.load(path).astype(np.float32)[:, :3], path.name
     if path.is_file():
-        from lidpm_data.pointio import read_cloud
+        from lidpm_data.formats.pointio import read_cloud
 
         return np.asarray(read_cloud(path).xyz, np.float32), path.name
     return synthetic_scan(), "synthetic HDL-64E scan"
@@ -74,7 +74,7 @@ def synthetic_scan(seed: int = 3) -> np.ndarray:
     """One ~120K-point HDL-64E scan of a small synthetic world (lidpm_data.synth), lidar frame."""
     import tempfile
 
-    from lidpm_data import kitti
+    from lidpm_data.formats import kitti
     from lidpm_data.synth import SynthConfig, generate_world
 
     with tempfile.TemporaryDirectory() as tmp:

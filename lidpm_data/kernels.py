@@ -1,6 +1,6 @@
 """Compiled inner loops (numba) of the z-buffer and of range-image lookups.
 
-**Z-buffer.** :func:`lidpm_data.resample.zbuffer` states the rule and computes each point's range, elevation,
+**Z-buffer.** :func:`lidpm_data.sensors.resample.zbuffer` states the rule and computes each point's range, elevation,
 azimuth and footprint with numpy; the loops here carry out the rest point by point instead of one numpy array
 per (point, row, column) entry and a sort of all of them, which on a sequence scene (a scan plus the drive's
 map, ~350K points) cost ~0.25 s a scan:
@@ -17,7 +17,7 @@ float64 so comparisons against them are exact, and the results are bit for bit t
 (``tests/_zbuffer_numpy.py``).
 
 **Rings and range images.** :func:`rows_above`: for points in a scan's frame, how many of the scan's rings pass
-at or above each one (:meth:`lidpm_data.rings.Beams.rows_above`), the search started from a table of the rings'
+at or above each one (:meth:`lidpm_data.drive.rings.Beams.rows_above`), the search started from a table of the rings'
 slopes (:func:`slope_table`; the counts are the binary search's); :func:`bracket`: that, the point's column and
 the nearest returns of the rings just above and below it in one pass (the range image's free-space and occlusion
 tests); :func:`nearest_returns`: a scan's range image; :func:`keep_visible`: the points the occlusion test keeps,
@@ -273,7 +273,7 @@ SLOPE_BINS = 4096
 def slope_table(tan_e: np.ndarray, bins: int = SLOPE_BINS) -> tuple[np.ndarray, float, float]:
     """(counts, first slope, bins per unit slope): ``counts[b]`` rows whose ``-tan_e`` is at most the start of
     bin ``b``, the starting guess of :func:`_count_rows`. Rows whose slopes are not in order (never from
-    :mod:`lidpm_data.rings`) get a scale of -1: the search is then the binary search it replaces."""
+    :mod:`lidpm_data.drive.rings`) get a scale of -1: the search is then the binary search it replaces."""
     s = -np.asarray(tan_e, np.float64)
     if len(s) == 0 or not (np.diff(s) >= 0).all() or not np.isfinite(s).all():
         return np.zeros(1, np.int64), 0.0, -1.0
@@ -331,7 +331,7 @@ def _rows_above(ri, zi, tan_e, height, mean_h, max_steps, counts, lo, scale):
 @njit(cache=True, error_model="numpy")
 def rows_above(rho, z, tan_e, height, mean_h, max_steps, counts, lo, scale):
     """Per point (horizontal distance ``rho`` and height ``z``, float64), the number of rows whose ray passes
-    at or above it (:meth:`~lidpm_data.rings.Beams.rows_above`): found among the rows' slopes (``tan_e``,
+    at or above it (:meth:`~lidpm_data.drive.rings.Beams.rows_above`): found among the rows' slopes (``tan_e``,
     descending; ``counts, lo, scale``: their :func:`slope_table`) with the mean laser height ``mean_h``, then
     moved by the exact heights of the rows next to it, at most ``max_steps`` times."""
     out = np.empty(rho.shape[0], np.int64)
@@ -371,8 +371,8 @@ def bracket(p, az, tan_e, height, mean_h, near3, max_steps, counts, lo, scale):
     ``az = arctan2(y, x)`` (float64):
     horizontal distance ``rho``, whether a ring passes above and one below the point (``inside``), and the
     nearest returns ``near3`` (K, W) of the ring just above and of the ring just below it in the point's column
-    (:meth:`lidpm_data.rangeimage.RangeImage.free` and friends; rows as :func:`rows_above`, the column as
-    :func:`lidpm_data.rangeimage.columns`)."""
+    (:meth:`lidpm_data.drive.rangeimage.RangeImage.free` and friends; rows as :func:`rows_above`, the column as
+    :func:`lidpm_data.drive.rangeimage.columns`)."""
     n = p.shape[0]
     k, w = near3.shape
     rho = np.empty(n, np.float64)
@@ -404,7 +404,7 @@ def nearest_returns(p, az, row, n_rows, w, min_range):
     """The range image (``n_rows`` x ``w`` float32, ``inf`` = no return) of points ``p`` (N, 3) with their
     azimuths ``az = arctan2(y, x)`` (float64) and ring rows ``row`` (-1 = none): per cell the smallest
     horizontal distance (float64, stored as float32) of the points farther than ``min_range``; columns as
-    :func:`lidpm_data.rangeimage.columns` numbers them."""
+    :func:`lidpm_data.drive.rangeimage.columns` numbers them."""
     img = np.full((n_rows, w), np.inf, np.float32)
     per_rad = w / (2 * np.pi)
     for i in range(p.shape[0]):

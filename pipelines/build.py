@@ -28,8 +28,8 @@ from typing import Any
 
 import numpy as np
 
-from lidpm_data.build_config import STAGES, BuildConfig
 from lidpm_data.errors import DataError, naming_path
+from lidpm_data.store.build_config import STAGES, BuildConfig
 
 from .runner import Runner
 
@@ -80,8 +80,8 @@ def _bad(seq: str, i: int, stage: str, exc: DataError) -> dict:
 
 def task_raw(store, seq: str, i: int, scan_path, label_path) -> dict:
     """Read one scan (and labels), check it, write its raw rows; the result carries the stage record."""
-    from lidpm_data import kitti
-    from lidpm_data.drives import read_scan
+    from lidpm_data.formats import kitti
+    from lidpm_data.readers.drives import read_scan
     from lidpm_data.store import Store, digest_arrays, kept_rings
 
     try:
@@ -113,9 +113,9 @@ def task_raw(store, seq: str, i: int, scan_path, label_path) -> dict:
 
 def _scan_view(st, seq: str, j: int, counts: dict, poses: np.ndarray, deskewed: bool, sweep):
     """What scan ``j`` observed (its range image from the raw points, as recorded), for the visibility test."""
-    from lidpm_data.deskew import scan_motion
-    from lidpm_data.rangeimage import RangeImage
-    from lidpm_data.visibility import ScanView
+    from lidpm_data.drive.deskew import scan_motion
+    from lidpm_data.drive.rangeimage import RangeImage
+    from lidpm_data.drive.visibility import ScanView
 
     xyz = st.read_stage(seq, j, "raw", counts)["points"][:, :3]
     image = RangeImage.from_points(xyz, st.read_rings(seq, j, counts))
@@ -131,9 +131,9 @@ def task_map_leaf(store, seq: str, scans: list[int], cfg: dict, raw_counts: list
     window (``window_counts``: their raw record counts) saw through; both; none. ``deskewed``: undo each scan's
     sweep distortion first."""
     from lidpm_data import geometry as G
-    from lidpm_data.deskew import deskew, scan_motion
+    from lidpm_data.drive.deskew import deskew, scan_motion
+    from lidpm_data.drive.visibility import dynamic_mask
     from lidpm_data.store import Store
-    from lidpm_data.visibility import dynamic_mask
 
     c = BuildConfig(**cfg)
     st = Store(store, "r")
@@ -421,11 +421,11 @@ def build(dataset: str | Path, store_path: str | Path, *, sequences: list[str] |
     (see the module docstring); ``until`` stops after that stage. ``dataset`` and ``store_path`` are local
     paths or fsspec URLs (``storage_options`` for their filesystems; never written anywhere). ``poses``:
     ``file`` (poses.txt) or ``kiss-icp`` (estimated with KISS-ICP for sequences without poses.txt). The store is
-    written under its writer lock (:mod:`lidpm_data.lock`)."""
-    from lidpm_data import drives
-    from lidpm_data.lock import LOCK_NAME, remove_if_only_lock, writer_lock
+    written under its writer lock (:mod:`lidpm_data.store.lock`)."""
+    from lidpm_data.readers import drives
     from lidpm_data.storage import Location, as_path, remote_errors
     from lidpm_data.store import is_store
+    from lidpm_data.store.lock import LOCK_NAME, remove_if_only_lock, writer_lock
 
     progress = progress or (lambda stage, adv, total: None)
     force = sorted({parse_stage(f) for f in force}, key=STAGES.index)
@@ -523,8 +523,8 @@ def _sequence_poses(st, seq: str, so, progress: Progress) -> tuple[np.ndarray, d
     done = st.sequence_attrs(seq) if seq in st.sequences else {}
     if done.get("scan_ids") == list(so.scan_ids) and isinstance(done.get("pose_source"), dict):
         return st.poses(seq), done["pose_source"]  # estimated by an earlier (interrupted) build
-    from lidpm_data.drives import read_scan_points
-    from lidpm_data.odometry import OdometryConfig, estimate_poses
+    from lidpm_data.drive.odometry import OdometryConfig, estimate_poses
+    from lidpm_data.readers.drives import read_scan_points
 
     n = len(so)
     progress("poses", 0, n)
@@ -546,7 +546,7 @@ def _sweeping(so, xyz: np.ndarray) -> bool:
     as KITTI odometry's do not)."""
     if getattr(so, "instantaneous", False):
         return False
-    from lidpm_data.rings import recover_rings
+    from lidpm_data.drive.rings import recover_rings
 
     try:
         return recover_rings(xyz).as_recorded

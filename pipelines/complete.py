@@ -16,7 +16,7 @@ Per scan (reference.md §2.6-2.7, §4.4-4.6):
    holds the refined cloud as the scan's completion and the diffusion output beside it
    (``Store.read_run(run, seq, i, stage="diffusion")``); file outputs go to ``ply/`` (refined) and
    ``diffusion/`` (the diffusion output);
-5. the **fused scene** (:func:`lidpm_data.fusion.fuse`): the whole observed scan plus the completed (refined)
+5. the **fused scene** (:func:`lidpm_data.drive.fusion.fuse`): the whole observed scan plus the completed (refined)
    points in space it did not observe, stored with the run; it is what ``--resample`` resimulates by default.
 
 Inputs with fewer than ``min_points`` points in 3.5 < d < 50 m are refused.
@@ -45,9 +45,9 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from lidpm_data import geometry
+from lidpm_data.drive.fusion import FusionConfig
+from lidpm_data.drive.scene import SceneConfig
 from lidpm_data.errors import DataError, naming_path
-from lidpm_data.fusion import FusionConfig
-from lidpm_data.scene import SceneConfig
 
 DISC_STREAM = 7  # scan_rng stream of the ground disc drawn for file inputs
 
@@ -277,7 +277,7 @@ def store_inputs(store, keys: list[tuple[str, int]], cfg: CompleteConfig, n_cond
 
 def file_inputs(paths: list[Path], cfg: CompleteConfig, n_cond: int) -> list[ScanInput]:
     """Point-cloud files (.bin/.ply/.pcd/.npy/.pcd.bin) in the lidar frame."""
-    from lidpm_data.pointio import read_cloud
+    from lidpm_data.formats.pointio import read_cloud
 
     out = []
     for k, path in enumerate(paths):
@@ -342,8 +342,8 @@ def select_store_scans(store, sequences: list[str] | None, scans: set[int] | Non
 
 
 def _input_files(path: Path) -> list[Path]:
-    from lidpm_data.drives import natural_key
-    from lidpm_data.pointio import SUFFIXES
+    from lidpm_data.formats.pointio import SUFFIXES
+    from lidpm_data.readers.drives import natural_key
 
     if path.is_file():
         return [path]
@@ -356,10 +356,10 @@ def _input_files(path: Path) -> list[Path]:
 def run_completion(input_path: str | Path, cfg: CompleteConfig, **kw) -> CompleteResult:
     """Complete a store (results become the store run ``run_name``) or point-cloud files; see
     :func:`_run_completion` for the arguments. The scheduler is checked before anything is written, a store
-    input is written under its writer lock (:mod:`lidpm_data.lock`), and paths handed to workers are absolute
+    input is written under its writer lock (:mod:`lidpm_data.store.lock`), and paths handed to workers are absolute
     (a ``tcp://`` cluster may run in another directory)."""
-    from lidpm_data.lock import writer_lock
     from lidpm_data.storage import Location, is_url
+    from lidpm_data.store.lock import writer_lock
 
     from .resampling import is_store
     from .runner import Runner
@@ -374,7 +374,7 @@ def run_completion(input_path: str | Path, cfg: CompleteConfig, **kw) -> Complet
         out = kw.get("out")
         if out is None:  # _run_completion refuses it in one line
             return _run_completion(input_path, cfg, **kw)
-        from lidpm_data.lock import remove_if_only_lock
+        from lidpm_data.store.lock import remove_if_only_lock
 
         out = Path(out).absolute()
         created = not out.exists()
@@ -517,8 +517,8 @@ def _run_completion(
                     scene_clouds[c.key] = (sc.xyz, sc.source)
             outputs.append(f"{input_path}:runs/{run_name}/{c.key[0]}/{c.key[1]:06d}")
         else:
-            from lidpm_data.kitti import write_bin
-            from lidpm_data.pointio import Cloud, write_cloud
+            from lidpm_data.formats.kitti import write_bin
+            from lidpm_data.formats.pointio import Cloud, write_cloud
 
             from .resampling import FUSED_SIDECAR
 
@@ -630,14 +630,14 @@ def resume_keys(store, run_name: str, config: dict, keys: list[tuple[str, int]],
 
 def fuse_with_scan(c: Completion, scan: ScanInput, cfg: CompleteConfig, store=None):
     """The fused scene of a completion: the whole raw scan it came from (store raw stage, or the input file)
-    plus the completed points in space the scan did not observe (:func:`lidpm_data.fusion.fuse`)."""
-    from lidpm_data.fusion import fuse
+    plus the completed points in space the scan did not observe (:func:`lidpm_data.drive.fusion.fuse`)."""
+    from lidpm_data.drive.fusion import fuse
 
     if store is not None:
         raw, labels = store.read_raw(*c.key)
         xyz, intensity, ring = raw[:, :3], raw[:, 3], None
     else:
-        from lidpm_data.pointio import read_cloud
+        from lidpm_data.formats.pointio import read_cloud
 
         cloud = read_cloud(scan.source)
         xyz, intensity, ring, labels = cloud.xyz, cloud.intensity, cloud.ring, cloud.label
@@ -651,7 +651,7 @@ def _resample_outputs(input_path, store_mode: bool, run_name: str, out, sensor, 
                       on_progress, names: set[str], storage_options: dict | None = None) -> str:
     """Resimulate ``cfg.source`` (the scenes, the fused scenes, the completions or the raw scans) with ``sensor``
     into a SemanticKITTI tree; returns its root."""
-    from lidpm_data.resample import ResampleConfig
+    from lidpm_data.sensors.resample import ResampleConfig
 
     from .resampling import plan_inputs, resample_to_kitti
 
@@ -684,7 +684,7 @@ def _resample_outputs(input_path, store_mode: bool, run_name: str, out, sensor, 
 
 def resampled_clouds(result: CompleteResult) -> dict[str, dict[str, np.ndarray]]:
     """{sensor: {completion name: points}} read back from the written trees (for recordings)."""
-    from lidpm_data import kitti
+    from lidpm_data.formats import kitti
 
     out: dict[str, dict[str, np.ndarray]] = {}
     for name, root in result.resampled.items():

@@ -45,8 +45,8 @@ class DemoResult:
 
 def run_demo(out: str | Path, cfg: DemoConfig = DemoConfig(),
              on_progress: Callable[[str, int, int], None] | None = None) -> DemoResult:
-    from lidpm_data.build_config import BuildConfig
     from lidpm_data.store import open_store
+    from lidpm_data.store.build_config import BuildConfig
     from lidpm_data.synth import SynthConfig, generate_world
 
     from . import recording

@@ -4,7 +4,7 @@ The LiDPM paper's second use of its vanilla-DDPM formulation: switch the conditi
 denoising from a cloud sampled from an arbitrary shape instead of a scan. Per scene ``k`` (``first``,
 ``first + 1``, …):
 
-1. the **start cloud**: the layout's surfaces (:mod:`lidpm_data.layouts`: roads, parking strips, curbs,
+1. the **start cloud**: the layout's surfaces (:mod:`lidpm_data.synth.layouts`: roads, parking strips, curbs,
    sidewalks, façades, poles, parked cars; its random lots, poles and cars drawn from the scene's seed) sampled
    by area, farthest-point sampled to the model's unique budget (``points / duplication``; the bundled tiny
    model: 2K) and repeated ``duplication`` (10) times like a scan's start cloud;
@@ -34,7 +34,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from lidpm_data.errors import DataError
-from lidpm_data.layouts import LayoutConfig
+from lidpm_data.synth.layouts import LayoutConfig
 
 SEQUENCE = "00"
 OUTPUT_FOLDERS = ("ply", "diffusion", "start", "sequences")
@@ -46,7 +46,7 @@ class GenerateConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    layout: str = Field(description="straight, crossing, turn, or a polyline file (see lidpm_data.layouts)")
+    layout: str = Field(description="straight, crossing, turn, or a polyline file (see lidpm_data.synth.layouts)")
     scenes: int = Field(1, ge=1, description="scenes to generate")
     first: int = Field(0, ge=0, description="index of the first scene (scene k is the same in every run)")
     seed: int = Field(0, ge=0)
@@ -114,7 +114,7 @@ def scene_seeds(seed: int, index: int) -> tuple[np.random.Generator, int]:
 
 def resolve_layout(spec: str, params: LayoutConfig):
     """A named layout, or a polyline file (one DataError naming it when it is unusable)."""
-    from lidpm_data.layouts import layout_from
+    from lidpm_data.synth.layouts import layout_from
 
     return layout_from(spec, params)
 
@@ -122,7 +122,7 @@ def resolve_layout(spec: str, params: LayoutConfig):
 def start_for(cfg: GenerateConfig, index: int) -> tuple[np.ndarray, np.ndarray, int]:
     """(start cloud (points, 3), labels of its unique points, torch seed) of scene ``index`` of a resolved config
     (``points`` set)."""
-    from lidpm_data.layouts import layout_start_cloud
+    from lidpm_data.synth.layouts import layout_start_cloud
 
     rng, torch_seed = scene_seeds(cfg.seed, index)
     layout = resolve_layout(cfg.layout, cfg.params)
@@ -201,8 +201,8 @@ def resolve_config(cfg: GenerateConfig) -> GenerateConfig:
     """Check everything a run needs before anything is written, and fill in the model's budgets: the layout
     (file), the sensors, the checkpoints, the formulation, t0 against the steps the model was trained on, the
     solver steps and the point budget. One error (a DataError or the model's CheckpointError) per problem."""
-    from lidpm_data.layouts import LAYOUT_NAMES
     from lidpm_data.sensors import get_sensor
+    from lidpm_data.synth.layouts import LAYOUT_NAMES
     from lidpm_model.errors import CheckpointError
 
     layout_path = cfg.layout
@@ -241,7 +241,7 @@ def check_out(out: Path) -> None:
     if out.exists() and not out.is_dir():
         raise DataError(out, "exists and is not a folder")
     if out.is_dir() and not (out / CONFIG_NAME).is_file():
-        from lidpm_data.lock import LOCK_NAME
+        from lidpm_data.store.lock import LOCK_NAME
 
         if any(p.name != LOCK_NAME for p in out.iterdir()):
             raise DataError(out, f"exists, is not empty and holds no {CONFIG_NAME}: refusing to write into it "
@@ -263,7 +263,7 @@ def run_generation(cfg: GenerateConfig, out: str | Path, *, scheduler: str = "au
 
     Everything is checked before anything is written (:func:`resolve_config`, :func:`check_out`); ``out`` is
     written under its writer lock. ``rerun``: an .rrd path (start cloud, steps, result, resampled scans)."""
-    from lidpm_data.lock import remove_if_only_lock, writer_lock
+    from lidpm_data.store.lock import remove_if_only_lock, writer_lock
 
     from .runner import Runner
 
@@ -307,8 +307,8 @@ def _run_locked(cfg: GenerateConfig, out: Path, scheduler: str, workers: int | N
                 t_run: float) -> GenerateResult:
     import os
 
-    from lidpm_data import kitti
-    from lidpm_data.pointio import Cloud, write_cloud
+    from lidpm_data.formats import kitti
+    from lidpm_data.formats.pointio import Cloud, write_cloud
 
     from .runner import Runner
 
@@ -361,8 +361,8 @@ def _run_locked(cfg: GenerateConfig, out: Path, scheduler: str, workers: int | N
 def resample_scenes(out: Path, cfg: GenerateConfig, sensor_name: str, names: set[str],
                     on_progress=None) -> dict[str, str]:
     """Resimulate this run's scenes (``out``'s KITTI tree) with one sensor into ``out/resampled_SENSOR``."""
-    from lidpm_data.resample import ResampleConfig
     from lidpm_data.sensors import get_sensor
+    from lidpm_data.sensors.resample import ResampleConfig
 
     from .resampling import plan_inputs, resample_to_kitti
 
@@ -383,7 +383,7 @@ def resample_scenes(out: Path, cfg: GenerateConfig, sensor_name: str, names: set
 
 def resampled_scenes(resampled: dict[str, str]) -> dict[str, dict[str, np.ndarray]]:
     """{sensor: {scene name: points}} read back from the resampled trees (for the recording)."""
-    from lidpm_data import kitti
+    from lidpm_data.formats import kitti
 
     out: dict[str, dict[str, np.ndarray]] = {}
     for name, root in resampled.items():

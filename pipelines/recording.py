@@ -148,7 +148,7 @@ def scan_offsets(store, sequences) -> dict[str, int]:
 def _label_colours(labels: np.ndarray | None) -> np.ndarray | None:
     if labels is None:
         return None
-    from lidpm_data.labels import colour_lut
+    from lidpm_data.formats.labels import colour_lut
 
     return colour_lut()[np.asarray(labels, dtype=np.uint32) & 0xFFFF]
 

@@ -7,7 +7,7 @@ ingested scans, with remission and labels), ``gt`` (the ground-truth crops, labe
 (each scan's sequence scene: the scan plus the drive's map around it, :mod:`pipelines.scenes`; no model) or
 ``run:NAME`` (a run's completions: by default their scenes, the scan, the map and the completed points where
 no scan of a window saw anything; or ``--source fused|completion|scan``). Each scan goes through
-:func:`lidpm_data.resample.resample`; the result is written by :func:`resample_to_kitti` as::
+:func:`lidpm_data.sensors.resample.resample`; the result is written by :func:`resample_to_kitti` as::
 
     OUT/sequences/SS/velodyne/NNNNNN.bin    float32 x, y, z, intensity (new sensor frame)
     OUT/sequences/SS/labels/NNNNNN.label    when the source has labels (carried from the source points)
@@ -37,12 +37,12 @@ from pathlib import Path
 
 import numpy as np
 
-from lidpm_data import kitti
-from lidpm_data.drives import cloud_files, file_scan_ids
 from lidpm_data.errors import DataError, naming_path
-from lidpm_data.pointio import SUFFIXES, cloud_format, read_cloud
-from lidpm_data.resample import ResampleConfig, resample
+from lidpm_data.formats import kitti
+from lidpm_data.formats.pointio import SUFFIXES, cloud_format, read_cloud
+from lidpm_data.readers.drives import cloud_files, file_scan_ids
 from lidpm_data.sensors import Sensor
+from lidpm_data.sensors.resample import ResampleConfig, resample
 
 from . import __version__
 
@@ -142,7 +142,7 @@ def fused_scene(store, run: str, seq: str, i: int) -> Loaded:
         arrays, attrs = store.read_fused(run, seq, i)
         pts = arrays["points"]
         return pts, arrays.get("intensity"), arrays.get("labels"), observed_prefix(len(pts), attrs["observed"]), None
-    from lidpm_data.fusion import FusionConfig, fuse
+    from lidpm_data.drive.fusion import FusionConfig, fuse
 
     raw, lab = store.read_raw(seq, i)
     fz = fuse(raw[:, :3], store.read_run(run, seq, i), FusionConfig(**store.run_config(run).get("fusion", {})),
@@ -439,8 +439,8 @@ def resample_to_store(
     process, as :mod:`lidpm_data.store` describes) and resimulates the others; other settings are refused
     unless ``overwrite``. Bad input (a DataError) removes a set this call made; an interruption keeps what
     finished."""
-    from lidpm_data.lock import writer_lock
     from lidpm_data.storage import Location
+    from lidpm_data.store.lock import writer_lock
 
     loc = Location(store_path, storage_options)
     with naming_path(str(loc)), writer_lock(loc, "lidpm-data resample"):
@@ -524,8 +524,8 @@ def resample_to_kitti(
     files, and the sequences are renamed into place at the end. After an interruption (``kill -9``, an OS
     error such as a full disk) a rerun of the same job (same input, scans, sensor and settings) keeps the
     finished scans; another job clears the folder; bad input (a DataError) leaves nothing behind. ``out`` is
-    written under its writer lock (:mod:`lidpm_data.lock`)."""
-    from lidpm_data.lock import remove_if_only_lock, writer_lock
+    written under its writer lock (:mod:`lidpm_data.store.lock`)."""
+    from lidpm_data.store.lock import remove_if_only_lock, writer_lock
 
     out = Path(out)
     _check_out(out, plans, source if isinstance(source, str) and "://" in source else Path(source), overwrite)

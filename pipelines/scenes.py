@@ -1,4 +1,4 @@
-"""Sequence scenes of a build store's scans (:mod:`lidpm_data.scene` wired to :mod:`lidpm_data.store`).
+"""Sequence scenes of a build store's scans (:mod:`lidpm_data.drive.scene` wired to :mod:`lidpm_data.store`).
 
 :class:`StoreScenes` assembles the scene of a store scan: the raw scan as recorded, the sequence's map around
 its pose (placed in the scan's own sweep when the map was deskewed, minus the map points toward which the
@@ -13,8 +13,8 @@ from collections import OrderedDict
 
 import numpy as np
 
+from lidpm_data.drive.scene import COMPLETED, Scene, SceneConfig
 from lidpm_data.errors import DataError
-from lidpm_data.scene import COMPLETED, Scene, SceneConfig
 
 
 class StoreScenes:
@@ -54,8 +54,8 @@ class StoreScenes:
         origin can get a return from: placed in the scan's own sweep when the scan was measured over one, and
         without the points toward which the scan's own rays (``own``, its :class:`ScanView`) got none nor, for a
         sensor at the scan's own origin (``same_origin``), those hidden behind what it saw
-        (:meth:`~lidpm_data.rangeimage.RangeImage.visible`)."""
-        from lidpm_data.deskew import reskew
+        (:meth:`~lidpm_data.drive.rangeimage.RangeImage.visible`)."""
+        from lidpm_data.drive.deskew import reskew
 
         near, local = self.map_rows_near(seq, pose)
         if own.motion is not None:
@@ -68,10 +68,10 @@ class StoreScenes:
         return self._map(seq)[4]
 
     def view(self, seq: str, j: int, raw_xyz: np.ndarray | None = None):
-        """What scan ``j`` observed (:class:`~lidpm_data.visibility.ScanView`), kept for the next scans."""
-        from lidpm_data.deskew import scan_motion
-        from lidpm_data.rangeimage import RangeImage
-        from lidpm_data.visibility import ScanView
+        """What scan ``j`` observed (:class:`~lidpm_data.drive.visibility.ScanView`), kept for the next scans."""
+        from lidpm_data.drive.deskew import scan_motion
+        from lidpm_data.drive.rangeimage import RangeImage
+        from lidpm_data.drive.visibility import ScanView
 
         key = (seq, j)
         if key in self._views:
@@ -94,8 +94,8 @@ class StoreScenes:
         """The scene of scan ``(seq, i)``; with ``completion`` (the scan's frame), its completed points where no
         scan of the window observed anything. ``same_origin``: the scene is for a sensor at the scan's own
         origin, so the map points hidden behind what the scan saw are left out (``cfg.occluded_margin``)."""
-        from lidpm_data.scene import build_scene
-        from lidpm_data.visibility import ScanView
+        from lidpm_data.drive.scene import build_scene
+        from lidpm_data.drive.visibility import ScanView
 
         raw, labels = self.store.read_raw(seq, i)
         xyz = raw[:, :3]

@@ -71,7 +71,7 @@ def store_samples(path: str | Path, sequences: list[str] | None = None, storage_
     """The training pairs of a store (local path or URL); :class:`~lidpm_data.errors.DataError` when it has
     none. A remote store gets the default local cache unless ``cache`` is given."""
     from lidpm_data.errors import DataError
-    from lidpm_data.kitti import select_sequences
+    from lidpm_data.formats.kitti import select_sequences
     from lidpm_data.storage import is_url
     from lidpm_data.store import open_store
 

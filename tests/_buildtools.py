@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from lidpm_data import kitti
+from lidpm_data.formats import kitti
 
 #: Small sample sizes so tests exercise FPS/tiling without 180K-point arrays.
 SMALL = {"n_scan": 1500, "n_gt": 6000, "n_disc": 200}

@@ -24,7 +24,7 @@ def base_files(folder: Path, rng: np.random.Generator, n: int = 48) -> dict[str,
     """One valid file per format (the .ply / .pcd written by open3d, as lidpm writes them)."""
     import open3d as o3d
 
-    from lidpm_data import kitti
+    from lidpm_data.formats import kitti
 
     folder.mkdir(parents=True, exist_ok=True)
     xyz = rng.normal(0, 15, (n, 3)).astype(np.float32)

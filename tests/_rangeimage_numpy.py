@@ -1,12 +1,12 @@
-"""The map-visibility rule of :meth:`lidpm_data.rangeimage.RangeImage.visible` as numpy masks over the bracket
+"""The map-visibility rule of :meth:`lidpm_data.drive.rangeimage.RangeImage.visible` as numpy masks over the bracket
 lookups: an independent statement of what the compiled pass keeps, for the tests and ``bench_scene.py``."""
 
 from __future__ import annotations
 
 import numpy as np
 
+from lidpm_data.drive.rangeimage import HIDDEN_MARGIN_PER_M, RangeImage
 from lidpm_data.kernels import bracket
-from lidpm_data.rangeimage import HIDDEN_MARGIN_PER_M, RangeImage
 
 #: A slope table that makes the row search the plain binary search (:func:`lidpm_data.kernels.slope_table`).
 BINARY_SEARCH = (np.zeros(1, np.int64), 0.0, -1.0)

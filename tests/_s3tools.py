@@ -196,7 +196,7 @@ def s3_proxy(upstream: str, strip: tuple[str, ...] = (), drop_every: int = 0):
 
 _RACER = """
 import sys, time
-from lidpm_data.lock import StoreLocked, writer_lock
+from lidpm_data.store.lock import StoreLocked, writer_lock
 from lidpm_data.storage import Location
 loc = Location(sys.argv[1], {"endpoint_url": sys.argv[2]})
 loc.exists("warm-up")  # the S3 client is set up before the start

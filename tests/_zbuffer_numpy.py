@@ -7,8 +7,8 @@ from __future__ import annotations
 import numpy as np
 
 from lidpm_data.errors import DataError
-from lidpm_data.resample import ResampleResult, _check_inputs, _origin, _point_angles, _result
 from lidpm_data.sensors import Sensor
+from lidpm_data.sensors.resample import ResampleResult, _check_inputs, _origin, _point_angles, _result
 
 _NO_WINNER = np.iinfo(np.int64).max
 
@@ -85,7 +85,7 @@ def _expand(counts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def zbuffer_numpy(xyz, sensor: Sensor, *, surfel_radius=0.05, origin=None, intensity=None, labels=None,
                   ray_drop: float = 0.0, seed: int = 0, prefer_footprint: bool = True, secondary=None,
                   surface: str = "interpolate", surface_gap: tuple[float, float] = (0.3, 0.05)) -> ResampleResult:
-    """:func:`lidpm_data.resample.zbuffer`'s rule (its docstring) on valid inputs, every step an array."""
+    """:func:`lidpm_data.sensors.resample.zbuffer`'s rule (its docstring) on valid inputs, every step an array."""
     xyz = _check_inputs(xyz, intensity, labels)
     secondary = None if secondary is None else np.asarray(secondary)
     radius = np.asarray(surfel_radius, dtype=np.float32)

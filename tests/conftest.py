@@ -56,7 +56,7 @@ def synth_world(tmp_path_factory) -> Path:
 
 def _build_store(tmp_path_factory, world: Path, name: str, **budgets) -> Path:
     """``world`` built into a new folder ``name`` of the session's temporary folder with these budgets."""
-    from lidpm_data.build_config import BuildConfig
+    from lidpm_data.store.build_config import BuildConfig
     from pipelines.build import build
 
     path = tmp_path_factory.mktemp(name) / "st.zarr"
@@ -72,7 +72,7 @@ def kill_world(tmp_path_factory) -> tuple[Path, Path, Path]:
     import yaml
     from _buildtools import SMALL, tiny_world
 
-    from lidpm_data.build_config import BuildConfig
+    from lidpm_data.store.build_config import BuildConfig
     from pipelines.build import build
 
     base = tmp_path_factory.mktemp("kill_world")

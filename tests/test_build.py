@@ -17,10 +17,10 @@ from _buildtools import SMALL, assert_same_store, store_arrays, tiny_world
 from typer.testing import CliRunner
 
 from lidpm_data import geometry as G
-from lidpm_data import kitti
-from lidpm_data.build_config import BuildConfig
-from lidpm_data.labels import MOVING_CLASSES, static_mask
+from lidpm_data.formats import kitti
+from lidpm_data.formats.labels import MOVING_CLASSES, static_mask
 from lidpm_data.store import open_store
+from lidpm_data.store.build_config import BuildConfig
 from pipelines import build as B
 from pipelines import runner as R
 from pipelines.cli import app

@@ -80,7 +80,7 @@ def test_store_completion_deterministic_and_batch_independent(small_store, check
 
 @pytest.mark.slow
 def test_file_completion_with_resampling_and_rerun(small_store, checkpoint, tmp_path):
-    from lidpm_data import kitti
+    from lidpm_data.formats import kitti
     from lidpm_data.sensors import get_sensor
     from lidpm_data.store import open_store
 
@@ -178,8 +178,8 @@ def test_dask_scheduler_gives_the_same_run(small_store, checkpoint):
 
 
 def test_fused_scene_is_stored_with_the_run_and_resampled_by_default(small_store, checkpoint, tmp_path):
-    from lidpm_data import kitti
-    from lidpm_data.fusion import fuse
+    from lidpm_data.drive.fusion import fuse
+    from lidpm_data.formats import kitti
     from lidpm_data.store import open_store
 
     cfg = _cfg(checkpoint, steps=3)
@@ -220,8 +220,8 @@ def test_file_completion_writes_the_fused_scene_and_mount_offset_moves_the_senso
                                                                                   tmp_path):
     import json
 
-    from lidpm_data import kitti
-    from lidpm_data.pointio import read_cloud
+    from lidpm_data.formats import kitti
+    from lidpm_data.formats.pointio import read_cloud
     from lidpm_data.store import open_store
 
     raw, lab = open_store(small_store).read_raw("00", 1)
@@ -250,7 +250,7 @@ def test_file_completion_writes_the_fused_scene_and_mount_offset_moves_the_senso
 def test_too_few_points_refused_with_one_line(checkpoint, tmp_path):
     rng = np.random.default_rng(0)
     pts = np.c_[rng.uniform(5, 20, (50, 2)), rng.uniform(-1, 1, 50), np.zeros(50)].astype(np.float32)
-    from lidpm_data import kitti
+    from lidpm_data.formats import kitti
 
     kitti.write_bin(tmp_path / "few.bin", pts)
     res = _cli("complete", tmp_path / "few.bin", "--checkpoint", checkpoint, "--out", tmp_path / "o")
@@ -261,7 +261,7 @@ def test_too_few_points_refused_with_one_line(checkpoint, tmp_path):
 
 
 def test_partial_azimuth_scan_is_completed_only_inside_its_sectors(small_store, checkpoint, tmp_path):
-    from lidpm_data import kitti
+    from lidpm_data.formats import kitti
     from lidpm_data.store import open_store
     from pipelines.complete import azimuth_bins
 

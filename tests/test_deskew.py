@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from lidpm_data import kitti
-from lidpm_data.deskew import Sweep, deskew, reskew, scan_motion, sweep_times
+from lidpm_data.drive.deskew import Sweep, deskew, reskew, scan_motion, sweep_times
+from lidpm_data.formats import kitti
 
 
 @pytest.fixture(scope="module")
@@ -22,7 +22,7 @@ def swept_world(tmp_path_factory):
 def _distance_to_mesh(points_world: np.ndarray, truth) -> np.ndarray:
     import open3d as o3d
 
-    from lidpm_data.raycast import make_scene
+    from lidpm_data.sensors.raycast import make_scene
 
     scene = make_scene(truth.vertices, truth.triangles)
     return scene.compute_distance(o3d.core.Tensor(points_world.astype(np.float32))).numpy()

@@ -617,7 +617,7 @@ def world(tmp_path_factory) -> Path:
     import yaml
     from _buildtools import SMALL, tiny_world
 
-    from lidpm_data.build_config import BuildConfig
+    from lidpm_data.store.build_config import BuildConfig
     from pipelines.build import build
 
     base = tmp_path_factory.mktemp("docs_world")
@@ -675,7 +675,7 @@ def test_synth_commands(key, here):
     """Two scans of 128 columns each: the sequences, sensor and sweep the command names."""
     import json
 
-    from lidpm_data import kitti
+    from lidpm_data.formats import kitti
     from lidpm_data.sensors import get_sensor
 
     argv = documented(key, {"--scans": "2", "--azimuth": "128"})
@@ -733,7 +733,7 @@ def test_resample_commands(here, world):
     import numpy as np
     from _buildtools import tiny_world
 
-    from lidpm_data import kitti
+    from lidpm_data.formats import kitti
     from lidpm_data.sensors import get_sensor, load_sensor_file
     from lidpm_data.store import open_store
 
@@ -764,7 +764,7 @@ def test_resample_commands(here, world):
 def test_generate_commands(here):
     """One scene of 2,000 start points in 2 steps for each documented generate command: the folders the
     comment lists, the resampled tree, the recording, the first scene's number."""
-    from lidpm_data import kitti
+    from lidpm_data.formats import kitti
 
     sizes = {"--scenes": "1", "--points": "2000", "--steps": "2"}
     cmd = doc_command("generate --layout straight --scenes 4 --out gen/")
@@ -792,8 +792,8 @@ def test_complete_commands(here, world):
     lists, resimulated as an HDL-32E; the same seen from a sensor 1.5 m forward."""
     import json
 
-    from lidpm_data import kitti
     from lidpm_data.errors import DataError
+    from lidpm_data.formats import kitti
     from lidpm_data.store import open_store
 
     copy_in(world / "kitti.zarr", here / "kitti.zarr")
@@ -842,7 +842,7 @@ def test_info_of_a_label_free_store(here):
 
     from _buildtools import SMALL
 
-    from lidpm_data.build_config import BuildConfig
+    from lidpm_data.store.build_config import BuildConfig
     from lidpm_data.synth import SynthConfig, generate_world
     from pipelines.build import build
 
@@ -859,7 +859,7 @@ def test_resample_a_run_by_raycasting(here, world):
     """A run's sequence scenes (the scan, the drive's map, the completion) ray cast as a VLP-16."""
     import numpy as np
 
-    from lidpm_data import kitti
+    from lidpm_data.formats import kitti
     from lidpm_data.sensors import get_sensor
 
     with_toy_run(copy_in(world / "kitti.zarr", here / "store.zarr"))
@@ -877,7 +877,7 @@ def test_complete_a_folder_with_ddpm(here):
     """DDPM from t0 = 5 on the CPU (the docs' GPU), with a checkpoint given by its path."""
     from _buildtools import tiny_world
 
-    from lidpm_data import kitti
+    from lidpm_data.formats import kitti
     from pipelines.complete import default_checkpoint
 
     (here / "run/checkpoints").mkdir(parents=True)
@@ -992,7 +992,7 @@ def test_official_weights_commands(here, shared_data):
     scan completed with the import (300 condition points, 1 step: the output is noise)."""
     import json
 
-    from lidpm_data import kitti
+    from lidpm_data.formats import kitti
     from lidpm_model.toy import toy_scene
 
     copy_in(shared_data / "upstream_checkpoints" / "lidpm_cr025.ckpt", here / "LIDPM.ckpt")

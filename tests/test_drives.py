@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from lidpm_data import kitti
-from lidpm_data.pointio import Cloud, read_cloud, write_cloud
+from lidpm_data.formats import kitti
+from lidpm_data.formats.pointio import Cloud, read_cloud, write_cloud
 
 
 @pytest.fixture(scope="module")

@@ -10,7 +10,7 @@ import pytest
 from typer.testing import CliRunner
 
 from lidpm_data import metrics as M
-from lidpm_data.pointio import write_cloud
+from lidpm_data.formats.pointio import write_cloud
 from pipelines import report as R
 from pipelines.cli import app
 

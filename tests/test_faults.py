@@ -38,8 +38,8 @@ from _buildtools import SMALL, assert_same_store, store_arrays
 from typer.testing import CliRunner
 
 from lidpm_data.errors import DataError
-from lidpm_data.lock import LOCK_NAME, StoreLocked, holder, writer_lock
 from lidpm_data.store import open_store
+from lidpm_data.store.lock import LOCK_NAME, StoreLocked, holder, writer_lock
 from pipelines.cli import app
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -112,7 +112,7 @@ def world(kill_world):
 def test_lock_is_exclusive_names_the_holder_and_dies_with_it(tmp_path):
     folder = tmp_path / "s"
     folder.mkdir()
-    code = ("import sys, time\nfrom lidpm_data.lock import writer_lock\n"
+    code = ("import sys, time\nfrom lidpm_data.store.lock import writer_lock\n"
             f"with writer_lock({str(folder)!r}, 'holder-cmd'):\n    print('held', flush=True)\n    time.sleep(60)\n")
     proc = subprocess.Popen([sys.executable, "-c", code], env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     try:
@@ -172,7 +172,7 @@ def test_a_refused_writer_changes_nothing(world, tmp_path):
 def test_file_completion_takes_its_output_folders_lock(tmp_path):
     """``complete FILES --out OUT`` writes under OUT's writer lock: a second writer is refused in one line
     before any work, and OUT is left as it was."""
-    from lidpm_data.pointio import Cloud, write_cloud
+    from lidpm_data.formats.pointio import Cloud, write_cloud
 
     rng = np.random.default_rng(1)
     scan = write_cloud(tmp_path / "scan.ply", Cloud(rng.uniform(-20, 20, (3000, 3)).astype(np.float32)))
@@ -289,8 +289,8 @@ def test_dropped_connections_are_retried_and_the_store_is_exact(world, tmp_path,
     assert "Traceback" not in res.stdout + res.stderr
     assert counts["dropped"] >= 10, counts
     assert_same_store(ref, _s3_copy(fs, "lidpm/dropped.zarr", tmp_path / "copy.zarr"), sources=False)
-    from lidpm_data.lock import lock_state
     from lidpm_data.storage import Location
+    from lidpm_data.store.lock import lock_state
 
     assert lock_state(Location("s3://lidpm/dropped.zarr", {"endpoint_url": endpoint})) == {
         "kind": "conditional-put", "writer": {}}
@@ -466,7 +466,7 @@ def test_permission_and_read_only_errors_are_one_line(world, tmp_path, monkeypat
 
 # ----------------------------------------------------------------------------- truncated point-cloud files
 def _cloud_files(tmp_path: Path) -> dict[str, Path]:
-    from lidpm_data.pointio import Cloud, write_cloud
+    from lidpm_data.formats.pointio import Cloud, write_cloud
 
     rng = np.random.default_rng(0)
     xyz = rng.uniform(-20, 20, (3000, 3)).astype(np.float32)
@@ -501,8 +501,8 @@ def _read_case(fmt: str, path: Path):
     """(result or None, DataError or None, text written to the terminal, warnings) of reading one file."""
     from _fuzz import fd_output
 
-    from lidpm_data import kitti
-    from lidpm_data.pointio import read_cloud
+    from lidpm_data.formats import kitti
+    from lidpm_data.formats.pointio import read_cloud
 
     result = error = None
     with warnings.catch_warnings(record=True) as caught, fd_output() as out:
@@ -577,7 +577,7 @@ def test_fuzzed_files_through_resample_and_check(tmp_path):
     In-process under a file-descriptor capture, and three cases as real processes."""
     from _fuzz import FORMATS, base_files, fd_output, mutate
 
-    from lidpm_data import kitti
+    from lidpm_data.formats import kitti
 
     rng = np.random.default_rng(7)
     bases = base_files(tmp_path / "base", rng, n=400)
@@ -720,7 +720,7 @@ def test_store_dataerror_for_a_regular_file(tmp_path):
 # ----------------------------------------------------------------------------- SemanticKITTI-complete outputs
 @pytest.mark.slow
 def test_resampled_tree_of_a_sparse_run_is_a_standard_sequence(world, tmp_path):
-    from lidpm_data import kitti
+    from lidpm_data.formats import kitti
 
     _, _, ref = world
     store = tmp_path / "s.zarr"

@@ -6,9 +6,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from lidpm_data.fusion import FusionConfig, free_space_mask, fuse, scan_range_image, source_beams
-from lidpm_data.resample import cast_mesh, zbuffer
+from lidpm_data.drive.fusion import FusionConfig, free_space_mask, fuse, scan_range_image, source_beams
 from lidpm_data.sensors import Sensor, get_sensor
+from lidpm_data.sensors.resample import cast_mesh, zbuffer
 from lidpm_data.synth.mesh import box
 
 SENSOR = Sensor(name="test16", elevation_deg=tuple(np.linspace(10.0, -20.0, 16)), n_azimuth=720, min_range=0.5,
@@ -76,7 +76,7 @@ def test_observed_points_come_first_unchanged_with_labels_and_nearest_labels_for
 def test_no_fused_point_in_observed_free_space_on_a_synthetic_scan(synth_world):
     """Against the synthetic scan's own range image: no added point lies where a ray of the scan passed
     farther than it (tested on the exact beam table of the scanner)."""
-    from lidpm_data import kitti
+    from lidpm_data.formats import kitti
 
     seq = kitti.open_sequence(synth_world, "00")
     pts = seq.read_scan(3)[:, :3]
@@ -91,7 +91,7 @@ def test_no_fused_point_in_observed_free_space_on_a_synthetic_scan(synth_world):
 
 
 def test_source_beams_recovers_the_scanner_table(synth_world):
-    from lidpm_data import kitti
+    from lidpm_data.formats import kitti
 
     sensor = get_sensor("hdl64e")
     pts = kitti.open_sequence(synth_world, "00").read_scan(0)[:, :3]

@@ -13,9 +13,9 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from lidpm_data import kitti
 from lidpm_data.errors import DataError
-from lidpm_data.layouts import (
+from lidpm_data.formats import kitti
+from lidpm_data.synth.layouts import (
     BUILDING,
     CAR,
     PARKING,

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from lidpm_data import kitti, labels
 from lidpm_data.errors import DataError
-from lidpm_data.pointio import Cloud, read_cloud, write_cloud
+from lidpm_data.formats import kitti, labels
+from lidpm_data.formats.pointio import Cloud, read_cloud, write_cloud
 
 RNG = np.random.default_rng(0)
 

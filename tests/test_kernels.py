@@ -8,8 +8,8 @@ from _zbuffer_numpy import zbuffer_numpy
 
 from lidpm_data.geometry import invert_pose, transform
 from lidpm_data.kernels import near_in_frame
-from lidpm_data.resample import zbuffer
 from lidpm_data.sensors import Sensor, get_sensor
+from lidpm_data.sensors.resample import zbuffer
 
 FIELDS = ("xyz", "row", "col", "source_index", "label", "intensity", "ring")
 
@@ -73,7 +73,7 @@ def test_zbuffer_handles_empty_and_out_of_range_inputs():
 
 
 def test_zbuffer_on_a_real_scan_matches(shared_data):
-    from lidpm_data.pointio import read_cloud
+    from lidpm_data.formats.pointio import read_cloud
 
     xyz = read_cloud(shared_data / "LiDiff/lidiff/Datasets/test/000123.ply").xyz  # a full HDL-64E scan
     for name in ("hdl32e", "vlp16"):
@@ -99,8 +99,8 @@ def test_near_in_frame_matches_the_numpy_crop_and_transform():
 def test_bracket_matches_a_brute_force_lookup():
     """The free-space / occlusion lookup: rows by brute force over every ring's height at the point's distance,
     the column as `columns` numbers them, the nearest return of the column and its neighbours."""
-    from lidpm_data.rangeimage import RangeImage, columns
-    from lidpm_data.rings import Beams
+    from lidpm_data.drive.rangeimage import RangeImage, columns
+    from lidpm_data.drive.rings import Beams
 
     rng = np.random.default_rng(8)
     sensor = get_sensor("hdl64e")
@@ -133,8 +133,8 @@ def test_visible_keeps_what_the_masks_keep(drop_unanswered, drop_hidden):
     `unanswered_or_hidden`'s masks (rows by the plain binary search)."""
     from _rangeimage_numpy import unanswered_or_hidden
 
-    from lidpm_data.rangeimage import RangeImage
-    from lidpm_data.rings import Beams
+    from lidpm_data.drive.rangeimage import RangeImage
+    from lidpm_data.drive.rings import Beams
 
     rng = np.random.default_rng(9)
     base = Beams.of_sensor(get_sensor("hdl64e"))

@@ -18,8 +18,8 @@ from _buildtools import SMALL, assert_same_store, tiny_world
 from _s3tools import KEY, ROOT, SECRET, dask_cluster, moto_server, race_writers, s3_env
 from typer.testing import CliRunner
 
-from lidpm_data.build_config import BuildConfig
 from lidpm_data.store import open_store
+from lidpm_data.store.build_config import BuildConfig
 from pipelines.build import build
 from pipelines.cli import app
 
@@ -132,7 +132,7 @@ def test_one_writer_per_store_on_s3_a_lease_that_expires_when_its_holder_dies(s3
     data = tiny_world(tmp_path / "data", n_scans=2, n_points=1000)
     opts = json.dumps({"endpoint_url": endpoint})
     monkeypatch.setenv("LIDPM_LOCK_TTL", "3")
-    code = ("import sys, time\nfrom lidpm_data.lock import writer_lock\nfrom lidpm_data.storage import Location\n"
+    code = ("import sys, time\nfrom lidpm_data.store.lock import writer_lock\nfrom lidpm_data.storage import Location\n"
             f"with writer_lock(Location('s3://lidpm/locked.zarr', {{'endpoint_url': {endpoint!r}}}), 'holder-cmd'):\n"
             "    print('held', flush=True)\n    time.sleep(120)\n")
     holder = subprocess.Popen([sys.executable, "-c", code], cwd=ROOT, stdout=subprocess.PIPE, text=True,
@@ -172,8 +172,8 @@ def test_conditional_put_lock_lets_exactly_one_of_two_racing_writers_in(s3):
     """10 pairs of writers started together on the local S3 server: in each pair exactly one takes the lock
     and the other is refused in one line. Five race for a store without a lock object (If-None-Match: *),
     five for one a writer has released (If-Match on the ETag both read)."""
-    from lidpm_data.lock import lock_state, writer_lock
     from lidpm_data.storage import Location
+    from lidpm_data.store.lock import lock_state, writer_lock
 
     endpoint, fs = s3
     opts = {"endpoint_url": endpoint}
@@ -198,14 +198,14 @@ def test_lock_falls_back_to_the_lease_where_the_endpoint_ignores_conditions(s3, 
     probe PUT is not refused: the lock is the unconditional lease with its read-back guard, and says so."""
     from _s3tools import s3_proxy
 
-    from lidpm_data.lock import StoreLocked, lock_state, writer_lock
     from lidpm_data.storage import Location
+    from lidpm_data.store.lock import StoreLocked, lock_state, writer_lock
 
     endpoint, fs = s3
     data = tiny_world(tmp_path / "data", n_scans=2, n_points=1000)
     with s3_proxy(endpoint, strip=("if-match", "if-none-match")) as (proxy, _):
         url = "s3://lidpm/plain.zarr"
-        code = ("import time\nfrom lidpm_data.lock import writer_lock\nfrom lidpm_data.storage import Location\n"
+        code = ("import time\nfrom lidpm_data.store.lock import writer_lock\nfrom lidpm_data.storage import Location\n"
                 f"with writer_lock(Location({url!r}, {{'endpoint_url': {proxy!r}}}), 'lease-holder') as lk:\n"
                 "    print(lk.kind, flush=True)\n    time.sleep(120)\n")
         holder = subprocess.Popen([sys.executable, "-c", code], cwd=ROOT, stdout=subprocess.PIPE, text=True)

@@ -36,7 +36,7 @@ def test_the_tour_is_a_list_of_commands():
 def test_the_readme_tour_runs(tmp_path, monkeypatch):
     """Every tour command exits 0 and leaves what the README says: a store, a 32-beam tree of the scenes, a run
     with its resimulated scans, a report."""
-    from lidpm_data import kitti
+    from lidpm_data.formats import kitti
     from lidpm_data.store import open_store
     from pipelines.cli import app
 

@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 from _buildtools import SMALL, tiny_world
 
-from lidpm_data.build_config import BuildConfig
 from lidpm_data.errors import DataError
 from lidpm_data.store import open_store
+from lidpm_data.store.build_config import BuildConfig
 from pipelines import recording as R
 from pipelines.build import build
 from pipelines.complete import Completion, ScanInput

@@ -100,7 +100,7 @@ def test_cli_refine_options_evaluate_stages_and_files(small_store, checkpoints, 
     res = _cli("evaluate", small_store, "--run", "cli_ref", "--stage", "raw")
     assert res.exit_code == 2
     # file inputs: ply/ holds the refined cloud, diffusion/ the diffusion output
-    from lidpm_data.pointio import read_cloud
+    from lidpm_data.formats.pointio import read_cloud
     from lidpm_data.store import open_store
 
     st = open_store(small_store)

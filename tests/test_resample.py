@@ -8,12 +8,12 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from lidpm_data import kitti
 from lidpm_data.errors import DataError
-from lidpm_data.pointio import Cloud, write_cloud
-from lidpm_data.raycast import cast_sensor, make_scene
-from lidpm_data.resample import ResampleConfig, cast_mesh, raycast, resample, zbuffer
+from lidpm_data.formats import kitti
+from lidpm_data.formats.pointio import Cloud, write_cloud
 from lidpm_data.sensors import SENSORS, Sensor, get_sensor
+from lidpm_data.sensors.raycast import cast_sensor, make_scene
+from lidpm_data.sensors.resample import ResampleConfig, cast_mesh, raycast, resample, zbuffer
 
 HDL64_PLY = "LiDiff/lidiff/Datasets/test/000123.ply"
 NUSCENES = "mmdetection3d/demo/data/nuscenes/n015-2018-07-24-11-22-45+0800__LIDAR_TOP__1532402927647951.pcd.bin"
@@ -373,7 +373,7 @@ def test_resample_dispatches_on_the_config():
 
 # ----------------------------------------------------------------------------- real scans
 def test_real_hdl64e_scan_to_32_beams(shared_data):
-    from lidpm_data.pointio import read_cloud
+    from lidpm_data.formats.pointio import read_cloud
 
     cloud = read_cloud(shared_data / HDL64_PLY)
     for name in ("hdl32e", "kitti64-32"):
@@ -391,7 +391,7 @@ def test_real_hdl64e_scan_to_32_beams(shared_data):
 
 
 def test_real_nuscenes_sweep_rings_are_recovered(shared_data):
-    from lidpm_data.pointio import read_cloud
+    from lidpm_data.formats.pointio import read_cloud
 
     cloud = read_cloud(shared_data / NUSCENES)
     s = SENSORS["hdl32e"]
@@ -578,8 +578,8 @@ def test_cli_missing_input(tmp_path):
 def small_store(tmp_path_factory):
     from _buildtools import SMALL, tiny_world
 
-    from lidpm_data.build_config import BuildConfig
     from lidpm_data.store import open_store
+    from lidpm_data.store.build_config import BuildConfig
     from pipelines.build import build
 
     root = tiny_world(tmp_path_factory.mktemp("kitti"), n_scans=3)

@@ -149,8 +149,8 @@ def test_resample_into_the_store_resumes_an_interrupted_set(store, monkeypatch):
         return real_write(self, name, seq, i, *a, **kw)
 
     monkeypatch.setattr(Store, "write_resampled", interrupted)
-    from lidpm_data.resample import ResampleConfig
     from lidpm_data.sensors import get_sensor
+    from lidpm_data.sensors.resample import ResampleConfig
 
     with pytest.raises(KeyboardInterrupt):  # the command's own settings, as the CLI passes them
         resampling_mod.resample_to_store(store, resampling_mod.plan_inputs(store, stage="raw"), "h32",

@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from lidpm_data.rangeimage import RangeImage
-from lidpm_data.raycast import cast_sensor, make_scene
-from lidpm_data.rings import Beams, recover_rings, ring_ids_from_order
+from lidpm_data.drive.rangeimage import RangeImage
+from lidpm_data.drive.rings import Beams, recover_rings, ring_ids_from_order
 from lidpm_data.sensors import get_sensor
+from lidpm_data.sensors.raycast import cast_sensor, make_scene
 from lidpm_data.synth.mesh import box, grid
 
 
@@ -123,7 +123,7 @@ def real_drive(shared_data):
 
 
 def test_real_hdl64e_drive_has_64_rings_as_recorded(real_drive):
-    from lidpm_data.pointio import read_cloud
+    from lidpm_data.formats.pointio import read_cloud
 
     for f in real_drive[:3]:
         rings = recover_rings(read_cloud(f).xyz)
@@ -136,7 +136,7 @@ def test_real_hdl64e_drive_has_64_rings_as_recorded(real_drive):
 
 
 def test_a_motion_compensated_semantickitti_scan_is_not_as_recorded(shared_data):
-    from lidpm_data.pointio import read_cloud
+    from lidpm_data.formats.pointio import read_cloud
 
     path = shared_data / "LiDiff/lidiff/Datasets/test/000123.ply"
     if not path.is_file():

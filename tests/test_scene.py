@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from lidpm_data.rangeimage import RangeImage
-from lidpm_data.scene import COMPLETED, MAP, OBSERVED, SceneConfig, build_scene
-from lidpm_data.visibility import ScanView
+from lidpm_data.drive.rangeimage import RangeImage
+from lidpm_data.drive.scene import COMPLETED, MAP, OBSERVED, SceneConfig, build_scene
+from lidpm_data.drive.visibility import ScanView
 
 
 def _cli(*args):
@@ -63,8 +63,8 @@ def test_map_points_the_scan_measured_itself_are_left_out():
 def test_completed_points_rank_after_measured_ones():
     """A completion in front of the observed wall (a ghost the free-space test did not get to remove): ranked
     after the measured points it takes no cell a measured point lands in, and without ranks it would."""
-    from lidpm_data.resample import zbuffer
     from lidpm_data.sensors import get_sensor
+    from lidpm_data.sensors.resample import zbuffer
     from pipelines.scenes import scene_ranks
 
     sensor = get_sensor("hdl32e")
@@ -117,9 +117,9 @@ def test_value_the_store_scene_beats_resampling_the_raw_scan(value_world):
     (`resample STORE --stage scene`: the scan plus the drive's map) beats resampling the raw scan on Chamfer
     distance and coverage at 0.2 m against the exact truth (the mesh at that time, movers included), from a
     labelled and from a label-free build."""
-    from lidpm_data import kitti
-    from lidpm_data.resample import cast_mesh
+    from lidpm_data.formats import kitti
     from lidpm_data.sensors import get_sensor
+    from lidpm_data.sensors.resample import cast_mesh
     from lidpm_data.synth import load_truth
 
     root, stores, base = value_world
@@ -150,7 +150,7 @@ def test_the_build_keeps_each_scans_rings_and_scenes_read_them(tmp_path, monkeyp
     """`build` keeps every scan's recovered rings beside its points (range images need no second recovery): they
     equal a fresh recovery from the raw scan, and a scene made from them equals one made without them (a store
     built before rings were kept)."""
-    from lidpm_data.rings import recover_rings
+    from lidpm_data.drive.rings import recover_rings
     from lidpm_data.store import Store, open_store
     from lidpm_data.synth import SynthConfig, generate_world
     from pipelines.build import build

@@ -84,7 +84,7 @@ def test_source_and_target_scans_of_one_pose_see_the_same_world(tmp_path):
     import bench_downstream as bd
     from scipy.spatial import cKDTree
 
-    from lidpm_data import kitti
+    from lidpm_data.formats import kitti
     from lidpm_data.sensors import get_sensor
     from lidpm_data.synth import load_truth
 

@@ -186,7 +186,7 @@ def test_azimuth_offsets_turn_the_rays():
 
 
 def test_nuscenes_sweep_rings_match_the_hdl32e_table(shared_data):
-    from lidpm_data.pointio import read_cloud
+    from lidpm_data.formats.pointio import read_cloud
 
     cloud = read_cloud(shared_data / NUSCENES)
     r = np.linalg.norm(cloud.xyz, axis=1)

@@ -9,9 +9,9 @@ import pytest
 from _buildtools import SMALL, tiny_world
 from typer.testing import CliRunner
 
-from lidpm_data.build_config import BuildConfig
 from lidpm_data.errors import DataError
 from lidpm_data.store import FORMAT_VERSION, open_store
+from lidpm_data.store.build_config import BuildConfig
 from pipelines.build import build
 from pipelines.cli import app
 
@@ -112,7 +112,7 @@ def test_read_api(built):
     assert st.sequences == ["00"] and st.n_scans("00") == 5
     assert st.scan_keys() == [("00", i) for i in range(5)]
     assert st.scan_keys("raw", ["0"]) == [("00", i) for i in range(5)]
-    from lidpm_data import kitti
+    from lidpm_data.formats import kitti
 
     seq = kitti.open_sequence(root, "00")
     np.testing.assert_allclose(st.pose("00", 3), seq.poses[3])
@@ -354,7 +354,7 @@ def test_encoded_records_behave_as_the_dict_and_write_the_same_bytes():
     import json
     import sys
 
-    from lidpm_data.records import EncodedRecords
+    from lidpm_data.store.records import EncodedRecords
 
     rng = np.random.default_rng(4)
     def rec(i):
@@ -403,8 +403,8 @@ def test_stage_digests_without_pydantic_equal_the_models():
     """``lidpm-data info`` computes the stage digests of a stored config without building the pydantic model:
     the same digests, for the defaults and for a changed config; an older config (fields missing) defers to
     the model."""
-    from lidpm_data.build_config import BuildConfig
-    from lidpm_data.stage_digests import FIELD_STAGES, stored_digests
+    from lidpm_data.store.build_config import BuildConfig
+    from lidpm_data.store.stage_digests import FIELD_STAGES, stored_digests
 
     assert FIELD_STAGES == {k: BuildConfig.stage_of(k) for k in BuildConfig.model_fields}
     for cfg in (BuildConfig(), BuildConfig(**SMALL), BuildConfig(map_voxel=0.2, fps_method="exact", seed=3)):

@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from lidpm_data import kitti
 from lidpm_data.errors import DataError
-from lidpm_data.labels import MOVING_CLASSES, split_label, static_mask
+from lidpm_data.formats import kitti
+from lidpm_data.formats.labels import MOVING_CLASSES, split_label, static_mask
 from lidpm_data.sensors import get_sensor
 from lidpm_data.synth import SynthConfig, generate_world, load_truth
 from lidpm_data.synth.mesh import rot_z
@@ -34,7 +34,7 @@ def _mesh_distance(vertices, triangles, xyz) -> tuple[np.ndarray, np.ndarray]:
     """Unsigned distance to the mesh and the closest triangle id."""
     import open3d as o3d
 
-    from lidpm_data.raycast import make_scene
+    from lidpm_data.sensors.raycast import make_scene
 
     scene = make_scene(vertices, triangles)
     q = o3d.core.Tensor(xyz.astype(np.float32))

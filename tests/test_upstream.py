@@ -205,7 +205,7 @@ def test_complete_runs_on_upstream_checkpoints(upstream, tmp_path, name):
     """The whole path runs on the .ckpt files themselves (random weights: the output is noise): LiDPM's, and
     LiDiff's diffusion network with its refinement network. One solver step keeps the random network's output
     from diverging; 300 condition points keep it fast."""
-    from lidpm_data.pointio import read_cloud
+    from lidpm_data.formats.pointio import read_cloud
     from lidpm_model.toy import toy_scene
 
     scan, _ = toy_scene(20000, seed=0)  # 2,000 scan points: above complete's 1,000-point minimum

@@ -5,12 +5,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from lidpm_data import kitti
-from lidpm_data.rangeimage import RangeImage
+from lidpm_data.drive.rangeimage import RangeImage
+from lidpm_data.drive.visibility import ScanView, VisibilityConfig, dynamic_mask, seen_through
+from lidpm_data.formats import kitti
 from lidpm_data.sensors import get_sensor
 from lidpm_data.synth.mesh import LabelledMesh, box, grid
 from lidpm_data.synth.scanner import scan_mesh
-from lidpm_data.visibility import ScanView, VisibilityConfig, dynamic_mask, seen_through
 
 SENSOR = get_sensor("hdl32e")
 N_AZ = 720
@@ -88,8 +88,8 @@ def test_dynamic_mask_needs_min_seen_views():
 
 @pytest.mark.slow
 def test_a_mover_crossing_the_street_leaves_no_trail_in_a_label_free_map(tmp_path):
-    from lidpm_data.build_config import BuildConfig
     from lidpm_data.store import open_store
+    from lidpm_data.store.build_config import BuildConfig
     from pipelines.build import build
 
     tree = _drive(tmp_path / "drive")

@@ -14,7 +14,7 @@ Layout (format ``lidpm-store`` version 2)::
     |   +-- raw/labels   (S, R) u32      (absent without labels); rows past the scan's count are 0
     |   +-- raw/ring     (S, R) i16      each point's ring row (-1: none), raw/beams (S, 256, 2) f64 each
     |   |                                ring's cone (tan of its slope, laser height): the scan's recovered
-    |   |                                rings (lidpm_data.rings), kept for its range images; the record's
+    |   |                                rings (lidpm_data.drive.rings), kept for its range images; the record's
     |   |                                counts say how many (``beams``; absent in stores built before)
     |   +-- crop/index   (S, C) u32      row i: the input crop (rows of raw), then the ground truth (rows of
     |   |                                the map); C = R + map points; sharded: one object per scan
@@ -34,17 +34,17 @@ Layout (format ``lidpm-store`` version 2)::
     |                                          when it is the refinement network's output)
     +-- runs/NAME/SS/NNNNNN.diffusion (K', 3)  beside a refined cloud: the diffusion output it refines
     +-- fused/NAME/SS/NNNNNN/  points (N, 3) f32, labels (N,) u32, intensity (N,) f32: the fused scene of run
-    |                          NAME (lidpm_data.fusion): the raw scan (rows 0..observed-1) plus the completed
+    |                          NAME (lidpm_data.drive.fusion): the raw scan (rows 0..observed-1) plus the completed
     |                          points it did not observe; attrs: done, observed, added, near, free
     +-- scenes/NAME/SS/NNNNNN/ completed (K, 3) f32, labels (K,) u32, intensity (K,) f32: the completed points
-    |                          run NAME adds to the scan's sequence scene (lidpm_data.scene: the raw scan, the
+    |                          run NAME adds to the scan's sequence scene (lidpm_data.drive.scene: the raw scan, the
     |                          map around it, then these); attrs: done, observed, map, completed, near, free
     +-- resampled/NAME/            the set's settings in its attrs (``config``)
     +-- resampled/NAME/SS/         the scan records of the set's sequence SS in its attrs (``{"scans": {"000123":
     |                              {"scan": {origin, points, rings, labels}}}}``)
     +-- resampled/NAME/SS/NNNNNN/  points (N, 4) f32, ring (N,) u8, labels (N,) u32, source (N,) u8 (a scene's
     |                              0 observed / 1 map / 2 completed); attrs: done, origin
-    +-- .lidpm-writer.lock/        the writer lock (lidpm_data.lock): an empty group naming its holder
+    +-- .lidpm-writer.lock/        the writer lock (lidpm_data.store.lock): an empty group naming its holder
 
 Objects per scan: one each in raw/points, raw/labels, raw/ring, raw/beams, crop/index and sample/points (6),
 whatever the number of scans; the records of a sequence are one object per stage. Every row is one chunk

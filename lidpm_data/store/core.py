@@ -83,7 +83,7 @@ class Store(StageRecords, ScanReads, SetRecords, Runs, Writer, ArrayIO):
 
     @property
     def build_config(self):
-        from ..build_config import BuildConfig
+        from .build_config import BuildConfig
 
         return BuildConfig.from_store(self.config)
 
@@ -119,7 +119,7 @@ def create_store(path: str | Path | Location, config: dict, source_root: str | N
     """Create a new empty store at ``path`` (must not exist, or be an empty folder)."""
     import zarr
 
-    from ..lock import LOCK_NAME
+    from .lock import LOCK_NAME
 
     loc = Location(path, storage_options)
     where = loc.local if loc.is_local else str(loc)

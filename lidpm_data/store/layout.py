@@ -13,7 +13,7 @@ FORMAT_VERSION = 2
 SCAN_STAGES = ("raw", "crop", "sample")
 #: Rows per chunk of a map's arrays (read here as ``layout.MAP_CHUNK`` when it is used: a test makes it smaller).
 MAP_CHUNK = 1 << 18
-#: Where a scan's rings came from (:class:`lidpm_data.rings.Beams` ``source``), numbered in raw records' counts.
+#: Where a scan's rings came from (:class:`lidpm_data.drive.rings.Beams` ``source``), numbered in raw records' counts.
 RING_SOURCES = ("ring ids", "point order", "elevation peaks", "sensor")
 #: The most rings a scan's stored beam model holds (scans with more keep no rings: they are recovered on use).
 MAX_RINGS = 256
@@ -21,7 +21,7 @@ MAX_RINGS = 256
 CROP_INNER = 1 << 16
 #: The stage arrays of a scan stage: {stage: {array: (parts packed into the row, dtype, kind, columns)}}.
 #: The raw stage's ``ring`` (each point's ring row, -1 none) and ``beams`` (each ring's cone: tan of its slope and
-#: its laser's height) are the scan's recovered rings (:func:`lidpm_data.rings.recover_rings`), kept so that
+#: its laser's height) are the scan's recovered rings (:func:`lidpm_data.drive.rings.recover_rings`), kept so that
 #: range images of the scan need no second recovery (the record's counts: ``beams``, ``ring_columns``,
 #: ``ring_source``, ``ring_recorded``); :meth:`Store.read_stage` leaves them out, :meth:`Store.read_rings`
 #: reads them.

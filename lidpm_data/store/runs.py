@@ -152,7 +152,7 @@ class Runs:
     def read_scene(self, name: str, seq: str, i: int) -> tuple[dict[str, np.ndarray], dict]:
         """``({"completed": (K, 3), "labels"?, "intensity"?}, attrs)``: the completed points run ``name``'s scan
         adds to its sequence scene (the scan and the map part are the store's own), and the scene's counts and
-        settings (``lidpm_data.scene``)."""
+        settings (``lidpm_data.drive.scene``)."""
         return self._read_scan_group("scenes", "scene", name, seq, i, ("completed", "labels", "intensity"))
 
     def write_scene(self, name: str, seq: str, i: int, completed: np.ndarray, labels: np.ndarray | None,

@@ -75,10 +75,10 @@ class ScanReads:
         return d["points"].astype(np.float32, copy=False), None if labels is None else labels.astype(np.uint32)
 
     def read_rings(self, seq: str, i: int, counts: dict | None = None):
-        """The scan's recovered rings (:class:`lidpm_data.rings.Rings`) as the build kept them (``counts``: the
+        """The scan's recovered rings (:class:`lidpm_data.drive.rings.Rings`) as the build kept them (``counts``: the
         raw record's, default read from it), or None: a store made before rings were kept, or a scan whose rings
         could not be recovered."""
-        from ..rings import Beams, Rings
+        from ..drive.rings import Beams, Rings
 
         seq, i = self._check_scan(seq, i)
         if counts is None:
@@ -200,7 +200,7 @@ def kept_rings(xyz, ring=None) -> tuple[dict, dict]:
     ``({"ring": (N,) i16, "beams": (K, 2) f64}, {"beams", "ring_columns", "ring_source", "ring_recorded"})``, or
     two empty dicts when the rings cannot be recovered (no ring structure: the scan is still a scan) or are too
     many to keep. ``ring``: the file's ring ids, if it has them."""
-    from ..rings import recover_rings
+    from ..drive.rings import recover_rings
 
     try:
         rings = recover_rings(np.asarray(xyz)[:, :3], ring)

@@ -73,7 +73,7 @@ class SetRecords:
             if self.mode == "r":
                 self._sets[rel] = scans
             else:
-                from ..records import EncodedRecords
+                from .records import EncodedRecords
 
                 self._sets[rel] = EncodedRecords(scans)
 

@@ -79,7 +79,7 @@ class StageRecords:
 
     def _stage_records(self, seq: str, stage: str) -> MutableMapping[str, dict]:
         """{scan name: record} of one stage of one sequence (read once per Store object): plain dicts for a
-        reader, :class:`~lidpm_data.records.EncodedRecords` (about 0.2 KB a record) for a writer, which keeps
+        reader, :class:`~lidpm_data.store.records.EncodedRecords` (about 0.2 KB a record) for a writer, which keeps
         them for the whole build."""
         key = (seq, stage)
         if key not in self._records:
@@ -111,7 +111,7 @@ class StageRecords:
         if self.mode == "r":
             self._records[key] = scans
         else:
-            from ..records import EncodedRecords
+            from .records import EncodedRecords
 
             self._records[key] = EncodedRecords(scans)
 
@@ -151,7 +151,7 @@ class StageRecords:
         """{stage: digest of its parameters} of the store's config (without pydantic for a config this version
         wrote; cached per Store object)."""
         if self._digests is None:
-            from ..stage_digests import stored_digests
+            from .stage_digests import stored_digests
 
             self._digests = stored_digests(self.config)
             if self._digests is None:

@@ -66,7 +66,7 @@ class Writer:
             zarr.consolidate_metadata(self._zstore_rw())
         root = self.loc.read_json("zarr.json")
         nodes = (root.get("consolidated_metadata") or {}).get("metadata") or {}
-        from ..lock import LOCK_NAME
+        from .lock import LOCK_NAME
 
         # the records (~0.5 KB per scan and stage) are read where needed, as are the nodes of runs and resampled
         # sets below the set itself (their scan records, their scans); the lock node changes with its holder

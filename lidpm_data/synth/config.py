@@ -30,7 +30,7 @@ class SynthConfig(BaseModel):
     @field_validator("sequences", mode="before")
     @classmethod
     def _seq_ids(cls, v):
-        from ..kitti import normalize_sequence_id
+        from ..formats.kitti import normalize_sequence_id
 
         if isinstance(v, (str, int)):
             v = [s for s in str(v).split(",") if s.strip()]

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..labels import join_label
-from ..raycast import cast_sensor, make_scene
+from ..formats.labels import join_label
 from ..sensors import Sensor
+from ..sensors.raycast import cast_sensor, make_scene
 from .mesh import LabelledMesh
 
 # diffuse reflectivity per raw semantic id (traffic signs are retro-reflective)

@@ -25,8 +25,8 @@ from typing import NamedTuple
 
 import numpy as np
 
-from .. import kitti
 from ..errors import DataError
+from ..formats import kitti
 from ..sensors import Sensor, get_sensor
 from .config import SynthConfig
 from .mesh import LabelledMesh, read_ply, write_ply

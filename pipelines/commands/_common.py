@@ -104,7 +104,7 @@ def parse_sequences(text: str | None) -> list[str] | None:
     """'00,08' -> ['00', '08']; 'all' or None -> None (every sequence)."""
     if text is None or text.strip().lower() == "all":
         return None
-    from lidpm_data.kitti import normalize_sequence_id
+    from lidpm_data.formats.kitti import normalize_sequence_id
 
     return [normalize_sequence_id(s) for s in text.split(",") if s.strip()]
 

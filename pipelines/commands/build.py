@@ -65,7 +65,7 @@ def register(app: typer.Typer) -> None:
         from rich.table import Table
         from rich.text import Text
 
-        from lidpm_data.build_config import BuildConfig
+        from lidpm_data.store.build_config import BuildConfig
         from pipelines import build as B
 
         if len(paths) > 2:

@@ -26,8 +26,8 @@ def register(app: typer.Typer) -> None:
         from rich.progress import Progress
         from rich.table import Table
 
-        from lidpm_data import kitti
         from lidpm_data.errors import DataError
+        from lidpm_data.formats import kitti
 
         seqs = kitti.select_sequences(kitti.list_sequences(dataset), parse_sequences(sequences), dataset)
         table = Table(title=f"{dataset}")

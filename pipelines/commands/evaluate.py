@@ -12,8 +12,8 @@ from ._common import console, storage_options, storage_options_option, user_erro
 
 def _read_points(path: Path, max_range: float | None):
     from lidpm_data.errors import DataError
+    from lidpm_data.formats.pointio import read_cloud
     from lidpm_data.metrics import crop_prediction
-    from lidpm_data.pointio import read_cloud
 
     xyz = read_cloud(path).xyz
     if max_range is not None:

@@ -56,7 +56,7 @@ def register(app: typer.Typer) -> None:
           $ lidpm-data generate --layout road.txt --scenes 8 --first 8 --out gen_file --seed 3
         """
         from lidpm_data.errors import DataError
-        from lidpm_data.layouts import LayoutConfig
+        from lidpm_data.synth.layouts import LayoutConfig
 
         from ..complete import default_checkpoint, resolve_refine
         from ..generate import GenerateConfig, run_generation

@@ -84,7 +84,7 @@ def register(app: typer.Typer) -> None:
                 rs.add_row(name, str(c.get("sensor", {}).get("name", "?")), str(c.get("source_stage", "?")),
                            str(len(st.resampled_keys(name))))
             console.print(rs)
-        from lidpm_data.lock import describe_lock, lock_state
+        from lidpm_data.store.lock import describe_lock, lock_state
 
         console.print(f"writer lock: {describe_lock(lock_state(st.loc))}", markup=False, highlight=False)
         if show_config:

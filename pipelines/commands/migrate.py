@@ -23,9 +23,9 @@ def register(app: typer.Typer) -> None:
         """
         from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
 
-        from lidpm_data.lock import writer_lock
         from lidpm_data.storage import Location, parse_storage_options
         from lidpm_data.store import migrate_v1
+        from lidpm_data.store.lock import writer_lock
 
         opts = parse_storage_options(storage_options)
         loc = Location(store, opts)

@@ -80,8 +80,8 @@ def register(app: typer.Typer) -> None:
         from rich.table import Table
 
         from lidpm_data.errors import DataError
-        from lidpm_data.resample import ResampleConfig
         from lidpm_data.sensors import get_sensor
+        from lidpm_data.sensors.resample import ResampleConfig
         from pipelines.resampling import (
             default_store_name,
             is_store,

@@ -25,9 +25,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import DataError
-from .names import normalize_sequence_id  # noqa: F401  (re-exported: kitti.normalize_sequence_id)
-from .storage import RemotePath, as_path, file_size
+from ..errors import DataError
+from ..names import normalize_sequence_id  # noqa: F401  (re-exported: kitti.normalize_sequence_id)
+from ..storage import RemotePath, as_path, file_size
 
 EXPECTED_TREE = """expected a SemanticKITTI tree:
   ROOT/sequences/SS/velodyne/NNNNNN.bin   (or ROOT/dataset/sequences/..., or the folder SS itself)

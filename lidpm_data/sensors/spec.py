@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from .errors import DataError
+from ..errors import DataError
 
 # HDL-64E stand-in: ros-drivers/velodyne 64e_utexas.yaml, vert_correction in degrees, sorted.
 _HDL64E = [

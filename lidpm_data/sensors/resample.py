@@ -12,7 +12,7 @@ Two methods (shared/docs/sensors.md §4):
   as [fallback flag | float32 range bits | point index] and reduced with ``np.minimum.at``.
 * :func:`raycast` reconstructs a mesh from the points (voxel downsampling, 0.2 m by default; open3d ball
   pivoting with radii :data:`BPA_RADII` x voxel, or Poisson; normals oriented toward the source sensor), casts
-  the target sensor's rays against it (:mod:`lidpm_data.raycast`) and drops hits further from every input
+  the target sensor's rays against it (:mod:`lidpm_data.sensors.raycast`) and drops hits further from every input
   point than ``max_hit_distance + max_hit_distance_per_m * range`` (Poisson closes holes with surfaces the
   input never showed).
 
@@ -46,8 +46,8 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from .errors import DataError
-from .sensors import Sensor
+from ..errors import DataError
+from .spec import Sensor
 
 #: The largest angular radius a surfel may cover (degrees), so points right next to the sensor stay cheap.
 MAX_FOOTPRINT_DEG = 3.0
@@ -108,7 +108,7 @@ class ResampleResult:
         return np.concatenate([self.xyz, self.intensity[:, None]], axis=1).astype(np.float32)
 
     def as_cloud(self):
-        from .pointio import Cloud
+        from ..formats.pointio import Cloud
 
         return Cloud(self.xyz, self.intensity, self.ring, self.label)
 
@@ -246,7 +246,7 @@ def zbuffer(
         p = np.asarray(xyz, dtype=f32) - o.astype(f32)
     else:
         p = np.asarray(xyz, dtype=f32)
-    from . import kernels as K
+    from .. import kernels as K
 
     asc, mids, top, bottom = _kernel_tables(sensor)
     if lift:

@@ -42,8 +42,8 @@ import time
 from collections.abc import Iterator
 from pathlib import Path
 
-from .errors import DataError
-from .storage import StorageError, storage_problem
+from ..errors import DataError
+from ..storage import StorageError, storage_problem
 
 LOCK_NAME = ".lidpm-writer.lock"
 _HELD: dict[str, int] = {}  # folders this process holds the lock of -> nesting depth (re-entrant per process)
@@ -507,7 +507,7 @@ class ConditionalLock(LeaseLock):
 def _lock_for(folder, command: str):
     """A :class:`WriterLock` for a local folder (a path, a ``file://`` URL or a local Location), a
     :class:`LeaseLock` for an fsspec URL or a remote Location."""
-    from .storage import Location, is_url
+    from ..storage import Location, is_url
 
     if not isinstance(folder, Location) and is_url(folder):
         folder = Location(str(folder))
@@ -516,7 +516,7 @@ def _lock_for(folder, command: str):
             return WriterLock(folder.local, command)
         s3 = hasattr(folder.fs, "_call_s3") and hasattr(folder.fs, "split_path")  # s3fs: conditional PUTs
         return ConditionalLock(folder, command) if s3 else LeaseLock(folder, command)
-    from .storage import local_path
+    from ..storage import local_path
 
     return WriterLock(local_path(folder), command)
 
@@ -552,7 +552,7 @@ def describe_lock(state: dict) -> str:
 def lock_state(folder, storage_options: dict | None = None) -> dict:
     """What the lock node of ``folder`` says: ``{"kind": flock | conditional-put | lease | None, "writer":
     holder details ({} when free)}`` (a reader's view: one small read, no lock taken)."""
-    from .storage import Location
+    from ..storage import Location
 
     loc = folder if isinstance(folder, Location) else Location(folder, storage_options)
     try:

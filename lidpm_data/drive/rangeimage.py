@@ -2,7 +2,7 @@
 
 :class:`RangeImage` holds, per ring row and azimuth column of the sensor that took a scan, the horizontal
 distance ``rho`` of the nearest return (``inf`` where no point landed). Rows and their rays come from
-:mod:`lidpm_data.rings` (the lasers' cones, so parallax of lasers mounted off the origin is modelled).
+:mod:`lidpm_data.drive.rings` (the lasers' cones, so parallax of lasers mounted off the origin is modelled).
 
 :meth:`RangeImage.free` tells which query points lie in **observed free space**: the rays of the ring just
 above and the ring just below the point both returned farther away than the point (by more than
@@ -45,7 +45,7 @@ class RangeImage:
                     min_range: float = 1.0) -> RangeImage:
         """The range image of a scan in its own sensor frame (``rings``: already recovered; ``ring``: the
         file's ring ids). Points nearer than ``min_range`` (the car itself) are left out."""
-        from .kernels import nearest_returns
+        from ..kernels import nearest_returns
 
         p = np.asarray(xyz)[:, :3]
         rings = rings if rings is not None else recover_rings(p, ring)
@@ -61,7 +61,7 @@ class RangeImage:
     def _bracket(self, points: np.ndarray):
         """(horizontal distance, inside the field of view, nearest return of the ray above and of the ray below
         over the point's column and its two neighbours) per point (:func:`lidpm_data.kernels.bracket`)."""
-        from .kernels import bracket
+        from ..kernels import bracket
 
         p = np.asarray(points)[:, :3]
         return bracket(p, np.arctan2(p[:, 1], p[:, 0], dtype=np.float64), *self.kernel_args())
@@ -101,7 +101,7 @@ class RangeImage:
           from this sensor's origin nothing reaches them.
 
         The same rule as numpy masks: ``tests/_rangeimage_numpy.py``."""
-        from .kernels import keep_visible
+        from ..kernels import keep_visible
 
         p = np.ascontiguousarray(points, np.float32).reshape(-1, 3)
         return keep_visible(p, *self._bracket(p), float(margin), float(margin_per_m), bool(drop_unanswered),

@@ -3,7 +3,7 @@
 A folder that holds point-cloud files (``.bin``, ``.pcd``, ``.ply``, ``.npy``, nuScenes ``.pcd.bin``) and no
 SemanticKITTI layout is one sequence, ``00``, its scans the files in natural name order (``2.pcd`` before
 ``10.pcd``); it has no labels and no poses (``build --poses kiss-icp`` estimates them). Both kinds of sequence
-answer the same questions (:class:`CloudSequence` mirrors :class:`~lidpm_data.kitti.Sequence`).
+answer the same questions (:class:`CloudSequence` mirrors :class:`~lidpm_data.formats.kitti.Sequence`).
 """
 
 from __future__ import annotations
@@ -15,10 +15,10 @@ from pathlib import Path
 
 import numpy as np
 
-from . import kitti
-from .errors import DataError
-from .pointio import SUFFIXES, cloud_format, read_cloud
-from .storage import RemotePath, as_path
+from ..errors import DataError
+from ..formats import kitti
+from ..formats.pointio import SUFFIXES, cloud_format, read_cloud
+from ..storage import RemotePath, as_path
 
 
 def natural_key(p: Path) -> list:
@@ -68,7 +68,7 @@ def point_count(path: Path) -> int:
             return int(np.load(path, mmap_mode="r", allow_pickle=False).shape[0])
         except Exception as exc:  # noqa: BLE001 - any unreadable header is the file's problem
             raise DataError(path, f"not a readable .npy array: {exc}") from None
-    from .plypcd import MAX_HEADER, pcd_points, ply_points
+    from ..formats.plypcd import MAX_HEADER, pcd_points, ply_points
 
     with open(path, "rb") as f:  # the count is in the header: the points are read (and checked) with the scan
         head = f.read(MAX_HEADER + 1024)
@@ -126,7 +126,7 @@ def list_sequences(root) -> list[str]:
 
 
 def open_sequence(root, sequence: str):
-    """One sequence of a dataset root (a :class:`~lidpm_data.kitti.Sequence` or a :class:`CloudSequence`)."""
+    """One sequence of a dataset root (a :class:`~lidpm_data.formats.kitti.Sequence` or a :class:`CloudSequence`)."""
     root = as_path(root)
     if _is_cloud_folder(root):
         if kitti.normalize_sequence_id(sequence) != "00":

@@ -9,7 +9,7 @@ A completed point is dropped when
 
 The free-space test runs against the source scan's own range image, built from the points themselves
 (:func:`scan_range_image`). Its beam pattern (:func:`source_beams`) is a given sensor or the scan's own rings
-(:mod:`lidpm_data.rings`: the ring ids, the point order of a file listed ring by ring, or elevation peaks);
+(:mod:`lidpm_data.drive.rings`: the ring ids, the point order of a file listed ring by ring, or elevation peaks);
 the azimuth resolution is the median angular step between neighbouring points of a ring. A completed point
 at elevation ``e`` and range ``r``:
 
@@ -32,8 +32,8 @@ from dataclasses import dataclass
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from .errors import DataError
-from .sensors import Sensor
+from ..errors import DataError
+from ..sensors import Sensor
 
 
 class FusionConfig(BaseModel):
@@ -67,7 +67,7 @@ class Fused:
 def source_beams(xyz: np.ndarray, ring: np.ndarray | None = None, sensor: Sensor | None = None,
                  min_range: float = 1.0) -> Sensor:
     """The beam pattern of the sensor that recorded ``xyz``: ``sensor`` when given, else the scan's rings
-    (:func:`lidpm_data.rings.recover_rings`: the ring ids, the point order, or elevation peaks), each as its
+    (:func:`lidpm_data.drive.rings.recover_rings`: the ring ids, the point order, or elevation peaks), each as its
     elevation seen at 20 m."""
     if sensor is not None:
         return sensor

@@ -1,9 +1,9 @@
 """Point-cloud files other than a SemanticKITTI tree: .ply, .pcd, .npy, nuScenes .pcd.bin, KITTI .bin.
 
 :func:`read_cloud` returns a :class:`Cloud` whatever the format (.ply and .pcd decoded by
-:mod:`lidpm_data.plypcd`, which checks the whole file against its header); :func:`write_cloud` picks the writer
+:mod:`lidpm_data.formats.plypcd`, which checks the whole file against its header); :func:`write_cloud` picks the writer
 from the suffix (open3d for .ply / .pcd). Non-finite coordinates, and coordinates beyond
-:data:`~lidpm_data.kitti.MAX_COORDINATE`, are refused with a :class:`DataError` naming the file.
+:data:`~lidpm_data.formats.kitti.MAX_COORDINATE`, are refused with a :class:`DataError` naming the file.
 """
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import DataError
+from ..errors import DataError
 from .kitti import check_coordinates, read_bin, write_bin
 
 SUFFIXES = (".bin", ".pcd.bin", ".ply", ".pcd", ".npy")

@@ -5,15 +5,15 @@ For scan ``i`` of a sequence the scene holds, in scan ``i``'s sensor frame (as t
 * **observed** - every point of the scan itself (movers and everything that changed included, full density,
   its labels and intensity);
 * **map** - the sequence's static map around the scan's pose (every scan of the drive, moving things removed by
-  labels or by visibility; :mod:`lidpm_data.visibility`), placed in the scan's own sweep when the scan was
-  measured over a moving sweep (:func:`lidpm_data.deskew.reskew`), so it lines up with the observed points;
+  labels or by visibility; :mod:`lidpm_data.drive.visibility`), placed in the scan's own sweep when the scan was
+  measured over a moving sweep (:func:`lidpm_data.drive.deskew.reskew`), so it lines up with the observed points;
 * **completed** - points of a completion of the scan that lie where neither the scan nor the map has a point
   within ``near_radius`` and in space that no scan of a window around it observed as empty
-  (:meth:`~lidpm_data.rangeimage.RangeImage.free`): what no scan of the drive saw.
+  (:meth:`~lidpm_data.drive.rangeimage.RangeImage.free`): what no scan of the drive saw.
 
 Every point says where it came from (``source``: 0 observed, 1 map, 2 completed). The z-buffer resimulates the
 scene with measured points (observed and map alike: the nearest front surface wins, its range interpolated at
-the ray) ranked before completed points (:func:`lidpm_data.resample.zbuffer`'s ``secondary``): a completed
+the ray) ranked before completed points (:func:`lidpm_data.sensors.resample.zbuffer`'s ``secondary``): a completed
 point takes a cell only where no measured point covers it. Ranking observed points above the map was measured
 and loses: where the new sensor's rays fall between the scan's rings (32 -> 64 beams, another mount), the map
 has the surface right on the ray and the scan's nearest ring does not. Labels: the scan's own, the map's,
@@ -28,8 +28,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from .errors import DataError
-from .geometry import transform
+from ..errors import DataError
+from ..geometry import transform
 from .visibility import ScanView, seen_through
 
 OBSERVED, MAP, COMPLETED = 0, 1, 2
@@ -130,7 +130,7 @@ def build_scene(
             raise DataError(None, f"{len(arr)} {name} for {n} points")
     explained = 0
     if cfg.explained_voxel > 0 and len(mp):
-        from .geometry import voxel_keys
+        from ..geometry import voxel_keys
 
         seen = np.unique(voxel_keys(obs, cfg.explained_voxel))
         keys = voxel_keys(mp, cfg.explained_voxel)

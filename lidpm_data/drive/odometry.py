@@ -1,7 +1,7 @@
 """Poses of a drive that has none: lidar odometry with KISS-ICP (the ``kiss-icp`` package).
 
 :func:`estimate_poses` registers the scans in order with KISS-ICP (deskewing on, per-point times from the
-azimuth under a :class:`~lidpm_data.deskew.Sweep` convention when the files carry none) and returns the lidar
+azimuth under a :class:`~lidpm_data.drive.deskew.Sweep` convention when the files carry none) and returns the lidar
 poses in the first scan's frame, the convention of a store's ``poses``. The settings and the package version
 go into :class:`PoseEstimate` so a store records how its poses were made.
 """
@@ -14,8 +14,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
+from ..errors import DataError
 from .deskew import Sweep, sweep_times
-from .errors import DataError
 
 
 class OdometryConfig(BaseModel):

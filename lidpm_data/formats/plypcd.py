@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import DataError
+from ..errors import DataError
 
 #: Largest header read (a file without its end marker in the first 64 KB is not a PLY / PCD file).
 MAX_HEADER = 1 << 16

@@ -12,7 +12,7 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from .errors import DataError
+from ..errors import DataError
 
 # STAGES (in dependency order: raw copies the scans, map aggregates each sequence, crop cuts the input and
 # the ground truth of every scan, sample draws the fixed-size clouds) and LEGACY_VALUES live beside the
@@ -152,14 +152,14 @@ class BuildConfig(BaseModel):
             raise DataError(path, f"invalid build config: {loc}: {err['msg']}") from None
 
     def sweep(self):
-        """The :class:`~lidpm_data.deskew.Sweep` convention of the deskewing."""
-        from .deskew import Sweep
+        """The :class:`~lidpm_data.drive.deskew.Sweep` convention of the deskewing."""
+        from ..drive.deskew import Sweep
 
         return Sweep(direction=self.sweep_direction, start_deg=self.sweep_start_deg)
 
     def visibility(self):
-        """The :class:`~lidpm_data.visibility.VisibilityConfig` of the label-free map."""
-        from .visibility import VisibilityConfig
+        """The :class:`~lidpm_data.drive.visibility.VisibilityConfig` of the label-free map."""
+        from ..drive.visibility import VisibilityConfig
 
         return VisibilityConfig(window=self.visibility_window, margin=self.visibility_margin,
                                 margin_per_m=self.visibility_margin_per_m, min_seen=self.visibility_min_seen)

@@ -9,7 +9,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .sensors import Sensor
+from .spec import Sensor
 
 
 @dataclass

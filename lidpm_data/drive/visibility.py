@@ -3,7 +3,7 @@
 The principle of Removert and DUFOMap: if, at another time, the sensor's rays passed through the place where a
 point was and returned from farther away, nothing was there then, so the point belonged to something that
 moved (a car, a pedestrian, a door). :func:`seen_through` projects world points into one other scan's range
-image (:class:`~lidpm_data.rangeimage.RangeImage`, in that scan's sensor frame at the time its sweep passed
+image (:class:`~lidpm_data.drive.rangeimage.RangeImage`, in that scan's sensor frame at the time its sweep passed
 each point when the scan is deskewed) and applies the range image's free-space rule: both bracketing rings'
 rays returned beyond the point by more than a range-dependent margin. :func:`dynamic_mask` does that over a
 window of scans and flags the points at least ``min_seen`` scans saw through.
@@ -23,8 +23,8 @@ from dataclasses import dataclass
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
+from ..geometry import invert_pose, transform
 from .deskew import Sweep, reskew
-from .geometry import invert_pose, transform
 from .rangeimage import RangeImage
 
 

@@ -48,8 +48,8 @@ from pathlib import Path
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from .errors import DataError
-from .geometry import farthest_point_indices
+from ..errors import DataError
+from ..geometry import farthest_point_indices
 
 # raw SemanticKITTI ids of the layout's surfaces
 CAR, ROAD, PARKING, SIDEWALK, BUILDING, TERRAIN, POLE = 10, 40, 44, 48, 50, 72, 80

@@ -2,7 +2,7 @@
 
 A store records, beside each stage's outputs, a digest of the config fields that change that stage; an output
 is current only while its digest matches the store's config. :func:`stored_digests` computes the digests
-of a config as a store holds it (every field, as :class:`~lidpm_data.build_config.BuildConfig` dumps it)
+of a config as a store holds it (every field, as :class:`~lidpm_data.store.build_config.BuildConfig` dumps it)
 without building the pydantic model, which readers such as ``lidpm-data info`` then never import.
 """
 
@@ -11,9 +11,9 @@ from __future__ import annotations
 import hashlib
 import json
 
-#: Stages in dependency order (see :mod:`lidpm_data.build_config`).
+#: Stages in dependency order (see :mod:`lidpm_data.store.build_config`).
 STAGES: tuple[str, ...] = ("raw", "map", "crop", "sample")
-#: Every field of :class:`~lidpm_data.build_config.BuildConfig` and the stage whose results it changes
+#: Every field of :class:`~lidpm_data.store.build_config.BuildConfig` and the stage whose results it changes
 #: (None: none; ``tests/test_store.py`` checks this against the model).
 FIELD_STAGES: dict[str, str | None] = {
     "kind": None, "static_label_min": "map", "static_label_max": "map", "map_min_range": "map", "map_voxel": "map",

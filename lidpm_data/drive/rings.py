@@ -26,7 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .errors import DataError
+from ..errors import DataError
 
 #: A scan is "as recorded" when its rings fit their cones to this median angular residual (degrees): raw
 #: KITTI HDL-64E rings fit to ~0.001 deg; motion-compensated files (KITTI odometry, SemanticKITTI) miss by
@@ -72,7 +72,7 @@ class Beams:
         are sorted top to bottom wherever the model is used (beyond a couple of metres); the count is found
         among the rays' slopes with the mean laser height, then corrected by the exact heights of the rows next
         to it."""
-        from .kernels import rows_above
+        from ..kernels import rows_above
 
         rho = np.ascontiguousarray(rho, np.float64).reshape(-1)
         z = np.ascontiguousarray(z, np.float64).reshape(-1)
@@ -87,14 +87,14 @@ class Beams:
     @functools.cached_property
     def slope_table(self) -> tuple[np.ndarray, float, float]:
         """:func:`lidpm_data.kernels.slope_table` of the rows' slopes (computed once)."""
-        from .kernels import slope_table
+        from ..kernels import slope_table
 
         return slope_table(self.tan_e)
 
     def as_sensor(self, name: str = "scan", heights: bool = True, max_range: float = 120.0):
         """The :class:`~lidpm_data.sensors.Sensor` of these rings: each ring's cone as a beam elevation and the
         height of its laser's source (``heights=False``: lasers on the origin, elevations as seen at 20 m)."""
-        from .sensors import Sensor
+        from ..sensors import Sensor
 
         if heights:
             el, hh = np.degrees(np.arctan(self.tan_e)), self.height

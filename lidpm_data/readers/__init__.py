@@ -1,0 +1,1 @@
+"""Drives: the readers of the datasets a store is built from."""
