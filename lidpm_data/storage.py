@@ -483,6 +483,10 @@ class RemotePath:
         except OSError as exc:
             raise _os_error(str(self), exc) from None
 
+    def open(self, mode: str = "rb"):
+        """The remote file as a file object (read in blocks: a header costs one request, not the file)."""
+        return self.fs.open(self._path, mode)
+
     def read_text(self) -> str:
         return self.read_bytes().decode()
 

@@ -24,7 +24,6 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
@@ -78,50 +77,63 @@ def _bad(seq: str, i: int, stage: str, exc: DataError) -> dict:
             "path": None if exc.path is None else str(exc.path), "problem": exc.problem}
 
 
-def task_raw(store, seq: str, i: int, scan_path, label_path) -> dict:
-    """Read one scan (and labels), check it, write its raw rows; the result carries the stage record."""
-    from lidpm_data.formats import kitti
-    from lidpm_data.readers.drives import read_scan
+def task_raw(store, seq: str, i: int, drive) -> dict:
+    """Read scan ``i`` of ``drive`` (a :class:`~lidpm_data.readers.Drive`), check it, write its raw rows (points,
+    labels, rings, per-point times); the result carries the stage record."""
     from lidpm_data.store import Store, digest_arrays, kept_rings
 
     try:
-        pts, file_rings = read_scan(scan_path)
-        if len(pts) == 0:
-            raise DataError(scan_path, "empty scan (0 bytes, no points)")
-        labels = None
-        if label_path is not None:
-            try:
-                labels = kitti.read_label(label_path, len(pts))
-            except DataError as exc:
-                if exc.problem == "file does not exist":
-                    raise DataError(label_path, "label file missing (labels/ exists for this sequence)") from None
-                raise
+        scan = drive.read(i)
+        if len(scan) == 0:
+            raise DataError(drive.source(i), "empty scan (0 bytes, no points)")
     except DataError as exc:
+        if exc.path is None:
+            exc = DataError(drive.source(i), exc.problem)
         return _bad(seq, i, "raw", exc)
     cfg = BuildConfig()
     st = Store(store, "a")
-    arrays = {"points": pts.astype(np.float32)}
+    pts, labels = scan.as_kitti(), scan.labels
+    arrays = {"points": pts}
     if labels is not None:
-        arrays["labels"] = labels.astype(np.uint32)
-    ring_rows, ring_counts = kept_rings(pts, file_rings)  # kept for the scan's range images (scenes, maps)
+        arrays["labels"] = labels
+    times = scan.time is not None and drive.info.time_source == "per point"
+    if times:
+        arrays["time"] = scan.time.astype(np.float32)
+    ring_rows, ring_counts = kept_rings(pts, scan.ring)  # kept for the scan's range images (scenes, maps)
     st.write_stage_rows(seq, i, "raw", {**arrays, **ring_rows})
     record = {"params": cfg.stage_digest("raw"), "inputs": {}, "digest": digest_arrays(pts, labels),
-              "counts": {"points": int(len(pts)), **({} if labels is not None else {"labels": 0}), **ring_counts},
-              "source": str(scan_path)}
+              "counts": {"points": int(len(pts)), **({} if labels is not None else {"labels": 0}), **ring_counts,
+                         **({"time": 1} if times else {})},
+              "source": str(drive.source(i))}
     return {"status": "done", "seq": seq, "i": i, "points": int(len(pts)), "record": record}
+
+
+def _sweep_times(st, seq: str, i: int, counts: dict, xyz: np.ndarray, sweep) -> np.ndarray:
+    """Scan ``i``'s per-point times in sweeps since its pose time: the stored times over the scan period where
+    the drive gave them, else from the azimuth (:func:`~lidpm_data.drive.deskew.sweep_times`)."""
+    from lidpm_data.drive.deskew import sweep_times
+
+    if counts.get("time"):
+        return st.read_stage(seq, i, "raw", counts)["time"].astype(np.float64) / st.scan_period(seq)
+    return sweep_times(xyz, sweep)
 
 
 def _scan_view(st, seq: str, j: int, counts: dict, poses: np.ndarray, deskewed: bool, sweep):
     """What scan ``j`` observed (its range image from the raw points, as recorded), for the visibility test."""
-    from lidpm_data.drive.deskew import scan_motion
+    from lidpm_data.drive.deskew import Sweep, scan_motion
     from lidpm_data.drive.rangeimage import RangeImage
     from lidpm_data.drive.visibility import ScanView
 
-    xyz = st.read_stage(seq, j, "raw", counts)["points"][:, :3]
+    raw = st.read_stage(seq, j, "raw", counts)
+    xyz = raw["points"][:, :3]
     image = RangeImage.from_points(xyz, st.read_rings(seq, j, counts))
     if not deskewed:
         return ScanView(image, poses[j])
-    return ScanView(image, poses[j], scan_motion(poses, j), sweep.resolved(xyz))
+    if "time" in raw:
+        how = Sweep.from_times(xyz, raw["time"].astype(np.float64) / st.scan_period(seq))
+    else:
+        how = sweep.resolved(xyz)
+    return ScanView(image, poses[j], scan_motion(poses, j), how)
 
 
 def task_map_leaf(store, seq: str, scans: list[int], cfg: dict, raw_counts: list[dict], dynamic: str = "labels",
@@ -152,7 +164,9 @@ def task_map_leaf(store, seq: str, scans: list[int], cfg: dict, raw_counts: list
         keep = G.range_mask(pts, min_range=c.map_min_range)
         if by_labels:
             keep &= (sem > c.static_label_min) & (sem < c.static_label_max)
-        xyz = deskew(pts[:, :3], scan_motion(poses, i), sweep=sweep) if deskewed else pts[:, :3]
+        xyz = pts[:, :3]
+        if deskewed:
+            xyz = deskew(xyz, scan_motion(poses, i), _sweep_times(st, seq, i, counts, xyz, sweep))
         part = G.dedupe(G.to_world(xyz[keep], poses[i]), sem[keep], c.map_voxel, pts[keep, 3])
         if by_visibility and len(part):
             others = [views[j] for j in range(i - c.visibility_window, i + c.visibility_window + 1)
@@ -377,17 +391,6 @@ def map_graph(store, seq: str, scans: list[int], cfg: BuildConfig, raw_digest: s
 
 
 # ----------------------------------------------------------------------------- the build
-def _scan_files(seq_obj) -> list[tuple[Any, Any]]:
-    """(scan file, label file or None) of every scan: local paths as strings, remote ones as
-    :class:`~lidpm_data.storage.RemotePath` (they carry their storage options to the workers)."""
-    has = seq_obj.has_labels
-
-    def ref(p):
-        return str(p) if isinstance(p, Path) else p
-
-    return [(ref(seq_obj.scan_path(i)), ref(seq_obj.label_path(i)) if has else None) for i in range(len(seq_obj))]
-
-
 def resolve_config(st_config: dict | None, requested: BuildConfig | None, force: list[str]) -> BuildConfig:
     """The config of this build: the requested one, else the store's, else the defaults. A requested
     config that changes a stage's parameters needs ``--force`` of that stage (or an earlier one). A store
@@ -416,13 +419,15 @@ def build(dataset: str | Path, store_path: str | Path, *, sequences: list[str] |
           scheduler: str = "synchronous", workers: int | None = None, config: BuildConfig | None = None,
           force: list[str] | tuple[str, ...] = (), skip_bad: bool = False,
           progress: Progress | None = None, until: str | None = None,
-          storage_options: dict | None = None, poses: str = "file") -> BuildResult:
-    """Build (or complete) a store from a SemanticKITTI tree or a folder of consecutive point-cloud files
-    (see the module docstring); ``until`` stops after that stage. ``dataset`` and ``store_path`` are local
+          storage_options: dict | None = None, poses: str = "file", fmt: str = "auto",
+          reader_options: dict | None = None) -> BuildResult:
+    """Build (or complete) a store from any drive a reader takes (:mod:`lidpm_data.readers`: a SemanticKITTI
+    tree, a folder of clouds, the field's datasets; ``fmt``: the reader, ``auto`` detects it; ``reader_options``:
+    its settings, e.g. ``scenes``); ``until`` stops after that stage. ``dataset`` and ``store_path`` are local
     paths or fsspec URLs (``storage_options`` for their filesystems; never written anywhere). ``poses``:
-    ``file`` (poses.txt) or ``kiss-icp`` (estimated with KISS-ICP for sequences without poses.txt). The store is
+    ``file`` (the dataset's) or ``kiss-icp`` (estimated with KISS-ICP for drives without poses). The store is
     written under its writer lock (:mod:`lidpm_data.store.lock`)."""
-    from lidpm_data.readers import drives
+    from lidpm_data.readers import open_dataset
     from lidpm_data.storage import Location, as_path, remote_errors
     from lidpm_data.store import is_store
     from lidpm_data.store.lock import LOCK_NAME, remove_if_only_lock, writer_lock
@@ -432,28 +437,21 @@ def build(dataset: str | Path, store_path: str | Path, *, sequences: list[str] |
     forced = set(STAGES[STAGES.index(force[0]):]) if force else set()
     last = STAGES.index(parse_stage(until)) if until else len(STAGES) - 1
     if poses not in POSE_SOURCES:
-        raise DataError(None, f"--poses {poses!r}: use file (poses.txt) or kiss-icp (estimate them)")
+        raise DataError(None, f"--poses {poses!r}: use file (the dataset's poses) or kiss-icp (estimate them)")
     dataset = as_path(dataset, storage_options)  # absolute: workers (a tcp:// cluster) run elsewhere
-    available = drives.list_sequences(dataset)
-    if sequences is None:
-        seqs = available
-    else:
-        missing = [s for s in sequences if s not in available]
-        if missing:
-            raise DataError(dataset, f"no sequence {', '.join(missing)} (found {', '.join(available)})")
-        seqs = list(sequences)
+    ds = open_dataset(dataset, fmt, sequences, **(reader_options or {}))
+    seqs = ds.sequences
     loc = Location(store_path, storage_options)
     where = loc.local if loc.is_local else str(loc)
-    seq_objs = {s: drives.open_sequence(dataset, s) for s in seqs}
+    seq_objs = ds.drives
     for so in seq_objs.values():
         if len(so) == 0:
-            raise DataError(so.path / "velodyne", "no scans")
-        if so.camera_poses is None and poses != "kiss-icp":
-            where = so.path / "poses.txt" if not isinstance(so, drives.CloudSequence) else so.path
-            raise DataError(where, "no poses: this drive has no poses.txt; pass --poses kiss-icp to estimate "
-                                   "them from the scans (KISS-ICP lidar odometry)")
-        if config is not None:
-            config.resolve_dynamic(so.has_labels)  # map_dynamic: labels on a label-free drive fails now
+            raise DataError(so.path, "no scans")
+        if not so.has_poses and poses != "kiss-icp":
+            raise DataError(so.path, f"no poses: this {so.info.reader} drive has {so.info.pose_source}; pass "
+                                     "--poses kiss-icp to estimate them from the scans (KISS-ICP lidar odometry)")
+        if config is not None:  # map_dynamic: labels on a label-free drive fails now
+            config.resolve_dynamic(so.has_labels, so.info.labels_mark_motion)
 
     if loc.is_local and loc.local.exists() and not loc.local.is_dir():
         raise DataError(where, "is a file, not a store folder")
@@ -491,8 +489,10 @@ def _build_locked(dataset, loc, seqs: list[str], seq_objs: dict, runner: Runner,
         st = create_store(loc, cfg.model_dump(), display_url(str(dataset.resolve())), f"lidpm {__version__}")
     for s, so in seq_objs.items():
         seq_poses, pose_source = _sequence_poses(st, s, so, progress)
-        st.init_sequence(s, so.scan_ids, seq_poses, so.tr, display_url(str(so.path.resolve())), so.max_points(),
-                         pose_source=pose_source)
+        st.init_sequence(s, so.scan_ids, seq_poses, so.calib_tr, display_url(str(so.path.resolve())),
+                         so.point_bound(), pose_source=pose_source,
+                         drive={**so.info.record(), "scan_period": so.scan_period()},
+                         times=so.info.time_source == "per point")
     for s in seqs:  # --force: drop the stage and its dependents (records first)
         for stage in reversed(STAGES):
             if stage in forced:
@@ -515,37 +515,41 @@ def _build_locked(dataset, loc, seqs: list[str], seq_objs: dict, runner: Runner,
     return result
 
 
-def _sequence_poses(st, seq: str, so, progress: Progress) -> tuple[np.ndarray, dict | None]:
-    """(lidar poses, how they were estimated or None for poses.txt) of a sequence about to be initialised: its
-    poses.txt, or the store's earlier KISS-ICP estimate for the same scans, or a new KISS-ICP estimate."""
-    if so.camera_poses is not None:
-        return so.poses, None
+def _sequence_poses(st, seq: str, so, progress: Progress) -> tuple[np.ndarray, dict | str | None]:
+    """(lidar poses, how they were made) of a drive about to be initialised: the dataset's (None for a
+    SemanticKITTI poses.txt, which the store names itself; the reader's words otherwise), or the store's earlier
+    KISS-ICP estimate for the same scans, or a new KISS-ICP estimate."""
+    if so.has_poses:
+        return so.poses(), None if so.info.reader == "semantickitti" else so.info.pose_source
     done = st.sequence_attrs(seq) if seq in st.sequences else {}
     if done.get("scan_ids") == list(so.scan_ids) and isinstance(done.get("pose_source"), dict):
         return st.poses(seq), done["pose_source"]  # estimated by an earlier (interrupted) build
     from lidpm_data.drive.odometry import OdometryConfig, estimate_poses
-    from lidpm_data.readers.drives import read_scan_points
 
     n = len(so)
     progress("poses", 0, n)
+    period = so.scan_period() or 0.1
 
-    def read(i: int) -> np.ndarray:
+    def read(i: int):
         try:
-            return read_scan_points(so.scan_path(i))
+            scan = so.read(i)
         except DataError as exc:
-            raise DataError(exc.path, f"{exc.problem} (reading the scans to estimate poses)") from None
+            raise DataError(exc.path or so.source(i), f"{exc.problem} (reading the scans to estimate poses)") \
+                from None
+        return scan.xyz, None if scan.time is None else scan.time / period
 
-    cfg = OdometryConfig(deskew=_sweeping(so, read(n // 2)[:, :3]))
+    cfg = OdometryConfig(deskew=_sweeping(so, read(n // 2)[0]))
     est = estimate_poses(n, read, cfg, progress=lambda k, total: progress("poses", 1, total))
     return est.poses, est.record()
 
 
 def _sweeping(so, xyz: np.ndarray) -> bool:
-    """Whether a sequence's scans carry sweep distortion: not declared instantaneous (a synthetic world without
-    --sweep) and as the sensor recorded them (their rings fit their lasers' cones; motion-compensated files such
-    as KITTI odometry's do not)."""
-    if getattr(so, "instantaneous", False):
-        return False
+    """Whether a drive's scans carry sweep distortion: its reader gives per-point times (the data says so), or
+    the scans are neither declared instantaneous nor motion compensated and look as the sensor recorded them
+    (their rings fit their lasers' cones; motion-compensated files such as KITTI odometry's do not)."""
+    source = so.info.time_source
+    if source != "none":
+        return source == "per point"
     from lidpm_data.drive.rings import recover_rings
 
     try:
@@ -555,14 +559,47 @@ def _sweeping(so, xyz: np.ndarray) -> bool:
 
 
 def _map_how(st, seq: str, so, cfg: BuildConfig) -> dict:
-    """The resolved dynamic-point rule and deskewing of a sequence's map."""
-    how = {"dynamic": cfg.resolve_dynamic(so.has_labels), "deskewed": cfg.deskew == "on"}
+    """The resolved dynamic-point rule and deskewing of a sequence's map. ``deskew: auto`` follows the drive's
+    time source; a drive without one (no times, nothing declared) is judged from its scans and poses
+    (:func:`_judge_sweep`)."""
+    how = {"dynamic": cfg.resolve_dynamic(so.has_labels, so.info.labels_mark_motion), "deskewed": cfg.deskew == "on"}
     good = st.map_scans(seq)
     if cfg.deskew == "auto" and good:
-        mid = good[len(good) // 2]
-        raw = st.read_stage(seq, mid, "raw", st.scan_record(seq, mid, "raw").get("counts", {}))
-        how["deskewed"] = _sweeping(so, raw["points"][:, :3])
+        how["deskewed"] = _judge_sweep(st, seq, so, cfg, good)
     return how
+
+
+#: ``deskew: auto`` on a drive without times: scan pairs this many scans apart, at most this many pairs.
+SWEEP_PAIR_GAP, SWEEP_PAIRS = 3, 3
+
+
+def _judge_sweep(st, seq: str, so, cfg: BuildConfig, good: list[int]) -> bool:
+    """``deskew: auto`` for one drive: per-point times say swept, a compensated or instantaneous drive is not;
+    otherwise the scans must look as recorded (their rings fit their lasers' cones) and a majority of scan pairs
+    must agree better deskewed (:func:`~lidpm_data.drive.deskew.pair_says_swept`)."""
+    from lidpm_data.drive.deskew import pair_says_swept, scan_motion
+
+    if so.info.time_source != "none":
+        return so.info.time_source == "per point"
+
+    def xyz(i: int) -> np.ndarray:
+        return st.read_stage(seq, i, "raw", st.scan_record(seq, i, "raw").get("counts", {}))["points"][:, :3]
+
+    if not _sweeping(so, xyz(good[len(good) // 2])):
+        return False
+    gap = min(SWEEP_PAIR_GAP, len(good) - 1)
+    if gap < 1:
+        return True  # one scan: as recorded, nothing to compare it with
+    starts = sorted({int(k) for k in np.linspace(0, len(good) - 1 - gap, SWEEP_PAIRS).round()})
+    poses = st.poses(seq)
+    votes = []
+    for k in starts:
+        a, b = good[k], good[k + gap]
+        verdict = pair_says_swept(xyz(a), xyz(b), poses[a], poses[b], scan_motion(poses, a), scan_motion(poses, b),
+                                  cfg.sweep())
+        if verdict is not None:
+            votes.append(verdict)
+    return not votes or sum(votes) * 2 > len(votes)
 
 
 def _build_stages(runner, st, loc, seqs, seq_objs, cfg, last, progress, result, skip_bad) -> None:
@@ -579,9 +616,8 @@ def _build_stages(runner, st, loc, seqs, seq_objs, cfg, last, progress, result, 
                 rep.already += 1
             elif state != "bad":
                 todo.append((s, i))
-    files = {s: _scan_files(so) for s, so in seq_objs.items()}
-    items = [delayed(task_raw, pure=True)(loc, s, i, *files[s][i], dask_key_name=f"raw-{s}-{i}")
-             for s, i in todo]
+    drive = {s: delayed(so, traverse=False, name=f"drive-{s}") for s, so in seq_objs.items()}  # one node a drive
+    items = [delayed(task_raw, pure=True)(loc, s, i, drive[s], dask_key_name=f"raw-{s}-{i}") for s, i in todo]
     rep.known_bad = sum(1 for s in seqs for i in range(st.n_scans(s)) if st.bad(s, i))
     _run_stage(runner, rep, items, progress, result, st, skip_bad)
     result.reports.append(rep)

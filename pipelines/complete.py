@@ -343,7 +343,7 @@ def select_store_scans(store, sequences: list[str] | None, scans: set[int] | Non
 
 def _input_files(path: Path) -> list[Path]:
     from lidpm_data.formats.pointio import SUFFIXES
-    from lidpm_data.readers.drives import natural_key
+    from lidpm_data.readers.folder import natural_key
 
     if path.is_file():
         return [path]

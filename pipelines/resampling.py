@@ -40,7 +40,7 @@ import numpy as np
 from lidpm_data.errors import DataError, naming_path
 from lidpm_data.formats import kitti
 from lidpm_data.formats.pointio import SUFFIXES, cloud_format, read_cloud
-from lidpm_data.readers.drives import cloud_files, file_scan_ids
+from lidpm_data.readers.folder import cloud_files, file_scan_ids
 from lidpm_data.sensors import Sensor
 from lidpm_data.sensors.resample import ResampleConfig, resample
 
@@ -107,22 +107,16 @@ class CloudLoad:
         return c.xyz, c.intensity, c.label, secondary, None
 
 
-@functools.lru_cache(maxsize=8)
-def _kitti_sequence(root: str, sequence: str) -> kitti.Sequence:
-    return kitti.open_sequence(root, sequence)
-
-
 @dataclass(frozen=True)
-class KittiLoad:
-    """Scan ``index`` of a SemanticKITTI sequence."""
+class DriveLoad:
+    """Scan ``index`` of a drive opened by a reader (:mod:`lidpm_data.readers`; picklable, as the drive is)."""
 
-    root: str
-    sequence: str
+    drive: object
     index: int
 
     def __call__(self) -> Loaded:
-        pts, lab = _kitti_sequence(self.root, self.sequence).read(self.index)
-        return pts[:, :3], pts[:, 3], lab, None, None
+        scan = self.drive.read(self.index)
+        return scan.xyz, scan.intensity, scan.labels, None, None
 
 
 STORE_STAGES = "raw, gt, scene or run:NAME"
@@ -275,13 +269,18 @@ def plan_inputs(path: str | Path, sequences: list[str] | None = None, stage: str
     if path.is_file():
         cloud_format(path)  # raises for unknown suffixes
         return [SequencePlan("00", [ScanRef(file_scan_ids([path])[0], path, CloudLoad(path))], from_files=True)]
-    if any((path / d).is_dir() for d in ("sequences", "dataset/sequences", "velodyne")):
-        seqs = kitti.select_sequences(kitti.list_sequences(path), sequences, path)
+    from lidpm_data.readers import detect_format, open_dataset
+
+    try:  # a dataset a reader takes (SemanticKITTI, nuScenes, KITTI-360, ...); a folder of clouds is read below
+        fmt = None if cloud_files(path) else detect_format(path)
+    except DataError:
+        fmt = None
+    if fmt is not None:
         plans = []
-        for s in seqs:
-            seq = kitti.open_sequence(path, s)
-            refs = [ScanRef(seq.scan_ids[i], seq.scan_path(i), KittiLoad(str(path), s, i)) for i in range(len(seq))]
-            plans.append(SequencePlan(s, refs, seq.poses, seq.tr))
+        for s, drive in open_dataset(path, fmt, sequences).drives.items():
+            refs = [ScanRef(f"{int(sid):06d}", drive.source(i), DriveLoad(drive, i))
+                    for i, sid in enumerate(drive.scan_ids)]
+            plans.append(SequencePlan(s, refs, drive.poses(), drive.calib_tr))
         return plans
     files = cloud_files(path)
     if not files:

@@ -45,7 +45,9 @@ class PoseEstimate:
 
 def estimate_poses(n_scans: int, read_scan: Callable[[int], np.ndarray], cfg: OdometryConfig | None = None,
                    progress: Callable[[int, int], None] | None = None) -> PoseEstimate:
-    """KISS-ICP poses of ``n_scans`` scans (``read_scan(i)`` -> (N, >=3) points in the sensor frame)."""
+    """KISS-ICP poses of ``n_scans`` scans (``read_scan(i)`` -> (N, >=3) points in the sensor frame, or a pair of
+    them and their per-point times in sweeps since the scan's pose time, None where the scan has none: times from
+    the azimuth then)."""
     try:
         from kiss_icp.config import load_config
         from kiss_icp.kiss_icp import KissICP
@@ -66,9 +68,16 @@ def estimate_poses(n_scans: int, read_scan: Callable[[int], np.ndarray], cfg: Od
         odo = KissICP(config=kcfg)
         out = np.zeros((n_scans, 4, 4))
         for i in order:
-            pts = np.asarray(read_scan(i))[:, :3].astype(np.float64)
+            got = read_scan(i)
+            pts, own = (got if isinstance(got, tuple) else (got, None))
+            pts = np.asarray(pts)[:, :3].astype(np.float64)
             # KISS-ICP's times run over [0, 1) across the sweep; it deskews to the middle (our reference time)
-            times = sweep_times(pts, cfg.sweep) + cfg.sweep.reference if cfg.deskew else np.zeros(0)
+            if not cfg.deskew:
+                times = np.zeros(0)
+            elif own is not None:
+                times = np.clip(np.asarray(own, np.float64) + 0.5, 0.0, 1.0)
+            else:
+                times = sweep_times(pts, cfg.sweep) + cfg.sweep.reference
             odo.register_frame(np.ascontiguousarray(pts), times)
             out[i] = odo.last_pose
             done[0] += 1

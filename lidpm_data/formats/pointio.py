@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import DataError
+from ..storage import as_path
 from .kitti import check_coordinates, read_bin, write_bin
 
 SUFFIXES = (".bin", ".pcd.bin", ".ply", ".pcd", ".npy")
@@ -22,12 +23,14 @@ SUFFIXES = (".bin", ".pcd.bin", ".ply", ".pcd", ".npy")
 
 @dataclass
 class Cloud:
-    """xyz (N, 3) float32, with optional per-point intensity, ring id and raw SemanticKITTI label."""
+    """xyz (N, 3) float32, with optional per-point intensity, ring id, raw SemanticKITTI label and time (float64
+    seconds since the middle of the scan's time span: :func:`point_times`)."""
 
     xyz: np.ndarray
     intensity: np.ndarray | None = None
     ring: np.ndarray | None = None
     label: np.ndarray | None = None
+    time: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.xyz)
@@ -53,9 +56,16 @@ def cloud_format(path) -> str:
 INTENSITY_NAMES = ("intensity", "intensities", "remission", "reflectance")
 
 
-def read_cloud(path: str | Path) -> Cloud:
-    """Read any supported point-cloud file."""
-    path = Path(path)
+#: Field names a .pcd / .ply / PointCloud2 may give the per-point time (the first present is used): Velodyne's
+#: ROS driver ``time`` (s since the sweep began), Ouster's ``t`` (ns since the frame began), Hesai's and
+#: others' ``timestamp`` (absolute s or ns), Livox's ``offset_time`` (ns).
+TIME_NAMES = ("t", "time", "timestamp", "offset_time", "time_offset", "stamp")
+
+
+def read_cloud(path) -> Cloud:
+    """Read any supported point-cloud file (a local path, or a remote one from :func:`lidpm_data.storage.as_path`:
+    the same decoders read its bytes)."""
+    path = as_path(path) if isinstance(path, str) else path
     fmt = cloud_format(path)
     if not path.is_file():
         raise DataError(path, "file does not exist")
@@ -66,13 +76,20 @@ def read_cloud(path: str | Path) -> Cloud:
         pts = read_bin(path, 5)
         return Cloud(pts[:, :3].copy(), pts[:, 3].copy(), _ring(path, pts[:, 4]))
     if fmt == "npy":
-        return _read_npy(path)
+        return _read_npy(path, path.read_bytes())
     from .plypcd import decode_pcd, decode_ply
 
     cols = (decode_ply if fmt == "ply" else decode_pcd)(path, path.read_bytes())
+    return cloud_from_fields(path, cols, "property" if fmt == "ply" else "field")
+
+
+def cloud_from_fields(path, cols: dict[str, np.ndarray], what: str = "field") -> Cloud:
+    """A :class:`Cloud` from named per-point columns (a PLY's properties, a PCD's or a PointCloud2's fields):
+    x, y, z, and where present intensity (:data:`INTENSITY_NAMES`), ring (or ``channel``), label and time
+    (:data:`TIME_NAMES`, in any common unit: :func:`point_times`)."""
     missing = [c for c in "xyz" if c not in cols or cols[c].ndim != 1]
     if missing:
-        raise DataError(path, f"no {', '.join(missing)} {'property' if fmt == 'ply' else 'field'} (found "
+        raise DataError(path, f"no {', '.join(missing)} {what} (found "
                               f"{', '.join(k for k in cols if not k.startswith('_pad')) or 'none'})")
     with np.errstate(over="ignore", invalid="ignore"):  # float64 beyond float32: inf, refused below
         xyz = np.stack([cols["x"], cols["y"], cols["z"]], axis=1).astype(np.float32)
@@ -80,19 +97,48 @@ def read_cloud(path: str | Path) -> Cloud:
     inten = next((cols[k] for k in INTENSITY_NAMES if k in cols and cols[k].ndim == 1), None)
     if inten is not None:
         inten = _finite_column(path, inten, "intensity")
-    ring = _ring(path, cols["ring"]) if "ring" in cols and cols["ring"].ndim == 1 else None
+    ring_name = next((k for k in ("ring", "channel", "laser_number", "laser_id") if k in cols and cols[k].ndim == 1),
+                     None)
+    ring = _ring(path, cols[ring_name]) if ring_name else None
     label = _label(path, cols["label"]) if "label" in cols and cols["label"].ndim == 1 else None
-    return Cloud(xyz, inten, ring, label)
+    time_name = next((k for k in TIME_NAMES if k in cols and cols[k].ndim == 1), None)
+    time = point_times(path, cols[time_name]) if time_name else None
+    return Cloud(xyz, inten, ring, label, time)
 
 
-def _read_npy(path: Path) -> Cloud:
+def point_times(path, values: np.ndarray) -> np.ndarray | None:
+    """Per-point times in seconds since the middle of their span (float64), from values in any common unit:
+    the unit (s, ms, us or ns) is the one that makes the span a plausible sweep, 2 ms to 1 s (the units are 1000
+    apart, so one fits). None when every point has the same time (a driver that writes none); a span that fits
+    no unit is a :class:`DataError` naming the file."""
+    v = np.asarray(values).reshape(-1)
+    if not len(v):
+        return None
+    if v.dtype.kind == "f" and not np.isfinite(v).all():
+        raise DataError(path, f"{int((~np.isfinite(v)).sum())} of {len(v)} point times are NaN/Inf")
+    if v.dtype.kind in "iu":  # integer nanoseconds since 1970 need int64 arithmetic before the float
+        rel = (v.astype(np.int64) - np.int64(v.min())).astype(np.float64)
+    else:
+        rel = v.astype(np.float64) - float(v.min())
+    span = float(rel.max())
+    if span == 0:
+        return None
+    for unit in (1.0, 1e-3, 1e-6, 1e-9):
+        if 0.002 <= span * unit <= 1.0:
+            return (rel - span / 2) * unit
+    raise DataError(path, f"point times span {span:g} in the file's unit: no sweep in s, ms, us or ns "
+                          "(expected 2 ms to 1 s)")
+
+
+def _read_npy(path, data: bytes) -> Cloud:
     """A 2-D numeric ``.npy`` array: its header is read and checked against the file's size before any data
     (a damaged header could otherwise ask numpy for terabytes, or print numpy's own warnings)."""
+    import io
     import warnings
 
     from numpy.lib import format as npf
 
-    with open(path, "rb") as fh:
+    with io.BytesIO(data) as fh:
         try:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")  # e.g. numpy's "created on Python 2" note
@@ -103,7 +149,7 @@ def _read_npy(path: Path) -> Cloud:
             text = str(exc).splitlines()[0] if str(exc).strip() else type(exc).__name__
             raise DataError(path, f"not a readable .npy array (header: {text[:120]})") from None
         offset = fh.tell()
-        size = path.stat().st_size - offset
+        size = len(data) - offset
         if len(shape) != 2 or shape[1] < 3:
             raise DataError(path, f"array of shape {shape}; expected N x 3 or more columns")
         if dtype.hasobject or dtype.kind not in "fiu":

@@ -164,10 +164,12 @@ class BuildConfig(BaseModel):
         return VisibilityConfig(window=self.visibility_window, margin=self.visibility_margin,
                                 margin_per_m=self.visibility_margin_per_m, min_seen=self.visibility_min_seen)
 
-    def resolve_dynamic(self, has_labels: bool) -> str:
-        """The map's dynamic-point rule for a sequence with or without labels (``auto`` resolved)."""
+    def resolve_dynamic(self, has_labels: bool, labels_mark_motion: bool = True) -> str:
+        """The map's dynamic-point rule for a sequence with or without labels (``auto`` resolved): labels that
+        mark what was moving (SemanticKITTI's 252-259) are enough; labels that only say what can move
+        (nuScenes, Waymo) are completed by visibility (``both``)."""
         if self.map_dynamic == "auto":
-            return "labels" if has_labels else "visibility"
+            return ("labels" if labels_mark_motion else "both") if has_labels else "visibility"
         if self.map_dynamic in ("labels", "both") and not has_labels:
             raise DataError(None, f"map_dynamic: {self.map_dynamic} needs SemanticKITTI labels; this sequence has "
                                   "none (use visibility, or auto)")

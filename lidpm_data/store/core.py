@@ -104,6 +104,15 @@ class Store(StageRecords, ScanReads, SetRecords, Runs, Writer, ArrayIO):
     def n_scans(self, seq: str) -> int:
         return int(self.sequence_attrs(seq).get("n_scans", 0))
 
+    def drive_info(self, seq: str) -> dict:
+        """What the reader said of the drive (:meth:`lidpm_data.readers.DriveInfo.record`, plus ``scan_period``);
+        empty for stores built before readers recorded it."""
+        return dict(self.sequence_attrs(seq).get("drive") or {})
+
+    def scan_period(self, seq: str) -> float:
+        """Seconds between the drive's scans (its stamps), 0.1 s (a 10 Hz lidar) when the drive has no stamps."""
+        return float(self.drive_info(seq).get("scan_period") or 0.1)
+
 
 def is_store(path: str | Path | Location, storage_options: dict | None = None) -> bool:
     """Whether ``path`` (local or URL) holds a lidpm store (any format version)."""

@@ -24,10 +24,12 @@ CROP_INNER = 1 << 16
 #: its laser's height) are the scan's recovered rings (:func:`lidpm_data.drive.rings.recover_rings`), kept so that
 #: range images of the scan need no second recovery (the record's counts: ``beams``, ``ring_columns``,
 #: ``ring_source``, ``ring_recorded``); :meth:`Store.read_stage` leaves them out, :meth:`Store.read_rings`
-#: reads them.
+#: reads them. ``time``: each point's time (s since the scan's pose time), for drives whose reader gives per-point
+#: times (the record's counts: ``time``: 1); absent otherwise.
 STAGE_LAYOUT: dict[str, dict[str, tuple[tuple[str, ...], str, str, int]]] = {
     "raw": {"points": (("points",), "float32", "float", 4), "labels": (("labels",), "uint32", "int", 0),
-            "ring": (("ring",), "int16", "int", 0), "beams": (("beams",), "float64", "float", 2)},
+            "ring": (("ring",), "int16", "int", 0), "beams": (("beams",), "float64", "float", 2),
+            "time": (("time",), "float32", "float", 0)},
     "crop": {"index": (("input_index", "gt_index"), "uint32", "int", 0)},
     "sample": {"points": (("scan", "gt", "disc"), "float32", "float", 3)},
 }

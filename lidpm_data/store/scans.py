@@ -62,7 +62,10 @@ class ScanReads:
     def _part_sizes(stage: str, counts: dict) -> dict[str, int]:
         if stage == "raw":
             n = int(counts.get("points", 0))
-            return {"points": n, "labels": n} if counts.get("labels", True) else {"points": n}
+            sizes = {"points": n, "labels": n} if counts.get("labels", True) else {"points": n}
+            if counts.get("time"):
+                sizes["time"] = n
+            return sizes
         if stage == "crop":
             return {"input_index": int(counts.get("input", 0)), "gt_index": int(counts.get("gt", 0))}
         return {k: int(counts[k]) for k in ("scan", "gt", "disc") if k in counts}

@@ -81,10 +81,13 @@ class Writer:
         self._config_changed()
 
     def init_sequence(self, seq: str, scan_ids: list[str], poses: np.ndarray, tr: np.ndarray | None,
-                      source: str, max_points: int = 1, pose_source: dict | None = None) -> None:
+                      source: str, max_points: int = 1, pose_source: dict | str | None = None,
+                      drive: dict | None = None, times: bool = False) -> None:
         """Create (or check) a sequence group, its poses and the raw arrays, ``max_points`` rows per scan
         (a store whose rows are too short for the source gets new raw arrays: every raw record goes).
-        ``pose_source``: how estimated poses were made (None: the source's poses.txt)."""
+        ``pose_source``: how the poses were made (a dict for estimated ones, the reader's words for a dataset's;
+        None: a SemanticKITTI poses.txt); ``drive``: the reader's :class:`~lidpm_data.readers.DriveInfo` record
+        (kept in the sequence's attributes); ``times``: the drive has per-point times (a ``raw/time`` array)."""
         import zarr
 
         self._require_writable()
@@ -109,7 +112,7 @@ class Writer:
             how = pose_source if pose_source is not None else \
                 "poses.txt (inv(Tr) @ P @ Tr)" if tr is not None else "poses.txt (no calib.txt)"
             g.update_attributes({"sequence": seq, "n_scans": len(scan_ids), "scan_ids": list(scan_ids),
-                                 "source": source, "pose_source": how})
+                                 "source": source, "pose_source": how, **({"drive": drive} if drive else {})})
         seqs = sorted(set(self._attrs.get("sequences", [])) | {seq})
         self.write_root_attrs(sequences=seqs)
         n, cap = len(scan_ids), max(1, int(max_points))
@@ -123,6 +126,8 @@ class Writer:
         elif self._row_capacity(f"{rel}/raw/ring") < cap:  # a store made before rings were kept
             self._create_rows(f"{rel}/raw/ring", (n, self._row_capacity(f"{rel}/raw/points")), "int16", "int")
             self._create_rows(f"{rel}/raw/beams", (n, MAX_RINGS, 2), "float64", "float")
+        if times and self._row_capacity(f"{rel}/raw/time") < self._row_capacity(f"{rel}/raw/points"):
+            self._create_rows(f"{rel}/raw/time", (n, self._row_capacity(f"{rel}/raw/points")), "float32", "float")
 
     def _row_capacity(self, rel: str) -> int:
         meta = self.loc.read_json(f"{rel}/zarr.json")

@@ -150,3 +150,31 @@ class StageProgress:
 
     def __exit__(self, *exc) -> None:
         self.progress.__exit__(*exc)
+
+
+FORMAT_HELP = ("Dataset layout: auto (detected), semantickitti, folder, nuscenes, kitti360, argoverse2, waymo, rosbag, "
+               "ouster, posed-pcd (lidpm-data check INPUT shows what a reader finds).")
+
+
+def format_option():
+    return typer.Option("auto", "--format", "-f", help=FORMAT_HELP)
+
+
+def scenes_option():
+    return typer.Option(None, "--scenes", help="[Optional] the drives to read by their own names, comma-separated "
+                                               "(nuScenes scene-0061, a Waymo segment, ...); default: all.")
+
+
+def topic_option():
+    return typer.Option(None, "--topic", help="[Optional] the PointCloud2 topic of a ROS bag / MCAP (default: "
+                                              "the only one).")
+
+
+def reader_options(scenes: str | None = None, topic: str | None = None) -> dict:
+    """The reader settings the commands pass through (only those given)."""
+    out: dict = {}
+    if scenes:
+        out["scenes"] = [s.strip() for s in scenes.split(",") if s.strip()]
+    if topic:
+        out["topic"] = topic
+    return out

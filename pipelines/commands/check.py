@@ -1,51 +1,77 @@
-"""``lidpm-data check``: validate a SemanticKITTI tree (every scan, label, pose and calib file) before a build."""
+"""``lidpm-data check``: read every scan of a drive through its reader and report what the reader found."""
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import typer
 
-from ._common import console, parse_sequences, user_errors
+from ._common import (
+    console,
+    format_option,
+    parse_sequences,
+    reader_options,
+    scenes_option,
+    storage_options,
+    storage_options_option,
+    topic_option,
+    user_errors,
+)
 
 
 def register(app: typer.Typer) -> None:
     @app.command("check")
     @user_errors
     def check_cmd(
-        dataset: Path = typer.Argument(..., help="SemanticKITTI root (holding sequences/ or dataset/sequences/) "
-                                                 "or one sequence folder."),
+        dataset: str = typer.Argument(..., help="Any drive a reader takes: a SemanticKITTI root or sequence folder, "
+                                                "a folder of clouds, a nuScenes / KITTI-360 / Argoverse 2 / Waymo "
+                                                "root, a bag, an Ouster pcap (local path or URL)."),
         sequences: str = typer.Option("all", "--sequences", "-s", help="Comma-separated ids, or 'all'."),
+        fmt: str = format_option(),
+        scenes: str = scenes_option(),
+        topic: str = topic_option(),
+        storage: str = storage_options_option(),
     ) -> None:
-        """Read every file of a SemanticKITTI tree and report counts; the first bad file exits 2.
+        """Read every scan (and label, pose, calibration) of a dataset through its reader; report the drives,
+        their scans and points, where the poses come from, per-point times, rings, labels and the sensor. The
+        first bad file exits 2.
 
         [bold green]Examples:[/]
           $ lidpm-data check ~/data/SemanticKITTI/dataset
           $ lidpm-data check ~/data/SemanticKITTI --sequences 08
+          $ lidpm-data check ~/data/nuscenes --scenes scene-0061
+          $ lidpm-data check ~/data/av2/sensor/val/LOG_ID
+          $ lidpm-data check drive.bag --topic /velodyne_points
         """
         from rich.progress import Progress
         from rich.table import Table
 
         from lidpm_data.errors import DataError
-        from lidpm_data.formats import kitti
+        from lidpm_data.readers import open_dataset
 
-        seqs = kitti.select_sequences(kitti.list_sequences(dataset), parse_sequences(sequences), dataset)
-        table = Table(title=f"{dataset}")
-        for col in ("sequence", "scans", "points", "labels", "poses", "calib"):
+        ds = open_dataset(dataset, fmt, parse_sequences(sequences), storage_options(storage),
+                          **reader_options(scenes, topic))
+        table = Table(title=f"{dataset} ({ds.reader})")
+        for col in ("sequence", "drive", "scans", "points", "poses", "time", "rings", "labels", "sensor"):
             table.add_column(col)
+        notes = []
         with Progress(console=console, transient=True) as progress:
-            for s in seqs:
-                seq = kitti.open_sequence(dataset, s)
-                task = progress.add_task(f"sequence {s}", total=len(seq))
+            for s in ds.sequences:
+                drive = ds.open(s)
+                info = drive.info
+                task = progress.add_task(f"sequence {s}", total=len(drive))
                 n_points = 0
-                for i in range(len(seq)):
-                    pts, _ = seq.read(i)
-                    if len(pts) == 0:
-                        raise DataError(seq.scan_path(i), "empty scan (0 bytes, no points)")
-                    n_points += len(pts)
+                for i in range(len(drive)):
+                    scan = drive.read(i)
+                    if len(scan) == 0:
+                        raise DataError(drive.source(i), "empty scan (0 bytes, no points)")
+                    n_points += len(scan)
                     progress.advance(task)
-                table.add_row(s, str(len(seq)), f"{n_points:,}", "yes" if seq.has_labels else "no",
-                              "yes" if seq.camera_poses is not None else "no",
-                              "Tr" if seq.calib is not None else "none (raw poses)")
+                sensor = info.sensor or "-"
+                if info.lidars:
+                    sensor += f" ({len(info.lidars)} lidars: {', '.join(info.lidars)})"
+                table.add_row(s, info.name, str(len(drive)), f"{n_points:,}", info.pose_source, info.time_source,
+                              info.ring_source, info.label_source, sensor)
+                notes += [f"{s}: {n}" for n in info.notes]
         console.print(table)
-        console.print(f"[green]ok[/]: {len(seqs)} sequence(s) read without error")
+        for n in notes:
+            console.print(n, markup=False, highlight=False)
+        console.print(f"[green]ok[/]: {len(ds.sequences)} sequence(s) read without error")
