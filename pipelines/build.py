@@ -549,7 +549,7 @@ def _sweeping(so, xyz: np.ndarray) -> bool:
     (their rings fit their lasers' cones; motion-compensated files such as KITTI odometry's do not)."""
     source = so.info.time_source
     if source != "none":
-        return source == "per point"
+        return source in ("per point", "swept")
     from lidpm_data.drive.rings import recover_rings
 
     try:
@@ -580,7 +580,7 @@ def _judge_sweep(st, seq: str, so, cfg: BuildConfig, good: list[int]) -> bool:
     from lidpm_data.drive.deskew import pair_says_swept, scan_motion
 
     if so.info.time_source != "none":
-        return so.info.time_source == "per point"
+        return so.info.time_source in ("per point", "swept")
 
     def xyz(i: int) -> np.ndarray:
         return st.read_stage(seq, i, "raw", st.scan_record(seq, i, "raw").get("counts", {}))["points"][:, :3]

@@ -32,10 +32,12 @@ import numpy as np
 from ..errors import DataError
 
 #: How a drive's scans relate to the sensor's motion: ``per point`` (each point has its time: deskewing uses
-#: it), ``compensated`` (already motion compensated by the dataset: never deskewed again), ``instantaneous``
-#: (declared measured at one instant, as simulators do), ``none`` (no times: judged from the scans).
-TimeSource = Literal["per point", "compensated", "instantaneous", "none"]
-TIME_SOURCES: tuple[str, ...] = ("per point", "compensated", "instantaneous", "none")
+#: it), ``swept`` (the dataset says the scans are as measured over a turn but gives no times: deskewing takes
+#: them from the azimuth), ``compensated`` (already motion compensated by the dataset: never deskewed again),
+#: ``instantaneous`` (declared measured at one instant, as simulators do), ``none`` (nothing said: judged from
+#: the scans).
+TimeSource = Literal["per point", "swept", "compensated", "instantaneous", "none"]
+TIME_SOURCES: tuple[str, ...] = ("per point", "swept", "compensated", "instantaneous", "none")
 
 
 @dataclass
