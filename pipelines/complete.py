@@ -380,7 +380,7 @@ def run_completion(input_path: str | Path, cfg: CompleteConfig, **kw) -> Complet
         created = not out.exists()
         out.mkdir(parents=True, exist_ok=True)
         try:
-            with naming_path(out), writer_lock(out, "lidpm-data complete"):  # one writer per output folder
+            with naming_path(out), writer_lock(out, "lidpm-data complete", tidy=True):  # one writer per output folder
                 return _run_completion(input_path, cfg, **{**kw, "out": out})
         finally:
             if created:

@@ -276,7 +276,7 @@ def run_generation(cfg: GenerateConfig, out: str | Path, *, scheduler: str = "au
     created = not out.exists()
     out.mkdir(parents=True, exist_ok=True)
     try:
-        with writer_lock(out, "lidpm-data generate"):
+        with writer_lock(out, "lidpm-data generate", tidy=True):
             return _run_locked(cfg, out, scheduler, workers, rerun, on_progress, t_run)
     finally:
         if created:

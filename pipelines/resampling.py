@@ -535,7 +535,7 @@ def resample_to_kitti(
     ok = bad_input = False
     tmp_root = out / ".resample-tmp"
     try:
-        with naming_path(out), writer_lock(out, "lidpm-data resample"):
+        with naming_path(out), writer_lock(out, "lidpm-data resample", tidy=True):
             job = json.loads(json.dumps(_job_digest(Path(source), plans, sensor, config)))  # as read back
             for old in out.glob(".resample-tmp*"):  # another job's leftovers, old .resample-tmpPID
                 if old != tmp_root or _read_json(old / "job.json") != job:

@@ -79,3 +79,39 @@ def test_a_still_sensor_is_not_moved():
     pts = np.random.default_rng(1).normal(size=(1000, 3)) * 10
     np.testing.assert_allclose(deskew(pts, np.eye(4), sweep=Sweep.kitti()), pts)
     np.testing.assert_allclose(scan_motion(np.eye(4)[None], 0), np.eye(4))
+
+
+@pytest.mark.parametrize("seed", [3, 11])
+def test_pair_reading_tells_swept_from_instantaneous_scans(tmp_path, seed):
+    """Two scans a few apart, placed by their poses, agree better under the right reading: deskewed for a swept
+    drive, as given for an instantaneous one (seeds 3 and 11: two streets)."""
+    from lidpm_data.drive.deskew import pair_says_swept
+    from lidpm_data.synth import SynthConfig, generate_world
+
+    for sweep in (False, True):
+        root = generate_world(tmp_path / f"w{int(sweep)}", SynthConfig(n_scans=6, seed=seed, sweep=sweep,
+                                                                     n_azimuth=512))
+        seq = kitti.open_sequence(root, "00")
+        poses = seq.poses
+        a, b = 1, 4
+        said = pair_says_swept(seq.read_scan(a), seq.read_scan(b), poses[a], poses[b], scan_motion(poses, a),
+                               scan_motion(poses, b))
+        assert said is sweep, (seed, sweep)
+    still = np.eye(4)
+    assert pair_says_swept(seq.read_scan(a), seq.read_scan(a), still, still, still, still) is None  # no motion
+
+
+@pytest.mark.slow
+def test_deskew_auto_judges_an_undeclared_world_from_its_scans(tmp_path):
+    """Without synth/config.json (as CARLA and other simulators write instantaneous scans) ``deskew: auto`` leaves
+    an instantaneous world as it is and deskews a swept one, judged from the scans and poses alone."""
+    import shutil
+
+    from _readertools import build, synth_drive
+
+    for sweep in (False, True):
+        root = synth_drive(tmp_path / f"w{int(sweep)}", n_scans=7, seed=5, sweep=sweep)
+        shutil.rmtree(root / "sequences/00/synth")  # no declaration: judged from the data
+        st = build(root, tmp_path / f"s{int(sweep)}.zarr", config={"deskew": "auto"})
+        assert st.map_record("00")["deskewed"] is sweep
+        assert st.drive_info("00")["time_source"] == "none"

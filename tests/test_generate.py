@@ -251,6 +251,8 @@ def test_outputs_resampled_tree_recording_and_byte_identical_scenes(tmp_path):
         beams = np.asarray(sensor.elevation_deg)
         assert np.abs(elev[:, None] - beams[None]).min(axis=1).max() < 0.05
     assert (tmp_path / "g.rrd").stat().st_size > 0
+    # a finished tree holds the dataset and its record, no writer lock (neither the run's nor its resampled tree's)
+    assert not list(a.rglob(".lidpm-writer.lock")), list(a.rglob(".lidpm-writer.lock"))
     # the same scene from another run: alone (--first), in another count, byte for byte
     b = tmp_path / "b"
     run_generation(small_config("turn", scenes=1, first=1, steps=2, refine=refine), b, scheduler="synchronous")

@@ -123,6 +123,29 @@ def test_build_info_resample_train_on_s3(s3, tmp_path):
 
 
 @pytest.mark.slow
+def test_a_drive_reads_the_same_from_s3_as_from_disk(s3, tmp_path):
+    """The same synthetic world on disk and uploaded to S3 builds to equal stores, array by array, under the
+    default settings: on S3 too the reader reads synth/config.json (the scans are instantaneous: never deskewed)
+    and records what it decided."""
+    from _readertools import synth_drive
+
+    endpoint, fs = s3
+    data = synth_drive(tmp_path / "data", n_scans=5, seed=3)
+    fs.put(str(data) + "/", "lidpm/same/", recursive=True)
+    opts = {"endpoint_url": endpoint}
+    cfg = BuildConfig(**SMALL)
+    build(data, tmp_path / "disk.zarr", config=cfg)
+    build("s3://lidpm/same", "s3://lidpm/same.zarr", config=cfg, storage_options=opts)
+    local = tmp_path / "s3copy.zarr"
+    fs.get("lidpm/same.zarr/", str(local) + "/", recursive=True)
+    assert_same_store(tmp_path / "disk.zarr", local, sources=False)
+    disk, remote = open_store(tmp_path / "disk.zarr"), open_store(local)
+    assert remote.map_record("00")["deskewed"] is False and disk.map_record("00")["deskewed"] is False
+    d, r = disk.drive_info("00"), remote.drive_info("00")
+    assert r["time_source"] == d["time_source"] == "instantaneous" and r["notes"] == d["notes"]
+
+
+@pytest.mark.slow
 def test_one_writer_per_store_on_s3_a_lease_that_expires_when_its_holder_dies(s3, tmp_path, monkeypatch):
     """No flock on object storage: the writer lock is a renewed lease, written with conditional PUTs where the
     endpoint honours them (moto does). A second writer is refused in one line naming the holder; a holder

@@ -133,6 +133,7 @@ def test_value_the_store_scene_beats_resampling_the_raw_scan(value_world):
     for mode, store in stores.items():
         res = _cli("resample", store, "--stage", "scene", "--sensor", "32beam", "--out", base / f"scene32_{mode}")
         assert res.exit_code == 0, res.output
+        assert not list((base / f"scene32_{mode}").rglob(".lidpm-writer.lock"))  # a finished tree: no lock node
         trees[mode] = kitti.open_sequence(base / f"scene32_{mode}", "00")
     for i in scans:
         v, f = truth.mesh_at(i)[:2]

@@ -522,19 +522,27 @@ def _lock_for(folder, command: str):
 
 
 @contextlib.contextmanager
-def writer_lock(folder, command: str | None = None) -> Iterator[WriterLock | LeaseLock]:
+def writer_lock(folder, command: str | None = None, tidy: bool = False) -> Iterator[WriterLock | LeaseLock]:
     """Hold the writer lock of ``folder`` (a local path or a :class:`~lidpm_data.storage.Location` / URL) for
-    the ``with`` block; :class:`StoreLocked` (a DataError: one line, exit 2) when another process holds it."""
+    the ``with`` block; :class:`StoreLocked` (a DataError: one line, exit 2) when another process holds it.
+    ``tidy`` (output trees, not stores): once the block finished without an error and this process holds the
+    lock no more, the lock node goes too, so a finished tree holds only the dataset and its record."""
     lock = _lock_for(folder, command or command_line())
     lock.acquire()
+    finished = False
     try:
         yield lock
+        finished = True
     finally:
         lock.release()
     lost = getattr(lock, "lost", None)
     if lost:
         raise StoreLocked(str(getattr(lock, "loc", folder)), f"lost the writer lock while writing: {lost}; what "
                                                              "both wrote may be mixed: rerun the command")
+    if tidy and finished and isinstance(lock, WriterLock) and str(lock.folder.resolve()) not in _HELD:
+        import shutil
+
+        shutil.rmtree(lock.folder / LOCK_NAME, ignore_errors=True)
 
 
 _KINDS = {"flock": "flock (an OS lock)",

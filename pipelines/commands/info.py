@@ -51,12 +51,18 @@ def register(app: typer.Typer) -> None:
         console.print(stages)
         console.print(points)
         drive = Table(title="how each map was made")
-        for col in ("seq", "poses", "moving things removed by", "deskewed"):
+        for col in ("seq", "reader", "poses", "time", "rings", "labels", "moving things removed by", "deskewed"):
             drive.add_column(col)
         for r in summary:
-            drive.add_row(r["sequence"], r["poses"], r["map_dynamic"],
-                          "-" if r["map_deskewed"] is None else ("yes" if r["map_deskewed"] else "no"))
+            d = st.drive_info(r["sequence"])  # what the reader said (stores built before readers: not recorded)
+            deskewed = "-" if r["map_deskewed"] is None else ("yes" if r["map_deskewed"] else "no")
+            drive.add_row(r["sequence"], f"{d['reader']} ({d['name']})" if d else "-", r["poses"],
+                          d.get("time_source", "-"), d.get("ring_source", "-"), d.get("label_source", "-"),
+                          r["map_dynamic"], deskewed)
         console.print(drive)
+        for r in summary:
+            for note in st.drive_info(r["sequence"]).get("notes", []):
+                console.print(f"{r['sequence']}: {note}", markup=False, highlight=False)
         for s in st.sequences:
             for i, b in st.bad_scans(s):
                 console.print(f"[yellow]bad[/] {s}/{i:06d} ({b['stage']}): {b['path']}: {b['problem']}")
