@@ -118,24 +118,6 @@ def _sweep_times(st, seq: str, i: int, counts: dict, xyz: np.ndarray, sweep) -> 
     return sweep_times(xyz, sweep)
 
 
-def _scan_view(st, seq: str, j: int, counts: dict, poses: np.ndarray, deskewed: bool, sweep):
-    """What scan ``j`` observed (its range image from the raw points, as recorded), for the visibility test."""
-    from lidpm_data.drive.deskew import Sweep, scan_motion
-    from lidpm_data.drive.rangeimage import RangeImage
-    from lidpm_data.drive.visibility import ScanView
-
-    raw = st.read_stage(seq, j, "raw", counts)
-    xyz = raw["points"][:, :3]
-    image = RangeImage.from_points(xyz, st.read_rings(seq, j, counts))
-    if not deskewed:
-        return ScanView(image, poses[j])
-    if "time" in raw:
-        how = Sweep.from_times(xyz, raw["time"].astype(np.float64) / st.scan_period(seq))
-    else:
-        how = sweep.resolved(xyz)
-    return ScanView(image, poses[j], scan_motion(poses, j), how)
-
-
 def task_map_leaf(store, seq: str, scans: list[int], cfg: dict, raw_counts: list[dict], dynamic: str = "labels",
                   deskewed: bool = False, window_counts: dict[int, dict] | None = None):
     """Dedupe the static points of a run of consecutive scans into a partial map. ``dynamic`` (resolved
@@ -154,7 +136,9 @@ def task_map_leaf(store, seq: str, scans: list[int], cfg: dict, raw_counts: list
     by_labels, by_visibility = dynamic in ("labels", "both"), dynamic in ("visibility", "both")
     views = {}
     if by_visibility:
-        views = {j: _scan_view(st, seq, j, counts, poses, deskewed, sweep)
+        from .scenes import scan_view
+
+        views = {j: scan_view(st, seq, j, poses, deskewed, sweep, counts)
                  for j, counts in (window_counts or {}).items()}
     parts = []
     for i, counts in zip(scans, raw_counts, strict=True):

@@ -17,6 +17,29 @@ from lidpm_data.drive.scene import COMPLETED, Scene, SceneConfig
 from lidpm_data.errors import DataError
 
 
+def scan_view(store, seq: str, j: int, poses: np.ndarray, deskewed: bool, sweep, counts: dict | None = None,
+              raw: dict | None = None):
+    """What scan ``j`` of a store observed (a :class:`~lidpm_data.drive.visibility.ScanView`): its range image from
+    the raw points as recorded (with the rings the build kept), and, for a map built from deskewed scans, the
+    sensor's motion over its sweep and when the sweep passed each azimuth (from the scan's own per-point times when
+    the drive gave them, else ``sweep`` resolved on the scan). ``counts``: the raw record's counts (default: read
+    from the record); ``raw``: the scan's raw arrays when the caller read them already."""
+    from lidpm_data.drive.deskew import Sweep, scan_motion
+    from lidpm_data.drive.rangeimage import RangeImage
+    from lidpm_data.drive.visibility import ScanView
+
+    raw = store.read_stage(seq, j, "raw", counts) if raw is None else raw
+    xyz = raw["points"][:, :3]
+    image = RangeImage.from_points(xyz, store.read_rings(seq, j, counts))
+    if not deskewed:
+        return ScanView(image, poses[j])
+    if "time" in raw:
+        how = Sweep.from_times(xyz, raw["time"].astype(np.float64) / store.scan_period(seq))
+    else:
+        how = sweep.resolved(xyz)
+    return ScanView(image, poses[j], scan_motion(poses, j), how)
+
+
 class StoreScenes:
     """Scenes of the scans of one store (read-only)."""
 
@@ -67,23 +90,14 @@ class StoreScenes:
     def deskewed(self, seq: str) -> bool:
         return self._map(seq)[4]
 
-    def view(self, seq: str, j: int, raw_xyz: np.ndarray | None = None):
-        """What scan ``j`` observed (:class:`~lidpm_data.drive.visibility.ScanView`), kept for the next scans."""
-        from lidpm_data.drive.deskew import scan_motion
-        from lidpm_data.drive.rangeimage import RangeImage
-        from lidpm_data.drive.visibility import ScanView
-
+    def view(self, seq: str, j: int, raw: dict | None = None):
+        """What scan ``j`` observed (:func:`scan_view`), kept for the next scans; ``raw``: its raw arrays when the
+        caller has them."""
         key = (seq, j)
         if key in self._views:
             self._views.move_to_end(key)
             return self._views[key]
-        xyz = self.store.read_raw(seq, j)[0][:, :3] if raw_xyz is None else raw_xyz
-        poses = self.store.poses(seq)
-        image = RangeImage.from_points(xyz, self.store.read_rings(seq, j))  # rings kept by the build, if any
-        if self.deskewed(seq):
-            v = ScanView(image, poses[j], scan_motion(poses, j), self.build_cfg.sweep().resolved(xyz))
-        else:
-            v = ScanView(image, poses[j])
+        v = scan_view(self.store, seq, j, self.store.poses(seq), self.deskewed(seq), self.build_cfg.sweep(), raw=raw)
         self._views[key] = v
         while len(self._views) > 2 * self.cfg.window + 3:
             self._views.popitem(last=False)
@@ -97,11 +111,12 @@ class StoreScenes:
         from lidpm_data.drive.scene import build_scene
         from lidpm_data.drive.visibility import ScanView
 
-        raw, labels = self.store.read_raw(seq, i)
+        arrays = self.store.read_stage(seq, i, "raw")
+        raw, labels = arrays["points"], arrays.get("labels")
         xyz = raw[:, :3]
         poses = self.store.poses(seq)
         pose = poses[i]
-        own = self.view(seq, i, xyz)
+        own = self.view(seq, i, arrays)
         rows, local = self.visible_map(seq, pose, own, same_origin)
         _, all_labels, all_inten, _, _ = self._map(seq)
         map_labels = all_labels[rows]
