@@ -39,6 +39,10 @@ scans, one seed, and the sets ``raw``, ``scene`` and ``target``. Run::
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_downstream.py --quick --world-seed 11 --real-frames ''
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_downstream.py --sets source,raw,scene,target \
         --workers 2 --json downstream.json
+    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_downstream.py --quick --direction 32to64 --workers 2
+
+``--direction 32to64`` turns the transfer around (the nuScenes -> KITTI direction): the worlds are scanned by an
+HDL-32E, the sets are resimulated as HDL-64E scans and tested on true HDL-64E scans of the test streets.
 
 Measured on the 2-core box (``benchmarks/RESULTS.md``): ``--quick --workers 2`` 15 min alone, from nothing (seed 59);
 the full mode with ``--sets source,raw,scene,target --workers 2`` 103 min while sharing the box with other runs
@@ -70,7 +74,12 @@ import segnet  # noqa: E402
 SETS = ("source", "raw", "fused", "scene", "scene-comp", "target")
 # what fits in 20 minutes on 2 cores: not the completions (about 32 s a scan), nor a 64-beam training (twice a 32-beam)
 QUICK_SETS = ("raw", "scene", "target")
-SOURCE_SENSOR, TARGET_SENSOR = "hdl64e", "hdl32e"
+#: the transfer directions: (source sensor, target sensor). 64to32: the HDL-64E drive resimulated as an HDL-32E (the
+#: SemanticKITTI -> nuScenes direction); 32to64: an HDL-32E drive resimulated as an HDL-64E (nuScenes -> KITTI). The
+#: direction is read from the environment too, so that the training processes see the one ``main`` picked.
+DIRECTIONS = {"64to32": ("hdl64e", "hdl32e"), "32to64": ("hdl32e", "hdl64e")}
+DIRECTION_ENV = "LIDPM_DOWNSTREAM_DIRECTION"
+SOURCE_SENSOR, TARGET_SENSOR = DIRECTIONS[os.environ.get(DIRECTION_ENV, "64to32")]
 RUN = "down"  # the completion run's name in the training store
 
 
@@ -96,12 +105,13 @@ MODES = {
 }
 
 
-def mode_dir(root: Path, name: str, mode: Mode, world_seed: int) -> Path:
-    """The cache of one mode on one world: named by the mode, the world seed and a digest of the mode's data
-    settings (the worlds, store and sets of other streets or scans are never reused; the trained runs inside are
-    keyed by the network's recipe and seed)."""
+def mode_dir(root: Path, name: str, mode: Mode, world_seed: int, direction: str = "64to32") -> Path:
+    """The cache of one mode on one world: named by the mode, the direction (other than the first), the world seed
+    and a digest of the mode's data settings (the worlds, store and sets of other streets or scans are never reused;
+    the trained runs inside are keyed by the network's recipe and seed)."""
     data = {k: v for k, v in mode.__dict__.items() if k not in TRAINING_FIELDS}  # a new field keys the cache too
-    return root / f"{name}_w{world_seed}_{short_digest(json.dumps(data, sort_keys=True), 6)}"
+    tag = "" if direction == "64to32" else f"_{direction}"
+    return root / f"{name}{tag}_w{world_seed}_{short_digest(json.dumps(data, sort_keys=True), 6)}"
 
 
 def short_digest(text: str, n: int) -> str:
@@ -615,7 +625,15 @@ def main() -> None:
                                                                    "('' = skip the real drive)")
     ap.add_argument("--work", type=Path, default=Path("/tmp/lidpm_down"), help="cache of everything")
     ap.add_argument("--json", type=Path, default=None, help="write the results here")
+    ap.add_argument("--direction", choices=sorted(DIRECTIONS), default="64to32",
+                    help="64to32: HDL-64E drive -> HDL-32E sets (default); 32to64: HDL-32E drive -> HDL-64E sets "
+                         "(the real-drive proxy, a 64-beam drive, is skipped)")
     args = ap.parse_args()
+    global SOURCE_SENSOR, TARGET_SENSOR
+    os.environ[DIRECTION_ENV] = args.direction  # the training processes read it at import
+    SOURCE_SENSOR, TARGET_SENSOR = DIRECTIONS[args.direction]
+    if args.direction != "64to32":
+        args.real_frames = ""
     t_start = time.perf_counter()
     mode_name = "quick" if args.quick else "full"
     mode = MODES[mode_name]
@@ -627,8 +645,9 @@ def main() -> None:
         raise SystemExit(2)
     seeds = args.seeds or mode.seeds
     cfg = segnet.SegNetConfig(steps=args.steps or mode.steps, batch=mode.batch)
-    work = mode_dir(args.work, mode_name, mode, args.world_seed)
-    log(f"{mode_name} mode, world seed {args.world_seed}, sets {', '.join(names)}, {seeds} seed(s), "
+    work = mode_dir(args.work, mode_name, mode, args.world_seed, args.direction)
+    log(f"{SOURCE_SENSOR} -> {TARGET_SENSOR}, {mode_name} mode, world seed {args.world_seed}, "
+        f"sets {', '.join(names)}, {seeds} seed(s), "
         f"{cfg.steps} steps; work {work}")
     paths = training_sets(work, mode, args.world_seed, names, args.workers)
     t_data = time.perf_counter() - t_start
@@ -650,6 +669,7 @@ def main() -> None:
     if args.json:
         doc = {**summary, "runs": [{k: v for k, v in r.items() if not k.startswith("confusion")} for r in runs],
                "labelfree": proxy, "realdrive": real, "mode": mode_name, "world_seed": args.world_seed,
+               "direction": args.direction, "source_sensor": SOURCE_SENSOR, "target_sensor": TARGET_SENSOR,
                "segnet": cfg.model_dump(), "mode_settings": mode.__dict__, "seconds": seconds,
                "seconds_data": t_data, "seconds_training": t_train, "report": lines}
         args.json.write_text(json.dumps(doc, indent=1))

@@ -122,6 +122,8 @@ def test_every_mode_setting_has_its_own_cache(tmp_path):
     key = bd.mode_dir(tmp_path, "quick", quick, 7)
     assert key == bd.mode_dir(tmp_path, "quick", dataclasses.replace(quick), 7)
     assert key != bd.mode_dir(tmp_path, "quick", quick, 11)
+    assert key == bd.mode_dir(tmp_path, "quick", quick, 7, "64to32")  # the first direction's caches keep their names
+    assert key != bd.mode_dir(tmp_path, "quick", quick, 7, "32to64")
     assert bd.mode_dir(tmp_path, "full", bd.MODES["full"], 7) not in (key, bd.mode_dir(tmp_path, "full", quick, 7))
     for field in dataclasses.fields(bd.Mode):
         value = getattr(quick, field.name)
