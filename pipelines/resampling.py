@@ -248,10 +248,12 @@ def _store_plans(path, stage: str | None, sequences: list[str] | None, source: s
 
 
 def plan_inputs(path: str | Path, sequences: list[str] | None = None, stage: str | None = None,
-                source: str | None = None, storage_options: dict | None = None) -> list[SequencePlan]:
-    """What to resample: a cloud file, a folder of cloud files, a SemanticKITTI tree (``sequences`` picks
-    sequences) or a build store (``stage``: raw, gt or run:NAME; for a run, ``source`` fused (default),
-    completion or scan; a local path or a URL)."""
+                source: str | None = None, storage_options: dict | None = None, fmt: str = "auto",
+                reader_options: dict | None = None) -> list[SequencePlan]:
+    """What to resample: a cloud file, a folder of cloud files, any dataset a reader takes (a SemanticKITTI tree,
+    nuScenes, KITTI-360, ...: ``sequences`` picks sequences, ``fmt`` the reader, ``reader_options`` its settings)
+    or a build store (``stage``: raw, gt or run:NAME; for a run, ``source`` fused (default), completion or scan; a
+    local path or a URL)."""
     from lidpm_data.storage import is_url
 
     if is_url(path):
@@ -266,18 +268,26 @@ def plan_inputs(path: str | Path, sequences: list[str] | None = None, stage: str
         return _store_plans(path, stage, sequences, source, storage_options)
     if stage is not None or source is not None:
         raise DataError(path, "--stage and --source apply to a build store input only")
-    if path.is_file():
-        cloud_format(path)  # raises for unknown suffixes
-        return [SequencePlan("00", [ScanRef(file_scan_ids([path])[0], path, CloudLoad(path))], from_files=True)]
     from lidpm_data.readers import detect_format, open_dataset
 
-    try:  # a dataset a reader takes (SemanticKITTI, nuScenes, KITTI-360, ...); a folder of clouds is read below
-        fmt = None if cloud_files(path) else detect_format(path)
-    except DataError:
-        fmt = None
-    if fmt is not None:
+    if path.is_file() and fmt == "auto" and not reader_options:
+        try:
+            cloud_format(path)  # a cloud file; any other file a reader may take (a bag, a pcap)
+        except DataError as exc:
+            try:
+                fmt = detect_format(path)
+            except DataError:
+                raise exc from None
+        else:
+            return [SequencePlan("00", [ScanRef(file_scan_ids([path])[0], path, CloudLoad(path))], from_files=True)]
+    if fmt == "auto":  # a dataset a reader takes (SemanticKITTI, nuScenes, KITTI-360, ...); clouds are read below
+        try:
+            fmt = "folder" if path.is_dir() and cloud_files(path) else detect_format(path)
+        except DataError:
+            fmt = "folder"
+    if fmt != "folder" or reader_options:
         plans = []
-        for s, drive in open_dataset(path, fmt, sequences).drives.items():
+        for s, drive in open_dataset(path, fmt, sequences, **(reader_options or {})).drives.items():
             refs = [ScanRef(f"{int(sid):06d}", drive.source(i), DriveLoad(drive, i))
                     for i, sid in enumerate(drive.scan_ids)]
             plans.append(SequencePlan(s, refs, drive.poses(), drive.calib_tr))

@@ -852,7 +852,10 @@ def test_info_of_a_label_free_store(here):
     cmd = doc_command("info drive.zarr")
     out = lidpm(documented(cmd.key)).output
     table = out[out.index(cmd.comment.strip('"')):]
-    assert "│ 00  │ poses.txt │ visibility" in table
+    row = next(line for line in table.splitlines() if line.startswith("│ 00 "))
+    cells = [c.strip() for c in row.strip("│").split("│")]
+    assert cells[0] == "00" and cells[1].startswith("semantickitti") and cells[2] == "poses.txt", cells
+    assert cells[5] == "none" and cells[6].startswith("visibil"), cells  # no labels: moving things by visibility
 
 
 def test_resample_a_run_by_raycasting(here, world):

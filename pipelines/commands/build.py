@@ -6,7 +6,17 @@ from pathlib import Path
 
 import typer
 
-from ._common import console, parse_sequences, storage_options, storage_options_option, user_errors
+from ._common import (
+    console,
+    format_option,
+    parse_sequences,
+    reader_options,
+    scenes_option,
+    storage_options,
+    storage_options_option,
+    topic_option,
+    user_errors,
+)
 
 
 def register(app: typer.Typer) -> None:
@@ -14,11 +24,13 @@ def register(app: typer.Typer) -> None:
     @user_errors
     def build_cmd(
         paths: list[str] = typer.Argument(..., metavar="[DATASET] STORE",
-                                          help="SemanticKITTI root or a folder of consecutive point-cloud files "
-                                               "(.bin/.pcd/.ply/.npy/.pcd.bin: one sequence, 00) (optional), then "
-                                               "the output store; local paths or URLs (s3://bucket/kitti.zarr, "
-                                               "file://...). With only STORE the embedded synthetic world is used "
-                                               "(generated once into $LIDPM_CACHE or ~/.cache/lidpm)."),
+                                          help="Any drive a reader takes (optional): a SemanticKITTI root, a folder "
+                                               "of consecutive point-cloud files (.bin/.pcd/.ply/.npy/.pcd.bin: one "
+                                               "sequence, 00), a nuScenes / KITTI-360 / Argoverse 2 / Waymo v2 root, "
+                                               "a ROS bag, an Ouster pcap; then the output store; local paths or URLs "
+                                               "(s3://bucket/kitti.zarr, file://...). With only STORE the embedded "
+                                               "synthetic world is used (generated once into $LIDPM_CACHE or "
+                                               "~/.cache/lidpm)."),
         sequences: str = typer.Option("all", "--sequences", "-s", help="Comma-separated ids, or 'all'."),
         scheduler: str = typer.Option("auto", "--scheduler",
                                       help="auto (threads; processes for crop + sample of 24+ scans) | synchronous "
@@ -34,9 +46,12 @@ def register(app: typer.Typer) -> None:
                                         rich_help_panel="Advanced"),
         skip_bad: bool = typer.Option(False, "--skip-bad", help="Record unreadable scans as bad and go on "
                                       "(default: stop with exit 2).", rich_help_panel="Advanced"),
-        poses: str = typer.Option("file", "--poses", help="file: each sequence's poses.txt; kiss-icp: estimate "
-                                  "the poses of sequences without one with KISS-ICP lidar odometry (recorded in "
-                                  "the store)."),
+        poses: str = typer.Option("file", "--poses", help="file: the dataset's poses (poses.txt, ego poses, ...); "
+                                  "kiss-icp: estimate the poses of drives without any with KISS-ICP lidar odometry "
+                                  "(recorded in the store)."),
+        fmt: str = format_option(),
+        scenes: str = scenes_option(),
+        topic: str = topic_option(),
         storage: str = storage_options_option(),
     ) -> None:
         """Aggregate static maps, crop every scan's input and ground truth, draw the training samples
@@ -49,6 +64,8 @@ def register(app: typer.Typer) -> None:
           $ lidpm-data build demo.zarr
           $ lidpm-data build ~/data/SemanticKITTI/dataset kitti.zarr --sequences 08
           $ lidpm-data build drive_pcds/ drive.zarr --poses kiss-icp        # no labels, no poses
+          $ lidpm-data build ~/data/nuscenes nusc.zarr --scenes scene-0061,scene-0103
+          $ lidpm-data build drive.bag bag.zarr --topic /velodyne_points --poses kiss-icp
           $ lidpm-data build ~/data/SemanticKITTI kitti.zarr --scheduler processes --workers 8
           $ lidpm-data build data kitti.zarr --scheduler tcp://10.0.0.5:8786 --rerun build.rrd
           $ lidpm-data build data kitti.zarr --config build.yaml --force crop
@@ -104,7 +121,8 @@ def register(app: typer.Typer) -> None:
                 bar.advance(tasks[stage], advance)
 
             result = B.build(dataset, store, sequences=seqs, scheduler=scheduler, workers=workers, config=cfg,
-                             force=forced, skip_bad=skip_bad, progress=step, storage_options=opts, poses=poses)
+                             force=forced, skip_bad=skip_bad, progress=step, storage_options=opts, poses=poses,
+                             fmt=fmt, reader_options=reader_options(scenes, topic))
             if rerun is not None:
                 from lidpm_data.store import open_store
                 from pipelines.recording import record_build

@@ -6,7 +6,18 @@ from pathlib import Path
 
 import typer
 
-from ._common import console, parse_mount_offset, parse_sequences, storage_options, storage_options_option, user_errors
+from ._common import (
+    console,
+    format_option,
+    parse_mount_offset,
+    parse_sequences,
+    reader_options,
+    scenes_option,
+    storage_options,
+    storage_options_option,
+    topic_option,
+    user_errors,
+)
 
 
 def register(app: typer.Typer) -> None:
@@ -57,6 +68,9 @@ def register(app: typer.Typer) -> None:
         overwrite: bool = typer.Option(False, "--overwrite", help="Replace existing OUT/sequences/SS folders (or "
                                        "the store's set of that name; a rerun with the same settings into the "
                                        "store resumes the set without it)."),
+        fmt: str = format_option(),
+        scenes: str = scenes_option(),
+        topic: str = topic_option(),
         storage: str = storage_options_option(),
     ) -> None:
         """Re-simulate point clouds as another lidar would see them and write a SemanticKITTI tree
@@ -67,6 +81,7 @@ def register(app: typer.Typer) -> None:
         [bold green]Examples:[/]
           $ lidpm-data resample scan.ply --sensor 32beam --out resampled
           $ lidpm-data resample ~/data/SemanticKITTI --sequences 08 --sensor kitti64-32 --out kitti32
+          $ lidpm-data resample ~/data/nuscenes --scenes scene-0061 --sensor 64beam --out nusc64
           $ lidpm-data resample completed/ --sensor vlp16 --method raycast --out vlp16
           $ lidpm-data resample store.zarr --stage scene --sensor 32beam --out scene32      # no model
           $ lidpm-data resample store.zarr --stage run:lidpm --sensor 32beam --out completed32
@@ -101,7 +116,8 @@ def register(app: typer.Typer) -> None:
             where = "--" + str(err["loc"][0]).replace("_", "-") if err.get("loc") else "options"
             raise DataError(None, f"{where}: {err['msg']}") from None
         opts = storage_options(storage)
-        plans = plan_inputs(input, parse_sequences(sequences), stage, source, storage_options=opts)
+        plans = plan_inputs(input, parse_sequences(sequences), stage, source, storage_options=opts, fmt=fmt,
+                            reader_options=reader_options(scenes, topic))
         into_store = out is None
         if into_store and not is_store(input, opts):
             raise DataError(input, "--out is needed (only a build store input can be resampled into itself)")
