@@ -855,7 +855,7 @@ def test_info_of_a_label_free_store(here):
     row = next(line for line in table.splitlines() if line.startswith("│ 00 "))
     cells = [c.strip() for c in row.strip("│").split("│")]
     assert cells[0] == "00" and cells[1].startswith("semantickitti") and cells[2] == "poses.txt", cells
-    assert cells[5] == "none" and cells[6].startswith("visibil"), cells  # no labels: moving things by visibility
+    assert cells[5] == "none" and "visibility".startswith(cells[6].rstrip("…")), cells  # no labels: by visibility
 
 
 def test_resample_a_run_by_raycasting(here, world):
@@ -986,7 +986,12 @@ def test_build_commands(here, world):
     (here / "build.yaml").write_text(yaml.safe_dump({**small_settings, **settings}))
     lidpm(documented(cmd.key))
     out = lidpm(["info", "raw.zarr"]).output
-    assert "│ 00  │ kiss-icp" in out and f"│ {settings['map_dynamic']}" in out and "│ yes" in out
+    table = out[out.index("how each map was made"):]
+    row = next(line for line in table.splitlines() if line.startswith("│ 00 "))
+    cells = [c.strip() for c in row.strip("│").split("│")]
+    shown = cells[6].rstrip("…")  # a narrow console cuts the cell
+    assert cells[2].startswith("kiss-icp") and len(shown) >= 4 and settings["map_dynamic"].startswith(shown), cells
+    assert cells[7] == "yes", cells
 
 
 @pytest.mark.slow
