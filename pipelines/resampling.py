@@ -269,10 +269,10 @@ def plan_inputs(path: str | Path, sequences: list[str] | None = None, stage: str
     if path.is_file():
         cloud_format(path)  # raises for unknown suffixes
         return [SequencePlan("00", [ScanRef(file_scan_ids([path])[0], path, CloudLoad(path))], from_files=True)]
-    from lidpm_data.readers import detect_format, open_dataset
+    from lidpm_data.readers import detect_format, open_dataset, posed_pcd
 
-    try:  # a dataset a reader takes (SemanticKITTI, nuScenes, KITTI-360, ...); a folder of clouds is read below
-        fmt = None if cloud_files(path) else detect_format(path)
+    try:  # a dataset a reader takes (SemanticKITTI, nuScenes, posed .pcd files, ...); a folder of clouds: below
+        fmt = (posed_pcd.NAME if posed_pcd.detect(path) else None) if cloud_files(path) else detect_format(path)
     except DataError:
         fmt = None
     if fmt is not None:

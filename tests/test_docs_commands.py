@@ -448,6 +448,16 @@ RUNS: dict[str, str] = {
     "build drive_pcds/ drive.zarr --poses kiss-icp": "test_drives.py::test_build_a_folder_of_pcd_files",
     "build ~/kitti_raw_tree raw.zarr --poses kiss-icp --config build.yaml": f"{THIS}::test_build_commands",
     "info drive.zarr": f"{THIS}::test_info_of_a_label_free_store",
+    # docs/data-and-store.md: nuScenes
+    "check ~/nuscenes --scenes scene-0061,scene-0103": "test_reader_nuscenes.py::test_scenes_select_the_drives",
+    "build ~/nuscenes nus.zarr --sequences 61": "test_reader_nuscenes.py::test_build_a_scene_by_its_number",
+    "resample ~/nuscenes --sensor 64beam --out nus64":
+        "test_reader_nuscenes.py::test_resample_a_nuscenes_root_to_64_beams",
+    # docs/data-and-store.md: posed PCD folders
+    "check ~/DynamicMap/00": "test_reader_posed_pcd.py::test_a_malformed_viewpoint_is_one_line_naming_the_file",
+    "build ~/DynamicMap/00 dm00.zarr": "test_reader_posed_pcd.py::test_build_a_benchmark_folder",
+    "resample ~/DynamicMap/00 --sensor 32beam --out dm32":
+        "test_reader_posed_pcd.py::test_resample_a_benchmark_folder_from_its_sensor_poses",
     # docs/evaluation.md
     "evaluate pred.ply gt.ply": "test_evaluate_cli.py::test_table_output",
     "evaluate pred.npy gt.npy --json": "test_evaluate_cli.py::test_json_keys_and_values",

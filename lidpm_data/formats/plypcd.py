@@ -156,8 +156,8 @@ def ply_points(path: str | Path, data: bytes) -> int:
 
 
 # ------------------------------------------------------------------------------------------------------ PCD
-def _pcd_layout(path: Path, data: bytes):
-    """(mode, point count, [(field, type code, count)], data offset)."""
+def _pcd_header(path: Path, data: bytes) -> tuple[dict[str, list[str]], int]:
+    """({header key: its values}, byte offset of the data)."""
     at = data[:MAX_HEADER].find(b"DATA ")
     if at < 0 or (at > 0 and data[at - 1:at] != b"\n"):
         raise DataError(path, "not a PCD file (no DATA line in the header)")
@@ -172,6 +172,35 @@ def _pcd_layout(path: Path, data: bytes):
                        "DATA") or key in fields:
             raise DataError(path, f"PCD header: unknown or repeated line {ln.strip()[:60]!r}")
         fields[key] = tok[1:]
+    return fields, offset
+
+
+#: A PCD header's VIEWPOINT when it has none (tx ty tz qw qx qy qz: no translation, no rotation).
+IDENTITY_VIEWPOINT = (0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0)
+
+
+def pcd_viewpoint(path: str | Path, data: bytes) -> tuple[float, ...]:
+    """The VIEWPOINT a PCD header declares, ``(tx, ty, tz, qw, qx, qy, qz)`` (:data:`IDENTITY_VIEWPOINT` when it
+    has no such line); a line that is not seven finite numbers with a non-zero quaternion is a
+    :class:`DataError` naming the file. Only the header is read (``data`` may end after it)."""
+    path = Path(path)
+    fields, _ = _pcd_header(path, data)
+    if "VIEWPOINT" not in fields:
+        return IDENTITY_VIEWPOINT
+    text = " ".join(fields["VIEWPOINT"])
+    try:
+        values = tuple(float(v) for v in fields["VIEWPOINT"])
+    except ValueError:
+        values = ()
+    if len(values) != 7 or not all(np.isfinite(values)) or not any(values[3:]):
+        raise DataError(path, f"PCD VIEWPOINT {text[:80]!r}: expected tx ty tz qw qx qy qz (seven finite numbers, "
+                              "a non-zero quaternion)")
+    return values
+
+
+def _pcd_layout(path: Path, data: bytes):
+    """(mode, point count, [(field, type code, count)], data offset)."""
+    fields, offset = _pcd_header(path, data)
     for key in ("FIELDS", "SIZE", "TYPE", "DATA"):
         if not fields.get(key):
             raise DataError(path, f"PCD header without a {key} line")
