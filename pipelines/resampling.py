@@ -268,7 +268,7 @@ def plan_inputs(path: str | Path, sequences: list[str] | None = None, stage: str
         return _store_plans(path, stage, sequences, source, storage_options)
     if stage is not None or source is not None:
         raise DataError(path, "--stage and --source apply to a build store input only")
-    from lidpm_data.readers import detect_format, open_dataset
+    from lidpm_data.readers import detect_format, open_dataset, posed_pcd
 
     if path.is_file() and fmt == "auto" and not reader_options:
         try:
@@ -280,9 +280,12 @@ def plan_inputs(path: str | Path, sequences: list[str] | None = None, stage: str
                 raise exc from None
         else:
             return [SequencePlan("00", [ScanRef(file_scan_ids([path])[0], path, CloudLoad(path))], from_files=True)]
-    if fmt == "auto":  # a dataset a reader takes (SemanticKITTI, nuScenes, KITTI-360, ...); clouds are read below
+    if fmt == "auto":  # a dataset a reader takes (SemanticKITTI, nuScenes, posed .pcd files, ...); clouds: below
         try:
-            fmt = "folder" if path.is_dir() and cloud_files(path) else detect_format(path)
+            if path.is_dir() and cloud_files(path):
+                fmt = posed_pcd.NAME if posed_pcd.detect(path) else "folder"
+            else:
+                fmt = detect_format(path)
         except DataError:
             fmt = "folder"
     if fmt != "folder" or reader_options:
