@@ -20,13 +20,14 @@ __all__ = ["Dataset", "Drive", "DriveInfo", "Scan", "READERS", "DETECT_ORDER", "
 #: reader name -> module (under lidpm_data.readers)
 READERS: dict[str, str] = {
     "waymo": "waymo",
+    "rosbag": "rosbag",
     "semantickitti": "semantickitti",
     "folder": "folder",
 }
 #: the order ``--format auto`` tries the readers in: specific layouts first, a plain folder of clouds last
-DETECT_ORDER: tuple[str, ...] = ("waymo", "semantickitti", "folder")
+DETECT_ORDER: tuple[str, ...] = ("waymo", "rosbag", "semantickitti", "folder")
 #: readers whose package is an optional extra: ``pip install "lidpm[EXTRA]"``
-EXTRAS: dict[str, str] = {}
+EXTRAS: dict[str, str] = {"rosbag": "rosbag"}
 
 
 def reader_names() -> list[str]:
