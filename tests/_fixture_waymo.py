@@ -103,11 +103,13 @@ def _write(table, path: Path, row_group_size: int = 2) -> None:
 
 def write_waymo(kitti_root: Path, out: Path, segment: str = "10023947602400723454_1120_000_1140_000",
                 yaw_columns: int = 0, pixel_poses: bool = False, labels: bool = True, uniform: bool = False,
-                offset_scale: float = 1.0, label_every: int = 1, other_laser: bool = True) -> Path:
+                offset_scale: float = 1.0, label_every: int = 1, other_laser: bool = True,
+                n_scans: int | None = None) -> Path:
     """Write sequence 00 of ``kitti_root`` as segment ``segment`` under ``out`` (lidar/, lidar_calibration/,
     vehicle_pose/, and lidar_pose/ with ``pixel_poses``, lidar_segmentation/ with ``labels``, every
-    ``label_every``-th frame). ``uniform``: the calibration gives only min / max inclinations (the synthetic
-    sensor must then have uniform rows). ``other_laser``: a FRONT-lidar row per frame as well (to be ignored)."""
+    ``label_every``-th frame; the first ``n_scans`` scans, default all). ``uniform``: the calibration gives only
+    min / max inclinations (the synthetic sensor must then have uniform rows). ``other_laser``: a FRONT-lidar row
+    per frame as well (to be ignored)."""
     import pyarrow as pa
 
     seq = kitti.open_sequence(kitti_root, "00")
@@ -117,9 +119,10 @@ def write_waymo(kitti_root: Path, out: Path, segment: str = "1002394760240072345
     height = len(elevations)
     ext = extrinsic(width, yaw_columns)
     w0 = world_offset(offset_scale)
-    times = [START_MICROS + 100_000 * i for i in range(len(seq))]
+    n = len(seq) if n_scans is None else min(n_scans, len(seq))
+    times = [START_MICROS + 100_000 * i for i in range(n)]
     ranges, segs, poses_img, vehicle = [], [], [], []
-    for i in range(len(seq)):
+    for i in range(n):
         pts, lab = seq.read(i)
         row, col = pixels(pts[:, :3], elevations, width, yaw_columns)
         if len(set(zip(row.tolist(), col.tolist(), strict=True))) != len(row):

@@ -448,6 +448,10 @@ RUNS: dict[str, str] = {
     "build drive_pcds/ drive.zarr --poses kiss-icp": "test_drives.py::test_build_a_folder_of_pcd_files",
     "build ~/kitti_raw_tree raw.zarr --poses kiss-icp --config build.yaml": f"{THIS}::test_build_commands",
     "info drive.zarr": f"{THIS}::test_info_of_a_label_free_store",
+    "check waymo_v2/ --scenes SEGMENT": "test_waymo.py::test_the_documented_commands_and_a_truncated_file",
+    "build waymo_v2/ waymo.zarr": "test_waymo.py::test_the_documented_commands_and_a_truncated_file",
+    "check drive.bag --topic /velodyne_points": "test_rosbag.py::test_a_bag_builds_with_kiss_icp_poses",
+    "build drive.bag drive.zarr --poses kiss-icp": "test_rosbag.py::test_a_bag_builds_with_kiss_icp_poses",
     # docs/evaluation.md
     "evaluate pred.ply gt.ply": "test_evaluate_cli.py::test_table_output",
     "evaluate pred.npy gt.npy --json": "test_evaluate_cli.py::test_json_keys_and_values",

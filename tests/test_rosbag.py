@@ -97,6 +97,14 @@ def test_truncated_cloud_data_is_refused_naming_the_message(world):
     assert "bag.mcap" in str(err.value)
 
 
+def _cli(*args):
+    from typer.testing import CliRunner
+
+    from pipelines.cli import app
+
+    return CliRunner().invoke(app, list(map(str, args)))
+
+
 @pytest.mark.slow
 def test_a_bag_builds_with_kiss_icp_poses(tmp_path):
     """A short bag (no poses) builds with ``--poses kiss-icp`` and the estimate follows the synthetic drive. The
@@ -106,15 +114,18 @@ def test_a_bag_builds_with_kiss_icp_poses(tmp_path):
     10 scans undeskewed, 0.55 m deskewed with these times or with times from the azimuth alike)."""
     from lidpm_data.formats import kitti
     from lidpm_data.store import open_store
-    from lidpm_data.store.build_config import BuildConfig
-    from pipelines.build import build
-    from tests._readertools import COMPARABLE, SMALL
 
     root = synth_drive(tmp_path / "k", n_scans=6, seed=5, n_azimuth=1024, sweep=True)
     true = kitti.open_sequence(root, "00").poses
-    bag = write_bag(root, tmp_path / "d.bag")
-    build(bag, tmp_path / "s.zarr", poses="kiss-icp", config=BuildConfig(**{**COMPARABLE, **SMALL}))
-    st = open_store(tmp_path / "s.zarr")
+    bag = write_bag(root, tmp_path / "drive.bag")
+    cfg = tmp_path / "small.yaml"
+    cfg.write_text("n_scan: 2000\nn_gt: 4000\nn_disc: 100\n")
+    res = _cli("check", bag, "--topic", "/points")
+    assert res.exit_code == 0 and "rosbag" in res.output, res.output
+    res = _cli("build", bag, tmp_path / "drive.zarr", "--poses", "kiss-icp", "--config", cfg,
+               "--scheduler", "synchronous")
+    assert res.exit_code == 0, res.output
+    st = open_store(tmp_path / "drive.zarr")
     est = st.poses("00")
     rel = np.linalg.inv(true[0])[None] @ true
     assert est.shape == (6, 4, 4)

@@ -132,12 +132,37 @@ def test_second_return_and_scene_selection(world, tmp_path):
         open_dataset(tmp_path / "w", scenes=["segment_c"])
 
 
-def test_a_truncated_parquet_file_is_one_error_naming_it(world, tmp_path):
+def _cli(*args):
+    from typer.testing import CliRunner
+
+    from pipelines.cli import app
+
+    return CliRunner().invoke(app, list(map(str, args)))
+
+
+def test_the_documented_commands_and_a_truncated_file(world, tmp_path):
+    """``check waymo_v2/ --scenes SEGMENT`` and ``build waymo_v2/ waymo.zarr`` (docs/data-and-store.md) run; a
+    truncated parquet file is one line naming it, exit 2."""
+    from lidpm_data.store import open_store
+
     root, _ = world
-    wroot = write_waymo(root, tmp_path / "w", labels=False)
-    lidar = next((wroot / "lidar").iterdir())
+    wroot = write_waymo(root, tmp_path / "waymo_v2", segment="seg_1", labels=False, n_scans=2)
+    cfg = tmp_path / "small.yaml"
+    cfg.write_text("n_scan: 2000\nn_gt: 4000\nn_disc: 100\n")
+    res = _cli("build", wroot, tmp_path / "waymo.zarr", "--config", cfg, "--scheduler", "synchronous")
+    assert res.exit_code == 0, res.output
+    st = open_store(tmp_path / "waymo.zarr")
+    assert st.sequences == ["00"] and st.sequence_attrs("00")["drive"]["name"] == "seg_1"
+    write_waymo(root, wroot, segment="seg_0", labels=False, n_scans=2)  # now seg_0 is 00, seg_1 is 01
+    res = _cli("check", wroot, "--scenes", "seg_1")
+    assert res.exit_code == 0, res.output
+    assert "seg_1" in res.output and "seg_0" not in res.output and "waymo" in res.output
+    lidar = wroot / "lidar" / "seg_0.parquet"
     data = lidar.read_bytes()
     lidar.write_bytes(data[: len(data) // 2])
     with pytest.raises(DataError) as err:
         open_dataset(wroot)
     assert err.value.path == lidar and "parquet" in str(err.value) and "\n" not in str(err.value)
+    res = _cli("check", wroot)
+    assert res.exit_code == 2 and "seg_0.parquet" in res.output and "Traceback" not in res.output
+    assert len(res.output.strip().splitlines()) <= 2, res.output  # one message (rich may wrap a long path)
