@@ -7,7 +7,8 @@ segmentation.py) and the range-image convention of its ``range_image_utils``:
 - ``beam_inclination.values`` radians in increasing order (the bottom row first; the tools reverse them);
 - column ``c`` looks at azimuth ``pi - 2 pi (c + 0.5) / W - atan2(E[1,0], E[0,0])`` in the lidar frame;
 - ``extrinsic.transform``: lidar -> vehicle, 16 doubles row major; ``world_from_vehicle.transform`` likewise;
-- per-pixel poses ``[H, W, 6]`` float32 roll, pitch, yaw, x, y, z (world_from_vehicle; 3-2-1 Euler angles);
+- per-pixel poses ``[H, W, 6]`` float32 roll, pitch, yaw, x, y, z (world_from_vehicle; 3-2-1 Euler angles; a
+  swept synthetic world: each column's own pose);
 - segmentation ``[H, W, 2]`` int32 (instance id, semantic class of the 23-class ``Segmentation.Type``).
 
 The synthetic scanner casts each ray at an exact (row elevation, column azimuth) of its sensor, with noise only
@@ -58,6 +59,19 @@ def euler_321(rot: np.ndarray) -> tuple[float, float, float]:
     """(roll, pitch, yaw) with ``rot = Rz(yaw) Ry(pitch) Rx(roll)``."""
     return (float(np.arctan2(rot[2, 1], rot[2, 2])), float(-np.arcsin(np.clip(rot[2, 0], -1, 1))),
             float(np.arctan2(rot[1, 0], rot[0, 0])))
+
+
+def column_poses(meta: dict, i: int, width: int) -> np.ndarray | None:
+    """(W, 4, 4) lidar poses of scan ``i``'s columns in a swept synthetic world (column c measured (c + 0.5) / W of
+    a scan period after the sweep began, the scan's pose being the middle's), None for an instantaneous world."""
+    from lidpm_data.synth.path import make_path
+
+    cfg = meta["config"]
+    if not cfg.get("sweep"):
+        return None
+    path = make_path(cfg["step_m"] * (cfg["n_scans"] - 1), cfg["turn_radius"], cfg["turn_deg"])
+    frac = (np.arange(width) + 0.5) / width - 0.5
+    return np.stack([path.pose(cfg["step_m"] * (i + f)) for f in frac])
 
 
 def pixels(xyz: np.ndarray, elevations_deg: np.ndarray, width: int, yaw_columns: int) -> tuple[np.ndarray, ...]:
@@ -141,9 +155,10 @@ def write_waymo(kitti_root: Path, out: Path, segment: str = "1002394760240072345
         segs.append(seg)
         pose = w0 @ seq.poses[i] @ np.linalg.inv(ext)  # world_from_vehicle
         vehicle.append(pose)
-        rpy = euler_321(pose[:3, :3])
+        cols = column_poses(meta, i, width)  # a swept world: each column at its own vehicle pose
+        per_col = [pose] * width if cols is None else [w0 @ c @ np.linalg.inv(ext) for c in cols]
         pim = np.empty((height, width, 6), np.float32)
-        pim[...] = np.array([*rpy, *pose[:3, 3]], np.float64)
+        pim[...] = np.array([[*euler_321(p[:3, :3]), *p[:3, 3]] for p in per_col], np.float64)[None]
         poses_img.append(pim)
 
     lasers = [TOP] * len(times)

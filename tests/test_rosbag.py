@@ -82,6 +82,20 @@ def test_a_missing_rosbags_package_names_the_extra(world, tmp_path, monkeypatch)
     assert 'pip install "lidpm[rosbag]"' in str(err.value) and "\n" not in str(err.value)
 
 
+@pytest.mark.parametrize(("kind", "name"), [("ros1", "cut.bag"), ("mcap", "cut.mcap"), ("ros2", "cut")])
+def test_a_truncated_bag_is_one_error_naming_it(world, tmp_path, kind, name):
+    root, _ = world
+    bag = write_bag(root, tmp_path / name, kind, n_scans=2)
+    f = bag if bag.is_file() else next(bag.glob("*.db3"))
+    data = f.read_bytes()
+    f.write_bytes(data[: len(data) - 100])
+    with pytest.raises(DataError) as err:
+        drive = open_dataset(bag, fmt="rosbag").open("00")
+        for i in range(len(drive)):
+            drive.read(i)
+    assert err.value.path == bag and "\n" not in str(err.value)
+
+
 def test_truncated_cloud_data_is_refused_naming_the_message(world):
     from rosbags.typesys import Stores, get_typestore
 

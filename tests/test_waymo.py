@@ -99,6 +99,33 @@ def test_per_pixel_poses_give_compensated_scans(world, tmp_path):
         np.testing.assert_allclose(drive.read(i).xyz, pts[i][:, :3], atol=POINT_TOL)
 
 
+def test_per_pixel_poses_move_a_swept_scan_to_the_frame_pose(tmp_path):
+    """A swept world (each column measured at its own pose while the car drives on) with the pose of each column
+    in lidar_pose/: every point comes back in the lidar frame at the frame's (mid-sweep) pose,
+    ``inv(P_frame) @ P_column @ p``, computed here from the synthetic path."""
+    import json
+
+    from tests._fixture_waymo import column_poses, pixels
+
+    root = synth_drive(tmp_path / "k", n_scans=3, n_azimuth=512, sweep=True)
+    pts, _, poses = kitti_scans(root)
+    meta = json.loads((root / "sequences" / "00" / "synth" / "config.json").read_text())
+    el = np.asarray(meta["sensor"]["elevation_deg"])
+    wroot = write_waymo(root, tmp_path / "w", pixel_poses=True, offset_scale=0.05, labels=False)
+    drive = open_dataset(wroot).open("00")
+    assert drive.info.time_source == "compensated"
+    for i in range(len(drive)):
+        cols = column_poses(meta, i, 512)
+        np.testing.assert_allclose(cols[255:257].mean(axis=0)[:3, 3], poses[i][:3, 3], atol=1e-3)  # the middle
+        _, col = pixels(pts[i][:, :3], el, 512, 0)
+        p = pts[i][:, :3].astype(np.float64)
+        rel = np.linalg.inv(poses[i])[None] @ cols[col]  # (N, 4, 4) the column's frame in the scan's
+        want = np.einsum("nij,nj->ni", rel[:, :3, :3], p) + rel[:, :3, 3]
+        moved = np.linalg.norm(want - p, axis=1)
+        assert moved.max() > 0.3  # the sweep moved the points (1 m per scan: up to half a metre)
+        np.testing.assert_allclose(drive.read(i).xyz, want, atol=POINT_TOL)
+
+
 def test_labels_are_mapped_to_semantickitti_ids(world, tmp_path):
     root, (pts, labels, _) = world
     wroot = write_waymo(root, tmp_path / "w", label_every=2)

@@ -125,7 +125,7 @@ def _open_reader(path):
     try:
         reader = AnyReader([path])
         reader.open()
-    except (AnyReaderError, OSError, ValueError, KeyError) as exc:
+    except (AnyReaderError, OSError, ValueError, KeyError, RuntimeError) as exc:
         first = (str(exc).strip().splitlines() or [type(exc).__name__])[0][:200]
         raise DataError(path, f"not a readable bag ({first})") from None
     return reader
@@ -134,6 +134,20 @@ def _open_reader(path):
 def _bag_error(path, exc: Exception) -> DataError:
     first = (str(exc).strip().splitlines() or [type(exc).__name__])[0][:200]
     return DataError(path, f"unreadable message data ({first})")
+
+
+def _messages(path, reader, conns, **window):
+    """``reader.messages`` with any storage error (a damaged chunk, a corrupt sqlite page) as a :class:`DataError`
+    naming the bag."""
+    it = reader.messages(connections=conns, **window)
+    while True:
+        try:
+            item = next(it)
+        except StopIteration:
+            return
+        except Exception as exc:  # noqa: BLE001 - rosbags' readers and their storage libraries raise their own
+            raise _bag_error(path, exc) from None
+        yield item
 
 
 @dataclass
@@ -151,7 +165,7 @@ class RosbagDrive(Drive):
         try:
             conns = [c for c in reader.connections if c.topic == self.topic]
             t = self.log_times[i]
-            hits = [(c, raw) for c, ts, raw in reader.messages(connections=conns, start=t, stop=t + 1)]
+            hits = [(c, raw) for c, ts, raw in _messages(self.path, reader, conns, start=t, stop=t + 1)]
             if len(hits) <= self.ranks[i]:
                 raise DataError(self.path, f"message {i} of {self.topic} (log time {t} ns) is gone")
             c, raw = hits[self.ranks[i]]
@@ -193,7 +207,7 @@ def open_dataset(root, sequences: list[str] | None = None, topic: str | None = N
             raise DataError(root, f"no PointCloud2 topic {topic} (PointCloud2 topics: {', '.join(topics) or 'none'})")
         conns = [c for c in reader.connections if c.topic == topic]
         log_times, ranks, stamps, max_points, ring, time = [], [], [], 1, False, False
-        for k, (c, t, raw) in enumerate(reader.messages(connections=conns)):
+        for k, (c, t, raw) in enumerate(_messages(root, reader, conns)):
             try:
                 msg = reader.deserialize(raw, c.msgtype)
             except Exception as exc:  # noqa: BLE001
