@@ -193,3 +193,22 @@ def test_the_documented_commands_and_a_truncated_file(world, tmp_path):
     res = _cli("check", wroot)
     assert res.exit_code == 2 and "seg_0.parquet" in res.output and "Traceback" not in res.output
     assert len(res.output.strip().splitlines()) <= 2, res.output  # one message (rich may wrap a long path)
+
+
+def test_an_fsspec_url_reads_the_same_drive(world, tmp_path):
+    """The same segment on an fsspec filesystem (memory://) reads through the same code to the same drive."""
+    import fsspec
+
+    root, _ = world
+    wroot = write_waymo(root, tmp_path / "w", pixel_poses=True, offset_scale=0.05, n_scans=2)
+    fs = fsspec.filesystem("memory")
+    for p in wroot.rglob("*.parquet"):
+        fs.pipe(f"/waymo-test-{tmp_path.name}/{p.relative_to(wroot)}", p.read_bytes())
+    url = f"memory://waymo-test-{tmp_path.name}"
+    assert detect_format(url) == "waymo"
+    local, remote = open_dataset(wroot).open("00"), pickle.loads(pickle.dumps(open_dataset(url).open("00")))
+    np.testing.assert_array_equal(local.poses(), remote.poses())
+    for i in range(len(local)):
+        a, b = local.read(i), remote.read(i)
+        np.testing.assert_array_equal(a.xyz, b.xyz)
+        np.testing.assert_array_equal(a.labels, b.labels)
