@@ -212,3 +212,35 @@ def test_an_fsspec_url_reads_the_same_drive(world, tmp_path):
         a, b = local.read(i), remote.read(i)
         np.testing.assert_array_equal(a.xyz, b.xyz)
         np.testing.assert_array_equal(a.labels, b.labels)
+
+
+@pytest.mark.parametrize("per_column", [False, True])
+def test_compensation_is_the_product_of_the_published_transforms(per_column):
+    """``inv(P_frame E) P_pixel E p`` for each point, with P_pixel from Waymo's 3-2-1 Euler angles (scipy's
+    intrinsic Z-Y'-X'' rotation as the independent reading); a pose image with one pose per column (all rows
+    equal) takes the per-column path and gives the same."""
+    from scipy.spatial.transform import Rotation
+
+    from lidpm_data.readers.waymo import compensate
+    from tests._fixture_waymo import extrinsic
+
+    rng = np.random.default_rng(0)
+    h, w, n = 4, 8, 200
+    image = np.concatenate([rng.normal(0, 0.05, (h, w, 3)), rng.normal(0, 30, (h, w, 3)) + [900, -400, 20]], -1)
+    if per_column:
+        image[:] = image[:1]
+    image = image.astype(np.float32)
+    rows, cols = rng.integers(0, h, n), rng.integers(0, w, n)
+    xyz = rng.normal(0, 20, (n, 3))
+    ext = extrinsic(w, 1)
+    frame = np.eye(4)
+    frame[:3, :3] = Rotation.from_euler("ZYX", [0.3, 0.02, -0.01]).as_matrix()
+    frame[:3, 3] = [905, -395, 21]
+    want = np.empty_like(xyz)
+    for k in range(n):
+        roll, pitch, yaw, *t = image[rows[k], cols[k]].astype(np.float64)
+        px = np.eye(4)
+        px[:3, :3] = Rotation.from_euler("ZYX", [yaw, pitch, roll]).as_matrix()
+        px[:3, 3] = t
+        want[k] = (np.linalg.inv(frame @ ext) @ px @ ext @ np.append(xyz[k], 1.0))[:3]
+    np.testing.assert_allclose(compensate(xyz, rows, cols, image, frame, ext), want, atol=1e-9)

@@ -141,14 +141,22 @@ def range_image_points(ranges: np.ndarray, inclination: np.ndarray, azimuth: np.
     return xyz, rows, cols
 
 
-def compensate(xyz: np.ndarray, pixel_pose: np.ndarray, frame_pose: np.ndarray, extrinsic: np.ndarray) -> np.ndarray:
-    """Lidar-frame points measured at per-pixel vehicle poses ``pixel_pose`` (N, 6: roll, pitch, yaw, x, y, z) ->
-    the lidar frame at the frame's vehicle pose: ``inv(P_f E) @ P_px @ E @ p`` (float64; the big world
-    translations cancel in ``t_px - t_f`` before they meet the points)."""
+def compensate(xyz: np.ndarray, rows: np.ndarray, cols: np.ndarray, pose_image: np.ndarray, frame_pose: np.ndarray,
+               extrinsic: np.ndarray) -> np.ndarray:
+    """Lidar-frame points of pixels (``rows``, ``cols``) measured at the per-pixel vehicle poses of ``pose_image``
+    (H, W, 6: roll, pitch, yaw, x, y, z) -> the lidar frame at the frame's vehicle pose: ``inv(P_f E) @ P_px @ E
+    @ p`` (float64; the big world translations cancel in ``t_px - t_f`` before they meet the points). A pose image
+    whose rows agree (one pose per column, as the lasers of a column fire together) is turned into W rotations,
+    not one per point."""
     pv = xyz @ extrinsic[:3, :3].T + extrinsic[:3, 3]  # vehicle frame at the pixel's time
-    pp = pixel_pose.astype(np.float64)
-    rot = euler_matrices(pp[:, 0], pp[:, 1], pp[:, 2])
-    world_rel = np.einsum("nij,nj->ni", rot, pv) + (pp[:, 3:6] - frame_pose[:3, 3])  # world, minus t_f
+    if len(pose_image) > 1 and np.array_equal(pose_image, np.broadcast_to(pose_image[:1], pose_image.shape)):
+        per_col = pose_image[0].astype(np.float64)  # (W, 6)
+        rot = euler_matrices(per_col[:, 0], per_col[:, 1], per_col[:, 2])[cols]
+        shift = per_col[cols, 3:6]
+    else:
+        pp = pose_image[rows, cols].astype(np.float64)
+        rot, shift = euler_matrices(pp[:, 0], pp[:, 1], pp[:, 2]), pp[:, 3:6]
+    world_rel = np.einsum("nij,nj->ni", rot, pv) + (shift - frame_pose[:3, 3])  # world, minus t_f
     vehicle = world_rel @ frame_pose[:3, :3]  # inv(R_f) = R_f^T
     return (vehicle - extrinsic[:3, 3]) @ extrinsic[:3, :3]
 
@@ -177,9 +185,9 @@ def _first_line(exc: Exception) -> str:
     return text[0][:160] if text else type(exc).__name__
 
 
-def _read(path, columns: list[str], row_groups: list[int] | None = None) -> dict[str, list]:
-    """Named columns of a parquet file (all row groups, or ``row_groups``) as Python lists; a missing column is
-    a :class:`DataError` naming the file and the column."""
+def _read(path, columns: list[str]) -> dict[str, list]:
+    """Named columns of a (small) parquet file as Python lists; a missing column is a :class:`DataError` naming the
+    file and the column."""
     pf = _open_parquet(path)
     names = set(pf.schema_arrow.names)
     missing = [c for c in columns if c not in names]
@@ -187,7 +195,7 @@ def _read(path, columns: list[str], row_groups: list[int] | None = None) -> dict
         raise DataError(path, f"no column {missing[0]!r} (a Waymo v2 component file has "
                               f"{', '.join(sorted(names)[:6])}{', ...' if len(names) > 6 else ''})")
     try:
-        table = pf.read(columns=columns) if row_groups is None else pf.read_row_groups(row_groups, columns=columns)
+        table = pf.read(columns=columns)
     except Exception as exc:  # noqa: BLE001 - a damaged page
         raise DataError(path, f"unreadable parquet data ({_first_line(exc)})") from None
     return {c: table.column(c).to_pylist() for c in columns}
@@ -298,7 +306,7 @@ class WaymoDrive(Drive):
                 if pixel_pose.shape[:2] != (h, w):
                     raise DataError(self._file("lidar_pose"), f"pose image {pixel_pose.shape[:2]} for a range "
                                                               f"image {(h, w)}")
-                xyz = compensate(xyz, pixel_pose[rows, cols_], self.frame_poses[i], self.extrinsic)
+                xyz = compensate(xyz, rows, cols_, pixel_pose, self.frame_poses[i], self.extrinsic)
             labels = None
             if self.label_rows:
                 labels = np.zeros(len(xyz), np.uint32)
@@ -378,8 +386,10 @@ def _calibration(root, segment: str) -> tuple[np.ndarray, object, object, object
     if EXTRINSIC not in cols:
         raise DataError(path, f"no column {EXTRINSIC!r}")
     t = _read(path, cols)
-    for k in range(len(t[EXTRINSIC])):
-        if int(t.get(KEY_LASER, [TOP] * (k + 1))[k]) != TOP or t.get(KEY_SEGMENT, [segment] * (k + 1))[k] != segment:
+    n = len(t[EXTRINSIC])
+    lasers, segments = t.get(KEY_LASER, [TOP] * n), t.get(KEY_SEGMENT, [segment] * n)
+    for k in range(n):
+        if int(lasers[k]) != TOP or segments[k] != segment:
             continue
         ext = np.asarray(t[EXTRINSIC][k], np.float64)
         if ext.size != 16 or not np.isfinite(ext).all():
