@@ -244,3 +244,15 @@ def test_compensation_is_the_product_of_the_published_transforms(per_column):
         px[:3, 3] = t
         want[k] = (np.linalg.inv(frame @ ext) @ px @ ext @ np.append(xyz[k], 1.0))[:3]
     np.testing.assert_allclose(compensate(xyz, rows, cols, image, frame, ext), want, atol=1e-9)
+
+
+def test_without_vehicle_poses_the_drive_asks_for_kiss_icp(world, tmp_path):
+    import shutil
+
+    root, (pts, _, _) = world
+    wroot = write_waymo(root, tmp_path / "w", pixel_poses=True, labels=False, n_scans=2)
+    shutil.rmtree(wroot / "vehicle_pose")
+    drive = open_dataset(wroot).open("00")
+    assert not drive.has_poses and "--poses kiss-icp" in drive.info.pose_source
+    assert drive.info.time_source == "swept"  # per-pixel poses need the frame's pose: not used
+    np.testing.assert_allclose(drive.read(1).xyz, pts[1][:, :3], atol=POINT_TOL)
