@@ -33,7 +33,9 @@ pose ``P_f`` (what Waymo's ``extract_point_cloud_from_range_image`` does with ``
 then into the lidar frame: ``p = inv(P_f E) @ P_px @ E @ p_lidar``. The scans are then motion compensated
 (``time_source`` "compensated": never deskewed again). Without per-pixel poses the points are as the lidar measured
 them over its sweep: ``time_source`` "swept" (deskewing, when the build asks, takes the times from the azimuth).
-The per-pixel rotation is Waymo's 3-2-1 Euler ``Rz(yaw) Ry(pitch) Rx(roll)``.
+The per-pixel rotation is Waymo's 3-2-1 Euler ``Rz(yaw) Ry(pitch) Rx(roll)``. The pose images are float32 world
+coordinates: a few kilometres from the world origin they round to a quarter millimetre (measured on a synthetic
+sweep 5 km out: 0.26 mm; 0.012 mm at 200 m).
 
 **Labels**: the 23 Waymo segmentation classes mapped to SemanticKITTI ids (:data:`WAYMO_TO_KITTI`), the instance
 id in the high 16 bits. Waymo labels what *can* move (a parked car is a car): ``labels_mark_motion`` False, so the
