@@ -458,6 +458,10 @@ RUNS: dict[str, str] = {
     "build ~/DynamicMap/00 dm00.zarr": "test_reader_posed_pcd.py::test_build_a_benchmark_folder",
     "resample ~/DynamicMap/00 --sensor 32beam --out dm32":
         "test_reader_posed_pcd.py::test_resample_a_benchmark_folder_from_its_sensor_poses",
+    "check waymo_v2/ --scenes SEGMENT": "test_waymo.py::test_the_documented_commands_and_a_truncated_file",
+    "build waymo_v2/ waymo.zarr": "test_waymo.py::test_the_documented_commands_and_a_truncated_file",
+    "check drive.bag --topic /velodyne_points": "test_rosbag.py::test_a_bag_builds_with_kiss_icp_poses",
+    "build drive.bag drive.zarr --poses kiss-icp": "test_rosbag.py::test_a_bag_builds_with_kiss_icp_poses",
     # docs/evaluation.md
     "evaluate pred.ply gt.ply": "test_evaluate_cli.py::test_table_output",
     "evaluate pred.npy gt.npy --json": "test_evaluate_cli.py::test_json_keys_and_values",
