@@ -21,9 +21,10 @@ __all__ = ["Dataset", "Drive", "DriveInfo", "Scan", "READERS", "DETECT_ORDER", "
 READERS: dict[str, str] = {
     "semantickitti": "semantickitti",
     "folder": "folder",
+    "ouster": "ouster",
 }
 #: the order ``--format auto`` tries the readers in: specific layouts first, a plain folder of clouds last
-DETECT_ORDER: tuple[str, ...] = ("semantickitti", "folder")
+DETECT_ORDER: tuple[str, ...] = ("ouster", "semantickitti", "folder")
 #: readers whose package is an optional extra: ``pip install "lidpm[EXTRA]"``
 EXTRAS: dict[str, str] = {}
 
