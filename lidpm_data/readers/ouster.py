@@ -151,17 +151,14 @@ def scan_of_columns(meta: ouster.OusterMeta, cols: ouster.Columns, pose_time: fl
 
 
 def beam_table(meta: ouster.OusterMeta):
-    """The :class:`~lidpm_data.sensors.Sensor` of the metadata (None when its altitudes do not strictly
-    decrease, which the Sensor model needs: then rows and beams could not be the same)."""
-    from ..sensors import Sensor
+    """The :class:`~lidpm_data.sensors.Sensor` of the metadata (:func:`lidpm_data.sensors.measure.ouster_sensor`),
+    or None when its altitudes do not strictly decrease, which the Sensor model needs (rows = beams, top first)."""
+    from ..sensors.measure import ouster_sensor
 
-    alt = np.asarray(meta.altitude_deg)
-    if np.any(np.diff(alt) >= 0):
+    try:
+        return ouster_sensor(meta)
+    except DataError:
         return None
-    return Sensor(name=meta.prod_line, elevation_deg=tuple(float(v) for v in alt), n_azimuth=meta.columns_per_frame,
-                  min_range=0.0, max_range=120.0, azimuth_offset_deg=tuple(float(v) for v in meta.azimuth_deg),
-                  beam_height_m=tuple(float(v) for v in ouster.beam_heights_m(meta)),
-                  description=f"{meta.prod_line} {meta.lidar_mode} from its metadata (firmware {meta.firmware})")
 
 
 @dataclass
