@@ -428,6 +428,8 @@ RUNS: dict[str, str] = {
         f"{THIS}::test_complete_a_folder_with_ddpm",
     "resample STORE --stage run:NAME --sensor 32beam": "test_resample.py::test_cli_store_stages",
     "sensors": f"{THIS}::test_sensors_lists_what_the_docs_name",
+    "sensors --from OS-1-128.json -o os1_128.yaml": "test_sensors_measure.py::test_from_vendor_tables",
+    "sensors --from drive/ --scans 10 -o my_lidar.yaml": "test_sensors_measure.py::test_measured_from_points_alone",
     "resample scan.ply --sensor 32beam --out out32": "test_resample.py::test_cli_file_input",
     "resample ~/SemanticKITTI -s 08 --sensor kitti64-32 --out kitti32": f"{THIS}::test_resample_commands",
     "resample store.zarr --stage run:NAME --sensor vlp16 --method raycast --out vlp16":
@@ -448,6 +450,7 @@ RUNS: dict[str, str] = {
     "build drive_pcds/ drive.zarr --poses kiss-icp": "test_drives.py::test_build_a_folder_of_pcd_files",
     "build ~/kitti_raw_tree raw.zarr --poses kiss-icp --config build.yaml": f"{THIS}::test_build_commands",
     "info drive.zarr": f"{THIS}::test_info_of_a_label_free_store",
+    "check recording.pcap": "test_reader_ouster.py::test_check_command",
     # docs/evaluation.md
     "evaluate pred.ply gt.ply": "test_evaluate_cli.py::test_table_output",
     "evaluate pred.npy gt.npy --json": "test_evaluate_cli.py::test_json_keys_and_values",

@@ -25,10 +25,10 @@ def _rec(shared_data: Path, key: str):
     return folder / f"{stem}.pcap", folder / f"{js}.json", np.load(folder / f"{stem}_decoded.npz"), n_rings, n_frames
 
 
-def _cli(*args: str):
+def _lidpm(*args: str):
     from pipelines.cli import app
 
-    return CliRunner().invoke(app, ["sensors", *args], env={"COLUMNS": "200"})
+    return CliRunner().invoke(app, list(args), env={"COLUMNS": "200"})
 
 
 @pytest.mark.parametrize("key", list(RECORDINGS))
@@ -36,7 +36,7 @@ def test_from_vendor_tables(shared_data, tmp_path, key):
     pcap, js, npz, n_rings, _ = _rec(shared_data, key)
     alt = np.asarray(json.loads(js.read_text())["beam_altitude_angles"])
     for src, out in ((js, tmp_path / "from_json.yaml"), (pcap, tmp_path / "from_pcap.yaml")):
-        res = _cli("--from", str(src), "-o", str(out))
+        res = _lidpm("sensors", "--from", str(src), "-o", str(out))
         assert res.exit_code == 0, res.output
         sensor = get_sensor(out)  # the file reads back through the registry's loader
         assert sensor == load_sensor_file(out)
@@ -44,7 +44,7 @@ def test_from_vendor_tables(shared_data, tmp_path, key):
         assert np.abs(np.asarray(sensor.elevation_deg) - alt).max() < 0.05
         np.testing.assert_allclose(sensor.azimuth_offset_deg, npz["beam_azimuth_deg"])
         assert all(0.02 < h < 0.05 for h in sensor.beam_height_m)  # 36 mm up, 16 mm out from the axis
-        shown = _cli(str(out))
+        shown = _lidpm("sensors", str(out))
         assert shown.exit_code == 0 and json.loads(shown.output)["elevation_deg"] == list(sensor.elevation_deg)
     # the pcap's range limits are those of its returns (sensor frame, metres)
     ranges = np.concatenate([npz[k][npz[k] > 0] for k in npz.files if k.endswith("_range_mm")]) / 1000.0
@@ -69,7 +69,7 @@ def test_measured_from_points_alone(shared_data, tmp_path, key):
     alt = npz["beam_altitude_deg"]
     folder = _ring_order_folder(npz, n_frames, tmp_path / "clouds")
     out = tmp_path / "measured.yaml"
-    res = _cli("--from", str(folder), "-o", str(out), "--name", "my-os1")
+    res = _lidpm("sensors", "--from", str(folder), "--scans", "10", "-o", str(out), "--name", "my-os1")
     assert res.exit_code == 0, res.output
     sensor = get_sensor(out)
     assert sensor.name == "my-os1" and sensor.n_beams == n_rings and sensor.n_azimuth == 1024
@@ -110,11 +110,11 @@ def test_bad_input_one_line_exit_2(shared_data, tmp_path):
              ("--from", str(js), "-o", str(tmp_path / "sensor.txt")), ("hdl64e", "--from", str(js)),
              ("-o", str(tmp_path / "x.yaml"))]
     for args in cases:
-        res = _cli(*args)
+        res = _lidpm("sensors", *args)
         assert res.exit_code == 2, (args, res.output)
         assert len(res.output.strip().splitlines()) == 1, (args, res.output)
-    assert "other.json" in _cli("--from", str(not_ouster)).output
+    assert "other.json" in _lidpm("sensors", "--from", str(not_ouster)).output
     assert not (tmp_path / "sensor.txt").exists()
     # the listing and the built-in ones still work
-    assert _cli().exit_code == 0 and "hdl64e" in _cli().output
-    assert json.loads(_cli("32beam").output)["name"] == "hdl32e"
+    assert _lidpm("sensors").exit_code == 0 and "hdl64e" in _lidpm("sensors").output
+    assert json.loads(_lidpm("sensors", "32beam").output)["name"] == "hdl32e"
