@@ -118,3 +118,24 @@ def test_bad_input_one_line_exit_2(shared_data, tmp_path):
     # the listing and the built-in ones still work
     assert _lidpm("sensors").exit_code == 0 and "hdl64e" in _lidpm("sensors").output
     assert json.loads(_lidpm("sensors", "32beam").output)["name"] == "hdl32e"
+
+
+def test_builtin_os1_128_is_the_recorded_unit(shared_data):
+    """The registry's os1-128 is the shared OS1-128's vendor table (altitudes, azimuths, beam heights)."""
+    from lidpm_data.formats.ouster import read_metadata
+    from lidpm_data.sensors import SENSORS
+    from lidpm_data.sensors.measure import ouster_sensor
+
+    _, js, *_ = _rec(shared_data, "os1-128")
+    vendor, builtin = ouster_sensor(read_metadata(js)), SENSORS["os1-128"]
+    assert builtin.elevation_deg == vendor.elevation_deg and builtin.azimuth_offset_deg == vendor.azimuth_offset_deg
+    np.testing.assert_allclose(builtin.beam_height_m, vendor.beam_height_m, atol=1e-9)
+    assert builtin.n_azimuth == vendor.n_azimuth == 1024
+    # the recorded scan resimulated as the built-in sensor: nearly every return comes back, each on its own ring
+    from lidpm_data.readers import open_dataset
+    from lidpm_data.sensors.resample import zbuffer
+
+    scan = open_dataset(js.parent / "OS-1-128_v2.3.0_1024x10_lb_n3.pcap", "ouster").open("00").read(0)
+    res = zbuffer(scan.xyz, builtin, surfel_radius=0.0)
+    assert len(res.xyz) > 0.99 * len(scan)
+    assert np.mean(res.row == scan.ring[res.source_index]) > 0.99

@@ -2,7 +2,8 @@
 
 Elevation tables are in degrees, positive up, sorted top to bottom (row 0 = highest beam). Ring ids
 written to output files follow the nuScenes convention, ring 0 = lowest beam (see :meth:`Sensor.ring_of_row`).
-Sources: ros-drivers/velodyne calibration files and a measured nuScenes sweep (shared/docs/sensors.md).
+Sources: ros-drivers/velodyne calibration files, a measured nuScenes sweep (shared/docs/sensors.md) and one Ouster
+OS1-128's metadata (shared/data/ouster).
 """
 
 from __future__ import annotations
@@ -49,6 +50,34 @@ _VLP32C_BOTTOM_UP = [
     -1.333, -1, -0.667, -0.333, 0, 0.333, 0.667, 1,
     1.333, 1.667, 2.333, 3.333, 4.667, 7, 10.333, 15,
 ]
+
+# Ouster OS1-128 (firmware 2.3.0, 1024x10): the beam_altitude_angles of one unit's metadata json (prod_pn
+# 840-103575-06; ouster-sdk's test data, shared/data/ouster/OS-1-128_v2.3.0_1024x10.json), degrees, top to bottom.
+_OS1_128_ALTITUDE = [
+    20.95, 20.67, 20.36, 20.03, 19.73, 19.41, 19.11, 18.76, 18.47, 18.14, 17.82, 17.5, 17.19, 16.86, 16.53, 16.2,
+    15.89, 15.56, 15.23, 14.9, 14.57, 14.23, 13.9, 13.57, 13.25, 12.91, 12.57, 12.22, 11.9, 11.55, 11.2, 10.87,
+    10.54, 10.18, 9.84, 9.51, 9.15, 8.81, 8.47, 8.11, 7.78, 7.43, 7.08, 6.74, 6.39, 6.04, 5.7, 5.34, 4.98, 4.64,
+    4.29, 3.93, 3.58, 3.24, 2.88, 2.53, 2.17, 1.82, 1.47, 1.12, 0.78, 0.41, 0.07, -0.28, -0.64, -0.99, -1.35, -1.7,
+    -2.07, -2.4, -2.75, -3.11, -3.46, -3.81, -4.15, -4.5, -4.86, -5.22, -5.57, -5.9, -6.27, -6.61, -6.97, -7.3,
+    -7.67, -8.01, -8.35, -8.69, -9.05, -9.38, -9.71, -10.07, -10.42, -10.76, -11.09, -11.43, -11.78, -12.12, -12.46,
+    -12.78, -13.15, -13.46, -13.8, -14.12, -14.48, -14.79, -15.11, -15.46, -15.79, -16.12, -16.45, -16.76, -17.11,
+    -17.44, -17.74, -18.06, -18.39, -18.72, -19.02, -19.32, -19.67, -19.99, -20.27, -20.57, -20.92, -21.22, -21.54,
+    -21.82,
+]
+# ... and its beam_azimuth_angles (degrees; the beams of one column fire this far off the column's azimuth).
+_OS1_128_AZIMUTH = [
+    4.21, 1.41, -1.4, -4.22, 4.22, 1.41, -1.4, -4.23, 4.21, 1.4, -1.42, -4.2, 4.22, 1.41, -1.4, -4.23, 4.21, 1.41,
+    -1.41, -4.21, 4.22, 1.4, -1.41, -4.2, 4.22, 1.42, -1.4, -4.2, 4.22, 1.41, -1.42, -4.21, 4.22, 1.41, -1.4, -4.21,
+    4.2, 1.4, -1.4, -4.22, 4.21, 1.41, -1.41, -4.21, 4.22, 1.41, -1.4, -4.21, 4.21, 1.41, -1.4, -4.21, 4.2, 1.41,
+    -1.4, -4.21, 4.2, 1.4, -1.41, -4.21, 4.22, 1.4, -1.4, -4.21, 4.22, 1.42, -1.4, -4.2, 4.2, 1.42, -1.4, -4.22,
+    4.22, 1.41, -1.4, -4.2, 4.23, 1.41, -1.4, -4.2, 4.21, 1.41, -1.4, -4.21, 4.21, 1.41, -1.4, -4.21, 4.22, 1.41,
+    -1.39, -4.21, 4.23, 1.41, -1.39, -4.22, 4.23, 1.4, -1.4, -4.2, 4.21, 1.41, -1.41, -4.2, 4.22, 1.42, -1.39, -4.22,
+    4.24, 1.41, -1.41, -4.22, 4.23, 1.41, -1.39, -4.21, 4.23, 1.41, -1.39, -4.2, 4.23, 1.4, -1.39, -4.2, 4.22, 1.42,
+    -1.39, -4.2,
+]
+# Its beam origins: 15.806 mm out from the lidar axis (lidar_origin_to_beam_origin_mm), the lidar 36.18 mm above the
+# sensor origin (lidar_to_sensor_transform): beam k's ray meets the sensor axis at 36.18 - 15.806 tan(altitude_k) mm.
+_OS1_128_HEIGHT = [(36.18 - 15.806 * float(np.tan(np.radians(a)))) / 1000.0 for a in _OS1_128_ALTITUDE]
 
 
 class Sensor(BaseModel):
@@ -172,9 +201,11 @@ def _builtin() -> dict[str, Sensor]:
         Sensor(name="vlp32c", elevation_deg=tuple(float(v) for v in reversed(_VLP32C_BOTTOM_UP)),
                n_azimuth=1800, max_range=200.0, description="Velodyne VLP-32C (VeloView-VLP-32C.yaml)"),
         Sensor(name="os1-64", elevation_deg=_uniform(16.367, -17.188, 64), n_azimuth=1024, max_range=120.0,
-               description="Ouster OS1-64, uniform approximation of one unit's altitude table"),
-        Sensor(name="os1-128", elevation_deg=_uniform(22.5, -22.5, 128), n_azimuth=1024, max_range=120.0,
-               description="Ouster OS1-128 rev6/7, uniform over the 45 deg datasheet span"),
+               description="Ouster OS1-64, uniform approximation of one unit's altitude table (no "
+                           "OS1-64 metadata at hand)"),
+        Sensor(name="os1-128", elevation_deg=tuple(_OS1_128_ALTITUDE), n_azimuth=1024, max_range=120.0,
+               azimuth_offset_deg=tuple(_OS1_128_AZIMUTH), beam_height_m=tuple(_OS1_128_HEIGHT),
+               description="Ouster OS1-128, one unit's metadata tables (beam altitudes, azimuths, origins)"),
         Sensor(name="kitti64-32", elevation_deg=tuple(_HDL64E[::2]), n_azimuth=2048, max_range=120.0,
                description="KITTI HDL-64E with every second beam kept (the 64 -> 32 row subsampling)"),
         Sensor(name="carla-default", elevation_deg=_uniform(10.0, -30.0, 32), n_azimuth=175, min_range=0.0,
