@@ -84,6 +84,13 @@ def test_beam_table_and_poses(shared_data):
     assert poses.shape == (3, 4, 4)
     np.testing.assert_allclose(poses[0], np.eye(4), atol=1e-12)
     assert 0.1 < np.linalg.norm(poses[1, :3, 3] - poses[0, :3, 3]) < 0.5
+    # small and picklable (paths, the metadata and each frame's byte range; no points): read again elsewhere
+    import pickle
+
+    blob = pickle.dumps(drive)
+    assert len(blob) < 50_000
+    np.testing.assert_array_equal(pickle.loads(blob).read(2).xyz, drive.read(2).xyz)
+    assert drive.point_bound() >= max(len(drive.read(i)) for i in range(3))
 
 
 def _write_pcap(path: Path, packets: list[tuple[float, bytes]], order: str = "<", nano: bool = False) -> None:
@@ -208,3 +215,62 @@ def test_build_with_kitti_poses(shared_data, tmp_path):
     np.testing.assert_allclose(st.poses("00"), drive.poses(), atol=1e-6)
     raw, _ = st.read_raw("00", 1)
     assert len(raw) == len(drive.read(1))
+
+
+def _profile_packet(profile: str, frame_id: int, cols: list[tuple[int, int, bool, list, list, list]]) -> bytes:
+    """One lidar packet of a firmware >= 2 profile, field by field as Ouster's packet format documents it:
+    32-byte header (packet type 1, frame id), per column timestamp u64, measurement id u16, status u16 and the
+    pixels, 32-byte footer. ``cols``: (timestamp ns, measurement id, valid, ranges mm, reflectivity, signal)."""
+    out = bytearray(struct.pack("<HH", 1, frame_id) + bytes(28))
+    for ts, mid, valid, rng, refl, sig in cols:
+        out += struct.pack("<QHH", ts, mid, 1 if valid else 0)
+        for r, f, s in zip(rng, refl, sig, strict=True):
+            if profile == "RNG19_RFL8_SIG16_NIR16":
+                out += struct.pack("<IBBHHH", r, f, 0, s, 7, 0)
+            elif profile == "RNG19_RFL8_SIG16_NIR16_DUAL":  # second return: 1.5x as far, reflectivity 3
+                out += struct.pack("<I", r | (f << 24)) + struct.pack("<I", (r * 3 // 2) | (3 << 24))
+                out += struct.pack("<HHHH", s, s // 2, 7, 0)
+            else:  # RNG15_RFL8_NIR8: range in 8 mm units
+                out += struct.pack("<HBB", r // 8, f, 7)
+    return bytes(out + bytes(32))
+
+
+@pytest.mark.parametrize("profile", ["RNG19_RFL8_SIG16_NIR16", "RNG19_RFL8_SIG16_NIR16_DUAL", "RNG15_RFL8_NIR8"])
+def test_profile_packets(shared_data, tmp_path, profile):
+    """The OS1-32 frame re-encoded in another packet profile (one column in 50 marked invalid) reads back as the
+    same points (first returns; RNG15 to its 8 mm steps), the invalid columns left out."""
+    pcap, js, _ = _files(shared_data, OS32)
+    ref_drive = open_dataset(pcap, "ouster").open("00")
+    cols = reader.frame_columns(pcap, ref_drive.meta, ref_drive.frames[0])
+    rng = cols.range_mm.astype(np.int64)
+    if profile == "RNG15_RFL8_NIR8":
+        rng = rng // 8 * 8
+    refl = np.minimum(cols.reflectivity, 255).astype(np.int64)
+    valid = np.arange(len(rng)) % 50 != 7
+    packets = []
+    for p in range(0, len(rng), 16):
+        body = [(int(cols.timestamp_ns[c]), int(cols.measurement_id[c]), bool(valid[c]), rng[c].tolist(),
+                 refl[c].tolist(), cols.signal[c].tolist()) for c in range(p, p + 16)]
+        payload = _profile_packet(profile, 638, body)
+        udp = struct.pack(">HHHH", 7502, 7502, 8 + len(payload), 0) + payload
+        ip = struct.pack(">BBHHHBBH4s4s", 0x45, 0, 20 + len(udp), p, 0, 64, 17, 0, bytes(4), bytes(4)) + udp
+        packets.append((1.0 + p * 1e-4, _ethernet(ip, vlan=None)))
+    root = tmp_path / profile
+    root.mkdir()
+    _write_pcap(root / "rec.pcap", packets)
+    meta = json.loads(js.read_text())
+    meta["data_format"]["udp_profile_lidar"] = profile
+    (root / "rec.json").write_text(json.dumps(meta))
+    drive = open_dataset(root / "rec.pcap", "ouster").open("00")
+    got = reader.frame_columns(root / "rec.pcap", drive.meta, drive.frames[0])
+    np.testing.assert_array_equal(got.measurement_id, cols.measurement_id[valid])
+    np.testing.assert_array_equal(got.range_mm, rng[valid])
+    np.testing.assert_array_equal(got.reflectivity, refl[valid])
+    if profile != "RNG15_RFL8_NIR8":
+        np.testing.assert_array_equal(got.signal, cols.signal[valid])
+    scan, ref = drive.read(0), ref_drive.read(0)
+    sel = (valid[:, None] & (rng > 0))[cols.range_mm > 0]  # which of the reference's points remain, in order
+    assert len(scan) == sel.sum() < len(ref)
+    err = np.abs(scan.xyz - ref.xyz[sel]).max()
+    assert err == 0 if profile != "RNG15_RFL8_NIR8" else 0 < err < 0.008  # RNG15: ranges in 8 mm steps
+    assert drive.info.notes[0].endswith(f"{profile}, lidar port 7502")
