@@ -65,7 +65,7 @@ def _ring_order_folder(npz, n_frames: int, out: Path) -> Path:
 
 @pytest.mark.parametrize("key", list(RECORDINGS))
 def test_measured_from_points_alone(shared_data, tmp_path, key):
-    _, _, npz, n_rings, n_frames = _rec(shared_data, key)
+    pcap, _, npz, n_rings, n_frames = _rec(shared_data, key)
     alt = npz["beam_altitude_deg"]
     folder = _ring_order_folder(npz, n_frames, tmp_path / "clouds")
     out = tmp_path / "measured.yaml"
@@ -75,6 +75,12 @@ def test_measured_from_points_alone(shared_data, tmp_path, key):
     assert sensor.name == "my-os1" and sensor.n_beams == n_rings and sensor.n_azimuth == 1024
     err = np.abs(np.asarray(sensor.elevation_deg) - alt)
     assert (err < 0.1).mean() >= 0.95, np.sort(err)[-5:]
+    # the pcap's own points and ring ids (--points: its metadata's tables left aside)
+    res = _lidpm("sensors", "--from", str(pcap), "--points", "-o", str(tmp_path / "pcap_points.yaml"))
+    assert res.exit_code == 0 and "measured from the points" in " ".join(res.output.split()), res.output
+    from_pcap = get_sensor(tmp_path / "pcap_points.yaml")
+    assert from_pcap.n_beams == n_rings
+    assert (np.abs(np.asarray(from_pcap.elevation_deg) - alt) < 0.1).mean() >= 0.95
     # each frame on its own as well (the OS1-128's bottom rings see the road at one distance only)
     for k in range(n_frames):
         xyz = npz[f"frame{k}_xyz"][npz[f"frame{k}_range_mm"] > 0]
