@@ -6,9 +6,10 @@ pytest-asyncio that lidpm's own dependencies exclude. The decoding is checked po
 sdk's (ouster-sdk 1.0.1 ``XYZLut``) on real OS1-32 and OS1-128 recordings (tests/test_reader_ouster.py).
 
 Input: the ``.pcap`` (its metadata: the ``.json`` of the same stem beside it, else the one whose stem the pcap's
-name starts with, else the only ``.json`` there; ``--metadata FILE`` names it), or a folder holding one
-``.pcap``. Lidar packets are the UDP datagrams to the metadata's lidar port (default 7502); IMU packets are
-skipped. Each frame id is one scan (incomplete frames, at the ends of a capture, are kept and noted).
+name starts with, else the only ``.json`` there; the reader option ``metadata`` names it:
+``open_dataset(pcap, "ouster", metadata=FILE)``, ``lidpm-data sensors --from PCAP --metadata FILE``), or a folder
+holding one ``.pcap``. Lidar packets are the UDP datagrams to the metadata's lidar port (default 7502); IMU
+packets are skipped. Each frame id is one scan (incomplete frames, at the ends of a capture, are kept and noted).
 
 Per scan: xyz in metres in the SENSOR frame (Ouster's beam model, as the sdk's ``XYZLut`` gives it), in firing
 order (column by column as measured, each column's rows top to bottom: the file's natural order); ``ring`` = the
@@ -19,7 +20,7 @@ columns marked invalid are dropped.
 
 Poses: a pcap has none (``build --poses kiss-icp`` estimates them); a KITTI-format poses file (one 3 x 4
 row-major pose per frame, one line per frame) beside the pcap as ``<stem>_poses_kitti.txt`` /
-``<stem>_poses.txt`` or named with ``--poses FILE`` is used, moved to the first pose's frame.
+``<stem>_poses.txt`` or named with the reader option ``poses`` is used, moved to the first pose's frame.
 """
 
 from __future__ import annotations
