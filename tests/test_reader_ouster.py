@@ -197,6 +197,15 @@ def test_check_command(shared_data, tmp_path):
     out = " ".join(res.output.split())
     for text in ("ouster", "3", "per point", "file (range-image rows)", "OS-1-128", "KITTI poses"):
         assert text in out, text
+    # a capture whose metadata lies elsewhere: named with --metadata, else one line saying so
+    alone = tmp_path / "alone"
+    alone.mkdir()
+    shutil.copy(pcap, alone / "rec.pcap")
+    res = CliRunner().invoke(app, ["check", str(alone / "rec.pcap")], env={"COLUMNS": "250"})
+    assert res.exit_code == 2 and "--metadata" in res.output and len(res.output.strip().splitlines()) == 1
+    res = CliRunner().invoke(app, ["check", str(alone / "rec.pcap"), "--metadata",
+                                   str(shared_data / "ouster" / f"{OS128[1]}.json")], env={"COLUMNS": "250"})
+    assert res.exit_code == 0 and "OS-1-128" in res.output, res.output
     cut = tmp_path / "cut.pcap"
     cut.write_bytes(pcap.read_bytes()[:5000])
     shutil.copy(shared_data / "ouster" / f"{OS128[1]}.json", tmp_path / "cut.json")

@@ -170,9 +170,16 @@ def topic_option():
                                               "the only one).")
 
 
-def reader_options(scenes: str | None = None, topic: str | None = None) -> dict:
+def metadata_option():
+    return typer.Option(None, "--metadata", help="[Optional] an Ouster pcap's metadata json (default: the .json "
+                                                 "beside it of the same stem, or the only one).")
+
+
+def reader_options(scenes: str | None = None, topic: str | None = None, metadata: str | None = None) -> dict:
     """The reader settings the commands pass through (only those given)."""
     out: dict = {}
+    if metadata:
+        out["metadata"] = metadata
     if scenes:
         out["scenes"] = [s.strip() for s in scenes.split(",") if s.strip()]
     if topic:

@@ -7,6 +7,7 @@ import typer
 from ._common import (
     console,
     format_option,
+    metadata_option,
     parse_sequences,
     reader_options,
     scenes_option,
@@ -28,6 +29,7 @@ def register(app: typer.Typer) -> None:
         fmt: str = format_option(),
         scenes: str = scenes_option(),
         topic: str = topic_option(),
+        metadata: str = metadata_option(),
         storage: str = storage_options_option(),
     ) -> None:
         """Read every scan (and label, pose, calibration) of a dataset through its reader; report the drives,
@@ -40,6 +42,7 @@ def register(app: typer.Typer) -> None:
           $ lidpm-data check ~/data/nuscenes --scenes scene-0061
           $ lidpm-data check ~/data/av2/sensor/val/LOG_ID
           $ lidpm-data check drive.bag --topic /velodyne_points
+          $ lidpm-data check recording.pcap --metadata sensor.json
         """
         from rich.progress import Progress
         from rich.table import Table
@@ -48,7 +51,7 @@ def register(app: typer.Typer) -> None:
         from lidpm_data.readers import open_dataset
 
         ds = open_dataset(dataset, fmt, parse_sequences(sequences), storage_options(storage),
-                          **reader_options(scenes, topic))
+                          **reader_options(scenes, topic, metadata))
         table = Table(title=f"{dataset} ({ds.reader})")
         for col in ("sequence", "drive", "scans", "points", "poses", "time", "rings", "labels", "sensor"):
             table.add_column(col)

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import typer
 
-from ._common import console, format_option, user_errors
+from ._common import console, format_option, metadata_option, user_errors
 
 #: how many scans of a drive ``--from`` reads at most (spread over the drive)
 DEFAULT_SCANS = 5
@@ -92,8 +92,7 @@ def register(app: typer.Typer) -> None:
         name: str = typer.Option(None, "--name", help="[Optional] with --from: the sensor's name (default: the "
                                                       "recording's sensor or file name)."),
         fmt: str = format_option(),
-        metadata: str = typer.Option(None, "--metadata", help="[Optional] with --from PCAP: its Ouster metadata json "
-                                                              "(default: found beside it)."),
+        metadata: str = metadata_option(),
         points: bool = typer.Option(False, "--points", help="With --from: measure from the points even where the "
                                                             "recording states its beam table."),
         n_scans: int = typer.Option(DEFAULT_SCANS, "--scans", min=1, help="With --from: scans to measure (spread "
