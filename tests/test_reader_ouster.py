@@ -53,7 +53,7 @@ def test_scans_match_the_sdk_decoding(shared_data, rec):
         # the sdk's points in firing order: column by column, rows top to bottom, returns only
         xyz = _staggered(npz[f"frame{k}_xyz"], shift).transpose(1, 0, 2)  # (W, H, 3)
         c, r = np.nonzero(rng.T > 0)
-        assert len(scan) == len(c) > 0.5 * w * h * 0.5
+        assert len(scan) == len(c) > 0.25 * w * h
         assert np.abs(scan.xyz - xyz[c, r]).max() < 1e-3
         np.testing.assert_array_equal(scan.ring, r)  # ring = the destaggered row
         np.testing.assert_array_equal(np.linalg.norm(scan.xyz, axis=1) > 0, True)
@@ -283,3 +283,23 @@ def test_profile_packets(shared_data, tmp_path, profile):
     err = np.abs(scan.xyz - ref.xyz[sel]).max()
     assert err == 0 if profile != "RNG15_RFL8_NIR8" else 0 < err < 0.008  # RNG15: ranges in 8 mm steps
     assert drive.info.notes[0].endswith(f"{profile}, lidar port 7502")
+
+
+def test_a_late_packet_joins_its_frame(shared_data, tmp_path):
+    """UDP reordering: the last packet of the first frame captured after the first packet of the next one."""
+    pcap, js, _ = _files(shared_data, OS128)
+    data = pcap.read_bytes()
+    with pcap.open("rb") as f:
+        grams = [d for d in datagrams(f, pcap) if d.dst_port == 7502]
+    spans = [(d.first, d.end) for d in grams]
+    spans[63], spans[64] = spans[64], spans[63]  # packets 0-63 are frame 1795
+    late = tmp_path / "late.pcap"
+    late.write_bytes(data[:GLOBAL_HEADER] + b"".join(data[a:b] for a, b in spans))
+    shutil.copy(js, tmp_path / "late.json")
+    mine, ref = open_dataset(late, "ouster").open("00"), open_dataset(pcap, "ouster").open("00")
+    assert [f.frame_id for f in mine.frames] == [1795, 1796, 1797] and all(f.columns == 1024 for f in mine.frames)
+    for i in range(3):
+        a, b = mine.read(i), ref.read(i)
+        np.testing.assert_array_equal(a.xyz, b.xyz)  # each frame's own packets are still in their order
+        np.testing.assert_array_equal(a.time, b.time)
+    np.testing.assert_array_equal(mine.stamps, ref.stamps)

@@ -102,7 +102,8 @@ def find_poses(pcap):
 # ----------------------------------------------------------------------------- indexing and decoding
 def index_frames(pcap, meta: ouster.OusterMeta) -> list[Frame]:
     """One pass over the capture: the frames of its lidar packets, in order (a new frame begins where the frame
-    id changes). A :class:`DataError` when the capture is unreadable, truncated or has no lidar packets."""
+    id changes; a packet of the frame before that arrives late joins it). A :class:`DataError` when the capture
+    is unreadable, truncated or has no lidar packets."""
     frames: list[dict] = []
     other = 0
     with pcap.open("rb") as f:
@@ -113,9 +114,13 @@ def index_frames(pcap, meta: ouster.OusterMeta) -> list[Frame]:
             cols = ouster.decode_packets(meta, [d.payload], pcap)
             fid = int(cols.frame_id[0])
             ts = cols.timestamp_ns[cols.valid]
-            if not frames or frames[-1]["frame_id"] != fid:
-                frames.append({"frame_id": fid, "first": d.first, "end": d.end, "columns": 0, "t0": None, "t1": None})
-            fr = frames[-1]
+            if len(frames) >= 2 and frames[-2]["frame_id"] == fid and frames[-1]["frame_id"] != fid:
+                fr = frames[-2]  # a late packet of the frame before (UDP reordering): its range grows over it
+            else:
+                if not frames or frames[-1]["frame_id"] != fid:
+                    frames.append({"frame_id": fid, "first": d.first, "end": d.end, "columns": 0, "t0": None,
+                                   "t1": None})
+                fr = frames[-1]
             fr["end"], fr["columns"] = d.end, fr["columns"] + int(cols.valid.sum())
             if len(ts):
                 fr["t0"] = int(ts.min()) if fr["t0"] is None else min(fr["t0"], int(ts.min()))
