@@ -428,6 +428,8 @@ RUNS: dict[str, str] = {
         f"{THIS}::test_complete_a_folder_with_ddpm",
     "resample STORE --stage run:NAME --sensor 32beam": "test_resample.py::test_cli_store_stages",
     "sensors": f"{THIS}::test_sensors_lists_what_the_docs_name",
+    "sensors --from OS-1-128.json -o os1_128.yaml": "test_sensors_measure.py::test_from_vendor_tables",
+    "sensors --from drive/ --scans 10 -o my_lidar.yaml": "test_sensors_measure.py::test_measured_from_points_alone",
     "resample scan.ply --sensor 32beam --out out32": "test_resample.py::test_cli_file_input",
     "resample ~/SemanticKITTI -s 08 --sensor kitti64-32 --out kitti32": f"{THIS}::test_resample_commands",
     "resample store.zarr --stage run:NAME --sensor vlp16 --method raycast --out vlp16":
@@ -462,6 +464,7 @@ RUNS: dict[str, str] = {
     "build waymo_v2/ waymo.zarr": "test_waymo.py::test_the_documented_commands_and_a_truncated_file",
     "check drive.bag --topic /velodyne_points": "test_rosbag.py::test_a_bag_builds_with_kiss_icp_poses",
     "build drive.bag drive.zarr --poses kiss-icp": "test_rosbag.py::test_a_bag_builds_with_kiss_icp_poses",
+    "check recording.pcap": "test_reader_ouster.py::test_check_command",
     # docs/evaluation.md
     "evaluate pred.ply gt.ply": "test_evaluate_cli.py::test_table_output",
     "evaluate pred.npy gt.npy --json": "test_evaluate_cli.py::test_json_keys_and_values",

@@ -25,9 +25,10 @@ READERS: dict[str, str] = {
     "nuscenes": "nuscenes",
     "posed-pcd": "posed_pcd",
     "folder": "folder",
+    "ouster": "ouster",
 }
 #: the order ``--format auto`` tries the readers in: specific layouts first, a plain folder of clouds last
-DETECT_ORDER: tuple[str, ...] = ("waymo", "rosbag", "nuscenes", "semantickitti", "posed-pcd", "folder")
+DETECT_ORDER: tuple[str, ...] = ("ouster", "waymo", "rosbag", "nuscenes", "semantickitti", "posed-pcd", "folder")
 #: readers whose package is an optional extra: ``pip install "lidpm[EXTRA]"``
 EXTRAS: dict[str, str] = {"rosbag": "rosbag"}
 
