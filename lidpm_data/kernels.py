@@ -442,3 +442,87 @@ def keep_visible(p, rho, inside, ra, rb, margin, margin_per_m, drop_unanswered, 
         m += 1
     return index[:m], out[:m]
 
+
+
+# ----------------------------------------------------------------------------- ring recovery
+@njit(cache=True, error_model="numpy")
+def nearest_cone(rho, z, tan_e, height, mean_h, reach):
+    """Per point (horizontal distance ``rho``, height ``z``, float64, scan frame), the ring whose cone
+    ``z = rho * tan_e + height`` passes nearest in angle, and that angle (radians, as ``|dz| / rho``). The rings
+    are sorted by slope ascending (a few out of order where heights differ): the search starts at the slope of
+    the point seen from the mean laser height ``mean_h`` and looks ``reach`` rings either side."""
+    n = rho.shape[0]
+    k = tan_e.shape[0]
+    out = np.empty(n, np.int32)
+    res = np.empty(n, np.float64)
+    for i in range(n):
+        r = max(rho[i], 1e-6)
+        s = (z[i] - mean_h) / r
+        lo, hi = 0, k
+        while lo < hi:
+            mid = (lo + hi) >> 1
+            if tan_e[mid] < s:
+                lo = mid + 1
+            else:
+                hi = mid
+        best, bd = -1, 1e300
+        for j in range(max(lo - reach, 0), min(lo + reach + 1, k)):
+            d = abs(z[i] - (r * tan_e[j] + height[j])) / r
+            if d < bd:
+                bd = d
+                best = j
+        out[i] = best
+        res[i] = bd
+    return out, res
+
+
+@njit(cache=True, error_model="numpy")
+def firing_path(rho, z, guess, tan_e, height, direction, penalty, cap, band):
+    """Ring of each point of a scan listed firing by firing (column-major), the rings' index ascending in
+    elevation: the path through the points in file order, each point's ring within ``band`` of its ``guess``,
+    that minimises the summed angular misses from the rings' cones (radians, each capped at ``cap``) plus
+    ``penalty`` for every step that does not move in ``direction`` (+1 or -1: the firing's order), i.e. for
+    every new column. Viterbi over the ``2 * band + 1`` candidate rings of each point."""
+    n = rho.shape[0]
+    k = tan_e.shape[0]
+    w = 2 * band + 1
+    back = np.empty((n, w), np.int8)
+    prev = np.empty(w)
+    cur = np.empty(w)
+    inf = 1e300
+    for i in range(n):
+        r = max(rho[i], 1e-6)
+        for q in range(w):
+            j = guess[i] - band + q
+            if j < 0 or j >= k:
+                cur[q] = inf
+                back[i, q] = 0
+                continue
+            c = min(abs(z[i] - (r * tan_e[j] + height[j])) / r, cap)
+            if i == 0:
+                cur[q] = c
+                back[i, q] = 0
+                continue
+            best, arg = inf, 0
+            for p in range(w):
+                jp = guess[i - 1] - band + p
+                if prev[p] >= inf:
+                    continue
+                v = prev[p] if direction * (j - jp) > 0 else prev[p] + penalty
+                if v < best:
+                    best = v
+                    arg = p
+            cur[q] = best + c
+            back[i, q] = arg
+        for q in range(w):
+            prev[q] = cur[q]
+    out = np.empty(n, np.int32)
+    q, bm = 0, inf
+    for p in range(w):
+        if prev[p] < bm:
+            bm = prev[p]
+            q = p
+    for i in range(n - 1, -1, -1):
+        out[i] = guess[i] - band + q
+        q = back[i, q]
+    return out

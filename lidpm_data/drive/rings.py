@@ -13,8 +13,17 @@ Ring ids come, in this order, from (:func:`recover_rings`):
    ``.bin`` / ``.pcd``, the synthetic scanner): the azimuth, unwrapped along the file order, turns once per
    ring (:func:`ring_ids_from_order`); accepted when every ring fits its cone (median residual below
    :data:`CONE_FIT_DEG`);
-3. peaks of the histogram of the points' elevation angles (:func:`ring_ids_from_elevation`), which only holds
-   for sensors whose lasers sit on the origin (their elevations do not vary with range).
+3. the **firing order**, when the file lists the scan column by column, each column one firing of all lasers
+   (most drivers; :mod:`lidpm_data.drive.firing`), from the rings of 4. and the order of the points in each
+   column;
+4. the **geometry** alone (:func:`lidpm_data.drive.cone_clusters.cluster_rings`, source "elevation peaks"):
+   peaks of the histogram of the points' elevations seen from the lasers' common height, joined where two
+   never share an azimuth column, each fitted as its cone.
+
+Every recovery comes with its confidence (:attr:`Rings.confidence`): the share of points given a ring, the
+median angular miss of the points from their rings' cones, and for the firing order the share of points whose
+ring the order and the geometry agree on. Two lidars in one file are recovered one at a time when the file
+says which lidar measured each point (``lidar``).
 
 Everything here is a pure function of numpy arrays.
 """
@@ -22,7 +31,7 @@ Everything here is a pure function of numpy arrays.
 from __future__ import annotations
 
 import functools
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -52,7 +61,7 @@ class Beams:
     tan_e: np.ndarray  # (K,) float64
     height: np.ndarray  # (K,) float64
     n_azimuth: int
-    source: str  # "ring ids", "point order", "elevation peaks" or "sensor"
+    source: str  # "ring ids", "point order", "elevation peaks", "sensor" or "firing order"
 
     @property
     def n_beams(self) -> int:
@@ -118,11 +127,17 @@ class Beams:
 class Rings:
     """Ring row of every point (0 = the top ring, -1 = none) and the scan's :class:`Beams`. ``as_recorded``:
     the rings fit their lasers' cones (the points are where the sensor measured them, not motion-compensated);
-    always False for rings from elevation peaks, which cannot tell."""
+    always False for rings from elevation peaks, which cannot tell. ``confidence``: ``assigned`` (share of
+    points with a row), ``residual_deg`` (median angular miss of the points beyond ``FIT_MIN_RHO`` from their
+    row's cone, degrees) and, for the firing order, ``order_agreement`` (share of the points with a geometric
+    ring whose ring the order kept). Rings of two lidars (``recover_rings(..., lidar=...)``): the rows of each
+    lidar follow those of the one before, ``beams`` holds both lidars' cones in that order (not one sensor's
+    model: build range images one lidar at a time)."""
 
     row: np.ndarray  # (N,) int32
     beams: Beams
     as_recorded: bool = False
+    confidence: dict = field(default_factory=dict)
 
 
 # ----------------------------------------------------------------------------- ring ids
@@ -303,7 +318,8 @@ def azimuth_columns(xyz: np.ndarray, row: np.ndarray, in_order: bool = False) ->
 
 
 # ----------------------------------------------------------------------------- the whole recovery
-def _rows(xyz: np.ndarray, ring: np.ndarray, source: str, fit: ConeFit | None = None) -> Rings:
+def _rows(xyz: np.ndarray, ring: np.ndarray, source: str, fit: ConeFit | None = None,
+          extra: dict | None = None) -> Rings:
     fit = fit if fit is not None else fit_cones(xyz, ring)
     ids, tan_e, height = fit.ids, fit.tan_e, fit.height
     if len(ids) < 2:
@@ -316,21 +332,75 @@ def _rows(xyz: np.ndarray, ring: np.ndarray, source: str, fit: ConeFit | None = 
     row = np.where(ring >= 0, lut[np.clip(ring, 0, None)], -1).astype(np.int32)
     n_az = azimuth_columns(xyz, row, in_order=source == "point order")
     recorded = source != "elevation peaks" and fit.recorded()
-    return Rings(row, Beams(tan_e[order], height[order], n_az, source), recorded)
+    beams = Beams(tan_e[order], height[order], n_az, source)
+    return Rings(row, beams, recorded, {**confidence(xyz, row, beams), **(extra or {})})
 
 
-def recover_rings(xyz: np.ndarray, ring: np.ndarray | None = None) -> Rings:
-    """Ring rows and beam model of a scan (see the module docstring for the order of the methods)."""
+def confidence(xyz: np.ndarray, row: np.ndarray, beams: Beams) -> dict:
+    """``assigned``: share of points with a row; ``residual_deg``: median angular miss (degrees) of the points
+    beyond ``FIT_MIN_RHO`` from their row's cone (nan when there are none)."""
+    p = np.asarray(xyz)
+    rho = _horizontal(p)
+    ok = (row >= 0) & (rho > FIT_MIN_RHO)
+    r = row[ok]
+    miss = np.abs(p[ok, 2] - (rho[ok] * beams.tan_e[r] + beams.height[r])) / rho[ok]
+    return {"assigned": float(np.mean(row >= 0)) if len(row) else 0.0,
+            "residual_deg": float(np.degrees(np.median(miss))) if len(miss) else float("nan")}
+
+
+def recover_rings(xyz: np.ndarray, ring: np.ndarray | None = None, lidar: np.ndarray | None = None) -> Rings:
+    """Ring rows and beam model of a scan (see the module docstring for the order of the methods). ``xyz``:
+    (N, >=3) in the sensor's frame (metres); ``ring``: the file's ring ids; ``lidar``: which lidar measured each
+    point (small non-negative integers; each lidar's points in its own sensor frame), recovered one lidar at a
+    time."""
     p = np.asarray(xyz)[:, :3]
     if ring is not None:
         ring = np.asarray(ring).astype(np.int64)
         if len(ring) != len(p):
             raise DataError(None, f"{len(ring)} ring ids for {len(p)} points")
+    if lidar is not None:
+        return _per_lidar(p, ring, np.asarray(lidar))
+    if ring is not None:
         return _rows(p, ring, "ring ids")
     ordered = ordered_ring_ids(p)
     if ordered is not None:
         return _rows(p, ordered[0], "point order", ordered[1])
-    return _rows(p, ring_ids_from_elevation(p), "elevation peaks")
+    from .cone_clusters import cluster_rings
+    from .firing import firing_ring_ids
+
+    geo, fit = cluster_rings(p)
+    lut = np.full(int(fit.ids.max()) + 2, -1, np.int64)
+    lut[fit.ids] = np.arange(len(fit.ids))
+    geo = np.where(geo >= 0, lut[np.maximum(geo, 0)], -1)  # indices into the fit, ascending in elevation
+    fired = firing_ring_ids(p, geo, fit.tan_e, fit.height)
+    if fired is not None:
+        return _rows(p, fired[0], "firing order", extra={"order_agreement": fired[1]})
+    return _rows(p, geo, "elevation peaks", fit)
+
+
+def _per_lidar(p: np.ndarray, ring: np.ndarray | None, lidar: np.ndarray) -> Rings:
+    """:func:`recover_rings` of each lidar's points, rows numbered lidar after lidar (:class:`Rings`)."""
+    if len(lidar) != len(p):
+        raise DataError(None, f"{len(lidar)} lidar ids for {len(p)} points")
+    row = np.full(len(p), -1, np.int32)
+    tan_e, height, parts, n_az, recorded, conf = [], [], [], 0, True, {}
+    offset = 0
+    for k in np.unique(lidar):
+        m = lidar == k
+        r = recover_rings(p[m], None if ring is None else ring[m])
+        row[m] = np.where(r.row >= 0, r.row + offset, -1)
+        offset += r.beams.n_beams
+        tan_e.append(r.beams.tan_e)
+        height.append(r.beams.height)
+        parts.append(r.beams.source)
+        n_az = max(n_az, r.beams.n_azimuth)
+        recorded &= r.as_recorded
+        w = float(m.mean())
+        for key, v in r.confidence.items():
+            conf[key] = conf.get(key, 0.0) + w * v
+    conf["lidars"] = len(parts)
+    source = parts[0] if len(set(parts)) == 1 else "elevation peaks" if "elevation peaks" in parts else parts[0]
+    return Rings(row, Beams(np.concatenate(tan_e), np.concatenate(height), n_az, source), recorded, conf)
 
 
 def ordered_ring_ids(xyz: np.ndarray) -> tuple[np.ndarray, ConeFit] | None:

@@ -13,8 +13,9 @@ FORMAT_VERSION = 2
 SCAN_STAGES = ("raw", "crop", "sample")
 #: Rows per chunk of a map's arrays (read here as ``layout.MAP_CHUNK`` when it is used: a test makes it smaller).
 MAP_CHUNK = 1 << 18
-#: Where a scan's rings came from (:class:`lidpm_data.drive.rings.Beams` ``source``), numbered in raw records' counts.
-RING_SOURCES = ("ring ids", "point order", "elevation peaks", "sensor")
+#: Where a scan's rings came from (:class:`lidpm_data.drive.rings.Beams` ``source``), numbered in raw records' counts
+#: (new sources go at the end: older stores keep their numbers).
+RING_SOURCES = ("ring ids", "point order", "elevation peaks", "sensor", "firing order")
 #: The most rings a scan's stored beam model holds (scans with more keep no rings: they are recovered on use).
 MAX_RINGS = 256
 #: Inner chunk (rows) of the sharded crop index: a read fetches only the inner chunks it needs.
@@ -23,7 +24,9 @@ CROP_INNER = 1 << 16
 #: The raw stage's ``ring`` (each point's ring row, -1 none) and ``beams`` (each ring's cone: tan of its slope and
 #: its laser's height) are the scan's recovered rings (:func:`lidpm_data.drive.rings.recover_rings`), kept so that
 #: range images of the scan need no second recovery (the record's counts: ``beams``, ``ring_columns``,
-#: ``ring_source``, ``ring_recorded``); :meth:`Store.read_stage` leaves them out, :meth:`Store.read_rings`
+#: ``ring_source``, ``ring_recorded``, and the recovery's confidence: ``ring_assigned`` per mille of points with a
+#: ring, ``ring_residual_mdeg`` median miss from the cones in millidegrees, ``ring_agreement`` per mille, firing
+#: order only); :meth:`Store.read_stage` leaves them out, :meth:`Store.read_rings`
 #: reads them. ``time``: each point's time (s since the scan's pose time), for drives whose reader gives per-point
 #: times (the record's counts: ``time``: 1); absent otherwise.
 STAGE_LAYOUT: dict[str, dict[str, tuple[tuple[str, ...], str, str, int]]] = {

@@ -93,7 +93,8 @@ class ScanReads:
         cone = self._read_row(f"sequences/{seq}/raw/beams", i, k).astype(np.float64)
         beams = Beams(np.ascontiguousarray(cone[:, 0]), np.ascontiguousarray(cone[:, 1]),
                       int(counts["ring_columns"]), RING_SOURCES[int(counts["ring_source"])])
-        return Rings(row, beams, bool(counts["ring_recorded"]))
+        conf = {key: counts[name] / factor for name, key, factor in RING_CONFIDENCE if name in counts}
+        return Rings(row, beams, bool(counts["ring_recorded"]), conf)
 
     def read_crop_index(self, seq: str, i: int) -> tuple[np.ndarray, np.ndarray]:
         seq, i = self._check_scan(seq, i)
@@ -198,20 +199,33 @@ class ScanReads:
 
 
 
-def kept_rings(xyz, ring=None) -> tuple[dict, dict]:
+#: Record counts of a recovery's confidence (:attr:`lidpm_data.drive.rings.Rings.confidence`): count name, the
+#: confidence's key and the factor that makes it an integer.
+RING_CONFIDENCE = (("ring_assigned", "assigned", 1000), ("ring_residual_mdeg", "residual_deg", 1000),
+                   ("ring_agreement", "order_agreement", 1000))
+
+
+def kept_rings(xyz, ring=None, lidar=None) -> tuple[dict, dict]:
     """The rows and record counts of a scan's rings as the raw stage keeps them (:meth:`ScanReads.read_rings`):
-    ``({"ring": (N,) i16, "beams": (K, 2) f64}, {"beams", "ring_columns", "ring_source", "ring_recorded"})``, or
-    two empty dicts when the rings cannot be recovered (no ring structure: the scan is still a scan) or are too
-    many to keep. ``ring``: the file's ring ids, if it has them."""
+    ``({"ring": (N,) i16, "beams": (K, 2) f64}, {"beams", "ring_columns", "ring_source", "ring_recorded",
+    "ring_assigned", "ring_residual_mdeg"[, "ring_agreement"]})`` (the confidence as integers,
+    :data:`RING_CONFIDENCE`), or two empty dicts when the rings cannot be recovered (no ring structure: the scan
+    is still a scan) or are too many to keep. ``ring``: the file's ring ids, if it has them; ``lidar``: which
+    lidar measured each point, for a file of several."""
     from ..drive.rings import recover_rings
 
     try:
-        rings = recover_rings(np.asarray(xyz)[:, :3], ring)
+        rings = recover_rings(np.asarray(xyz)[:, :3], ring, lidar)
     except DataError:
         return {}, {}
     b = rings.beams
     if b.n_beams > MAX_RINGS:
         return {}, {}
     arrays = {"ring": rings.row.astype(np.int16), "beams": np.stack([b.tan_e, b.height], axis=1)}
-    return arrays, {"beams": b.n_beams, "ring_columns": int(b.n_azimuth), "ring_source": RING_SOURCES.index(b.source),
-                    "ring_recorded": int(bool(rings.as_recorded))}
+    counts = {"beams": b.n_beams, "ring_columns": int(b.n_azimuth), "ring_source": RING_SOURCES.index(b.source),
+              "ring_recorded": int(bool(rings.as_recorded))}
+    for name, key, factor in RING_CONFIDENCE:
+        v = rings.confidence.get(key)
+        if v is not None and np.isfinite(v):
+            counts[name] = int(round(float(v) * factor))
+    return arrays, counts
