@@ -120,12 +120,13 @@ def cluster_rings(xyz: np.ndarray):
         return ring
 
     ring = nearest(tan_e, height)
-    ring, k = join_clusters(ring, az, len(elev), azimuth_columns(p, ring))
+    n_columns = azimuth_columns(p, ring)  # the split clusters sample their azimuths as their rings do
+    ring, k = join_clusters(ring, az, len(elev), n_columns)
     fit = None
     for _ in range(2):
         fit = _sorted_fit(fit_cones(p, ring, rho), ring)
         ring = nearest(fit.tan_e, fit.height)
-        ring, k2 = join_clusters(ring, az, len(fit.ids), azimuth_columns(p, ring))
+        ring, k2 = join_clusters(ring, az, len(fit.ids), n_columns)
         if k2 == len(fit.ids):
             break
     fit = fit_cones(p, ring, rho)

@@ -49,6 +49,8 @@ RING_BIN_DEG = 0.01
 RING_MIN_GAP_DEG = 0.15
 #: Points closer than this (horizontal, metres) do not enter a ring's cone fit (the car's own body).
 FIT_MIN_RHO = 2.0
+#: A file in ring order holds at least this many points per turn on average.
+MIN_RING_POINTS = 32
 #: A ring's laser is within this height of the sensor origin (metres; HDL-64E: 0.12-0.21 m).
 MAX_LASER_HEIGHT = 0.5
 
@@ -409,8 +411,8 @@ def ordered_ring_ids(xyz: np.ndarray) -> tuple[np.ndarray, ConeFit] | None:
     (too few turns, or rings that do not fit cones)."""
     p = np.asarray(xyz)[:, :3]
     ring = ring_ids_from_order(p)
-    if ring is None:
-        return None
+    if ring is None or len(p) < MIN_RING_POINTS * (int(ring[-1]) + 1):
+        return None  # too many turns for their points: not ring by ring (a firing-order file's stray azimuths)
     rho = _horizontal(p)
     ring = _repair_seams(p, ring, fit_cones(p, ring, rho), rho)
     fit = fit_cones(p, ring, rho)
