@@ -44,11 +44,17 @@ class RangeImage:
     def from_points(cls, xyz: np.ndarray, rings: Rings | None = None, ring: np.ndarray | None = None,
                     min_range: float = 1.0) -> RangeImage:
         """The range image of a scan in its own sensor frame (``rings``: already recovered; ``ring``: the
-        file's ring ids). Points nearer than ``min_range`` (the car itself) are left out."""
+        file's ring ids). Points nearer than ``min_range`` (the car itself) are left out. Rings recovered here
+        that are not :func:`~lidpm_data.drive.angular_grid.reliable` give way to a fixed angular grid of the
+        data's own resolution (:func:`~lidpm_data.drive.angular_grid.grid_rings`)."""
         from ..kernels import nearest_returns
+        from .angular_grid import grid_rings, reliable
 
         p = np.asarray(xyz)[:, :3]
-        rings = rings if rings is not None else recover_rings(p, ring)
+        if rings is None:
+            rings = recover_rings(p, ring)
+            if not reliable(rings):
+                rings = grid_rings(p, min_range)
         beams = rings.beams
         az = np.arctan2(p[:, 1], p[:, 0], dtype=np.float64)
         return cls(beams, nearest_returns(p, az, np.ascontiguousarray(rings.row), beams.n_beams, beams.n_azimuth,

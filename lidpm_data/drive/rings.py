@@ -63,7 +63,7 @@ class Beams:
     tan_e: np.ndarray  # (K,) float64
     height: np.ndarray  # (K,) float64
     n_azimuth: int
-    source: str  # "ring ids", "point order", "elevation peaks", "sensor" or "firing order"
+    source: str  # "ring ids", "point order", "elevation peaks", "sensor", "firing order" or "angular grid"
 
     @property
     def n_beams(self) -> int:

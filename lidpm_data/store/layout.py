@@ -15,7 +15,7 @@ SCAN_STAGES = ("raw", "crop", "sample")
 MAP_CHUNK = 1 << 18
 #: Where a scan's rings came from (:class:`lidpm_data.drive.rings.Beams` ``source``), numbered in raw records' counts
 #: (new sources go at the end: older stores keep their numbers).
-RING_SOURCES = ("ring ids", "point order", "elevation peaks", "sensor", "firing order")
+RING_SOURCES = ("ring ids", "point order", "elevation peaks", "sensor", "firing order", "angular grid")
 #: The most rings a scan's stored beam model holds (scans with more keep no rings: they are recovered on use).
 MAX_RINGS = 256
 #: Inner chunk (rows) of the sharded crop index: a read fetches only the inner chunks it needs.

@@ -1,0 +1,67 @@
+"""A sensor-agnostic stand-in for a scan's rings: a spherical grid of fixed angular steps, measured from the
+data's own resolution, for the range image's visibility tests when the rings cannot be trusted (issue 30).
+
+The grid's rows are rays from the origin (lasers on the origin) at a fixed elevation step, from the highest
+point's elevation down; the step is the scan's vertical resolution: the median elevation step between points
+that are neighbours in elevation within one azimuth bin (steps under :data:`MIN_STEP_DEG`, two returns of one
+ring, left out). The columns per turn are measured as for rings
+(:func:`lidpm_data.drive.rings.azimuth_columns`). :func:`reliable` says when a recovery's rings are good enough
+(:attr:`lidpm_data.drive.rings.Rings.confidence`).
+
+Angles in degrees, the scan's own frame (metres).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..errors import DataError
+from .rings import Beams, Rings, azimuth_columns, confidence
+
+#: Elevation steps smaller than this (degrees) are one ring's noise, not the step between rings.
+MIN_STEP_DEG = 0.05
+#: Azimuth bin (degrees) within which neighbours in elevation are taken.
+AZIMUTH_BIN_DEG = 0.5
+#: The most rows a grid has (its step grows to fit them).
+MAX_ROWS = 256
+#: Rings are reliable when at least this share of points has one.
+MIN_ASSIGNED = 0.9
+
+
+def vertical_step_deg(elev_deg: np.ndarray, az: np.ndarray) -> float:
+    """The scan's vertical resolution (degrees): median step between neighbours in elevation within each
+    :data:`AZIMUTH_BIN_DEG` azimuth bin, steps under :data:`MIN_STEP_DEG` left out."""
+    col = np.floor((az + np.pi) / np.radians(AZIMUTH_BIN_DEG)).astype(np.int64)
+    order = np.lexsort((elev_deg, col))
+    step = np.diff(elev_deg[order])[col[order][1:] == col[order][:-1]]
+    step = step[step >= MIN_STEP_DEG]
+    if len(step) < 10:
+        raise DataError(None, "too few neighbouring points to measure the scan's vertical resolution")
+    return float(np.median(step))
+
+
+def grid_rings(xyz: np.ndarray, min_range: float = 1.0) -> Rings:
+    """The scan's points on a fixed angular grid (:class:`~lidpm_data.drive.rings.Rings`, source "angular
+    grid", row 0 the top row, -1 for points nearer than ``min_range`` metres)."""
+    p = np.asarray(xyz)[:, :3].astype(np.float64)
+    rho = np.hypot(p[:, 0], p[:, 1])
+    use = np.linalg.norm(p, axis=1) > min_range
+    if use.sum() < 100:
+        raise DataError(None, f"{int(use.sum())} points beyond {min_range} m: too few for a range image")
+    elev = np.degrees(np.arctan2(p[:, 2], rho))
+    az = np.arctan2(p[:, 1], p[:, 0])
+    top, bottom = float(elev[use].max()), float(elev[use].min())
+    step = max(vertical_step_deg(elev[use], az[use]), (top - bottom) / (MAX_ROWS - 1))
+    n_rows = int(np.floor((top - bottom) / step + 0.5)) + 1
+    row = np.where(use, np.clip(np.floor((top - elev) / step + 0.5), 0, n_rows - 1), -1).astype(np.int32)
+    tan_e = np.tan(np.radians(top - step * np.arange(n_rows)))
+    beams = Beams(tan_e, np.zeros(n_rows), azimuth_columns(p, row), "angular grid")
+    return Rings(row, beams, False, {**confidence(p, row, beams), "step_deg": step})
+
+
+def reliable(rings: Rings) -> bool:
+    """The rings are fit for visibility tests: not a grid already, and at least :data:`MIN_ASSIGNED` of the
+    points have a ring (recoveries without a confidence, from stores made before it was kept, are trusted)."""
+    if rings.beams.source == "angular grid":
+        return False
+    return rings.confidence.get("assigned", 1.0) >= MIN_ASSIGNED
