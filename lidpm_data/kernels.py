@@ -526,3 +526,4 @@ def firing_path(rho, z, guess, tan_e, height, direction, penalty, cap, band):
         out[i] = guess[i] - band + q
         q = back[i, q]
     return out
+

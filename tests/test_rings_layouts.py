@@ -177,3 +177,18 @@ def test_a_shuffled_scan_is_recovered_from_its_geometry():
     perm = np.random.default_rng(3).permutation(len(hits))
     rings = check(hits.xyz[perm], hits.row[perm], source="elevation peaks", share=0.999)
     assert not rings.as_recorded
+
+
+def test_the_firing_order_places_points_the_geometry_cannot():
+    """0.09 degree of noise on every point's elevation (rings ~0.4 degree apart): the nearest cone puts ~3 % of
+    the points in a neighbouring ring; the order of each column puts most of them back (at 0.1 degree the
+    geometry starts to lose a ring, which the order cannot restore)."""
+    from lidpm_data.drive.cone_clusters import cluster_rings
+
+    xyz, ring = _firing_order_scan(np.full(64, 0.15))
+    y = xyz.astype(np.float64)
+    y[:, 2] += np.hypot(y[:, 0], y[:, 1]) * np.tan(np.radians(np.random.default_rng(1).normal(0, 0.09, len(y))))
+    geo, _ = cluster_rings(y)
+    assert in_true_ring(geo, ring) < 0.98
+    rings = check(y, ring, source="firing order", share=0.99)
+    assert rings.confidence["order_agreement"] < 0.98  # the order moved the points the geometry misplaced
