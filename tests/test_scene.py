@@ -167,6 +167,7 @@ def test_the_build_keeps_each_scans_rings_and_scenes_read_them(tmp_path, monkeyp
         np.testing.assert_array_equal(kept.beams.height, fresh.beams.height)
         assert (kept.beams.n_azimuth, kept.beams.source, kept.as_recorded) == \
                (fresh.beams.n_azimuth, fresh.beams.source, fresh.as_recorded) == (512, "point order", True)
+        assert kept.confidence == pytest.approx(fresh.confidence, abs=1e-3) and kept.confidence["assigned"] == 1.0
     with_rings = StoreScenes(st).scene("00", 2, same_origin=True)
     monkeypatch.setattr(Store, "read_rings", lambda self, seq, i, counts=None: None)
     without = StoreScenes(open_store(store)).scene("00", 2, same_origin=True)
