@@ -44,9 +44,6 @@ CONE_FIT_DEG = 0.08
 #: Ring ids from the point order are rejected when the median ring misses its cone by more than this
 #: (degrees): the file is not in ring order (rings are ~0.4 deg apart).
 ORDER_REJECT_DEG = 0.3
-#: Elevation histogram bin for the peak search (degrees) and the closest two rings may be (degrees).
-RING_BIN_DEG = 0.01
-RING_MIN_GAP_DEG = 0.15
 #: Points closer than this (horizontal, metres) do not enter a ring's cone fit (the car's own body).
 FIT_MIN_RHO = 2.0
 #: A file in ring order holds at least this many points per turn on average.
@@ -180,38 +177,6 @@ def ring_ids_from_order(xyz: np.ndarray, min_rings: int = 8, jitter_deg: float =
         ring[tail] = ring[-1] - 1
     if ring[-1] + 1 < min_rings:
         return None
-    return ring
-
-
-def ring_ids_from_elevation(xyz: np.ndarray, min_range: float = 1.0) -> np.ndarray:
-    """Ring ids as the nearest peak of the elevation histogram (0.01 deg bins, peaks at least 0.15 deg
-    apart), -1 for points nearer than ``min_range`` or further than half a gap from any peak."""
-    from scipy.signal import find_peaks
-
-    p = np.asarray(xyz, np.float64)
-    r = np.linalg.norm(p[:, :3], axis=1)
-    e = np.degrees(np.arctan2(p[:, 2], np.hypot(p[:, 0], p[:, 1])))
-    use = r > min_range
-    if use.sum() < 100:
-        raise DataError(None, f"{int(use.sum())} points beyond {min_range} m: too few to find the scan's rings")
-    eu = e[use]
-    lo, hi = float(eu.min()) - 2 * RING_BIN_DEG, float(eu.max()) + 2 * RING_BIN_DEG
-    counts, edges = np.histogram(eu, bins=max(int(np.ceil((hi - lo) / RING_BIN_DEG)), 3), range=(lo, hi))
-    smooth = np.convolve(counts, np.ones(3) / 3.0, mode="same")
-    peaks, props = find_peaks(smooth, distance=max(1, int(RING_MIN_GAP_DEG / RING_BIN_DEG)), height=0)
-    heights = props["peak_heights"]
-    if len(peaks):
-        peaks = peaks[heights >= max(2.0, 0.05 * float(np.median(heights)))]
-    elev = np.sort((edges[peaks] + edges[peaks + 1]) / 2.0)  # ascending
-    if len(elev) < 2:
-        raise DataError(None, "the scan shows fewer than two rings: cannot build its range image")
-    mids = (elev[1:] + elev[:-1]) / 2.0
-    ring = np.searchsorted(mids, e).astype(np.int64)
-    gaps = np.diff(elev)
-    half_lo = np.concatenate([gaps[:1], gaps]) / 2.0
-    half_hi = np.concatenate([gaps, gaps[-1:]]) / 2.0
-    far = (e < elev[ring] - half_lo[ring]) | (e > elev[ring] + half_hi[ring])
-    ring[far | ~use] = -1
     return ring
 
 
