@@ -34,7 +34,11 @@ Conventions, for every method:
 * Intensity is the winning (z-buffer) or nearest (raycast) source point's, 0 when the source has none; labels
   are carried the same way when the source has them.
 * Ray drop: each ray of the range image is dropped with probability ``ray_drop``, drawn per cell from
-  ``numpy.random.default_rng(seed)``, so one seed drops the same rays whatever the method.
+  ``numpy.random.default_rng(seed)``, so one seed drops the same rays whatever the method. ``ray_drop="measured"``
+  takes the probability from the target sensor's measured :class:`~lidpm_data.sensors.raydrop.RayDropModel`, per
+  return by its row, range and incidence angle; the incidence is estimated on the resimulated range image itself
+  (before the drop; the returns' neighbours span the surface: :func:`lidpm_data.sensors.raydrop.incidence_deg`),
+  the same estimator that measured the model on the real scans.
 """
 
 from __future__ import annotations
@@ -44,7 +48,7 @@ from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from ..errors import DataError
 from .spec import Sensor
@@ -66,7 +70,9 @@ class ResampleConfig(BaseModel):
     surface: Literal["nearest", "interpolate"] = Field(
         "interpolate", description="zbuffer: a cell's range is its nearest point's (nearest) or interpolated at the "
                                    "ray between the front-surface points nearest to it from above and below")
-    ray_drop: float = Field(0.0, ge=0, lt=1, description="probability that a ray returns nothing")
+    ray_drop: float | Literal["measured"] = Field(
+        0.0, description="probability that a ray returns nothing, or 'measured': the target sensor's measured "
+                         "ray drop (lidpm_data.sensors.raydrop) by ring, range and incidence")
     seed: int = Field(0, description="seed of the ray drop")
     mount_offset: tuple[float, float, float] | None = Field(
         None, description="new sensor origin in the source frame (m); None = the sensor's mount_offset"
@@ -78,6 +84,13 @@ class ResampleConfig(BaseModel):
     max_hit_distance_per_m: float = Field(
         0.01, ge=0, description="raycast: extra allowed hit distance per metre of range"
     )
+
+    @field_validator("ray_drop")
+    @classmethod
+    def _probability(cls, v):
+        if not isinstance(v, str) and not 0.0 <= v < 1.0:
+            raise ValueError("must be a probability in [0, 1) or 'measured'")
+        return v
 
 
 @dataclass
@@ -165,25 +178,53 @@ def _check_inputs(xyz: np.ndarray, intensity, labels) -> np.ndarray:
     return xyz
 
 
-def _drop_mask(sensor: Sensor, cell: np.ndarray, ray_drop: float, seed: int) -> np.ndarray:
-    """True for the cells whose ray survives the Bernoulli drop (drawn over the whole range image)."""
+RayDrop = float | Literal["measured"]
+
+
+def drop_model(sensor: Sensor, ray_drop: RayDrop):
+    """The ray drop to apply: a uniform probability (float) or the target sensor's measured
+    :class:`~lidpm_data.sensors.raydrop.RayDropModel` for ``"measured"`` (one clear error where it has none)."""
+    if isinstance(ray_drop, str):
+        if ray_drop != "measured":
+            raise DataError(None, f"ray drop must be a probability in [0, 1) or 'measured', got {ray_drop!r}")
+        if sensor.ray_drop is None:
+            raise DataError(None, f"--ray-drop measured: sensor {sensor.name!r} has no measured ray drop (no "
+                                  "ray_drop in its spec); pass a probability or a sensor file with one")
+        return sensor.ray_drop
     if not 0.0 <= ray_drop < 1.0:
         raise DataError(None, f"ray drop probability must be in [0, 1), got {ray_drop}")
-    if ray_drop == 0.0:
-        return np.ones(len(cell), bool)
+    return float(ray_drop)
+
+
+def _drop_mask(sensor: Sensor, cell: np.ndarray, xyz: np.ndarray, ray_drop: RayDrop, seed: int) -> np.ndarray:
+    """True for the cells whose ray survives the drop: one uniform draw per cell of the whole range image
+    (``default_rng(seed)``), kept where it is at least the cell's drop probability (uniform ``ray_drop``, or the
+    measured model's for the cell's row, range and incidence: the incidence from the resimulated range image of
+    ``xyz``, the returns in the sensor frame, before the drop)."""
+    model = drop_model(sensor, ray_drop)
+    if isinstance(model, float):
+        if model == 0.0:
+            return np.ones(len(cell), bool)
+        p = model
+    else:
+        from .raydrop import drop_probability_image
+
+        img = np.full((sensor.n_beams * sensor.n_azimuth, 3), np.nan)
+        img[cell] = xyz
+        p = drop_probability_image(model, img.reshape(sensor.n_beams, sensor.n_azimuth, 3)).reshape(-1)[cell]
     u = np.random.default_rng(seed).random(sensor.n_beams * sensor.n_azimuth)
-    return u[cell] >= ray_drop
+    return u[cell] >= p
 
 
 def _result(sensor, origin, method, cell, rng, intensity, labels, src, ray_drop, seed) -> ResampleResult:
-    keep = _drop_mask(sensor, cell, ray_drop, seed)
-    cell, rng = cell[keep], rng[keep]
-    src = src[keep]
     w = sensor.n_azimuth
-    row = (cell // w).astype(np.int32)
-    xyz = _directions(sensor)[cell] * rng[:, None]
+    xyz = _directions(sensor)[cell] * np.asarray(rng, np.float64)[:, None]
     if sensor.beam_height_m is not None:  # the ray starts at its laser's source
-        xyz[:, 2] += sensor.beam_heights()[row]
+        xyz[:, 2] += sensor.beam_heights()[(cell // w).astype(np.int32)]
+    keep = _drop_mask(sensor, cell, xyz, ray_drop, seed)
+    cell, xyz = cell[keep], xyz[keep]
+    src = src[keep]
+    row = (cell // w).astype(np.int32)
     xyz = xyz.astype(np.float32)
     inten = np.zeros(len(cell), np.float32) if intensity is None else np.asarray(intensity, np.float32)[keep]
     lab = None if labels is None else np.asarray(labels, np.uint32)[keep]
@@ -202,7 +243,7 @@ def zbuffer(
     origin=None,
     intensity: np.ndarray | None = None,
     labels: np.ndarray | None = None,
-    ray_drop: float = 0.0,
+    ray_drop: RayDrop = 0.0,
     seed: int = 0,
     prefer_footprint: bool = True,
     secondary: np.ndarray | None = None,
@@ -326,7 +367,7 @@ def cast_mesh(
     *,
     pose: np.ndarray | None = None,
     face_labels: np.ndarray | None = None,
-    ray_drop: float = 0.0,
+    ray_drop: RayDrop = 0.0,
     seed: int = 0,
 ) -> ResampleResult:
     """Scan a mesh with ``sensor`` at ``pose`` (4 x 4, sensor to mesh frame; identity when None). Labels come
@@ -358,7 +399,7 @@ def raycast(
     poisson_depth: int = 9,
     max_hit_distance: float = 0.3,
     max_hit_distance_per_m: float = 0.01,
-    ray_drop: float = 0.0,
+    ray_drop: RayDrop = 0.0,
     seed: int = 0,
 ) -> ResampleResult:
     """Mesh the points, cast ``sensor``'s rays from ``origin`` and keep hits close to the input points."""

@@ -14,6 +14,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from ..errors import DataError
+from .raydrop import RayDropModel
 
 # HDL-64E stand-in: ros-drivers/velodyne 64e_utexas.yaml, vert_correction in degrees, sorted.
 _HDL64E = [
@@ -73,6 +74,9 @@ class Sensor(BaseModel):
         "metres (axes stay parallel to the source's); (0, 0, 0) = the source's own origin",
     )
     description: str = ""
+    ray_drop: RayDropModel | None = Field(
+        None, description="optional measured ray drop (lidpm_data.sensors.raydrop): per row x range bin the share of "
+                          "rays that return nothing although a surface is there, times a factor per incidence bin")
 
     @model_validator(mode="after")
     def _check(self) -> Sensor:
@@ -87,6 +91,8 @@ class Sensor(BaseModel):
             raise ValueError("azimuth_offset_deg needs one value per beam")
         if self.beam_height_m is not None and len(self.beam_height_m) != len(el):
             raise ValueError("beam_height_m needs one value per beam")
+        if self.ray_drop is not None and self.ray_drop.n_rows != len(el):
+            raise ValueError(f"ray_drop has {self.ray_drop.n_rows} rows for {len(el)} beams")
         return self
 
     @property

@@ -1,0 +1,339 @@
+"""Measured ray drop: which share of a lidar's rays return nothing although a surface was there (pure numpy).
+
+A real spinning lidar misses some rays that hit a surface (dark, wet or glancing surfaces, far targets), and the
+share depends on the ring, the range and the angle of incidence. A resimulated scan returns on every ray that
+meets the scene; :class:`RayDropModel` holds the measured drop share so that
+:func:`lidpm_data.sensors.resample.resample` can drop returns as the real sensor would.
+
+**Measuring** (:func:`measure_ray_drop`), per scan, on its range image (rows = rings top to bottom, columns =
+azimuth, each cell the nearest return, ``NaN`` = none), as an image of points ``P (H, W, 3)`` in the sensor frame:
+
+* A missing cell is a **drop** when the surface visibly continues through it: the nearest returns to its left and
+  right (within :data:`REACH` cells, the azimuth wraps around) or above and below it (within :data:`REACH` rows)
+  returned at consistent ranges, ``|r_a - r_b| <= tol_m + tol_per_step * span * mean(r_a, r_b)`` with ``span``
+  the cells between them. Otherwise (sky, beyond range, the edge of an object, the car's own body) the cell saw
+  **no surface** and does not count. The dropped ray's point is interpolated linearly between that pair (the
+  pair with the smaller relative range difference when both qualify).
+* The **incidence angle** of a cell (returned or dropped) is the angle between its ray and the local surface
+  normal, ``n = (P[r, c+1] - P[r, c-1]) x (P[r+1, c] - P[r-1, c])`` over the image with the drops filled in
+  (one-sided differences at a missing or inconsistent neighbour; unknown, ``NaN``, where a direction has no
+  consistent neighbour at all): :func:`incidence_deg`.
+* The drop share is tabulated per ring row x range bin, times a factor per incidence bin, fitted by alternating
+  (iterative proportional) updates so that ``P(drop | row, range, incidence) = table[row, range bin] *
+  factor[incidence bin]`` reproduces the drops counted in every row x range cell and in every incidence bin. Cells
+  of unknown incidence take the factor 1. Sparse table cells shrink toward their row's rate (a prior of
+  :data:`PRIOR_RAYS` rays).
+
+**Applying** (:meth:`RayDropModel.probability`): resimulation computes the incidence of each resimulated return the
+same way, on the resimulated range image before the drop (:func:`incidence_deg` of the z-buffer's / ray caster's
+surface), so measuring and applying share one definition of incidence.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from ..errors import DataError
+
+#: How far (cells) a missing cell looks left/right and up/down for the returns that bracket it.
+REACH = 3
+#: Range edges (m) and incidence edges (degrees) of the tables.
+RANGE_EDGES_M = (0.0, 5.0, 10.0, 15.0, 20.0, 30.0, 40.0, 60.0, 80.0, 120.0)
+INCIDENCE_EDGES_DEG = (0.0, 30.0, 45.0, 60.0, 70.0, 80.0, 90.0)
+#: A table cell with few rays shrinks toward its row's rate with this many pseudo-rays.
+PRIOR_RAYS = 20.0
+#: The largest modelled drop probability.
+MAX_DROP = 0.99
+
+
+class RayDropModel(BaseModel):
+    """Measured ray drop of one sensor: ``P(drop) = drop[row][range bin] * incidence_factor[incidence bin]``
+    (clipped to :data:`MAX_DROP`). Rows top to bottom as ``Sensor.elevation_deg``; bins are half open
+    ``[edge_i, edge_i+1)``, ranges beyond the last edge fall in the last bin."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    range_edges_m: tuple[float, ...] = Field(RANGE_EDGES_M, description="range bin edges, metres, increasing")
+    incidence_edges_deg: tuple[float, ...] = Field(INCIDENCE_EDGES_DEG,
+                                                   description="incidence bin edges, degrees, 0 = facing the ray")
+    drop: tuple[tuple[float, ...], ...] = Field(description="per row (top to bottom), per range bin: drop share")
+    incidence_factor: tuple[float, ...] = Field(description="per incidence bin: factor on the row x range share")
+    rays: int = Field(0, ge=0, description="rays (returns + drops) the model was measured on")
+    drops: int = Field(0, ge=0, description="drops among them")
+    scans: int = Field(0, ge=0, description="scans measured")
+    source: str = Field("", description="where the statistics come from")
+
+    @model_validator(mode="after")
+    def _check(self) -> RayDropModel:
+        nr, ni = len(self.range_edges_m) - 1, len(self.incidence_edges_deg) - 1
+        if nr < 1 or np.any(np.diff(self.range_edges_m) <= 0):
+            raise ValueError("range_edges_m must be at least two increasing values")
+        if ni < 1 or np.any(np.diff(self.incidence_edges_deg) <= 0):
+            raise ValueError("incidence_edges_deg must be at least two increasing values")
+        if not self.drop or any(len(row) != nr for row in self.drop):
+            raise ValueError(f"drop needs one row per beam, each with {nr} range bins")
+        if len(self.incidence_factor) != ni:
+            raise ValueError(f"incidence_factor needs {ni} values")
+        if np.any(np.asarray(self.drop) < 0) or np.any(np.asarray(self.drop) >= 1):
+            raise ValueError("drop shares must be in [0, 1)")
+        if np.any(np.asarray(self.incidence_factor) < 0):
+            raise ValueError("incidence factors must be >= 0")
+        return self
+
+    @property
+    def n_rows(self) -> int:
+        return len(self.drop)
+
+    @property
+    def mean_drop(self) -> float:
+        """The measured share of rays that dropped (drops / rays)."""
+        return self.drops / self.rays if self.rays else 0.0
+
+    def probability(self, row: np.ndarray, range_m: np.ndarray, incidence: np.ndarray | None = None) -> np.ndarray:
+        """Drop probability of rays by row (0 = top), range (m) and incidence (degrees; ``NaN`` or None =
+        unknown: factor 1)."""
+        row = np.asarray(row, np.int64)
+        if row.size and (row.min() < 0 or row.max() >= self.n_rows):
+            raise DataError(None, f"ray-drop model has {self.n_rows} rows; got row {int(row.max())}")
+        table = np.asarray(self.drop, np.float64)
+        p = table[row, _bins(self.range_edges_m, range_m)]
+        if incidence is not None:
+            inc = np.asarray(incidence, np.float64)
+            f = np.asarray(self.incidence_factor, np.float64)[_bins(self.incidence_edges_deg, np.nan_to_num(inc))]
+            p = p * np.where(np.isfinite(inc), f, 1.0)
+        return np.clip(p, 0.0, MAX_DROP)
+
+
+def _bins(edges, values) -> np.ndarray:
+    """Bin of each value among ``edges`` (below the first: bin 0; beyond the last: the last bin)."""
+    e = np.asarray(edges, np.float64)
+    return np.clip(np.searchsorted(e, np.asarray(values, np.float64), side="right") - 1, 0, len(e) - 2)
+
+
+# ----------------------------------------------------------------------------- range images
+def image_from_points(xyz: np.ndarray, row: np.ndarray, n_rows: int, n_azimuth: int) -> np.ndarray:
+    """(H, W, 3) float64 image of points (sensor frame, m): per (row, azimuth column) cell its nearest point,
+    ``NaN`` where none. Columns as :meth:`~lidpm_data.sensors.Sensor.azimuths_rad` numbers them (from +pi,
+    clockwise); rows < 0 are left out."""
+    from ..drive.rangeimage import columns
+
+    p = np.asarray(xyz, np.float64)[:, :3]
+    row = np.asarray(row, np.int64)
+    ok = (row >= 0) & (row < n_rows) & np.isfinite(p).all(axis=1)
+    p, row = p[ok], row[ok]
+    cell = row * n_azimuth + columns(p, n_azimuth)
+    r = np.linalg.norm(p, axis=1)
+    order = np.lexsort((r, cell))  # nearest first within each cell
+    cell, p = cell[order], p[order]
+    first = np.ones(len(cell), bool)
+    first[1:] = cell[1:] != cell[:-1]
+    img = np.full((n_rows * n_azimuth, 3), np.nan)
+    img[cell[first]] = p[first]
+    return img.reshape(n_rows, n_azimuth, 3)
+
+
+def _shift(a: np.ndarray, k: int, axis: int, wrap: bool) -> np.ndarray:
+    """``out[i] = a[i + k]`` along ``axis`` (NaN beyond the edge unless ``wrap``)."""
+    if wrap:
+        return np.roll(a, -k, axis=axis)
+    out = np.full_like(a, np.nan)
+    n = a.shape[axis]
+    src = [slice(None)] * a.ndim
+    dst = [slice(None)] * a.ndim
+    if k >= 0:
+        src[axis], dst[axis] = slice(k, n), slice(0, n - k)
+    else:
+        src[axis], dst[axis] = slice(0, n + k), slice(-k, n)
+    out[tuple(dst)] = a[tuple(src)]
+    return out
+
+
+def _nearest_valid(points: np.ndarray, axis: int, sign: int, reach: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per cell, the nearest returned point in direction ``sign`` along ``axis`` within ``reach`` cells
+    (NaN: none) and its distance in cells (0: none)."""
+    wrap = axis == 1
+    best = np.full_like(points, np.nan)
+    dist = np.zeros(points.shape[:2], np.int64)
+    for k in range(1, reach + 1):
+        cand = _shift(points, sign * k, axis, wrap)
+        take = np.isnan(best[..., 0]) & ~np.isnan(cand[..., 0])
+        best[take] = cand[take]
+        dist[take] = k
+    return best, dist
+
+
+def classify(points: np.ndarray, reach: int = REACH, tol_m: float = 0.3,
+             tol_per_step: float = 0.1) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(returned, dropped, filled) for a range image of points ``(H, W, 3)`` (NaN = no return): the cells that
+    returned, the missing cells the surface visibly continues through (module docstring) and the image with the
+    drops' points interpolated in."""
+    points = np.asarray(points, np.float64)
+    returned = ~np.isnan(points[..., 0])
+    best_err = np.full(returned.shape, np.inf)
+    filled = points.copy()
+    for axis in (1, 0):
+        a, da = _nearest_valid(points, axis, -1, reach)
+        b, db = _nearest_valid(points, axis, +1, reach)
+        ra, rb = np.linalg.norm(a, axis=-1), np.linalg.norm(b, axis=-1)
+        span = (da + db).astype(np.float64)
+        mean = (ra + rb) / 2.0
+        with np.errstate(invalid="ignore"):
+            err = np.abs(ra - rb) / np.maximum(mean, 1e-9)
+            ok = ~returned & (da > 0) & (db > 0) & (np.abs(ra - rb) <= tol_m + tol_per_step * span * mean)
+        better = ok & (err < best_err)
+        t = np.where(span > 0, da / np.maximum(span, 1), 0.5)[..., None]
+        interp = a + (b - a) * t
+        filled[better] = interp[better]
+        best_err[better] = err[better]
+    dropped = np.isfinite(best_err)
+    return returned, dropped, filled
+
+
+def incidence_deg(points: np.ndarray, tol_per_step: float = 0.1, tol_m: float = 0.3) -> np.ndarray:
+    """(H, W) incidence angle (degrees, 0 = the surface faces the ray) of each cell of a range image of points
+    ``(H, W, 3)`` (sensor frame; NaN = empty), from the normal of the neighbours' surface (module docstring):
+    central differences, one-sided where one neighbour is missing or at an inconsistent range (more than
+    ``tol_m + tol_per_step * range`` away in range); NaN where a direction has no consistent neighbour."""
+    p = np.asarray(points, np.float64)
+    r = np.linalg.norm(p, axis=-1)
+
+    def tangent(axis: int) -> np.ndarray:
+        wrap = axis == 1
+        nb = []
+        for sign in (-1, 1):
+            q = _shift(p, sign, axis, wrap)
+            rq = np.linalg.norm(q, axis=-1)
+            with np.errstate(invalid="ignore"):
+                ok = np.abs(rq - r) <= tol_m + tol_per_step * r
+            nb.append(np.where(ok[..., None], q, np.nan))
+        lo, hi = nb
+        lo = np.where(np.isnan(lo), p, lo)
+        hi = np.where(np.isnan(hi), p, hi)
+        t = hi - lo
+        bad = np.isnan(t).any(axis=-1) | (np.linalg.norm(t, axis=-1) == 0)
+        t[bad] = np.nan
+        return t
+
+    n = np.cross(tangent(1), tangent(0))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        c = np.abs(np.einsum("ijk,ijk->ij", n, p)) / (np.linalg.norm(n, axis=-1) * r)
+    return np.degrees(np.arccos(np.clip(c, 0.0, 1.0)))
+
+
+# ----------------------------------------------------------------------------- counting and fitting
+class DropCounts:
+    """Accumulated counts over scans: per row x range bin x incidence bin (+1: unknown) the rays and the drops."""
+
+    def __init__(self, n_rows: int, range_edges=RANGE_EDGES_M, incidence_edges=INCIDENCE_EDGES_DEG):
+        self.range_edges = tuple(float(v) for v in range_edges)
+        self.incidence_edges = tuple(float(v) for v in incidence_edges)
+        shape = (n_rows, len(self.range_edges) - 1, len(self.incidence_edges))  # last incidence slot: unknown
+        self.rays = np.zeros(shape, np.int64)
+        self.drops = np.zeros(shape, np.int64)
+        self.scans = 0
+
+    def add(self, points: np.ndarray, reach: int = REACH) -> None:
+        """Count one scan's range image of points ``(H, W, 3)`` (NaN = no return)."""
+        points = np.asarray(points, np.float64)
+        if points.ndim != 3 or points.shape[2] != 3 or points.shape[0] != self.rays.shape[0]:
+            raise DataError(None, f"range image must be ({self.rays.shape[0]}, W, 3), got {points.shape}")
+        returned, dropped, filled = classify(points, reach)
+        inc = incidence_deg(filled)
+        rng = np.linalg.norm(filled, axis=-1)
+        ni = len(self.incidence_edges) - 1
+        ibin = np.where(np.isfinite(inc), _bins(self.incidence_edges, np.nan_to_num(inc)), ni)
+        rbin = _bins(self.range_edges, np.nan_to_num(rng))
+        row = np.broadcast_to(np.arange(points.shape[0])[:, None], returned.shape)
+        ray = returned | dropped
+        for mask, acc in ((ray, self.rays), (dropped, self.drops)):
+            np.add.at(acc, (row[mask], rbin[mask], ibin[mask]), 1)
+        self.scans += 1
+
+    def fit(self, source: str = "", iterations: int = 10, prior: float = PRIOR_RAYS) -> RayDropModel:
+        """The :class:`RayDropModel` of the counts (module docstring)."""
+        rays, drops = self.rays.astype(np.float64), self.drops.astype(np.float64)
+        nrows, nr, ni1 = rays.shape
+        ni = ni1 - 1
+        total_rays, total_drops = rays.sum(), drops.sum()
+        if total_rays == 0:
+            raise DataError(None, "no rays to measure the ray drop on (every scan empty?)")
+        row_rate = (drops.sum(axis=(1, 2)) + prior * total_drops / total_rays) / (rays.sum(axis=(1, 2)) + prior)
+        factor = np.ones(ni1)
+        d_rr = drops.sum(axis=2)
+        table = np.zeros((nrows, nr))
+        for _ in range(iterations):
+            exposure = (rays * factor[None, None, :]).sum(axis=2)  # expected drops per unit table value
+            table = (d_rr + prior * row_rate[:, None]) / (exposure + prior)
+            expected = (rays * table[:, :, None]).sum(axis=(0, 1))
+            d_i = drops.sum(axis=(0, 1))
+            factor[:ni] = np.where(expected[:ni] > 0, (d_i[:ni] + 1.0) / (expected[:ni] + 1.0), 1.0)
+            factor[ni] = 1.0
+        table = np.clip(table, 0.0, MAX_DROP)
+        return RayDropModel(
+            range_edges_m=self.range_edges, incidence_edges_deg=self.incidence_edges,
+            drop=tuple(tuple(round(float(v), 5) for v in row) for row in table),
+            incidence_factor=tuple(round(float(v), 4) for v in factor[:ni]),
+            rays=int(total_rays), drops=int(total_drops), scans=self.scans, source=source,
+        )
+
+
+def scan_image(scan, n_rows: int | None = None, n_azimuth: int | None = None) -> np.ndarray:
+    """A scan as a range image of points ``(H, W, 3)``: an organized ``(H, W, 3)`` array as it is (NaN or an
+    all-zero point = no return), or a cloud ``(N, >=3)`` / ``(cloud, ring ids or None)`` through
+    :func:`lidpm_data.drive.rings.recover_rings` (rows top to bottom; ``n_rows`` / ``n_azimuth``: the grid to
+    use, default the recovered one)."""
+    if isinstance(scan, tuple):
+        xyz, ring = scan
+    else:
+        xyz, ring = scan, None
+    xyz = np.asarray(xyz)
+    if xyz.ndim == 3:
+        img = np.asarray(xyz[..., :3], np.float64).copy()
+        img[(img == 0).all(axis=-1)] = np.nan
+        return img
+    if xyz.ndim != 2 or xyz.shape[1] < 3:
+        raise DataError(None, f"a scan must be N x 3 points or an H x W x 3 image, got shape {xyz.shape}")
+    from ..drive.rings import recover_rings
+
+    rings = recover_rings(xyz[:, :3], ring)
+    h = rings.beams.n_beams if n_rows is None else n_rows
+    w = rings.beams.n_azimuth if n_azimuth is None else n_azimuth
+    return image_from_points(xyz[:, :3], rings.row, h, w)
+
+
+def measure_ray_drop(scans: Iterable, *, n_rows: int | None = None, n_azimuth: int | None = None,
+                     source: str = "", reach: int = REACH, range_edges=RANGE_EDGES_M,
+                     incidence_edges=INCIDENCE_EDGES_DEG) -> RayDropModel:
+    """Measure a sensor's ray drop from its scans (each as :func:`scan_image` takes it: an organized
+    ``(H, W, 3)`` image, a cloud ``(N, >=3)`` in its sensor frame, or ``(cloud, ring ids)``). All scans must
+    have the same number of rows (``n_rows``: force it, e.g. to the sensor's ``n_beams``); ``n_azimuth``:
+    the columns of clouds' images (default: recovered per scan)."""
+    counts: DropCounts | None = None
+    for scan in scans:
+        img = scan_image(scan, n_rows, n_azimuth)
+        if counts is None:
+            counts = DropCounts(img.shape[0], range_edges, incidence_edges)
+        elif img.shape[0] != counts.rays.shape[0]:
+            raise DataError(None, f"scans have {counts.rays.shape[0]} and {img.shape[0]} rings; pass n_rows")
+        counts.add(img, reach)
+    if counts is None:
+        raise DataError(None, "no scans to measure the ray drop on")
+    return counts.fit(source)
+
+
+def drop_probability_image(model: RayDropModel, points: np.ndarray) -> np.ndarray:
+    """(H, W) drop probability of each returned cell of a range image of points ``(H, W, 3)`` (sensor frame,
+    NaN = no return; NaN out there): by row, range and the cell's incidence (:func:`incidence_deg`)."""
+    p = np.asarray(points, np.float64)
+    if p.shape[0] != model.n_rows:
+        raise DataError(None, f"ray-drop model has {model.n_rows} rows, the range image {p.shape[0]}")
+    rng = np.linalg.norm(p, axis=-1)
+    inc = incidence_deg(p)
+    row = np.broadcast_to(np.arange(p.shape[0])[:, None], rng.shape)
+    ok = np.isfinite(rng)
+    out = np.full(rng.shape, np.nan)
+    out[ok] = model.probability(row[ok], rng[ok], inc[ok])
+    return out
