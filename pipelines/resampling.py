@@ -501,6 +501,15 @@ def _job_digest(source: Path, plans: list[SequencePlan], sensor: Sensor, config:
             "scans": {p.sequence: [[r.scan_id, str(r.source)] for r in p.scans] for p in plans}}
 
 
+def _ray_drop_record(sensor: Sensor, config: ResampleConfig) -> dict:
+    """What ray drop the scans got: the uniform probability or the measured model (the sensor's), and the seed."""
+    measured = config.ray_drop == "measured"
+    return {"kind": "measured" if measured else "uniform",
+            "probability": None if measured else float(config.ray_drop),
+            "model": sensor.ray_drop.model_dump(mode="json") if measured and sensor.ray_drop is not None else None,
+            "seed": config.seed, "scan_seed": "numpy SeedSequence([seed, int(sequence), scan index]) (scan_seed)"}
+
+
 def _scan_record(res, lab) -> dict:
     return {"points": len(res), "rings": np.bincount(res.ring, minlength=res.sensor.n_beams).tolist(),
             "labels": lab is not None, "origin": [float(v) for v in res.origin]}
@@ -577,7 +586,8 @@ def resample_to_kitti(
                     meta = {"kind": "lidpm.resample", "lidpm_version": __version__, "input": str(source),
                             "sequence": plan.sequence, "config": config.model_dump(), "sensor": sensor.model_dump(),
                             "new_sensor_origin_in_source_frame": None if origin is None else [float(v) for v in origin],
-                            "frame": "points in the new sensor frame: source frame shifted by -origin, axes parallel"}
+                            "frame": "points in the new sensor frame: source frame shifted by -origin, axes parallel",
+                            "ray_drop": _ray_drop_record(sensor, config)}
                     folder.mkdir(parents=True, exist_ok=True)
                     (folder / "resample.json").write_text(json.dumps(meta, indent=2))
                 for plan in plans:

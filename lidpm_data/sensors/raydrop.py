@@ -192,11 +192,14 @@ def classify(points: np.ndarray, reach: int = REACH, tol_m: float = 0.3,
     return returned, dropped, filled
 
 
-def incidence_deg(points: np.ndarray, tol_per_step: float = 0.1, tol_m: float = 0.3) -> np.ndarray:
+def incidence_deg(points: np.ndarray, tol_per_step: tuple[float, float] = (0.1, 0.35),
+                  tol_m: float = 0.3) -> np.ndarray:
     """(H, W) incidence angle (degrees, 0 = the surface faces the ray) of each cell of a range image of points
     ``(H, W, 3)`` (sensor frame; NaN = empty), from the normal of the neighbours' surface (module docstring):
     central differences, one-sided where one neighbour is missing or at an inconsistent range (more than
-    ``tol_m + tol_per_step * range`` away in range); NaN where a direction has no consistent neighbour."""
+    ``tol_m + tol_per_step * range`` away in range; ``tol_per_step``: (along the ring, across rings): ground seen
+    at a grazing angle changes range fast from ring to ring); NaN where a direction has no consistent
+    neighbour."""
     p = np.asarray(points, np.float64)
     r = np.linalg.norm(p, axis=-1)
 
@@ -207,7 +210,7 @@ def incidence_deg(points: np.ndarray, tol_per_step: float = 0.1, tol_m: float = 
             q = _shift(p, sign, axis, wrap)
             rq = np.linalg.norm(q, axis=-1)
             with np.errstate(invalid="ignore"):
-                ok = np.abs(rq - r) <= tol_m + tol_per_step * r
+                ok = np.abs(rq - r) <= tol_m + tol_per_step[1 - axis] * r
             nb.append(np.where(ok[..., None], q, np.nan))
         lo, hi = nb
         lo = np.where(np.isnan(lo), p, lo)

@@ -1,0 +1,201 @@
+"""Measured ray drop (lidpm_data.sensors.raydrop): measuring drop shares on range images, applying them in
+resample, the sensor file round trip and the CLI's ``--ray-drop measured``."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import yaml
+from typer.testing import CliRunner
+
+from lidpm_data.sensors import Sensor, get_sensor
+from lidpm_data.sensors.raydrop import (
+    RayDropModel,
+    classify,
+    incidence_deg,
+    measure_ray_drop,
+)
+from lidpm_data.sensors.resample import ResampleConfig, resample
+from pipelines.cli import app
+
+H, W = 32, 512
+SENSOR = Sensor(name="t32", elevation_deg=tuple(np.linspace(10.0, -20.0, H)), n_azimuth=W, min_range=0.0)
+NEAR, FAR = 8.0, 25.0  # horizontal distance (m) of the wall: columns < W/2 near, the others far
+
+
+def _wall_image() -> tuple[np.ndarray, np.ndarray]:
+    """(points (H, W, 3) of a vertical cylinder wall around the sensor, below 2 degrees; NaN above = sky, and
+    the wall mask)."""
+    d = SENSOR.ray_directions()
+    rho = np.where(np.arange(W) < W // 2, NEAR, FAR)[None, :]
+    el = np.deg2rad(np.asarray(SENSOR.elevation_deg))[:, None]
+    rng = rho / np.cos(el)
+    img = d * rng[..., None]
+    wall = np.broadcast_to(np.asarray(SENSOR.elevation_deg)[:, None] < 2.0, (H, W)).copy()
+    img[~wall] = np.nan
+    return img, wall
+
+
+def _true_rate(row: np.ndarray) -> np.ndarray:
+    return np.where(row < 20, 0.05, 0.25)
+
+
+def _with_drops(img: np.ndarray, wall: np.ndarray, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    rows = np.broadcast_to(np.arange(H)[:, None], (H, W))
+    drop = wall & (np.random.default_rng(seed).random((H, W)) < _true_rate(rows))
+    out = img.copy()
+    out[drop] = np.nan
+    return out, drop
+
+
+def test_measure_recovers_known_drop_rates():
+    img, wall = _wall_image()
+    scans, injected = [], 0
+    for seed in range(4):
+        s, drop = _with_drops(img, wall, seed)
+        scans.append(s)
+        injected += int(drop.sum())
+    model = measure_ray_drop(scans, source="constructed")
+    assert model.scans == 4 and model.n_rows == H
+    # sky is no ray: every counted ray is a wall cell, and (nearly) every injected drop is found
+    assert model.rays <= 4 * int(wall.sum())
+    assert model.drops <= injected and model.drops >= 0.99 * injected
+    rows = np.broadcast_to(np.arange(H)[:, None], (H, W))
+    rng = np.linalg.norm(np.nan_to_num(img), axis=-1)
+    inc = incidence_deg(img)
+    for group in (wall & (rows < 20), wall & (rows >= 20)):
+        for side in (np.arange(W) < W // 2, np.arange(W) >= W // 2):
+            m = group & side[None, :]
+            p_true = float(_true_rate(rows[m])[0])
+            p_hat = float(model.probability(rows[m], rng[m], inc[m]).mean())
+            sigma = np.sqrt(p_true * (1 - p_true) / (4 * m.sum()))
+            assert abs(p_hat - p_true) < 4 * sigma + 0.01, (p_hat, p_true)
+
+
+def test_sky_and_wide_holes_are_not_drops():
+    img, wall = _wall_image()
+    holed = img.copy()
+    top = int(np.argmax(wall[:, 0]))
+    holed[top + 4: top + 12, 100:112] = np.nan  # a window 8 rows x 12 columns: no surface seen through it
+    returned, dropped, _ = classify(holed)
+    assert not dropped[~wall].any()  # sky
+    assert not dropped[top + 4: top + 12, 100:112].any()
+    assert returned.sum() == wall.sum() - 8 * 12
+    model = measure_ray_drop([holed])
+    assert model.drops == 0 and model.rays == wall.sum() - 8 * 12
+    # one missing cell inside the wall is a drop, its point interpolated between its neighbours
+    one = img.copy()
+    one[top + 5, 300] = np.nan
+    _, dropped, filled = classify(one)
+    assert dropped.sum() == 1 and dropped[top + 5, 300]
+    assert np.allclose(filled[top + 5, 300], img[top + 5, 300], atol=0.05)
+
+
+def test_incidence_on_ground_plane():
+    d = SENSOR.ray_directions()
+    below = d[..., 2] < -0.08
+    img = np.where(below[..., None], d * (-1.7 / np.where(below, d[..., 2], -1.0))[..., None], np.nan)
+    inc = incidence_deg(img)
+    truth = np.degrees(np.arccos(np.abs(d[..., 2])))
+    inner = below & np.roll(below, -1, axis=0) & np.roll(below, 1, axis=0)
+    inner[-1] = False
+    assert np.isfinite(inc[inner]).all()
+    assert np.abs(inc[inner] - truth[inner]).max() < 1.0
+
+
+def _model(near_top=0.1, near_bottom=0.3, far_extra=0.1) -> RayDropModel:
+    edges = (0.0, 10.0, 120.0)
+    table = tuple((near_top if r < H // 2 else near_bottom, (near_top if r < H // 2 else near_bottom) + far_extra)
+                  for r in range(H))
+    return RayDropModel(range_edges_m=edges, drop=table, incidence_factor=(1.0,) * 6, rays=1, drops=0,
+                        source="constructed")
+
+
+def _every_cell_scan() -> np.ndarray:
+    """One point on every ray of SENSOR: the wall at NEAR / FAR for every row (no sky)."""
+    d = SENSOR.ray_directions()
+    rho = np.where(np.arange(W) < W // 2, NEAR, FAR)[None, :]
+    rng = rho / np.cos(np.deg2rad(np.asarray(SENSOR.elevation_deg)))[:, None]
+    return (d * rng[..., None]).reshape(-1, 3).astype(np.float32)
+
+
+def test_applied_drop_matches_model_rates():
+    sensor = Sensor(**{**SENSOR.model_dump(), "ray_drop": _model()})
+    xyz = _every_cell_scan()
+    full = resample(xyz, sensor, ResampleConfig(ray_drop=0.0))
+    assert len(full) == H * W
+    kept = np.zeros((H, W), bool)
+    res = resample(xyz, sensor, ResampleConfig(ray_drop="measured", seed=3))
+    kept[res.row, res.col] = True
+    rows = np.arange(H)[:, None]
+    for top in (True, False):
+        for near in (True, False):
+            m = np.broadcast_to((rows < H // 2) == top, (H, W)) & ((np.arange(W) < W // 2) == near)[None, :]
+            p = (0.1 if top else 0.3) + (0.0 if near else 0.1)
+            share = 1.0 - kept[m].mean()
+            assert abs(share - p) < 4 * np.sqrt(p * (1 - p) / m.sum()), (top, near, share, p)
+
+
+def test_drop_is_seeded():
+    sensor = Sensor(**{**SENSOR.model_dump(), "ray_drop": _model()})
+    xyz = _every_cell_scan()
+    a = resample(xyz, sensor, ResampleConfig(ray_drop="measured"), seed=11)
+    b = resample(xyz, sensor, ResampleConfig(ray_drop="measured"), seed=11)
+    c = resample(xyz, sensor, ResampleConfig(ray_drop="measured"), seed=12)
+    assert np.array_equal(a.row * W + a.col, b.row * W + b.col)
+    assert set((a.row * W + a.col).tolist()) != set((c.row * W + c.col).tolist())
+
+
+def test_measured_without_model_is_refused():
+    from lidpm_data.errors import DataError
+
+    with pytest.raises(DataError, match="no measured ray drop"):
+        resample(_every_cell_scan(), SENSOR, ResampleConfig(ray_drop="measured"))
+    with pytest.raises(ValueError):
+        ResampleConfig(ray_drop=1.5)
+    with pytest.raises(ValueError):
+        ResampleConfig(ray_drop="sometimes")
+
+
+def test_yaml_round_trip(tmp_path):
+    img, wall = _wall_image()
+    model = measure_ray_drop([_with_drops(img, wall, 0)[0]], source="constructed")
+    sensor = Sensor(**{**SENSOR.model_dump(), "ray_drop": model})
+    path = tmp_path / "mine.yaml"
+    path.write_text(yaml.safe_dump(sensor.model_dump(mode="json")))
+    back = get_sensor(path)
+    assert back == sensor and hash(back) == hash(sensor)
+    assert back.ray_drop.rays == model.rays and back.ray_drop.source == "constructed"
+    bad = sensor.model_dump(mode="json")
+    bad["ray_drop"]["drop"] = bad["ray_drop"]["drop"][:-1]  # one row short of the beams
+    path.write_text(yaml.safe_dump(bad))
+    from lidpm_data.errors import DataError
+
+    with pytest.raises(DataError, match="ray_drop"):
+        get_sensor(path)
+
+
+def test_cli_measured(tmp_path):
+    scan = tmp_path / "scan.npy"
+    np.save(scan, _every_cell_scan())
+    res = CliRunner().invoke(app, ["resample", str(scan), "--sensor", "hdl64e", "--ray-drop", "measured",
+                                   "--out", str(tmp_path / "o")])
+    assert res.exit_code == 2
+    assert "no measured ray drop" in res.output and len(res.output.strip().splitlines()) == 1
+    # a sensor file with a model: measured is the default, recorded with the seed in resample.json
+    path = tmp_path / "t32.yaml"
+    path.write_text(yaml.safe_dump(Sensor(**{**SENSOR.model_dump(), "ray_drop": _model()}).model_dump(mode="json")))
+    res = CliRunner().invoke(app, ["resample", str(scan), "--sensor", str(path), "--out", str(tmp_path / "m"),
+                                   "--seed", "5"])
+    assert res.exit_code == 0, res.output
+    meta = json.loads((tmp_path / "m/sequences/00/resample.json").read_text())
+    assert meta["config"]["ray_drop"] == "measured" and meta["ray_drop"]["seed"] == 5
+    assert meta["ray_drop"]["model"]["drop"][0] == [0.1, 0.2]
+    pts = np.fromfile(next((tmp_path / "m/sequences/00/velodyne").glob("*.bin")), np.float32)
+    assert 0.6 * H * W < len(pts) // 4 < 0.9 * H * W
+    res = CliRunner().invoke(app, ["resample", str(scan), "--sensor", str(path), "--out", str(tmp_path / "z"),
+                                   "--ray-drop", "0"])
+    assert res.exit_code == 0, res.output
+    assert len(np.fromfile(next((tmp_path / "z/sequences/00/velodyne").glob("*.bin")), np.float32)) // 4 == H * W
