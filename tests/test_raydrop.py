@@ -16,6 +16,7 @@ from lidpm_data.sensors.raydrop import (
     classify,
     incidence_deg,
     measure_ray_drop,
+    with_ray_drop,
 )
 from lidpm_data.sensors.resample import ResampleConfig, resample
 from pipelines.cli import app
@@ -175,6 +176,9 @@ def test_yaml_round_trip(tmp_path):
 
     with pytest.raises(DataError, match="ray_drop"):
         get_sensor(path)
+    assert with_ray_drop(SENSOR, model) == sensor and with_ray_drop(sensor, None) == SENSOR
+    with pytest.raises(DataError, match="does not fit"):
+        with_ray_drop(get_sensor("hdl64e"), model)  # 32 rows for 64 beams
 
 
 def test_cli_measured(tmp_path):

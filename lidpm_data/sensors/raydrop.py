@@ -27,6 +27,11 @@ azimuth, each cell the nearest return, ``NaN`` = none), as an image of points ``
 **Applying** (:meth:`RayDropModel.probability`): resimulation computes the incidence of each resimulated return the
 same way, on the resimulated range image before the drop (:func:`incidence_deg` of the z-buffer's / ray caster's
 surface), so measuring and applying share one definition of incidence.
+
+Attaching a measured model to a sensor file::
+
+    model = measure_ray_drop(clouds, n_rows=sensor.n_beams, n_azimuth=sensor.n_azimuth, source="my drive")
+    Path("my.yaml").write_text(yaml.safe_dump(with_ray_drop(sensor, model).model_dump(mode="json")))
 """
 
 from __future__ import annotations
@@ -340,3 +345,14 @@ def drop_probability_image(model: RayDropModel, points: np.ndarray) -> np.ndarra
     out = np.full(rng.shape, np.nan)
     out[ok] = model.probability(row[ok], rng[ok], inc[ok])
     return out
+
+
+def with_ray_drop(sensor, model: RayDropModel | None):
+    """``sensor`` (a :class:`~lidpm_data.sensors.Sensor`) with ``model`` as its measured ray drop (validated: one
+    table row per beam); None removes it. Write it out with ``yaml.safe_dump(s.model_dump(mode="json"))``."""
+    from .spec import Sensor
+
+    try:
+        return Sensor(**{**sensor.model_dump(), "ray_drop": model})
+    except ValueError as exc:
+        raise DataError(None, f"ray drop model does not fit sensor {sensor.name!r}: {exc.errors()[0]['msg']}") from None
