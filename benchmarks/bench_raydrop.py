@@ -58,12 +58,14 @@ def _report(title: str, real: dict[str, np.ndarray], resim: dict[str, np.ndarray
             tot = c.sum() / r.sum()
             print(_summary(name, ratio) + f"   total {tot:.3f}")
     if per_ring:
-        first = next(iter(real.values()))
         names = list(resim)
-        print("  ring(row) real " + " ".join(f"{n[:14]:>14}" for n in names))
-        for k in range(len(first)):
-            cells = " ".join(f"{resim[n][k] / max(first[k], 1):14.3f}" for n in names)
-            print(f"  {len(first) - 1 - k:4d}({k:2d}) {int(first[k]):6d} {cells}")
+        head = " ".join(f"{rn:>7} " + " ".join(f"{n[:14]:>14}" for n in names) for rn in real)
+        print(f"  ring(row) {head}")
+        n_rows = len(next(iter(real.values())))
+        for k in range(n_rows):
+            cols = " ".join(f"{int(r[k]):7d} " + " ".join(f"{resim[n][k] / max(r[k], 1):14.3f}" for n in names)
+                            for r in real.values())
+            print(f"  {n_rows - 1 - k:4d}({k:3d}) {cols}")
 
 
 def _variants(model) -> list[tuple[str, object]]:

@@ -203,3 +203,27 @@ def test_cli_measured(tmp_path):
                                    "--ray-drop", "0"])
     assert res.exit_code == 0, res.output
     assert len(np.fromfile(next((tmp_path / "z/sequences/00/velodyne").glob("*.bin")), np.float32)) // 4 == H * W
+
+
+def test_blocked_cells_measured_and_never_returned():
+    img, wall = _wall_image()
+    scans = []
+    for seed in range(5):
+        s, _ = _with_drops(img, wall, seed)
+        s[-4:, 200:240] = np.nan  # the car's body hides these cells of the 4 lowest rows in every scan
+        if seed == 0:
+            s[-4:, 200] = img[-4:, 200]  # one scan in five sees the first column: below 90 %, not blocked
+        scans.append(s)
+    model = measure_ray_drop(scans)
+    assert model.n_azimuth == W
+    for r in range(H - 4, H):
+        assert (201, 240) in model.blocked[r]
+    assert all(run[1] - run[0] >= 3 for runs in model.blocked for run in runs)
+    assert not any(201 <= a < 240 for r in range(H - 4) for a, _ in model.blocked[r])
+    sensor = with_ray_drop(SENSOR, model)
+    res = resample(_every_cell_scan(), sensor, ResampleConfig(ray_drop="measured"), seed=1)
+    hit = np.zeros((H, W), bool)
+    hit[res.row, res.col] = True
+    assert not hit[-4:, 201:240].any() and hit[-4:, 240:].mean() > 0.5
+    with pytest.raises(ValueError, match="columns"):
+        Sensor(**{**SENSOR.model_dump(), "n_azimuth": 256, "ray_drop": model})

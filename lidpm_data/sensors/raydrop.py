@@ -18,6 +18,10 @@ azimuth, each cell the nearest return, ``NaN`` = none), as an image of points ``
   normal, ``n = (P[r, c+1] - P[r, c-1]) x (P[r+1, c] - P[r-1, c])`` over the image with the drops filled in
   (one-sided differences at a missing or inconsistent neighbour; unknown, ``NaN``, where a direction has no
   consistent neighbour at all): :func:`incidence_deg`.
+* Cells that returned nothing in at least :data:`BLOCKED_SHARE` of the measured scans, in runs of
+  :data:`BLOCKED_MIN_RUN` columns or more, are **blocked** (the car's own body hides them from the lowest rings,
+  whatever the scene): resimulation never returns there. (Measured from :data:`BLOCKED_MIN_SCANS` scans of one
+  width on; on a straight drive this also marks sky straight ahead, where a scene has nothing to return anyway.)
 * The drop share is tabulated per ring row x range bin, times a factor per incidence bin, fitted by alternating
   (iterative proportional) updates so that ``P(drop | row, range, incidence) = table[row, range bin] *
   factor[incidence bin]`` reproduces the drops counted in every row x range cell and in every incidence bin. Cells
@@ -52,6 +56,11 @@ INCIDENCE_EDGES_DEG = (0.0, 30.0, 45.0, 60.0, 70.0, 80.0, 90.0)
 PRIOR_RAYS = 20.0
 #: The largest modelled drop probability.
 MAX_DROP = 0.99
+#: A cell is blocked (the car's own body, a fixed obstruction) when it returned nothing in at least this share of
+#: the measured scans, in runs of at least BLOCKED_MIN_RUN columns; measured from BLOCKED_MIN_SCANS scans on.
+BLOCKED_SHARE = 0.9
+BLOCKED_MIN_RUN = 3
+BLOCKED_MIN_SCANS = 3
 
 
 class RayDropModel(BaseModel):
@@ -66,6 +75,10 @@ class RayDropModel(BaseModel):
                                                    description="incidence bin edges, degrees, 0 = facing the ray")
     drop: tuple[tuple[float, ...], ...] = Field(description="per row (top to bottom), per range bin: drop share")
     incidence_factor: tuple[float, ...] = Field(description="per incidence bin: factor on the row x range share")
+    n_azimuth: int | None = Field(None, gt=0, description="columns of the sensor the blocked runs refer to")
+    blocked: tuple[tuple[tuple[int, int], ...], ...] | None = Field(
+        None, description="per row (top to bottom), the column runs [start, stop) that never return (the car's own "
+                          "body): returned in fewer than 10 % of the measured scans; None = none measured")
     rays: int = Field(0, ge=0, description="rays (returns + drops) the model was measured on")
     drops: int = Field(0, ge=0, description="drops among them")
     scans: int = Field(0, ge=0, description="scans measured")
@@ -86,6 +99,13 @@ class RayDropModel(BaseModel):
             raise ValueError("drop shares must be in [0, 1)")
         if np.any(np.asarray(self.incidence_factor) < 0):
             raise ValueError("incidence factors must be >= 0")
+        if self.blocked is not None:
+            if self.n_azimuth is None or len(self.blocked) != len(self.drop):
+                raise ValueError("blocked needs n_azimuth and one list of column runs per row")
+            for runs in self.blocked:
+                for a, b in runs:
+                    if not 0 <= a < b <= self.n_azimuth:
+                        raise ValueError(f"blocked run [{a}, {b}) is outside 0-{self.n_azimuth} columns")
         return self
 
     @property
@@ -96,6 +116,16 @@ class RayDropModel(BaseModel):
     def mean_drop(self) -> float:
         """The measured share of rays that dropped (drops / rays)."""
         return self.drops / self.rays if self.rays else 0.0
+
+    def blocked_mask(self) -> np.ndarray | None:
+        """(rows, n_azimuth) bool: the blocked cells (None where none were measured)."""
+        if self.blocked is None:
+            return None
+        m = np.zeros((self.n_rows, int(self.n_azimuth)), bool)
+        for r, runs in enumerate(self.blocked):
+            for a, b in runs:
+                m[r, a:b] = True
+        return m
 
     def probability(self, row: np.ndarray, range_m: np.ndarray, incidence: np.ndarray | None = None) -> np.ndarray:
         """Drop probability of rays by row (0 = top), range (m) and incidence (degrees; ``NaN`` or None =
@@ -242,6 +272,8 @@ class DropCounts:
         self.rays = np.zeros(shape, np.int64)
         self.drops = np.zeros(shape, np.int64)
         self.scans = 0
+        self.missing: np.ndarray | None = None  # (H, W) scans in which each cell returned nothing
+        self.width_changed = False
 
     def add(self, points: np.ndarray, reach: int = REACH) -> None:
         """Count one scan's range image of points ``(H, W, 3)`` (NaN = no return)."""
@@ -258,7 +290,26 @@ class DropCounts:
         ray = returned | dropped
         for mask, acc in ((ray, self.rays), (dropped, self.drops)):
             np.add.at(acc, (row[mask], rbin[mask], ibin[mask]), 1)
+        if self.missing is None and not self.width_changed:
+            self.missing = np.zeros(returned.shape, np.int64)
+        if self.missing is not None and self.missing.shape != returned.shape:
+            self.missing, self.width_changed = None, True  # scans of other widths: no blocked cells
+        if self.missing is not None:
+            self.missing += ~returned
         self.scans += 1
+
+    def blocked(self, share: float = BLOCKED_SHARE, min_run: int = BLOCKED_MIN_RUN,
+                min_scans: int = BLOCKED_MIN_SCANS) -> tuple[tuple[tuple[int, int], ...], ...] | None:
+        """Per row, the column runs [start, stop) of at least ``min_run`` cells that returned nothing in at least
+        ``share`` of the scans (None: fewer than ``min_scans`` scans, or scans of different widths)."""
+        if self.missing is None or self.scans < min_scans:
+            return None
+        out = []
+        for row in self.missing >= share * self.scans:
+            d = np.diff(np.concatenate([[0], row.astype(np.int8), [0]]))
+            starts, stops = np.flatnonzero(d == 1), np.flatnonzero(d == -1)
+            out.append(tuple((int(a), int(b)) for a, b in zip(starts, stops, strict=True) if b - a >= min_run))
+        return tuple(out)
 
     def fit(self, source: str = "", iterations: int = 10, prior: float = PRIOR_RAYS) -> RayDropModel:
         """The :class:`RayDropModel` of the counts (module docstring)."""
@@ -280,7 +331,9 @@ class DropCounts:
             factor[:ni] = np.where(expected[:ni] > 0, (d_i[:ni] + 1.0) / (expected[:ni] + 1.0), 1.0)
             factor[ni] = 1.0
         table = np.clip(table, 0.0, MAX_DROP)
+        blocked = self.blocked()
         return RayDropModel(
+            n_azimuth=None if blocked is None else int(self.missing.shape[1]), blocked=blocked,
             range_edges_m=self.range_edges, incidence_edges_deg=self.incidence_edges,
             drop=tuple(tuple(round(float(v), 5) for v in row) for row in table),
             incidence_factor=tuple(round(float(v), 4) for v in factor[:ni]),
@@ -289,8 +342,9 @@ class DropCounts:
 
 
 def scan_image(scan, n_rows: int | None = None, n_azimuth: int | None = None) -> np.ndarray:
-    """A scan as a range image of points ``(H, W, 3)``: an organized ``(H, W, 3)`` array as it is (NaN or an
-    all-zero point = no return), or a cloud ``(N, >=3)`` / ``(cloud, ring ids or None)`` through
+    """A scan as a range image of points ``(H, W, 3)``: an organized ``(H, W, 3)`` array (NaN or an all-zero point
+    = no return; its rows kept, its points put into the columns :meth:`~lidpm_data.sensors.Sensor.azimuths_rad`
+    numbers, as resimulation does), or a cloud ``(N, >=3)`` / ``(cloud, ring ids or None)`` through
     :func:`lidpm_data.drive.rings.recover_rings` (rows top to bottom; ``n_rows`` / ``n_azimuth``: the grid to
     use, default the recovered one)."""
     if isinstance(scan, tuple):
@@ -298,10 +352,12 @@ def scan_image(scan, n_rows: int | None = None, n_azimuth: int | None = None) ->
     else:
         xyz, ring = scan, None
     xyz = np.asarray(xyz)
-    if xyz.ndim == 3:
-        img = np.asarray(xyz[..., :3], np.float64).copy()
-        img[(img == 0).all(axis=-1)] = np.nan
-        return img
+    if xyz.ndim == 3:  # organized: rows as they are, columns renumbered as Sensor.azimuths_rad numbers them
+        p = np.asarray(xyz[..., :3], np.float64)
+        ok = np.isfinite(p).all(axis=-1) & ~(p == 0).all(axis=-1)
+        rows = np.broadcast_to(np.arange(p.shape[0])[:, None], ok.shape)
+        return image_from_points(p[ok], rows[ok], p.shape[0] if n_rows is None else n_rows,
+                                 p.shape[1] if n_azimuth is None else n_azimuth)
     if xyz.ndim != 2 or xyz.shape[1] < 3:
         raise DataError(None, f"a scan must be N x 3 points or an H x W x 3 image, got shape {xyz.shape}")
     from ..drive.rings import recover_rings
@@ -334,7 +390,8 @@ def measure_ray_drop(scans: Iterable, *, n_rows: int | None = None, n_azimuth: i
 
 def drop_probability_image(model: RayDropModel, points: np.ndarray) -> np.ndarray:
     """(H, W) drop probability of each returned cell of a range image of points ``(H, W, 3)`` (sensor frame,
-    NaN = no return; NaN out there): by row, range and the cell's incidence (:func:`incidence_deg`)."""
+    NaN = no return; NaN out there): by row, range and the cell's incidence (:func:`incidence_deg`); 1 in the
+    model's blocked cells."""
     p = np.asarray(points, np.float64)
     if p.shape[0] != model.n_rows:
         raise DataError(None, f"ray-drop model has {model.n_rows} rows, the range image {p.shape[0]}")
@@ -344,6 +401,11 @@ def drop_probability_image(model: RayDropModel, points: np.ndarray) -> np.ndarra
     ok = np.isfinite(rng)
     out = np.full(rng.shape, np.nan)
     out[ok] = model.probability(row[ok], rng[ok], inc[ok])
+    blocked = model.blocked_mask()
+    if blocked is not None:
+        if blocked.shape != p.shape[:2]:
+            raise DataError(None, f"ray-drop model's blocked cells are {blocked.shape}, the range image {p.shape[:2]}")
+        out[blocked & ok] = 1.0
     return out
 
 

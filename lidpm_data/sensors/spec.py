@@ -93,6 +93,10 @@ class Sensor(BaseModel):
             raise ValueError("beam_height_m needs one value per beam")
         if self.ray_drop is not None and self.ray_drop.n_rows != len(el):
             raise ValueError(f"ray_drop has {self.ray_drop.n_rows} rows for {len(el)} beams")
+        if self.ray_drop is not None and self.ray_drop.blocked is not None \
+                and self.ray_drop.n_azimuth != self.n_azimuth:
+            raise ValueError(f"ray_drop's blocked cells are for {self.ray_drop.n_azimuth} columns, the sensor has "
+                             f"{self.n_azimuth}")
         return self
 
     @property
