@@ -68,8 +68,15 @@ def _report(title: str, real: dict[str, np.ndarray], resim: dict[str, np.ndarray
             print(f"  {n_rows - 1 - k:4d}({k:3d}) {cols}")
 
 
-def _variants(model) -> list[tuple[str, object]]:
-    return [("no drop", 0.0), (f"uniform {model.mean_drop:.4f}", model.mean_drop), ("measured model", "measured")]
+def _variants(sensor) -> list[tuple[str, object, object]]:
+    """(name, ray drop, sensor): none, uniform at the measured mean, the measured table without its blocked
+    cells, the whole measured model."""
+    from lidpm_data.sensors.raydrop import with_ray_drop
+
+    model = sensor.ray_drop
+    table_only = with_ray_drop(sensor, model.model_copy(update={"blocked": None, "n_azimuth": None}))
+    return [("no drop", 0.0, sensor), (f"uniform {model.mean_drop:.4f}", model.mean_drop, sensor),
+            ("measured, no blocked", "measured", table_only), ("measured model", "measured", sensor)]
 
 
 def _rows(res, n: int) -> np.ndarray:
@@ -120,9 +127,9 @@ def bench_sfnd(args) -> None:
         counts: dict[str, np.ndarray] = {}
         for i in held:
             xyz, inten, lab, secondary, _tags = _for_origin(plan.scans[i].load, True)()
-            for name, drop in _variants(model):
+            for name, drop, target in _variants(sensor):
                 cfg = ResampleConfig(ray_drop=drop, seed=args.seed)
-                res = resample(xyz, sensor, cfg, intensity=inten, seed=scan_seed(args.seed, "00", i),
+                res = resample(xyz, target, cfg, intensity=inten, seed=scan_seed(args.seed, "00", i),
                                secondary=secondary)
                 counts[name] = counts.get(name, np.zeros(h, np.int64)) + _rows(res, h)
         _report(f"SFND HDL-64E, {len(held)} held-out scans, resimulated from the {stage}" +
@@ -172,8 +179,8 @@ def bench_ouster(args) -> None:
                "raw": (scene[held], f"the raw alternative: frame {held} alone")}
     for _key, (xyz, what) in sources.items():
         counts = {}
-        for name, drop in _variants(model):
-            res = resample(xyz.astype(np.float32), sensor, ResampleConfig(ray_drop=drop, seed=args.seed))
+        for name, drop, target in _variants(sensor):
+            res = resample(xyz.astype(np.float32), target, ResampleConfig(ray_drop=drop, seed=args.seed))
             counts[name] = _rows(res, h)
         _report(f"Ouster OS1-128 frame {held}, resimulated from {what}", {"points": real}, counts, args.per_ring,
                 args.min_real)
