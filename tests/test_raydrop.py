@@ -227,3 +227,37 @@ def test_blocked_cells_measured_and_never_returned():
     assert not hit[-4:, 201:240].any() and hit[-4:, 240:].mean() > 0.5
     with pytest.raises(ValueError, match="columns"):
         Sensor(**{**SENSOR.model_dump(), "n_azimuth": 256, "ray_drop": model})
+
+
+def test_ouster_held_out_frame_per_ring_counts(shared_data):
+    """Real OS1-128: measured on frames 0-1, frame 2 resimulated from the three frames' scene with the measured
+    drop has every ring's count within 10 % of the real frame's (without drop the scene overshoots)."""
+    root = shared_data / "ouster" / "OS-1-128_v2.3.0_1024x10_lb_n3"
+    z = np.load(f"{root}_decoded.npz")
+    poses = np.loadtxt(f"{root}_poses_kitti.txt").reshape(-1, 3, 4)
+    imgs = []
+    for k in range(3):
+        img = z[f"frame{k}_xyz"].astype(np.float64)
+        img[z[f"frame{k}_range_mm"] == 0] = np.nan
+        imgs.append(img)
+    returned, dropped, _ = classify(imgs[0])
+    sky = np.arange(128) < 8  # the top rows: mostly sky
+    assert dropped[sky].sum() < 0.2 * (~returned[sky]).sum()
+    model = measure_ray_drop(imgs[:2], source="os1-128 frames 0-1")
+    assert 0.01 < model.mean_drop < 0.15 and model.blocked is None  # two scans: too few for blocked cells
+    sensor = Sensor(name="os1-128-rec", elevation_deg=tuple(float(v) for v in z["beam_altitude_deg"]),
+                    n_azimuth=1024, min_range=0.0, ray_drop=model)
+    inv = np.linalg.inv(np.vstack([poses[2], [0, 0, 0, 1]]))
+    scene = []
+    for k in range(3):
+        t = inv @ np.vstack([poses[k], [0, 0, 0, 1]])
+        p = imgs[k][~np.isnan(imgs[k][..., 0])]
+        scene.append(p @ t[:3, :3].T + t[:3, 3])
+    xyz = np.concatenate(scene).astype(np.float32)
+    real = (~np.isnan(imgs[2][..., 0])).sum(axis=1)
+    full = np.bincount(resample(xyz, sensor, ResampleConfig(ray_drop=0.0)).row, minlength=128)
+    dropped_counts = np.bincount(resample(xyz, sensor, ResampleConfig(ray_drop="measured")).row, minlength=128)
+    ok = real >= 100
+    assert full.sum() > 1.02 * real.sum()
+    ratio = dropped_counts[ok] / real[ok]
+    assert np.all(np.abs(ratio - 1) <= 0.10), ratio.min()
