@@ -95,6 +95,8 @@ def bench_sfnd(args) -> None:
     files = sorted(drive.glob("*.pcd"))
     clouds = [read_cloud(f).xyz for f in files]
     base = recover_rings(clouds[0]).beams.as_sensor(name="sfnd-hdl64e")
+    if args.columns:
+        base = Sensor(**{**base.model_dump(), "n_azimuth": args.columns})
     h, w = base.n_beams, base.n_azimuth
     measure, held = list(range(args.measure)), list(range(args.measure, len(files)))
     scans = []
@@ -195,6 +197,8 @@ def main() -> None:
     ap.add_argument("--min-real", type=int, default=100, help="rings with fewer real points are left out")
     ap.add_argument("--only", choices=("sfnd", "ouster"), default=None)
     ap.add_argument("--per-ring", action="store_true", help="print every ring's ratios")
+    ap.add_argument("--columns", type=int, default=None, help="SFND: columns of the sensor (default: the scan's "
+                    "median azimuth step)")
     args = ap.parse_args()
     if args.only in (None, "sfnd"):
         bench_sfnd(args)
