@@ -605,7 +605,7 @@ def _update(p, dist, grid, picks, pval) -> None:
 
 #: Farthest-point sampling implementations: ``exact`` (this module; open3d's selection point for point) and
 #: ``fpsample`` (fpsample's bucket/KD-line "QuickFPS", height 7: another 18K selection of the same coverage,
-#: ~4x faster than ``exact`` on a 120K scan; see benchmarks/RESULTS.md).
+#: ~4x faster than ``exact`` on a 120K scan; see benchmarks/history/RESULTS-to-2026-12-25.md, build).
 FPS_METHODS: tuple[str, ...] = ("exact", "fpsample")
 _KDLINE_HEIGHT = 7
 
