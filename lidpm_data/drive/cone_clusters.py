@@ -97,7 +97,7 @@ def cluster_rings(xyz: np.ndarray):
     """Ring ids (ascending in elevation, -1 for points nearer than :data:`MIN_RHO`) and their
     :class:`~lidpm_data.drive.rings.ConeFit` from the geometry alone (module docstring)."""
     from ..kernels import nearest_cone
-    from .rings import azimuth_columns, fit_cones
+    from .cones import azimuth_columns, fit_cones
 
     p = np.asarray(xyz)[:, :3]
     x, y, z = (p[:, i].astype(np.float64) for i in range(3))

@@ -36,20 +36,20 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..errors import DataError
+from .cones import (  # noqa: F401  (re-exported: the cone model is part of rings' API)
+    CONE_FIT_DEG,
+    FIT_MIN_RHO,
+    MAX_LASER_HEIGHT,
+    ORDER_REJECT_DEG,
+    ConeFit,
+    azimuth_columns,
+    azimuths,
+    fit_cones,
+    horizontal_distance,
+)
 
-#: A scan is "as recorded" when its rings fit their cones to this median angular residual (degrees): raw
-#: KITTI HDL-64E rings fit to ~0.001 deg; motion-compensated files (KITTI odometry, SemanticKITTI) miss by
-#: ~0.1 deg, because deskewing moved the points off their lasers' cones.
-CONE_FIT_DEG = 0.08
-#: Ring ids from the point order are rejected when the median ring misses its cone by more than this
-#: (degrees): the file is not in ring order (rings are ~0.4 deg apart).
-ORDER_REJECT_DEG = 0.3
-#: Points closer than this (horizontal, metres) do not enter a ring's cone fit (the car's own body).
-FIT_MIN_RHO = 2.0
 #: A file in ring order holds at least this many points per turn on average.
 MIN_RING_POINTS = 32
-#: A ring's laser is within this height of the sensor origin (metres; HDL-64E: 0.12-0.21 m).
-MAX_LASER_HEIGHT = 0.5
 
 
 @dataclass(frozen=True)
@@ -140,11 +140,6 @@ class Rings:
 
 
 # ----------------------------------------------------------------------------- ring ids
-def _azimuth(xyz: np.ndarray) -> np.ndarray:
-    p = np.asarray(xyz)
-    return np.arctan2(p[:, 1].astype(np.float64), p[:, 0].astype(np.float64))
-
-
 def turns_from_order(xyz: np.ndarray, jitter_deg: float = 10.0) -> tuple[np.ndarray, float] | None:
     """How far the sensor had turned at each point since the first one (in turns), for a scan listed in the
     order it was measured, and the turning direction (+1 counter-clockwise, -1 clockwise seen from above);
@@ -152,7 +147,7 @@ def turns_from_order(xyz: np.ndarray, jitter_deg: float = 10.0) -> tuple[np.ndar
 
     The direction is the sign of the median azimuth step; every step is taken forward in that direction (a
     backward step larger than ``jitter_deg`` is a forward step past the end of a ring, a smaller one jitter)."""
-    az = _azimuth(xyz)
+    az = azimuths(xyz)
     if len(az) < 100:
         return None
     step = np.diff(az)
@@ -181,109 +176,6 @@ def ring_ids_from_order(xyz: np.ndarray, min_rings: int = 8, jitter_deg: float =
 
 
 # ----------------------------------------------------------------------------- cone fits
-@dataclass(frozen=True)
-class ConeFit:
-    """Per ring id present (ascending): its cone ``z = rho * tan_e + height`` and how well its points fit."""
-
-    ids: np.ndarray
-    tan_e: np.ndarray
-    height: np.ndarray
-    counts: np.ndarray  # points of each ring
-    fit_share: np.ndarray  # fraction of its points within CONE_FIT_DEG of the cone
-    order_share: np.ndarray  # fraction within ORDER_REJECT_DEG
-
-    def recorded(self) -> bool:
-        """The rings holding 95 % of the points fit their cones (median residual within CONE_FIT_DEG)."""
-        return bool(self.counts[self.fit_share >= 0.5].sum() >= 0.95 * self.counts.sum())
-
-    def ordered(self) -> bool:
-        """The median ring's median residual is within ORDER_REJECT_DEG (the ids are real rings)."""
-        return len(self.ids) >= 2 and bool(np.median(self.order_share) >= 0.5)
-
-
-def _horizontal(xyz: np.ndarray) -> np.ndarray:
-    p = np.asarray(xyz)
-    return np.hypot(p[:, 0].astype(np.float64), p[:, 1].astype(np.float64))
-
-
-def fit_cones(xyz: np.ndarray, ring: np.ndarray, rho: np.ndarray | None = None) -> ConeFit:
-    """The cone of every ring (:class:`ConeFit`): least squares through the ring's points with
-    ``rho > FIT_MIN_RHO``, then again without the points further than 4 mean residuals. A ring with fewer than
-    20 such points, a standard deviation of distance under 0.5 m, or a fitted height beyond ``MAX_LASER_HEIGHT``
-    gets the height of the nearest properly fitted ring and its points' mean slope from there. All per-ring
-    sums are bincounts (no sorting). ``rho``: the points' horizontal distances, when the caller has them."""
-    p = np.asarray(xyz)
-    rho = _horizontal(p) if rho is None else rho
-    z = p[:, 2].astype(np.float64)
-    valid = ring >= 0
-    present = np.bincount(ring[valid])  # ring ids are small non-negative integers: no sort needed
-    ids = np.flatnonzero(present)
-    lut = np.full(len(present), -1, np.int64)
-    lut[ids] = np.arange(len(ids))
-    inv = lut[ring[valid]]
-    k = len(ids)
-    r_all, z_all = rho[valid], z[valid]
-    use = r_all > FIT_MIN_RHO
-
-    def fit(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        g, x, y = inv[mask], r_all[mask], z_all[mask]
-        n = np.bincount(g, minlength=k).astype(np.float64)
-        sx, sy = np.bincount(g, x, k), np.bincount(g, y, k)
-        sxx, sxy = np.bincount(g, x * x, k), np.bincount(g, x * y, k)
-        nn = np.maximum(n, 1.0)
-        var = np.maximum(sxx / nn - (sx / nn) ** 2, 0.0)
-        a = np.where(var > 1e-9, (sxy / nn - sx * sy / nn ** 2) / np.where(var > 1e-9, var, 1.0), 0.0)
-        return a, sy / nn - a * sx / nn, n, var
-
-    a, b, n, var = fit(use)
-    # too few points, too little spread of distance, or a laser "mounted" further than MAX_LASER_HEIGHT from
-    # the origin (a flat road seen by a ring at one distance fits any slope with a matching height)
-    plain = (n < 20) | (var < 0.25) | (np.abs(b) > MAX_LASER_HEIGHT)
-    counts = np.bincount(inv, minlength=k)
-    # a ring at one distance (the ground all around) cannot tell its slope from its height: it takes the height
-    # of the nearest ring (in file order) that could, lasers of one block being mounted alike
-    fitted = np.flatnonzero(~plain)
-    if len(fitted):
-        near = fitted[np.clip(np.searchsorted(fitted, np.arange(k)), 0, len(fitted) - 1)]
-        prev = fitted[np.clip(np.searchsorted(fitted, np.arange(k)) - 1, 0, len(fitted) - 1)]
-        pick = np.where(np.abs(prev - np.arange(k)) < np.abs(near - np.arange(k)), prev, near)
-        b = np.where(plain, b[pick], b)
-    else:
-        b = np.where(plain, 0.0, b)
-    mean_slope = np.bincount(inv, (z_all - b[inv]) / np.maximum(r_all, 1e-6), k) / np.maximum(counts, 1)
-    a = np.where(plain, mean_slope, a)
-    res = np.abs(z_all - (a[inv] * r_all + b[inv])) / np.maximum(r_all, 1e-6)
-    mean_res = np.bincount(inv[use], res[use], k) / np.maximum(n, 1.0)
-    a2, b2, n2, _ = fit(use & (res <= 4.0 * np.maximum(mean_res[inv], 1e-6)))
-    refit = ~plain & (n2 >= 10) & (np.abs(b2) <= MAX_LASER_HEIGHT)
-    a, b = np.where(refit, a2, a), np.where(refit, b2, b)
-    ang = np.degrees(np.arctan(np.abs(z_all - (a[inv] * r_all + b[inv])) / np.maximum(r_all, 1e-6)))
-    counted = use | plain[inv]  # near points of fitted rings do not vote (the car's body, parallax)
-    g = inv[counted]
-    total = np.maximum(np.bincount(g, minlength=k), 1)
-    share = [np.bincount(g[ang[counted] <= t], minlength=k) / total for t in (CONE_FIT_DEG, ORDER_REJECT_DEG)]
-    return ConeFit(ids, a, b, counts, share[0], share[1])
-
-
-def azimuth_columns(xyz: np.ndarray, row: np.ndarray, in_order: bool = False) -> int:
-    """Columns per turn: 360 degrees over the median azimuth step between neighbouring points of a ring
-    (2048 when too few steps can be measured). ``in_order``: the points are listed ring by ring in azimuth
-    order already (no sort needed)."""
-    az = _azimuth(xyz)
-    ok = row >= 0
-    if in_order:
-        r, a = row[ok], az[ok]
-    else:
-        order = np.lexsort((az[ok], row[ok]))
-        r, a = row[ok][order], az[ok][order]
-    same = r[1:] == r[:-1]
-    step = np.abs(np.diff(a)[same])
-    step = step[(step > 1e-6) & (step < np.deg2rad(2.0))]
-    if len(step) < 10:
-        return 2048
-    return int(np.clip(round(2 * np.pi / float(np.median(step))), 64, 8192))
-
-
 # ----------------------------------------------------------------------------- the whole recovery
 def _rows(xyz: np.ndarray, ring: np.ndarray, source: str, fit: ConeFit | None = None,
           extra: dict | None = None) -> Rings:
@@ -307,7 +199,7 @@ def confidence(xyz: np.ndarray, row: np.ndarray, beams: Beams) -> dict:
     """``assigned``: share of points with a row; ``residual_deg``: median angular miss (degrees) of the points
     beyond ``FIT_MIN_RHO`` from their row's cone (nan when there are none)."""
     p = np.asarray(xyz)
-    rho = _horizontal(p)
+    rho = horizontal_distance(p)
     ok = (row >= 0) & (rho > FIT_MIN_RHO)
     r = row[ok]
     miss = np.abs(p[ok, 2] - (rho[ok] * beams.tan_e[r] + beams.height[r])) / rho[ok]
@@ -378,7 +270,7 @@ def ordered_ring_ids(xyz: np.ndarray) -> tuple[np.ndarray, ConeFit] | None:
     ring = ring_ids_from_order(p)
     if ring is None or len(p) < MIN_RING_POINTS * (int(ring[-1]) + 1):
         return None  # too many turns for their points: not ring by ring (a firing-order file's stray azimuths)
-    rho = _horizontal(p)
+    rho = horizontal_distance(p)
     ring = _repair_seams(p, ring, fit_cones(p, ring, rho), rho)
     fit = fit_cones(p, ring, rho)
     return (ring, fit) if fit.ordered() else None

@@ -15,7 +15,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from ..errors import DataError
-from .raydrop import RayDropModel
+from .dropmodel import RayDropModel
 
 # HDL-64E stand-in: ros-drivers/velodyne 64e_utexas.yaml, vert_correction in degrees, sorted.
 _HDL64E = [
