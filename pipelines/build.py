@@ -99,7 +99,7 @@ def task_raw(store, seq: str, i: int, drive) -> dict:
     times = scan.time is not None and drive.info.time_source == "per point"
     if times:
         arrays["time"] = scan.time.astype(np.float32)
-    ring_rows, ring_counts = kept_rings(pts, scan.ring)  # kept for the scan's range images (scenes, maps)
+    ring_rows, ring_counts = kept_rings(pts, scan.ring, scan.lidar)  # kept for the scan's range images (scenes, maps)
     st.write_stage_rows(seq, i, "raw", {**arrays, **ring_rows})
     record = {"params": cfg.stage_digest("raw"), "inputs": {}, "digest": digest_arrays(pts, labels),
               "counts": {"points": int(len(pts)), **({} if labels is not None else {"labels": 0}), **ring_counts,

@@ -46,6 +46,13 @@ def test_from_vendor_tables(shared_data, tmp_path, key):
         assert all(0.02 < h < 0.05 for h in sensor.beam_height_m)  # 36 mm up, 16 mm out from the axis
         shown = _lidpm("sensors", str(out))
         assert shown.exit_code == 0 and json.loads(shown.output)["elevation_deg"] == list(sensor.elevation_deg)
+        if src == js:
+            assert sensor.ray_drop is None  # vendor tables alone: nothing was recorded
+        else:  # a recording: its ray drop measured on its own frames, one table row per beam
+            assert sensor.ray_drop is not None and sensor.ray_drop.n_rows == n_rings
+            assert 0.005 < sensor.ray_drop.mean_drop < 0.2 and sensor.ray_drop.rays > 20000
+    res = _lidpm("sensors", "--from", str(pcap), "--no-ray-drop", "-o", str(tmp_path / "plain.yaml"))
+    assert res.exit_code == 0 and get_sensor(tmp_path / "plain.yaml").ray_drop is None
     # the pcap's range limits are those of its returns (sensor frame, metres)
     ranges = np.concatenate([npz[k][npz[k] > 0] for k in npz.files if k.endswith("_range_mm")]) / 1000.0
     assert abs(sensor.min_range - ranges.min()) < 0.1 and abs(sensor.max_range - ranges.max()) < 0.1

@@ -14,6 +14,7 @@ INCIDENCE_EDGES_DEG = (0.0, 30.0, 45.0, 60.0, 70.0, 80.0, 90.0)
 #: The largest modelled drop probability.
 MAX_DROP = 0.99
 
+
 class RayDropModel(BaseModel):
     """Measured ray drop of one sensor: ``P(drop) = drop[row][range bin] * incidence_factor[incidence bin]``
     (clipped to :data:`MAX_DROP`). Rows top to bottom as ``Sensor.elevation_deg``; bins are half open

@@ -377,4 +377,25 @@ class StageRecords:
         row["map_points"] = int(mrec.get("counts", {}).get("points", 0)) if mrec.get("done") else 0
         row["map_dynamic"] = mrec.get("dynamic", "labels") if mrec.get("done") else "-"
         row["map_deskewed"] = bool(mrec.get("deskewed", False)) if mrec.get("done") else None
+        row.update(ring_summary([r.get("counts", {}) for r in raw]))
         return row
+
+
+def ring_summary(counts: list[dict]) -> dict:
+    """What the raw records say of the scans' rings (``info``): the median number of rows, their most common source,
+    and the confidence (:data:`~lidpm_data.store.scans.RING_CONFIDENCE`): the smallest share of points assigned a
+    ring and the median residual (degrees) over the scans that kept rings."""
+    from collections import Counter
+
+    from .layout import RING_SOURCES
+
+    kept = [c for c in counts if c.get("beams")]
+    if not kept:
+        return {"ring_rows": 0, "ring_source": "-", "ring_assigned_min": None, "ring_residual_deg": None}
+    rows = sorted(int(c["beams"]) for c in kept)
+    source = Counter(RING_SOURCES[int(c.get("ring_source", 0))] for c in kept).most_common(1)[0][0]
+    assigned = [c["ring_assigned"] / 1000 for c in kept if "ring_assigned" in c]
+    residual = sorted(c["ring_residual_mdeg"] / 1000 for c in kept if "ring_residual_mdeg" in c)
+    return {"ring_rows": rows[len(rows) // 2], "ring_source": source,
+            "ring_assigned_min": min(assigned) if assigned else None,
+            "ring_residual_deg": residual[len(residual) // 2] if residual else None}

@@ -49,32 +49,45 @@ def register(app: typer.Typer) -> None:
 
         from lidpm_data.errors import DataError
         from lidpm_data.readers import open_dataset
+        from lidpm_data.store import kept_rings
+        from lidpm_data.store.stage_records import ring_summary
 
         ds = open_dataset(dataset, fmt, parse_sequences(sequences), storage_options(storage),
                           **reader_options(scenes, topic, metadata))
         table = Table(title=f"{dataset} ({ds.reader})")
         for col in ("sequence", "drive", "scans", "points", "poses", "time", "rings", "labels", "sensor"):
             table.add_column(col)
-        notes = []
+        notes: list[str] = []
         with Progress(console=console, transient=True) as progress:
             for s in ds.sequences:
                 drive = ds.open(s)
                 info = drive.info
                 task = progress.add_task(f"sequence {s}", total=len(drive))
-                n_points = 0
+                n_points, rings = 0, []
                 for i in range(len(drive)):
                     scan = drive.read(i)
                     if len(scan) == 0:
                         raise DataError(drive.source(i), "empty scan (0 bytes, no points)")
                     n_points += len(scan)
+                    rings.append(kept_rings(scan.xyz, scan.ring, scan.lidar)[1])  # as the build keeps them
                     progress.advance(task)
+                notes += [f"{s}: {n}" for n in info.notes] + [f"{s}: {ring_line(ring_summary(rings))}"]
                 sensor = info.sensor or "-"
                 if info.lidars:
                     sensor += f" ({len(info.lidars)} lidars: {', '.join(info.lidars)})"
                 table.add_row(s, info.name, str(len(drive)), f"{n_points:,}", info.pose_source, info.time_source,
                               info.ring_source, info.label_source, sensor)
-                notes += [f"{s}: {n}" for n in info.notes]
         console.print(table)
         for n in notes:
             console.print(n, markup=False, highlight=False)
         console.print(f"[green]ok[/]: {len(ds.sequences)} sequence(s) read without error")
+
+
+def ring_line(r: dict) -> str:
+    """One line on a drive's rings (:func:`lidpm_data.store.stage_records.ring_summary`): rows, source, confidence."""
+    if not r["ring_rows"]:
+        return "no ring structure found (range images use a fixed angular grid)"
+    share = "-" if r["ring_assigned_min"] is None else f"{100 * r['ring_assigned_min']:.1f} %"
+    res = "-" if r["ring_residual_deg"] is None else f"{r['ring_residual_deg']:.3f} deg"
+    return f"rings {r['ring_rows']} rows ({r['ring_source']}), points assigned a ring >= {share}, median cone " \
+           f"residual {res}"

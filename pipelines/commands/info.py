@@ -5,6 +5,7 @@ from __future__ import annotations
 import typer
 
 from ._common import console, storage_options, storage_options_option, user_errors
+from .check import ring_line
 
 
 def register(app: typer.Typer) -> None:
@@ -61,6 +62,8 @@ def register(app: typer.Typer) -> None:
                           r["map_dynamic"], deskewed)
         console.print(drive)
         for r in summary:
+            if "ring_rows" in r:  # summaries written before rings were summarised have none
+                console.print(f"{r['sequence']}: {ring_line(r)}", markup=False, highlight=False)
             for note in st.drive_info(r["sequence"]).get("notes", []):
                 console.print(f"{r['sequence']}: {note}", markup=False, highlight=False)
         for s in st.sequences:

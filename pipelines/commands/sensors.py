@@ -20,10 +20,35 @@ def _pick(n: int, k: int) -> list[int]:
 
 
 def sensor_from(source: str, fmt: str = "auto", metadata: str | None = None, name: str | None = None,
-                points: bool = False, n_scans: int = DEFAULT_SCANS):
+                points: bool = False, n_scans: int = DEFAULT_SCANS, ray_drop: bool = True):
     """The :class:`~lidpm_data.sensors.Sensor` of ``source`` and how it was found (a line): an Ouster metadata
     ``.json`` -> its vendor tables; a drive whose reader states the beam table (an Ouster pcap) -> that table with
-    the range limits of its returns; any other drive (or ``points``) -> measured from up to ``n_scans`` scans."""
+    the range limits of its returns; any other drive (or ``points``) -> measured from up to ``n_scans`` scans.
+    ``ray_drop``: a recording's sensor also gets the ray drop measured on those scans (:func:`with_measured_drop`)."""
+    sensor, how, scans = _sensor_and_scans(source, fmt, metadata, name, points, n_scans)
+    if ray_drop and scans:
+        sensor, dropped = with_measured_drop(sensor, scans, source)
+        how += f"; {dropped}"
+    return sensor, how
+
+
+def with_measured_drop(sensor, scans: list, source: str):
+    """``sensor`` with the ray drop measured on ``scans`` (:func:`lidpm_data.sensors.raydrop.measure_ray_drop`, on
+    the sensor's own rows and columns), and a line saying so; the sensor as it is when the scans' rings do not
+    match its rows (the line says why)."""
+    from lidpm_data.errors import DataError
+    from lidpm_data.sensors.raydrop import measure_ray_drop, with_ray_drop
+
+    try:
+        model = measure_ray_drop(((s.xyz, s.ring) for s in scans), n_rows=sensor.n_beams,
+                                 n_azimuth=sensor.n_azimuth, source=f"{source} ({len(scans)} scans)")
+        return with_ray_drop(sensor, model), f"ray drop {100 * model.mean_drop:.2f} % of {model.rays:,} rays"
+    except DataError as exc:
+        return sensor, f"no ray drop measured ({exc.problem})"
+
+
+def _sensor_and_scans(source: str, fmt: str, metadata: str | None, name: str | None, points: bool, n_scans: int):
+    """(sensor, how, the scans it came from: none for vendor tables) of :func:`sensor_from`."""
     import numpy as np
 
     from lidpm_data.errors import DataError
@@ -36,7 +61,7 @@ def sensor_from(source: str, fmt: str = "auto", metadata: str | None = None, nam
     if path.name.lower().endswith(".json") and path.is_file():
         meta = read_metadata(path)
         try:
-            return ouster_sensor(meta, name), f"vendor tables of {path.name}"
+            return ouster_sensor(meta, name), f"vendor tables of {path.name}", []
         except DataError as exc:
             raise DataError(path, exc.problem) from None
     options = {"metadata": metadata} if metadata else {}
@@ -55,12 +80,13 @@ def sensor_from(source: str, fmt: str = "auto", metadata: str | None = None, nam
             update |= {"min_range": float(np.floor(dist.min() * 100) / 100),
                        "max_range": float(np.ceil(dist.max() * 100) / 100)}
         return (drive.beam_table.model_copy(update=update),
-                f"the {ds.reader} reader's beam table; range limits of {len(scans)} scans' returns")
+                f"the {ds.reader} reader's beam table; range limits of {len(scans)} scans' returns", scans)
     try:
         measured = measure_sensor(((s.xyz, s.ring) for s in scans), label)
     except DataError as exc:
         raise DataError(exc.path or drive.path, exc.problem) from None
-    return measured.sensor, f"measured from the points of {measured.scans} scans ({', '.join(measured.sources)})"
+    return (measured.sensor, f"measured from the points of {measured.scans} scans ({', '.join(measured.sources)})",
+            scans)
 
 
 def write_sensor(sensor, out: Path) -> None:
@@ -97,6 +123,8 @@ def register(app: typer.Typer) -> None:
                                                             "recording states its beam table."),
         n_scans: int = typer.Option(DEFAULT_SCANS, "--scans", min=1, help="With --from: scans to measure (spread "
                                                                           "over the drive)."),
+        ray_drop: bool = typer.Option(True, "--ray-drop/--no-ray-drop", help="With --from a recording: also measure "
+                                      "its ray drop (by ring, range and incidence; resample applies it)."),
     ) -> None:
         """List the known lidar beam patterns (elevations, azimuth steps, range), show one, or make one from a
         recording with --from (its vendor tables, or measured from its points: per-ring elevation, laser heights,
@@ -118,7 +146,7 @@ def register(app: typer.Typer) -> None:
         if source is not None:
             if show is not None:
                 raise DataError(None, "give either a sensor to show or --from, not both")
-            sensor, how = sensor_from(source, fmt, metadata, name, points, n_scans)
+            sensor, how = sensor_from(source, fmt, metadata, name, points, n_scans, ray_drop)
             if out is None:
                 from lidpm_data.sensors.measure import sensor_yaml
 
