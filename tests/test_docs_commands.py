@@ -23,6 +23,7 @@
     evaluate)
   test_build.py: build DATASET STORE, build of the cached synthetic world
   test_drives.py: build of a folder of .pcd files with --poses kiss-icp
+  test_kitti360.py, test_argoverse2.py: check and build of the real KITTI-360 and Argoverse 2 samples
   test_complete.py: complete of a store (--run, --scans)
   test_resample.py: resample of a file, of a store run's scene and completion (--stage run:NAME, --source)
   test_evaluate_cli.py: evaluate of two files (table, --json), of a store run (--baseline input)
@@ -448,6 +449,11 @@ RUNS: dict[str, str] = {
     "build drive_pcds/ drive.zarr --poses kiss-icp": "test_drives.py::test_build_a_folder_of_pcd_files",
     "build ~/kitti_raw_tree raw.zarr --poses kiss-icp --config build.yaml": f"{THIS}::test_build_commands",
     "info drive.zarr": f"{THIS}::test_info_of_a_label_free_store",
+    # docs/data-and-store.md: the KITTI-360 and Argoverse 2 readers, on the real samples in ../shared/data
+    "check ~/KITTI-360": "test_kitti360.py::test_check_reports_the_real_drive",
+    "build ~/KITTI-360 k360.zarr --sequences 00 --config build.yaml": "test_kitti360.py::test_build_the_real_drive",
+    "check ~/av2/sensor/val": "test_argoverse2.py::test_check_reports_the_real_log",
+    "build ~/av2/sensor/val/LOG_ID av2.zarr": "test_argoverse2.py::test_build_the_real_log",
     # docs/evaluation.md
     "evaluate pred.ply gt.ply": "test_evaluate_cli.py::test_table_output",
     "evaluate pred.npy gt.npy --json": "test_evaluate_cli.py::test_json_keys_and_values",

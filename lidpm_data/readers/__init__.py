@@ -21,9 +21,11 @@ __all__ = ["Dataset", "Drive", "DriveInfo", "Scan", "READERS", "DETECT_ORDER", "
 READERS: dict[str, str] = {
     "semantickitti": "semantickitti",
     "folder": "folder",
+    "kitti360": "kitti360",
+    "argoverse2": "argoverse2",
 }
 #: the order ``--format auto`` tries the readers in: specific layouts first, a plain folder of clouds last
-DETECT_ORDER: tuple[str, ...] = ("semantickitti", "folder")
+DETECT_ORDER: tuple[str, ...] = ("semantickitti", "kitti360", "argoverse2", "folder")
 #: readers whose package is an optional extra: ``pip install "lidpm[EXTRA]"``
 EXTRAS: dict[str, str] = {}
 
