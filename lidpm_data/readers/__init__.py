@@ -26,9 +26,12 @@ READERS: dict[str, str] = {
     "posed-pcd": "posed_pcd",
     "folder": "folder",
     "ouster": "ouster",
+    "kitti360": "kitti360",
+    "argoverse2": "argoverse2",
 }
 #: the order ``--format auto`` tries the readers in: specific layouts first, a plain folder of clouds last
-DETECT_ORDER: tuple[str, ...] = ("ouster", "waymo", "rosbag", "nuscenes", "semantickitti", "posed-pcd", "folder")
+DETECT_ORDER: tuple[str, ...] = ("ouster", "waymo", "rosbag", "nuscenes", "kitti360", "argoverse2", "semantickitti",
+                                 "posed-pcd", "folder")
 #: readers whose package is an optional extra: ``pip install "lidpm[EXTRA]"``
 EXTRAS: dict[str, str] = {"rosbag": "rosbag"}
 
