@@ -125,7 +125,7 @@ def task_map_leaf(store, seq: str, scans: list[int], cfg: dict, raw_counts: list
     window (``window_counts``: their raw record counts) saw through; both; none. ``deskewed``: undo each scan's
     sweep distortion first."""
     from lidpm_data import geometry as G
-    from lidpm_data.drive.deskew import deskew, scan_motion
+    from lidpm_data.drive.deskew import deskew
     from lidpm_data.drive.visibility import dynamic_mask
     from lidpm_data.store import Store
 
@@ -150,7 +150,7 @@ def task_map_leaf(store, seq: str, scans: list[int], cfg: dict, raw_counts: list
             keep &= (sem > c.static_label_min) & (sem < c.static_label_max)
         xyz = pts[:, :3]
         if deskewed:
-            xyz = deskew(xyz, scan_motion(poses, i), _sweep_times(st, seq, i, counts, xyz, sweep))
+            xyz = deskew(xyz, st.sweep_motion(seq, i), _sweep_times(st, seq, i, counts, xyz, sweep))
         part = G.dedupe(G.to_world(xyz[keep], poses[i]), sem[keep], c.map_voxel, pts[keep, 3])
         if by_visibility and len(part):
             others = [views[j] for j in range(i - c.visibility_window, i + c.visibility_window + 1)
@@ -476,7 +476,7 @@ def _build_locked(dataset, loc, seqs: list[str], seq_objs: dict, runner: Runner,
         st.init_sequence(s, so.scan_ids, seq_poses, so.calib_tr, display_url(str(so.path.resolve())),
                          so.point_bound(), pose_source=pose_source,
                          drive={**so.info.record(), "scan_period": so.scan_period()},
-                         times=so.info.time_source == "per point")
+                         times=so.info.time_source == "per point", stamps=so.stamps)
     for s in seqs:  # --force: drop the stage and its dependents (records first)
         for stage in reversed(STAGES):
             if stage in forced:
@@ -561,7 +561,7 @@ def _judge_sweep(st, seq: str, so, cfg: BuildConfig, good: list[int]) -> bool:
     """``deskew: auto`` for one drive: per-point times say swept, a compensated or instantaneous drive is not;
     otherwise the scans must look as recorded (their rings fit their lasers' cones) and a majority of scan pairs
     must agree better deskewed (:func:`~lidpm_data.drive.deskew.pair_says_swept`)."""
-    from lidpm_data.drive.deskew import pair_says_swept, scan_motion
+    from lidpm_data.drive.deskew import pair_says_swept
 
     if so.info.time_source != "none":
         return so.info.time_source in ("per point", "swept")
@@ -579,7 +579,7 @@ def _judge_sweep(st, seq: str, so, cfg: BuildConfig, good: list[int]) -> bool:
     votes = []
     for k in starts:
         a, b = good[k], good[k + gap]
-        verdict = pair_says_swept(xyz(a), xyz(b), poses[a], poses[b], scan_motion(poses, a), scan_motion(poses, b),
+        verdict = pair_says_swept(xyz(a), xyz(b), poses[a], poses[b], st.sweep_motion(seq, a), st.sweep_motion(seq, b),
                                   cfg.sweep())
         if verdict is not None:
             votes.append(verdict)

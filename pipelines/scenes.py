@@ -24,7 +24,7 @@ def scan_view(store, seq: str, j: int, poses: np.ndarray, deskewed: bool, sweep,
     sensor's motion over its sweep and when the sweep passed each azimuth (from the scan's own per-point times when
     the drive gave them, else ``sweep`` resolved on the scan). ``counts``: the raw record's counts (default: read
     from the record); ``raw``: the scan's raw arrays when the caller read them already."""
-    from lidpm_data.drive.deskew import Sweep, scan_motion
+    from lidpm_data.drive.deskew import Sweep
     from lidpm_data.drive.rangeimage import RangeImage
     from lidpm_data.drive.visibility import ScanView
 
@@ -37,7 +37,7 @@ def scan_view(store, seq: str, j: int, poses: np.ndarray, deskewed: bool, sweep,
         how = Sweep.from_times(xyz, raw["time"].astype(np.float64) / store.scan_period(seq))
     else:
         how = sweep.resolved(xyz)
-    return ScanView(image, poses[j], scan_motion(poses, j), how)
+    return ScanView(image, poses[j], store.sweep_motion(seq, j), how)
 
 
 class StoreScenes:

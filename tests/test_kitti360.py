@@ -145,14 +145,16 @@ def test_check_reports_the_real_drive(real):
 @pytest.mark.slow
 def test_build_the_real_drive(real, tmp_path):
     """``build --sequences 00 --config build.yaml`` of the real root: the 19 kept frames build (synchronous;
-    they are 36-351 frames apart, so the map is sparse), and the store holds the reader's poses and scan ids.
-    The config turns deskewing off: it takes a sweep's motion from the neighbouring scans, here seconds apart
-    (deskewed so, 10 % of frame 1134's points at 3-40 m lie within 0.5 m of frame 947's instead of 59 %)."""
+    they are 36-351 frames apart, so the map is sparse), and the store holds the reader's poses, scan ids and stamps.
+    The scans are swept and deskewed (``deskew: auto``), each sweep's motion taken from the neighbouring scans over
+    the time between them: deskewed so, 59 % of frame 1134's points at 3-40 m lie within 0.5 m of frame 947's (as
+    given: 59 %); with the neighbours taken as a sweep apart (their 27-70 m for 0.1 s), 11 %."""
+    from lidpm_data.drive.deskew import deskew, scan_motion
     from lidpm_data.store import open_store
 
     drive = open_dataset(real).open("00")
     cfg = tmp_path / "build.yaml"
-    cfg.write_text("deskew: 'off'\nn_scan: 2000\nn_gt: 4000\nn_disc: 100\n")
+    cfg.write_text("n_scan: 2000\nn_gt: 4000\nn_disc: 100\n")
     res = _cli("build", real, tmp_path / "k360.zarr", "--sequences", "00", "--config", cfg,
                "--scheduler", "synchronous")
     assert res.exit_code == 0, res.output
@@ -160,8 +162,19 @@ def test_build_the_real_drive(real, tmp_path):
     assert st.sequences == ["00"] and st.n_scans("00") == 19
     np.testing.assert_allclose(st.poses("00"), drive.poses(), atol=1e-9)
     assert st.sequence_attrs("00")["scan_ids"] == drive.scan_ids
-    assert st.map_record("00")["done"] and len(st.read_map("00")[0]) > 100_000
+    np.testing.assert_array_equal(st.stamps("00"), drive.stamps)
+    assert st.map_record("00")["done"] and st.map_record("00")["deskewed"] is True
+    assert len(st.read_map("00")[0]) > 100_000
     assert st.sequence_attrs("00")["drive"]["reader"] == "kitti360"
+    assert 0.09 < st.scan_period("00") < 0.11  # a sweep, from the full timestamps.txt (not the gaps)
+    i, j = drive.scan_ids.index("000947"), drive.scan_ids.index("001134")
+    poses = st.poses("00")
+    raw = {k: st.read_raw("00", k)[0][:, :3] for k in (i, j)}
+    fixed = {k: deskew(raw[k], st.sweep_motion("00", k)) for k in (i, j)}
+    naive = {k: deskew(raw[k], scan_motion(poses, k)) for k in (i, j)}
+    assert np.linalg.norm(st.sweep_motion("00", i)[:3, 3]) < 1.0 < np.linalg.norm(scan_motion(poses, i)[:3, 3])
+    assert _overlap(fixed[i], fixed[j], poses[i], poses[j]) >= 0.5
+    assert _overlap(naive[i], naive[j], poses[i], poses[j]) < 0.2
 
 
 # ----------------------------------------------------------------------------- the synthetic world

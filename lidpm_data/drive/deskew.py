@@ -136,16 +136,27 @@ def _rotation(rotvec: np.ndarray) -> np.ndarray:
     return _rotate(np.eye(3), np.asarray(rotvec, np.float64), np.ones(3)).T
 
 
-def scan_motion(poses: np.ndarray, i: int) -> np.ndarray:
+def scan_motion(poses: np.ndarray, i: int, stamps: np.ndarray | None = None, sweep: float | None = None,
+                ) -> np.ndarray:
     """The sensor's motion over one sweep around scan ``i`` (4 x 4, in scan ``i``'s frame): the mean of the
     motion from the previous scan and the motion to the next one (both expressed in scan ``i``'s frame), or the
-    one of them a scan at either end of the drive has (identity for a single scan)."""
+    one of them a scan at either end of the drive has (identity for a single scan). With the scans' ``stamps``
+    (seconds) and the ``sweep``'s duration, each neighbour's motion is scaled to one sweep at the mean velocity
+    between the two (scans of a drive that are not consecutive); without them, neighbouring scans are a sweep
+    apart."""
     poses = np.asarray(poses, np.float64)
     n = len(poses)
     if n < 2:
         return np.eye(4)
-    ahead = np.linalg.inv(poses[i]) @ poses[i + 1] if i + 1 < n else None
-    behind = np.linalg.inv(poses[i - 1]) @ poses[i] if i > 0 else None
+
+    def one_sweep(motion: np.ndarray, a: int, b: int) -> np.ndarray:
+        if stamps is None or not sweep:
+            return motion
+        dt = float(stamps[b]) - float(stamps[a])
+        return _fraction(motion, sweep / dt) if dt > 0 else motion
+
+    ahead = one_sweep(np.linalg.inv(poses[i]) @ poses[i + 1], i, i + 1) if i + 1 < n else None
+    behind = one_sweep(np.linalg.inv(poses[i - 1]) @ poses[i], i - 1, i) if i > 0 else None
     if ahead is None or behind is None:
         return ahead if ahead is not None else behind
     back_r = behind[:3, :3].T  # from the previous scan's frame into this one's
@@ -153,6 +164,14 @@ def scan_motion(poses: np.ndarray, i: int) -> np.ndarray:
     out = np.eye(4)
     out[:3, :3] = _rotation(rotvec)
     out[:3, 3] = (ahead[:3, 3] + back_r @ behind[:3, 3]) / 2.0
+    return out
+
+
+def _fraction(motion: np.ndarray, k: float) -> np.ndarray:
+    """The fraction ``k`` of a motion at constant velocity: ``k`` times its rotation vector and translation."""
+    out = np.eye(4)
+    out[:3, :3] = _rotation(k * _log_rotation(motion[:3, :3]))
+    out[:3, 3] = k * motion[:3, 3]
     return out
 
 

@@ -125,6 +125,9 @@ class Drive:
     calib_tr: np.ndarray | None = None  # KITTI's velodyne -> camera-0 Tr (trees written from the store keep it)
     beam_table: object = None  # a lidpm_data.sensors.Sensor when the dataset states the beam table
     sources: list = field(default_factory=list)  # per scan: the file it is read from (messages, records)
+    #: seconds one sweep (one turn) lasts, where the reader knows it (a drive whose scans are not consecutive: the
+    #: steps between its stamps are not a sweep); None: the median step between the stamps
+    sweep_seconds: float | None = None
 
     def __len__(self) -> int:
         return len(self.scan_ids)
@@ -146,7 +149,10 @@ class Drive:
         return self.sources[i] if self.sources else self.path
 
     def scan_period(self) -> float | None:
-        """Seconds between consecutive scans (the median of the stamps' steps), or None without stamps."""
+        """Seconds one sweep lasts: what the reader says (:attr:`sweep_seconds`), else the median step between the
+        stamps of consecutive scans, or None without stamps."""
+        if self.sweep_seconds is not None:
+            return float(self.sweep_seconds)
         if self.stamps is None or len(self.stamps) < 2:
             return None
         step = np.diff(np.asarray(self.stamps, np.float64))

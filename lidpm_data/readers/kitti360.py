@@ -266,15 +266,18 @@ def open_drive(root, name: str, sequence: str) -> Kitti360Drive:
         gaps = steps[steps > 1]
         sizes = f"{int(gaps.min())}" if gaps.min() == gaps.max() else f"{int(gaps.min())}-{int(gaps.max())}"
         notes.append(f"frames are not consecutive ({len(gaps)} gap{'s' * (len(gaps) > 1)} of {sizes} frames): "
-                     "deskew: auto takes each sweep's motion from the neighbouring scans, wrong across a gap "
-                     "(build with deskew: off where the gaps are long)")
-    stamps = None
+                     "deskewing takes each sweep's motion from the neighbouring scans over the time between them "
+                     "(the mean velocity across the gap)")
+    stamps = sweep = None
     ts = velo / "timestamps.txt"
     if ts.is_file():
         seconds = read_timestamps(ts)
         if frames[-1] >= len(seconds):
             raise DataError(ts, f"{len(seconds)} lines: frame {frames[-1]:010d} has no time (line k is frame k)")
         stamps = seconds[frames]
+        consecutive = np.diff(seconds)
+        consecutive = consecutive[consecutive > 0]
+        sweep = float(np.median(consecutive)) if len(consecutive) else None  # every frame's line: one sweep apart
     else:
         notes.append("no velodyne_points/timestamps.txt: the scans have no times")
     calib = root / "calibration"
@@ -287,7 +290,7 @@ def open_drive(root, name: str, sequence: str) -> Kitti360Drive:
     pose_array = None if poses is None else relative_to_first(np.stack([poses[f] for f in frames]))
     return Kitti360Drive(sequence=sequence, scan_ids=[f"{f:06d}" for f in frames], info=info, path=velo.parent,
                          pose_array=pose_array, stamps=stamps, calib_tr=tr, sources=[files[f] for f in frames],
-                         frames=tuple(frames))
+                         frames=tuple(frames), sweep_seconds=sweep)
 
 
 def open_dataset(root, sequences: list[str] | None = None, scenes: list[str] | None = None) -> Dataset:

@@ -21,6 +21,7 @@ class ScanReads:
 
     def _init_scan_reads(self) -> None:
         self._poses: dict[str, np.ndarray] = {}
+        self._motion_inputs: dict[str, tuple] = {}
 
     def poses(self, seq: str) -> np.ndarray:
         """(N, 4, 4) float64 lidar poses (read once per Store object; a copy)."""
@@ -28,6 +29,25 @@ class ScanReads:
         if seq not in self._poses:
             self._poses[seq] = np.asarray(self._array(f"sequences/{seq}/poses")[:], dtype=np.float64)
         return self._poses[seq].copy()
+
+    def stamps(self, seq: str) -> np.ndarray | None:
+        """(N,) float64 seconds of each scan's pose time, or None (a drive without stamps, a store built before
+        stamps were kept)."""
+        seq = self._seq(seq)
+        if self.loc.read_json(f"sequences/{seq}/stamps/zarr.json").get("node_type") != "array":
+            return None
+        return np.asarray(self._array(f"sequences/{seq}/stamps")[:], dtype=np.float64)
+
+    def sweep_motion(self, seq: str, i: int) -> np.ndarray:
+        """The sensor's motion over scan ``i``'s sweep (:func:`lidpm_data.drive.deskew.scan_motion`, at the mean
+        velocity to its neighbours over the time between them where the store kept the scans' stamps)."""
+        from ..drive.deskew import scan_motion
+
+        seq, i = self._check_scan(seq, i)
+        if seq not in self._motion_inputs:
+            self._motion_inputs[seq] = (self.poses(seq), self.stamps(seq), self.scan_period(seq))
+        poses, stamps, sweep = self._motion_inputs[seq]
+        return scan_motion(poses, i, stamps, sweep)
 
     def calib_tr(self, seq: str) -> np.ndarray:
         """(4, 4) float64 velodyne -> camera Tr of ``seq`` (identity when the source had no calib.txt)."""

@@ -82,12 +82,13 @@ class Writer:
 
     def init_sequence(self, seq: str, scan_ids: list[str], poses: np.ndarray, tr: np.ndarray | None,
                       source: str, max_points: int = 1, pose_source: dict | str | None = None,
-                      drive: dict | None = None, times: bool = False) -> None:
+                      drive: dict | None = None, times: bool = False, stamps: np.ndarray | None = None) -> None:
         """Create (or check) a sequence group, its poses and the raw arrays, ``max_points`` rows per scan
         (a store whose rows are too short for the source gets new raw arrays: every raw record goes).
         ``pose_source``: how the poses were made (a dict for estimated ones, the reader's words for a dataset's;
         None: a SemanticKITTI poses.txt); ``drive``: the reader's :class:`~lidpm_data.readers.DriveInfo` record
-        (kept in the sequence's attributes); ``times``: the drive has per-point times (a ``raw/time`` array)."""
+        (kept in the sequence's attributes); ``times``: the drive has per-point times (a ``raw/time`` array);
+        ``stamps``: each scan's time (s), kept as ``stamps`` (deskewing a drive whose scans are not consecutive)."""
         import zarr
 
         self._require_writable()
@@ -109,6 +110,8 @@ class Writer:
             g.create_array("poses", data=np.asarray(poses, np.float64), overwrite=True)
             g.create_array("calib_tr", data=np.eye(4) if tr is None else np.asarray(tr, np.float64),
                            overwrite=True)
+            if stamps is not None:
+                g.create_array("stamps", data=np.asarray(stamps, np.float64), overwrite=True)
             how = pose_source if pose_source is not None else \
                 "poses.txt (inv(Tr) @ P @ Tr)" if tr is not None else "poses.txt (no calib.txt)"
             g.update_attributes({"sequence": seq, "n_scans": len(scan_ids), "scan_ids": list(scan_ids),
