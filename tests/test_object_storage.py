@@ -145,6 +145,52 @@ def test_a_drive_reads_the_same_from_s3_as_from_disk(s3, tmp_path):
     assert r["time_source"] == d["time_source"] == "instantaneous" and r["notes"] == d["notes"]
 
 
+def _written_as(fmt: str, world, out):
+    """The synthetic ``world`` written in the layout of reader ``fmt`` (the reader tests' fixture writers)."""
+    if fmt == "nuscenes":
+        from _fixture_nuscenes import write_nuscenes
+
+        return write_nuscenes(out, world)
+    if fmt == "kitti360":
+        from _fixture_kitti360 import write_kitti360
+
+        return write_kitti360(world, out)
+    if fmt == "argoverse2":
+        from _fixture_argoverse2 import write_log
+
+        return write_log(world, out)
+    if fmt == "waymo":
+        from _fixture_waymo import write_waymo
+
+        return write_waymo(world, out)
+    from _fixture_posed_pcd import write_posed_pcd
+
+    return write_posed_pcd(out, world)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("fmt", ["nuscenes", "kitti360", "argoverse2", "waymo", "posed-pcd"])
+def test_every_reader_reads_the_same_from_s3_as_from_disk(s3, tmp_path, fmt):
+    """Each dataset layout, written from one synthetic world, builds to equal stores (array by array, records but
+    their source paths) from local disk and from the S3 server: the readers read both through the same code."""
+    from _readertools import synth_drive
+
+    endpoint, fs = s3
+    root = _written_as(fmt, synth_drive(tmp_path / "world", n_scans=3, seed=3), tmp_path / fmt)
+    prefix = f"lidpm/readers-{fmt}/{root.name}"  # the same folder name (an Argoverse 2 log's is its id)
+    fs.put(str(root) + "/", prefix + "/", recursive=True)
+    opts = {"endpoint_url": endpoint}
+    cfg = BuildConfig(**SMALL)
+    build(root, tmp_path / "disk.zarr", config=cfg, fmt=fmt)
+    build(f"s3://{prefix}", f"s3://{prefix}.zarr", config=cfg, storage_options=opts, fmt=fmt)
+    local = tmp_path / "s3copy.zarr"
+    fs.get(f"{prefix}.zarr/", str(local) + "/", recursive=True)
+    assert_same_store(tmp_path / "disk.zarr", local, sources=False)
+    disk, remote = open_store(tmp_path / "disk.zarr"), open_store(local)
+    d, r = disk.drive_info(disk.sequences[0]), remote.drive_info(remote.sequences[0])
+    assert {k: v for k, v in d.items() if k != "notes"} == {k: v for k, v in r.items() if k != "notes"}
+
+
 @pytest.mark.slow
 def test_one_writer_per_store_on_s3_a_lease_that_expires_when_its_holder_dies(s3, tmp_path, monkeypatch):
     """No flock on object storage: the writer lock is a renewed lease, written with conditional PUTs where the

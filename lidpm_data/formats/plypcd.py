@@ -126,7 +126,7 @@ def _ply_layout(path: Path, data: bytes):
 
 def decode_ply(path: str | Path, data: bytes) -> dict[str, np.ndarray]:
     """The vertex properties of a PLY file (see the module docstring)."""
-    path = Path(path)
+    # ``path`` (a local or remote one) names the file in messages
     fmt, elements, offset = _ply_layout(path, data)
     k = next(i for i, e in enumerate(elements) if e[0] == "vertex")
     _, n, props = elements[k]
@@ -151,7 +151,7 @@ def decode_ply(path: str | Path, data: bytes) -> dict[str, np.ndarray]:
 
 def ply_points(path: str | Path, data: bytes) -> int:
     """The vertex count a PLY header announces (the header alone is checked)."""
-    fmt, elements, _ = _ply_layout(Path(path), data)
+    fmt, elements, _ = _ply_layout(path, data)
     return next(e[1] for e in elements if e[0] == "vertex")
 
 
@@ -182,8 +182,8 @@ IDENTITY_VIEWPOINT = (0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0)
 def pcd_viewpoint(path: str | Path, data: bytes) -> tuple[float, ...]:
     """The VIEWPOINT a PCD header declares, ``(tx, ty, tz, qw, qx, qy, qz)`` (:data:`IDENTITY_VIEWPOINT` when it
     has no such line); a line that is not seven finite numbers with a non-zero quaternion is a
-    :class:`DataError` naming the file. Only the header is read (``data`` may end after it)."""
-    path = Path(path)
+    :class:`DataError` naming the file. Only the header is read (``data`` may end after it); ``path`` (local or
+    remote) names the file in messages."""
     fields, _ = _pcd_header(path, data)
     if "VIEWPOINT" not in fields:
         return IDENTITY_VIEWPOINT
@@ -232,7 +232,7 @@ def decode_pcd(path: str | Path, data: bytes) -> dict[str, np.ndarray]:
     """The fields of a PCD file (see the module docstring)."""
     import struct
 
-    path = Path(path)
+    # ``path`` (a local or remote one) names the file in messages
     mode, n, layout, offset = _pcd_layout(path, data)
     dtype = np.dtype([(name, "<" + code, (count,)) if count > 1 else (name, "<" + code)
                       for name, code, count in layout])
@@ -269,7 +269,7 @@ def decode_pcd(path: str | Path, data: bytes) -> dict[str, np.ndarray]:
 
 def pcd_points(path: str | Path, data: bytes) -> int:
     """The point count a PCD header announces (the header alone is checked)."""
-    return _pcd_layout(Path(path), data)[1]
+    return _pcd_layout(path, data)[1]
 
 
 def lzf_decompress(path: Path, src: bytes, size: int) -> bytes:
