@@ -45,6 +45,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from lidpm_data import geometry
+from lidpm_data.drive.confidence import ConfidenceConfig, LabelConfig
 from lidpm_data.drive.fusion import FusionConfig
 from lidpm_data.drive.scene import SceneConfig
 from lidpm_data.errors import DataError, naming_path
@@ -90,7 +91,13 @@ class CompleteConfig(BaseModel):
     mount_offset: tuple[float, float, float] | None = Field(
         None, description="--resample: new sensor origin in the scan's frame (m); None = the sensor's own")
     fusion: FusionConfig = Field(default_factory=FusionConfig)
+    confidence: ConfidenceConfig = Field(default_factory=ConfidenceConfig)
+    labels: LabelConfig = Field(default_factory=LabelConfig)
     scene: SceneConfig = Field(default_factory=SceneConfig)
+
+    def extra_samples(self) -> int:
+        """Completions per scan beyond the first that the confidence rule compares (seeds seed + 1, ...)."""
+        return self.confidence.samples - 1 if self.confidence.keep == "confident" else 0
 
 
 #: Observed azimuth sectors are widened by this much on each side before they bound a partial completion.
@@ -123,6 +130,7 @@ class Completion:
     step_ts: list[int] = field(default_factory=list)
     diffusion_points: np.ndarray | None = None  # with refinement: the (post-processed) diffusion output
     refine_seconds: float = 0.0
+    others: list[np.ndarray] = field(default_factory=list)  # the other samples (seeds seed + 1, ...), final clouds
 
 
 # ----------------------------------------------------------------------------- pure pre/post-processing
@@ -221,7 +229,6 @@ def complete_batch(scans: list[ScanInput], cfg: CompleteConfig, record=None,
     device = model.device
     cond = torch.from_numpy(np.stack([s.cond for s in scans])).to(device)
     x_init = torch.from_numpy(np.stack([s.start for s in scans])).to(device)
-    gens = [torch.Generator(device=device).manual_seed(s.seed & 0x7FFF_FFFF_FFFF_FFFF) for s in scans]
     n_steps = model.steps_for(cfg.sampler, cfg.t0, cfg.steps)
     keep = record.snapshots(n_steps) if record is not None else set()
     snaps: list[tuple[int, np.ndarray]] = []
@@ -232,25 +239,39 @@ def complete_batch(scans: list[ScanInput], cfg: CompleteConfig, record=None,
         if on_step is not None:
             on_step(info["i"] + 1, n_steps)
 
-    x0 = model.sample(x_init, cond, guidance=cfg.guidance, sampler=cfg.sampler, t0=cfg.t0, steps=cfg.steps,
-                      solver=cfg.solver, generator=gens, callback=callback)
-    out_all = x0.float().cpu().numpy()
-    diffused = [postprocess(out_all[b], s.cond, cfg.max_range) if cfg.postprocess else out_all[b]
-                for b, s in enumerate(scans)]
-    # a partial scan: complete only the sectors it observed
-    diffused = [d if s.sectors is None else d[s.sectors[azimuth_bins(d)]] for d, s in zip(diffused, scans, strict=True)]
-    refined, t_refine = None, 0.0
-    if cfg.refine is not None:
-        t_ref = time.perf_counter()
-        refined = refine_clouds(diffused, [s.cond for s in scans], cfg)
-        t_refine = (time.perf_counter() - t_ref) / len(scans)
+    def draw(sample: int) -> tuple[np.ndarray, list[np.ndarray], list[np.ndarray] | None, float]:
+        """One completion of every scan (sample 0: the scans' seeds; sample k: seeds of cfg.seed + k)."""
+        seeds = [s.seed if sample == 0 else scan_seed(cfg.seed + sample, s.key) for s in scans]
+        gens = [torch.Generator(device=device).manual_seed(sd & 0x7FFF_FFFF_FFFF_FFFF) for sd in seeds]
+        x0 = model.sample(x_init, cond, guidance=cfg.guidance, sampler=cfg.sampler, t0=cfg.t0, steps=cfg.steps,
+                          solver=cfg.solver, generator=gens, callback=callback if sample == 0 else None)
+        out = x0.float().cpu().numpy()
+        diffused = [postprocess(out[b], s.cond, cfg.max_range) if cfg.postprocess else out[b]
+                    for b, s in enumerate(scans)]
+        # a partial scan: complete only the sectors it observed
+        diffused = [d if s.sectors is None else d[s.sectors[azimuth_bins(d)]]
+                    for d, s in zip(diffused, scans, strict=True)]
+        refined, t_refine = None, 0.0
+        if cfg.refine is not None:
+            t_ref = time.perf_counter()
+            refined = refine_clouds(diffused, [s.cond for s in scans], cfg)
+            t_refine = (time.perf_counter() - t_ref) / len(scans)
+        return out, diffused, refined, t_refine
+
+    out_all, diffused, refined, t_refine = draw(0)
+    others: list[list[np.ndarray]] = [[] for _ in scans]
+    for sample in range(1, cfg.extra_samples() + 1):  # the confidence rule's other samples
+        _, d_k, r_k, _ = draw(sample)
+        for b in range(len(scans)):
+            others[b].append(d_k[b] if r_k is None else r_k[b])
     seconds = (time.perf_counter() - t_start) / len(scans)
     results = []
     for b, s in enumerate(scans):
         final = diffused[b] if refined is None else refined[b]
         results.append(Completion(s.key, s.name, final, len(out_all[b]), seconds, s.coverage,
                                   [x[b] for _, x in snaps], [t for t, _ in snaps],
-                                  diffusion_points=None if refined is None else diffused[b], refine_seconds=t_refine))
+                                  diffusion_points=None if refined is None else diffused[b], refine_seconds=t_refine,
+                                  others=others[b]))
     return results
 
 
@@ -492,14 +513,14 @@ def _run_completion(
 
     by_key = {s.key: s for s in inputs}
     scenes = None
-    if store_mode and cfg.source == "scene":
+    if store_mode:  # the drive's map: labels of completed points, and the sequence scenes
         from .scenes import StoreScenes
 
         scenes = StoreScenes(store, cfg.scene)
 
     def write(c: Completion) -> None:
         nonlocal done
-        fz = fuse_with_scan(c, by_key[c.key], cfg, store if store_mode else None)
+        fz = fuse_with_scan(c, by_key[c.key], cfg, store if store_mode else None, scenes)
         attrs = {"raw_points": c.raw_points, "seconds": round(c.seconds, 3), "azimuth_coverage": c.coverage}
         if store_mode:
             if c.diffusion_points is not None:
@@ -507,8 +528,8 @@ def _run_completion(
             # the scan's records are written by the driver (this process) every couple of seconds and at the end
             store.write_run(run_name, c.key[0], c.key[1], c.points, attrs, diffusion=c.diffusion_points, flush=False)
             store.write_fused(run_name, c.key[0], c.key[1], fz.xyz, fz.labels, fz.intensity, fz.stats, flush=False)
-            if scenes is not None:
-                sc = scenes.scene(c.key[0], c.key[1], completion=c.points)
+            if cfg.source == "scene":
+                sc = scene_with_completion(scenes, c, store, cfg)
                 added = sc.source == 2
                 store.write_scene(run_name, c.key[0], c.key[1], sc.xyz[added],
                                   None if sc.labels is None else sc.labels[added],
@@ -628,9 +649,14 @@ def resume_keys(store, run_name: str, config: dict, keys: list[tuple[str, int]],
     return todo, done
 
 
-def fuse_with_scan(c: Completion, scan: ScanInput, cfg: CompleteConfig, store=None):
+def fuse_with_scan(c: Completion, scan: ScanInput, cfg: CompleteConfig, store=None, scenes=None):
     """The fused scene of a completion: the whole raw scan it came from (store raw stage, or the input file)
-    plus the completed points in space the scan did not observe (:func:`lidpm_data.drive.fusion.fuse`)."""
+    plus the completed points in space the scan did not observe (:func:`lidpm_data.drive.fusion.fuse`) of which
+    the model is confident (:func:`lidpm_data.drive.confidence.confident_mask` against the raw scan and the
+    completion's other samples; ``cfg.confidence``). A labelled scan's completed points take the labels of the
+    drive's labelled map where it agrees around them (``scenes``: the store's :class:`pipelines.scenes.StoreScenes`;
+    :func:`~lidpm_data.drive.confidence.vote_labels`), else 0."""
+    from lidpm_data.drive.confidence import confident_mask
     from lidpm_data.drive.fusion import fuse
 
     if store is not None:
@@ -641,10 +667,45 @@ def fuse_with_scan(c: Completion, scan: ScanInput, cfg: CompleteConfig, store=No
 
         cloud = read_cloud(scan.source)
         xyz, intensity, ring, labels = cloud.xyz, cloud.intensity, cloud.ring, cloud.label
+    confident = confident_mask(c.points, xyz, c.others, cfg.confidence)
+    completed_labels = None
+    if labels is not None and scenes is not None:
+        completed_labels = completion_labels(scenes, c.key, c.points, confident, cfg)
     try:
-        return fuse(xyz, c.points, cfg.fusion, labels=labels, intensity=intensity, ring=ring)
+        return fuse(xyz, c.points, cfg.fusion, labels=labels, intensity=intensity, ring=ring, confident=confident,
+                    completed_labels=completed_labels)
     except DataError as exc:
         raise DataError(scan.source, exc.problem) from None
+
+
+def scene_with_completion(scenes, c: Completion, store, cfg: CompleteConfig):
+    """The sequence scene of a store scan with the completed points the model is confident of (the same rule as
+    the fused scene's, against the raw scan) where no scan of the window saw anything; their labels from the
+    drive's labelled map (:func:`completion_labels`)."""
+    from lidpm_data.drive.confidence import confident_mask
+
+    raw, labels = store.read_raw(*c.key)
+    confident = confident_mask(c.points, raw[:, :3], c.others, cfg.confidence)
+    comp = c.points[confident]
+    comp_labels = None
+    if labels is not None:
+        comp_labels = completion_labels(scenes, c.key, comp, np.ones(len(comp), bool), cfg)
+    return scenes.scene(c.key[0], c.key[1], completion=comp, completion_labels=comp_labels)
+
+
+def completion_labels(scenes, key: tuple[str, int], points: np.ndarray, wanted: np.ndarray,
+                      cfg: CompleteConfig) -> np.ndarray:
+    """Labels of a store scan's completed ``points`` (its frame) from the drive's labelled map
+    (:func:`lidpm_data.drive.confidence.vote_labels` with ``cfg.labels``), computed for the ``wanted`` points
+    only; 0 elsewhere and wherever the map does not agree."""
+    from lidpm_data.drive.confidence import vote_labels
+
+    out = np.zeros(len(points), np.uint32)
+    if wanted.any():
+        seq, i = key
+        near, lab = scenes.labelled_map(seq, scenes.store.pose(seq, i), cfg.max_range + cfg.labels.radius)
+        out[wanted] = vote_labels(points[wanted], near, lab, cfg.labels)[0]
+    return out
 
 
 def _resample_outputs(input_path, store_mode: bool, run_name: str, out, sensor, method: str, cfg: CompleteConfig,

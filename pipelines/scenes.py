@@ -49,6 +49,20 @@ class StoreScenes:
         return near_in_frame(pts, ranges[:, 0].copy(), ranges[:, 1].copy(), float(pose[0, 3]), float(pose[1, 3]),
                              float(self.cfg.radius), invert_pose(pose))
 
+    def labelled_map(self, seq: str, pose: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
+        """(points in the pose's frame (float64), their labels) of the map within ``radius`` (x/y) of the pose:
+        what completed points are labelled from; empty when the sequence has no built map."""
+        from lidpm_data.geometry import invert_pose
+        from lidpm_data.kernels import near_in_frame
+
+        if not self.store.map_record(seq).get("done"):
+            return np.zeros((0, 3)), np.zeros(0, np.uint32)
+        pts, labels, _, index, _ = self._map(seq)
+        ranges = np.asarray(index.ranges_near(pose[:3, 3], radius), np.int64).reshape(-1, 2)
+        rows, local = near_in_frame(pts, ranges[:, 0].copy(), ranges[:, 1].copy(), float(pose[0, 3]),
+                                    float(pose[1, 3]), float(radius), invert_pose(pose))
+        return local, np.asarray(labels)[rows].astype(np.uint32)
+
     def visible_map(self, seq: str, pose: np.ndarray, own, same_origin: bool) -> tuple[np.ndarray, np.ndarray]:
         """(rows, points in the scan's frame as float32) of the map around the pose that a sensor at the scan's
         origin can get a return from: placed in the scan's own sweep when the scan was measured over one, and
@@ -90,10 +104,12 @@ class StoreScenes:
         return v
 
     # ------------------------------------------------------------------ one scene
-    def scene(self, seq: str, i: int, completion: np.ndarray | None = None, same_origin: bool = False) -> Scene:
+    def scene(self, seq: str, i: int, completion: np.ndarray | None = None, same_origin: bool = False,
+              completion_labels: np.ndarray | None = None) -> Scene:
         """The scene of scan ``(seq, i)``; with ``completion`` (the scan's frame), its completed points where no
-        scan of the window observed anything. ``same_origin``: the scene is for a sensor at the scan's own
-        origin, so the map points hidden behind what the scan saw are left out (``cfg.occluded_margin``)."""
+        scan of the window observed anything (``completion_labels``: their labels; None: 0). ``same_origin``: the
+        scene is for a sensor at the scan's own origin, so the map points hidden behind what the scan saw are left
+        out (``cfg.occluded_margin``)."""
         from lidpm_data.drive.scene import build_scene
         from lidpm_data.drive.visibility import ScanView
 
@@ -114,7 +130,8 @@ class StoreScenes:
         sc = build_scene(xyz, local, self.cfg, scan_labels=labels, scan_intensity=raw[:, 3],
                          map_labels=None if labels is None else map_labels.astype(np.uint32),
                          map_intensity=map_inten, completion=completion,
-                         own_view=ScanView(own.image, np.eye(4)), views=views, scan_pose=pose)
+                         own_view=ScanView(own.image, np.eye(4)), views=views, scan_pose=pose,
+                         completion_labels=completion_labels)
         return sc
 
     def stored_scene(self, run: str, seq: str, i: int, same_origin: bool = False) -> Scene:

@@ -5,7 +5,9 @@ A completion adds to what the sensor saw and never replaces it. :func:`fuse` kee
 A completed point is dropped when
 
 * an observed point lies within ``near_radius`` of it (that surface is already there, measured), or
-* it lies in **observed free space**: a ray of the source sensor passed through it and returned farther away.
+* it lies in **observed free space**: a ray of the source sensor passed through it and returned farther away, or
+* the model is not confident of it (``confident``: :func:`lidpm_data.drive.confidence.confident_mask`, tested on
+  the points that pass the first two tests).
 
 The free-space test runs against the source scan's own range image, built from the points themselves
 (:func:`scan_range_image`). Its beam pattern (:func:`source_beams`) is a given sensor or the scan's own rings
@@ -21,8 +23,10 @@ at elevation ``e`` and range ``r``:
   than ``r + free_margin + free_margin_per_m · r``. A ray without a return says nothing (no-returns are
   absorbing surfaces and sky alike), so the point is kept.
 
-Labels of added points are those of their nearest observed point. Everything here is a pure function of
-numpy arrays (``scipy.spatial.cKDTree`` for the neighbour search).
+Labels of added points are the ``completed_labels`` given (the drive's labelled map where it agrees:
+:func:`lidpm_data.drive.confidence.vote_labels`), else 0 (unlabelled): never the nearest observed point's, which
+is a guess (a car's label on the road behind it). Intensity: the nearest observed point's. Everything here is
+a pure function of numpy arrays (``scipy.spatial.cKDTree`` for the neighbour search).
 """
 
 from __future__ import annotations
@@ -54,10 +58,10 @@ class Fused:
     """An observed scan plus the completed points it did not observe (observed points first)."""
 
     xyz: np.ndarray  # (N + A, 3) float32, the scan's frame
-    labels: np.ndarray | None  # (N + A,) uint32 when the scan had labels (added points: nearest observed)
+    labels: np.ndarray | None  # (N + A,) uint32 when the scan had labels (added points: given, else 0)
     intensity: np.ndarray | None  # (N + A,) float32 when the scan had intensity (added points: nearest observed)
     observed: np.ndarray  # (N + A,) bool
-    stats: dict  # observed, completion, near, free, added counts
+    stats: dict  # observed, completion, near, free, unconfident, added counts, kept_share
 
     def __len__(self) -> int:
         return len(self.xyz)
@@ -145,9 +149,13 @@ def fuse(
     intensity: np.ndarray | None = None,
     ring: np.ndarray | None = None,
     sensor: Sensor | None = None,
+    confident: np.ndarray | None = None,
+    completed_labels: np.ndarray | None = None,
 ) -> Fused:
     """The observed scan (all points) plus the completed points it did not observe; both in the scan frame
-    (origin = the source sensor). ``ring``/``sensor`` tell the source beam pattern (else found from the points)."""
+    (origin = the source sensor). ``ring``/``sensor`` tell the source beam pattern (else found from the points).
+    ``confident``: per completed point, whether the model is confident of it (None: every point);
+    ``completed_labels``: per completed point, its label (None: 0 for every added point)."""
     from scipy.spatial import cKDTree
 
     cfg = cfg or FusionConfig()
@@ -156,19 +164,27 @@ def fuse(
     for name, arr in (("labels", labels), ("intensity", intensity), ("ring ids", ring)):
         if arr is not None and len(arr) != len(obs):
             raise DataError(None, f"{len(arr)} {name} for {len(obs)} observed points")
+    for name, arr in (("confidence flags", confident), ("completed labels", completed_labels)):
+        if arr is not None and len(arr) != len(comp):
+            raise DataError(None, f"{len(arr)} {name} for {len(comp)} completed points")
     if len(obs) == 0:
         raise DataError(None, "the observed scan is empty: nothing to fuse with")
     dist, nearest = cKDTree(obs).query(comp, k=1) if len(comp) else (np.zeros(0), np.zeros(0, np.int64))
     near = dist <= cfg.near_radius
     beams = source_beams(obs, ring, sensor, cfg.min_range)
     free = free_space_mask(comp, scan_range_image(obs, beams, cfg.min_range), beams, cfg) & ~near
-    add = ~near & ~free
+    candidate = ~near & ~free
+    add = candidate if confident is None else candidate & np.asarray(confident, bool)
     xyz = np.concatenate([obs, comp[add]])
-    lab = None if labels is None else np.concatenate([np.asarray(labels, np.uint32),
-                                                      np.asarray(labels, np.uint32)[nearest[add]]])
+    added_labels = (np.zeros(int(add.sum()), np.uint32) if completed_labels is None
+                    else np.asarray(completed_labels, np.uint32)[add])
+    lab = None if labels is None else np.concatenate([np.asarray(labels, np.uint32), added_labels])
     inten = None if intensity is None else np.concatenate([np.asarray(intensity, np.float32),
                                                            np.asarray(intensity, np.float32)[nearest[add]]])
     flag = np.concatenate([np.ones(len(obs), bool), np.zeros(int(add.sum()), bool)])
+    n_cand, n_add = int(candidate.sum()), int(add.sum())
     stats = {"observed": len(obs), "completion": len(comp), "near": int(near.sum()), "free": int(free.sum()),
-             "added": int(add.sum()), "source_beams": beams.n_beams, "source_columns": beams.n_azimuth}
+             "unconfident": n_cand - n_add, "added": n_add, "kept_share": round(n_add / n_cand, 4) if n_cand else 1.0,
+             "labelled": int((added_labels != 0).sum()), "source_beams": beams.n_beams,
+             "source_columns": beams.n_azimuth}
     return Fused(xyz, lab, inten, flag, stats)

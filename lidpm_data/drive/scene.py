@@ -16,8 +16,10 @@ scene with measured points (observed and map alike: the nearest front surface wi
 the ray) ranked before completed points (:func:`lidpm_data.sensors.resample.zbuffer`'s ``secondary``): a completed
 point takes a cell only where no measured point covers it. Ranking observed points above the map was measured
 and loses: where the new sensor's rays fall between the scan's rings (32 -> 64 beams, another mount), the map
-has the surface right on the ray and the scan's nearest ring does not. Labels: the scan's own, the map's,
-the nearest observed or map point's for completed points; intensity likewise (the map's where it has one).
+has the surface right on the ray and the scan's nearest ring does not. Labels: the scan's own, the map's, and
+for completed points those given (``completion_labels``: the labelled map's where it agrees,
+:func:`lidpm_data.drive.confidence.vote_labels`), else 0 (unlabelled; never the nearest point's, a guess);
+intensity: the scan's own, the map's where it has one, the nearest observed or map point's for completed points.
 """
 
 from __future__ import annotations
@@ -114,11 +116,13 @@ def build_scene(
     own_view: ScanView | None = None,
     views: Sequence[ScanView] = (),
     scan_pose: np.ndarray | None = None,
+    completion_labels: np.ndarray | None = None,
 ) -> Scene:
     """The scene of one scan (module docstring). ``map_local``: the map around the scan in its frame (placed
     in the scan's own sweep when the scan was measured over a moving sweep); ``completion`` (scan frame) with
     ``own_view`` (the scan's own range image, identity pose) and ``views`` (the window's scans, world poses;
-    ``scan_pose`` places the completion in the world) for its free-space test."""
+    ``scan_pose`` places the completion in the world) for its free-space test; ``completion_labels``: the
+    completed points' labels (None: 0, when the scene has labels)."""
     cfg = cfg or SceneConfig()
     obs = np.asarray(scan_xyz, np.float32)[:, :3]
     if len(obs) == 0:
@@ -128,6 +132,9 @@ def build_scene(
                          ("map labels", map_labels, len(mp)), ("map intensities", map_intensity, len(mp))):
         if arr is not None and len(arr) != n:
             raise DataError(None, f"{len(arr)} {name} for {n} points")
+    n_comp = 0 if completion is None else len(np.asarray(completion).reshape(-1, 3))
+    if completion_labels is not None and len(completion_labels) != n_comp:
+        raise DataError(None, f"{len(completion_labels)} completed labels for {n_comp} completed points")
     explained = 0
     if cfg.explained_voxel > 0 and len(mp):
         from ..geometry import voxel_keys
@@ -145,6 +152,7 @@ def build_scene(
              "near": 0, "free": 0}
     added = np.zeros((0, 3), np.float32)
     nearest_src = np.zeros(0, np.int64)
+    added_labels = np.zeros(0, np.uint32)
     if completion is not None and len(completion):
         comp = np.asarray(completion, np.float32).reshape(-1, 3)
         known = np.concatenate([obs, mp])
@@ -167,18 +175,24 @@ def build_scene(
         free &= ~near
         keep = ~near & ~free
         added, nearest_src = comp[keep], nearest_src[keep]
+        if completion_labels is not None:
+            added_labels = np.asarray(completion_labels, np.uint32)[keep]
+        else:
+            added_labels = np.zeros(len(added), np.uint32)
         stats.update(completion=len(comp), near=int(near.sum()), free=int(free.sum()), completed=int(keep.sum()))
         parts_xyz.append(added)
     source = np.concatenate([np.full(len(obs), OBSERVED, np.uint8), np.full(len(mp), MAP, np.uint8),
                              np.full(len(added), COMPLETED, np.uint8)])
 
-    def carried(own, of_map, dtype):
+    def carried(own, of_map, dtype, of_added=None):
         if own is None and of_map is None:
             return None
         own = np.zeros(len(obs), dtype) if own is None else np.asarray(own, dtype)
         of_map = np.zeros(len(mp), dtype) if of_map is None else np.asarray(of_map, dtype)
         both = np.concatenate([own, of_map])
-        return np.concatenate([both, both[nearest_src]]) if len(added) else both
+        if not len(added):
+            return both
+        return np.concatenate([both, both[nearest_src] if of_added is None else of_added])
 
-    return Scene(np.concatenate(parts_xyz), source, carried(scan_labels, map_labels, np.uint32),
+    return Scene(np.concatenate(parts_xyz), source, carried(scan_labels, map_labels, np.uint32, added_labels),
                  carried(scan_intensity, map_intensity, np.float32), stats)
