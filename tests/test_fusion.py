@@ -51,7 +51,7 @@ def test_free_space_point_in_front_of_wall_is_dropped_and_the_rest_kept():
     assert fz.stats["free"] == 2 and fz.stats["added"] == 4
 
 
-def test_observed_points_come_first_unchanged_with_labels_and_nearest_labels_for_added():
+def test_observed_points_come_first_unchanged_with_labels_and_no_guessed_labels_for_added():
     scan, _ = _wall_scan()
     rng = np.random.default_rng(0)
     labels = rng.integers(0, 300, len(scan)).astype(np.uint32)
@@ -66,11 +66,16 @@ def test_observed_points_come_first_unchanged_with_labels_and_nearest_labels_for
     from scipy.spatial import cKDTree
 
     _, nn = cKDTree(scan).query(fz.xyz[n:])
-    np.testing.assert_array_equal(fz.labels[n:], labels[nn])
+    assert (fz.labels[n:] == 0).all() and fz.stats["labelled"] == 0  # no labels given: unlabelled, not guessed
     np.testing.assert_array_equal(fz.intensity[n:], inten[nn])
+    given = np.arange(len(comp), dtype=np.uint32) + 1000
+    with_labels = fuse(scan, comp, labels=labels, completed_labels=given)
+    kept = cKDTree(comp).query(with_labels.xyz[n:])[1]
+    np.testing.assert_array_equal(with_labels.labels[n:], given[kept])  # the given labels of the added points
     d, _ = cKDTree(scan).query(fz.xyz[n:])
     assert (d > FusionConfig().near_radius).all()  # nothing added on top of an observed point
     assert fz.stats["added"] + fz.stats["near"] + fz.stats["free"] == len(comp)
+    assert fz.stats["unconfident"] == 0 and fz.stats["kept_share"] == 1.0
 
 
 def test_no_fused_point_in_observed_free_space_on_a_synthetic_scan(synth_world):

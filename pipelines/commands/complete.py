@@ -77,6 +77,12 @@ def register(app: typer.Typer) -> None:
                                         "diffusion step and the last, positions on a 1/128 m grid, each cloud "
                                         "once), N (every N-th step) or all (every step, exact positions, every "
                                         "entity)."),
+        keep: str = typer.Option("confident", "--keep", help="Completed points the fused scene and the scene "
+                                 "take: confident (within 0.14 m of an observed point, or with a point of "
+                                 "another sample within 0.03 m; docs/completion-and-resimulation.md) or all."),
+        samples: int = typer.Option(2, "--samples", help="With --keep confident: completions per scan (seeds "
+                                    "--seed, --seed + 1, ...) whose agreement the rule tests; 1 = the surface "
+                                    "test alone (half the time)."),
         storage: str = storage_options_option(),
     ) -> None:
         """Complete lidar scans with LiDPM (DPM-Solver++ from t0 = 300, CFG γ = 6) and resimulate other sensors.
@@ -94,6 +100,7 @@ def register(app: typer.Typer) -> None:
           $ lidpm-data complete kitti.zarr --scans 0-2 --rerun c.rrd --rerun-steps all   # every step, exact
           $ lidpm-data complete s3://bucket/kitti.zarr --run lidpm --scheduler tcp://10.0.0.5:8786
         """
+        from lidpm_data.drive.confidence import ConfidenceConfig
         from lidpm_data.errors import DataError
 
         from ..complete import (
@@ -114,6 +121,8 @@ def register(app: typer.Typer) -> None:
             raise DataError(None, f"--resample-method {resample_method!r}: use zbuffer or raycast")
         if source not in ("auto", "scene", "fused", "completion", "scan"):
             raise DataError(None, f"--source {source!r}: use scene, fused, completion or scan")
+        if keep not in ("confident", "all"):
+            raise DataError(None, f"--keep {keep!r}: use confident or all")
         if device.startswith("cuda"):
             import torch
 
@@ -124,7 +133,8 @@ def register(app: typer.Typer) -> None:
         try:
             cfg = CompleteConfig(checkpoint=ckpt, sampler=sampler, solver=solver or "dpm++2m-sde", steps=steps, t0=t0,
                                  guidance=guidance, seed=seed, batch_size=batch_size, device=device, n_cond=cond_points,
-                                 refine=refine_ckpt, source=source, mount_offset=parse_mount_offset(mount_offset))
+                                 refine=refine_ckpt, source=source, mount_offset=parse_mount_offset(mount_offset),
+                                 confidence=ConfidenceConfig(keep=keep, samples=samples))
         except ValueError as exc:  # pydantic's ValidationError: its first problem, in one line
             raise DataError(None, validation_line(exc) if hasattr(exc, "errors") else f"bad option: {exc}") from None
         sensors = [s.strip() for s in resample.split(",") if s.strip()] if resample else []
@@ -159,6 +169,11 @@ def register(app: typer.Typer) -> None:
             kept = sum(f["observed"] for f in result.fused) / len(result.fused)
             console.print(f"fused scenes: {kept:,.0f} observed + {added:,.0f} completed points per scan "
                           "(completed points near observed ones or in observed free space dropped)")
+            share = sum(f["kept_share"] for f in result.fused) / len(result.fused)
+            rule = (f"confident ({cfg.confidence.samples} sample(s))" if cfg.confidence.keep == "confident"
+                    else "all")
+            console.print(f"kept {100 * share:.1f} % of the completed points in unobserved space (--keep {rule}; "
+                          "per scan: kept_share in the fused records)")
         where = (f"store run '{run}' in {result.config.get('input')} (fused scenes: fused/{run})"
                  if result.config.get("run")
                  else f"{out}/ply, {out}/velodyne, {out}/fused")
