@@ -145,6 +145,10 @@ def test_cli_errors(small_store, checkpoint, tmp_path):
     assert res.exit_code == 2 and "solver" in res.output and "unipc" in res.output
     res = _cli("complete", small_store, "--checkpoint", checkpoint, "--fast", "--steps", "4")
     assert res.exit_code == 2 and "--fast sets the solver and its steps" in res.output
+    res = _cli("complete", small_store, "--checkpoint", checkpoint, "--keep", "some")
+    assert res.exit_code == 2 and "--keep 'some'" in res.output
+    res = _cli("complete", small_store, "--checkpoint", checkpoint, "--samples", "0")
+    assert res.exit_code == 2 and "samples" in res.output
 
 
 def test_cli_store_run(small_store, checkpoint):
@@ -177,12 +181,47 @@ def test_dask_scheduler_gives_the_same_run(small_store, checkpoint):
         np.testing.assert_allclose(st.read_run("thr", *k), st.read_run("sync", *k), atol=1e-4)
 
 
+def test_cli_keep_confident_or_all_is_recorded_with_the_share_kept(small_store, checkpoint):
+    """--keep all fuses every completed point the fusion's own tests pass; the default (confident, 2 samples)
+    fuses a subset of them: the first sample is the same draw. The run's config and each fused record say
+    which, with the share kept; added points carry the labelled map's votes, 0 where it is unsure."""
+    from scipy.spatial import cKDTree
+
+    from lidpm_data.drive.confidence import LabelConfig, vote_labels
+    from lidpm_data.store import open_store
+    from pipelines.scenes import StoreScenes
+
+    shares = {}
+    for keep in ("all", "confident"):
+        res = _cli("complete", small_store, "--checkpoint", checkpoint, "--scans", "1", "--run", f"keep-{keep}",
+                   "--steps", "3", "--keep", keep)
+        assert res.exit_code == 0, res.output
+        assert "kept " in res.output and f"--keep {keep}" in res.output
+        st = open_store(small_store)
+        conf = st.run_config(f"keep-{keep}")["confidence"]
+        assert conf["keep"] == keep and conf["samples"] == 2
+        arrays, attrs = st.read_fused(f"keep-{keep}", "00", 1)
+        shares[keep] = (attrs["kept_share"], arrays, attrs)
+    assert shares["all"][0] == 1.0 and shares["all"][2]["unconfident"] == 0
+    share, arrays, attrs = shares["confident"]
+    assert 0 < share < 1 and attrs["unconfident"] > 0
+    assert attrs["added"] + attrs["unconfident"] == shares["all"][2]["added"]
+    n = attrs["observed"]
+    every = shares["all"][1]["points"][n:]
+    added = arrays["points"][n:]
+    assert cKDTree(every).query(added)[0].max() == 0.0  # a subset of what --keep all adds
+    st = open_store(small_store)
+    near, lab = StoreScenes(st).labelled_map("00", st.pose("00", 1), 60.0)
+    np.testing.assert_array_equal(arrays["labels"][n:], vote_labels(added, near, lab, LabelConfig())[0])
+
+
 def test_fused_scene_is_stored_with_the_run_and_resampled_by_default(small_store, checkpoint, tmp_path):
+    from lidpm_data.drive.confidence import ConfidenceConfig
     from lidpm_data.drive.fusion import fuse
     from lidpm_data.formats import kitti
     from lidpm_data.store import open_store
 
-    cfg = _cfg(checkpoint, steps=3)
+    cfg = _cfg(checkpoint, steps=3, confidence=ConfidenceConfig(keep="all"))
     res = run_completion(small_store, cfg, run_name="fz", scans={2}, resample=["32beam"], out=tmp_path / "o")
     st = open_store(small_store)
     assert st.fused_keys("fz") == [("00", 2)]
@@ -210,7 +249,7 @@ def test_fused_scene_is_stored_with_the_run_and_resampled_by_default(small_store
     # provenance of each point beside it
     scene_tree = kitti.open_sequence(res.resampled["hdl32e"], "00")
     assert (tmp_path / "o" / "resampled_hdl32e" / "sequences" / "00" / "source" / "000002.bin").is_file()
-    run_completion(small_store, _cfg(checkpoint, steps=3, source="completion"), run_name="fz", scans={2},
+    run_completion(small_store, cfg.model_copy(update={"source": "completion"}), run_name="fz", scans={2},
                    resample=["32beam"], out=tmp_path / "o")
     comp_tree = kitti.open_sequence(tmp_path / "o" / "resampled_hdl32e_completion", "00")
     assert len(scene_tree.read_scan(0)) > len(comp_tree.read_scan(0))
