@@ -47,8 +47,15 @@ def test_build_scene_keeps_every_observed_point_and_says_where_each_came_from():
     np.testing.assert_array_equal(sc.labels[:len(scan)], labels)
     np.testing.assert_allclose(sc.xyz[sc.source == COMPLETED], completion[-2:])
     assert sc.stats["near"] == 50 and sc.stats["free"] == 2
-    # a completed point takes the label of its nearest observed or map point
-    assert sc.labels[sc.source == COMPLETED][0] == 70
+    # a completed point is never given its nearest point's label (here the map's 70): unlabelled without
+    # completion labels, the given ones with them
+    assert (sc.labels[sc.source == COMPLETED] == 0).all()
+    given = np.arange(len(completion), dtype=np.uint32) + 100
+    sc = build_scene(scan, map_pts, SceneConfig(), scan_labels=labels, map_labels=np.full(len(map_pts), 70, np.uint32),
+                     completion=completion, own_view=view, completion_labels=given)
+    np.testing.assert_array_equal(sc.labels[sc.source == COMPLETED], given[-2:])
+    with pytest.raises(Exception, match="completed labels"):
+        build_scene(scan, map_pts, completion=completion, completion_labels=given[:3])
 
 
 def test_map_points_the_scan_measured_itself_are_left_out():
