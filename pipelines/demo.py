@@ -3,7 +3,9 @@
 synth (one sequence at full HDL-64E density) → build (map, crops, 18K/180K samples) → complete a few scans with
 the bundled tiny model (DPM-Solver, 20 steps, γ = 6, then the bundled 6× refinement network) and resimulate their
 fused scenes as HDL-32E scans → evaluate against the ground truth beside the raw scan, the fused scene and the
-10×-duplicated input. Every stage goes into one rerun recording.
+10×-duplicated input. Every stage goes into one rerun recording. The fused scene holds only the completed points
+the model is confident of (two samples per scan: :mod:`lidpm_data.drive.confidence`); :func:`fused_verdict` says on
+which target metrics it beats the raw scan.
 """
 
 from __future__ import annotations
@@ -33,6 +35,20 @@ class DemoConfig(BaseModel):
     rerun_steps: str = Field("decimated", description="--rerun-steps: decimated (the completed scans only, every "
                                                        "4th diffusion step and the last, compact), N or all "
                                                        "(every scan and step, exact)")
+
+
+#: The metrics on which the fused scene must beat the raw scan (issue 31): evaluate's table but precision and recall,
+#: which F-score combines.
+FUSION_TARGETS = ("cd", "jsd_3d", "jsd_bev", "iou_0.5", "iou_0.2", "iou_0.1", "fscore")
+
+
+def fused_verdict(summary: dict) -> tuple[list[str], list[str]]:
+    """(target metrics on which the fused scene beats the raw scan, those on which it does not) of an
+    evaluation summary holding both (``summary[method][metric]``)."""
+    from .report import better
+
+    wins = [k for k in FUSION_TARGETS if better(k, summary["fused"][k], summary["scan"][k])]
+    return wins, [k for k in FUSION_TARGETS if k not in wins]
 
 
 @dataclass

@@ -126,3 +126,16 @@ def test_scene_takes_the_given_labels_for_completed_points_and_zero_without():
     np.testing.assert_array_equal(sc.labels[sc.source == COMPLETED], given)
     bare = build_scene(obs, mp, scan_labels=lab, map_labels=mlab.astype(np.uint32), completion=comp)
     assert (bare.labels[bare.source == COMPLETED] == 0).all()
+
+
+def test_the_demo_counts_the_target_metrics_the_fused_scene_wins():
+    from pipelines.demo import FUSION_TARGETS, fused_verdict
+
+    scan = {"cd": 0.25, "jsd_3d": 0.50, "jsd_bev": 0.46, "iou_0.5": 0.45, "iou_0.2": 0.33, "iou_0.1": 0.231,
+            "precision": 85.6, "recall": 34.9, "fscore": 49.6}
+    fused = {**scan, "cd": 0.23, "jsd_3d": 0.49, "jsd_bev": 0.45, "iou_0.5": 0.47, "iou_0.2": 0.334,
+             "iou_0.1": 0.232, "precision": 80.7, "fscore": 50.4}
+    wins, losses = fused_verdict({"scan": scan, "fused": fused})
+    assert wins == list(FUSION_TARGETS) and losses == []  # precision is not a target
+    wins, losses = fused_verdict({"scan": scan, "fused": {**fused, "iou_0.1": 0.231, "cd": 0.26}})
+    assert losses == ["cd", "iou_0.1"] and len(wins) == 5  # a tie is not a win

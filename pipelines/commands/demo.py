@@ -54,6 +54,12 @@ def register(app: typer.Typer) -> None:
             res = run_demo(out, cfg, on_progress)
         print_comparison(res.summary, "completion (tiny model) vs the raw scan, the fused scene and the 10x input "
                                       "scan, against the ground truth")
+        if {"fused", "scan"} <= set(res.summary):
+            from ..demo import FUSION_TARGETS, fused_verdict
+
+            wins, losses = fused_verdict(res.summary)
+            console.print(f"fused scene (scan + confident completed points) vs the raw scan: better on {len(wins)} of "
+                          f"{len(FUSION_TARGETS)} target metrics" + (f"; not on {', '.join(losses)}" if losses else ""))
         table = Table(title="demo outputs")
         table.add_column("what")
         table.add_column("where")
