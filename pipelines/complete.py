@@ -241,7 +241,8 @@ def complete_batch(scans: list[ScanInput], cfg: CompleteConfig, record=None,
 
     def draw(sample: int) -> tuple[np.ndarray, list[np.ndarray], list[np.ndarray] | None, float]:
         """One completion of every scan (sample 0: the scans' seeds; sample k: seeds of cfg.seed + k)."""
-        seeds = [s.seed if sample == 0 else scan_seed(cfg.seed + sample, s.key) for s in scans]
+        seeds = [s.seed if sample == 0 else scan_seed(cfg.seed + sample, s.name if s.key[0] == "files" else s.key)
+                 for s in scans]  # sample k draws what seed + k would draw first (a file is seeded by its name)
         gens = [torch.Generator(device=device).manual_seed(sd & 0x7FFF_FFFF_FFFF_FFFF) for sd in seeds]
         x0 = model.sample(x_init, cond, guidance=cfg.guidance, sampler=cfg.sampler, t0=cfg.t0, steps=cfg.steps,
                           solver=cfg.solver, generator=gens, callback=callback if sample == 0 else None)
