@@ -25,6 +25,7 @@ LiDiff's own sampler (reference.md §4.5), for LiDiff's weights ("local" formula
 from __future__ import annotations
 
 import math
+import threading
 from collections.abc import Callable
 
 import torch
@@ -120,19 +121,21 @@ def _solver(solver: str) -> tuple[str, str | None, int]:
     return SOLVERS[solver]
 
 
+#: Held while a scheduler class is imported (see :func:`multistep_scheduler`).
+_IMPORT_LOCK = threading.Lock()
+
+
 def multistep_scheduler(n_train: int, beta_start: float, beta_end: float, steps: int, solver: str = DEFAULT_SOLVER):
     """A diffusers multistep scheduler of ``solver`` on linspace(beta_start, beta_end, n_train), ``steps`` steps."""
     family, algorithm, order = _solver(solver)
     common = dict(num_train_timesteps=n_train, beta_start=beta_start, beta_end=beta_end, beta_schedule="linear",
                   solver_order=order, prediction_type="epsilon")
-    if family == "unipc":
-        from diffusers import UniPCMultistepScheduler
-
-        sched = UniPCMultistepScheduler(**common)
-    else:
-        from diffusers import DPMSolverMultistepScheduler
-
-        sched = DPMSolverMultistepScheduler(algorithm_type=algorithm, **common)
+    with _IMPORT_LOCK:  # diffusers' lazy top-level module is not thread-safe: threads of a dask worker import at once
+        if family == "unipc":
+            from diffusers.schedulers.scheduling_unipc_multistep import UniPCMultistepScheduler as cls
+        else:
+            from diffusers.schedulers.scheduling_dpmsolver_multistep import DPMSolverMultistepScheduler as cls
+    sched = cls(**common) if family == "unipc" else cls(algorithm_type=algorithm, **common)
     sched.set_timesteps(steps)
     return sched
 

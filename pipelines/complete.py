@@ -35,6 +35,7 @@ samplers run on the β schedule it was trained on. Each scan draws its noise fro
 
 from __future__ import annotations
 
+import contextlib
 import zlib
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -574,7 +575,7 @@ def _run_completion(
                 raise DataError(None, "--scheduler processes runs on CPU; use synchronous with --device cuda")
             tasks = [dask.delayed(complete_batch, pure=False)(g, cfg, record) for g in groups]
             os.environ.setdefault("OMP_NUM_THREADS", "1")
-            with Runner(scheduler, workers) as runner:
+            with Runner(scheduler, workers) as runner, _one_torch_thread(scheduler == "threads"):
                 for res in runner.run(tasks, on_item=lambda k, r: [write(c) for c in r]):
                     completions.extend(res)
     finally:
@@ -600,6 +601,23 @@ def _run_completion(
 #: --resample resimulates and from where, which is recomputed on every --resample). A source that writes
 #: sequence scenes still counts a scan as finished only once its scene is there (:func:`resume_keys`).
 RESUME_IGNORED = ("lidpm_version", "input", "run", "batch_size", "device", "mount_offset", "source")
+
+
+@contextlib.contextmanager
+def _one_torch_thread(on: bool):
+    """One intra-op torch thread while ``on`` (scans completed in threads of this process): concurrent tasks share
+    torch's intra-op pool, whose work split then varies with their timing and changes the float sums of a run."""
+    if not on:
+        yield
+        return
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
 
 
 def model_digests(cfg: CompleteConfig) -> dict[str, str | None]:
