@@ -113,28 +113,31 @@ def _required(path):
     return path
 
 
+def _transform(path, words: list[str], what: str, prefix: str, suffix: str, numbers: str | None = None,
+               ) -> np.ndarray:
+    """The rigid 4 x 4 of a calibration's 12 numbers (3 x 4 row-major); a wrong count names ``prefix`` / ``suffix``
+    in the message."""
+    if len(words) != 12:
+        raise DataError(path, f"{prefix}{len(words)} numbers, expected 12 (3x4 row-major{suffix})")
+    m = np.eye(4)
+    m[:3] = _numbers(path, 1, words, numbers or what).reshape(3, 4)
+    return _rigid(path, m, what)
+
+
 def cam0_to_pose(calib_dir) -> np.ndarray:
     """``calib_cam_to_pose.txt``'s ``image_00``: camera 0 -> the pose (IMU/GPS) frame, 4 x 4."""
     path = _required(calib_dir / "calib_cam_to_pose.txt")
     words = _keyed(path).get("image_00")
     if words is None:
         raise DataError(path, "no image_00 line (camera 0 -> pose frame)")
-    if len(words) != 12:
-        raise DataError(path, f"image_00: {len(words)} numbers, expected 12 (3x4 row-major)")
-    m = np.eye(4)
-    m[:3] = _numbers(path, 1, words, "image_00").reshape(3, 4)
-    return _rigid(path, m, "image_00")
+    return _transform(path, words, "image_00", "image_00: ", "")
 
 
 def cam0_to_velo(calib_dir) -> np.ndarray:
     """``calib_cam_to_velo.txt``: camera 0 -> velodyne, 4 x 4 (one line of 12 numbers)."""
     path = _required(calib_dir / "calib_cam_to_velo.txt")
-    words = path.read_text().split()
-    if len(words) != 12:
-        raise DataError(path, f"{len(words)} numbers, expected 12 (3x4 row-major camera 0 -> velodyne)")
-    m = np.eye(4)
-    m[:3] = _numbers(path, 1, words, "the 3x4 transform").reshape(3, 4)
-    return _rigid(path, m, "camera 0 -> velodyne")
+    return _transform(path, path.read_text().split(), "camera 0 -> velodyne", "", " camera 0 -> velodyne",
+                      "the 3x4 transform")
 
 
 def rect_00(calib_dir) -> np.ndarray:
