@@ -11,6 +11,11 @@ and ``none`` (no dynamic-point removal at all). Reported:
 * **trail**: map points inside any moving object's box at any scan's time (the exact tracks of the world),
   for each map, and the fraction of the unfiltered map's trail the visibility test removes.
 
+``--grid`` adds ``visibility-grid``: the label-free map with every range image on the sensor-agnostic fixed angular
+grid (:mod:`lidpm_data.drive.angular_grid`, what the visibility tests fall back to where rings are unreliable)
+instead of the scans' rings, and reports kept / extra of both label-free maps per distance band (a map point's
+distance to the nearest scan position): the fallback's cost against the ring-based map.
+
 Run::
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_labelfree_map.py
@@ -55,6 +60,7 @@ def main() -> None:
     ap.add_argument("--worlds", default="hdl64e:7,hdl32e:7,hdl64e:13", help="SENSOR:SEED, comma-separated")
     ap.add_argument("--world-scans", type=int, default=40)
     ap.add_argument("--work", type=Path, default=Path("/tmp/lidpm_fidelity"))
+    ap.add_argument("--grid", action="store_true", help="also the label-free map on the fixed angular grid, per band")
     args = ap.parse_args()
     print("| world | map | points | kept (labelled within 0.2 m) | extra (> 0.3 m from labelled) | trail points |")
     print("|---|---|---|---|---|---|")
@@ -71,11 +77,16 @@ def main() -> None:
                 (seq / name).symlink_to((root / "sequences/00" / name).resolve())
         truth = load_truth(root / "sequences/00")
         maps = {}
-        for mode, tree in (("labels", root), ("visibility", bare), ("none", bare)):
+        modes = [("labels", root), ("visibility", bare), ("none", bare)]
+        if args.grid:
+            modes.append(("visibility-grid", bare))
+        for mode, tree in modes:
             store = args.work / f"store_{root.name}_{mode}.zarr"
             if not (store / ".built").is_file():
                 t0 = time.perf_counter()
-                build(tree, store, until="map", scheduler="threads", config=BuildConfig(map_dynamic=mode))
+                with on_the_angular_grid(mode.endswith("-grid")):
+                    build(tree, store, until="map", scheduler="threads",
+                          config=BuildConfig(map_dynamic=mode.removesuffix("-grid")))
                 (store / ".built").write_text("")
                 print(f"built {store.name} in {time.perf_counter() - t0:.0f} s", flush=True)
             maps[mode] = open_store(store).read_map("00")[0].astype(np.float64)
@@ -88,6 +99,53 @@ def main() -> None:
                   f"{trails[mode]:,} |", flush=True)
         removed = 1 - trails["visibility"] / max(trails["none"], 1)
         print(f"| {sensor} seed {seed} | visibility removes | | | | {100 * removed:.1f} % of the trail |")
+        if args.grid:
+            bands(maps, truth, f"{sensor} seed {seed}")
+
+
+BANDS = ((0.0, 20.0), (20.0, 40.0), (40.0, 80.0), (80.0, 1e9))
+
+
+def bands(maps: dict, truth, world: str) -> None:
+    """Kept and extra of the two label-free maps per distance band (to the nearest scan position), and the grid's
+    difference (percentage points)."""
+    from scipy.spatial import cKDTree
+
+    positions = cKDTree(truth.lidar_poses[:, :3, 3])
+    ref = cKDTree(maps["labels"])
+    dist_ref = positions.query(maps["labels"])[0]
+    print(f"\n{world}: per band (distance to the nearest scan position)")
+    print("| band (m) | labelled points | kept rings / grid | extra rings / grid | grid - rings (kept, extra) |")
+    print("|---|---|---|---|---|")
+    for lo, hi in BANDS:
+        sel = (dist_ref >= lo) & (dist_ref < hi)
+        row = {}
+        for mode in ("visibility", "visibility-grid"):
+            pts = maps[mode]
+            d = positions.query(pts)[0]
+            mine = pts[(d >= lo) & (d < hi)]
+            kept = float((cKDTree(pts).query(maps["labels"][sel])[0] < 0.2).mean()) if sel.any() else float("nan")
+            extra = float((ref.query(mine)[0] > 0.3).mean()) if len(mine) else float("nan")
+            row[mode] = (100 * kept, 100 * extra)
+        (kr, er), (kg, eg) = row["visibility"], row["visibility-grid"]
+        print(f"| {lo:g}-{hi:g} | {int(sel.sum()):,} | {kr:.2f} / {kg:.2f} % | {er:.2f} / {eg:.2f} % | "
+              f"{kg - kr:+.2f}, {eg - er:+.2f} |", flush=True)
+
+
+def on_the_angular_grid(on: bool):
+    """Every range image of this process on the fixed angular grid (no kept rings, recovered rings never trusted)
+    while ``on``: how the label-free map fares where the fallback is all it has."""
+    import contextlib
+    from unittest import mock
+
+    from lidpm_data.drive import angular_grid
+    from lidpm_data.store import Store
+
+    stack = contextlib.ExitStack()
+    if on:
+        stack.enter_context(mock.patch.object(Store, "read_rings", lambda self, seq, i, counts=None: None))
+        stack.enter_context(mock.patch.object(angular_grid, "reliable", lambda rings: False))
+    return stack
 
 
 if __name__ == "__main__":
