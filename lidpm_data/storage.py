@@ -491,6 +491,41 @@ class RemotePath:
         return self.read_bytes().decode()
 
 
+def cache_root() -> Path:
+    """Where lidpm keeps what it can make again: ``$LIDPM_CACHE`` or ``~/.cache/lidpm``."""
+    env = os.environ.get("LIDPM_CACHE")
+    return Path(env).expanduser() if env else Path.home() / ".cache" / "lidpm"
+
+
+def local_copy(path: Path | RemotePath) -> Path:
+    """A local path with ``path``'s content, for libraries that read local files only (rosbags): the path itself
+    when it is local; a remote file or folder fetched once per machine into ``cache_root()/remote/`` (named by the
+    URL and the remote size, so a changed object is fetched again; written to a temporary name, then renamed, so a
+    killed fetch leaves nothing that is taken for whole)."""
+    if not isinstance(path, RemotePath):
+        return Path(path)
+    import hashlib
+    import shutil
+
+    info = path._info() or {}
+    size = int(info.get("size") or 0)
+    key = hashlib.sha1(f"{path}|{size}".encode()).hexdigest()[:16]
+    target = cache_root() / "remote" / key / path.name
+    if target.exists():
+        return target
+    tmp = target.parent / f".{path.name}.tmp{os.getpid()}"
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.parent.mkdir(parents=True, exist_ok=True)
+    with remote_errors(str(path)):
+        path.fs.get(path._path + ("/" if path.is_dir() else ""), str(tmp) + ("/" if path.is_dir() else ""),
+                    recursive=path.is_dir())
+    try:
+        os.replace(tmp, target)
+    except OSError:  # another process fetched it first
+        shutil.rmtree(tmp, ignore_errors=True)
+    return target
+
+
 def as_path(path: str | Path | RemotePath, storage_options: dict | None = None) -> Path | RemotePath:
     """An absolute :class:`~pathlib.Path` for a local path or ``file://`` URL (dask workers may run in another
     directory), a :class:`RemotePath` for other URLs."""

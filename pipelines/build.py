@@ -741,11 +741,10 @@ DEMO_SYNTH = {"sequences": ["00"], "n_scans": 30, "seed": 0, "n_azimuth": 1024}
 
 
 def cache_dir() -> Path:
-    """``$LIDPM_CACHE`` or ``~/.cache/lidpm``."""
-    import os
+    """``$LIDPM_CACHE`` or ``~/.cache/lidpm`` (:func:`lidpm_data.storage.cache_root`)."""
+    from lidpm_data.storage import cache_root
 
-    env = os.environ.get("LIDPM_CACHE")
-    return Path(env).expanduser() if env else Path.home() / ".cache" / "lidpm"
+    return cache_root()
 
 
 def synthetic_dataset(settings: dict | None = None, progress: Callable[[str, int, int], None] | None = None,

@@ -163,29 +163,69 @@ def _written_as(fmt: str, world, out):
         from _fixture_waymo import write_waymo
 
         return write_waymo(world, out)
+    if fmt == "rosbag":
+        from _fixture_rosbag import write_bag
+
+        out.mkdir(parents=True)
+        return write_bag(world, out / "drive.bag")
+    if fmt == "folder":  # the scans as a folder of KITTI .bin files: no labels, no poses
+        import shutil
+
+        shutil.copytree(world / "sequences" / "00" / "velodyne", out)
+        return out
     from _fixture_posed_pcd import write_posed_pcd
 
     return write_posed_pcd(out, world)
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("fmt", ["nuscenes", "kitti360", "argoverse2", "waymo", "posed-pcd"])
-def test_every_reader_reads_the_same_from_s3_as_from_disk(s3, tmp_path, fmt):
-    """Each dataset layout, written from one synthetic world, builds to equal stores (array by array, records but
-    their source paths) from local disk and from the S3 server: the readers read both through the same code."""
+@pytest.mark.parametrize("fmt", ["nuscenes", "kitti360", "argoverse2", "waymo", "posed-pcd", "rosbag", "folder",
+                                 "ouster"])
+def test_every_reader_reads_the_same_from_s3_as_from_disk(s3, tmp_path, fmt, monkeypatch):
+    """Each dataset layout, written from one synthetic world (Ouster: the real recording in ../shared/data),
+    builds to equal stores (array by array, records but their source paths) from local disk and from the S3
+    server: the readers read both through the same code (a bag, which rosbags reads from local files only, through
+    its one fetched copy). Drives without poses (a bag, a folder) get the same KISS-ICP poses."""
     from _readertools import synth_drive
 
     endpoint, fs = s3
-    root = _written_as(fmt, synth_drive(tmp_path / "world", n_scans=3, seed=3), tmp_path / fmt)
-    prefix = f"lidpm/readers-{fmt}/{root.name}"  # the same folder name (an Argoverse 2 log's is its id)
-    fs.put(str(root) + "/", prefix + "/", recursive=True)
+    monkeypatch.setenv("LIDPM_CACHE", str(tmp_path / "cache"))
+    if fmt == "ouster":
+        from conftest import SHARED_DATA
+
+        folder = SHARED_DATA / "ouster"
+        if not (folder / "OS-1-128_v2.3.0_1024x10.json").is_file():
+            pytest.skip("the Ouster recordings are not present")
+        root = tmp_path / "os1"
+        root.mkdir()
+        for name in ("OS-1-128_v2.3.0_1024x10_lb_n3.pcap", "OS-1-128_v2.3.0_1024x10.json",
+                     "OS-1-128_v2.3.0_1024x10_lb_n3_poses_kitti.txt"):
+            (root / name).write_bytes((folder / name).read_bytes())
+    else:
+        root = _written_as(fmt, synth_drive(tmp_path / "world", n_scans=3, seed=3), tmp_path / fmt)
+    prefix = f"lidpm/readers-{fmt}/{root.name}"  # the same name (an Argoverse 2 log's is its id)
+    if root.is_dir():
+        fs.put(str(root) + "/", prefix + "/", recursive=True)
+    else:
+        fs.put(str(root), prefix)
     opts = {"endpoint_url": endpoint}
     cfg = BuildConfig(**SMALL)
-    build(root, tmp_path / "disk.zarr", config=cfg, fmt=fmt)
-    build(f"s3://{prefix}", f"s3://{prefix}.zarr", config=cfg, storage_options=opts, fmt=fmt)
+    poses = "kiss-icp" if fmt in ("rosbag", "folder") else "file"
+    build(root, tmp_path / "disk.zarr", config=cfg, fmt=fmt, poses=poses)
+    build(f"s3://{prefix}", f"s3://{prefix}.zarr", config=cfg, storage_options=opts, fmt=fmt, poses=poses)
     local = tmp_path / "s3copy.zarr"
     fs.get(f"{prefix}.zarr/", str(local) + "/", recursive=True)
-    assert_same_store(tmp_path / "disk.zarr", local, sources=False)
+    if poses == "file":
+        assert_same_store(tmp_path / "disk.zarr", local, sources=False)
+    else:  # KISS-ICP's estimates differ in the last bits between runs (its threads): the scans read must not
+        from _buildtools import store_arrays
+
+        xa, xb = store_arrays(tmp_path / "disk.zarr"), store_arrays(local)
+        raw = sorted(k for k in xa if "/raw/" in k)
+        assert raw and raw == sorted(k for k in xb if "/raw/" in k)
+        for k in raw:
+            np.testing.assert_array_equal(xa[k], xb[k], err_msg=k)
+        np.testing.assert_allclose(xa["sequences/00/poses"], xb["sequences/00/poses"], atol=1e-9)
     disk, remote = open_store(tmp_path / "disk.zarr"), open_store(local)
     d, r = disk.drive_info(disk.sequences[0]), remote.drive_info(remote.sequences[0])
     assert {k: v for k, v in d.items() if k != "notes"} == {k: v for k, v in r.items() if k != "notes"}

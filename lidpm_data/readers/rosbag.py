@@ -18,8 +18,9 @@ the time the points' times count from). No poses: bags carry none a reader can t
 tree (``/tf`` is not read): ``build --poses kiss-icp`` estimates them.
 
 The drive is small and picklable: the bag's path, the topic and per scan the message's log time (ns) and its
-rank among the topic's messages logged at that time; :meth:`RosbagDrive.read` re-opens the bag. Bags are read
-from local paths (rosbags reads local files only).
+rank among the topic's messages logged at that time; :meth:`RosbagDrive.read` re-opens the bag. rosbags reads local
+files only: a bag on object storage is fetched once per machine into the cache
+(:func:`lidpm_data.storage.local_copy`) and read there.
 """
 
 from __future__ import annotations
@@ -30,7 +31,7 @@ import numpy as np
 
 from ..errors import DataError
 from ..formats.pointio import cloud_from_fields
-from ..storage import RemotePath, as_path
+from ..storage import as_path, local_copy
 from .base import Dataset, Drive, DriveInfo, Scan
 
 NAME = "rosbag"
@@ -161,7 +162,7 @@ class RosbagDrive(Drive):
     max_points: int = 1
 
     def read(self, i: int) -> Scan:
-        reader = _open_reader(self.path)
+        reader = _open_reader(local_copy(self.path))
         try:
             conns = [c for c in reader.connections if c.topic == self.topic]
             t = self.log_times[i]
@@ -189,10 +190,8 @@ def open_dataset(root, sequences: list[str] | None = None, topic: str | None = N
     from ..formats import kitti
 
     root = as_path(root)
-    if isinstance(root, RemotePath):
-        raise DataError(root, "bags are read from local paths (rosbags reads local files): copy the bag here")
     found = kitti.select_sequences(["00"], sequences, root)
-    reader = _open_reader(root)
+    reader = _open_reader(local_copy(root))
     try:
         topics = pointcloud_topics(reader)
         if topic is None:
