@@ -25,7 +25,6 @@ they decide from side files (a declared instantaneous scanner, a calibration) is
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Literal
 
 import numpy as np
 
@@ -36,7 +35,6 @@ from ..errors import DataError
 #: them from the azimuth), ``compensated`` (already motion compensated by the dataset: never deskewed again),
 #: ``instantaneous`` (declared measured at one instant, as simulators do), ``none`` (nothing said: judged from
 #: the scans).
-TimeSource = Literal["per point", "swept", "compensated", "instantaneous", "none"]
 TIME_SOURCES: tuple[str, ...] = ("per point", "swept", "compensated", "instantaneous", "none")
 
 
@@ -78,14 +76,6 @@ class Scan:
             out[:, 3] = self.intensity
         return out
 
-    def subset(self, keep: np.ndarray) -> Scan:
-        """The scan restricted to ``keep`` (a mask or indices); origins stay."""
-        def cut(v):
-            return None if v is None else v[keep]
-
-        return Scan(self.xyz[keep], cut(self.intensity), cut(self.ring), cut(self.time), cut(self.labels),
-                    self.origins, cut(self.lidar))
-
 
 @dataclass(frozen=True)
 class DriveInfo:
@@ -103,6 +93,10 @@ class DriveInfo:
     sensor: str | None = None  # the sensor's name when the dataset states it
     lidars: tuple[str, ...] = ()  # the lidars merged into each scan (Argoverse 2: up_lidar, down_lidar)
     notes: tuple[str, ...] = ()  # what the reader decided from side files or left out ("3 frames without a pose")
+
+    def __post_init__(self) -> None:
+        if self.time_source not in TIME_SOURCES:
+            raise ValueError(f"time_source {self.time_source!r}: one of {', '.join(TIME_SOURCES)}")
 
     def record(self) -> dict:
         return {"reader": self.reader, "name": self.name, "pose_source": self.pose_source,
