@@ -108,14 +108,15 @@ def task_raw(store, seq: str, i: int, drive) -> dict:
     return {"status": "done", "seq": seq, "i": i, "points": int(len(pts)), "record": record}
 
 
-def _sweep_times(st, seq: str, i: int, counts: dict, xyz: np.ndarray, sweep) -> np.ndarray:
-    """Scan ``i``'s per-point times in sweeps since its pose time: the stored times over the scan period where
-    the drive gave them, else from the azimuth (:func:`~lidpm_data.drive.deskew.sweep_times`)."""
+def _sweep_times(raw: dict, period: float, sweep) -> np.ndarray:
+    """A scan's per-point times in sweeps since its pose time (``raw``: its raw arrays): the stored times over the
+    sweep's ``period`` where the drive gave them, else from the azimuth
+    (:func:`~lidpm_data.drive.deskew.sweep_times`)."""
     from lidpm_data.drive.deskew import sweep_times
 
-    if counts.get("time"):
-        return st.read_stage(seq, i, "raw", counts)["time"].astype(np.float64) / st.scan_period(seq)
-    return sweep_times(xyz, sweep)
+    if "time" in raw:
+        return raw["time"].astype(np.float64) / period
+    return sweep_times(raw["points"][:, :3], sweep)
 
 
 def task_map_leaf(store, seq: str, scans: list[int], cfg: dict, raw_counts: list[dict], dynamic: str = "labels",
@@ -150,7 +151,7 @@ def task_map_leaf(store, seq: str, scans: list[int], cfg: dict, raw_counts: list
             keep &= (sem > c.static_label_min) & (sem < c.static_label_max)
         xyz = pts[:, :3]
         if deskewed:
-            xyz = deskew(xyz, st.sweep_motion(seq, i), _sweep_times(st, seq, i, counts, xyz, sweep))
+            xyz = deskew(xyz, st.sweep_motion(seq, i), _sweep_times(raw, st.scan_period(seq), sweep))
         part = G.dedupe(G.to_world(xyz[keep], poses[i]), sem[keep], c.map_voxel, pts[keep, 3])
         if by_visibility and len(part):
             others = [views[j] for j in range(i - c.visibility_window, i + c.visibility_window + 1)
@@ -527,13 +528,17 @@ def _sequence_poses(st, seq: str, so, progress: Progress) -> tuple[np.ndarray, d
     return est.poses, est.record()
 
 
+#: The drives' time sources (:data:`lidpm_data.readers.base.TIME_SOURCES`) whose scans carry a sweep to undo.
+SWEPT_SOURCES = ("per point", "swept")
+
+
 def _sweeping(so, xyz: np.ndarray) -> bool:
     """Whether a drive's scans carry sweep distortion: its reader gives per-point times (the data says so), or
     the scans are neither declared instantaneous nor motion compensated and look as the sensor recorded them
     (their rings fit their lasers' cones; motion-compensated files such as KITTI odometry's do not)."""
     source = so.info.time_source
     if source != "none":
-        return source in ("per point", "swept")
+        return source in SWEPT_SOURCES
     from lidpm_data.drive.rings import recover_rings
 
     try:
@@ -564,7 +569,7 @@ def _judge_sweep(st, seq: str, so, cfg: BuildConfig, good: list[int]) -> bool:
     from lidpm_data.drive.deskew import pair_says_swept
 
     if so.info.time_source != "none":
-        return so.info.time_source in ("per point", "swept")
+        return so.info.time_source in SWEPT_SOURCES
 
     def xyz(i: int) -> np.ndarray:
         return st.read_stage(seq, i, "raw", st.scan_record(seq, i, "raw").get("counts", {}))["points"][:, :3]

@@ -61,30 +61,26 @@ class StoreScenes:
                                 bool(rec.get("deskewed", False)))}
         return self._maps[seq]
 
-    def map_rows_near(self, seq: str, pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(rows of the map within ``cfg.radius`` (x/y) of the pose, those points in the pose's frame
-        (float64))."""
+    def map_rows_near(self, seq: str, pose: np.ndarray, radius: float | None = None,
+                      ) -> tuple[np.ndarray, np.ndarray]:
+        """(rows of the map within ``radius`` (x/y; default ``cfg.radius``) of the pose, those points in the
+        pose's frame (float64))."""
         from lidpm_data.geometry import invert_pose
         from lidpm_data.kernels import near_in_frame
 
+        radius = self.cfg.radius if radius is None else radius
         pts, _, _, index, _ = self._map(seq)
-        ranges = np.asarray(index.ranges_near(pose[:3, 3], self.cfg.radius), np.int64).reshape(-1, 2)
+        ranges = np.asarray(index.ranges_near(pose[:3, 3], radius), np.int64).reshape(-1, 2)
         return near_in_frame(pts, ranges[:, 0].copy(), ranges[:, 1].copy(), float(pose[0, 3]), float(pose[1, 3]),
-                             float(self.cfg.radius), invert_pose(pose))
+                             float(radius), invert_pose(pose))
 
     def labelled_map(self, seq: str, pose: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
         """(points in the pose's frame (float64), their labels) of the map within ``radius`` (x/y) of the pose:
         what completed points are labelled from; empty when the sequence has no built map."""
-        from lidpm_data.geometry import invert_pose
-        from lidpm_data.kernels import near_in_frame
-
         if not self.store.map_record(seq).get("done"):
             return np.zeros((0, 3)), np.zeros(0, np.uint32)
-        pts, labels, _, index, _ = self._map(seq)
-        ranges = np.asarray(index.ranges_near(pose[:3, 3], radius), np.int64).reshape(-1, 2)
-        rows, local = near_in_frame(pts, ranges[:, 0].copy(), ranges[:, 1].copy(), float(pose[0, 3]),
-                                    float(pose[1, 3]), float(radius), invert_pose(pose))
-        return local, np.asarray(labels)[rows].astype(np.uint32)
+        rows, local = self.map_rows_near(seq, pose, radius)
+        return local, np.asarray(self._map(seq)[1])[rows].astype(np.uint32)
 
     def visible_map(self, seq: str, pose: np.ndarray, own, same_origin: bool) -> tuple[np.ndarray, np.ndarray]:
         """(rows, points in the scan's frame as float32) of the map around the pose that a sensor at the scan's

@@ -56,6 +56,8 @@ def cloud_format(path) -> str:
 INTENSITY_NAMES = ("intensity", "intensities", "remission", "reflectance")
 
 
+#: Field names a .pcd / .ply / PointCloud2 may give the laser (ring) id (the first present is used).
+RING_NAMES = ("ring", "channel", "laser_number", "laser_id")
 #: Field names a .pcd / .ply / PointCloud2 may give the per-point time (the first present is used): Velodyne's
 #: ROS driver ``time`` (s since the sweep began), Ouster's ``t`` (ns since the frame began), Hesai's and
 #: others' ``timestamp`` (absolute s or ns), Livox's ``offset_time`` (ns).
@@ -97,8 +99,7 @@ def cloud_from_fields(path, cols: dict[str, np.ndarray], what: str = "field") ->
     inten = next((cols[k] for k in INTENSITY_NAMES if k in cols and cols[k].ndim == 1), None)
     if inten is not None:
         inten = _finite_column(path, inten, "intensity")
-    ring_name = next((k for k in ("ring", "channel", "laser_number", "laser_id") if k in cols and cols[k].ndim == 1),
-                     None)
+    ring_name = next((k for k in RING_NAMES if k in cols and cols[k].ndim == 1), None)
     ring = _ring(path, cols[ring_name]) if ring_name else None
     label = _label(path, cols["label"]) if "label" in cols and cols["label"].ndim == 1 else None
     time_name = next((k for k in TIME_NAMES if k in cols and cols[k].ndim == 1), None)

@@ -30,7 +30,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..errors import DataError
-from ..formats.pointio import cloud_from_fields
+from ..formats.pointio import RING_NAMES, TIME_NAMES, cloud_from_fields
 from ..storage import as_path, local_copy
 from .base import Dataset, Drive, DriveInfo, Scan
 
@@ -217,8 +217,8 @@ def open_dataset(root, sequences: list[str] | None = None, topic: str | None = N
             max_points = max(max_points, int(msg.height) * int(msg.width))
             if k == 0:
                 names = {f.name for f in msg.fields}
-                ring = bool(names & {"ring", "channel", "laser_number", "laser_id"})
-                time = bool(names & {"t", "time", "timestamp", "offset_time", "time_offset", "stamp"})
+                ring = bool(names & set(RING_NAMES))
+                time = bool(names & set(TIME_NAMES))
     finally:
         reader.close()
     if not log_times:
