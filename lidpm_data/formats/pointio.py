@@ -78,7 +78,8 @@ def read_cloud(path) -> Cloud:
         pts = read_bin(path, 5)
         return Cloud(pts[:, :3].copy(), pts[:, 3].copy(), _ring(path, pts[:, 4]))
     if fmt == "npy":
-        return _read_npy(path, path.read_bytes())
+        with path.open("rb") as fh:
+            return _read_npy(path, fh)
     from .plypcd import decode_pcd, decode_ply
 
     cols = (decode_ply if fmt == "ply" else decode_pcd)(path, path.read_bytes())
@@ -131,35 +132,35 @@ def point_times(path, values: np.ndarray) -> np.ndarray | None:
                           "(expected 2 ms to 1 s)")
 
 
-def _read_npy(path, data: bytes) -> Cloud:
-    """A 2-D numeric ``.npy`` array: its header is read and checked against the file's size before any data
-    (a damaged header could otherwise ask numpy for terabytes, or print numpy's own warnings)."""
-    import io
+def _read_npy(path, fh) -> Cloud:
+    """A 2-D numeric ``.npy`` array from an open binary file: its header is read and checked against the file's
+    size before any data is read (a damaged header could otherwise ask numpy for terabytes, or print numpy's own
+    warnings)."""
     import warnings
 
     from numpy.lib import format as npf
 
-    with io.BytesIO(data) as fh:
-        try:
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore")  # e.g. numpy's "created on Python 2" note
-                version = npf.read_magic(fh)
-                read = npf.read_array_header_1_0 if version == (1, 0) else npf.read_array_header_2_0
-                shape, fortran, dtype = read(fh)
-        except Exception as exc:  # noqa: BLE001 - numpy parses the header with ast / tokenize: any error
-            text = str(exc).splitlines()[0] if str(exc).strip() else type(exc).__name__
-            raise DataError(path, f"not a readable .npy array (header: {text[:120]})") from None
-        offset = fh.tell()
-        size = len(data) - offset
-        if len(shape) != 2 or shape[1] < 3:
-            raise DataError(path, f"array of shape {shape}; expected N x 3 or more columns")
-        if dtype.hasobject or dtype.kind not in "fiu":
-            raise DataError(path, f"array of dtype {dtype}; expected numbers (float or integer)")
-        need = shape[0] * shape[1] * dtype.itemsize
-        if size != need:
-            raise DataError(path, f"{'truncated' if size < need else 'extra bytes'}: the .npy header announces "
-                                  f"{shape} {dtype} ({need} bytes), the file holds {size}")
-        arr = np.frombuffer(fh.read(need), dtype=dtype).reshape(shape, order="F" if fortran else "C")
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # e.g. numpy's "created on Python 2" note
+            version = npf.read_magic(fh)
+            read = npf.read_array_header_1_0 if version == (1, 0) else npf.read_array_header_2_0
+            shape, fortran, dtype = read(fh)
+    except Exception as exc:  # noqa: BLE001 - numpy parses the header with ast / tokenize: any error
+        text = str(exc).splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise DataError(path, f"not a readable .npy array (header: {text[:120]})") from None
+    offset = fh.tell()
+    size = fh.seek(0, 2) - offset
+    if len(shape) != 2 or shape[1] < 3:
+        raise DataError(path, f"array of shape {shape}; expected N x 3 or more columns")
+    if dtype.hasobject or dtype.kind not in "fiu":
+        raise DataError(path, f"array of dtype {dtype}; expected numbers (float or integer)")
+    need = shape[0] * shape[1] * dtype.itemsize
+    if size != need:
+        raise DataError(path, f"{'truncated' if size < need else 'extra bytes'}: the .npy header announces "
+                              f"{shape} {dtype} ({need} bytes), the file holds {size}")
+    fh.seek(offset)
+    arr = np.frombuffer(fh.read(need), dtype=dtype).reshape(shape, order="F" if fortran else "C")
     with np.errstate(over="ignore", invalid="ignore"):
         xyz = np.ascontiguousarray(arr[:, :3], dtype=np.float32)
     check_coordinates(path, xyz)
