@@ -83,9 +83,7 @@ def task_raw(store, seq: str, i: int, drive) -> dict:
     from lidpm_data.store import Store, digest_arrays, kept_rings
 
     try:
-        scan = drive.read(i)
-        if len(scan) == 0:
-            raise DataError(drive.source(i), "empty scan (0 bytes, no points)")
+        scan = drive.read_nonempty(i)
     except DataError as exc:
         if exc.path is None:
             exc = DataError(drive.source(i), exc.problem)

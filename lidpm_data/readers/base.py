@@ -156,6 +156,14 @@ class Drive:
     def read(self, i: int) -> Scan:  # pragma: no cover - every reader implements it
         raise NotImplementedError
 
+    def read_nonempty(self, i: int) -> Scan:
+        """:meth:`read`, refusing a scan without points (a :class:`DataError` naming its file): what ``build``
+        and ``check`` read."""
+        scan = self.read(i)
+        if len(scan) == 0:
+            raise DataError(self.source(i), "empty scan (0 bytes, no points)")
+        return scan
+
     def point_bound(self) -> int:
         """At least the number of points of any scan (the store's row width); readers answer from file sizes
         or headers where they can."""

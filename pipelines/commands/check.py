@@ -47,7 +47,6 @@ def register(app: typer.Typer) -> None:
         from rich.progress import Progress
         from rich.table import Table
 
-        from lidpm_data.errors import DataError
         from lidpm_data.readers import open_dataset
         from lidpm_data.store import kept_rings
         from lidpm_data.store.stage_records import ring_summary
@@ -65,9 +64,7 @@ def register(app: typer.Typer) -> None:
                 task = progress.add_task(f"sequence {s}", total=len(drive))
                 n_points, rings = 0, []
                 for i in range(len(drive)):
-                    scan = drive.read(i)
-                    if len(scan) == 0:
-                        raise DataError(drive.source(i), "empty scan (0 bytes, no points)")
+                    scan = drive.read_nonempty(i)
                     n_points += len(scan)
                     rings.append(kept_rings(scan.xyz, scan.ring, scan.lidar)[1])  # as the build keeps them
                     progress.advance(task)
