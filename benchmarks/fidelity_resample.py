@@ -14,10 +14,13 @@ Sources per scan (``--sources``):
 * ``raw``: the whole scan, every point, as ``lidpm-data resample SCAN`` resimulates it (its defaults: z-buffer,
   interpolated front surface); ``raw-nearest``: the same with the nearest-point rule (the earlier default);
 * ``completion``: the model's output alone; ``fused``: :func:`lidpm_data.drive.fusion.fuse` of the scan and the
-  completion (``complete --resample --source fused``);
+  completed points the model is confident of (``complete --resample --source fused``: the product's rule,
+  :func:`lidpm_data.drive.confidence.confident_mask` with ``--samples`` completions of seeds 0, 1, ...;
+  ``--keep all`` fuses every completed point, as before the rule);
 * ``scene-nocomp``: the scan's sequence scene without any model (``resample STORE --stage scene``): the scan plus
   the store's map around it (:mod:`pipelines.scenes`); ``scene``: the same plus the completed points where no
-  scan of the window saw anything (the default source of ``complete --resample`` on a store);
+  scan of the window saw anything, of those the model is confident of (the default source of ``complete
+  --resample`` on a store);
 * ``map``: the oracle of earlier sessions: the static points of every scan (labels) cropped to 50 m.
 
 The scene sources are computed for each build of the world's store (``--builds``): ``labels`` (the world as
@@ -49,6 +52,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from lidpm_data.drive.confidence import ConfidenceConfig, confident_mask  # noqa: E402
 from lidpm_data.drive.fusion import FusionConfig, fuse  # noqa: E402
 from lidpm_data.formats import kitti  # noqa: E402
 from lidpm_data.metrics import nn_distances  # noqa: E402
@@ -95,10 +99,11 @@ def world(work: Path, sensor: str, n_scans: int, seed: int) -> Path:
     return root
 
 
-def completions(root: Path, work: Path, scans: list[int], args) -> dict[int, np.ndarray]:
-    """{scan: completion} of the world's scan files, computed once per (world, checkpoint, refinement, options).
-    A refined completion refines the cached unrefined one (what ``complete`` does: the post-processed diffusion
-    output gets its 6x offsets and is post-processed again), so both share one diffusion run."""
+def completions(root: Path, work: Path, scans: list[int], args, seed: int = 0) -> dict[int, np.ndarray]:
+    """{scan: completion} of the world's scan files, computed once per (world, checkpoint, refinement, options,
+    seed). A refined completion refines the cached unrefined one (what ``complete`` does: the post-processed
+    diffusion output gets its 6x offsets and is post-processed again), so both share one diffusion run. Seed k
+    draws what ``complete --seed 0``'s sample k draws (its confidence rule's other samples)."""
     from lidpm_data.formats.pointio import read_cloud, write_cloud
     from pipelines.complete import (
         CompleteConfig,
@@ -112,12 +117,13 @@ def completions(root: Path, work: Path, scans: list[int], args) -> dict[int, np.
 
     ckpt = args.checkpoint or default_checkpoint()
     refine = resolve_refine(args.refine, args.checkpoint)
-    tag = Path(ckpt).stem + (f"_{args.tag}" if args.tag else "")
+    tag = Path(ckpt).stem + (f"_{args.tag}" if args.tag else "") + (f"_seed{seed}" if seed else "")
     out = work / f"complete_{root.name}_{tag}"
     names = {i: out / "ply" / f"{i:06d}.ply" for i in scans}
     todo = [i for i, p in names.items() if not p.is_file()]
     velodyne = root / "sequences" / "00" / "velodyne"
-    cfg = CompleteConfig(checkpoint=ckpt, seed=0, **json.loads(args.complete_options))
+    options = {"confidence": {"keep": "all"}, **json.loads(args.complete_options)}  # samples: drawn here, per seed
+    cfg = CompleteConfig(checkpoint=ckpt, seed=seed, **options)
     if todo:
         files = sorted(velodyne.iterdir())
         t0 = time.perf_counter()
@@ -226,6 +232,10 @@ def main() -> None:
     ap.add_argument("--complete-options", default="{}", help="JSON of extra CompleteConfig fields")
     ap.add_argument("--tag", default="", help="names the cached completions of these options")
     ap.add_argument("--fusion", default="{}", help="JSON of FusionConfig fields")
+    ap.add_argument("--keep", choices=("confident", "all"), default="confident",
+                    help="completed points fused / added to the scene: the product's confidence rule (default) or all")
+    ap.add_argument("--samples", type=int, default=2, help="with --keep confident: completions per scan (seeds 0, 1, "
+                                                           "...) the rule compares, as `complete --samples`")
     ap.add_argument("--scene", default="{}", help="JSON of SceneConfig fields")
     ap.add_argument("--work", type=Path, default=Path("/tmp/lidpm_fidelity"), help="worlds, stores, completions")
     ap.add_argument("--json", type=Path, default=None, help="write every per-scan number here")
@@ -239,6 +249,7 @@ def main() -> None:
     builds = args.builds.split(",")
     scene_sources = [s for s in sources if s in ("scene", "scene-nocomp")]
     fcfg = FusionConfig(**json.loads(args.fusion))
+    ccfg = ConfidenceConfig()
     scfg = SceneConfig(**json.loads(args.scene))
     rows: list[dict] = []
     names: list[str] = []
@@ -249,6 +260,8 @@ def main() -> None:
         seq = kitti.open_sequence(root, "00")
         need_comp = {"completion", "fused", "scene"} & set(sources)
         comp = completions(root, args.work, scans, args) if need_comp else {}
+        others = [completions(root, args.work, scans, args, seed=k) for k in range(1, args.samples)] \
+            if need_comp and args.keep == "confident" else []
         scenes = {b: StoreScenes(open_store(store_of(root, args.work, b)), scfg) for b in builds} \
             if scene_sources else {}
         world_map = None
@@ -275,7 +288,9 @@ def main() -> None:
                 local = world_map @ inv[:3, :3].T + inv[:3, 3]
                 srcs["map"] = (local[np.linalg.norm(local, axis=1) < 50.0], None, {})
             if i in comp:
-                fz = fuse(pts[:, :3], comp[i], fcfg, labels=lab)
+                confident = confident_mask(comp[i], pts[:, :3], [o[i] for o in others], ccfg) \
+                    if args.keep == "confident" else np.ones(len(comp[i]), bool)
+                fz = fuse(pts[:, :3], comp[i], fcfg, labels=lab, confident=confident)
                 srcs["completion"] = (comp[i], None, {})
                 srcs["fused"] = (fz.xyz, ~fz.observed, {})
             here = not any(offset)  # the new sensor at the scan's origin: hidden map points left out
@@ -284,7 +299,7 @@ def main() -> None:
                     sc = sc_src.scene("00", i, same_origin=here)
                     srcs[f"scene-nocomp[{b}]"] = (sc.xyz, scene_ranks(sc), {})
                 if "scene" in sources and i in comp:
-                    sc = sc_src.scene("00", i, completion=comp[i], same_origin=here)
+                    sc = sc_src.scene("00", i, completion=comp[i][confident], same_origin=here)
                     srcs[f"scene[{b}]"] = (sc.xyz, scene_ranks(sc), {}, sc.stats)
             for name, spec in srcs.items():
                 if name.split("[")[0] not in sources:
