@@ -527,3 +527,38 @@ def firing_path(rho, z, guess, tan_e, height, direction, penalty, cap, band):
         q = back[i, q]
     return out
 
+
+
+@njit(cache=True, error_model="numpy")
+def band_sharpness(u, v, band, n_bands, base, offsets, bin_tan):
+    """For each height offset ``offsets[o]`` and band of points ``b`` (``band``: each point's band, int64), the
+    sum of squared counts of the band's slopes ``v - (base[b] + offsets[o]) * u`` in bins of ``bin_tan``
+    (:func:`lidpm_data.drive.cone_clusters.block_heights`; ``u = 1 / rho``, ``v = z / rho``). (O, B) float64."""
+    n = u.shape[0]
+    out = np.zeros((offsets.shape[0], n_bands))
+    w = np.empty(n, np.int64)
+    lo = np.empty(n_bands, np.int64)
+    hi = np.empty(n_bands, np.int64)
+    start = np.empty(n_bands + 1, np.int64)
+    for o in range(offsets.shape[0]):
+        lo[:] = np.iinfo(np.int64).max
+        hi[:] = np.iinfo(np.int64).min
+        for i in range(n):
+            b = band[i]
+            wi = np.int64(np.floor((v[i] - (base[b] + offsets[o]) * u[i]) / bin_tan))
+            w[i] = wi
+            lo[b] = min(lo[b], wi)
+            hi[b] = max(hi[b], wi)
+        start[0] = 0
+        for b in range(n_bands):
+            start[b + 1] = start[b] + (hi[b] - lo[b] + 1 if hi[b] >= lo[b] else 0)
+        counts = np.zeros(start[n_bands], np.int64)
+        for i in range(n):
+            b = band[i]
+            counts[start[b] + w[i] - lo[b]] += 1
+        for b in range(n_bands):
+            s = 0.0
+            for j in range(start[b], start[b + 1]):
+                s += float(counts[j]) * float(counts[j])
+            out[o, b] = s
+    return out

@@ -164,11 +164,35 @@ def test_synthetic_firing_order_with_missing_returns_and_lasers_off_the_origin()
     np.testing.assert_array_equal(arrays["ring"], rings.row)
 
 
-@pytest.mark.xfail(strict=True, reason="two blocks of lasers at different heights (0.21 / 0.12 m) without ring "
-                   "order: the common-height peaks straddle rings of the upper block (66 rows, ~82 %)")
 def test_synthetic_firing_order_with_two_blocks_of_laser_heights():
-    xyz, ring = _firing_order_scan(np.where(np.arange(64) < 32, 0.21, 0.12))
-    check(xyz, ring, source="firing order")
+    """HDL-64E-like blocks at 0.21 / 0.12 m (upper / lower), column by column, 15 % of returns dropped: each
+    band of elevation gets its block's height before the peaks are found (one common height smears the upper
+    block's rings into each other: 66 rows, ~82 %)."""
+    from lidpm_data.drive.cone_clusters import block_heights
+
+    heights = np.where(np.arange(64) < 32, 0.21, 0.12)
+    xyz, ring = _firing_order_scan(heights)
+    rings = check(xyz, ring, source="firing order", share=0.995)
+    top = rings.beams.height[:32]  # rows top first: the upper block
+    np.testing.assert_allclose(np.sort(rings.beams.height), np.sort(heights), atol=5e-3)
+    assert np.all(np.abs(top - 0.21) < 5e-3)
+    rho = np.hypot(xyz[:, 0], xyz[:, 1])
+    _, found = block_heights(rho[rho > 2], xyz[rho > 2, 2].astype(np.float64), 0.12)
+    assert np.isclose(found.min(), 0.12, atol=5e-3) and np.isclose(found.max(), 0.21, atol=5e-3)
+
+
+def test_block_heights_keep_one_height_for_one_block():
+    """A sensor with all lasers at one height (HDL-32E on the synthetic street) gets that height in every band:
+    no band's degenerate ring (the ground at one distance) takes a height of its own."""
+    from lidpm_data.drive.cone_clusters import block_heights, common_height
+
+    hits = _street(get_sensor("hdl32e").model_copy(update={"beam_height_m": (0.05,) * 32}), 720)
+    rho = np.hypot(hits.xyz[:, 0], hits.xyz[:, 1])
+    far = rho > 2
+    z = hits.xyz[far, 2].astype(np.float64)
+    h0 = common_height(rho[far], z)
+    _, found = block_heights(rho[far], z, h0)
+    assert abs(h0 - 0.05) < 5e-3 and np.all(np.abs(found - h0) < 1e-9)
 
 
 def test_a_shuffled_scan_is_recovered_from_its_geometry():

@@ -30,22 +30,78 @@ JOIN_SHARE = 0.5
 MIN_RHO = 1.0
 #: Histogram bin (degrees) of the elevation peaks.
 PEAK_BIN_DEG = 0.01
+#: Laser heights are searched within this distance of the origin (metres).
+MAX_HEIGHT_SPAN = 0.4
+#: Width of the bands of elevation that get their own laser height (degrees), and how much sharper (sum of
+#: squared counts) a band's own height must make its slopes than the common height to be kept.
+BAND_DEG = 1.5
+BAND_GAIN = 1.15
 
 
-def common_height(rho: np.ndarray, z: np.ndarray, span: float = 0.4, n: int = 8000) -> float:
+def _sharpness(u: np.ndarray, v: np.ndarray, h: float, bin_tan: float) -> float:
+    """Sum of squared counts of the slopes ``v - h * u`` in bins of ``bin_tan``."""
+    w = v - h * u
+    c = np.bincount(np.floor(w / bin_tan - np.floor(np.min(w) / bin_tan)).astype(np.int64))
+    return float(np.dot(c, c))
+
+
+def _sharpest(u: np.ndarray, v: np.ndarray, lo: float, hi: float) -> tuple[float, float]:
+    """The height in ``[lo, hi]`` (0.02 m steps, then 2 mm around the best) making the slopes ``v - h * u``
+    sharpest (0.02 degree bins), and that sharpness."""
+    bin_tan = np.tan(np.radians(0.02))
+    best = max(np.arange(lo, hi + 1e-9, 0.02), key=lambda h: _sharpness(u, v, h, bin_tan))
+    fine = np.arange(best - 0.02, best + 0.02 + 1e-9, 0.002)
+    score = [_sharpness(u, v, h, bin_tan) for h in fine]
+    j = int(np.argmax(score))
+    return float(fine[j]), float(score[j])
+
+
+def common_height(rho: np.ndarray, z: np.ndarray, span: float = MAX_HEIGHT_SPAN, n: int = 8000) -> float:
     """The laser height (metres) that makes the points' slopes ``(z - h) / rho`` cluster most tightly: the
     sum of squared counts of 0.02 degree bins, searched in 0.02 m steps over ``[-span, span]`` then 2 mm
     steps around the best; on ``n`` points spread over the scan."""
     idx = np.arange(0, len(rho), max(len(rho) // n, 1))
-    u, v = 1.0 / rho[idx], z[idx] / rho[idx]
+    return _sharpest(1.0 / rho[idx], z[idx] / rho[idx], -span, span)[0]
+
+
+def block_heights(rho: np.ndarray, z: np.ndarray, h0: float, n: int = 8000) -> tuple[np.ndarray, np.ndarray]:
+    """Laser heights by band of elevation, for sensors whose lasers sit in blocks mounted at different heights
+    (HDL-64E: upper block ~0.21 m, lower ~0.12 m above the origin): the slopes ``(z - h0) / rho`` (of ``n``
+    points spread over the scan) are cut into bands :data:`BAND_DEG` wide; each band gets the height that makes
+    its slopes sharpest (as :func:`common_height`, all bands at once), kept only where it sharpens them by
+    :data:`BAND_GAIN` over ``h0`` (a band of rings at one distance, the ground, cannot tell its height).
+    Returns the bands' lower edges (slopes seen from ``h0``, ascending) and heights."""
+    idx = np.arange(0, len(rho), max(len(rho) // n, 1))
+    u = np.ascontiguousarray(1.0 / rho[idx], np.float64)
+    v = np.ascontiguousarray(z[idx] / rho[idx], np.float64)
+    s = v - h0 * u
+    width = np.tan(np.radians(BAND_DEG))
+    lo = float(s.min())
+    band = np.floor((s - lo) / width).astype(np.int64)
+    nb = int(band.max()) + 1
+    edges = lo + width * np.arange(nb)
+    if nb < 2:
+        return edges, np.array([h0])
+    from ..kernels import band_sharpness
+
     bin_tan = np.tan(np.radians(0.02))
 
-    def sharpness(h: float) -> float:
-        c = np.bincount(np.floor((v - h * u) / bin_tan - np.floor(np.min(v - h * u) / bin_tan)).astype(np.int64))
-        return float(np.dot(c, c))
+    def scores(base: np.ndarray, offsets: np.ndarray) -> np.ndarray:
+        """(offsets, bands) sharpness of each band's slopes seen from its ``base`` height plus each offset."""
+        return band_sharpness(u, v, band, nb, np.ascontiguousarray(base, np.float64),
+                              np.ascontiguousarray(offsets, np.float64), bin_tan)
 
-    best = max(np.arange(-span, span + 1e-9, 0.02), key=sharpness)
-    return float(max(np.arange(best - 0.02, best + 0.02 + 1e-9, 0.002), key=sharpness))
+    zero = np.zeros(nb)
+    coarse = np.arange(-MAX_HEIGHT_SPAN, MAX_HEIGHT_SPAN + 1e-9, 0.02)
+    best = coarse[np.argmax(scores(zero, coarse), axis=0)]
+    fine = np.arange(-0.02, 0.02 + 1e-9, 0.002)
+    table = scores(best, fine)
+    h = best + fine[np.argmax(table, axis=0)]
+    base = scores(zero, np.array([h0]))[0]
+    keep = (table.max(axis=0) > BAND_GAIN * base) & (np.bincount(band, minlength=nb) >= 100)
+    h = np.concatenate([[h0], np.where(keep, h, h0), [h0]])
+    # a block of lasers spans several bands: a band whose height its neighbours do not share keeps h0
+    return edges, np.median(np.stack([h[:-2], h[1:-1], h[2:]]), axis=0)
 
 
 def elevation_peaks(elev_deg: np.ndarray) -> np.ndarray:
@@ -109,10 +165,19 @@ def cluster_rings(xyz: np.ndarray):
     rho_f, z_f = np.where(near, 1.0, rho), np.where(near, 0.0, z)
     far = rho_f > 2.0
     h0 = common_height(rho_f[far], z_f[far])
-    elev = elevation_peaks(np.degrees(np.arctan((z_f[far] - h0) / rho_f[far])))
+    edges, heights = block_heights(rho_f[far], z_f[far], h0)
+    h_pt = heights[np.clip(np.searchsorted(edges, (z_f[far] - h0) / rho_f[far], "right") - 1, 0, len(edges) - 1)]
+    el_pt = np.degrees(np.arctan((z_f[far] - h_pt) / rho_f[far]))
+    elev = elevation_peaks(el_pt)
     if len(elev) < 2:
         raise DataError(None, "the scan shows fewer than two rings: cannot build its range image")
-    tan_e, height = np.tan(np.radians(elev)), np.full(len(elev), h0)
+    tan_e = np.tan(np.radians(elev))
+    # each peak's height: the mean height of the points that make it (within a bin of it)
+    j = np.clip(np.searchsorted(elev, el_pt), 1, len(elev) - 1)
+    j -= (el_pt - elev[j - 1]) < (elev[j] - el_pt)
+    on = np.abs(el_pt - elev[j]) <= PEAK_BIN_DEG
+    height = np.bincount(j[on], h_pt[on], len(elev)) / np.maximum(np.bincount(j[on], minlength=len(elev)), 1)
+    height = np.where(np.bincount(j[on], minlength=len(elev)) > 0, height, h0)
 
     def nearest(t: np.ndarray, h: np.ndarray) -> np.ndarray:
         ring = nearest_cone(rho_f, z_f, t, h, float(h.mean()), 3)[0].astype(np.int64)
