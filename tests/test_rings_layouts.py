@@ -93,8 +93,10 @@ def test_nuscenes_ring_order(nuscenes_sweep):
     check(xyz[o], ring[o], source="point order")
 
 
-@pytest.mark.xfail(strict=True, reason="motion-compensated near rings and the points within 1 m (no column "
-                   "structure left once re-sorted) defeat the geometry: ~66 % today")
+@pytest.mark.xfail(strict=True, reason="12.7 % of the points are no-returns written at the sensor's moving position "
+                   "(no geometry; their ring is only in their column, gone once re-sorted) and motion compensation "
+                   "bends the near rings (11.5 % of the points on the car's roof): 65.7 % today; with the sensor's "
+                   "path known, the cones place 99.7 % of the real returns (87.1 % of all points)")
 def test_nuscenes_resorted_into_firing_order(nuscenes_sweep):
     xyz, ring = nuscenes_sweep
     az = np.arctan2(xyz[:, 1], xyz[:, 0])

@@ -5,7 +5,8 @@ cone (:func:`lidpm_data.drive.rings.fit_cones`) and every point given to the con
 1. **Common laser height.** Many sensors' lasers sit a few centimetres above or below the frame's origin
    (Ouster: ~36 mm, the sensor frame's origin is below the optical centre); seen from the origin a ring's
    elevation then changes with range. The height ``h0`` that makes the histogram of the slopes
-   ``(z - h0) / rho`` sharpest (largest sum of squared counts) is searched on a subsample, coarse then fine.
+   ``(z - h0) / rho`` sharpest (largest sum of squared counts) is searched on a subsample, coarse then fine;
+   then each band of elevation its own (:func:`block_heights`: HDL-64E's upper and lower blocks).
 2. **Elevation peaks.** Peaks of that histogram (0.01 degree bins) whose prominence is at least half their
    height: rings spread by noise split into several peaks (never the other way round for rings further
    apart than a few bins).
