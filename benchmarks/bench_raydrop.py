@@ -3,22 +3,23 @@ real scans' per-ring point counts?
 
 Two real drives, each measured on some scans and compared on others (held out):
 
-* **SFND** (22 real KITTI HDL-64E scans, ring by ring): the sensor is the drive's own beam pattern
-  (``recover_rings(scan 0).beams.as_sensor()``), its ray drop measured (:func:`measure_ray_drop`) on the
-  ``--measure`` first scans; the comparison runs on the others. The source is the build store's scene of each
-  held-out scan (``lidpm-data build DRIVE STORE --poses kiss-icp``, built once into ``--work``; the scene is what
-  ``resample STORE --stage scene`` resimulates), and, as the raw alternative, the scan's own points (stage raw).
+* **SFND** (22 real KITTI HDL-64E scans, ring by ring): the sensor is measured as ``lidpm-data sensors --from``
+  measures it (:func:`lidpm_data.sensors.measure.measure_sensor`: beams, laser heights, columns = the lasers'
+  firings per turn, ~2157, where the median azimuth step says 2005) on the ``--measure-on`` scans, its ray drop
+  measured (:func:`measure_ray_drop`) on their range images (one cell per firing); the comparison runs on the
+  others. The source is the build store's scene of each held-out scan (``lidpm-data build DRIVE STORE --poses
+  kiss-icp``, built once into ``--work``; the scene is what ``resample STORE --stage scene`` resimulates), and,
+  as the raw alternative, the scan's own points (stage raw). ``--columns 2005 --no-spread``: the nominal grid.
 * **Ouster OS1-128** (3 real frames with poses): the sensor is the recording's beam altitudes at 1024 columns; the
   ray drop is measured on frames 0 and 1 (their organized range images), the comparison runs on frame 2,
   resimulated from a scene of all three frames in frame 2's sensor frame (the raw alternative: frame 2 alone).
 
 Per ring, the ratio of resimulated to real points summed over the held-out scans, for: no drop, a uniform drop at
 the measured mean rate, and the measured model (ring x range x incidence). The real count is the scan's points
-per ring (SFND: also the occupied cells of its range image, as a sensor with one return per cell sees them; a
-KITTI scan repeats a sector of ~5 % of its points at its seam, which no 360 degree sensor model reproduces).
-Run::
+per ring (SFND: also the occupied cells of its range image). Run::
 
     .venv/bin/python benchmarks/bench_raydrop.py                 # both drives (~2 min with the build)
+    .venv/bin/python benchmarks/bench_raydrop.py --only sfnd --measure-on 11-21   # the other split
     .venv/bin/python benchmarks/bench_raydrop.py --only ouster --per-ring
 """
 
@@ -86,6 +87,7 @@ def _rows(res, n: int) -> np.ndarray:
 def bench_sfnd(args) -> None:
     from lidpm_data.drive.rings import recover_rings
     from lidpm_data.formats.pointio import read_cloud
+    from lidpm_data.sensors.measure import measure_sensor
     from lidpm_data.sensors.raydrop import image_from_points, measure_ray_drop
     from lidpm_data.sensors.resample import ResampleConfig, resample
     from lidpm_data.sensors.spec import Sensor
@@ -94,15 +96,18 @@ def bench_sfnd(args) -> None:
     drive = args.shared / SFND
     files = sorted(drive.glob("*.pcd"))
     clouds = [read_cloud(f).xyz for f in files]
-    base = recover_rings(clouds[0]).beams.as_sensor(name="sfnd-hdl64e")
+    measure = _span(args.measure_on, len(files))
+    held = [i for i in range(len(files)) if i not in measure]
+    # the sensor as `lidpm-data sensors --from` measures it (beams, firings per turn), on the measured scans only
+    base = measure_sensor(((clouds[i], None) for i in measure), name="sfnd-hdl64e").sensor
     if args.columns:
         base = Sensor(**{**base.model_dump(), "n_azimuth": args.columns})
     h, w = base.n_beams, base.n_azimuth
-    measure, held = list(range(args.measure)), list(range(args.measure, len(files)))
+    spread = not args.no_spread
     scans = []
     for i in measure:
         rings = recover_rings(clouds[i])
-        scans.append(image_from_points(clouds[i], rings.row, h, w))
+        scans.append(image_from_points(clouds[i], rings.row, h, w, spread=spread))
     model = measure_ray_drop(scans, source=f"{SFND} scans {measure[0]}-{measure[-1]}")
     sensor = Sensor(**{**base.model_dump(), "ray_drop": model})
     args.work.mkdir(parents=True, exist_ok=True)
@@ -122,7 +127,7 @@ def bench_sfnd(args) -> None:
         if rings.beams.n_beams != h:
             raise SystemExit(f"scan {i}: {rings.beams.n_beams} rings, the sensor {h}")
         real_pts += np.bincount(rings.row[rings.row >= 0], minlength=h)
-        img = image_from_points(clouds[i], rings.row, h, w)
+        img = image_from_points(clouds[i], rings.row, h, w, spread=spread)
         real_cells += (~np.isnan(img[..., 0])).sum(axis=1)
     for stage in ("scene", "raw"):
         plan = plan_inputs(str(store), ["00"], stage, None)[0]
@@ -137,6 +142,18 @@ def bench_sfnd(args) -> None:
         _report(f"SFND HDL-64E, {len(held)} held-out scans, resimulated from the {stage}" +
                 (" (the raw alternative: the scan alone)" if stage == "raw" else " (store's scene)"),
                 {"points": real_pts, "cells": real_cells}, counts, args.per_ring, args.min_real)
+
+
+def _span(text: str, n: int) -> list[int]:
+    """Scan indices of ``A-B`` (inclusive) or ``A,B,C``."""
+    if "-" in text:
+        a, b = (int(v) for v in text.split("-"))
+        out = list(range(a, b + 1))
+    else:
+        out = [int(v) for v in text.split(",")]
+    if not out or min(out) < 0 or max(out) >= n:
+        raise SystemExit(f"--measure-on {text}: scans 0-{n - 1} exist")
+    return out
 
 
 def _yaml(sensor) -> str:
@@ -192,13 +209,16 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--shared", type=Path, default=SHARED, help="the shared data folder")
     ap.add_argument("--work", type=Path, default=Path("/tmp/lidpm_bench_raydrop"), help="store and sensor files")
-    ap.add_argument("--measure", type=int, default=11, help="SFND: measure on this many first scans")
+    ap.add_argument("--measure-on", default="0-10", help="SFND: the scans to measure on (A-B or A,B,..); the "
+                    "others are held out")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--min-real", type=int, default=100, help="rings with fewer real points are left out")
     ap.add_argument("--only", choices=("sfnd", "ouster"), default=None)
     ap.add_argument("--per-ring", action="store_true", help="print every ring's ratios")
-    ap.add_argument("--columns", type=int, default=None, help="SFND: columns of the sensor (default: the scan's "
-                    "median azimuth step)")
+    ap.add_argument("--columns", type=int, default=None, help="SFND: columns of the sensor (default: the "
+                    "measured firings per turn)")
+    ap.add_argument("--no-spread", action="store_true", help="SFND: range images without one cell per firing "
+                    "(each point in its azimuth's column)")
     args = ap.parse_args()
     if args.only in (None, "sfnd"):
         bench_sfnd(args)

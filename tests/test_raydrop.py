@@ -261,3 +261,82 @@ def test_ouster_held_out_frame_per_ring_counts(shared_data):
     assert full.sum() > 1.02 * real.sum()
     ratio = dropped_counts[ok] / real[ok]
     assert np.all(np.abs(ratio - 1) <= 0.10), ratio.min()
+
+
+def _uneven_ring_scan(n_rings: int = 8, nominal: int = 1000, seed: int = 0) -> tuple[np.ndarray, int]:
+    """A KITTI-like scan (points ring by ring) whose lasers fire at uneven steps: six steps of 360/nominal
+    degrees, then half a step, over and over (7 firings per 6.5 nominal steps), on a cylinder wall 10 m away;
+    and its firings per turn."""
+    step = 2 * np.pi / nominal
+    pattern = np.array([1, 1, 1, 1, 1, 1, 0.5]) * step
+    n_fire = int(2 * np.pi / pattern.mean())
+    turn = np.cumsum(np.tile(pattern, n_fire // 7 + 1))[:n_fire]
+    phase = np.random.default_rng(seed).uniform(0, 7 * step, n_rings)  # each laser its own phase
+    pts = []
+    for el, ph in zip(np.linspace(2.0, -15.0, n_rings), phase, strict=True):
+        az = turn + ph
+        pts.append(np.stack([10 * np.cos(az), 10 * np.sin(az), np.full_like(az, 10 * np.tan(np.deg2rad(el)))], 1))
+    return np.concatenate(pts), n_fire
+
+
+def test_uneven_firing_counted_per_turn_and_one_cell_each():
+    """The median step gives the nominal columns; the firings per turn count the half steps too, and on that
+    grid ``spread`` gives every firing its own cell (the floor of the azimuth alone doubles some up)."""
+    from lidpm_data.drive.cones import azimuth_columns, firings_per_turn
+    from lidpm_data.sensors.raydrop import image_from_points
+
+    xyz, n_fire = _uneven_ring_scan()
+    row = np.repeat(np.arange(8), len(xyz) // 8)
+    assert azimuth_columns(xyz, row) == 1000
+    fpt = firings_per_turn(xyz, row)
+    assert abs(fpt - 2 * np.pi / (6.5 / 7 * 2 * np.pi / 1000)) < 1.0 and abs(fpt - n_fire) < 2
+    w = int(round(fpt))
+    plain = ~np.isnan(image_from_points(xyz, row, 8, w, spread=False)[..., 0])
+    spread = ~np.isnan(image_from_points(xyz, row, 8, w)[..., 0])
+    assert plain.sum() < 0.97 * len(xyz)
+    assert spread.sum() >= len(xyz) - 8  # at most one point per ring shares a cell at the seam
+    # a grid with fewer columns than firings cannot hold them all, spread or not
+    assert (~np.isnan(image_from_points(xyz, row, 8, 1000)[..., 0])).sum() <= 8 * 1000
+
+
+def test_uneven_firing_measured_drop_and_columns():
+    """A sensor measured from uneven-firing scans gets the firings per turn as its columns, and the drop measured
+    on them is the injected one, over one ray per firing."""
+    from lidpm_data.sensors.measure import measure_sensor
+
+    rng = np.random.default_rng(3)
+    scans = []
+    for seed in range(3):
+        xyz, n_fire = _uneven_ring_scan(seed=seed)
+        keep = rng.random(len(xyz)) >= 0.05
+        scans.append(xyz[keep])
+    sensor = measure_sensor((s, None) for s in scans).sensor
+    assert abs(sensor.n_azimuth - n_fire) <= 2
+    model = measure_ray_drop(scans, n_rows=sensor.n_beams, n_azimuth=sensor.n_azimuth)
+    assert 0.035 < model.mean_drop < 0.065
+    assert model.rays >= 0.99 * 3 * 8 * n_fire  # every firing a ray
+    nominal = measure_ray_drop(scans, n_rows=sensor.n_beams, n_azimuth=1000)
+    assert nominal.rays <= 3 * 8 * 1000 < 0.95 * model.rays  # the nominal grid has no ray for 7 % of the firings
+
+
+def test_sfnd_kitti_rings_fire_2157_times_per_turn(shared_data):
+    """Real KITTI HDL-64E (SFND): the median azimuth step says ~2005 columns, but each laser fires ~2157 times
+    per turn (a half step every 7th firing); on that many columns with one cell per firing the range image
+    keeps (nearly) every point, which neither the nominal grid nor the plain azimuth floor does."""
+    from lidpm_data.drive.rings import recover_rings
+    from lidpm_data.formats.pointio import read_cloud
+    from lidpm_data.sensors.measure import measure_sensor
+    from lidpm_data.sensors.raydrop import image_from_points
+
+    files = sorted((shared_data / "SFND_Lidar_Obstacle_Detection/src/sensors/data/pcd/data_1").glob("*.pcd"))
+    xyz = [read_cloud(f).xyz for f in (files[0], files[15])]
+    sensor = measure_sensor((x, None) for x in xyz).sensor
+    assert 2145 <= sensor.n_azimuth <= 2170
+    for x in xyz:
+        rings = recover_rings(x)
+        assert rings.beams.n_azimuth < 2020  # the median step
+        n = int((rings.row >= 0).sum())
+        cells = {(w, s): int((~np.isnan(image_from_points(x, rings.row, 64, w, spread=s)[..., 0])).sum())
+                 for w in (rings.beams.n_azimuth, sensor.n_azimuth) for s in (False, True)}
+        assert cells[(sensor.n_azimuth, True)] >= 0.995 * n
+        assert max(v for k, v in cells.items() if k != (sensor.n_azimuth, True)) < 0.95 * n

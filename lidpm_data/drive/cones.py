@@ -130,3 +130,26 @@ def azimuth_columns(xyz: np.ndarray, row: np.ndarray, in_order: bool = False) ->
     if len(step) < 10:
         return 2048
     return int(np.clip(round(2 * np.pi / float(np.median(step))), 64, 8192))
+
+
+#: a step between neighbouring points of a ring longer than this many median steps skips a firing (a drop)
+SKIP_STEPS = 1.25
+
+
+def firings_per_turn(xyz: np.ndarray, row: np.ndarray) -> float:
+    """Firings per turn of each laser: 360 degrees over the mean azimuth step between neighbouring points of a
+    ring, over the steps that skip no firing (shorter than :data:`SKIP_STEPS` median steps). Equal to
+    :func:`azimuth_columns` for a laser that fires at even azimuth steps; more where the firings are uneven (a
+    KITTI HDL-64E ring fires 7 times per 6.5 median steps: a half step every 7th firing, ~2157 firings per turn
+    against 2005 median steps), which the median step misses. NaN when too few steps can be measured."""
+    az = azimuths(xyz)
+    ok = np.asarray(row) >= 0
+    order = np.lexsort((az[ok], row[ok]))
+    r, a = row[ok][order], az[ok][order]
+    same = r[1:] == r[:-1]
+    step = np.abs(np.diff(a)[same])
+    step = step[(step > 1e-6) & (step < np.deg2rad(2.0))]
+    if len(step) < 10:
+        return float("nan")
+    step = step[step < SKIP_STEPS * np.median(step)]
+    return float(2 * np.pi / step.mean())

@@ -11,8 +11,10 @@ Two sources, both giving a :class:`~lidpm_data.sensors.Sensor`:
   again through all its points (``rho``: horizontal distance from the sensor axis, metres). A ring that never sees
   a spread of distances (the ground all around, at one distance) cannot tell its slope from its laser's height:
   it takes the height the well-fitted rings next to it follow (a straight line in ``tan_e`` through the nearest
-  ones) and the slope that leaves its points on the cone. The column count is the median of the scans'
-  (:attr:`Beams.n_azimuth`); the range limits are the nearest and furthest return seen (metres).
+  ones) and the slope that leaves its points on the cone. The column count is the lasers' firings per turn (the
+  median over the scans of :func:`~lidpm_data.drive.cones.firings_per_turn`: 360 degrees over the mean azimuth
+  step that skips no firing; a KITTI HDL-64E fires ~2157 times per turn at uneven steps, while its median step
+  gives 2005 columns); the range limits are the nearest and furthest return seen (metres).
 
 Everything here is a pure function of arrays and small tables.
 """
@@ -119,6 +121,17 @@ def fit_rings(rho: np.ndarray, z: np.ndarray, row: np.ndarray, n_rows: int) -> R
     return RingFit(tan_e, height, counts, fitted)
 
 
+def _columns(per: list) -> int:
+    """The sensor's columns: the median over the scans of the firings per turn of their lasers
+    (:func:`~lidpm_data.drive.cones.firings_per_turn`; each scan's median azimuth step where that cannot be
+    measured)."""
+    from ..drive.cones import firings_per_turn
+
+    n = [firings_per_turn(x, r.row) for x, r in per]
+    n = [v if np.isfinite(v) else float(r.beams.n_azimuth) for v, (_, r) in zip(n, per, strict=True)]
+    return int(np.clip(round(float(np.median(n))), 64, 8192))
+
+
 @dataclass(frozen=True)
 class Measured:
     """What :func:`measure_sensor` found: the sensor and how (per ring fit, scans used, ring sources)."""
@@ -155,7 +168,7 @@ def measure_sensor(scans, name: str = "measured") -> Measured:
     row = np.concatenate([r.row for _, r in per]).astype(np.int64)
     rho = np.hypot(xyz[:, 0], xyz[:, 1])
     fit = fit_rings(rho, xyz[:, 2], row, k)
-    n_az = int(np.median([r.beams.n_azimuth for _, r in per]))
+    n_az = _columns(per)
     dist = np.linalg.norm(xyz, axis=1)
     heights = bool(np.abs(fit.height).max() > ON_ORIGIN_M)
     sources = tuple(sorted({r.beams.source for _, r in per}))

@@ -65,17 +65,29 @@ BLOCKED_MIN_SCANS = 3
 
 
 # ----------------------------------------------------------------------------- range images
-def image_from_points(xyz: np.ndarray, row: np.ndarray, n_rows: int, n_azimuth: int) -> np.ndarray:
+def image_from_points(xyz: np.ndarray, row: np.ndarray, n_rows: int, n_azimuth: int,
+                      spread: bool = True) -> np.ndarray:
     """(H, W, 3) float64 image of points (sensor frame, m): per (row, azimuth column) cell its nearest point,
     ``NaN`` where none. Columns as :meth:`~lidpm_data.sensors.Sensor.azimuths_rad` numbers them (from +pi,
-    clockwise); rows < 0 are left out."""
+    clockwise); rows < 0 are left out.
+
+    ``spread``: one cell per firing, for a laser that fires about once per column but at uneven azimuth steps
+    (:func:`~lidpm_data.drive.cones.firings_per_turn`: a KITTI HDL-64E fires 7 times per 7 columns, six steps of
+    1.08 columns and one of 0.54, so the floor of the azimuth puts two firings in one cell and leaves another
+    empty): along each row, in azimuth order, a point takes its own column or, where the point before took that,
+    the next one (``c_i = max(floor(u_i), c_(i-1) + 1)``), moving at most :data:`MAX_SPREAD` columns; a point that
+    would move further (more points than columns there: a denser stretch, doubled returns) shares its cell as
+    without ``spread``."""
     from ..drive.rangeimage import columns
 
     p = np.asarray(xyz, np.float64)[:, :3]
     row = np.asarray(row, np.int64)
     ok = (row >= 0) & (row < n_rows) & np.isfinite(p).all(axis=1)
     p, row = p[ok], row[ok]
-    cell = row * n_azimuth + columns(p, n_azimuth)
+    col = columns(p, n_azimuth)
+    if spread and len(p):
+        col = _spread_columns(p, row, col, n_azimuth)
+    cell = row * n_azimuth + col
     r = np.linalg.norm(p, axis=1)
     order = np.lexsort((r, cell))  # nearest first within each cell
     cell, p = cell[order], p[order]
@@ -84,6 +96,34 @@ def image_from_points(xyz: np.ndarray, row: np.ndarray, n_rows: int, n_azimuth: 
     img = np.full((n_rows * n_azimuth, 3), np.nan)
     img[cell[first]] = p[first]
     return img.reshape(n_rows, n_azimuth, 3)
+
+
+#: how many columns :func:`image_from_points` moves a point at most to give each firing its own cell
+MAX_SPREAD = 2
+
+
+def _spread_columns(p: np.ndarray, row: np.ndarray, col: np.ndarray, n_azimuth: int) -> np.ndarray:
+    """The columns of :func:`image_from_points`'s ``spread`` (the points' own where they would move further than
+    :data:`MAX_SPREAD`): per row in azimuth order ``c_i = max(col_i, c_(i-1) + 1)``, as a running maximum of
+    ``col_j - j`` (offset per row so that rows do not mix), recomputed without the points that move too far."""
+    u = (np.pi - np.arctan2(p[:, 1], p[:, 0])) * (n_azimuth / (2 * np.pi))
+    order = np.lexsort((u, row))
+    out = col.copy()
+    take = order
+    big = 4 * (n_azimuth + len(p)) + 8
+    for _ in range(4):
+        r, c = row[take], col[take]
+        start = np.searchsorted(r, r, side="left")  # first index of each point's row within take
+        j = np.arange(len(take)) - start
+        key = c - j + r * big
+        new = np.maximum.accumulate(key) - r * big + j
+        far = new - c > MAX_SPREAD
+        out[take[~far]] = new[~far] % n_azimuth
+        if not far.any():
+            break
+        out[take[far]] = col[take[far]]
+        take = take[~far]
+    return out
 
 
 def _shift(a: np.ndarray, k: int, axis: int, wrap: bool) -> np.ndarray:
