@@ -91,6 +91,9 @@ class CompleteConfig(BaseModel):
                              "scan saw nothing), the completion alone, or the raw scan")
     mount_offset: tuple[float, float, float] | None = Field(
         None, description="--resample: new sensor origin in the scan's frame (m); None = the sensor's own")
+    ray_drop: float | Literal["measured"] | None = Field(
+        None, description="--resample: ray drop (a probability or 'measured', seeded by seed); None = measured for a "
+                          "target sensor with a measured ray drop, else none")
     fusion: FusionConfig = Field(default_factory=FusionConfig)
     confidence: ConfidenceConfig = Field(default_factory=ConfidenceConfig)
     labels: LabelConfig = Field(default_factory=LabelConfig)
@@ -443,6 +446,7 @@ def _run_completion(
     import time
 
     from lidpm_data.sensors import get_sensor
+    from lidpm_data.sensors.resample import resolve_ray_drop
     from lidpm_data.storage import is_url
 
     from . import __version__
@@ -455,6 +459,8 @@ def _run_completion(
     if not remote and not input_path.exists():
         raise DataError(input_path, "does not exist (expected a build store or point-cloud files)")
     sensors = [get_sensor(s) for s in (resample or [])]  # unknown names fail before any work
+    for s in sensors:  # and --ray-drop measured for a sensor without a measured one
+        resolve_ray_drop(s, cfg.ray_drop)
     if cfg.refine is not None:
         from lidpm_model.loader import load_refiner
 
@@ -731,7 +737,7 @@ def _resample_outputs(input_path, store_mode: bool, run_name: str, out, sensor, 
                       on_progress, names: set[str], storage_options: dict | None = None) -> str:
     """Resimulate ``cfg.source`` (the scenes, the fused scenes, the completions or the raw scans) with ``sensor``
     into a SemanticKITTI tree; returns its root."""
-    from lidpm_data.sensors.resample import ResampleConfig
+    from lidpm_data.sensors.resample import ResampleConfig, resolve_ray_drop
 
     from .resampling import plan_inputs, resample_to_kitti
 
@@ -756,8 +762,9 @@ def _resample_outputs(input_path, store_mode: bool, run_name: str, out, sensor, 
         if on_progress is not None:
             on_progress(f"resample {sensor.name}", k, n)
 
-    resample_to_kitti(source, plans, root, sensor, ResampleConfig(method=method, seed=cfg.seed,
-                                                                  mount_offset=cfg.mount_offset),
+    resample_to_kitti(source, plans, root, sensor,
+                      ResampleConfig(method=method, seed=cfg.seed, mount_offset=cfg.mount_offset,
+                                     ray_drop=resolve_ray_drop(sensor, cfg.ray_drop)),
                       progress=prog, overwrite=True, workers=None)
     return str(root)
 

@@ -65,6 +65,9 @@ class GenerateConfig(BaseModel):
     device: str = "cpu"
     resample: list[str] = Field(default_factory=list, description="resimulate every scene with these sensors")
     resample_method: Literal["zbuffer", "raycast"] = "zbuffer"
+    ray_drop: float | Literal["measured"] | None = Field(
+        None, description="ray drop of the resimulation (a probability or 'measured', seeded by seed); None = "
+                          "measured for a sensor with a measured ray drop, else none")
     params: LayoutConfig = Field(default_factory=LayoutConfig, description="the street's cross-section")
 
     @property
@@ -202,6 +205,7 @@ def resolve_config(cfg: GenerateConfig) -> GenerateConfig:
     (file), the sensors, the checkpoints, the formulation, t0 against the steps the model was trained on, the
     solver steps and the point budget. One error (a DataError or the model's CheckpointError) per problem."""
     from lidpm_data.sensors import get_sensor
+    from lidpm_data.sensors.resample import resolve_ray_drop
     from lidpm_data.synth.layouts import LAYOUT_NAMES
     from lidpm_model.errors import CheckpointError
 
@@ -210,7 +214,7 @@ def resolve_config(cfg: GenerateConfig) -> GenerateConfig:
         layout_path = str(Path(cfg.layout).absolute())
     resolve_layout(layout_path, cfg.params)
     for s in cfg.resample:
-        get_sensor(s)  # an unknown name fails here
+        resolve_ray_drop(get_sensor(s), cfg.ray_drop)  # an unknown name, or --ray-drop measured without one, fails here
     model = generation_model(cfg.model_copy(update={"refine": None}))
     card = model.card
     if card.kind != "diffusion" or card.formulation != "lidpm":
@@ -362,7 +366,7 @@ def resample_scenes(out: Path, cfg: GenerateConfig, sensor_name: str, names: set
                     on_progress=None) -> dict[str, str]:
     """Resimulate this run's scenes (``out``'s KITTI tree) with one sensor into ``out/resampled_SENSOR``."""
     from lidpm_data.sensors import get_sensor
-    from lidpm_data.sensors.resample import ResampleConfig
+    from lidpm_data.sensors.resample import ResampleConfig, resolve_ray_drop
 
     from .resampling import plan_inputs, resample_to_kitti
 
@@ -376,7 +380,9 @@ def resample_scenes(out: Path, cfg: GenerateConfig, sensor_name: str, names: set
             on_progress(f"resample {sensor.name}", k, n)
 
     root = out / f"resampled_{sensor.name}"
-    resample_to_kitti(out, plans, root, sensor, ResampleConfig(method=cfg.resample_method, seed=cfg.seed),
+    resample_to_kitti(out, plans, root, sensor,
+                      ResampleConfig(method=cfg.resample_method, seed=cfg.seed,
+                                     ray_drop=resolve_ray_drop(sensor, cfg.ray_drop)),
                       progress=prog, overwrite=True)
     return {sensor.name: str(root)}
 

@@ -315,3 +315,54 @@ def test_partial_azimuth_scan_is_completed_only_inside_its_sectors(small_store, 
     assert len(c.points) > 0 and np.isin(bins, np.r_[133:227]).all()  # 45 deg either side + 2 deg margin
     out = _cli("complete", tmp_path / "in", "--checkpoint", checkpoint, "--out", tmp_path / "o2", "--steps", "2")
     assert out.exit_code == 0 and "covers 25 % of the azimuth" in out.output
+
+
+def _measured_hdl32e(path: Path, share: float = 0.6) -> Path:
+    """A sensor file: the HDL-32E with a measured ray drop of ``share`` on every ring, range and incidence."""
+    import yaml
+
+    from lidpm_data.sensors import get_sensor
+    from lidpm_data.sensors.raydrop import RayDropModel, with_ray_drop
+
+    base = get_sensor("hdl32e")
+    model = RayDropModel(drop=((share,) * 9,) * base.n_beams, incidence_factor=(1.0,) * 6, rays=1000,
+                         drops=int(1000 * share), scans=1, source="test")
+    path.write_text(yaml.safe_dump(with_ray_drop(base.model_copy(update={"name": "hdl32e-measured"}), model)
+                                   .model_dump(mode="json")))
+    return path
+
+
+def test_resample_of_a_measured_sensor_applies_its_ray_drop(small_store, checkpoint, tmp_path):
+    """``--resample MEASURED`` drops rays by the sensor's measured ray drop by default (seeded, recorded in the
+    tree's resample.json); ``ray_drop=0`` turns it off; 'measured' for a sensor without one fails before any
+    work, as does a bad --ray-drop on the command line."""
+    import json
+
+    from lidpm_data.errors import DataError
+    from lidpm_data.formats import kitti
+    from lidpm_data.store import open_store
+
+    raw, _ = open_store(small_store).read_raw("00", 1)
+    src = tmp_path / "in"
+    kitti.write_bin(src / "000001.bin", raw)
+    sensor = _measured_hdl32e(tmp_path / "m.yaml")
+    counts, metas = {}, {}
+    for name, drop in (("default", None), ("again", None), ("none", 0.0)):
+        out = tmp_path / name
+        run_completion(src, _cfg(checkpoint, steps=2, ray_drop=drop), out=out, resample=[str(sensor)])
+        tree = out / "resampled_hdl32e-measured"
+        counts[name] = kitti.open_sequence(tree, "00").read_scan(0)
+        metas[name] = json.loads((tree / "sequences" / "00" / "resample.json").read_text())
+        assert json.loads((out / "complete.json").read_text())["ray_drop"] == drop
+    assert metas["default"]["ray_drop"]["kind"] == "measured" and metas["default"]["ray_drop"]["seed"] == 0
+    assert metas["default"]["ray_drop"]["model"]["drop"][0][0] == 0.6
+    assert metas["none"]["ray_drop"]["kind"] == "uniform" and metas["none"]["ray_drop"]["probability"] == 0.0
+    np.testing.assert_array_equal(counts["default"], counts["again"])  # seeded
+    kept = len(counts["default"]) / len(counts["none"])
+    assert 0.3 < kept < 0.5  # 60 % of the rays dropped
+    with pytest.raises(DataError, match="no measured ray drop"):
+        run_completion(src, _cfg(checkpoint, steps=2, ray_drop="measured"), out=tmp_path / "x", resample=["32beam"])
+    assert not (tmp_path / "x").exists()
+    res = _cli("complete", str(src), "--checkpoint", checkpoint, "--out", str(tmp_path / "y"), "--resample",
+               str(sensor), "--ray-drop", "1.5")
+    assert res.exit_code == 2 and "--ray-drop" in res.output

@@ -296,3 +296,34 @@ def test_refusals_before_any_work(tmp_path):
     with pytest.raises(CheckpointError, match="no such checkpoint"):
         run_generation(small_config(checkpoint=str(tmp_path / "none.pt")), tmp_path / "x")
     assert not (tmp_path / "x").exists()
+
+
+def test_resample_of_a_measured_sensor_applies_its_ray_drop(tmp_path):
+    """``generate --resample MEASURED`` drops rays by the sensor's measured ray drop by default (seeded by
+    --seed, recorded in the tree's resample.json and the run's config); 'measured' for a sensor without one
+    fails before any work."""
+    import yaml
+
+    from lidpm_data.sensors import get_sensor
+    from lidpm_data.sensors.raydrop import RayDropModel, with_ray_drop
+    from pipelines.generate import CONFIG_NAME, run_generation
+
+    base = get_sensor("hdl32e")
+    model = RayDropModel(drop=((0.6,) * 9,) * base.n_beams, incidence_factor=(1.0,) * 6, source="test")
+    path = tmp_path / "m.yaml"
+    path.write_text(yaml.safe_dump(with_ray_drop(base.model_copy(update={"name": "m32"}), model)
+                                   .model_dump(mode="json")))
+    pts, meta = {}, {}
+    for name, drop in (("measured", None), ("none", 0.0)):
+        out = tmp_path / name
+        run_generation(small_config(steps=1, refine=None, resample=[str(path)], ray_drop=drop), out,
+                       scheduler="synchronous")
+        tree = out / "resampled_m32"
+        pts[name] = len(kitti.open_sequence(tree, "00").read_scan(0))
+        meta[name] = json.loads((tree / "sequences" / "00" / "resample.json").read_text())["ray_drop"]
+        assert json.loads((out / CONFIG_NAME).read_text())["ray_drop"] == drop
+    assert meta["measured"]["kind"] == "measured" and meta["none"]["kind"] == "uniform"
+    assert 0.3 < pts["measured"] / pts["none"] < 0.5
+    with pytest.raises(DataError, match="no measured ray drop"):
+        run_generation(small_config(resample=["hdl32e"], ray_drop="measured"), tmp_path / "x")
+    assert not (tmp_path / "x").exists()

@@ -196,6 +196,16 @@ def drop_model(sensor: Sensor, ray_drop: RayDrop):
     return float(ray_drop)
 
 
+def resolve_ray_drop(sensor: Sensor, ray_drop: RayDrop | None) -> RayDrop:
+    """The ray drop a resimulation into ``sensor`` gets: ``None`` -> ``"measured"`` where the sensor has a measured
+    ray drop, else 0 (no drop); ``"measured"`` (one clear error where the sensor has none) or a probability as
+    given (checked)."""
+    if ray_drop is None:
+        return "measured" if sensor.ray_drop is not None else 0.0
+    drop_model(sensor, ray_drop)
+    return ray_drop
+
+
 def _drop_mask(sensor: Sensor, cell: np.ndarray, xyz: np.ndarray, ray_drop: RayDrop, seed: int) -> np.ndarray:
     """True for the cells whose ray survives the drop: one uniform draw per cell of the whole range image
     (``default_rng(seed)``), kept where it is at least the cell's drop probability (uniform ``ray_drop``, or the

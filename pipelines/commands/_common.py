@@ -156,6 +156,34 @@ FORMAT_HELP = ("Dataset layout: auto (detected), semantickitti, folder, nuscenes
                "ouster, posed-pcd (lidpm-data check INPUT shows what a reader finds).")
 
 
+def parse_ray_drop(text: str | None):
+    """``--ray-drop``: None (unset: the target sensor's measured ray drop where it has one, else none; see
+    :func:`lidpm_data.sensors.resample.resolve_ray_drop`), ``"measured"`` or a probability in [0, 1)."""
+    from lidpm_data.errors import DataError
+
+    if text is None:
+        return None
+    value = text.strip().lower()
+    if value == "measured":
+        return "measured"
+    if value == "none":
+        return 0.0
+    try:
+        p = float(value)
+    except ValueError:
+        p = -1.0
+    if not 0.0 <= p < 1.0:
+        raise DataError(None, f"--ray-drop: a probability in [0, 1), 'measured' or 'none', got {text!r}")
+    return p
+
+
+def ray_drop_option():
+    return typer.Option(None, "--ray-drop", help="[Optional] with --resample: probability that a ray returns "
+                        "nothing, 'measured' (the target sensor's measured ray drop by ring, range and incidence) "
+                        "or 'none'; default: measured for a sensor that has one (a `sensors --from` file), else "
+                        "none. Seeded by --seed.")
+
+
 def format_option():
     return typer.Option("auto", "--format", "-f", help=FORMAT_HELP)
 

@@ -10,7 +10,9 @@ from ._common import (
     StageProgress,
     console,
     parse_mount_offset,
+    parse_ray_drop,
     parse_sequences,
+    ray_drop_option,
     storage_options,
     storage_options_option,
     user_errors,
@@ -63,6 +65,7 @@ def register(app: typer.Typer) -> None:
         resample: str = typer.Option(None, "--resample", help="[Optional] resimulate each completion with these "
                                      "sensors, e.g. 32beam or hdl32e,vlp16 (see `lidpm-data sensors`)."),
         resample_method: str = typer.Option("zbuffer", "--resample-method", help="zbuffer or raycast."),
+        ray_drop: str = ray_drop_option(),
         source: str = typer.Option("auto", "--source", help="What --resample resimulates: scene (a store's scan "
                                    "plus the drive's map around it plus the completed points where no scan saw "
                                    "anything; the default for stores), fused (the whole scan plus the completed "
@@ -134,6 +137,7 @@ def register(app: typer.Typer) -> None:
             cfg = CompleteConfig(checkpoint=ckpt, sampler=sampler, solver=solver or "dpm++2m-sde", steps=steps, t0=t0,
                                  guidance=guidance, seed=seed, batch_size=batch_size, device=device, n_cond=cond_points,
                                  refine=refine_ckpt, source=source, mount_offset=parse_mount_offset(mount_offset),
+                                 ray_drop=parse_ray_drop(ray_drop),
                                  confidence=ConfidenceConfig(keep=keep, samples=samples))
         except ValueError as exc:  # pydantic's ValidationError: its first problem, in one line
             raise DataError(None, validation_line(exc) if hasattr(exc, "errors") else f"bad option: {exc}") from None

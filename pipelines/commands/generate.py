@@ -6,7 +6,7 @@ from pathlib import Path
 
 import typer
 
-from ._common import StageProgress, console, user_errors, validation_line
+from ._common import StageProgress, console, parse_ray_drop, ray_drop_option, user_errors, validation_line
 
 
 def register(app: typer.Typer) -> None:
@@ -40,6 +40,7 @@ def register(app: typer.Typer) -> None:
         resample: str = typer.Option(None, "--resample", help="[Optional] resimulate every scene with these "
                                      "sensors into OUT/resampled_SENSOR, e.g. hdl64e or 32beam,vlp16."),
         resample_method: str = typer.Option("zbuffer", "--resample-method", help="zbuffer or raycast."),
+        ray_drop: str = ray_drop_option(),
         rerun: Path = typer.Option(None, "--rerun", help="[Optional] record start clouds, diffusion steps, scenes "
                                    "and resampled scans to this .rrd file."),
         device: str = typer.Option("cpu", "--device", help="cpu, cuda or cuda:N."),
@@ -73,7 +74,8 @@ def register(app: typer.Typer) -> None:
             params = LayoutConfig(road_width=road_width, cars=not no_cars, poles=not no_poles)
             cfg = GenerateConfig(layout=layout, scenes=scenes, first=first, seed=seed, checkpoint=ckpt,
                                  refine=refine_ckpt, t0=t0, steps=steps, sampler=sampler, points=points,
-                                 device=device, resample=sensors, resample_method=resample_method, params=params)
+                                 device=device, resample=sensors, resample_method=resample_method, params=params,
+                                 ray_drop=parse_ray_drop(ray_drop))
         except ValueError as exc:  # pydantic's ValidationError: its first problem, in one line
             raise DataError(None, validation_line(exc) if hasattr(exc, "errors") else f"bad option: {exc}") from None
         with StageProgress() as on_progress:

@@ -10,6 +10,7 @@ from ._common import (
     console,
     format_option,
     parse_mount_offset,
+    parse_ray_drop,
     parse_sequences,
     reader_options,
     scenes_option,
@@ -42,9 +43,9 @@ def register(app: typer.Typer) -> None:
                                     "ray between the front surface's points nearest to it (interpolate) or the "
                                     "nearest point's own (nearest: short on grazing ground)."),
         ray_drop: str = typer.Option(None, "--ray-drop",
-                                     help="[Optional] probability that a ray returns nothing, or 'measured': the "
+                                     help="[Optional] probability that a ray returns nothing, 'measured': the "
                                           "target sensor's measured ray drop by ring, range and incidence (its "
-                                          "ray_drop; the default when it has one, else 0)."),
+                                          "ray_drop; the default when it has one, else none), or 'none'."),
         seed: int = typer.Option(0, "--seed", help="Seed of the ray drop (combined with sequence and scan index)."),
         mount_offset: str = typer.Option(None, "--mount-offset",
                                          help="[Optional] X,Y,Z of the new sensor in the source sensor frame (m); "
@@ -98,7 +99,7 @@ def register(app: typer.Typer) -> None:
 
         from lidpm_data.errors import DataError
         from lidpm_data.sensors import get_sensor
-        from lidpm_data.sensors.resample import ResampleConfig
+        from lidpm_data.sensors.resample import ResampleConfig, resolve_ray_drop
         from pipelines.resampling import (
             default_store_name,
             is_store,
@@ -108,7 +109,7 @@ def register(app: typer.Typer) -> None:
         )
 
         target = get_sensor(sensor)
-        drop = _parse_ray_drop(ray_drop, target)
+        drop = resolve_ray_drop(target, parse_ray_drop(ray_drop))
         try:
             cfg = ResampleConfig(method=method, surfel_radius=surfel_radius, surface=surface, ray_drop=drop,
                                  seed=seed,
@@ -157,24 +158,3 @@ def register(app: typer.Typer) -> None:
         rate = summary.n_scans / summary.seconds if summary.seconds > 0 else float("inf")
         kept = f", {summary.kept} kept from an earlier run" if summary.kept else ""
         console.print(f"[green]ok[/]: {summary.n_scans} scan(s){kept} in {summary.seconds:.1f} s ({rate:.1f} scans/s)")
-
-
-def _parse_ray_drop(value: str | None, sensor):
-    """``--ray-drop``: None -> 'measured' where the target sensor has a measured ray drop, else 0; 'measured'
-    (checked against the sensor); or a probability in [0, 1)."""
-    from lidpm_data.errors import DataError
-    from lidpm_data.sensors.resample import drop_model
-
-    if value is None:
-        return "measured" if sensor.ray_drop is not None else 0.0
-    text = value.strip().lower()
-    if text == "measured":
-        drop_model(sensor, "measured")
-        return "measured"
-    try:
-        p = float(text)
-    except ValueError:
-        raise DataError(None, f"--ray-drop: a probability in [0, 1) or 'measured', got {value!r}") from None
-    if not 0.0 <= p < 1.0:
-        raise DataError(None, f"--ray-drop: a probability in [0, 1) or 'measured', got {value!r}")
-    return p
