@@ -8,6 +8,13 @@ ring, left out). The columns per turn are measured as for rings
 (:func:`lidpm_data.drive.rings.azimuth_columns`). :func:`reliable` says when a recovery's rings are good enough
 (:attr:`lidpm_data.drive.rings.Rings.confidence`).
 
+A cell is not a ray: it holds the returns of whatever beams passed within half a step of its centre, above the
+point as well as below it (the grid's step is the scan's median step, so where the beams are closer than that,
+HDL-64E's upper block, a cell holds two). The range image's tests therefore bracket a point on the grid by the
+cells next to its own (:func:`bracket_rows`), which lie wholly above and wholly below it: bracketed by its own
+cell, a ground point whose cell held only the beam just above it counted that beam's farther return as the ray
+below and was "seen through" (3.7 points of the static map lost at 20-40 m on the synthetic HDL-64E drive).
+
 Angles in degrees, the scan's own frame (metres).
 """
 
@@ -18,12 +25,18 @@ import numpy as np
 from ..errors import DataError
 from .rings import Beams, Rings, azimuth_columns, confidence
 
+#: :attr:`~lidpm_data.drive.rings.Beams.source` of a grid.
+GRID_SOURCE = "angular grid"
 #: Elevation steps smaller than this (degrees) are one ring's noise, not the step between rings.
 MIN_STEP_DEG = 0.05
 #: Azimuth bin (degrees) within which neighbours in elevation are taken.
 AZIMUTH_BIN_DEG = 0.5
 #: The most rows a grid has (its step grows to fit them).
-MAX_ROWS = 256
+MAX_ROWS = 512
+#: Cells per measured step: each cell spans a fraction of the beams' spacing, so it seldom holds two beams.
+SUBCELLS = 2
+#: How many cells away (in measured steps) the nearest return above or below a point is looked for.
+REACH_STEPS = 1.0
 #: Rings are reliable when at least this share of points has one.
 MIN_ASSIGNED = 0.9
 
@@ -51,17 +64,45 @@ def grid_rings(xyz: np.ndarray, min_range: float = 1.0) -> Rings:
     elev = np.degrees(np.arctan2(p[:, 2], rho))
     az = np.arctan2(p[:, 1], p[:, 0])
     top, bottom = float(elev[use].max()), float(elev[use].min())
-    step = max(vertical_step_deg(elev[use], az[use]), (top - bottom) / (MAX_ROWS - 1))
+    measured = vertical_step_deg(elev[use], az[use])
+    step = max(measured / SUBCELLS, (top - bottom) / (MAX_ROWS - 1))
     n_rows = int(np.floor((top - bottom) / step + 0.5)) + 1
     row = np.where(use, np.clip(np.floor((top - elev) / step + 0.5), 0, n_rows - 1), -1).astype(np.int32)
     tan_e = np.tan(np.radians(top - step * np.arange(n_rows)))
-    beams = Beams(tan_e, np.zeros(n_rows), azimuth_columns(p, row), "angular grid")
-    return Rings(row, beams, False, {**confidence(p, row, beams), "step_deg": step})
+    beams = Beams(tan_e, np.zeros(n_rows), azimuth_columns(p, row), GRID_SOURCE)
+    return Rings(row, beams, False, {**confidence(p, row, beams), "step_deg": measured, "cell_deg": step})
+
+
+def bracket_rows(tan_e: np.ndarray, near3: np.ndarray, reach: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """The rays that bracket points on a grid of rows ``tan_e`` (cell centres, top down, one step apart) with
+    nearest returns ``near3`` (K, W): (slopes, returns) of ``2 (K - 1)`` rows that the range image's kernels
+    take in place of the cells (:func:`lidpm_data.kernels.bracket`). Each inner cell edge is two rows at the
+    edge's slope, first the ray below the points above the edge, then the ray above the points below it: a point in
+    cell ``k`` is bracketed by the nearest cells above and below its own that hold a return in its column, at most
+    ``reach`` cells away (none: no return), and points in the top or bottom cell are outside. Under three cells, no
+    point is inside (one row without returns)."""
+    tan_e = np.asarray(tan_e, np.float64)
+    k, w = near3.shape
+    if k < 3:
+        return tan_e[:1].copy(), np.full((1, w), np.inf, np.float32)
+    rows = np.arange(k)[:, None]
+    has = np.isfinite(near3)
+    last = np.maximum.accumulate(np.where(has, rows, -k - reach - 1), axis=0)  # nearest return at or above
+    first = np.minimum.accumulate(np.where(has, rows, 2 * k + reach + 1)[::-1], axis=0)[::-1]  # at or below
+    cols = np.arange(w)[None]
+    above = np.where(rows[1:] - last[:-1] <= reach, near3[np.clip(last[:-1], 0, k - 1), cols], np.inf)
+    below = np.where(first[1:] - rows[:-1] <= reach, near3[np.clip(first[1:], 0, k - 1), cols], np.inf)
+    # above[m - 1]: for the points of cell m (rows strictly above it); below[m - 1]: for those of cell m - 1
+    out = np.empty((2 * (k - 1), w), np.float32)
+    out[0::2] = below
+    out[1::2] = above
+    elev = np.arctan(tan_e)
+    return np.repeat(np.tan(0.5 * (elev[:-1] + elev[1:])), 2), out
 
 
 def reliable(rings: Rings) -> bool:
     """The rings are fit for visibility tests: not a grid already, and at least :data:`MIN_ASSIGNED` of the
     points have a ring (recoveries without a confidence, from stores made before it was kept, are trusted)."""
-    if rings.beams.source == "angular grid":
+    if rings.beams.source == GRID_SOURCE:
         return False
     return rings.confidence.get("assigned", 1.0) >= MIN_ASSIGNED

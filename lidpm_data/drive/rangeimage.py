@@ -9,7 +9,9 @@ above and the ring just below the point both returned farther away than the poin
 ``margin + margin_per_m * rho``) in the point's column and its two neighbours. Requiring both bracketing rays
 keeps ground and walls that lie between two rings (the ray below a ground point hits the ground before it);
 taking the nearest return of three columns keeps thin objects and edges; a ray without a return says nothing
-(sky and absorbing surfaces alike); points above the top ring or below the bottom one are never free.
+(sky and absorbing surfaces alike); points above the top ring or below the bottom one are never free. On the
+sensor-agnostic angular grid (:mod:`lidpm_data.drive.angular_grid`) the bracketing rays are the cells next to
+the point's own, whose returns lie wholly above and wholly below it.
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .angular_grid import GRID_SOURCE
 from .rings import Beams, Rings, recover_rings
 
 #: Points this fraction of their distance (plus a margin) behind both bracketing returns are hidden.
@@ -75,9 +78,18 @@ class RangeImage:
     def kernel_args(self) -> tuple:
         """What the kernels' lookups in this image take (:func:`lidpm_data.kernels.bracket` after the points):
         the rows' slopes, heights and mean height, :meth:`nearest3`, the height steps allowed and the rows'
-        slope table."""
+        slope table. On the angular grid, the rows are its cells' edges, each point bracketed by the cells next to
+        its own (:func:`lidpm_data.drive.angular_grid.bracket_rows`, computed once)."""
         b = self.beams
-        return (*b.kernel_tables(), self.nearest3(), 3, *b.slope_table)
+        if b.source != GRID_SOURCE:
+            return (*b.kernel_tables(), self.nearest3(), 3, *b.slope_table)
+        if getattr(self, "_grid_args", None) is None:
+            from ..kernels import slope_table
+            from . import angular_grid as g
+
+            tan_e, rows = g.bracket_rows(b.tan_e, self.nearest3(), max(1, round(g.SUBCELLS * g.REACH_STEPS)))
+            self._grid_args = (tan_e, np.zeros(len(tan_e)), 0.0, rows, 3, *slope_table(tan_e))
+        return self._grid_args
 
     def nearest3(self) -> np.ndarray:
         """Per cell, the nearest return of the cell and its two neighbouring columns (computed once)."""
