@@ -14,12 +14,17 @@ and ``none`` (no dynamic-point removal at all). Reported:
 ``--grid`` adds ``visibility-grid``: the label-free map with every range image on the sensor-agnostic fixed angular
 grid (:mod:`lidpm_data.drive.angular_grid`, what the visibility tests fall back to where rings are unreliable)
 instead of the scans' rings, and reports kept / extra of both label-free maps per distance band (a map point's
-distance to the nearest scan position): the fallback's cost against the ring-based map.
+distance to the nearest scan position): the fallback's cost against the ring-based map. ``--drive FOLDER`` does
+the same on a real drive without labels (a folder of clouds, KISS-ICP poses; the worlds are then skipped): the
+grid-based label-free map against the ring-based one, per band.
 
 Run::
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_labelfree_map.py
     .venv/bin/python benchmarks/bench_labelfree_map.py --worlds hdl64e:13
+    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_labelfree_map.py --grid --worlds hdl64e:7,hdl64e:13
+    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_labelfree_map.py \
+        --drive ../shared/data/SFND_Lidar_Obstacle_Detection/src/sensors/data/pcd/data_1
 """
 
 from __future__ import annotations
@@ -38,13 +43,19 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 def in_tracks(points: np.ndarray, truth, pad: float = 0.05) -> np.ndarray:
     """True for the world points inside a moving object's box (grown by ``pad``) at any scan's time."""
+    from scipy.spatial import cKDTree
+
     inside = np.zeros(len(points), bool)
+    tree = cKDTree(points)
     for i in range(truth.n_scans):
         for b in truth.moving_boxes(i):
+            near = np.asarray(tree.query_ball_point(b.center, float(np.linalg.norm(b.half_extents + pad))), np.int64)
+            if len(near) == 0:
+                continue
             c, s = np.cos(-b.yaw), np.sin(-b.yaw)
-            d = points - b.center
+            d = points[near] - b.center
             local = np.stack([c * d[:, 0] - s * d[:, 1], s * d[:, 0] + c * d[:, 1], d[:, 2]], axis=1)
-            inside |= (np.abs(local) <= b.half_extents + pad).all(axis=1)
+            inside[near[(np.abs(local) <= b.half_extents + pad).all(axis=1)]] = True
     return inside
 
 
@@ -61,7 +72,11 @@ def main() -> None:
     ap.add_argument("--world-scans", type=int, default=40)
     ap.add_argument("--work", type=Path, default=Path("/tmp/lidpm_fidelity"))
     ap.add_argument("--grid", action="store_true", help="also the label-free map on the fixed angular grid, per band")
+    ap.add_argument("--drive", type=Path, default=None,
+                    help="a real drive without labels (folder of clouds): grid-based against ring-based map, per band")
     args = ap.parse_args()
+    if args.drive is not None:
+        return real_drive(args.drive, args.work)
     print("| world | map | points | kept (labelled within 0.2 m) | extra (> 0.3 m from labelled) | trail points |")
     print("|---|---|---|---|---|---|")
     for spec in args.worlds.split(","):
@@ -130,6 +145,44 @@ def bands(maps: dict, truth, world: str) -> None:
         (kr, er), (kg, eg) = row["visibility"], row["visibility-grid"]
         print(f"| {lo:g}-{hi:g} | {int(sel.sum()):,} | {kr:.2f} / {kg:.2f} % | {er:.2f} / {eg:.2f} % | "
               f"{kg - kr:+.2f}, {eg - er:+.2f} |", flush=True)
+
+
+def real_drive(folder: Path, work: Path) -> None:
+    """The label-free map of a real drive (KISS-ICP poses) on the angular grid against the one on its rings, per
+    band: kept (ring-map points with a grid-map point within 0.2 m) and extra (grid-map points farther than 0.3 m
+    from the ring map), and the reverse."""
+    from scipy.spatial import cKDTree
+
+    from lidpm_data.store import open_store
+    from lidpm_data.store.build_config import BuildConfig
+    from pipelines.build import build
+
+    maps = {}
+    for mode in ("visibility", "visibility-grid"):
+        store = work / f"store_drive_{folder.name}_{mode}.zarr"
+        if not (store / ".built").is_file():
+            t0 = time.perf_counter()
+            with on_the_angular_grid(mode.endswith("-grid")):
+                build(folder, store, poses="kiss-icp", until="map", scheduler="threads",
+                      config=BuildConfig(map_dynamic="visibility"))
+            (store / ".built").write_text("")
+            print(f"built {store.name} in {time.perf_counter() - t0:.0f} s", flush=True)
+        st = open_store(store)
+        maps[mode] = st.read_map("00")[0].astype(np.float64)
+    positions = cKDTree(st.poses("00")[:, :3, 3])
+    rings, grid = maps["visibility"], maps["visibility-grid"]
+    d_r, d_g = positions.query(rings)[0], positions.query(grid)[0]
+    near_g = cKDTree(grid).query(rings)[0]  # each ring-map point to the grid map
+    near_r = cKDTree(rings).query(grid)[0]
+    print(f"{folder}: ring map {len(rings):,} points, grid map {len(grid):,}")
+    print("| band (m) | ring-map points | grid keeps of the ring map | grid extra | ring map keeps of the grid map |")
+    print("|---|---|---|---|---|")
+    for lo, hi in (*BANDS, (0.0, 1e9)):
+        sr, sg = (d_r >= lo) & (d_r < hi), (d_g >= lo) & (d_g < hi)
+        if not sr.any():
+            continue
+        print(f"| {lo:g}-{hi:g} | {int(sr.sum()):,} | {100 * (near_g[sr] < 0.2).mean():.2f} % | "
+              f"{100 * (near_r[sg] > 0.3).mean():.2f} % | {100 * (near_r[sg] < 0.2).mean():.2f} % |", flush=True)
 
 
 def on_the_angular_grid(on: bool):
