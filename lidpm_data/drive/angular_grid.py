@@ -2,18 +2,20 @@
 data's own resolution, for the range image's visibility tests when the rings cannot be trusted (issue 30).
 
 The grid's rows are rays from the origin (lasers on the origin) at a fixed elevation step, from the highest
-point's elevation down; the step is the scan's vertical resolution: the median elevation step between points
-that are neighbours in elevation within one azimuth bin (steps under :data:`MIN_STEP_DEG`, two returns of one
-ring, left out). The columns per turn are measured as for rings
+point's elevation down: :data:`SUBCELLS` cells per step of the scan's vertical resolution, the median elevation
+step between points that are neighbours in elevation within one azimuth bin (steps under :data:`MIN_STEP_DEG`, two
+returns of one ring, left out). The columns per turn are measured as for rings
 (:func:`lidpm_data.drive.rings.azimuth_columns`). :func:`reliable` says when a recovery's rings are good enough
 (:attr:`lidpm_data.drive.rings.Rings.confidence`).
 
-A cell is not a ray: it holds the returns of whatever beams passed within half a step of its centre, above the
-point as well as below it (the grid's step is the scan's median step, so where the beams are closer than that,
-HDL-64E's upper block, a cell holds two). The range image's tests therefore bracket a point on the grid by the
-cells next to its own (:func:`bracket_rows`), which lie wholly above and wholly below it: bracketed by its own
-cell, a ground point whose cell held only the beam just above it counted that beam's farther return as the ray
-below and was "seen through" (3.7 points of the static map lost at 20-40 m on the synthetic HDL-64E drive).
+A cell is not a ray: it holds the returns of whatever beams passed within half a cell of its centre, above a
+point in it as well as below. The range image's tests therefore bracket a point on the grid by the nearest cells
+with a return above and below its own (:func:`bracket_rows`), which lie wholly above and wholly below it.
+Bracketed by its own cell (as a ring's ray would be), a ground point whose cell held only the beam just above it
+took that beam's farther return for the ray below and was "seen through": with one cell per median step (0.43
+degrees on HDL-64E, whose upper block is 0.34 degrees apart) the synthetic drive's static map lost 3.7 points at
+20-40 m. Cells of half a step keep the bracketing rays near the point (movers' trails are removed almost as well
+as on rings); empty cells between beams are skipped, at most :data:`REACH_STEPS` steps away.
 
 Angles in degrees, the scan's own frame (metres).
 """
