@@ -523,9 +523,18 @@ def _ray_drop_record(sensor: Sensor, config: ResampleConfig) -> dict:
             "seed": config.seed, "scan_seed": "numpy SeedSequence([seed, int(sequence), scan index]) (scan_seed)"}
 
 
+def _intensity_record(sensor: Sensor, modelled: int) -> dict:
+    """Whether the scans' missing intensities were drawn from the sensor's measured intensity model, and how many."""
+    return {"modelled": sensor.intensity is not None, "modelled_points": int(modelled),
+            "rule": "source intensities kept; points whose source has none (absent or non-finite) drawn from the "
+                    "sensor's intensity model by range and incidence, seeded [scan seed, 1]; without a model: 0",
+            "model": None if sensor.intensity is None else sensor.intensity.model_dump(mode="json")}
+
+
 def _scan_record(res, lab) -> dict:
     return {"points": len(res), "rings": np.bincount(res.ring, minlength=res.sensor.n_beams).tolist(),
-            "labels": lab is not None, "origin": [float(v) for v in res.origin]}
+            "labels": lab is not None, "origin": [float(v) for v in res.origin],
+            "intensity_modelled": int(res.intensity_modelled)}
 
 
 def resample_to_kitti(
@@ -575,12 +584,15 @@ def resample_to_kitti(
                     folder = tmp_root / plan.sequence
                     sources = []
                     origin = None
+                    modelled = 0
                     for ref, res, lab in scans:
                         if res is None:  # finished by an interrupted run
                             origin = np.asarray(lab["origin"], np.float64)
+                            modelled += int(lab.get("intensity_modelled", 0))
                             summary.kept += 1
                         else:
                             origin = res.origin
+                            modelled += int(res.intensity_modelled)
                             if lab is not None:
                                 kitti.write_label(folder / "labels" / f"{ref.scan_id}.label", res.label)
                             if res.source is not None:  # a scene's provenance: one byte per point
@@ -600,7 +612,8 @@ def resample_to_kitti(
                             "sequence": plan.sequence, "config": config.model_dump(), "sensor": sensor.model_dump(),
                             "new_sensor_origin_in_source_frame": None if origin is None else [float(v) for v in origin],
                             "frame": "points in the new sensor frame: source frame shifted by -origin, axes parallel",
-                            "ray_drop": _ray_drop_record(sensor, config)}
+                            "ray_drop": _ray_drop_record(sensor, config),
+                            "intensity": _intensity_record(sensor, modelled)}
                     folder.mkdir(parents=True, exist_ok=True)
                     (folder / "resample.json").write_text(json.dumps(meta, indent=2))
                 for plan in plans:

@@ -78,11 +78,22 @@ def image_from_points(xyz: np.ndarray, row: np.ndarray, n_rows: int, n_azimuth: 
     the next one (``c_i = max(floor(u_i), c_(i-1) + 1)``), moving at most :data:`MAX_SPREAD` columns; a point that
     would move further (more points than columns there: a denser stretch, doubled returns) shares its cell as
     without ``spread``."""
+    p = np.asarray(xyz, np.float64)[:, :3]
+    cell, idx = image_cells(p, row, n_rows, n_azimuth, spread)
+    img = np.full((n_rows * n_azimuth, 3), np.nan)
+    img[cell] = p[idx]
+    return img.reshape(n_rows, n_azimuth, 3)
+
+
+def image_cells(xyz: np.ndarray, row: np.ndarray, n_rows: int, n_azimuth: int,
+                spread: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """(cells, indices) of :func:`image_from_points`: the flat cell (``row * n_azimuth + column``) of every
+    filled cell and the index into ``xyz`` of the point it keeps (its nearest)."""
     from ..drive.rangeimage import columns
 
     p = np.asarray(xyz, np.float64)[:, :3]
     row = np.asarray(row, np.int64)
-    ok = (row >= 0) & (row < n_rows) & np.isfinite(p).all(axis=1)
+    ok = np.flatnonzero((row >= 0) & (row < n_rows) & np.isfinite(p).all(axis=1))
     p, row = p[ok], row[ok]
     col = columns(p, n_azimuth)
     if spread and len(p):
@@ -90,12 +101,10 @@ def image_from_points(xyz: np.ndarray, row: np.ndarray, n_rows: int, n_azimuth: 
     cell = row * n_azimuth + col
     r = np.linalg.norm(p, axis=1)
     order = np.lexsort((r, cell))  # nearest first within each cell
-    cell, p = cell[order], p[order]
+    cell, ok = cell[order], ok[order]
     first = np.ones(len(cell), bool)
     first[1:] = cell[1:] != cell[:-1]
-    img = np.full((n_rows * n_azimuth, 3), np.nan)
-    img[cell[first]] = p[first]
-    return img.reshape(n_rows, n_azimuth, 3)
+    return cell[first], ok[first]
 
 
 #: how many columns :func:`image_from_points` moves a point at most to give each firing its own cell

@@ -32,7 +32,11 @@ Conventions, for every method:
   ring's elevation.
 * ``ring`` is 0 for the lowest beam (nuScenes convention); ``row`` 0 is the highest beam.
 * Intensity is the winning (z-buffer) or nearest (raycast) source point's, 0 when the source has none; labels
-  are carried the same way when the source has them.
+  are carried the same way when the source has them. When the target sensor has a measured intensity model
+  (:class:`~lidpm_data.sensors.intensitymodel.IntensityModel`), a point whose source has no intensity (none at all,
+  as a mesh cast, or a non-finite value) gets one drawn from the model for its range and incidence (the incidence
+  as for the ray drop, on the resimulated image before the drop), one uniform draw per cell of the range image
+  from ``numpy.random.default_rng([seed, INTENSITY_STREAM])``; source intensities are kept as they are.
 * Ray drop: each ray of the range image is dropped with probability ``ray_drop``, drawn per cell from
   ``numpy.random.default_rng(seed)``, so one seed drops the same rays whatever the method. ``ray_drop="measured"``
   takes the probability from the target sensor's measured :class:`~lidpm_data.sensors.raydrop.RayDropModel`, per
@@ -108,6 +112,7 @@ class ResampleResult:
     sensor: Sensor
     method: str
     source: np.ndarray | None = None  # (K,) uint8, when resimulated from a scene: 0 observed, 1 map, 2 completed
+    intensity_modelled: int = 0  # points whose intensity was drawn from the sensor's intensity model
 
     def __len__(self) -> int:
         return len(self.xyz)
@@ -226,21 +231,48 @@ def _drop_mask(sensor: Sensor, cell: np.ndarray, xyz: np.ndarray, ray_drop: RayD
     return u[cell] >= p
 
 
+#: The second word of the intensity draws' seed (``default_rng([seed, INTENSITY_STREAM])``), apart from the drop's.
+INTENSITY_STREAM = 1
+
+
+def _modelled_intensity(sensor: Sensor, cell: np.ndarray, xyz: np.ndarray, missing: np.ndarray,
+                        seed: int) -> np.ndarray:
+    """Intensities drawn from ``sensor.intensity`` for the ``missing`` ones of the returns ``xyz`` (sensor frame,
+    one per ``cell`` of the whole range image, before the drop): by range and the incidence on that image, one
+    uniform per image cell from ``default_rng([seed, INTENSITY_STREAM])`` (the same cell gets the same draw)."""
+    from .raydrop import incidence_deg
+
+    img = np.full((sensor.n_beams * sensor.n_azimuth, 3), np.nan)
+    img[cell] = xyz
+    inc = incidence_deg(img.reshape(sensor.n_beams, sensor.n_azimuth, 3)).reshape(-1)[cell[missing]]
+    u = np.random.default_rng([int(seed) % 2**63, INTENSITY_STREAM]).random(sensor.n_beams * sensor.n_azimuth)[cell[missing]]
+    return sensor.intensity.sample(np.linalg.norm(xyz[missing], axis=1), inc, u).astype(np.float32)
+
+
 def _result(sensor, origin, method, cell, rng, intensity, labels, src, ray_drop, seed) -> ResampleResult:
     w = sensor.n_azimuth
     xyz = _directions(sensor)[cell] * np.asarray(rng, np.float64)[:, None]
     if sensor.beam_height_m is not None:  # the ray starts at its laser's source
         xyz[:, 2] += sensor.beam_heights()[(cell // w).astype(np.int32)]
+    inten = None if intensity is None else np.asarray(intensity, np.float32).copy()
+    missing = np.ones(len(cell), bool) if inten is None else ~np.isfinite(inten)
+    modelled = sensor.intensity is not None and bool(missing.any())
+    if modelled:
+        drawn = _modelled_intensity(sensor, cell, xyz, missing, seed)
+        if inten is None:
+            inten = np.zeros(len(cell), np.float32)
+        inten[missing] = drawn
     keep = _drop_mask(sensor, cell, xyz, ray_drop, seed)
     cell, xyz = cell[keep], xyz[keep]
     src = src[keep]
     row = (cell // w).astype(np.int32)
     xyz = xyz.astype(np.float32)
-    inten = np.zeros(len(cell), np.float32) if intensity is None else np.asarray(intensity, np.float32)[keep]
+    inten = np.zeros(len(cell), np.float32) if inten is None else inten[keep]
     lab = None if labels is None else np.asarray(labels, np.uint32)[keep]
     return ResampleResult(
         xyz=xyz, intensity=inten, ring=sensor.ring_of_row(row), row=row, col=(cell % w).astype(np.int32),
         label=lab, source_index=src.astype(np.int64), origin=origin, sensor=sensor, method=method,
+        intensity_modelled=int(missing[keep].sum()) if modelled else 0,
     )
 
 

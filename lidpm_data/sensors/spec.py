@@ -16,6 +16,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from ..errors import DataError
 from .dropmodel import RayDropModel
+from .intensitymodel import IntensityModel
 
 # HDL-64E stand-in: ros-drivers/velodyne 64e_utexas.yaml, vert_correction in degrees, sorted.
 _HDL64E = [
@@ -106,6 +107,10 @@ class Sensor(BaseModel):
     ray_drop: RayDropModel | None = Field(
         None, description="optional measured ray drop (lidpm_data.sensors.raydrop): per row x range bin the share of "
                           "rays that return nothing although a surface is there, times a factor per incidence bin")
+    intensity: IntensityModel | None = Field(
+        None, description="optional measured intensity (lidpm_data.sensors.intensitymodel): per range x incidence "
+                          "bin the quantiles of the returns' intensity, in the scale of the data it was measured on; "
+                          "resampling draws from it for points whose source has no intensity")
 
     @model_validator(mode="after")
     def _check(self) -> Sensor:

@@ -25,11 +25,32 @@ def sensor_from(source: str, fmt: str = "auto", metadata: str | None = None, nam
     ``.json`` -> its vendor tables; a drive whose reader states the beam table (an Ouster pcap) -> that table with
     the range limits of its returns; any other drive (or ``points``) -> measured from up to ``n_scans`` scans.
     ``ray_drop``: a recording's sensor also gets the ray drop measured on those scans (:func:`with_measured_drop`)."""
-    sensor, how, scans = _sensor_and_scans(source, fmt, metadata, name, points, n_scans)
+    sensor, how, scans, reader = _sensor_and_scans(source, fmt, metadata, name, points, n_scans)
     if ray_drop and scans:
         sensor, dropped = with_measured_drop(sensor, scans, source)
         how += f"; {dropped}"
+    if any(s.intensity is not None for s in scans):
+        sensor, measured = with_measured_intensity(sensor, scans, source, reader)
+        how += f"; {measured}"
     return sensor, how
+
+
+def with_measured_intensity(sensor, scans: list, source: str, reader: str):
+    """``sensor`` with the intensity by range and incidence measured on the ``scans`` that have intensities
+    (:func:`lidpm_data.sensors.intensitymodel.measure_intensity`, on the sensor's own rows and columns), and a line
+    saying so; the sensor as it is when none can be measured (the line says why)."""
+    from lidpm_data.errors import DataError
+    from lidpm_data.sensors.intensitymodel import measure_intensity
+
+    have = [s for s in scans if s.intensity is not None]
+    try:
+        model = measure_intensity(((s.xyz, s.ring, s.intensity) for s in have), n_rows=sensor.n_beams,
+                                  n_azimuth=sensor.n_azimuth, unit=f"as the {reader} reader gives it",
+                                  source=f"{source} ({len(have)} scans)")
+    except DataError as exc:
+        return sensor, f"no intensity measured ({exc.problem})"
+    return (sensor.model_copy(update={"intensity": model}),
+            f"intensity of {model.points:,} returns by range and incidence ({model.unit})")
 
 
 def with_measured_drop(sensor, scans: list, source: str):
@@ -48,7 +69,7 @@ def with_measured_drop(sensor, scans: list, source: str):
 
 
 def _sensor_and_scans(source: str, fmt: str, metadata: str | None, name: str | None, points: bool, n_scans: int):
-    """(sensor, how, the scans it came from: none for vendor tables) of :func:`sensor_from`."""
+    """(sensor, how, the scans it came from: none for vendor tables, the reader's name) of :func:`sensor_from`."""
     import numpy as np
 
     from lidpm_data.errors import DataError
@@ -61,7 +82,7 @@ def _sensor_and_scans(source: str, fmt: str, metadata: str | None, name: str | N
     if path.name.lower().endswith(".json") and path.is_file():
         meta = read_metadata(path)
         try:
-            return ouster_sensor(meta, name), f"vendor tables of {path.name}", []
+            return ouster_sensor(meta, name), f"vendor tables of {path.name}", [], "ouster"
         except DataError as exc:
             raise DataError(path, exc.problem) from None
     options = {"metadata": metadata} if metadata else {}
@@ -80,13 +101,13 @@ def _sensor_and_scans(source: str, fmt: str, metadata: str | None, name: str | N
             update |= {"min_range": float(np.floor(dist.min() * 100) / 100),
                        "max_range": float(np.ceil(dist.max() * 100) / 100)}
         return (drive.beam_table.model_copy(update=update),
-                f"the {ds.reader} reader's beam table; range limits of {len(scans)} scans' returns", scans)
+                f"the {ds.reader} reader's beam table; range limits of {len(scans)} scans' returns", scans, ds.reader)
     try:
         measured = measure_sensor(((s.xyz, s.ring) for s in scans), label)
     except DataError as exc:
         raise DataError(exc.path or drive.path, exc.problem) from None
     return (measured.sensor, f"measured from the points of {measured.scans} scans ({', '.join(measured.sources)})",
-            scans)
+            scans, ds.reader)
 
 
 def write_sensor(sensor, out: Path) -> None:
