@@ -245,7 +245,8 @@ def _modelled_intensity(sensor: Sensor, cell: np.ndarray, xyz: np.ndarray, missi
     img = np.full((sensor.n_beams * sensor.n_azimuth, 3), np.nan)
     img[cell] = xyz
     inc = incidence_deg(img.reshape(sensor.n_beams, sensor.n_azimuth, 3)).reshape(-1)[cell[missing]]
-    u = np.random.default_rng([int(seed) % 2**63, INTENSITY_STREAM]).random(sensor.n_beams * sensor.n_azimuth)[cell[missing]]
+    gen = np.random.default_rng([int(seed) % 2**63, INTENSITY_STREAM])
+    u = gen.random(sensor.n_beams * sensor.n_azimuth)[cell[missing]]
     return sensor.intensity.sample(np.linalg.norm(xyz[missing], axis=1), inc, u).astype(np.float32)
 
 
