@@ -19,7 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
-DRIVE = Path(__file__).resolve().parents[1].parent / "shared/data/SFND_Lidar_Obstacle_Detection/src/sensors/data/pcd/data_1"
+DRIVE = (Path(__file__).resolve().parents[1].parent
+         / "shared/data/SFND_Lidar_Obstacle_Detection/src/sensors/data/pcd/data_1")
 
 
 def main() -> None:
