@@ -32,7 +32,7 @@ from .upstream import import_checkpoint, is_lightning_file
 __all__ = ["FORMAT", "VERSION", "save_checkpoint", "read_checkpoint", "check_checkpoint", "load_checkpoint",
            "network_from_checkpoint", "net_from_checkpoint", "load_weights", "load_net", "load_problem"]
 
-TASK_NAMES = {"diffusion": "a diffusion", "refine": "a refinement"}
+TASK_NAMES = {"diffusion": "a diffusion", "refine": "a refinement", "onepass": "a one-pass completer"}
 
 
 def load_problem(exc: Exception) -> str:
@@ -94,9 +94,10 @@ def file_digest(path: str | Path) -> str:
 
 
 def check_checkpoint(ckpt: object, path: str | Path | None, preset: str | None = None,
-                     task: str = "diffusion") -> dict:
-    """``ckpt`` if it is a valid checkpoint of ``task`` (``diffusion`` or ``refine``) and, when given, of network
-    ``preset``; else one :class:`CheckpointError` naming ``path`` and the problem."""
+                     task: str | tuple[str, ...] = "diffusion") -> dict:
+    """``ckpt`` if it is a valid checkpoint of ``task`` (``diffusion``, ``refine`` or ``onepass``; a tuple: any of
+    them) and, when given, of network ``preset``; else one :class:`CheckpointError` naming ``path`` and the
+    problem."""
     if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT:
         raise CheckpointError(path, f"not a lidpm training checkpoint (expected format {FORMAT!r})")
     missing = [k for k in REQUIRED if k not in ckpt]
@@ -105,22 +106,25 @@ def check_checkpoint(ckpt: object, path: str | Path | None, preset: str | None =
     if ckpt["version"] != VERSION:
         raise CheckpointError(path, f"checkpoint format version {ckpt['version']}, this lidpm reads {VERSION}")
     saved_task = ckpt.get("task", "diffusion")
-    if saved_task != task:
+    tasks = (task,) if isinstance(task, str) else tuple(task)
+    if saved_task not in tasks:
+        wanted = " or ".join(TASK_NAMES.get(t, repr(t)) for t in tasks)
         raise CheckpointError(path, f"this is {TASK_NAMES.get(saved_task, repr(saved_task))} checkpoint, "
-                                    f"not {TASK_NAMES.get(task, repr(task))} one")
+                                    f"not {wanted} one")
     saved = ckpt["net_config"].get("preset")
     if preset is not None and saved != preset:
         raise CheckpointError(path, f"checkpoint is for network preset {saved!r}, not {preset!r}")
     return ckpt
 
 
-def load_checkpoint(path: str | Path, preset: str | None = None, task: str = "diffusion") -> dict:
+def load_checkpoint(path: str | Path, preset: str | None = None, task: str | tuple[str, ...] = "diffusion") -> dict:
     """Read (:func:`read_checkpoint`) and validate (:func:`check_checkpoint`) a checkpoint file."""
     return check_checkpoint(read_checkpoint(path), path, preset, task)
 
 
 def network_from_checkpoint(ckpt: dict, path: str | Path | None = None) -> nn.Module:
-    """The network of a validated checkpoint (:class:`LiDPMNet`, or :class:`RefineNet` for ``task: refine``),
+    """The network of a validated checkpoint (:class:`LiDPMNet`, the one-pass completer's too, or
+    :class:`RefineNet` for ``task: refine``),
     built from its ``net_config`` with its weights loaded (strict), on CPU in training mode."""
     refine = ckpt.get("task") == "refine"
     try:

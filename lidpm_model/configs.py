@@ -1,5 +1,6 @@
-"""Training settings of the two tasks: :class:`TrainConfig` (the diffusion network) and
-:class:`RefineTrainConfig` (LiDiff's refinement network), on a shared :class:`LoopConfig`.
+"""Training settings of the three tasks: :class:`TrainConfig` (the diffusion network),
+:class:`RefineTrainConfig` (LiDiff's refinement network) and :class:`OnePassTrainConfig` (the one-pass completer:
+the diffusion network called once), on a shared :class:`LoopConfig`.
 
 They are plain pydantic models (no torch): every checkpoint stores one as ``config``, ``config.yaml`` beside a
 run holds one, the importer (:mod:`lidpm_model.upstream`) fills one from upstream hyper-parameters, and the
@@ -34,7 +35,7 @@ class LoopConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     task: ClassVar[str] = ""
-    """The checkpoint's ``task`` (``diffusion`` or ``refine``)."""
+    """The checkpoint's ``task`` (``diffusion``, ``refine`` or ``onepass``)."""
     DEFAULTS: ClassVar[dict[str, dict[str, int]]] = {}
     POSITIVE: ClassVar[tuple[str, ...]] = ("epochs", "max_steps", "batch_size", "n_points")
 
@@ -164,3 +165,43 @@ class RefineTrainConfig(LoopConfig):
     def check_task(self) -> None:
         if self.jitter_sigma < 0 or self.jitter_clip < 0 or self.dedup_voxel <= 0:
             raise ValueError("jitter_sigma, jitter_clip must be >= 0 and dedup_voxel > 0")
+
+
+ONEPASS_T = 299
+"""The one-pass completer's step: the start cloud noised to t0 − 1 = 299, where LiDPM's sampler starts."""
+
+
+class OnePassTrainConfig(LoopConfig):
+    """One-pass completer training settings (:mod:`lidpm_model.onepass`; saved in every checkpoint and as
+    ``config.yaml`` in the run folder). The network is the diffusion network of the same preset."""
+
+    task: ClassVar[str] = "onepass"
+    DEFAULTS: ClassVar[dict[str, dict[str, int]]] = PRESET_DEFAULTS
+    POSITIVE: ClassVar[tuple[str, ...]] = ("epochs", "max_steps", "batch_size", "n_points", "n_cond",
+                                           "duplication")
+
+    preset: PresetName = "tiny"
+    """Network preset (the diffusion network's: ``tiny`` or ``paper``)."""
+    n_cond: int | None = None
+    """Condition points (FPS of the scan; default: paper 18000, tiny 2000); the start cloud is FPS(scan ∪ ground
+    disc, n_cond) × ``duplication`` and ``n_points`` ground-truth points are the Chamfer target."""
+    duplication: int = 10
+    t_start: int = ONEPASS_T
+    """The step the start cloud is noised to and the network is told (LiDPM's sampler starts at t0 − 1 = 299)."""
+    disc_points: int = 1000
+    disc_radius: float = 3.5
+    lidar_height: float = 1.73
+    beta_start: float = BETA_START
+    beta_end: float = BETA_END
+    t_steps: int = T_STEPS
+    lr: float = 1e-4
+
+    def check_task(self) -> None:
+        if not 0 <= self.t_start < self.t_steps:
+            raise ValueError(f"t_start must be in 0..{self.t_steps - 1}, got {self.t_start}")
+        if self.disc_points < 0 or self.disc_radius <= 0:
+            raise ValueError("disc_points must be >= 0 and disc_radius > 0")
+
+    @property
+    def schedule(self) -> Schedule:
+        return Schedule(self.beta_start, self.beta_end, self.t_steps)

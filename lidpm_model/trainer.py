@@ -1,4 +1,5 @@
-"""The one training loop; what is trained is a :class:`Task` (the diffusion network, the refinement network).
+"""The one training loop; what is trained is a :class:`Task` (the diffusion network, the refinement network, the
+one-pass completer).
 
 ``Task.train(config, samples, out_dir, resume, callback)`` runs the loop over any sequence of ``(scan, gt)``
 numpy pairs (other iterables are read into a list); the task says how a sample becomes tensors, what the loss
@@ -83,7 +84,7 @@ class Task:
     :class:`lidpm_model.refine_training.RefineTask`)."""
 
     name: str = ""
-    """The checkpoint's ``task`` (``diffusion`` or ``refine``)."""
+    """The checkpoint's ``task`` (``diffusion``, ``refine`` or ``onepass``)."""
     config_type: type[LoopConfig] = LoopConfig
     config_kind: str = ""
     """``kind`` of the run folder's ``config.yaml``."""
@@ -91,6 +92,9 @@ class Task:
     """What the config is called in errors."""
     rng_stream: int = 0
     """Stream of the per-rank numpy generator ``default_rng([seed, rank, rng_stream])``."""
+    init_tasks: tuple[str, ...] = ()
+    """Checkpoint tasks ``init_from`` accepts (default: this task's own; the one-pass completer also starts from
+    a diffusion checkpoint: the same network)."""
 
     def check_resume(self, saved: LoopConfig, given: LoopConfig, path: Path) -> None:
         """Refuse to resume ``saved`` with an incompatible explicit setting of ``given``."""
@@ -273,7 +277,7 @@ class _Loop:
         if ckpt is not None:
             step = self.restore(ckpt)
         elif cfg.init_from is not None:
-            init = load_checkpoint(cfg.init_from, preset=cfg.preset, task=task.name)
+            init = load_checkpoint(cfg.init_from, preset=cfg.preset, task=task.init_tasks or task.name)
             load_weights(self.net, init["model"], cfg.init_from)
             self.net.to(device)
         if self.out is not None and d.rank == 0:

@@ -1,5 +1,5 @@
 """``lidpm-data train``: the build store's samples fed to the training loop (:mod:`lidpm_model.trainer`) of the
-diffusion or the refinement task.
+diffusion, the refinement or the one-pass task.
 
 The store (``lidpm_data.store``) holds per scan a ``sample`` stage with ``scan (18000, 3)`` and
 ``gt (180000, 3)``; :class:`StoreSamples` reads them lazily, one pair per index, so the training loop can
@@ -87,7 +87,11 @@ def store_samples(path: str | Path, sequences: list[str] | None = None, storage_
 
 
 def training_task(name: str):
-    """The :class:`lidpm_model.trainer.Task` of ``--task NAME`` (``diffusion`` or ``refine``)."""
+    """The :class:`lidpm_model.trainer.Task` of ``--task NAME`` (``diffusion``, ``refine`` or ``onepass``)."""
+    if name == "onepass":
+        from lidpm_model.onepass import ONEPASS
+
+        return ONEPASS
     if name == "refine":
         from lidpm_model.refine_training import REFINE
 
@@ -101,8 +105,8 @@ def run_training(store: str | Path, out_dir: str | Path, config, resume: bool = 
                  sequences: list[str] | None = None, callback: Callable | None = None, rerun: str | Path | None = None,
                  storage_options: dict | None = None, cache: str | Path | None = None):
     """Train ``config``'s task (a ``TrainConfig``: the diffusion network; a ``RefineTrainConfig``: the refinement
-    network) on the store's samples (a local path or URL; ``cache``: see :func:`store_samples`); ``rerun``
-    records loss curves and previews to an .rrd file."""
+    network; a ``OnePassTrainConfig``: the one-pass completer) on the store's samples (a local path or URL;
+    ``cache``: see :func:`store_samples`); ``rerun`` records loss curves and previews to an .rrd file."""
     samples = store_samples(store, sequences, storage_options, cache)
     with _step_hook(rerun, callback) as on_step:
         return training_task(config.task).train(config, samples, out_dir, resume=resume, callback=on_step)

@@ -12,11 +12,12 @@ from ._common import console, parse_sequences, storage_options, storage_options_
 
 ADVANCED = "Advanced"
 #: --task: (progress label, loss shown)
-SHOWN = {"diffusion": ("train", "loss"), "refine": ("train refine", "chamfer")}
+SHOWN = {"diffusion": ("train", "loss"), "refine": ("train refine", "chamfer"), "onepass": ("train onepass", "chamfer")}
 #: --preset per task: the option's value -> the preset name
 PRESETS = {"diffusion": {"tiny": "tiny", "paper": "paper"},
            "refine": {"tiny": "refine-tiny", "paper": "refine-paper", "refine-tiny": "refine-tiny",
-                      "refine-paper": "refine-paper"}}
+                      "refine-paper": "refine-paper"},
+           "onepass": {"tiny": "tiny", "paper": "paper"}}
 #: the option of each task setting (named when the other task has no such setting)
 FLAGS = {"preset": "--preset", "formulation": "--formulation", "epochs": "--epochs", "max_steps": "--max-steps",
          "batch_size": "--batch-size", "lr": "--lr", "n_points": "--n-points", "n_cond": "--n-cond", "seed": "--seed",
@@ -31,8 +32,9 @@ def register(app: typer.Typer) -> None:
                                               "path or a URL (s3://bucket/kitti.zarr), streamed through a local "
                                               "cache."),
         out: Path = typer.Option(..., "--out", "-o", help="Run folder: config.yaml and checkpoints/last.pt."),
-        task: str = typer.Option("diffusion", "--task", help="diffusion (the LiDPM network) or refine (LiDiff's "
-                                 "6x upsampling refinement network, trained on jittered ground truth)."),
+        task: str = typer.Option("diffusion", "--task", help="diffusion (the LiDPM network), refine (LiDiff's "
+                                 "6x upsampling refinement network, trained on jittered ground truth) or onepass "
+                                 "(the LiDPM network called once, trained on Chamfer distance)."),
         preset: str = typer.Option(None, "--preset", help="[Optional] network preset: tiny (default) or paper "
                                    "(32.7 M parameters; refine: 21.7 M); with --resume, the checkpoint's."),
         formulation: str = typer.Option(None, "--formulation", help="[Optional] lidpm (default: DDPM, condition "
@@ -83,12 +85,17 @@ def register(app: typer.Typer) -> None:
         augmented ground truth ∪ scan jittered by σ = 0.2 m (clip 0.3 m), target = the ground truth deduplicated
         at 0.1 m with twice the input's points, loss = Chamfer distance of the 6x output, Adam lr 1e-4.
 
+        --task onepass trains the one-pass completer: the diffusion network (same preset; --init bundled starts
+        from the bundled diffusion model) given the start cloud FPS(scan ∪ disc) x 10 noised to t = 299 once, its
+        output read as the clean cloud, loss = Chamfer distance to the ground truth, Adam lr 1e-4.
+
         [bold green]Examples:[/]
           $ lidpm-data train kitti.zarr --out runs/tiny --max-steps 2000
           $ lidpm-data train kitti.zarr --out runs/tiny --max-steps 4000 --resume
           $ lidpm-data train kitti.zarr -o runs/paper --preset paper --device cuda --epochs 40 --rerun train.rrd
           $ torchrun --nproc_per_node 4 -m pipelines train kitti.zarr -o runs/paper --preset paper --device cuda
           $ lidpm-data train kitti.zarr --out runs/refine --task refine --max-steps 2000
+          $ lidpm-data train kitti.zarr --out runs/onepass --task onepass --init bundled --max-steps 2000
           $ lidpm-data train s3://bucket/kitti.zarr --out runs/tiny --max-steps 2000
         """
         from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
@@ -100,7 +107,7 @@ def register(app: typer.Typer) -> None:
         if epochs is not None and max_steps is not None:
             raise DataError(None, "give --epochs or --max-steps, not both")
         if task not in SHOWN:
-            raise DataError(None, f"--task {task!r}: use diffusion or refine")
+            raise DataError(None, f"--task {task!r}: use diffusion, refine or onepass")
         given = {"preset": preset, "formulation": formulation, "epochs": epochs, "max_steps": max_steps,
                  "batch_size": batch_size, "lr": lr, "n_points": n_points, "n_cond": n_cond, "seed": seed,
                  "t_max": t_max, "init_from": init}
@@ -160,7 +167,7 @@ def register(app: typer.Typer) -> None:
         if show:
             last = f"{result.losses[-1]:.4f}" if result.losses else "-"
             c = result.config
-            what = (f"last Chamfer loss {last} m²; preset {c.preset}" if task == "refine"
+            what = (f"last Chamfer loss {last} m²; preset {c.preset}" if task in ("refine", "onepass")
                     else f"last loss {last}; preset {c.preset}, {c.formulation}")
             console.print(f"trained to step {result.steps} ({what})")
             if result.checkpoint is not None:
