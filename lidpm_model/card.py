@@ -2,8 +2,9 @@
 
 A :class:`ModelCard` says, for the diffusion network or the refinement network of a checkpoint:
 
-* ``kind``: ``diffusion`` or ``refine``; ``formulation``: ``lidpm`` (DDPM over the whole scene) or ``lidiff``
-  (local noise), diffusion only;
+* ``kind``: ``diffusion``, ``onepass`` (the diffusion network called once, :mod:`lidpm_model.onepass`) or
+  ``refine``; ``formulation``: ``lidpm`` (DDPM over the whole scene) or ``lidiff`` (local noise), diffusion and
+  one-pass only (a one-pass completer is always ``lidpm``: its start cloud is noised as LiDPM's);
 * ``noise``: the β schedule it was trained on (linear β_start → β_end over T steps) and the ``t_max`` it was
   trained below, if any (a model trained on t < 300 cannot denoise from t = 1000);
 * ``points``: its point budgets: condition points, the points it is given (start cloud / cloud to refine) and
@@ -25,7 +26,7 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict
 
-from .configs import RefineTrainConfig, TrainConfig
+from .configs import OnePassTrainConfig, RefineTrainConfig, TrainConfig
 from .diffusion import Formulation, Schedule
 from .errors import CheckpointError
 from .network import NetConfig
@@ -99,7 +100,7 @@ class ModelCard(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    kind: Literal["diffusion", "refine"]
+    kind: Literal["diffusion", "onepass", "refine"]
     preset: str
     formulation: Formulation | None
     noise: NoiseSchedule | None
@@ -108,9 +109,14 @@ class ModelCard(BaseModel):
     training: dict
     provenance: Provenance
 
+    onepass_step: int | None = None
+    """One-pass completer: the step t* its start cloud is noised to (None for the other kinds)."""
+
     @classmethod
     def from_checkpoint(cls, ckpt: dict, path: str | Path | None = None) -> ModelCard:
         """The card of a validated checkpoint payload (:func:`lidpm_model.checkpoint.load_checkpoint`)."""
+        if ckpt.get("task") == "onepass":
+            return cls._onepass(ckpt, path)
         refine = ckpt.get("task") == "refine"
         try:
             net = RefineConfig(**ckpt["net_config"]) if refine else NetConfig(**ckpt["net_config"])
@@ -134,6 +140,24 @@ class ModelCard(BaseModel):
         return cls(preset=net.preset, network=net, training=cfg.model_dump(mode="json"),
                    provenance=_provenance(ckpt, path), **fields)
 
+    @classmethod
+    def _onepass(cls, ckpt: dict, path: str | Path | None) -> ModelCard:
+        try:
+            net = NetConfig(**ckpt["net_config"])
+        except Exception as exc:
+            raise CheckpointError(path, f"bad network config in checkpoint: {exc}") from None
+        try:
+            cfg = OnePassTrainConfig(**ckpt["config"]).resolved()
+        except ValueError as exc:
+            raise CheckpointError(path, f"bad one-pass training config in checkpoint: "
+                                        f"{str(exc).splitlines()[0]}") from None
+        noise = NoiseSchedule(beta_start=cfg.beta_start, beta_end=cfg.beta_end, t_steps=cfg.t_steps)
+        start = cfg.n_cond * cfg.duplication
+        return cls(kind="onepass", preset=net.preset, formulation="lidpm", noise=noise,
+                   points=PointBudget(condition=cfg.n_cond, start=start, output=start), network=net,
+                   training=cfg.model_dump(mode="json"), provenance=_provenance(ckpt, path),
+                   onepass_step=cfg.t_start)
+
     # ------------------------------------------------------------------ what sampling asks
     @property
     def schedule(self) -> Schedule:
@@ -149,7 +173,10 @@ class ModelCard(BaseModel):
 
     @property
     def default_steps(self) -> int:
-        """DPM-Solver steps when none are asked for: 50 for LiDiff's formulation (its ``s_steps``), else 20."""
+        """DPM-Solver steps when none are asked for: 50 for LiDiff's formulation (its ``s_steps``), else 20; a
+        one-pass completer takes one network call."""
+        if self.kind == "onepass":
+            return 1
         return LIDIFF_STEPS if self.formulation == "lidiff" else LIDPM_STEPS
 
     def check_start_step(self, t0: int) -> None:

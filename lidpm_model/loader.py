@@ -38,9 +38,18 @@ from torch import nn
 from .card import ModelCard
 from .checkpoint import check_checkpoint, network_from_checkpoint, read_checkpoint
 from .errors import CheckpointError, SamplingError
-from .samplers import DEFAULT_SOLVER, Generators, StepCallback, sample_ddpm, sample_dpm_solver, sample_lidiff
+from .samplers import (
+    DEFAULT_SOLVER,
+    Generators,
+    StepCallback,
+    noise_like,
+    sample_ddpm,
+    sample_dpm_solver,
+    sample_lidiff,
+)
 
 SAMPLERS = ("dpm-solver", "ddpm")
+COMPLETION_TASKS = ("diffusion", "onepass")  # the checkpoint tasks load_model completes with
 MAX_REACH = 1e4  # metres: a sample beyond this has diverged (the network only ever saw points within 50 m)
 
 
@@ -121,7 +130,10 @@ class CompletionModel:
                                              "(use --sampler dpm-solver)")
 
     def steps_for(self, sampler: str, t0: int, steps: int | None = None) -> int:
-        """Network calls of a run: DDPM takes t0 steps; DPM-Solver ``steps`` (default: the card's)."""
+        """Network calls of a run: DDPM takes t0 steps; DPM-Solver ``steps`` (default: the card's); a one-pass
+        completer one."""
+        if self.card.kind == "onepass":
+            return 1
         if sampler == "ddpm" and self.card.formulation != "lidiff":
             return t0
         return self.card.default_steps if steps is None else steps
@@ -164,6 +176,8 @@ class CompletionModel:
         multistep solver of both (:data:`lidpm_model.samplers.SOLVERS`; default the paper's). ``generator``:
         one per cloud makes each result independent of the batch. ``callback(info)`` after every step (see
         :mod:`lidpm_model.samplers`). :meth:`~lidpm_model.card.ModelCard.check_start_step` is the caller's."""
+        if self.card.kind == "onepass":
+            return self.complete_once(x_init, cond, generator=generator, callback=callback, max_reach=max_reach)
         self.check_sampler(sampler)
         if cond is None and guidance == 0.0:
             cond = x_init[:, :1]  # only its batch size is used
@@ -177,11 +191,38 @@ class CompletionModel:
         return sample_dpm_solver(eps_fn, x_init, t0, n, schedule, generator=generator, callback=callback,
                                  solver=solver)
 
+    def complete_once(self, x_init: torch.Tensor, cond: torch.Tensor | None, *, generator: Generators = None,
+                      callback: StepCallback | None = None, max_reach: float = MAX_REACH) -> torch.Tensor:
+        """A one-pass completer's clouds ``[B, N, 3]``: the start clouds noised to the card's t* (noise from
+        ``generator``, one per cloud for batch independence), one conditional network call, ε̂ read as x̂0
+        (:mod:`lidpm_model.onepass`). ``callback`` once (``i`` 0, ``t`` t*, ``x`` and ``x0_pred`` the result)."""
+        from .onepass import onepass_x0
+
+        if self.card.kind != "onepass":
+            raise CheckpointError(self.path, f"complete_once needs a one-pass completer, not a {self.card.kind} model")
+        if cond is None:
+            raise SamplingError(self.path, "the one-pass completer completes a scan: it needs a condition and "
+                                           "cannot generate unconditionally")
+        _check_reach(x_init, max_reach, self.path, "the start cloud")
+        t = int(self.card.onepass_step)
+        with torch.no_grad():
+            x0 = onepass_x0(self.net, x_init, cond, noise_like(x_init, generator), t, self.card.schedule)
+        _check_reach(x0, max_reach, self.path, "the one-pass completion")
+        if callback is not None:
+            callback({"i": 0, "t": t, "x": x0, "x0_pred": x0, "n_steps": 1})
+        return x0
+
     def refine(self, clouds: Sequence[np.ndarray]) -> list[np.ndarray]:
         """The refiner's k× clouds (see :class:`Refiner`); an error without a refiner."""
         if self.refiner is None:
             raise CheckpointError(self.path, "this model was loaded without a refinement network")
         return self.refiner(clouds)
+
+
+def _check_reach(x: torch.Tensor, max_reach: float, path: str, what: str) -> None:
+    reach = float(x.abs().amax()) if x.numel() else 0.0
+    if not reach <= max_reach:
+        raise SamplingError(path, f"{what} reaches {reach:.3g} m (more than {max_reach:g} m from the sensor)")
 
 
 # ----------------------------------------------------------------------------- the per-process cache
@@ -198,7 +239,8 @@ def _stamp(path: str | Path) -> tuple[str, int, int]:
     return str(p), st.st_mtime_ns, st.st_size
 
 
-def load_network(path: str | Path, device: torch.device | str = "cpu", task: str = "diffusion") -> LoadedNetwork:
+def load_network(path: str | Path, device: torch.device | str = "cpu", task: str | tuple[str, ...] = "diffusion"
+                 ) -> LoadedNetwork:
     """The checkpoint ``path`` of ``task`` (``diffusion`` or ``refine``) read once per process and device (a
     replaced file is read again); its network is built on first use."""
     key = (*_stamp(path), str(torch.device(device)), task)
@@ -219,10 +261,11 @@ def load_refiner(path: str | Path, device: torch.device | str = "cpu") -> Refine
 
 def load_model(path: str | Path, device: torch.device | str = "cpu", refine: str | Path | None = None
                ) -> CompletionModel:
-    """The diffusion model of ``path`` on ``device`` with the refinement network of ``refine`` (a checkpoint, or
-    None), each file read once per process (see the module docstring)."""
+    """The completion model of ``path`` (a diffusion model or a one-pass completer) on ``device`` with the
+    refinement network of ``refine`` (a checkpoint, or None), each file read once per process (see the module
+    docstring)."""
     refiner = None if refine is None else load_refiner(refine, device)
-    return CompletionModel(load_network(path, device), refiner)
+    return CompletionModel(load_network(path, device, task=COMPLETION_TASKS), refiner)
 
 
 def clear_cache() -> None:

@@ -54,7 +54,7 @@ def guided(eps_pair_fn: Callable[[torch.Tensor, int], tuple[torch.Tensor, torch.
 Generators = torch.Generator | list[torch.Generator] | None
 
 
-def _noise_like(x: torch.Tensor, generator: Generators) -> torch.Tensor:
+def noise_like(x: torch.Tensor, generator: Generators) -> torch.Tensor:
     """Standard normal noise shaped like ``x``; a list of generators draws each sample from its own, so a
     scan's result does not depend on the batch it was put in."""
     if isinstance(generator, list):
@@ -86,14 +86,14 @@ def sample_ddpm(
     betas = schedule.betas()
     abar = schedule.alphas_cumprod()
     t_start = t0 - 1
-    x = math.sqrt(abar[t_start]) * x_init + math.sqrt(1 - abar[t_start]) * _noise_like(x_init, generator)
+    x = math.sqrt(abar[t_start]) * x_init + math.sqrt(1 - abar[t_start]) * noise_like(x_init, generator)
     for i, t in enumerate(range(t_start, -1, -1)):
         eps = eps_fn(x, t)
         beta, a_bar = float(betas[t]), float(abar[t])
         x0_pred = (x - math.sqrt(1 - a_bar) * eps) / math.sqrt(a_bar)
         x = (x - beta / math.sqrt(1 - a_bar) * eps) / math.sqrt(1 - beta)
         if t > 0:
-            x = x + math.sqrt(beta) * _noise_like(x, generator)
+            x = x + math.sqrt(beta) * noise_like(x, generator)
         if callback is not None:
             callback({"i": i, "t": t, "x": x, "x0_pred": x0_pred, "n_steps": t0})
     return x
@@ -177,7 +177,7 @@ def sample_dpm_solver(
     _check_start(x_init, t0, schedule)
     sched = dpm_solver_scheduler(t0, steps, schedule, solver)
     timesteps = [int(t) for t in sched.timesteps]
-    noise = _noise_like(x_init, generator)
+    noise = noise_like(x_init, generator)
     x = sched.add_noise(x_init, noise, torch.tensor([timesteps[0]]))
     abar = sched.alphas_cumprod.to(torch.float64)
     for i, t in enumerate(timesteps):
@@ -212,7 +212,7 @@ def sample_lidiff(
     _check_start(x_init, schedule.t_steps, schedule)
     sched = lidiff_scheduler(steps, schedule, solver)
     timesteps = [int(t) for t in sched.timesteps]
-    x = x_init + _noise_like(x_init, generator)
+    x = x_init + noise_like(x_init, generator)
     abar = schedule.alphas_cumprod()
     for i, t in enumerate(timesteps):
         eps = eps_fn(x, t)

@@ -7,7 +7,9 @@ Per scan (reference.md §2.6-2.7, §4.4-4.6):
    the disc being 1000 points with r ≤ 3.5 m at z = −1.73 m that fill the hole under the car;
 2. the start cloud is noised to t0 = 300 and denoised by DPM-Solver++ (20 steps on the truncated schedule) or
    DDPM (all t0 steps), with classifier-free guidance ε = ε_u + γ(ε_c − ε_u), γ = 6; the condition encoder runs
-   once per scan and the two passes share one batched forward;
+   once per scan and the two passes share one batched forward. A **one-pass completer** (``model: onepass``, a
+   checkpoint of ``train --task onepass``: :mod:`lidpm_model.onepass`) instead noises the start cloud once to its
+   t* = 299 and makes one conditional network call (no sampler, no guidance); ``steps`` is recorded as 1;
 3. post-processing keeps d < 50 m and mean(z) − 2·std(z) < z < max(z) of the condition; a scan that covers
    only part of the azimuth (a camera-frustum crop, say) keeps its completion inside the sectors it observed;
 4. refinement (``refine``: a checkpoint of LiDiff's refinement network, reference.md §5; the bundled tiny one by
@@ -60,6 +62,10 @@ class CompleteConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     checkpoint: str = Field(description="training checkpoint (.pt)")
+    model: Literal["diffusion", "onepass"] | None = Field(
+        None, description="which model completes: diffusion (LiDPM's sampler) or onepass (one network call, "
+                          "lidpm_model.onepass); None = the checkpoint's kind; a run records the checkpoint's kind "
+                          "and refuses a checkpoint of another")
     sampler: Literal["dpm-solver", "ddpm"] = "dpm-solver"
     steps: int | None = Field(None, ge=1, description="DPM-Solver steps (default: 20, LiDiff weights 50; DDPM "
                                                      "always takes t0 steps)")
@@ -469,9 +475,15 @@ def _run_completion(
         keys = select_store_scans(store, sequences, scans)
     model = completion_model(cfg)  # its network is built by the first batch, in whichever process runs it
     card = model.card
+    if cfg.model is not None and cfg.model != card.kind:
+        raise DataError(Path(cfg.checkpoint), f"--model {cfg.model}: this checkpoint is a {card.kind} model")
     n_cond = cfg.n_cond or card.n_cond
-    model.check_sampler(cfg.sampler)
-    update = {"n_cond": n_cond, "steps": card.default_steps if cfg.steps is None else cfg.steps}
+    update: dict = {"n_cond": n_cond, "model": card.kind}
+    if card.kind == "onepass":  # one network call: no sampler, steps, solver or guidance
+        update.update(steps=1, duplication=card.points.start // card.n_cond)
+    else:
+        model.check_sampler(cfg.sampler)
+        update["steps"] = card.default_steps if cfg.steps is None else cfg.steps
     if card.formulation == "lidiff":
         update["disc_points"] = 0  # LiDiff's start cloud is FPS(scan) x 10, no ground disc
     if cfg.source == "auto":
@@ -637,6 +649,8 @@ def config_differences(stored: dict, config: dict) -> list[str]:
 
     ignored = set(RESUME_IGNORED)
     ignored |= {"checkpoint", "refine"} if stored.get("models") and config.get("models") else {"models"}
+    if "model" not in stored:  # a run stored before the one-pass completer was made by a diffusion model
+        stored = {**stored, "model": "diffusion"}
     return differences(stored, config, ignored)
 
 
@@ -779,6 +793,19 @@ def resampled_clouds(result: CompleteResult) -> dict[str, dict[str, np.ndarray]]
 
 BUNDLED_CHECKPOINT = "tiny_synthetic.pt"
 BUNDLED_REFINE_CHECKPOINT = "refine_tiny_synthetic.pt"
+BUNDLED_ONEPASS_CHECKPOINT = "onepass_tiny_synthetic.pt"
+#: The model ``complete --resample`` of a store uses without --model/--checkpoint. The one-pass completer would
+#: become it only if it completed as well as the diffusion model (CD) on the demo world and on a second world at
+#: >= 20x less CPU a scan (issue 31; benchmarks/RESULTS.md, "one-pass completer").
+RESAMPLE_DEFAULT_MODEL = "diffusion"
+
+
+def default_model_checkpoint(model: str) -> str:
+    """The bundled checkpoint of ``model`` (``diffusion`` or ``onepass``)."""
+    if model == "onepass":
+        return _bundled(BUNDLED_ONEPASS_CHECKPOINT, "this installation has no bundled one-pass completer",
+                        "train one with `lidpm-data train --task onepass`")
+    return default_checkpoint()
 
 
 def default_checkpoint() -> str:
@@ -804,8 +831,9 @@ def _bundled(name: str, missing: str, advice: str) -> str:
 
 
 def resolve_refine(option: str | None, diffusion_checkpoint: str | None) -> str | None:
-    """``--refine``: a checkpoint path, ``bundled`` or ``none``; not given: the bundled refinement model with the
-    bundled diffusion model (``diffusion_checkpoint`` None), no refinement with a user's diffusion model."""
+    """``--refine``: a checkpoint path, ``bundled`` or ``none``; not given: the bundled refinement model with a
+    bundled model (``diffusion_checkpoint`` None: the diffusion model or the one-pass completer), no refinement
+    with a user's model."""
     if option is None:
         return default_refine_checkpoint() if diffusion_checkpoint is None else None
     if option.lower() == "none":

@@ -5,7 +5,8 @@
 
 The result still loads with ``lidpm_model.checkpoint.load_checkpoint`` (format, config, weights, step) and
 carries a ``provenance`` string; its weights are float32. A refinement checkpoint (``train --task refine``)
-stays one (``task: refine``; the bundled ``refine_tiny_synthetic.pt``).
+stays one (``task: refine``; the bundled ``refine_tiny_synthetic.pt``), and so does a one-pass completer
+(``train --task onepass``, ``task: onepass``; the bundled ``onepass_tiny_synthetic.pt``).
 """
 
 from __future__ import annotations
@@ -25,11 +26,9 @@ def main() -> None:
     ap.add_argument("--note", default="", help="provenance: data, command, steps")
     args = ap.parse_args()
     try:
-        ckpt = load_checkpoint(args.src)
+        ckpt = load_checkpoint(args.src, task=("diffusion", "refine", "onepass"))
     except CheckpointError as exc:
-        if "refinement checkpoint" not in str(exc):
-            raise
-        ckpt = load_checkpoint(args.src, task="refine")
+        raise SystemExit(str(exc)) from None
     out = {k: ckpt[k] for k in KEEP if k in ckpt}
     if "init_from" in out["config"]:
         # a fine-tuned run names the checkpoint it started from by a path of the training machine: the note

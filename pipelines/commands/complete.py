@@ -31,7 +31,11 @@ def register(app: typer.Typer) -> None:
                                               ".npy; lidar frame)."),
         checkpoint: Path = typer.Option(None, "--checkpoint", "-w", help="[Optional] training checkpoint, an "
                                         "imported one, or an official LiDPM/LiDiff .ckpt; default: the bundled "
-                                        "tiny model (trained on synthetic data only)."),
+                                        "tiny model of --model (trained on synthetic data only)."),
+        model: str = typer.Option(None, "--model", help="[Optional] diffusion (LiDPM's sampler, the paper's "
+                                  "method) or onepass (the same network called once, trained on Chamfer "
+                                  "distance: one network call a scan); default: the --checkpoint's kind, else "
+                                  "diffusion."),
         refine: str = typer.Option(None, "--refine", help="[Optional] refinement network (LiDiff's 6x upsampling): "
                                    "a checkpoint, 'bundled' or 'none'; default: bundled with the bundled "
                                    "diffusion model, none with --checkpoint."),
@@ -88,6 +92,8 @@ def register(app: typer.Typer) -> None:
         """Complete lidar scans with LiDPM (DPM-Solver++ from t0 = 300, CFG γ = 6) and resimulate other sensors.
 
         LiDiff weights run LiDiff's pipeline: no ground disc, 50 DPM-Solver++ steps from t = 999, γ = 6.
+        --model onepass completes with the one-pass completer (the start cloud noised once to t = 299, one
+        network call, no guidance); the run records which model made it.
 
         [bold green]Examples:[/]
           $ lidpm-data complete kitti.zarr --sequences 08 --scans 0-9 --run lidpm
@@ -96,6 +102,7 @@ def register(app: typer.Typer) -> None:
           $ lidpm-data complete scans/ --out out/ --checkpoint run/last.pt --sampler ddpm --device cuda
           $ lidpm-data complete scan.bin --out out/ --checkpoint lidpm.pt  # imported official weights
           $ lidpm-data complete kitti.zarr --run unrefined --refine none
+          $ lidpm-data complete kitti.zarr --run onepass --model onepass
           $ lidpm-data complete kitti.zarr --run lidpm --scans 0-99 --force   # recompute finished scans
           $ lidpm-data complete kitti.zarr --scans 0-2 --rerun c.rrd --rerun-steps all   # every step, exact
           $ lidpm-data complete s3://bucket/kitti.zarr --run lidpm --scheduler tcp://10.0.0.5:8786
@@ -105,12 +112,17 @@ def register(app: typer.Typer) -> None:
 
         from ..complete import (
             CompleteConfig,
-            default_checkpoint,
+            default_model_checkpoint,
             parse_scan_selection,
             resolve_refine,
             run_completion,
         )
 
+        if model not in (None, "diffusion", "onepass"):
+            raise DataError(None, f"--model {model!r}: use diffusion or onepass")
+        if model == "onepass" and (steps is not None or solver is not None or fast or sampler != "dpm-solver"):
+            raise DataError(None, "--model onepass makes one network call: --steps, --solver, --fast and --sampler "
+                                  "are options of --model diffusion")
         if sampler not in ("dpm-solver", "ddpm"):
             raise DataError(None, f"--sampler {sampler!r}: use dpm-solver or ddpm")
         if fast:
@@ -128,10 +140,16 @@ def register(app: typer.Typer) -> None:
 
             if not torch.cuda.is_available():
                 raise DataError(None, f"--device {device}: CUDA is not available on this machine")
-        ckpt = str(checkpoint) if checkpoint is not None else default_checkpoint()
+        if checkpoint is None and model is None:  # the bundled model of the command's default
+            from ..complete import RESAMPLE_DEFAULT_MODEL
+            from ..resampling import is_store
+
+            model = RESAMPLE_DEFAULT_MODEL if resample and is_store(input, storage_options(storage)) else "diffusion"
+        ckpt = str(checkpoint) if checkpoint is not None else default_model_checkpoint(model)
         refine_ckpt = resolve_refine(refine, None if checkpoint is None else ckpt)
         try:
-            cfg = CompleteConfig(checkpoint=ckpt, sampler=sampler, solver=solver or "dpm++2m-sde", steps=steps, t0=t0,
+            cfg = CompleteConfig(checkpoint=ckpt, model=model, sampler=sampler, solver=solver or "dpm++2m-sde",
+                                 steps=steps, t0=t0,
                                  guidance=guidance, seed=seed, batch_size=batch_size, device=device, n_cond=cond_points,
                                  refine=refine_ckpt, source=source, mount_offset=parse_mount_offset(mount_offset),
                                  confidence=ConfidenceConfig(keep=keep, samples=samples))
@@ -157,9 +175,10 @@ def register(app: typer.Typer) -> None:
         refined = "" if cfg.refine is None else (
             f", refined 6x ({sum(c.refine_seconds for c in result.completions) / max(n, 1):.1f} s/scan)")
         skipped = f", skipped {len(result.skipped)} the run had finished" if result.skipped else ""
+        how = ("one-pass completer, 1 network call" if result.config["model"] == "onepass" else
+               f"{cfg.solver if cfg.sampler == 'dpm-solver' else 'ddpm'}, {n_steps} steps, γ={cfg.guidance}")
         console.print(f"completed {n} scan(s){skipped}, {per_scan:.1f} s/scan, {result.seconds:.1f} s in all "
-                      f"({cfg.solver if cfg.sampler == 'dpm-solver' else 'ddpm'}, {n_steps} steps, "
-                      f"γ={cfg.guidance}{refined})")
+                      f"({how}{refined})")
         for f in result.fused:
             if f["azimuth_coverage"] < cfg.min_azimuth_coverage:
                 console.print(f"[yellow]note[/]: {f['name']} covers {100 * f['azimuth_coverage']:.0f} % of the "
