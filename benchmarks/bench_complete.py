@@ -11,7 +11,13 @@ does not depend on the weights):
 3. The CFG pass of each preset both ways: one forward over the doubled batch (what lidpm does) and two
    separate forwards (cond, then uncond), as a ratio.
 
+``--onepass``: instead, CPU seconds (process time) and wall seconds a scan of the one-pass completer against
+20-step DPM-Solver (γ = 6) at the same network size, both through complete_batch with the bundled models (the
+``tiny`` preset; ``--onepass-checkpoint`` for another one-pass checkpoint), one sample a scan, unrefined, on
+``--scenes`` toy scenes (the voxel counts, hence the cost, depend on where the points are, so trained weights).
+
     .venv/bin/python benchmarks/bench_complete.py [--threads 1] [--device cpu] [--skip-paper]
+    .venv/bin/python benchmarks/bench_complete.py --onepass [--threads 1]
 """
 
 from __future__ import annotations
@@ -57,8 +63,60 @@ def cfg_pass_ratio(net: LiDPMNet, n_points: int, device: torch.device, repeats: 
         return median_time(batched, repeats), median_time(two_passes, repeats)
 
 
+def onepass_against_diffusion(args) -> None:
+    """``--onepass``: CPU and wall seconds a scan, one-pass completer vs 20-step DPM-Solver (see module doc)."""
+    from lidpm_data.drive.confidence import ConfidenceConfig
+    from lidpm_model.loader import load_model
+    from pipelines.complete import (
+        CompleteConfig,
+        ScanInput,
+        complete_batch,
+        default_model_checkpoint,
+        prepare_points,
+        scan_seed,
+    )
+
+    one = args.onepass_checkpoint or default_model_checkpoint("onepass")
+    dif = default_model_checkpoint("diffusion")
+    cards = {name: load_model(path).card for name, path in (("onepass", one), ("diffusion", dif))}
+    if {c.preset for c in cards.values()} != {"tiny"} or cards["onepass"].kind != "onepass":
+        raise SystemExit("--onepass compares a tiny one-pass completer with the bundled tiny diffusion model")
+    n_cond = cards["diffusion"].n_cond
+    keep_all = ConfidenceConfig(keep="all")  # one completion a scan (the confidence rule's extra sample aside)
+    cfgs = {"onepass": CompleteConfig(checkpoint=one, device=args.device, confidence=keep_all),
+            "diffusion": CompleteConfig(checkpoint=dif, device=args.device, steps=20, guidance=6.0,
+                                        confidence=keep_all)}
+    items = []
+    for k in range(args.scenes):
+        scan, _ = toy_scene(120_000, seed=2 + k)
+        cond, start = prepare_points(scan, cfgs["diffusion"], n_cond, np.random.default_rng(k))
+        items.append(ScanInput(("bench", k), f"b{k}", cond, start, scan_seed(0, f"b{k}")))
+    cpu: dict[str, list[float]] = {"onepass": [], "diffusion": []}
+    wall: dict[str, list[float]] = {"onepass": [], "diffusion": []}
+    for name, cfg in cfgs.items():
+        complete_batch(items[:1], cfg)  # warm-up: the network built, first kernel maps
+        for _ in range(args.repeats):
+            for it in items:
+                c0, w0 = time.process_time(), time.perf_counter()
+                complete_batch([it], cfg)
+                cpu[name].append(time.process_time() - c0)
+                wall[name].append(time.perf_counter() - w0)
+    med = {k: (float(np.median(cpu[k])), float(np.median(wall[k]))) for k in cpu}
+    print(f"device {args.device}, torch threads {torch.get_num_threads()}, {args.scenes} toy scenes x "
+          f"{args.repeats}, {n_cond} condition / {len(items[0].start)} start points (tiny)")
+    for k, (c, w) in med.items():
+        how = "1 network call" if k == "onepass" else "20 DPM-Solver steps, γ=6 (cond + uncond batched)"
+        print(f"{k:9s} ({how}): {c:.3f} CPU s/scan, {w:.3f} wall s/scan")
+    print(f"ratio diffusion/onepass: {med['diffusion'][0] / med['onepass'][0]:.1f}x CPU seconds, "
+          f"{med['diffusion'][1] / med['onepass'][1]:.1f}x wall seconds (bar: >= 20x)")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--onepass", action="store_true", help="one-pass completer vs 20-step DPM-Solver only")
+    ap.add_argument("--onepass-checkpoint", default=None, help="with --onepass: a one-pass checkpoint "
+                                                               "(default: the bundled one)")
+    ap.add_argument("--scenes", type=int, default=3, help="with --onepass: toy scenes")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--repeats", type=int, default=3)
@@ -68,6 +126,9 @@ def main() -> None:
                          "core); 0 skips it")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
+    if args.onepass:
+        onepass_against_diffusion(args)
+        return
     device = torch.device(args.device)
     from pipelines.complete import CompleteConfig, ScanInput, complete_batch, prepare_points, scan_seed
 

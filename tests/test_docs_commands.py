@@ -393,7 +393,8 @@ def test_every_option_named_in_the_prose_exists():
 
 #: Options the prose names that belong to a benchmark script, not to lidpm-data.
 SCRIPT_OPTIONS = {"--quick": "benchmarks/bench_downstream.py", "--denoiser-check": "benchmarks/bench_generate.py",
-                  "--direction": "benchmarks/bench_downstream.py", "--grid": "benchmarks/bench_labelfree_map.py"}
+                  "--direction": "benchmarks/bench_downstream.py", "--grid": "benchmarks/bench_labelfree_map.py",
+                  "--onepass": "benchmarks/bench_complete.py"}
 
 # ----------------------------------------------------------------------------- which test runs each command
 THIS = Path(__file__).name
@@ -422,6 +423,8 @@ RUNS: dict[str, str] = {
     # docs/completion-and-resimulation.md
     "complete kitti.zarr --sequences 08 --scans 0-9 --run lidpm": f"{THIS}::test_a_store_run_resumes",
     "complete kitti.zarr --run unrefined --refine none": f"{THIS}::test_complete_commands",
+    "complete kitti.zarr --run onepass --model onepass":
+        "test_onepass.py::test_complete_model_onepass_on_a_store_and_a_file",
     "complete kitti.zarr --sequences 08 --scans 0-99 --run lidpm": f"{THIS}::test_a_store_run_resumes",
     "complete kitti.zarr --scans 0-9 --run lidpm --steps 50 --force": f"{THIS}::test_a_store_run_resumes",
     "complete scan.bin --out completed/ --resample 32beam": f"{THIS}::test_complete_commands",
@@ -517,6 +520,10 @@ RUNS: dict[str, str] = {
         f"{THIS}::test_training_commands",
     "train S.zarr --out R --task refine --lr 1e-3 --threads 1 --checkpoint-every 50":
         f"{THIS}::test_training_commands",
+    "train kitti.zarr --out runs/onepass --task onepass --init bundled --max-steps 2000 --threads 1":
+        "test_onepass.py::test_train_task_onepass_on_the_cli",
+    "train S.zarr --out R1 --task onepass --init bundled --lr 5e-4 --threads 1 --checkpoint-every 100":
+        "test_onepass.py::test_train_task_onepass_on_the_cli",
     "complete STORE --run R --scans 0,2,4,6,8,10": "test_complete.py::test_cli_store_run",
     "evaluate STORE --run R --stage refined|diffusion --baseline input":
         "test_refine_complete.py::test_cli_refine_options_evaluate_stages_and_files"
