@@ -37,6 +37,7 @@ from torch import nn
 
 from .card import ModelCard
 from .checkpoint import check_checkpoint, network_from_checkpoint, read_checkpoint
+from .checkpoint_format import REQUIRED
 from .errors import CheckpointError, SamplingError
 from .samplers import (
     DEFAULT_SOLVER,
@@ -58,6 +59,8 @@ class LoadedNetwork:
 
     def __init__(self, ckpt: dict, path: str, device: torch.device):
         self.card = ModelCard.from_checkpoint(ckpt, path)
+        self.task = ckpt.get("task", "diffusion")
+        self.head = {k: None if k == "model" else ckpt[k] for k in REQUIRED}  # what check_checkpoint reads
         self.path = path
         self.device = device
         self._weights: dict | None = {k: ckpt.get(k) for k in ("task", "net_config", "model")}
@@ -241,9 +244,9 @@ def _stamp(path: str | Path) -> tuple[str, int, int]:
 
 def load_network(path: str | Path, device: torch.device | str = "cpu", task: str | tuple[str, ...] = "diffusion"
                  ) -> LoadedNetwork:
-    """The checkpoint ``path`` of ``task`` (``diffusion`` or ``refine``) read once per process and device (a
-    replaced file is read again); its network is built on first use."""
-    key = (*_stamp(path), str(torch.device(device)), task)
+    """The checkpoint ``path`` of ``task`` (``diffusion``, ``refine`` or ``onepass``; a tuple: any of them) read
+    once per process and device (a replaced file is read again); its network is built on first use."""
+    key = (*_stamp(path), str(torch.device(device)))
     with _CACHE_LOCK:
         hit = _CACHE.get(key)
         if hit is None:
@@ -251,6 +254,8 @@ def load_network(path: str | Path, device: torch.device | str = "cpu", task: str
             hit = _CACHE[key] = LoadedNetwork(ckpt, key[0], torch.device(device))
             while len(_CACHE) > CACHE_SIZE:
                 del _CACHE[next(iter(_CACHE))]
+        else:  # the same file asked for as another task: the same refusal as a first read
+            check_checkpoint({**hit.head, "task": hit.task}, key[0], task=task)
     return hit
 
 
