@@ -94,7 +94,7 @@ def onepass_against_diffusion(args) -> None:
     cpu: dict[str, list[float]] = {"onepass": [], "diffusion": []}
     wall: dict[str, list[float]] = {"onepass": [], "diffusion": []}
     for name, cfg in cfgs.items():
-        complete_batch(items[:1], cfg)  # warm-up: the network built, first kernel maps
+        complete_batch(items[:1], cfg.model_copy(update={"steps": 1}) if name == "diffusion" else cfg)  # warm-up
         for _ in range(args.repeats):
             for it in items:
                 c0, w0 = time.process_time(), time.perf_counter()
