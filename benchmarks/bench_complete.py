@@ -13,7 +13,8 @@ does not depend on the weights):
 
 ``--onepass``: instead, CPU seconds (process time) and wall seconds a scan of the one-pass completer against
 20-step DPM-Solver (γ = 6) at the same network size, both through complete_batch with the bundled models (the
-``tiny`` preset; ``--onepass-checkpoint`` for another one-pass checkpoint), one sample a scan, unrefined, on
+``tiny`` preset; ``--onepass-checkpoint`` for another one-pass checkpoint), one sample a scan, unrefined (or with
+the bundled refinement network after both: ``--with-refine``), on
 ``--scenes`` toy scenes (the voxel counts, hence the cost, depend on where the points are, so trained weights).
 
     .venv/bin/python benchmarks/bench_complete.py [--threads 1] [--device cpu] [--skip-paper]
@@ -72,6 +73,7 @@ def onepass_against_diffusion(args) -> None:
         ScanInput,
         complete_batch,
         default_model_checkpoint,
+        default_refine_checkpoint,
         prepare_points,
         scan_seed,
     )
@@ -83,9 +85,10 @@ def onepass_against_diffusion(args) -> None:
         raise SystemExit("--onepass compares a tiny one-pass completer with the bundled tiny diffusion model")
     n_cond = cards["diffusion"].n_cond
     keep_all = ConfidenceConfig(keep="all")  # one completion a scan (the confidence rule's extra sample aside)
-    cfgs = {"onepass": CompleteConfig(checkpoint=one, device=args.device, confidence=keep_all),
+    refine = default_refine_checkpoint() if args.with_refine else None
+    cfgs = {"onepass": CompleteConfig(checkpoint=one, device=args.device, confidence=keep_all, refine=refine),
             "diffusion": CompleteConfig(checkpoint=dif, device=args.device, steps=20, guidance=6.0,
-                                        confidence=keep_all)}
+                                        confidence=keep_all, refine=refine)}
     items = []
     for k in range(args.scenes):
         scan, _ = toy_scene(120_000, seed=2 + k)
@@ -103,7 +106,8 @@ def onepass_against_diffusion(args) -> None:
                 wall[name].append(time.perf_counter() - w0)
     med = {k: (float(np.median(cpu[k])), float(np.median(wall[k]))) for k in cpu}
     print(f"device {args.device}, torch threads {torch.get_num_threads()}, {args.scenes} toy scenes x "
-          f"{args.repeats}, {n_cond} condition / {len(items[0].start)} start points (tiny)")
+          f"{args.repeats}, {n_cond} condition / {len(items[0].start)} start points (tiny)"
+          + (", each followed by the bundled refine-tiny" if refine else ", unrefined"))
     for k, (c, w) in med.items():
         how = "1 network call" if k == "onepass" else "20 DPM-Solver steps, γ=6 (cond + uncond batched)"
         print(f"{k:9s} ({how}): {c:.3f} CPU s/scan, {w:.3f} wall s/scan")
@@ -117,6 +121,8 @@ def main() -> None:
     ap.add_argument("--onepass-checkpoint", default=None, help="with --onepass: a one-pass checkpoint "
                                                                "(default: the bundled one)")
     ap.add_argument("--scenes", type=int, default=3, help="with --onepass: toy scenes")
+    ap.add_argument("--with-refine", action="store_true", help="with --onepass: the bundled refinement network "
+                                                               "after both (what complete runs by default)")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--repeats", type=int, default=3)

@@ -794,10 +794,11 @@ def resampled_clouds(result: CompleteResult) -> dict[str, dict[str, np.ndarray]]
 BUNDLED_CHECKPOINT = "tiny_synthetic.pt"
 BUNDLED_REFINE_CHECKPOINT = "refine_tiny_synthetic.pt"
 BUNDLED_ONEPASS_CHECKPOINT = "onepass_tiny_synthetic.pt"
-#: The model ``complete --resample`` of a store uses without --model/--checkpoint. The one-pass completer would
-#: become it only if it completed as well as the diffusion model (CD) on the demo world and on a second world at
-#: >= 20x less CPU a scan (issue 31; benchmarks/RESULTS.md, "one-pass completer").
-RESAMPLE_DEFAULT_MODEL = "diffusion"
+#: The model ``complete --resample`` of a store uses without --model/--checkpoint: the one-pass completer, which
+#: completes with a lower CD than the diffusion model on the demo world and on a second world (seed 5), refined and
+#: unrefined, at 37.9x less CPU a scan (issue 31's bar: CD <= diffusion's on both, >= 20x cheaper;
+#: benchmarks/RESULTS.md, "One-pass completer"). ``complete`` alone keeps LiDPM's diffusion (the paper's method).
+RESAMPLE_DEFAULT_MODEL = "onepass"
 
 
 def default_model_checkpoint(model: str) -> str:

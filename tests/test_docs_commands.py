@@ -394,7 +394,7 @@ def test_every_option_named_in_the_prose_exists():
 #: Options the prose names that belong to a benchmark script, not to lidpm-data.
 SCRIPT_OPTIONS = {"--quick": "benchmarks/bench_downstream.py", "--denoiser-check": "benchmarks/bench_generate.py",
                   "--direction": "benchmarks/bench_downstream.py", "--grid": "benchmarks/bench_labelfree_map.py",
-                  "--onepass": "benchmarks/bench_complete.py"}
+                  "--onepass": "benchmarks/bench_complete.py", "--with-refine": "benchmarks/bench_complete.py"}
 
 # ----------------------------------------------------------------------------- which test runs each command
 THIS = Path(__file__).name
@@ -424,6 +424,8 @@ RUNS: dict[str, str] = {
     "complete kitti.zarr --sequences 08 --scans 0-9 --run lidpm": f"{THIS}::test_a_store_run_resumes",
     "complete kitti.zarr --run unrefined --refine none": f"{THIS}::test_complete_commands",
     "complete kitti.zarr --run onepass --model onepass":
+        "test_onepass.py::test_complete_model_onepass_on_a_store_and_a_file",
+    "complete STORE --run R --model onepass|diffusion --scans 0,2,4,6,8,10 --keep all":
         "test_onepass.py::test_complete_model_onepass_on_a_store_and_a_file",
     "complete kitti.zarr --sequences 08 --scans 0-99 --run lidpm": f"{THIS}::test_a_store_run_resumes",
     "complete kitti.zarr --scans 0-9 --run lidpm --steps 50 --force": f"{THIS}::test_a_store_run_resumes",

@@ -152,7 +152,7 @@ def test_complete_model_onepass_on_a_store_and_a_file(completion_store, onepass_
     assert len(st.read_run("op", "00", 0)) > 0
     # without --model the checkpoint's kind is recorded; the diffusion model's runs say diffusion
     res = _cli("complete", store, "--checkpoint", tiny_diffusion, "--scans", "0", "--run", "dif", "--steps", "2",
-               "--refine", "none")
+               "--refine", "none", "--keep", "all")
     assert res.exit_code == 0, res.output
     assert open_store(store).run_config("dif")["model"] == "diffusion"
     # a checkpoint of the other kind, and the sampler's options, are refused in one line
@@ -180,7 +180,7 @@ def test_the_bundled_onepass_completer():
     card = load_model(path).card
     assert card.kind == "onepass" and card.preset == "tiny" and card.provenance.note
     assert default_model_checkpoint("diffusion") == default_checkpoint()
-    assert RESAMPLE_DEFAULT_MODEL in ("diffusion", "onepass")
+    assert RESAMPLE_DEFAULT_MODEL == "onepass"  # measured: benchmarks/RESULTS.md, "One-pass completer"
 
 
 def test_train_task_onepass_on_the_cli(training_store, tmp_path):
