@@ -480,6 +480,9 @@ def _run_completion(
     n_cond = cfg.n_cond or card.n_cond
     update: dict = {"n_cond": n_cond, "model": card.kind}
     if card.kind == "onepass":  # one network call: no sampler, steps, solver or guidance
+        if cfg.sampler != "dpm-solver" or cfg.steps not in (None, 1):
+            raise DataError(Path(cfg.checkpoint), "a one-pass completer makes one network call: --steps and "
+                                                  "--sampler are options of a diffusion model")
         update.update(steps=1, duplication=card.points.start // card.n_cond)
     else:
         model.check_sampler(cfg.sampler)
@@ -649,8 +652,8 @@ def config_differences(stored: dict, config: dict) -> list[str]:
 
     ignored = set(RESUME_IGNORED)
     ignored |= {"checkpoint", "refine"} if stored.get("models") and config.get("models") else {"models"}
-    if "model" not in stored:  # a run stored before the one-pass completer was made by a diffusion model
-        stored = {**stored, "model": "diffusion"}
+    # a run stored before the one-pass completer (no "model") was made by a diffusion model
+    stored, config = ({**c, "model": c.get("model") or "diffusion"} for c in (stored, config))
     return differences(stored, config, ignored)
 
 

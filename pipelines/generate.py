@@ -214,9 +214,10 @@ def resolve_config(cfg: GenerateConfig) -> GenerateConfig:
     model = generation_model(cfg.model_copy(update={"refine": None}))
     card = model.card
     if card.kind != "diffusion" or card.formulation != "lidpm":
-        raise CheckpointError(model.path, f"generation needs a LiDPM diffusion model (this one is "
-                                          f"{card.formulation or card.kind}): LiDiff's local diffusion only "
-                                          "perturbs its start cloud around fixed points and cannot generate")
+        what = ("a one-pass completer: it completes a scan in one call and cannot generate"
+                if card.kind == "onepass" else f"{card.formulation or card.kind}: LiDiff's local diffusion only "
+                                               "perturbs its start cloud around fixed points and cannot generate")
+        raise CheckpointError(model.path, f"generation needs a LiDPM diffusion model (this one is {what})")
     card.check_start_step(cfg.t0)  # t0 = 1000 with a model trained on t < 300 only: one line, naming its t-max
     model.check_sampler(cfg.sampler)
     if cfg.sampler == "dpm-solver" and cfg.steps is not None and cfg.steps > cfg.t0:

@@ -160,6 +160,8 @@ def test_complete_model_onepass_on_a_store_and_a_file(completion_store, onepass_
     assert res.exit_code == 2 and "this checkpoint is a onepass model" in " ".join(res.output.split())
     res = _cli("complete", store, "--model", "onepass", "--checkpoint", onepass_ckpt, "--steps", "3", "--run", "y")
     assert res.exit_code == 2 and "--model diffusion" in res.output
+    res = _cli("complete", store, "--checkpoint", onepass_ckpt, "--sampler", "ddpm", "--run", "y")
+    assert res.exit_code == 2 and "one network call" in " ".join(res.output.split())
     res = _cli("complete", store, "--model", "fast", "--run", "z")
     assert res.exit_code == 2 and "--model 'fast'" in res.output
     # a file
@@ -200,3 +202,27 @@ def test_train_task_onepass_on_the_cli(training_store, tmp_path):
     assert raw["step"] == 3 and raw["task"] == "onepass" and json.loads(json.dumps(raw["config"]))["n_cond"] == 50
     res = _cli("train", training_store, "--out", tmp_path / "x", "--task", "onepass", "--t-max", 300)
     assert res.exit_code == 2 and "--t-max" in res.output
+
+
+def test_generate_refuses_a_onepass_completer(onepass_ckpt, tmp_path):
+    res = _cli("generate", "--layout", "straight", "--scenes", 1, "--out", tmp_path / "g", "--checkpoint", onepass_ckpt,
+               "--refine", "none")
+    assert res.exit_code == 2 and "one-pass completer" in " ".join(res.output.split())
+
+
+@pytest.mark.slow
+def test_resample_on_a_store_defaults_to_the_onepass_completer(completion_store, tmp_path):
+    """``complete STORE --resample`` without --model/--checkpoint completes with the bundled one-pass completer
+    (RESAMPLE_DEFAULT_MODEL) and records it; diffusion options keep the diffusion model."""
+    from lidpm_data.store import open_store
+
+    store = copy_store(completion_store, tmp_path)
+    res = _cli("complete", store, "--scans", "0", "--run", "rs", "--resample", "32beam", "--out", tmp_path / "o",
+               "--refine", "none", "--keep", "all")
+    assert res.exit_code == 0, res.output
+    cfg = open_store(store).run_config("rs")
+    assert cfg["model"] == "onepass" and cfg["checkpoint"].endswith("onepass_tiny_synthetic.pt")
+    res = _cli("complete", store, "--scans", "0", "--run", "rd", "--resample", "32beam", "--out", tmp_path / "d",
+               "--refine", "none", "--keep", "all", "--steps", "1")
+    assert res.exit_code == 0, res.output
+    assert open_store(store).run_config("rd")["model"] == "diffusion"

@@ -35,10 +35,11 @@ def register(app: typer.Typer) -> None:
         model: str = typer.Option(None, "--model", help="[Optional] diffusion (LiDPM's sampler, the paper's "
                                   "method) or onepass (the same network called once, trained on Chamfer "
                                   "distance: one network call a scan); default: the --checkpoint's kind, else "
-                                  "diffusion."),
+                                  "diffusion (onepass with --resample on a store, unless --steps, --solver, --fast "
+                                  "or --sampler ddpm is given)."),
         refine: str = typer.Option(None, "--refine", help="[Optional] refinement network (LiDiff's 6x upsampling): "
-                                   "a checkpoint, 'bundled' or 'none'; default: bundled with the bundled "
-                                   "diffusion model, none with --checkpoint."),
+                                   "a checkpoint, 'bundled' or 'none'; default: bundled with a bundled "
+                                   "model, none with --checkpoint."),
         out: Path = typer.Option(None, "--out", "-o", help="Output folder (needed for file inputs; for a store, "
                                  "where resampled trees go)."),
         run: str = typer.Option("lidpm", "--run", help="Store input: name of the completion run; a rerun skips "
@@ -140,11 +141,13 @@ def register(app: typer.Typer) -> None:
 
             if not torch.cuda.is_available():
                 raise DataError(None, f"--device {device}: CUDA is not available on this machine")
+        sampling = steps is not None or solver is not None or fast or sampler != "dpm-solver"  # diffusion's options
         if checkpoint is None and model is None:  # the bundled model of the command's default
             from ..complete import RESAMPLE_DEFAULT_MODEL
             from ..resampling import is_store
 
-            model = RESAMPLE_DEFAULT_MODEL if resample and is_store(input, storage_options(storage)) else "diffusion"
+            on_store = bool(resample) and not sampling and is_store(input, storage_options(storage))
+            model = RESAMPLE_DEFAULT_MODEL if on_store else "diffusion"
         ckpt = str(checkpoint) if checkpoint is not None else default_model_checkpoint(model)
         refine_ckpt = resolve_refine(refine, None if checkpoint is None else ckpt)
         try:
