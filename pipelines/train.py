@@ -6,6 +6,10 @@ The store (``lidpm_data.store``) holds per scan a ``sample`` stage with ``scan (
 shuffle without loading the whole store. A store behind a URL (``s3://...``) is streamed: each pair is
 fetched once and kept in a local cache (``cache``; default ``$LIDPM_CACHE/samples``), keyed by the store and
 the sample's record, so a rebuilt sample is fetched again and every later epoch reads local files.
+
+Several stores train together (:func:`training_samples`: a synthetic world beside a real drive's label-free
+store, say), each with its own scan selection; the run folder's ``data.yaml`` records which scans of which
+store were training samples, so a held-out scan can be checked to be out of training.
 """
 
 from __future__ import annotations
@@ -60,6 +64,24 @@ class StoreSamples(Sequence):
         return s["scan"], s["gt"]
 
 
+class JoinedSamples(Sequence):
+    """The samples of several :class:`StoreSamples` one after the other (index ``i`` of the join is sample
+    ``i - offset`` of the part it falls in)."""
+
+    def __init__(self, parts: list[StoreSamples]):
+        self.parts = list(parts)
+        self.starts = np.cumsum([0] + [len(p) for p in self.parts])
+
+    def __len__(self) -> int:
+        return int(self.starts[-1])
+
+    def __getitem__(self, i: int) -> tuple[np.ndarray, np.ndarray]:  # type: ignore[override]
+        if not 0 <= i < len(self):
+            raise IndexError(i)
+        j = int(np.searchsorted(self.starts, i, side="right")) - 1
+        return self.parts[j][i - int(self.starts[j])]
+
+
 def default_sample_cache() -> Path:
     from .build import cache_dir
 
@@ -67,9 +89,10 @@ def default_sample_cache() -> Path:
 
 
 def store_samples(path: str | Path, sequences: list[str] | None = None, storage_options: dict | None = None,
-                  cache: str | Path | None = None) -> StoreSamples:
-    """The training pairs of a store (local path or URL); :class:`~lidpm_data.errors.DataError` when it has
-    none. A remote store gets the default local cache unless ``cache`` is given."""
+                  cache: str | Path | None = None, scans: set[int] | None = None) -> StoreSamples:
+    """The training pairs of a store (local path or URL), only the scan indices ``scans`` when given (in every
+    selected sequence); :class:`~lidpm_data.errors.DataError` when it has none, or none of ``scans``. A remote
+    store gets the default local cache unless ``cache`` is given."""
     from lidpm_data.errors import DataError
     from lidpm_data.formats.kitti import select_sequences
     from lidpm_data.storage import is_url
@@ -81,6 +104,10 @@ def store_samples(path: str | Path, sequences: list[str] | None = None, storage_
     keys = st.scan_keys(stage="sample", sequences=sequences)
     if not keys:
         raise DataError(st.path, "no built training samples (stage 'sample'); run `lidpm-data build` first")
+    if scans is not None:
+        from .complete import select_store_scans
+
+        keys = select_store_scans(st, sequences, scans)
     if cache is None and is_url(path):
         cache = default_sample_cache()
     return StoreSamples(st, keys, cache)
@@ -97,13 +124,81 @@ def training_task(name: str):
     return DIFFUSION
 
 
-def run_training(store: str | Path, out_dir: str | Path, config, resume: bool = False,
+def training_samples(stores: list[str | Path], sequences: list[str] | None = None,
+                     scans: list[set[int] | None] | None = None, storage_options: dict | None = None,
+                     cache: str | Path | None = None) -> JoinedSamples:
+    """The samples of every store in ``stores``, joined in that order; ``scans[i]`` selects the scan indices of
+    store ``i`` (None: all of them; one selection for several stores applies to each); ``sequences`` applies to
+    every store."""
+    from lidpm_data.errors import DataError
+
+    if not stores:
+        raise DataError(None, "no training store given")
+    if scans is None:
+        scans = [None] * len(stores)
+    elif len(scans) == 1:
+        scans = list(scans) * len(stores)
+    elif len(scans) != len(stores):
+        raise DataError(None, f"--scans given {len(scans)} times for {len(stores)} stores: give it once (for "
+                              "every store) or once per store, in the stores' order ('all' for every scan)")
+    return JoinedSamples([store_samples(s, sequences, storage_options, cache, sel)
+                          for s, sel in zip(stores, scans, strict=True)])
+
+
+def scan_ranges(indices: list[int]) -> str:
+    """[0, 1, 2, 5, 7, 8] -> '0-2,5,7-8' (sorted, duplicates dropped)."""
+    out: list[str] = []
+    for i in sorted(set(indices)):
+        if out and out[-1].split("-")[-1] == str(i - 1):
+            out[-1] = f"{out[-1].split('-')[0]}-{i}"
+        else:
+            out.append(str(i))
+    return ",".join(out)
+
+
+def data_record(samples: JoinedSamples) -> dict:
+    """What ``RUN/data.yaml`` says: per store (as given), per sequence, the scan indices it trained on."""
+    stores = []
+    for part in samples.parts:
+        seqs: dict[str, list[int]] = {}
+        for seq, k in part.keys:
+            seqs.setdefault(seq, []).append(k)
+        stores.append({"store": str(part.store.loc.url), "samples": len(part),
+                       "scans": {seq: scan_ranges(ks) for seq, ks in seqs.items()}})
+    return {"samples": len(samples), "stores": stores}
+
+
+def write_data_record(out_dir: str | Path, samples: JoinedSamples, resume: bool) -> None:
+    """``out_dir/data.yaml`` (:func:`data_record`); a resumed run adds its data under ``resumed`` when it
+    differs from what the run trained on so far."""
+    import yaml
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / "data.yaml"
+    rec = data_record(samples)
+    if resume and path.is_file():
+        old = yaml.safe_load(path.read_text()) or {}
+        if {k: old.get(k) for k in rec} == rec:
+            return
+        rec = {**old, "resumed": [*old.get("resumed", []), rec]}
+    tmp = out / f".data.yaml.tmp{os.getpid()}"
+    tmp.write_text(yaml.safe_dump(rec, sort_keys=False))
+    os.replace(tmp, path)
+
+
+def run_training(store: str | Path | list[str | Path], out_dir: str | Path, config, resume: bool = False,
                  sequences: list[str] | None = None, callback: Callable | None = None, rerun: str | Path | None = None,
-                 storage_options: dict | None = None, cache: str | Path | None = None):
+                 storage_options: dict | None = None, cache: str | Path | None = None,
+                 scans: list[set[int] | None] | None = None):
     """Train ``config``'s task (a ``TrainConfig``: the diffusion network; a ``RefineTrainConfig``: the refinement
-    network) on the store's samples (a local path or URL; ``cache``: see :func:`store_samples`); ``rerun``
-    records loss curves and previews to an .rrd file."""
-    samples = store_samples(store, sequences, storage_options, cache)
+    network) on the samples of a store or of several (local paths or URLs; ``scans``: per-store selections, see
+    :func:`training_samples`; ``cache``: see :func:`store_samples`); ``rerun`` records loss curves and previews to
+    an .rrd file. The run folder's ``data.yaml`` lists the scans trained on."""
+    stores = list(store) if isinstance(store, (list, tuple)) else [store]
+    samples = training_samples(stores, sequences, scans, storage_options, cache)
+    if int(os.environ.get("RANK", "0")) == 0:
+        write_data_record(out_dir, samples, resume)
     with _step_hook(rerun, callback) as on_step:
         return training_task(config.task).train(config, samples, out_dir, resume=resume, callback=on_step)
 

@@ -80,3 +80,42 @@ def test_train_fine_tunes_the_bundled_model_on_small_t(store, tmp_path):
     assert res.exit_code == 2 and "missing.pt" in res.output and "no such checkpoint" in res.output
     res = run("train", store, "--out", out, "--max-steps", 2, "--init", "bundled", "--resume")
     assert res.exit_code == 2 and "not both" in res.output
+
+
+def test_train_on_several_stores_with_a_scan_selection(store, tmp_path):
+    """Two stores train together; --scans selects per store, data.yaml records exactly the scans trained on, and
+    the samples the loop reads are the selected scans' own."""
+    import numpy as np
+    import yaml
+
+    from lidpm_data.store import open_store
+    from pipelines.train import training_samples
+
+    out = tmp_path / "two"
+    res = run("train", store, store, "--scans", "all", "--scans", "0-2,5", "--out", out, "--max-steps", 2,
+              "--n-points", 1000, "--n-cond", N_COND, "--keep-checkpoints", "--checkpoint-every", 1)
+    assert res.exit_code == 0, res.output
+    data = yaml.safe_load((out / "data.yaml").read_text())
+    assert data["samples"] == 8 + 4
+    assert [s["samples"] for s in data["stores"]] == [8, 4]
+    assert data["stores"][0]["scans"] == {"00": "0-7"} and data["stores"][1]["scans"] == {"00": "0-2,5"}
+    assert sorted(p.name for p in (out / "checkpoints").iterdir()) == ["last.pt", "step_0000001.pt",
+                                                                         "step_0000002.pt"]
+
+    joined = training_samples([store, store], scans=[None, {6, 7, 1}])
+    assert len(joined) == 11
+    held_out = {k for _, k in joined.parts[1].keys}
+    assert held_out == {1, 6, 7}
+    st = open_store(store)
+    scan, gt = joined[10]  # the last sample: the second store's scan 7
+    assert np.array_equal(scan, st.read_samples("00", 7)["scan"]) and np.array_equal(gt, st.read_samples("00", 7)["gt"])
+    with pytest.raises(IndexError):
+        joined[11]
+
+    res = run("train", store, store, "--scans", "0", "--scans", "1", "--scans", "2", "--out", tmp_path / "x",
+              "--max-steps", 1)
+    assert res.exit_code == 2 and "once per store" in res.output
+    res = run("train", store, "--scans", "40-45", "--out", tmp_path / "x", "--max-steps", 1)
+    assert res.exit_code == 2 and "40" in res.output and "Traceback" not in res.output
+    res = run("train", store, "--scans", "3-x", "--out", tmp_path / "x", "--max-steps", 1)
+    assert res.exit_code == 2 and "--scans" in res.output

@@ -27,9 +27,10 @@ def register(app: typer.Typer) -> None:
     @app.command("train")
     @user_errors
     def train_cmd(
-        store: str = typer.Argument(..., help="A build store with the 'sample' stage (`lidpm-data build`): a local "
-                                              "path or a URL (s3://bucket/kitti.zarr), streamed through a local "
-                                              "cache."),
+        store: list[str] = typer.Argument(..., help="A build store with the 'sample' stage (`lidpm-data "
+                                                    "build`): a local path or a URL (s3://bucket/kitti.zarr), "
+                                                    "streamed through a local cache. Several stores train "
+                                                    "together (their samples joined)."),
         out: Path = typer.Option(..., "--out", "-o", help="Run folder: config.yaml and checkpoints/last.pt."),
         task: str = typer.Option("diffusion", "--task", help="diffusion (the LiDPM network) or refine (LiDiff's "
                                  "6x upsampling refinement network, trained on jittered ground truth)."),
@@ -48,7 +49,10 @@ def register(app: typer.Typer) -> None:
         rerun: Path = typer.Option(None, "--rerun", help="[Optional] record loss curves and sample previews "
                                    "to this .rrd file."),
         sequences: str = typer.Option("all", "--sequences", "-s", help="Sequences of the store to train on, "
-                                      "e.g. 00,01,02 ('all')."),
+                                      "e.g. 00,01,02 ('all'; every store's)."),
+        scans: list[str] = typer.Option(None, "--scans", "-n", help="[Optional] scan indices to train on, e.g. "
+                                        "0-15 (default all): once for every store, or once per store in the "
+                                        "stores' order ('all' for every scan of that store)."),
         n_points: int = typer.Option(None, "--n-points", help="[Optional] ground-truth points per sample "
                                      "(default: tiny 20000, paper 180000; refine: input points, the target "
                                      "has twice as many).", rich_help_panel=ADVANCED),
@@ -56,6 +60,9 @@ def register(app: typer.Typer) -> None:
                                    "(default: tiny 2000, paper 18000).", rich_help_panel=ADVANCED),
         checkpoint_every: int = typer.Option(500, "--checkpoint-every", help="Steps between checkpoints.",
                                              rich_help_panel=ADVANCED),
+        keep_checkpoints: bool = typer.Option(False, "--keep-checkpoints", help="Keep every checkpoint as "
+                                              "checkpoints/step_NNNNNNN.pt besides last.pt (to evaluate stages).",
+                                              rich_help_panel=ADVANCED),
         preview_every: int = typer.Option(100, "--preview-every", help="Steps between sample previews in "
                                           "the --rerun recording.", rich_help_panel=ADVANCED),
         seed: int = typer.Option(None, "--seed", help="[Optional] seed (default 42).", rich_help_panel=ADVANCED),
@@ -90,11 +97,13 @@ def register(app: typer.Typer) -> None:
           $ torchrun --nproc_per_node 4 -m pipelines train kitti.zarr -o runs/paper --preset paper --device cuda
           $ lidpm-data train kitti.zarr --out runs/refine --task refine --max-steps 2000
           $ lidpm-data train s3://bucket/kitti.zarr --out runs/tiny --max-steps 2000
+          $ lidpm-data train synth.zarr drive.zarr --scans all --scans 0-15 --out runs/tiny --init bundled
         """
         from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
         from lidpm_data.errors import DataError
 
+        from ..complete import parse_scan_selection
         from ..train import run_training, training_task
 
         if epochs is not None and max_steps is not None:
@@ -123,7 +132,7 @@ def register(app: typer.Typer) -> None:
         opts = {k: v for k, v in given.items() if v is not None}
         if preset is not None:
             opts["preset"] = PRESETS[task][preset]
-        opts.update(device=device, checkpoint_every=checkpoint_every,
+        opts.update(device=device, checkpoint_every=checkpoint_every, keep_checkpoints=keep_checkpoints,
                     preview_every=preview_every if rerun is not None else 0)
         if no_augment:
             opts["augment"] = False
@@ -142,6 +151,8 @@ def register(app: typer.Typer) -> None:
         except ValueError as exc:  # pydantic's ValidationError: its first problem, in one line
             raise DataError(None, validation_line(exc) if hasattr(exc, "errors") else f"bad option: {exc}") from None
 
+        selections = None if not scans else [None if t.strip() == "all" else parse_scan_selection(t) for t in scans]
+
         label, metric = SHOWN[task]
         show = int(os.environ.get("RANK", "0")) == 0
         columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
@@ -156,7 +167,7 @@ def register(app: typer.Typer) -> None:
 
             result = run_training(store, out, cfg, resume=resume, sequences=parse_sequences(sequences),
                                   callback=on_step, rerun=rerun, storage_options=storage_options(storage),
-                                  cache=cache)
+                                  cache=cache, scans=selections)
         if show:
             last = f"{result.losses[-1]:.4f}" if result.losses else "-"
             c = result.config
