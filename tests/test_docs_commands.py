@@ -29,7 +29,8 @@
   test_evaluate_cli.py: evaluate of two files (table, --json), of a store run (--baseline input)
   test_refine_complete.py: evaluate --stage refined|diffusion
   test_upstream.py: import-checkpoint of the LiDiff and refinement fixtures, complete with LiDiff's pipeline
-  test_train_cli.py, test_refine_cli.py: train (tiny and --task refine, --max-steps, --resume)
+  test_train_cli.py, test_refine_cli.py: train (tiny and --task refine, --max-steps, --resume; several stores
+    with --scans per store and --keep-checkpoints)
   test_object_storage.py: build / complete on s3:// with a tcp:// cluster, info and train on s3://, torchrun
   not run: --install-completion (it edits the user's shell start-up file)
 """
@@ -517,6 +518,10 @@ RUNS: dict[str, str] = {
         f"{THIS}::test_training_commands",
     "train S.zarr --out R --task refine --lr 1e-3 --threads 1 --checkpoint-every 50":
         f"{THIS}::test_training_commands",
+    "build drive015/ drive015.zarr --poses kiss-icp": "test_drives.py::test_build_a_folder_of_pcd_files",
+    "train S.zarr drive015.zarr drive015.zarr drive015.zarr --scans all --scans 0-15 --scans 0-15 --scans 0-15 "
+    "--out FT3 --init bundled --t-max 300 --lr 3e-4 --threads 1 --checkpoint-every 100 --keep-checkpoints":
+        "test_train_cli.py::test_train_on_several_stores_with_a_scan_selection",
     "complete STORE --run R --scans 0,2,4,6,8,10": "test_complete.py::test_cli_store_run",
     "evaluate STORE --run R --stage refined|diffusion --baseline input":
         "test_refine_complete.py::test_cli_refine_options_evaluate_stages_and_files"

@@ -93,7 +93,8 @@ def test_train_on_several_stores_with_a_scan_selection(store, tmp_path):
 
     out = tmp_path / "two"
     res = run("train", store, store, "--scans", "all", "--scans", "0-2,5", "--out", out, "--max-steps", 2,
-              "--n-points", 1000, "--n-cond", N_COND, "--keep-checkpoints", "--checkpoint-every", 1)
+              "--n-points", 1000, "--n-cond", N_COND, "--init", "bundled", "--t-max", 300, "--lr", 3e-4,
+              "--threads", 1, "--keep-checkpoints", "--checkpoint-every", 1)
     assert res.exit_code == 0, res.output
     data = yaml.safe_load((out / "data.yaml").read_text())
     assert data["samples"] == 8 + 4

@@ -1,0 +1,99 @@
+"""A diffusion checkpoint's completions scored on the worlds the bundle is judged on: one stage of a fine-tune.
+
+Worlds (each built once under ``--work`` and reused):
+
+* ``demo``: the demo's world (``lidpm-data demo``: synthetic sequence 00, 12 scans, seed 0), its completed scans
+  0, 6, 11, against the ground truth;
+* ``seed5``: a second synthetic world (seed 5) no model was tuned on, the same scans;
+* ``sfnd``: the real SFND drive (``../shared/data/SFND_Lidar_Obstacle_Detection``, 22 KITTI HDL-64E scans, no
+  poses, no labels) built label-free (``lidpm-data build DRIVE STORE --poses kiss-icp``, all 22 scans), its
+  held-out scans 16-21 against the drive's label-free map (the store's ground truth). A fine-tune may train on
+  scans 0-15 only (its training store is built from those scans alone, so their map never saw 16-21).
+
+Each world: ``complete`` with the checkpoint and the refinement network (``--refine``, default the bundled one;
+DPM-Solver, 20 steps, γ = 6, seed 0, one sample: the stored completion is the seed-0 sample either way), then
+``evaluate`` of the completion (the refined cloud) and, with ``--baselines``, of the raw scan. One JSON line per
+world goes to stdout and to ``--results`` (appended). Run::
+
+    OMP_NUM_THREADS=1 nice -n 10 .venv/bin/python benchmarks/bench_finetune.py --checkpoint bundled --tag bundled
+    OMP_NUM_THREADS=1 nice -n 10 .venv/bin/python benchmarks/bench_finetune.py --tag s500 \\
+        --checkpoint RUN/checkpoints/step_0000500.pt --worlds demo,sfnd,seed5
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+DRIVE = Path(__file__).resolve().parents[2] / "shared/data/SFND_Lidar_Obstacle_Detection/src/sensors/data/pcd/data_1"
+#: world -> (how it is made, the scans scored)
+WORLDS = {"demo": ({"seed": 0}, [0, 6, 11]), "seed5": ({"seed": 5}, [0, 6, 11]),
+          "sfnd": ({"drive": DRIVE}, list(range(16, 22)))}
+SHOWN = ("cd", "jsd_3d", "jsd_bev", "iou_0.5", "iou_0.2", "iou_0.1", "precision", "recall", "fscore")
+
+
+def world_store(name: str, work: Path) -> Path:
+    """The world's store under ``work`` (built when missing)."""
+    from lidpm_data.synth import SynthConfig, generate_world
+    from pipelines.build import build
+
+    how, _ = WORLDS[name]
+    store = work / f"{name}.zarr"
+    if (store / "zarr.json").is_file() or (store / ".zgroup").is_file() or store.is_dir():
+        return store
+    if "drive" in how:
+        if not Path(how["drive"]).is_dir():
+            raise SystemExit(f"{how['drive']}: the SFND drive is not there")
+        build(how["drive"], store, poses="kiss-icp")
+    else:  # the demo's world: one sequence, 12 scans, the synth defaults
+        world = generate_world(work / f"{name}_world", SynthConfig(sequences=["00"], n_scans=12, seed=how["seed"]))
+        build(world, store)
+    return store
+
+
+def main() -> None:
+    from lidpm_data.drive.confidence import ConfidenceConfig
+    from pipelines.complete import CompleteConfig, default_checkpoint, default_refine_checkpoint, run_completion
+    from pipelines.report import evaluate_store
+
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--checkpoint", default="bundled", help="diffusion checkpoint ('bundled': the bundled one)")
+    ap.add_argument("--refine", default="bundled", help="refinement checkpoint ('bundled', or 'none')")
+    ap.add_argument("--tag", required=True, help="the run's name in each store and in the results")
+    ap.add_argument("--worlds", default="demo,sfnd", help="comma-separated: demo, seed5, sfnd")
+    ap.add_argument("--work", type=Path, default=Path("/tmp/lidpm_bench_finetune"), help="the worlds' stores")
+    ap.add_argument("--results", type=Path, default=None, help="append the JSON lines here")
+    ap.add_argument("--baselines", action="store_true", help="also score the raw scan")
+    args = ap.parse_args()
+
+    ckpt = default_checkpoint() if args.checkpoint == "bundled" else Path(args.checkpoint)
+    refine = {"bundled": str(default_refine_checkpoint()), "none": None}.get(args.refine, args.refine)
+    args.work.mkdir(parents=True, exist_ok=True)
+    for name in args.worlds.split(","):
+        store = world_store(name, args.work)
+        scans = WORLDS[name][1]
+        cfg = CompleteConfig(checkpoint=str(ckpt), refine=refine, seed=0,
+                             confidence=ConfidenceConfig(samples=1))
+        t = time.perf_counter()
+        run_completion(store, cfg, run_name=args.tag, scans=set(scans), scheduler="synchronous", force=True)
+        seconds = time.perf_counter() - t
+        ev = evaluate_store(store, args.tag, ["scan"] if args.baselines else [], max_images=0)
+        summary = ev.summary()
+        row = {"tag": args.tag, "world": name, "checkpoint": str(ckpt), "refine": refine, "scans": scans,
+               "complete_s": round(seconds, 1)}
+        for method, values in summary.items():
+            row[method] = {k: round(float(values[k]), 4) for k in SHOWN if k in values}
+        line = json.dumps(row)
+        print(line, flush=True)
+        if args.results is not None:
+            with open(args.results, "a") as f:
+                f.write(line + "\n")
+
+
+if __name__ == "__main__":
+    main()
