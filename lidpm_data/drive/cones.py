@@ -113,11 +113,10 @@ def fit_cones(xyz: np.ndarray, ring: np.ndarray, rho: np.ndarray | None = None) 
     return ConeFit(ids, a, b, counts, share[0], share[1])
 
 
-def azimuth_columns(xyz: np.ndarray, row: np.ndarray, in_order: bool = False) -> int:
-    """Columns per turn: 360 degrees over the median azimuth step between neighbouring points of a ring
-    (2048 when too few steps can be measured). ``in_order``: the points are listed ring by ring in azimuth
-    order already (no sort needed)."""
-    az = azimuths(xyz)
+def ring_steps(xyz: np.ndarray, row: np.ndarray, in_order: bool = False) -> np.ndarray:
+    """The azimuth steps (radians) between neighbouring points of each ring, those between 1e-6 and 2 degrees.
+    ``in_order``: the points are listed ring by ring in azimuth order already (no sort needed)."""
+    az, row = azimuths(xyz), np.asarray(row)
     ok = row >= 0
     if in_order:
         r, a = row[ok], az[ok]
@@ -126,7 +125,13 @@ def azimuth_columns(xyz: np.ndarray, row: np.ndarray, in_order: bool = False) ->
         r, a = row[ok][order], az[ok][order]
     same = r[1:] == r[:-1]
     step = np.abs(np.diff(a)[same])
-    step = step[(step > 1e-6) & (step < np.deg2rad(2.0))]
+    return step[(step > 1e-6) & (step < np.deg2rad(2.0))]
+
+
+def azimuth_columns(xyz: np.ndarray, row: np.ndarray, in_order: bool = False) -> int:
+    """Columns per turn: 360 degrees over the median azimuth step between neighbouring points of a ring
+    (2048 when too few steps can be measured); ``in_order`` as :func:`ring_steps`."""
+    step = ring_steps(xyz, row, in_order)
     if len(step) < 10:
         return 2048
     return int(np.clip(round(2 * np.pi / float(np.median(step))), 64, 8192))
@@ -142,13 +147,7 @@ def firings_per_turn(xyz: np.ndarray, row: np.ndarray) -> float:
     :func:`azimuth_columns` for a laser that fires at even azimuth steps; more where the firings are uneven (a
     KITTI HDL-64E ring fires 7 times per 6.5 median steps: a half step every 7th firing, ~2157 firings per turn
     against 2005 median steps), which the median step misses. NaN when too few steps can be measured."""
-    az = azimuths(xyz)
-    ok = np.asarray(row) >= 0
-    order = np.lexsort((az[ok], row[ok]))
-    r, a = row[ok][order], az[ok][order]
-    same = r[1:] == r[:-1]
-    step = np.abs(np.diff(a)[same])
-    step = step[(step > 1e-6) & (step < np.deg2rad(2.0))]
+    step = ring_steps(xyz, row)
     if len(step) < 10:
         return float("nan")
     step = step[step < SKIP_STEPS * np.median(step)]
