@@ -160,6 +160,9 @@ def test_complete_model_onepass_on_a_store_and_a_file(completion_store, onepass_
     assert res.exit_code == 2 and "this checkpoint is a onepass model" in " ".join(res.output.split())
     res = _cli("complete", store, "--model", "onepass", "--checkpoint", onepass_ckpt, "--steps", "3", "--run", "y")
     assert res.exit_code == 2 and "--model diffusion" in res.output
+    for option in (("--guidance", "3"), ("--t0", "200")):  # not silently ignored
+        res = _cli("complete", store, "--model", "onepass", "--checkpoint", onepass_ckpt, *option, "--run", "y")
+        assert res.exit_code == 2 and option[0] in res.output and "--model diffusion" in res.output, res.output
     res = _cli("complete", store, "--checkpoint", onepass_ckpt, "--sampler", "ddpm", "--run", "y")
     assert res.exit_code == 2 and "one network call" in " ".join(res.output.split())
     res = _cli("complete", store, "--model", "fast", "--run", "z")

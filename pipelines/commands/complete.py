@@ -58,8 +58,10 @@ def register(app: typer.Typer) -> None:
                                   f"steps instead of 20 ({FAST['note']}; benchmarks/RESULTS.md)."),
         cond_points: int = typer.Option(None, "--cond-points", help="[Optional] condition points per scan "
                                         "(default: the checkpoint's, 18000 for the official models)."),
-        t0: int = typer.Option(300, "--t0", help="Start step (the scan is noised to t0 - 1)."),
-        guidance: float = typer.Option(6.0, "--guidance", "-g", help="Classifier-free guidance γ (0 = none)."),
+        t0: int = typer.Option(None, "--t0", help="Start step of --model diffusion (the scan is noised to t0 - 1; "
+                               "default 300)."),
+        guidance: float = typer.Option(None, "--guidance", "-g", help="Classifier-free guidance γ of --model "
+                                       "diffusion (0 = none; default 6)."),
         seed: int = typer.Option(0, "--seed"),
         batch_size: int = typer.Option(1, "--batch-size", "-b", help="Scans per network forward."),
         device: str = typer.Option("cpu", "--device", help="cpu, cuda or cuda:N."),
@@ -124,9 +126,10 @@ def register(app: typer.Typer) -> None:
 
         if model not in (None, "diffusion", "onepass"):
             raise DataError(None, f"--model {model!r}: use diffusion or onepass")
-        if model == "onepass" and (steps is not None or solver is not None or fast or sampler != "dpm-solver"):
-            raise DataError(None, "--model onepass makes one network call: --steps, --solver, --fast and --sampler "
-                                  "are options of --model diffusion")
+        if model == "onepass" and (steps is not None or solver is not None or fast or sampler != "dpm-solver"
+                                   or guidance is not None or t0 is not None):
+            raise DataError(None, "--model onepass makes one unguided network call: --steps, --solver, --fast, "
+                                  "--sampler, --guidance and --t0 are options of --model diffusion")
         if sampler not in ("dpm-solver", "ddpm"):
             raise DataError(None, f"--sampler {sampler!r}: use dpm-solver or ddpm")
         if fast:
@@ -144,7 +147,8 @@ def register(app: typer.Typer) -> None:
 
             if not torch.cuda.is_available():
                 raise DataError(None, f"--device {device}: CUDA is not available on this machine")
-        sampling = steps is not None or solver is not None or fast or sampler != "dpm-solver"  # diffusion's options
+        sampling = (steps is not None or solver is not None or fast or sampler != "dpm-solver"  # diffusion's options
+                    or guidance is not None or t0 is not None)
         if checkpoint is None and model is None:  # the bundled model of the command's default
             from ..complete import RESAMPLE_DEFAULT_MODEL
             from ..resampling import is_store
@@ -155,8 +159,9 @@ def register(app: typer.Typer) -> None:
         refine_ckpt = resolve_refine(refine, None if checkpoint is None else ckpt)
         try:
             cfg = CompleteConfig(checkpoint=ckpt, model=model, sampler=sampler, solver=solver or "dpm++2m-sde",
-                                 steps=steps, t0=t0,
-                                 guidance=guidance, seed=seed, batch_size=batch_size, device=device, n_cond=cond_points,
+                                 steps=steps, t0=300 if t0 is None else t0,
+                                 guidance=6.0 if guidance is None else guidance, seed=seed, batch_size=batch_size,
+                                 device=device, n_cond=cond_points,
                                  refine=refine_ckpt, source=source, mount_offset=parse_mount_offset(mount_offset),
                                  ray_drop=parse_ray_drop(ray_drop),
                                  confidence=ConfidenceConfig(keep=keep, samples=samples))
