@@ -3,7 +3,7 @@ better than the trivial alternative, one global median?
 
 SFND drive (22 real KITTI HDL-64E scans, reflectance 0-1): the sensor is measured as ``lidpm-data sensors --from``
 measures it (:func:`lidpm_data.sensors.measure.measure_sensor`) on the measuring scans, its intensity table
-(:func:`lidpm_data.sensors.intensitymodel.measure_intensity`) on their range images; on every real return of the
+(:func:`lidpm_data.sensors.intensity.measure_intensity`) on their range images; on every real return of the
 held-out scans (the same range images, the same incidence estimator) the prediction is the table's median for the
 return's range and incidence bin, against the global median of the measuring scans' returns. Reported: the mean
 and the median absolute error of both over the held-out returns. Run::
@@ -25,7 +25,7 @@ DRIVE = (Path(__file__).resolve().parents[1].parent
 
 def main() -> None:
     from lidpm_data.formats.pointio import read_cloud
-    from lidpm_data.sensors.intensitymodel import image_returns, measure_intensity
+    from lidpm_data.sensors.intensity import image_returns, measure_intensity
     from lidpm_data.sensors.measure import measure_sensor
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])

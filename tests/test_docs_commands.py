@@ -395,7 +395,8 @@ def test_every_option_named_in_the_prose_exists():
 #: Options the prose names that belong to a benchmark script, not to lidpm-data.
 SCRIPT_OPTIONS = {"--quick": "benchmarks/bench_downstream.py", "--denoiser-check": "benchmarks/bench_generate.py",
                   "--direction": "benchmarks/bench_downstream.py", "--grid": "benchmarks/bench_labelfree_map.py",
-                  "--onepass": "benchmarks/bench_complete.py", "--with-refine": "benchmarks/bench_complete.py"}
+                  "--onepass": "benchmarks/bench_complete.py", "--with-refine": "benchmarks/bench_complete.py",
+                  "--sets": "benchmarks/bench_downstream.py"}
 
 # ----------------------------------------------------------------------------- which test runs each command
 THIS = Path(__file__).name

@@ -13,7 +13,8 @@ from typer.testing import CliRunner
 
 from lidpm_data.errors import DataError
 from lidpm_data.sensors import Sensor, load_sensor_file
-from lidpm_data.sensors.intensitymodel import IntensityModel, fit_intensity, measure_intensity
+from lidpm_data.sensors.intensity import measure_intensity
+from lidpm_data.sensors.intensitymodel import IntensityModel, fit_intensity
 from lidpm_data.sensors.resample import ResampleConfig, resample
 from pipelines.cli import app
 

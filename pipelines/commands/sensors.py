@@ -37,10 +37,10 @@ def sensor_from(source: str, fmt: str = "auto", metadata: str | None = None, nam
 
 def with_measured_intensity(sensor, scans: list, source: str, reader: str):
     """``sensor`` with the intensity by range and incidence measured on the ``scans`` that have intensities
-    (:func:`lidpm_data.sensors.intensitymodel.measure_intensity`, on the sensor's own rows and columns), and a line
+    (:func:`lidpm_data.sensors.intensity.measure_intensity`, on the sensor's own rows and columns), and a line
     saying so; the sensor as it is when none can be measured (the line says why)."""
     from lidpm_data.errors import DataError
-    from lidpm_data.sensors.intensitymodel import measure_intensity
+    from lidpm_data.sensors.intensity import measure_intensity
 
     have = [s for s in scans if s.intensity is not None]
     try:
