@@ -159,10 +159,8 @@ class CompletionModel:
                 scale = None if guidance == 1.0 else guidance
 
         def eps_fn(x: torch.Tensor, t: int) -> torch.Tensor:
-            reach = float(x.abs().amax()) if x.numel() else 0.0
-            if not reach <= max_reach:  # also NaN: diverged (random or unsuited weights); nothing to voxelize
-                raise SamplingError(self.path, f"sampling diverged before t = {t}: points reach {reach:.3g} m "
-                                               f"(more than {max_reach:g} m from the sensor)")
+            # also NaN: diverged (random or unsuited weights); nothing to voxelize
+            _check_reach(x, max_reach, self.path, f"sampling diverged before t = {t}: points reach")
             return net.predict_eps(x, t, feats, guidance=scale)
 
         return eps_fn
@@ -206,11 +204,11 @@ class CompletionModel:
         if cond is None:
             raise SamplingError(self.path, "the one-pass completer completes a scan: it needs a condition and "
                                            "cannot generate unconditionally")
-        _check_reach(x_init, max_reach, self.path, "the start cloud")
+        _check_reach(x_init, max_reach, self.path, "the start cloud reaches")
         t = int(self.card.onepass_step)
         with torch.no_grad():
             x0 = onepass_x0(self.net, x_init, cond, noise_like(x_init, generator), t, self.card.schedule)
-        _check_reach(x0, max_reach, self.path, "the one-pass completion")
+        _check_reach(x0, max_reach, self.path, "the one-pass completion reaches")
         if callback is not None:
             callback({"i": 0, "t": t, "x": x0, "x0_pred": x0, "n_steps": 1})
         return x0
@@ -223,9 +221,11 @@ class CompletionModel:
 
 
 def _check_reach(x: torch.Tensor, max_reach: float, path: str, what: str) -> None:
+    """A :class:`SamplingError` "``what`` R m (more than ``max_reach`` m from the sensor)" when a coordinate of
+    ``x`` is farther than ``max_reach`` (or NaN)."""
     reach = float(x.abs().amax()) if x.numel() else 0.0
     if not reach <= max_reach:
-        raise SamplingError(path, f"{what} reaches {reach:.3g} m (more than {max_reach:g} m from the sensor)")
+        raise SamplingError(path, f"{what} {reach:.3g} m (more than {max_reach:g} m from the sensor)")
 
 
 # ----------------------------------------------------------------------------- the per-process cache

@@ -93,7 +93,7 @@ def onepass_x0(net: LiDPMNet, x_init: torch.Tensor, cond: torch.Tensor, noise: t
     """The completed clouds ``[B, N, 3]``: one conditional pass of ``net`` on the start clouds ``x_init`` noised
     to ``t`` by ``noise``, ε̂ read as x̂0 (see the module docstring). Differentiable (training)."""
     a, s = _coefficients(t, schedule)
-    x_t = a * x_init + s * noise
+    x_t = noised_start(x_init, noise, t, schedule)
     eps = net(x_t, t, a * cond)
     return (x_t - s * eps.to(x_t.dtype)) / a
 

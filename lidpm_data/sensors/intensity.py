@@ -16,7 +16,7 @@ def image_returns(scan, n_rows: int | None = None, n_azimuth: int | None = None)
     intensity (N,))`` through :func:`lidpm_data.drive.rings.recover_rings` onto a range image (``n_rows`` /
     ``n_azimuth``: the grid, default the recovered one), or an organized ``(image (H, W, 3), intensity (H, W))``
     (NaN or all-zero points = no return). The incidence as the module docstring says."""
-    from .raydrop import classify, image_cells, incidence_deg
+    from .raydrop import classify, image_cells, incidence_deg, recovered_grid
 
     if len(scan) == 2:
         xyz, ring, val = scan[0], None, scan[1]
@@ -33,15 +33,11 @@ def image_returns(scan, n_rows: int | None = None, n_azimuth: int | None = None)
     else:
         if xyz.ndim != 2 or xyz.shape[1] < 3 or val.shape != (len(xyz),):
             raise DataError(None, f"a scan must be N x 3 points with N intensities, got {xyz.shape}, {val.shape}")
-        from ..drive.rings import recover_rings
-
         ok = np.isfinite(xyz[:, :3]).all(axis=1) & (np.abs(xyz[:, :3]).sum(axis=1) > 0)
         xyz, val = xyz[ok, :3], val[ok]
         ring = None if ring is None else np.asarray(ring)[ok]
-        rings = recover_rings(xyz, ring)
-        h = rings.beams.n_beams if n_rows is None else n_rows
-        w = rings.beams.n_azimuth if n_azimuth is None else n_azimuth
-        cell, idx = image_cells(xyz, rings.row, h, w)
+        row, h, w = recovered_grid(xyz, ring, n_rows, n_azimuth)
+        cell, idx = image_cells(xyz, row, h, w)
         img = np.full((h * w, 3), np.nan)
         vimg = np.full(h * w, np.nan)
         img[cell], vimg[cell] = xyz[idx], val[idx]

@@ -325,12 +325,20 @@ def scan_image(scan, n_rows: int | None = None, n_azimuth: int | None = None) ->
                                  p.shape[1] if n_azimuth is None else n_azimuth)
     if xyz.ndim != 2 or xyz.shape[1] < 3:
         raise DataError(None, f"a scan must be N x 3 points or an H x W x 3 image, got shape {xyz.shape}")
+    row, h, w = recovered_grid(xyz[:, :3], ring, n_rows, n_azimuth)
+    return image_from_points(xyz[:, :3], row, h, w)
+
+
+def recovered_grid(xyz: np.ndarray, ring, n_rows: int | None = None, n_azimuth: int | None = None
+                   ) -> tuple[np.ndarray, int, int]:
+    """(row of each point, rows, columns) of a cloud's range image: the rows of
+    :func:`lidpm_data.drive.rings.recover_rings` (the file's ring ids where given), and its grid unless ``n_rows``
+    / ``n_azimuth`` force one."""
     from ..drive.rings import recover_rings
 
-    rings = recover_rings(xyz[:, :3], ring)
-    h = rings.beams.n_beams if n_rows is None else n_rows
-    w = rings.beams.n_azimuth if n_azimuth is None else n_azimuth
-    return image_from_points(xyz[:, :3], rings.row, h, w)
+    rings = recover_rings(xyz, ring)
+    return (rings.row, rings.beams.n_beams if n_rows is None else n_rows,
+            rings.beams.n_azimuth if n_azimuth is None else n_azimuth)
 
 
 def measure_ray_drop(scans: Iterable, *, n_rows: int | None = None, n_azimuth: int | None = None,

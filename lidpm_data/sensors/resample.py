@@ -211,6 +211,14 @@ def resolve_ray_drop(sensor: Sensor, ray_drop: RayDrop | None) -> RayDrop:
     return ray_drop
 
 
+def _returns_image(sensor: Sensor, cell: np.ndarray, xyz: np.ndarray) -> np.ndarray:
+    """The resimulated returns ``xyz`` (one per flat ``cell``) as the sensor's range image (H, W, 3), NaN where
+    no ray returned."""
+    img = np.full((sensor.n_beams * sensor.n_azimuth, 3), np.nan)
+    img[cell] = xyz
+    return img.reshape(sensor.n_beams, sensor.n_azimuth, 3)
+
+
 def _drop_mask(sensor: Sensor, cell: np.ndarray, xyz: np.ndarray, ray_drop: RayDrop, seed: int) -> np.ndarray:
     """True for the cells whose ray survives the drop: one uniform draw per cell of the whole range image
     (``default_rng(seed)``), kept where it is at least the cell's drop probability (uniform ``ray_drop``, or the
@@ -224,9 +232,7 @@ def _drop_mask(sensor: Sensor, cell: np.ndarray, xyz: np.ndarray, ray_drop: RayD
     else:
         from .raydrop import drop_probability_image
 
-        img = np.full((sensor.n_beams * sensor.n_azimuth, 3), np.nan)
-        img[cell] = xyz
-        p = drop_probability_image(model, img.reshape(sensor.n_beams, sensor.n_azimuth, 3)).reshape(-1)[cell]
+        p = drop_probability_image(model, _returns_image(sensor, cell, xyz)).reshape(-1)[cell]
     u = np.random.default_rng(seed).random(sensor.n_beams * sensor.n_azimuth)
     return u[cell] >= p
 
@@ -242,9 +248,7 @@ def _modelled_intensity(sensor: Sensor, cell: np.ndarray, xyz: np.ndarray, missi
     uniform per image cell from ``default_rng([seed, INTENSITY_STREAM])`` (the same cell gets the same draw)."""
     from .raydrop import incidence_deg
 
-    img = np.full((sensor.n_beams * sensor.n_azimuth, 3), np.nan)
-    img[cell] = xyz
-    inc = incidence_deg(img.reshape(sensor.n_beams, sensor.n_azimuth, 3)).reshape(-1)[cell[missing]]
+    inc = incidence_deg(_returns_image(sensor, cell, xyz)).reshape(-1)[cell[missing]]
     gen = np.random.default_rng([int(seed) % 2**63, INTENSITY_STREAM])
     u = gen.random(sensor.n_beams * sensor.n_azimuth)[cell[missing]]
     return sensor.intensity.sample(np.linalg.norm(xyz[missing], axis=1), inc, u).astype(np.float32)
