@@ -7,8 +7,10 @@ the training sequences, their labels carried as lidpm carries them, and the same
 
 * ``source``: the 64-beam scans as they are;
 * ``raw``: each 64-beam scan resimulated alone as a 32-beam scan (``lidpm-data resample TREE --sensor 32beam``);
-* ``fused``: the bundled model's completion of the scan fused with it, resimulated
-  (``lidpm-data complete STORE --run NAME --resample 32beam --source fused``);
+* ``fused``: the bundled completer's completion of the scan fused with it, resimulated
+  (``lidpm-data complete STORE --run NAME --resample 32beam --source fused``: on a store, the one-pass completer
+  and the confidence rule, ``complete --resample``'s defaults; ``--model diffusion`` completes with the bundled
+  diffusion model instead, as earlier runs did);
 * ``scene``: the scan plus the drive's map around it, no model (``lidpm-data resample STORE --stage scene``);
 * ``scene-comp``: the same plus the completed points where no scan of the drive saw anything (the default
   source of ``complete --resample`` on a store);
@@ -80,7 +82,20 @@ QUICK_SETS = ("raw", "scene", "target")
 DIRECTIONS = {"64to32": ("hdl64e", "hdl32e"), "32to64": ("hdl32e", "hdl64e")}
 DIRECTION_ENV = "LIDPM_DOWNSTREAM_DIRECTION"
 SOURCE_SENSOR, TARGET_SENSOR = DIRECTIONS[os.environ.get(DIRECTION_ENV, "64to32")]
-RUN = "down"  # the completion run's name in the training store
+RUN = "down"  # the completion run's name in the training store (``down-onepass`` for the one-pass completer)
+#: the model that completes the ``fused`` and ``scene-comp`` sets (``--model``; default: ``complete --resample``'s
+#: default on a store, pipelines.complete.RESAMPLE_DEFAULT_MODEL)
+COMPLETION_SETS = ("fused", "scene-comp")
+
+
+def set_file(name: str, model: str) -> str:
+    """The cache name of training set ``name``: a completion set completed by another model than the diffusion
+    one (earlier runs' caches) carries the model's name."""
+    return f"{name}-{model}" if name in COMPLETION_SETS and model != "diffusion" else name
+
+
+def completion_run_name(model: str) -> str:
+    return RUN if model == "diffusion" else f"{RUN}-{model}"
 
 
 @dataclass(frozen=True)
@@ -201,24 +216,27 @@ def resampled(source, plans, keys: Keys, out: Path, workers: int) -> list[segnet
     return read_tree(out, keys)
 
 
-def completion_run(store: Path, keys: Keys, workers: int) -> None:
-    """The bundled model's completions of the training scans (with the bundled refinement, as ``complete``
-    defaults to), stored as the run ``RUN`` with their fused scenes and scenes."""
+def completion_run(store: Path, keys: Keys, workers: int, model: str) -> str:
+    """The bundled ``model``'s completions of the training scans (with the bundled refinement and the confidence
+    rule, as ``complete`` defaults to), stored as a run with their fused scenes and scenes; the run's name."""
     from lidpm_data.store import open_store
-    from pipelines.complete import CompleteConfig, default_checkpoint, resolve_refine, run_completion
+    from pipelines.complete import CompleteConfig, default_model_checkpoint, resolve_refine, run_completion
 
     st = open_store(store)
-    if RUN in st.run_names() and set(keys) <= set(st.run_keys(RUN)):
-        return
-    cfg = CompleteConfig(checkpoint=default_checkpoint(), refine=resolve_refine(None, None))
+    run = completion_run_name(model)
+    if run in st.run_names() and set(keys) <= set(st.run_keys(run)):
+        return run
+    cfg = CompleteConfig(checkpoint=default_model_checkpoint(model), model=model, refine=resolve_refine(None, None))
     t0 = time.perf_counter()
     seqs = sorted({s for s, _ in keys})
-    run_completion(store, cfg, run_name=RUN, sequences=seqs, scans={i for _, i in keys},
+    run_completion(store, cfg, run_name=run, sequences=seqs, scans={i for _, i in keys},
                    scheduler="processes" if workers > 1 else "synchronous", workers=workers)
-    log(f"completed {len(keys)} scans in {time.perf_counter() - t0:.0f} s")
+    log(f"completed {len(keys)} scans ({model}) in {time.perf_counter() - t0:.0f} s")
+    return run
 
 
-def training_sets(work: Path, mode: Mode, world_seed: int, names: list[str], workers: int) -> dict[str, Path]:
+def training_sets(work: Path, mode: Mode, world_seed: int, names: list[str], workers: int,
+                  model: str = "diffusion") -> dict[str, Path]:
     """Every training set (cached as ``work/sets/NAME.npz``) and the test set; {name: path}."""
     from lidpm_data.formats import kitti
     from lidpm_data.sensors import get_sensor
@@ -228,7 +246,7 @@ def training_sets(work: Path, mode: Mode, world_seed: int, names: list[str], wor
 
     sets = work / "sets"
     sets.mkdir(parents=True, exist_ok=True)
-    paths = {n: sets / f"{n}.npz" for n in [*names, "test"]}
+    paths = {n: sets / f"{set_file(n, model)}.npz" for n in [*names, "test"]}
     train_root = world(work / "world_train", mode.train_seqs, mode.world_scans, world_seed)
     keys = [(s, i) for s in mode.train_seqs for i in range(0, mode.world_scans, mode.train_every)]
     sensor = get_sensor(TARGET_SENSOR)
@@ -267,9 +285,9 @@ def training_sets(work: Path, mode: Mode, world_seed: int, names: list[str], wor
                                            workers))
     for name, source in (("fused", "fused"), ("scene-comp", "scene")):
         if name in names and not paths[name].is_file():
-            completion_run(store, keys, workers)
-            plans = plan_inputs(store, stage=f"run:{RUN}", source=source)
-            save_set(paths[name], resampled(store, plans, keys, work / f"tree_{name}", workers))
+            run = completion_run(store, keys, workers, model)
+            plans = plan_inputs(store, stage=f"run:{run}", source=source)
+            save_set(paths[name], resampled(store, plans, keys, work / f"tree_{set_file(name, model)}", workers))
     log(f"training sets ready ({len(keys)} scans each) in {time.perf_counter() - t0:.0f} s")
     return paths
 
@@ -323,11 +341,11 @@ def run_job(args: tuple) -> dict:
 
 
 def train_all(work: Path, paths: dict[str, Path], names: list[str], seeds: int, cfg: segnet.SegNetConfig,
-              workers: int) -> list[dict]:
+              workers: int, model: str = "diffusion") -> list[dict]:
     runs = work / f"runs_{cfg_tag(cfg)}"
     runs.mkdir(parents=True, exist_ok=True)
     (runs / "segnet.json").write_text(cfg.model_dump_json(indent=1))
-    jobs = [(n, s, str(paths[n]), str(paths["test"]), cfg.model_dump_json(), str(runs / f"{n}_s{s}.json"))
+    jobs = [(n, s, str(paths[n]), str(paths["test"]), cfg.model_dump_json(), str(runs / f"{set_file(n, model)}_s{s}.json"))
             for s in range(seeds) for n in names]
     if workers <= 1:
         return [run_job(j) for j in jobs]
@@ -625,10 +643,16 @@ def main() -> None:
                                                                    "('' = skip the real drive)")
     ap.add_argument("--work", type=Path, default=Path("/tmp/lidpm_down"), help="cache of everything")
     ap.add_argument("--json", type=Path, default=None, help="write the results here")
+    ap.add_argument("--model", choices=("onepass", "diffusion"), default=None,
+                    help="the completer of the fused and scene-comp sets (default: complete --resample's on a store)")
     ap.add_argument("--direction", choices=sorted(DIRECTIONS), default="64to32",
                     help="64to32: HDL-64E drive -> HDL-32E sets (default); 32to64: HDL-32E drive -> HDL-64E sets "
                          "(the real-drive proxy, a 64-beam drive, is skipped)")
     args = ap.parse_args()
+    if args.model is None:
+        from pipelines.complete import RESAMPLE_DEFAULT_MODEL
+
+        args.model = RESAMPLE_DEFAULT_MODEL
     global SOURCE_SENSOR, TARGET_SENSOR
     os.environ[DIRECTION_ENV] = args.direction  # the training processes read it at import
     SOURCE_SENSOR, TARGET_SENSOR = DIRECTIONS[args.direction]
@@ -647,11 +671,11 @@ def main() -> None:
     cfg = segnet.SegNetConfig(steps=args.steps or mode.steps, batch=mode.batch)
     work = mode_dir(args.work, mode_name, mode, args.world_seed, args.direction)
     log(f"{SOURCE_SENSOR} -> {TARGET_SENSOR}, {mode_name} mode, world seed {args.world_seed}, "
-        f"sets {', '.join(names)}, {seeds} seed(s), "
+        f"sets {', '.join(names)}, {seeds} seed(s), completions by {args.model}, "
         f"{cfg.steps} steps; work {work}")
-    paths = training_sets(work, mode, args.world_seed, names, args.workers)
+    paths = training_sets(work, mode, args.world_seed, names, args.workers, args.model)
     t_data = time.perf_counter() - t_start
-    runs = train_all(work, paths, names, seeds, cfg, args.workers)
+    runs = train_all(work, paths, names, seeds, cfg, args.workers, args.model)
     t_train = time.perf_counter() - t_start - t_data
     summary = summarize(runs, names)
     net = None
@@ -669,7 +693,7 @@ def main() -> None:
     if args.json:
         doc = {**summary, "runs": [{k: v for k, v in r.items() if not k.startswith("confusion")} for r in runs],
                "labelfree": proxy, "realdrive": real, "mode": mode_name, "world_seed": args.world_seed,
-               "direction": args.direction, "source_sensor": SOURCE_SENSOR, "target_sensor": TARGET_SENSOR,
+               "direction": args.direction, "completion_model": args.model, "source_sensor": SOURCE_SENSOR, "target_sensor": TARGET_SENSOR,
                "segnet": cfg.model_dump(), "mode_settings": mode.__dict__, "seconds": seconds,
                "seconds_data": t_data, "seconds_training": t_train, "report": lines}
         args.json.write_text(json.dumps(doc, indent=1))
