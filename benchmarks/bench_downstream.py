@@ -345,8 +345,8 @@ def train_all(work: Path, paths: dict[str, Path], names: list[str], seeds: int, 
     runs = work / f"runs_{cfg_tag(cfg)}"
     runs.mkdir(parents=True, exist_ok=True)
     (runs / "segnet.json").write_text(cfg.model_dump_json(indent=1))
-    jobs = [(n, s, str(paths[n]), str(paths["test"]), cfg.model_dump_json(), str(runs / f"{set_file(n, model)}_s{s}.json"))
-            for s in range(seeds) for n in names]
+    jobs = [(n, s, str(paths[n]), str(paths["test"]), cfg.model_dump_json(),
+             str(runs / f"{set_file(n, model)}_s{s}.json")) for s in range(seeds) for n in names]
     if workers <= 1:
         return [run_job(j) for j in jobs]
     from pipelines.workers import process_pool
@@ -693,7 +693,8 @@ def main() -> None:
     if args.json:
         doc = {**summary, "runs": [{k: v for k, v in r.items() if not k.startswith("confusion")} for r in runs],
                "labelfree": proxy, "realdrive": real, "mode": mode_name, "world_seed": args.world_seed,
-               "direction": args.direction, "completion_model": args.model, "source_sensor": SOURCE_SENSOR, "target_sensor": TARGET_SENSOR,
+               "direction": args.direction, "completion_model": args.model,
+               "source_sensor": SOURCE_SENSOR, "target_sensor": TARGET_SENSOR,
                "segnet": cfg.model_dump(), "mode_settings": mode.__dict__, "seconds": seconds,
                "seconds_data": t_data, "seconds_training": t_train, "report": lines}
         args.json.write_text(json.dumps(doc, indent=1))

@@ -17,8 +17,8 @@ import argparse
 import torch
 
 from lidpm_model.checkpoint import load_checkpoint, save_checkpoint
-from lidpm_model.network import NetConfig
 from lidpm_model.errors import CheckpointError
+from lidpm_model.network import NetConfig
 
 KEEP = ("format", "version", "task", "config", "net_config", "model", "step", "epoch", "world_size")
 TASKS = ("diffusion", "refine", "onepass")
