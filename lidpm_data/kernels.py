@@ -421,6 +421,66 @@ def nearest_returns(p, az, row, n_rows, w, min_range):
 
 
 @njit(cache=True, error_model="numpy")
+def nearest_returns_slopes(p, az, row, n_rows, w, min_range):
+    """:func:`nearest_returns` and, per cell, the slope ``z / rho`` of that nearest return (float32, NaN where no
+    point landed): where a return's ray points, for grids whose cells are not rays."""
+    img = np.full((n_rows, w), np.inf, np.float32)
+    slope = np.full((n_rows, w), np.nan, np.float32)
+    per_rad = w / (2 * np.pi)
+    for i in range(p.shape[0]):
+        if row[i] < 0:
+            continue
+        ri = np.hypot(np.float64(p[i, 0]), np.float64(p[i, 1]))
+        if not ri > min_range:
+            continue
+        col = min(max(np.int64(np.floor((np.pi - az[i]) * per_rad)), 0), w - 1)
+        v = np.float32(ri)
+        if v < img[row[i], col]:
+            img[row[i], col] = v
+            slope[row[i], col] = np.float32(np.float64(p[i, 2]) / ri)
+    return img, slope
+
+
+@njit(cache=True, error_model="numpy")
+def grid_bracket(p, az, top_deg, cell_deg, near3, slope3, reach):
+    """:func:`bracket` on a fixed angular grid whose cells are not rays (rows top down from ``top_deg``, cells
+    ``cell_deg`` apart, a cell's row ``round((top_deg - elevation) / cell_deg)``): each point is bracketed by the
+    returns whose own rays pass nearest above and nearest below it, among the nearest returns ``near3`` (K, W) of
+    the point's cell and the ``reach`` cells on either side in its column, each at its slope ``slope3``. The
+    return in the point's own cell brackets it from above or from below by where its ray points. ``inside``: the
+    point's cell is neither the top nor the bottom one (nor beyond them); no return on a side: ``inf``."""
+    n = p.shape[0]
+    k, w = near3.shape
+    rho = np.empty(n, np.float64)
+    inside = np.empty(n, np.bool_)
+    ra = np.empty(n, np.float32)
+    rb = np.empty(n, np.float32)
+    per_rad = w / (2 * np.pi)
+    for i in range(n):
+        ri, zi = np.hypot(np.float64(p[i, 0]), np.float64(p[i, 1])), np.float64(p[i, 2])
+        si = zi / max(ri, 1e-6)
+        cell = np.int64(np.floor((top_deg - np.degrees(np.arctan2(zi, ri))) / cell_deg + 0.5))
+        col = min(max(np.int64(np.floor((np.pi - az[i]) * per_rad)), 0), w - 1)
+        rho[i] = ri
+        inside[i] = cell >= 1 and cell < k - 1
+        best_up, best_dn = np.inf, -np.inf
+        up, dn = np.float32(np.inf), np.float32(np.inf)
+        for c in range(max(cell - reach, 0), min(cell + reach, k - 1) + 1):
+            r = near3[c, col]
+            if not r < np.inf:
+                continue
+            sc = np.float64(slope3[c, col])
+            if sc > si:
+                if sc < best_up:
+                    best_up, up = sc, r
+            elif sc > best_dn:
+                best_dn, dn = sc, r
+        ra[i] = up
+        rb[i] = dn
+    return rho, inside, ra, rb
+
+
+@njit(cache=True, error_model="numpy")
 def keep_visible(p, rho, inside, ra, rb, margin, margin_per_m, drop_unanswered, drop_hidden):
     """(row numbers kept, those rows of ``p``) of points ``p`` (float32 (N, 3)) with their :func:`bracket`
     outputs, leaving out ``drop_unanswered`` the unanswered points (inside the field of view, no return on

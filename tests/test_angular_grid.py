@@ -8,7 +8,7 @@ import glob
 import numpy as np
 import pytest
 
-from lidpm_data.drive.angular_grid import SUBCELLS, bracket_rows, grid_rings, reliable
+from lidpm_data.drive.angular_grid import SUBCELLS, grid_rings, reliable
 from lidpm_data.drive.rangeimage import RangeImage, columns
 from lidpm_data.drive.rings import Beams, recover_rings
 from lidpm_data.sensors import get_sensor
@@ -48,34 +48,63 @@ def test_unreliable_rings_give_way_to_the_grid(shared_data):
     assert reliable(recover_rings(a[:, :3]))  # its own file order: rings from the firing order
 
 
-def test_grid_brackets_a_point_by_the_cells_next_to_its_own():
-    """Each point in cell k of a grid is bracketed by the cells above and below its own (wholly above and below
-    it), the nearest with a return; points in the top and bottom cells are outside."""
+def _brute_bracket(img, p, reach):
+    """The grid's bracket written plainly: per point, among the nearest returns (over 3 columns) of its cell and
+    the ``reach`` cells on either side, the one whose ray passes nearest above it and the one nearest below."""
+    near, slope3 = img.nearest3(), img._slope3
+    elev0 = np.degrees(np.arctan(img.beams.tan_e[0]))
+    cell_deg = elev0 - np.degrees(np.arctan(img.beams.tan_e[1]))
+    k = near.shape[0]
+    col = columns(p, near.shape[1])
+    rho = np.hypot(p[:, 0], p[:, 1])
+    out = []
+    for i in range(len(p)):
+        s = p[i, 2] / rho[i]
+        cell = int(np.floor((elev0 - np.degrees(np.arctan2(p[i, 2], rho[i]))) / cell_deg + 0.5))
+        cand = [(float(slope3[c, col[i]]), float(near[c, col[i]])) for c in range(max(cell - reach, 0),
+                min(cell + reach, k - 1) + 1) if np.isfinite(near[c, col[i]])]
+        up = [r for sl, r in sorted(cand) if sl > s][:1]
+        dn = [r for sl, r in sorted(cand, reverse=True) if sl <= s][:1]
+        out.append((0 < cell < k - 1, up[0] if up else np.inf, dn[0] if dn else np.inf))
+    return out
+
+
+def test_grid_brackets_a_point_by_the_returns_nearest_above_and_below_it():
+    """On a grid, each point is bracketed by the returns (of its cell and the cells around it) whose own rays
+    pass nearest above and below it, the return of its own cell on the side its ray lies; points in the top and
+    bottom cells are outside; the kernel equals the rule written plainly."""
+    from lidpm_data.drive import angular_grid as g
+
     rng = np.random.default_rng(0)
     k, w, step = 12, 64, 0.5
-    tan_e = np.tan(np.radians(2.0 - step * np.arange(k)))
-    rows = bracket_rows(tan_e, np.zeros((k, w), np.float32))[0]
-    assert len(rows) == 2 * (k - 1) and (np.diff(rows) <= 0).all()
-    img = RangeImage(Beams(tan_e, np.zeros(k), w, "angular grid"), rng.uniform(5, 50, (k, w)).astype(np.float32))
-    cell = rng.integers(0, k, 3000)
+    elev_rows = 2.0 - step * np.arange(k)
+    tan_e = np.tan(np.radians(elev_rows))
+    rho = np.where(rng.random((k, w)) < 0.4, np.inf, rng.uniform(5, 50, (k, w))).astype(np.float32)
+    # each return somewhere in its cell, not at its centre
+    slope = np.tan(np.radians(elev_rows[:, None] + rng.uniform(-0.45, 0.45, (k, w)) * step)).astype(np.float32)
+    img = RangeImage(Beams(tan_e, np.zeros(k), w, "angular grid"), rho, np.where(np.isfinite(rho), slope, np.nan))
+    cell = rng.integers(-1, k + 1, 3000)
     elev = np.radians(2.0 - step * cell + rng.uniform(-0.45, 0.45, len(cell)) * step)
-    az, rho = rng.uniform(-np.pi, np.pi, len(cell)), rng.uniform(3, 60, len(cell))
-    p = np.column_stack([rho * np.cos(az), rho * np.sin(az), rho * np.tan(elev)])
+    az, r = rng.uniform(-np.pi, np.pi, len(cell)), rng.uniform(3, 60, len(cell))
+    p = np.column_stack([r * np.cos(az), r * np.sin(az), r * np.tan(elev)])
     _, inside, ra, rb = img._bracket(p)
     np.testing.assert_array_equal(inside, (cell > 0) & (cell < k - 1))
-    col, near = columns(p, w), img.nearest3()
-    np.testing.assert_array_equal(ra[inside], near[cell[inside] - 1, col[inside]])
-    np.testing.assert_array_equal(rb[inside], near[cell[inside] + 1, col[inside]])
-    assert not RangeImage(Beams(tan_e[:2], np.zeros(2), w, "angular grid"), img.rho[:2])._bracket(p)[1].any()
-    # cells without a return in a column: the nearest cell above (below) with one, at most ``reach`` cells away
-    near = np.where(rng.random((k, w)) < 0.5, np.inf, rng.uniform(5, 50, (k, w))).astype(np.float32)
-    for reach in (1, 2, 4):
-        out = bracket_rows(tan_e, near, reach)[1]
-        for m in range(1, k - 1):
-            for c in range(w):
-                up = [near[j, c] for j in range(m - 1, max(m - 1 - reach, -1), -1) if np.isfinite(near[j, c])]
-                dn = [near[j, c] for j in range(m + 1, min(m + 1 + reach, k)) if np.isfinite(near[j, c])]
-                assert out[2 * m - 1, c] == (up[0] if up else np.inf) and out[2 * m, c] == (dn[0] if dn else np.inf)
+    reach = max(1, round(g.SUBCELLS * g.REACH_STEPS))
+    want = _brute_bracket(img, p, reach)
+    np.testing.assert_array_equal(ra, np.array([u for _, u, _ in want], np.float32))
+    np.testing.assert_array_equal(rb, np.array([d for _, _, d in want], np.float32))
+    assert np.isfinite(ra).mean() > 0.5 and np.isfinite(rb).mean() > 0.5
+    # the return of the point's own cell brackets it on its own side: a point just below a cell's return has it
+    # above, the cell's own return, not the next cell's
+    one = np.full((k, w), np.inf, np.float32)
+    one[5], one[7] = 30.0, 40.0
+    sl = np.full((k, w), np.nan, np.float32)
+    sl[5], sl[7] = np.tan(np.radians(elev_rows[5])), np.tan(np.radians(elev_rows[7]))
+    img1 = RangeImage(Beams(tan_e, np.zeros(k), w, "angular grid"), one, sl)
+    e = np.radians(elev_rows[5] - 0.2 * step)
+    _, ins, ua, ub = img1._bracket(np.array([[10 * np.cos(e), 0.0, 10 * np.sin(e)]]))
+    assert ins[0] and ua[0] == 30.0 and ub[0] == 40.0
+    assert not RangeImage(Beams(tan_e[:2], np.zeros(2), w, "angular grid"), rho[:2])._bracket(p)[1].any()
 
 
 def test_ground_between_close_beams_is_not_seen_through_on_a_coarser_grid():

@@ -9,13 +9,15 @@ returns of one ring, left out). The columns per turn are measured as for rings
 (:attr:`lidpm_data.drive.rings.Rings.confidence`).
 
 A cell is not a ray: it holds the returns of whatever beams passed within half a cell of its centre, above a
-point in it as well as below. The range image's tests therefore bracket a point on the grid by the nearest cells
-with a return above and below its own (:func:`bracket_rows`), which lie wholly above and wholly below it.
-Bracketed by its own cell (as a ring's ray would be), a ground point whose cell held only the beam just above it
-took that beam's farther return for the ray below and was "seen through": with one cell per median step (0.43
-degrees on HDL-64E, whose upper block is 0.34 degrees apart) the synthetic drive's static map lost 3.7 points at
-20-40 m. Cells of half a step keep the bracketing rays near the point (movers' trails are removed almost as well
-as on rings); empty cells between beams are skipped, at most :data:`REACH_STEPS` steps away.
+point in it as well as below. The range image's tests therefore bracket a point on the grid by the returns
+themselves (:func:`lidpm_data.kernels.grid_bracket`): each cell keeps its nearest return's slope, and among the
+returns of the point's own cell and the cells around it (at most :data:`REACH_STEPS` steps away, empty cells
+between beams skipped) the one whose ray passes nearest above the point and the one nearest below it are its two
+rays, as the rings just above and below it would be. Bracketed by whole cells instead, a ground point whose cell
+held only the beam just above it took that beam's farther return for the ray below and was "seen through"; and
+bracketed by the cells next to its own (skipping its own cell's beam), a far point got the beams two apart, a
+bracket wide enough that the rays under a far mover's trail hit the ground in front of it: on the synthetic
+drives the trail left at 40-80 m was 0.5-0.6 points above the ring-based map's, now within 0.1.
 
 Angles in degrees, the scan's own frame (metres).
 """
@@ -37,7 +39,7 @@ AZIMUTH_BIN_DEG = 0.5
 MAX_ROWS = 512
 #: Cells per measured step: each cell spans a fraction of the beams' spacing, so it seldom holds two beams.
 SUBCELLS = 2
-#: How many cells away (in measured steps) the nearest return above or below a point is looked for.
+#: How far from a point's own cell (in measured steps, on either side) the returns that bracket it are looked for.
 REACH_STEPS = 1.0
 #: Rings are reliable when at least this share of points has one.
 MIN_ASSIGNED = 0.9
@@ -73,33 +75,6 @@ def grid_rings(xyz: np.ndarray, min_range: float = 1.0) -> Rings:
     tan_e = np.tan(np.radians(top - step * np.arange(n_rows)))
     beams = Beams(tan_e, np.zeros(n_rows), azimuth_columns(p, row), GRID_SOURCE)
     return Rings(row, beams, False, {**confidence(p, row, beams), "step_deg": measured, "cell_deg": step})
-
-
-def bracket_rows(tan_e: np.ndarray, near3: np.ndarray, reach: int = 1) -> tuple[np.ndarray, np.ndarray]:
-    """The rays that bracket points on a grid of rows ``tan_e`` (cell centres, top down, one step apart) with
-    nearest returns ``near3`` (K, W): (slopes, returns) of ``2 (K - 1)`` rows that the range image's kernels
-    take in place of the cells (:func:`lidpm_data.kernels.bracket`). Each inner cell edge is two rows at the
-    edge's slope, first the ray below the points above the edge, then the ray above the points below it: a point in
-    cell ``k`` is bracketed by the nearest cells above and below its own that hold a return in its column, at most
-    ``reach`` cells away (none: no return), and points in the top or bottom cell are outside. Under three cells, no
-    point is inside (one row without returns)."""
-    tan_e = np.asarray(tan_e, np.float64)
-    k, w = near3.shape
-    if k < 3:
-        return tan_e[:1].copy(), np.full((1, w), np.inf, np.float32)
-    rows = np.arange(k)[:, None]
-    has = np.isfinite(near3)
-    last = np.maximum.accumulate(np.where(has, rows, -k - reach - 1), axis=0)  # nearest return at or above
-    first = np.minimum.accumulate(np.where(has, rows, 2 * k + reach + 1)[::-1], axis=0)[::-1]  # at or below
-    cols = np.arange(w)[None]
-    above = np.where(rows[1:] - last[:-1] <= reach, near3[np.clip(last[:-1], 0, k - 1), cols], np.inf)
-    below = np.where(first[1:] - rows[:-1] <= reach, near3[np.clip(first[1:], 0, k - 1), cols], np.inf)
-    # above[m - 1]: for the points of cell m (rows strictly above it); below[m - 1]: for those of cell m - 1
-    out = np.empty((2 * (k - 1), w), np.float32)
-    out[0::2] = below
-    out[1::2] = above
-    elev = np.arctan(tan_e)
-    return np.repeat(np.tan(0.5 * (elev[:-1] + elev[1:])), 2), out
 
 
 def reliable(rings: Rings) -> bool:

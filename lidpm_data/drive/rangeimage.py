@@ -10,8 +10,9 @@ above and the ring just below the point both returned farther away than the poin
 keeps ground and walls that lie between two rings (the ray below a ground point hits the ground before it);
 taking the nearest return of three columns keeps thin objects and edges; a ray without a return says nothing
 (sky and absorbing surfaces alike); points above the top ring or below the bottom one are never free. On the
-sensor-agnostic angular grid (:mod:`lidpm_data.drive.angular_grid`) the bracketing rays are the cells next to
-the point's own, whose returns lie wholly above and wholly below it.
+sensor-agnostic angular grid (:mod:`lidpm_data.drive.angular_grid`), whose cells are not rays, the bracketing
+rays are those of the returns themselves: the nearest returns of the point's cell and the cells around it, each
+on the ray its own slope gives, the nearest above the point and the nearest below.
 """
 
 from __future__ import annotations
@@ -38,10 +39,12 @@ def columns(xyz: np.ndarray, n_azimuth: int) -> np.ndarray:
 
 @dataclass
 class RangeImage:
-    """Nearest return per (ring row, column): horizontal distance ``rho`` (float32, ``inf`` = no return)."""
+    """Nearest return per (ring row, column): horizontal distance ``rho`` (float32, ``inf`` = no return); on an
+    angular grid also its ``slope`` z / rho (float32, NaN = no return; None: at its cell's centre)."""
 
     beams: Beams
     rho: np.ndarray  # (K, W) float32
+    slope: np.ndarray | None = None  # (K, W) float32, angular grids only
 
     @classmethod
     def from_points(cls, xyz: np.ndarray, rings: Rings | None = None, ring: np.ndarray | None = None,
@@ -50,7 +53,7 @@ class RangeImage:
         file's ring ids). Points nearer than ``min_range`` (the car itself) are left out. Rings recovered here
         that are not :func:`~lidpm_data.drive.angular_grid.reliable` give way to a fixed angular grid of the
         data's own resolution (:func:`~lidpm_data.drive.angular_grid.grid_rings`)."""
-        from ..kernels import nearest_returns
+        from ..kernels import nearest_returns, nearest_returns_slopes
         from .angular_grid import grid_rings, reliable
 
         p = np.asarray(xyz)[:, :3]
@@ -60,8 +63,10 @@ class RangeImage:
                 rings = grid_rings(p, min_range)
         beams = rings.beams
         az = np.arctan2(p[:, 1], p[:, 0], dtype=np.float64)
-        return cls(beams, nearest_returns(p, az, np.ascontiguousarray(rings.row), beams.n_beams, beams.n_azimuth,
-                                          float(min_range)))
+        args = (p, az, np.ascontiguousarray(rings.row), beams.n_beams, beams.n_azimuth, float(min_range))
+        if beams.source == GRID_SOURCE:
+            return cls(beams, *nearest_returns_slopes(*args))
+        return cls(beams, nearest_returns(*args))
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -70,31 +75,45 @@ class RangeImage:
     def _bracket(self, points: np.ndarray):
         """(horizontal distance, inside the field of view, nearest return of the ray above and of the ray below
         over the point's column and its two neighbours) per point (:func:`lidpm_data.kernels.bracket`)."""
-        from ..kernels import bracket
+        from ..kernels import bracket, grid_bracket
 
         p = np.asarray(points)[:, :3]
-        return bracket(p, np.arctan2(p[:, 1], p[:, 0], dtype=np.float64), *self.kernel_args())
+        az = np.arctan2(p[:, 1], p[:, 0], dtype=np.float64)
+        if self.beams.source == GRID_SOURCE:
+            return grid_bracket(p, az, *self.kernel_args())
+        return bracket(p, az, *self.kernel_args())
 
     def kernel_args(self) -> tuple:
-        """What the kernels' lookups in this image take (:func:`lidpm_data.kernels.bracket` after the points):
-        the rows' slopes, heights and mean height, :meth:`nearest3`, the height steps allowed and the rows'
-        slope table. On the angular grid, the rows are its cells' edges, each point bracketed by the cells next to
-        its own (:func:`lidpm_data.drive.angular_grid.bracket_rows`, computed once)."""
+        """What the kernels' lookups in this image take after the points: for rings
+        (:func:`lidpm_data.kernels.bracket`) the rows' slopes, heights and mean height, :meth:`nearest3`, the
+        height steps allowed and the rows' slope table; on the angular grid (:func:`lidpm_data.kernels.grid_bracket`)
+        its top row's elevation and cell size (degrees), :meth:`nearest3`, those returns' slopes and the cells
+        searched on either side of a point's own (:data:`~lidpm_data.drive.angular_grid.REACH_STEPS`)."""
         b = self.beams
         if b.source != GRID_SOURCE:
             return (*b.kernel_tables(), self.nearest3(), 3, *b.slope_table)
-        if getattr(self, "_grid_args", None) is None:
-            from ..kernels import slope_table
-            from . import angular_grid as g
+        from . import angular_grid as g
 
-            tan_e, rows = g.bracket_rows(b.tan_e, self.nearest3(), max(1, round(g.SUBCELLS * g.REACH_STEPS)))
-            self._grid_args = (tan_e, np.zeros(len(tan_e)), 0.0, rows, 3, *slope_table(tan_e))
-        return self._grid_args
+        elev = np.degrees(np.arctan(np.asarray(b.tan_e[:2], np.float64)))
+        cell = float(elev[0] - elev[1]) if len(elev) > 1 else 1.0
+        near3 = self.nearest3()
+        return float(elev[0]), cell, near3, self._slope3, max(1, round(g.SUBCELLS * g.REACH_STEPS))
 
     def nearest3(self) -> np.ndarray:
-        """Per cell, the nearest return of the cell and its two neighbouring columns (computed once)."""
+        """Per cell, the nearest return of the cell and its two neighbouring columns (computed once; on a grid,
+        with that return's slope)."""
         if getattr(self, "_near3", None) is None:
-            self._near3 = np.minimum(np.minimum(self.rho, np.roll(self.rho, 1, axis=1)), np.roll(self.rho, -1, axis=1))
+            if self.beams.source != GRID_SOURCE:
+                self._near3 = np.minimum(np.minimum(self.rho, np.roll(self.rho, 1, axis=1)),
+                                         np.roll(self.rho, -1, axis=1))
+            else:
+                shifted = np.stack([self.rho, np.roll(self.rho, 1, axis=1), np.roll(self.rho, -1, axis=1)])
+                slope = self.slope if self.slope is not None else np.broadcast_to(
+                    np.asarray(self.beams.tan_e, np.float32)[:, None], self.rho.shape)
+                pick = shifted.argmin(axis=0)[None]
+                self._near3 = np.take_along_axis(shifted, pick, axis=0)[0]
+                slopes = np.stack([slope, np.roll(slope, 1, axis=1), np.roll(slope, -1, axis=1)])
+                self._slope3 = np.ascontiguousarray(np.take_along_axis(slopes, pick, axis=0)[0], np.float32)
         return self._near3
 
     def free(self, points: np.ndarray, margin: float = 0.3, margin_per_m: float = 0.01) -> np.ndarray:
