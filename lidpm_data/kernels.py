@@ -442,6 +442,25 @@ def nearest_returns_slopes(p, az, row, n_rows, w, min_range):
 
 
 @njit(cache=True, error_model="numpy")
+def nearest3_slopes(rho, slope):
+    """Per cell of a range image ``rho`` (K, W), the nearest return of the cell and its two neighbouring columns
+    (wrapping around the turn) and that return's ``slope`` (the cell's own first, then the column before, then
+    the one after, on ties)."""
+    k, w = rho.shape
+    near = np.empty((k, w), np.float32)
+    sl = np.empty((k, w), np.float32)
+    for r in range(k):
+        for c in range(w):
+            best, pick = rho[r, c], c
+            for cc in ((c - 1) % w, (c + 1) % w):
+                if rho[r, cc] < best:
+                    best, pick = rho[r, cc], cc
+            near[r, c] = best
+            sl[r, c] = slope[r, pick]
+    return near, sl
+
+
+@njit(cache=True, error_model="numpy")
 def grid_bracket(p, az, top_deg, cell_deg, near3, slope3, reach):
     """:func:`bracket` on a fixed angular grid whose cells are not rays (rows top down from ``top_deg``, cells
     ``cell_deg`` apart, a cell's row ``round((top_deg - elevation) / cell_deg)``): each point is bracketed by the

@@ -107,13 +107,12 @@ class RangeImage:
                 self._near3 = np.minimum(np.minimum(self.rho, np.roll(self.rho, 1, axis=1)),
                                          np.roll(self.rho, -1, axis=1))
             else:
-                shifted = np.stack([self.rho, np.roll(self.rho, 1, axis=1), np.roll(self.rho, -1, axis=1)])
-                slope = self.slope if self.slope is not None else np.broadcast_to(
-                    np.asarray(self.beams.tan_e, np.float32)[:, None], self.rho.shape)
-                pick = shifted.argmin(axis=0)[None]
-                self._near3 = np.take_along_axis(shifted, pick, axis=0)[0]
-                slopes = np.stack([slope, np.roll(slope, 1, axis=1), np.roll(slope, -1, axis=1)])
-                self._slope3 = np.ascontiguousarray(np.take_along_axis(slopes, pick, axis=0)[0], np.float32)
+                from ..kernels import nearest3_slopes
+
+                slope = self.slope if self.slope is not None else np.repeat(
+                    np.asarray(self.beams.tan_e, np.float32)[:, None], self.rho.shape[1], axis=1)
+                self._near3, self._slope3 = nearest3_slopes(np.ascontiguousarray(self.rho, np.float32),
+                                                            np.ascontiguousarray(slope, np.float32))
         return self._near3
 
     def free(self, points: np.ndarray, margin: float = 0.3, margin_per_m: float = 0.01) -> np.ndarray:
