@@ -17,7 +17,8 @@ rays, as the rings just above and below it would be. Bracketed by whole cells in
 held only the beam just above it took that beam's farther return for the ray below and was "seen through"; and
 bracketed by the cells next to its own (skipping its own cell's beam), a far point got the beams two apart, a
 bracket wide enough that the rays under a far mover's trail hit the ground in front of it: on the synthetic
-drives the trail left at 40-80 m was 0.5-0.6 points above the ring-based map's, now within 0.1.
+drives the trail left at 40-80 m was 0.5-0.6 points above the ring-based map's; with the returns' own rays it is
+within 0.01 of it in every distance band (``benchmarks/bench_labelfree_map.py --grid``).
 
 Angles in degrees, the scan's own frame (metres).
 """
