@@ -50,8 +50,8 @@ Measured on the 2-core box (``benchmarks/RESULTS.md``): ``--quick --workers 2`` 
 the full mode with ``--sets source,raw,scene,target --workers 2`` 103 min while sharing the box with other runs
 (trainings 6-40 min each; a 64-beam ``source`` training costs about twice a 32-beam one). ``fused`` and
 ``scene-comp`` add the completions of the 20 training poses (the one-pass completer: 70-87 s with ``--workers 2``;
-``--model diffusion``: 645 s on one core, 313 s with ``--workers 2``) and their trainings; the five 32-beam sets with three seeds each took 49 min from nothing
-(seed 11: data 6 min, 15 trainings 43 min, two at a time).
+``--model diffusion``: 645 s on one core, 313 s with ``--workers 2``) and their trainings; the five 32-beam sets with
+three seeds each took 49 min from nothing (seed 11: data 6 min, 15 trainings 43 min, two at a time).
 """
 
 from __future__ import annotations
