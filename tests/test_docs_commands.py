@@ -534,8 +534,8 @@ RUNS: dict[str, str] = {
         "test_train_cli.py::test_train_on_several_stores_with_a_scan_selection",
     "build W17 S17.zarr": "test_build.py::test_idempotent_and_force",
     "train S17.zarr S.zarr drive015.zarr drive015.zarr drive015.zarr drive015.zarr drive015.zarr --scans all "
-    "--scans all --scans 0-15 --scans 0-15 --scans 0-15 --scans 0-15 --scans 0-15 --out FT4 --init bundled --t-max 300 --lr 1e-4 "
-    "--threads 1 --checkpoint-every 200 --keep-checkpoints":
+    "--scans all --scans 0-15 --scans 0-15 --scans 0-15 --scans 0-15 --scans 0-15 --out FT4 --init bundled "
+    "--t-max 300 --lr 1e-4 --threads 1 --checkpoint-every 200 --keep-checkpoints":
         "test_train_cli.py::test_train_on_several_stores_with_a_scan_selection",
     "train S.zarr --out FT5 --init bundled --t-max 300 --lr 1e-4 --threads 1 --checkpoint-every 100 --keep-checkpoints "
     "--max-steps 300": f"{THIS}::test_training_commands",
