@@ -400,12 +400,9 @@ def bracket(p, az, tan_e, height, mean_h, near3, max_steps, counts, lo, scale):
 
 
 @njit(cache=True, error_model="numpy")
-def nearest_returns(p, az, row, n_rows, w, min_range):
-    """The range image (``n_rows`` x ``w`` float32, ``inf`` = no return) of points ``p`` (N, 3) with their
-    azimuths ``az = arctan2(y, x)`` (float64) and ring rows ``row`` (-1 = none): per cell the smallest
-    horizontal distance (float64, stored as float32) of the points farther than ``min_range``; columns as
-    :func:`lidpm_data.drive.rangeimage.columns` numbers them."""
+def _nearest_returns(p, az, row, n_rows, w, min_range, with_slope):
     img = np.full((n_rows, w), np.inf, np.float32)
+    slope = np.full((n_rows, w) if with_slope else (1, 1), np.nan, np.float32)
     per_rad = w / (2 * np.pi)
     for i in range(p.shape[0]):
         if row[i] < 0:
@@ -417,28 +414,25 @@ def nearest_returns(p, az, row, n_rows, w, min_range):
         v = np.float32(ri)
         if v < img[row[i], col]:
             img[row[i], col] = v
-    return img
+            if with_slope:
+                slope[row[i], col] = np.float32(np.float64(p[i, 2]) / ri)
+    return img, slope
+
+
+@njit(cache=True, error_model="numpy")
+def nearest_returns(p, az, row, n_rows, w, min_range):
+    """The range image (``n_rows`` x ``w`` float32, ``inf`` = no return) of points ``p`` (N, 3) with their
+    azimuths ``az = arctan2(y, x)`` (float64) and ring rows ``row`` (-1 = none): per cell the smallest
+    horizontal distance (float64, stored as float32) of the points farther than ``min_range``; columns as
+    :func:`lidpm_data.drive.rangeimage.columns` numbers them."""
+    return _nearest_returns(p, az, row, n_rows, w, min_range, False)[0]
 
 
 @njit(cache=True, error_model="numpy")
 def nearest_returns_slopes(p, az, row, n_rows, w, min_range):
     """:func:`nearest_returns` and, per cell, the slope ``z / rho`` of that nearest return (float32, NaN where no
     point landed): where a return's ray points, for grids whose cells are not rays."""
-    img = np.full((n_rows, w), np.inf, np.float32)
-    slope = np.full((n_rows, w), np.nan, np.float32)
-    per_rad = w / (2 * np.pi)
-    for i in range(p.shape[0]):
-        if row[i] < 0:
-            continue
-        ri = np.hypot(np.float64(p[i, 0]), np.float64(p[i, 1]))
-        if not ri > min_range:
-            continue
-        col = min(max(np.int64(np.floor((np.pi - az[i]) * per_rad)), 0), w - 1)
-        v = np.float32(ri)
-        if v < img[row[i], col]:
-            img[row[i], col] = v
-            slope[row[i], col] = np.float32(np.float64(p[i, 2]) / ri)
-    return img, slope
+    return _nearest_returns(p, az, row, n_rows, w, min_range, True)
 
 
 @njit(cache=True, error_model="numpy")
