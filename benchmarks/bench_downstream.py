@@ -83,8 +83,8 @@ DIRECTIONS = {"64to32": ("hdl64e", "hdl32e"), "32to64": ("hdl32e", "hdl64e")}
 DIRECTION_ENV = "LIDPM_DOWNSTREAM_DIRECTION"
 SOURCE_SENSOR, TARGET_SENSOR = DIRECTIONS[os.environ.get(DIRECTION_ENV, "64to32")]
 RUN = "down"  # the completion run's name in the training store (``down-onepass`` for the one-pass completer)
-#: the model that completes the ``fused`` and ``scene-comp`` sets (``--model``; default: ``complete --resample``'s
-#: default on a store, pipelines.complete.RESAMPLE_DEFAULT_MODEL)
+#: the sets made of completions: ``--model`` picks their completer (default: ``complete --resample``'s on a store,
+#: pipelines.complete.RESAMPLE_DEFAULT_MODEL) and their caches carry its name (:func:`set_file`)
 COMPLETION_SETS = ("fused", "scene-comp")
 
 
