@@ -11,13 +11,17 @@ Worlds (each built once under ``--work`` and reused):
   scans 0-15 only (its training store is built from those scans alone, so their map never saw 16-21).
 
 Each world: ``complete`` with the checkpoint and the refinement network (``--refine``, default the bundled one;
-DPM-Solver, 20 steps, γ = 6, seed 0, one sample: the stored completion is the seed-0 sample either way), then
-``evaluate`` of the completion (the refined cloud) and, with ``--baselines``, of the raw scan. One JSON line per
-world goes to stdout and to ``--results`` (appended). Run::
+DPM-Solver, 20 steps, γ = 6, one sample per seed of ``--seeds``, default 0), then ``evaluate`` of the completion
+(the refined cloud) and, with ``--baselines``, of the raw scan. ``--scans all`` scores every scan of the synthetic
+worlds (12) and the drive's six held-out ones: two checkpoints compared on the same scans and seeds give paired
+differences whose spread says what a margin is worth. One JSON line per world and seed goes to stdout and to
+``--results`` (appended). Run::
 
     OMP_NUM_THREADS=1 nice -n 10 .venv/bin/python benchmarks/bench_finetune.py --checkpoint bundled --tag bundled
     OMP_NUM_THREADS=1 nice -n 10 .venv/bin/python benchmarks/bench_finetune.py --tag s500 \\
         --checkpoint RUN/checkpoints/step_0000500.pt --worlds demo,sfnd,seed5
+    OMP_NUM_THREADS=1 nice -n 10 .venv/bin/python benchmarks/bench_finetune.py --tag s500 \
+        --checkpoint RUN/checkpoints/step_0000500.pt --worlds demo,sfnd,seed5 --scans all --seeds 0,1
 """
 
 from __future__ import annotations
@@ -34,6 +38,8 @@ DRIVE = Path(__file__).resolve().parents[2] / "shared/data/SFND_Lidar_Obstacle_D
 #: world -> (how it is made, the scans scored)
 WORLDS = {"demo": ({"seed": 0}, [0, 6, 11]), "seed5": ({"seed": 5}, [0, 6, 11]),
           "sfnd": ({"drive": DRIVE}, list(range(16, 22)))}
+#: ``--scans all``: every scan of each world that may be scored (the drive's held-out ones only)
+ALL_SCANS = {"demo": list(range(12)), "seed5": list(range(12)), "sfnd": list(range(16, 22))}
 SHOWN = ("cd", "jsd_3d", "jsd_bev", "iou_0.5", "iou_0.2", "iou_0.1", "precision", "recall", "fscore")
 
 
@@ -59,7 +65,7 @@ def world_store(name: str, work: Path) -> Path:
 def main() -> None:
     from lidpm_data.drive.confidence import ConfidenceConfig
     from pipelines.complete import CompleteConfig, default_checkpoint, default_refine_checkpoint, run_completion
-    from pipelines.report import evaluate_store
+    from pipelines.report import MODEL, evaluate_store
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--checkpoint", default="bundled", help="diffusion checkpoint ('bundled': the bundled one)")
@@ -69,30 +75,38 @@ def main() -> None:
     ap.add_argument("--work", type=Path, default=Path("/tmp/lidpm_bench_finetune"), help="the worlds' stores")
     ap.add_argument("--results", type=Path, default=None, help="append the JSON lines here")
     ap.add_argument("--baselines", action="store_true", help="also score the raw scan")
+    ap.add_argument("--seeds", default="0", help="comma-separated sampling seeds, one completion each")
+    ap.add_argument("--scans", default="default", choices=("default", "all"),
+                    help="default: the worlds' three (six) scans; all: every scan a world may be scored on")
     args = ap.parse_args()
+    seeds = [int(x) for x in args.seeds.split(",")]
 
     ckpt = default_checkpoint() if args.checkpoint == "bundled" else Path(args.checkpoint)
     refine = {"bundled": str(default_refine_checkpoint()), "none": None}.get(args.refine, args.refine)
     args.work.mkdir(parents=True, exist_ok=True)
     for name in args.worlds.split(","):
         store = world_store(name, args.work)
-        scans = WORLDS[name][1]
-        cfg = CompleteConfig(checkpoint=str(ckpt), refine=refine, seed=0,
-                             confidence=ConfidenceConfig(samples=1))
-        t = time.perf_counter()
-        run_completion(store, cfg, run_name=args.tag, scans=set(scans), scheduler="synchronous", force=True)
-        seconds = time.perf_counter() - t
-        ev = evaluate_store(store, args.tag, ["scan"] if args.baselines else [], max_images=0)
-        summary = ev.summary()
-        row = {"tag": args.tag, "world": name, "checkpoint": str(ckpt), "refine": refine, "scans": scans,
-               "complete_s": round(seconds, 1)}
-        for method, values in summary.items():
-            row[method] = {k: round(float(values[k]), 4) for k in SHOWN if k in values}
-        line = json.dumps(row)
-        print(line, flush=True)
-        if args.results is not None:
-            with open(args.results, "a") as f:
-                f.write(line + "\n")
+        scans = WORLDS[name][1] if args.scans == "default" else ALL_SCANS[name]
+        for seed in seeds:
+            run = args.tag if seed == 0 else f"{args.tag}-seed{seed}"  # seed 0 keeps the run name it always had
+            cfg = CompleteConfig(checkpoint=str(ckpt), refine=refine, seed=seed,
+                                 confidence=ConfidenceConfig(samples=1))
+            t = time.perf_counter()
+            run_completion(store, cfg, run_name=run, scans=set(scans), scheduler="synchronous", force=True)
+            seconds = time.perf_counter() - t
+            ev = evaluate_store(store, run, ["scan"] if args.baselines else [], max_images=0)
+            row = {"tag": args.tag, "world": name, "seed": seed, "checkpoint": str(ckpt), "refine": refine,
+                   "scans": scans, "complete_s": round(seconds, 1)}
+            for method, values in ev.summary().items():
+                row[method] = {k: round(float(values[k]), 4) for k in SHOWN if k in values}
+            # per scan, for paired differences between checkpoints
+            row["per_scan"] = {str(r.index): {k: round(v, 4) for k, v in r.results[MODEL].metrics().items()
+                                              if k in ("cd", "iou_0.2")} for r in ev.records}
+            line = json.dumps(row)
+            print(line, flush=True)
+            if args.results is not None:
+                with open(args.results, "a") as f:
+                    f.write(line + "\n")
 
 
 if __name__ == "__main__":

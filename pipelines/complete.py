@@ -205,6 +205,17 @@ def postprocess(points: np.ndarray, cond: np.ndarray, max_range: float = 50.0) -
     return np.ascontiguousarray(points[keep], dtype=np.float32)
 
 
+def diffusion_options(cfg: CompleteConfig) -> list[str]:
+    """The diffusion sampler's options that ``cfg`` sets away from their defaults (``--steps 1`` is a one-pass
+    completer's own count): what a one-pass checkpoint refuses rather than ignores."""
+    fields = CompleteConfig.model_fields
+    moved = [f"--{name}" for name in ("sampler", "solver", "t0", "guidance")
+             if getattr(cfg, name) != fields[name].default]
+    if cfg.steps not in (None, 1):
+        moved.insert(1, "--steps")
+    return moved
+
+
 # ----------------------------------------------------------------------------- the model (once per process)
 def completion_model(cfg: CompleteConfig):
     """The run's :class:`~lidpm_model.loader.CompletionModel` (``cfg.checkpoint`` with the refiner ``cfg.refine``
@@ -486,9 +497,11 @@ def _run_completion(
     n_cond = cfg.n_cond or card.n_cond
     update: dict = {"n_cond": n_cond, "model": card.kind}
     if card.kind == "onepass":  # one network call: no sampler, steps, solver or guidance
-        if cfg.sampler != "dpm-solver" or cfg.steps not in (None, 1):
-            raise DataError(Path(cfg.checkpoint), "a one-pass completer makes one network call: --steps and "
-                                                  "--sampler are options of a diffusion model")
+        moved = diffusion_options(cfg)
+        if moved:
+            verb = "is an option" if len(moved) == 1 else "are options"
+            raise DataError(Path(cfg.checkpoint), f"a one-pass completer makes one unguided network call: "
+                                                  f"{', '.join(moved)} {verb} of a diffusion model")
         update.update(steps=1, duplication=card.points.start // card.n_cond)
     else:
         model.check_sampler(cfg.sampler)

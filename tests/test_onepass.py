@@ -164,7 +164,13 @@ def test_complete_model_onepass_on_a_store_and_a_file(completion_store, onepass_
         res = _cli("complete", store, "--model", "onepass", "--checkpoint", onepass_ckpt, *option, "--run", "y")
         assert res.exit_code == 2 and option[0] in res.output and "--model diffusion" in res.output, res.output
     res = _cli("complete", store, "--checkpoint", onepass_ckpt, "--sampler", "ddpm", "--run", "y")
-    assert res.exit_code == 2 and "one network call" in " ".join(res.output.split())
+    assert res.exit_code == 2 and "one unguided network call: --sampler is an option" in " ".join(res.output.split())
+    # without --model the checkpoint says what it is: a guidance, solver or t0 it cannot use is refused, not ignored
+    for options in (("--guidance", "3"), ("--t0", "200", "--solver", "unipc")):
+        res = _cli("complete", store, "--checkpoint", onepass_ckpt, *options, "--scans", "0", "--run", "y")
+        flat = " ".join(res.output.split())
+        assert res.exit_code == 2 and "one unguided network call" in flat, res.output
+        assert all(o in flat for o in options[::2]) and "y" not in open_store(store).run_names()
     res = _cli("complete", store, "--model", "fast", "--run", "z")
     assert res.exit_code == 2 and "--model 'fast'" in res.output
     # a file
