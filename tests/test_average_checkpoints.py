@@ -1,4 +1,4 @@
-"""scripts/average_checkpoints.py: the weight average of two checkpoints of one network."""
+"""scripts/average_checkpoints.py: the weight average of two checkpoints of one network, the mean of several."""
 
 from __future__ import annotations
 
@@ -45,3 +45,25 @@ def test_checkpoints_of_different_networks_are_refused(tmp_path):
     res = run(BUNDLED, refine, "--weight", "0.5", "-o", tmp_path / "x.pt")
     assert res.returncode != 0 and "not the same task and network" in res.stderr
     assert not (tmp_path / "x.pt").exists()
+
+
+def test_the_mean_of_several_checkpoints(tmp_path):
+    a = load_checkpoint(BUNDLED)
+    paths = []
+    for k, step in enumerate((100, 200, 300)):
+        shifted = {n: v + float(k) if v.is_floating_point() else v for n, v in a["model"].items()}
+        save_checkpoint(tmp_path / f"s{step}.pt", {**a, "model": shifted, "step": step})
+        paths.append(tmp_path / f"s{step}.pt")
+    res = run(*paths, "--mean", "-o", tmp_path / "swa.pt")
+    assert res.returncode == 0, res.stderr
+    out = load_checkpoint(tmp_path / "swa.pt")
+    assert out["step"] == 300 and out["provenance"] == "mean of 3 checkpoints (steps 100, 200, 300)"
+    for name, wa in a["model"].items():  # (w + 0 + w + 1 + w + 2) / 3
+        assert torch.allclose(out["model"][name], wa + 1.0 if wa.is_floating_point() else wa, atol=1e-5), name
+
+
+def test_weight_and_mean_are_one_or_the_other(tmp_path):
+    for args in ((BUNDLED, BUNDLED), (BUNDLED, BUNDLED, "--mean", "--weight", "0.5"),
+                 (BUNDLED, BUNDLED, BUNDLED, "--weight", "0.5"), (BUNDLED, "--mean")):
+        res = run(*args, "-o", tmp_path / "x.pt")
+        assert res.returncode != 0 and "--weight" in res.stderr and not (tmp_path / "x.pt").exists(), args
