@@ -1,5 +1,6 @@
 """``lidpm-data sensors --from``: a sensor from an Ouster recording's vendor tables, or measured from points alone
-(the real OS1-32 / OS1-128 points decoded by ouster-sdk, in ring order, without their metadata)."""
+(the real OS1-32 / OS1-128 points decoded by ouster-sdk, in ring order and in firing order, without their
+metadata)."""
 
 from __future__ import annotations
 
@@ -58,23 +59,35 @@ def test_from_vendor_tables(shared_data, tmp_path, key):
     assert abs(sensor.min_range - ranges.min()) < 0.1 and abs(sensor.max_range - ranges.max()) < 0.1
 
 
-def _ring_order_folder(npz, n_frames: int, out: Path) -> Path:
-    """The sdk's points of each frame in ring order (destaggered rows, top ring first, returns only) as KITTI .bin
-    files with neither ring ids nor metadata."""
+def _points(npz, k: int, order: str) -> np.ndarray:
+    """Frame ``k``'s returns in ring order (destaggered rows, top ring first) or in firing order (the staggered
+    image column by column, as the sensor fires: per-beam azimuth offsets), without ring ids."""
+    img, hit = npz[f"frame{k}_xyz"], npz[f"frame{k}_range_mm"] > 0
+    if order == "ring":
+        return img[hit]
+    shift = npz["pixel_shift_by_row"]
+    stag = np.stack([np.roll(img[r], -shift[r], axis=0) for r in range(img.shape[0])])
+    shit = np.stack([np.roll(hit[r], -shift[r]) for r in range(img.shape[0])])
+    return stag.transpose(1, 0, 2)[shit.T]
+
+
+def _points_folder(npz, n_frames: int, out: Path, order: str) -> Path:
+    """Each frame's points (:func:`_points`) as KITTI .bin files with neither ring ids nor metadata."""
     out.mkdir()
     for k in range(n_frames):
-        xyz = npz[f"frame{k}_xyz"][npz[f"frame{k}_range_mm"] > 0]  # row-major: ring by ring
+        xyz = _points(npz, k, order)
         pts = np.zeros((len(xyz), 4), np.float32)
         pts[:, :3] = xyz
         pts.tofile(out / f"{k:06d}.bin")
     return out
 
 
+@pytest.mark.parametrize("order", ["ring", "firing"])
 @pytest.mark.parametrize("key", list(RECORDINGS))
-def test_measured_from_points_alone(shared_data, tmp_path, key):
+def test_measured_from_points_alone(shared_data, tmp_path, key, order):
     pcap, _, npz, n_rings, n_frames = _rec(shared_data, key)
     alt = npz["beam_altitude_deg"]
-    folder = _ring_order_folder(npz, n_frames, tmp_path / "clouds")
+    folder = _points_folder(npz, n_frames, tmp_path / "clouds", order)
     out = tmp_path / "measured.yaml"
     res = _lidpm("sensors", "--from", str(folder), "--scans", "10", "-o", str(out), "--name", "my-os1")
     assert res.exit_code == 0, res.output
@@ -82,6 +95,8 @@ def test_measured_from_points_alone(shared_data, tmp_path, key):
     assert sensor.name == "my-os1" and sensor.n_beams == n_rings and sensor.n_azimuth == 1024
     err = np.abs(np.asarray(sensor.elevation_deg) - alt)
     assert (err < 0.1).mean() >= 0.95, np.sort(err)[-5:]
+    if order == "firing":
+        return  # the pcap and the single frames below are read once, with the ring order
     # the pcap's own points and ring ids (--points: its metadata's tables left aside)
     res = _lidpm("sensors", "--from", str(pcap), "--points", "-o", str(tmp_path / "pcap_points.yaml"))
     assert res.exit_code == 0 and "measured from the points" in " ".join(res.output.split()), res.output
@@ -90,8 +105,7 @@ def test_measured_from_points_alone(shared_data, tmp_path, key):
     assert (np.abs(np.asarray(from_pcap.elevation_deg) - alt) < 0.1).mean() >= 0.95
     # each frame on its own as well (the OS1-128's bottom rings see the road at one distance only)
     for k in range(n_frames):
-        xyz = npz[f"frame{k}_xyz"][npz[f"frame{k}_range_mm"] > 0]
-        m = measure_sensor([(xyz, None)])
+        m = measure_sensor([(_points(npz, k, "ring"), None)])
         assert m.sensor.n_beams == n_rings
         assert (np.abs(np.asarray(m.sensor.elevation_deg) - alt) < 0.1).mean() >= 0.95
 
