@@ -5,7 +5,8 @@ apart): wall time, scans/s, CPU time and peak RSS, each stage in its own process
 own. In the same run, the aggregation done LiDiff's way (append each scan, re-quantize the whole map after
 each, single process; reference.md §2.4) on the same scans, checked to give the same map, and printed as a
 ratio. Also the aggregation's peak RSS for growing prefixes of the
-sequence, against the size of the map, to show memory grows with the map and not with the scans.
+sequence, against the size of the map, to show memory grows with the map and not with the scans, and the ring
+recovery's CPU seconds per 100K points on the real frames of ``../shared/data`` (``bench_rings.py``'s table).
 
     .venv/bin/python benchmarks/bench_build.py                  # 200 scans, --scheduler auto, 2 workers
     .venv/bin/python benchmarks/bench_build.py --scans 250 --scheduler processes
@@ -70,19 +71,16 @@ def child_stage(args) -> dict:
 
 
 def child_map_prefix(args) -> dict:
-    """The map graph over the first ``args.prefix`` scans (nothing written)."""
+    """The map graph over the first ``args.prefix`` scans, as the build makes it (nothing written)."""
     from dask import delayed
 
     from lidpm_data.store.build_config import BuildConfig
-    from pipelines.build import task_map_leaf, task_map_merge
+    from pipelines.build import map_graph, task_map_merge
     from pipelines.runner import Runner
 
     base = _rss_mb()
-    cfg = BuildConfig()
-    scans = list(range(args.prefix))
-    size = cfg.map_chunk_scans
-    level = [delayed(task_map_leaf)(args.store, "00", scans[k:k + size], cfg.model_dump())
-             for k in range(0, len(scans), size)]
+    _, leaves = map_graph(args.store, "00", list(range(args.prefix)), BuildConfig(), raw_digest="")
+    level = [leaf for leaf, _ in leaves]  # the build's leaves, merged as it merges them; its write left out
     while len(level) > 1:
         nxt = [delayed(task_map_merge)(level[k], level[k + 1]) for k in range(0, len(level) - 1, 2)]
         level = nxt + ([level[-1]] if len(level) % 2 else [])
@@ -155,6 +153,7 @@ def main() -> None:
     ap.add_argument("--scheduler", default="auto")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--skip-lidiff", action="store_true")
+    ap.add_argument("--skip-rings", action="store_true", help="leave out the ring recovery table of the real frames")
     ap.add_argument("--stages", default="raw,map,crop+sample",
                     help="stages to time: raw,map then crop+sample (fused, as a build runs them) or crop,sample "
                          "(one after the other, each reading the previous from the store); raw and map are needed")
@@ -205,6 +204,12 @@ def main() -> None:
               f"peak RSS {r['rss_mb']:.0f} MB, same map: {r['same_map']}")
         print(f"aggregation speed-up over LiDiff's way: {r['wall'] / ours:.1f}x")
     shutil.rmtree(tmp, ignore_errors=True)
+    if not args.skip_rings:  # the raw stage's ring recovery on real point orders (benchmarks/bench_rings.py)
+        from bench_rings import DATA, print_table
+
+        print("ring recovery on the real frames with true ring ids (ids removed; CPU s per 100K points):")
+        if not print_table(DATA):
+            print(f"  none: {DATA} holds no such frames")
 
 
 if __name__ == "__main__":

@@ -3,6 +3,8 @@ share of points in their true ring (a row's true ring: the one most of its point
 100K points (``time.process_time``, best of 3, after one warm-up call that compiles the kernels).
 
     python benchmarks/bench_rings.py [--data ../shared/data]
+
+``bench_build.py`` prints the same table after the build's stages (the raw stage recovers every scan's rings).
 """
 
 from __future__ import annotations
@@ -72,16 +74,15 @@ def in_true_ring(row: np.ndarray, ring: np.ndarray) -> float:
     return float(table.max(axis=1).sum()) / len(row)
 
 
-def main() -> None:
+def print_table(data: Path) -> int:
+    """Recover the rings of every real frame under ``data`` and print one row each: rows found, share in the
+    true ring, CPU seconds per 100K points (best of 3 after a warm-up). Returns the frames measured."""
     from lidpm_data.drive.rings import recover_rings
 
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--data", type=Path, default=Path(__file__).resolve().parents[2] / "shared" / "data")
-    args = ap.parse_args()
     print(f"{'frame':38s} {'layout':26s} {'points':>7s} {'rings':>5s} {'rows':>4s} {'in ring':>8s} "
           f"{'CPU s/100K':>10s}  source / confidence")
-    warm = False
-    for name, layout, xyz, ring, lidar in frames(args.data):
+    warm, n = False, 0
+    for name, layout, xyz, ring, lidar in frames(data):
         if not warm:
             recover_rings(xyz, lidar=lidar)
             warm = True
@@ -93,7 +94,20 @@ def main() -> None:
         conf = " ".join(f"{k}={v:.3g}" for k, v in rings.confidence.items())
         print(f"{name:38s} {layout:26s} {len(xyz):7d} {len(np.unique(ring)):5d} {rings.beams.n_beams:4d} "
               f"{100 * in_true_ring(rings.row, ring):7.2f}% {best / len(xyz) * 1e5:10.3f}  "
-              f"{rings.beams.source}; {conf}")
+              f"{rings.beams.source}; {conf}", flush=True)
+        n += 1
+    return n
+
+
+#: where the real frames are when the project sits beside ``shared/``
+DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--data", type=Path, default=DATA)
+    args = ap.parse_args()
+    print_table(args.data)
 
 
 if __name__ == "__main__":
