@@ -4,7 +4,7 @@ Worlds (each built once under ``--work`` and reused):
 
 * ``demo``: the demo's world (``lidpm-data demo``: synthetic sequence 00, 12 scans, seed 0), its completed scans
   0, 6, 11, against the ground truth;
-* ``seed5``: a second synthetic world (seed 5) no model was tuned on, the same scans;
+* ``seed5``: a second synthetic world (seed 5) no model was tuned on, the same scans (``seedN``: any seed's);
 * ``sfnd``: the real SFND drive (``../shared/data/SFND_Lidar_Obstacle_Detection``, 22 KITTI HDL-64E scans, no
   poses, no labels) built label-free (``lidpm-data build DRIVE STORE --poses kiss-icp``, all 22 scans), its
   held-out scans 16-21 against the drive's label-free map (the store's ground truth). A fine-tune may train on
@@ -40,6 +40,16 @@ WORLDS = {"demo": ({"seed": 0}, [0, 6, 11]), "seed5": ({"seed": 5}, [0, 6, 11]),
           "sfnd": ({"drive": DRIVE}, list(range(16, 22)))}
 #: ``--scans all``: every scan of each world that may be scored (the drive's held-out ones only)
 ALL_SCANS = {"demo": list(range(12)), "seed5": list(range(12)), "sfnd": list(range(16, 22))}
+
+
+def world_spec(name: str) -> tuple[dict, list[int], list[int]]:
+    """How world ``name`` is made, its default scans and all its scans: one of :data:`WORLDS`, or ``seedN``, the
+    demo's kind of world with seed N (a world no model has seen, for a final check)."""
+    if name in WORLDS:
+        return (*WORLDS[name], ALL_SCANS[name])
+    if name.startswith("seed") and name[4:].isdigit():
+        return {"seed": int(name[4:])}, [0, 6, 11], list(range(12))
+    raise SystemExit(f"--worlds: unknown world {name!r} (demo, sfnd, seedN)")
 SHOWN = ("cd", "jsd_3d", "jsd_bev", "iou_0.5", "iou_0.2", "iou_0.1", "precision", "recall", "fscore")
 
 
@@ -48,7 +58,7 @@ def world_store(name: str, work: Path) -> Path:
     from lidpm_data.synth import SynthConfig, generate_world
     from pipelines.build import build
 
-    how, _ = WORLDS[name]
+    how = world_spec(name)[0]
     store = work / f"{name}.zarr"
     if (store / "zarr.json").is_file() or (store / ".zgroup").is_file() or store.is_dir():
         return store
@@ -71,7 +81,7 @@ def main() -> None:
     ap.add_argument("--checkpoint", default="bundled", help="diffusion checkpoint ('bundled': the bundled one)")
     ap.add_argument("--refine", default="bundled", help="refinement checkpoint ('bundled', or 'none')")
     ap.add_argument("--tag", required=True, help="the run's name in each store and in the results")
-    ap.add_argument("--worlds", default="demo,sfnd", help="comma-separated: demo, seed5, sfnd")
+    ap.add_argument("--worlds", default="demo,sfnd", help="comma-separated: demo, sfnd, seed5 (seedN: any seed)")
     ap.add_argument("--work", type=Path, default=Path("/tmp/lidpm_bench_finetune"), help="the worlds' stores")
     ap.add_argument("--results", type=Path, default=None, help="append the JSON lines here")
     ap.add_argument("--baselines", action="store_true", help="also score the raw scan")
@@ -86,7 +96,8 @@ def main() -> None:
     args.work.mkdir(parents=True, exist_ok=True)
     for name in args.worlds.split(","):
         store = world_store(name, args.work)
-        scans = WORLDS[name][1] if args.scans == "default" else ALL_SCANS[name]
+        _, default, every = world_spec(name)
+        scans = default if args.scans == "default" else every
         for seed in seeds:
             run = args.tag if seed == 0 else f"{args.tag}-seed{seed}"  # seed 0 keeps the run name it always had
             cfg = CompleteConfig(checkpoint=str(ckpt), refine=refine, seed=seed,

@@ -396,7 +396,8 @@ def test_every_option_named_in_the_prose_exists():
 SCRIPT_OPTIONS = {"--quick": "benchmarks/bench_downstream.py", "--denoiser-check": "benchmarks/bench_generate.py",
                   "--direction": "benchmarks/bench_downstream.py", "--grid": "benchmarks/bench_labelfree_map.py",
                   "--onepass": "benchmarks/bench_complete.py", "--with-refine": "benchmarks/bench_complete.py",
-                  "--sets": "benchmarks/bench_downstream.py"}
+                  "--sets": "benchmarks/bench_downstream.py", "--seeds": "benchmarks/bench_finetune.py",
+                  "--baselines": "benchmarks/bench_finetune.py"}
 
 # ----------------------------------------------------------------------------- which test runs each command
 THIS = Path(__file__).name
@@ -537,8 +538,8 @@ RUNS: dict[str, str] = {
     "--scans all --scans 0-15 --scans 0-15 --scans 0-15 --scans 0-15 --scans 0-15 --out FT4 --init bundled "
     "--t-max 300 --lr 1e-4 --threads 1 --checkpoint-every 200 --keep-checkpoints":
         "test_train_cli.py::test_train_on_several_stores_with_a_scan_selection",
-    "train S.zarr --out FT5 --init bundled --t-max 300 --lr 1e-4 --threads 1 --checkpoint-every 100 --keep-checkpoints "
-    "--max-steps 300": f"{THIS}::test_training_commands",
+    "train S.zarr --out FT6 --init bundled --t-max 300 --lr 1e-4 --threads 1 --checkpoint-every 100 --keep-checkpoints "
+    "--max-steps 1200": f"{THIS}::test_training_commands",
     "complete STORE --run R --scans 0,2,4,6,8,10": "test_complete.py::test_cli_store_run",
     "evaluate STORE --run R --stage refined|diffusion --baseline input":
         "test_refine_complete.py::test_cli_refine_options_evaluate_stages_and_files"
@@ -966,9 +967,9 @@ def test_training_commands(here, world):
                      one))
     cfg = yaml.safe_load((here / "FT2/config.yaml").read_text())
     assert cfg["init_from"].endswith("FT1/checkpoints/last.pt") and cfg["t_max"] == 300 and cfg["lr"] == 2.5e-4
-    lidpm(documented("train S.zarr --out FT5 --init bundled --t-max 300 --lr 1e-4 --threads 1 --checkpoint-every 100 --keep-checkpoints --max-steps 300",  # noqa: E501
+    lidpm(documented("train S.zarr --out FT6 --init bundled --t-max 300 --lr 1e-4 --threads 1 --checkpoint-every 100 --keep-checkpoints --max-steps 1200",  # noqa: E501
                      {**one, "--checkpoint-every": "1"}))
-    assert (here / "FT5/checkpoints/step_0000001.pt").is_file()
+    assert (here / "FT6/checkpoints/step_0000001.pt").is_file()
     lidpm(documented("train S.zarr --out R --task refine --lr 1e-3 --threads 1 --checkpoint-every 50",
                      {"--n-points": "500", "--max-steps": "1"}))
     raw = torch.load(here / "R/checkpoints/last.pt", weights_only=True)
