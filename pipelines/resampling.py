@@ -139,8 +139,9 @@ def fused_scene(store, run: str, seq: str, i: int) -> Loaded:
     from lidpm_data.drive.fusion import FusionConfig, fuse
 
     raw, lab = store.read_raw(seq, i)
-    fz = fuse(raw[:, :3], store.read_run(run, seq, i), FusionConfig(**store.run_config(run).get("fusion", {})),
-              labels=lab, intensity=raw[:, 3])
+    saved = store.run_config(run).get("fusion", {})
+    saved = {"snap": False, **saved}  # runs made before snapping existed are fused as they were made
+    fz = fuse(raw[:, :3], store.read_run(run, seq, i), FusionConfig(**saved), labels=lab, intensity=raw[:, 3])
     return fz.xyz, fz.intensity, fz.labels, ~fz.observed, None
 
 

@@ -6,7 +6,15 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from lidpm_data.drive.fusion import FusionConfig, free_space_mask, fuse, scan_range_image, source_beams
+from lidpm_data.drive.fusion import (
+    MIN_SPREAD,
+    FusionConfig,
+    free_space_mask,
+    fuse,
+    scan_range_image,
+    snap_to_observed,
+    source_beams,
+)
 from lidpm_data.sensors import Sensor, get_sensor
 from lidpm_data.sensors.resample import cast_mesh, zbuffer
 from lidpm_data.synth.mesh import box
@@ -45,7 +53,7 @@ def test_free_space_point_in_front_of_wall_is_dropped_and_the_rest_kept():
         at(np.deg2rad(25.0), 12.0),  # above the field of view: kept
         at(np.deg2rad(-40.0), 2.0),  # below the field of view: kept
     ])
-    fz = fuse(scan, pts, FusionConfig(near_radius=0.0))
+    fz = fuse(scan, pts, FusionConfig(near_radius=0.0, snap=False))  # points exactly where they were put
     added = fz.xyz[~fz.observed]
     np.testing.assert_allclose(added, pts[2:].astype(np.float32), atol=1e-5)
     assert fz.stats["free"] == 2 and fz.stats["added"] == 4
@@ -69,7 +77,7 @@ def test_observed_points_come_first_unchanged_with_labels_and_no_guessed_labels_
     assert (fz.labels[n:] == 0).all() and fz.stats["labelled"] == 0  # no labels given: unlabelled, not guessed
     np.testing.assert_array_equal(fz.intensity[n:], inten[nn])
     given = np.arange(len(comp), dtype=np.uint32) + 1000
-    with_labels = fuse(scan, comp, labels=labels, completed_labels=given)
+    with_labels = fuse(scan, comp, FusionConfig(snap=False), labels=labels, completed_labels=given)
     kept = cKDTree(comp).query(with_labels.xyz[n:])[1]
     np.testing.assert_array_equal(with_labels.labels[n:], given[kept])  # the given labels of the added points
     d, _ = cKDTree(scan).query(fz.xyz[n:])
@@ -130,3 +138,70 @@ def test_zbuffer_secondary_points_never_take_a_cell_an_observed_point_covers():
         assert (prio.source_index < len(wall)).all()  # with it, every cell a wall point covers stays the wall's
     only_front = zbuffer(front, sensor, secondary=np.ones(len(front), bool))
     np.testing.assert_array_equal(only_front.xyz, zbuffer(front, sensor).xyz)  # alone, secondary points fill
+
+
+def _plane_patch(rng, n=400):
+    """Observed points on the plane z = 0.3 x - 1.7 over 4 x 4 m, and completed points over it, 5 cm off."""
+    xy = rng.uniform(-2, 2, (n, 2))
+    obs = np.column_stack([xy, 0.3 * xy[:, 0] - 1.7])
+    cxy = rng.uniform(-1.5, 1.5, (200, 2))
+    comp = np.column_stack([cxy, 0.3 * cxy[:, 0] - 1.7 + rng.normal(0, 0.05, 200)])
+    return obs, comp
+
+
+def test_snap_projects_completed_points_onto_an_observed_plane_only():
+    rng = np.random.default_rng(3)
+    obs, comp = _plane_patch(rng)
+    out, moved = snap_to_observed(comp, obs)
+    assert moved.all() and out.dtype == np.float32
+    normal = np.array([-0.3, 0.0, 1.0]) / np.hypot(0.3, 1.0)
+    np.testing.assert_allclose((out - [0, 0, -1.7]) @ normal, 0.0, atol=1e-5)  # on the plane
+    shift = out - comp
+    np.testing.assert_allclose(np.cross(shift, normal), 0.0, atol=1e-5)  # moved along the normal only
+    # far from every observed point (beyond snap_radius), or in a neighbourhood that is no plane: left alone
+    far = np.array([[0.0, 0.0, 5.0], [10.0, 10.0, -1.7]])
+    blob = rng.normal(0, 0.3, (300, 3)) + [20.0, 0.0, 0.0]
+    pts = np.concatenate([far, blob[:5] + 0.01])
+    out, moved = snap_to_observed(pts, np.concatenate([obs, blob]))
+    assert not moved.any()
+    np.testing.assert_array_equal(out, pts.astype(np.float32))
+
+
+def test_snap_equals_a_plane_fit_point_by_point():
+    """Against an independent fit: for each point, its k nearest observed points by brute force, the plane by
+    SVD, the flatness test on the singular values."""
+    rng = np.random.default_rng(5)
+    obs = np.concatenate([_plane_patch(rng)[0], rng.normal(0, 0.4, (200, 3)) + [0.0, 0.0, -1.0]])
+    pts = rng.uniform([-2, -2, -2.5], [2, 2, 0.0], (150, 3))
+    cfg = FusionConfig()
+    out, moved = snap_to_observed(pts, obs, cfg)
+    for p, q, m in zip(pts, out, moved, strict=True):
+        d = np.linalg.norm(obs - p, axis=1)
+        nb = obs[np.argsort(d)[:cfg.snap_k]]
+        if np.sort(d)[cfg.snap_k - 1] > cfg.snap_radius:
+            assert not m and np.allclose(q, p, atol=1e-6)
+            continue
+        c = nb.mean(axis=0)
+        _, sv, vt = np.linalg.svd(nb - c)
+        var = sv ** 2 / cfg.snap_k  # descending
+        if var[2] <= cfg.snap_flatness * var[1] and var[1] >= MIN_SPREAD * var[0]:
+            assert m
+            np.testing.assert_allclose(q, p - ((p - c) @ vt[2]) * vt[2], atol=1e-5)
+        else:
+            assert not m and np.allclose(q, p, atol=1e-6)
+    assert 0 < moved.sum() < len(pts)
+
+
+def test_fuse_snaps_the_added_points_and_counts_them():
+    scan, _ = _wall_scan()
+    rng = np.random.default_rng(1)
+    wall = scan[np.abs(scan[:, 0] - 10.0) < 0.05]
+    comp = wall[rng.choice(len(wall), 300)] + [-0.06, 0.0, 0.0] + rng.normal(0, [0.0, 0.3, 0.3], (300, 3))
+    plain = fuse(scan, comp, FusionConfig(snap=False, near_radius=0.0))
+    snapped = fuse(scan, comp, FusionConfig(near_radius=0.0))
+    added = snapped.xyz[~snapped.observed]
+    # (a neighbourhood on one ring, a line of points, is no plane: those stay)
+    assert snapped.stats["snapped"] > 0.5 * snapped.stats["added"] > 0 and plain.stats["snapped"] == 0
+    on_wall = np.abs(added[:, 0] - 10.0) < 1e-3
+    assert on_wall.sum() >= 0.95 * snapped.stats["snapped"]  # snapped onto the wall's plane, x = 10 (a few: the floor)
+    assert not (np.abs(plain.xyz[~plain.observed][:, 0] - 10.0) < 1e-3).any()

@@ -23,6 +23,13 @@ at elevation ``e`` and range ``r``:
   than ``r + free_margin + free_margin_per_m · r``. A ray without a return says nothing (no-returns are
   absorbing surfaces and sky alike), so the point is kept.
 
+Before those tests a completed point whose ``snap_k`` nearest observed points (all within ``snap_radius``) lie
+on a plane is projected onto that plane (:func:`snap_to_observed`, ``snap``): where the scan measured a surface
+around a completed point, the point keeps the model's position along it (the gap it fills between rings) and
+the scan's across it. The tiny model's points scatter 5-10 cm off the surfaces they complete, enough to miss the
+surface's 0.1-0.2 m voxels; on four synthetic worlds (two never tuned on) the snapped fused scene beats the raw
+scan on IoU 0.2 and 0.1, where without it two of the four lost (docs/completion-and-resimulation.md).
+
 Labels of added points are the ``completed_labels`` given (the drive's labelled map where it agrees:
 :func:`lidpm_data.drive.confidence.vote_labels`), else 0 (unlabelled): never the nearest observed point's, which
 is a guess (a car's label on the road behind it). Intensity: the nearest observed point's. Everything here is
@@ -51,6 +58,48 @@ class FusionConfig(BaseModel):
     on_beam: float = Field(0.25, gt=0, le=0.5, description="within this fraction of the beam gap a point is "
                                                            "tested against the nearest beam alone")
     min_range: float = Field(1.0, ge=0, description="observed points nearer than this build no range image (m)")
+    snap: bool = Field(True, description="project a completed point onto the observed surface around it where that "
+                                         "surface is a plane (the model's error across the surface removed)")
+    snap_k: int = Field(10, ge=3, description="observed points that make the plane around a completed point")
+    snap_radius: float = Field(0.6, gt=0, description="all snap_k of them within this distance (m), else no snap")
+    snap_flatness: float = Field(0.05, gt=0, le=1, description="a plane: the neighbours' smallest variance at "
+                                                                "most this share of the middle one")
+
+
+#: :func:`snap_to_observed`: the neighbours of a plane spread at least this share of their largest variance in
+#: their second direction (points of one ring, on a line, define no plane).
+MIN_SPREAD = 0.05
+
+
+def snap_to_observed(points: np.ndarray, observed: np.ndarray, cfg: FusionConfig | None = None
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """``points`` (float32 copy) with each one whose ``snap_k`` nearest ``observed`` points all lie within
+    ``snap_radius`` and on a plane (smallest eigenvalue of their covariance <= ``snap_flatness`` x the middle
+    one, the middle >= :data:`MIN_SPREAD` x the largest) projected onto the plane through their mean along its
+    normal; and which points moved."""
+    from scipy.spatial import cKDTree
+
+    cfg = cfg or FusionConfig()
+    pts = np.asarray(points, np.float64).reshape(-1, 3)
+    obs = np.asarray(observed, np.float64)[:, :3]
+    out = pts.copy()
+    moved = np.zeros(len(pts), bool)
+    if len(pts) == 0 or len(obs) < cfg.snap_k:
+        return out.astype(np.float32), moved
+    dist, idx = cKDTree(obs).query(pts, k=cfg.snap_k, distance_upper_bound=cfg.snap_radius)
+    full = np.isfinite(dist).all(axis=1)
+    nb = obs[idx[full]]  # (M, k, 3)
+    centre = nb.mean(axis=1)
+    dev = nb - centre[:, None]
+    w, v = np.linalg.eigh(np.einsum("mki,mkj->mij", dev, dev) / cfg.snap_k)  # ascending eigenvalues
+    # a plane: thin across (smallest variance) and spread along two directions (not one ring's line of points)
+    flat = (w[:, 0] <= cfg.snap_flatness * w[:, 1]) & (w[:, 1] >= MIN_SPREAD * w[:, 2])
+    normal = v[:, :, 0]
+    p = pts[full]
+    projected = p - ((p - centre) * normal).sum(axis=1, keepdims=True) * normal
+    out[full] = np.where(flat[:, None], projected, p)
+    moved[np.flatnonzero(full)[flat]] = True
+    return out.astype(np.float32), moved
 
 
 @dataclass
@@ -169,6 +218,9 @@ def fuse(
             raise DataError(None, f"{len(arr)} {name} for {len(comp)} completed points")
     if len(obs) == 0:
         raise DataError(None, "the observed scan is empty: nothing to fuse with")
+    snapped = np.zeros(len(comp), bool)
+    if cfg.snap:
+        comp, snapped = snap_to_observed(comp, obs, cfg)
     dist, nearest = cKDTree(obs).query(comp, k=1) if len(comp) else (np.zeros(0), np.zeros(0, np.int64))
     near = dist <= cfg.near_radius
     beams = source_beams(obs, ring, sensor, cfg.min_range)
@@ -185,6 +237,7 @@ def fuse(
     n_cand, n_add = int(candidate.sum()), int(add.sum())
     stats = {"observed": len(obs), "completion": len(comp), "near": int(near.sum()), "free": int(free.sum()),
              "unconfident": n_cand - n_add, "added": n_add, "kept_share": round(n_add / n_cand, 4) if n_cand else 1.0,
-             "labelled": int((added_labels != 0).sum()), "source_beams": beams.n_beams,
+             "labelled": int((added_labels != 0).sum()), "snapped": int(snapped[add].sum()),
+             "source_beams": beams.n_beams,
              "source_columns": beams.n_azimuth}
     return Fused(xyz, lab, inten, flag, stats)
