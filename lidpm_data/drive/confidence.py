@@ -14,8 +14,10 @@ A completed point that fails both is left out of the fused scene and of the sequ
 near / free-space tests still apply).
 
 The defaults were chosen on the demo world (``lidpm-data demo``, synthetic world seed 0) against its ground
-truth with ``evaluate``'s metrics, and checked on a second world (seed 5) that was not looked at while choosing:
-see docs/completion-and-resimulation.md.
+truth with ``evaluate``'s metrics, and checked on a second world (seed 5) that was not looked at while choosing.
+On two more worlds (41, 43) the kept points lost IoU 0.1 to the raw scan until the fusion projected them onto
+the observed surface around them (:func:`lidpm_data.drive.fusion.snap_to_observed`): see
+docs/completion-and-resimulation.md.
 
 Labels (:func:`vote_labels`): a completed point takes the label of the drive's labelled map where the map
 agrees around it: the ``k`` nearest map points within ``radius`` vote, and the winning label needs at least

@@ -26,9 +26,10 @@ at elevation ``e`` and range ``r``:
 Before those tests a completed point whose ``snap_k`` nearest observed points (all within ``snap_radius``) lie
 on a plane is projected onto that plane (:func:`snap_to_observed`, ``snap``): where the scan measured a surface
 around a completed point, the point keeps the model's position along it (the gap it fills between rings) and
-the scan's across it. The tiny model's points scatter 5-10 cm off the surfaces they complete, enough to miss the
-surface's 0.1-0.2 m voxels; on four synthetic worlds (two never tuned on) the snapped fused scene beats the raw
-scan on IoU 0.2 and 0.1, where without it two of the four lost (docs/completion-and-resimulation.md).
+the scan's across it. Fewer than half of the tiny model's kept points lie within 0.1 m of the truth, off the
+surface's 0.1-0.2 m voxels as often as on them; on four synthetic worlds (two never tuned on) the snapped fused
+scene beats the raw scan on IoU 0.2 and 0.1, where without it two of the four lost
+(docs/completion-and-resimulation.md).
 
 Labels of added points are the ``completed_labels`` given (the drive's labelled map where it agrees:
 :func:`lidpm_data.drive.confidence.vote_labels`), else 0 (unlabelled): never the nearest observed point's, which
