@@ -397,7 +397,7 @@ SCRIPT_OPTIONS = {"--quick": "benchmarks/bench_downstream.py", "--denoiser-check
                   "--direction": "benchmarks/bench_downstream.py", "--grid": "benchmarks/bench_labelfree_map.py",
                   "--onepass": "benchmarks/bench_complete.py", "--with-refine": "benchmarks/bench_complete.py",
                   "--sets": "benchmarks/bench_downstream.py", "--seeds": "benchmarks/bench_finetune.py",
-                  "--baselines": "benchmarks/bench_finetune.py"}
+                  "--baselines": "benchmarks/bench_finetune.py", "--world-seed": "benchmarks/bench_confidence.py"}
 
 # ----------------------------------------------------------------------------- which test runs each command
 THIS = Path(__file__).name
