@@ -72,12 +72,12 @@ class FusionConfig(BaseModel):
 MIN_SPREAD = 0.05
 
 
-def snap_to_observed(points: np.ndarray, observed: np.ndarray, cfg: FusionConfig | None = None
-                     ) -> tuple[np.ndarray, np.ndarray]:
+def snap_to_observed(points: np.ndarray, observed: np.ndarray, cfg: FusionConfig | None = None,
+                     tree=None) -> tuple[np.ndarray, np.ndarray]:
     """``points`` (float32 copy) with each one whose ``snap_k`` nearest ``observed`` points all lie within
     ``snap_radius`` and on a plane (smallest eigenvalue of their covariance <= ``snap_flatness`` x the middle
     one, the middle >= :data:`MIN_SPREAD` x the largest) projected onto the plane through their mean along its
-    normal; and which points moved."""
+    normal; and which points moved. ``tree``: a ``cKDTree`` of ``observed`` the caller already has."""
     from scipy.spatial import cKDTree
 
     cfg = cfg or FusionConfig()
@@ -87,7 +87,8 @@ def snap_to_observed(points: np.ndarray, observed: np.ndarray, cfg: FusionConfig
     moved = np.zeros(len(pts), bool)
     if len(pts) == 0 or len(obs) < cfg.snap_k:
         return out.astype(np.float32), moved
-    dist, idx = cKDTree(obs).query(pts, k=cfg.snap_k, distance_upper_bound=cfg.snap_radius)
+    tree = cKDTree(obs) if tree is None else tree
+    dist, idx = tree.query(pts, k=cfg.snap_k, distance_upper_bound=cfg.snap_radius)
     full = np.isfinite(dist).all(axis=1)
     nb = obs[idx[full]]  # (M, k, 3)
     centre = nb.mean(axis=1)
@@ -219,10 +220,11 @@ def fuse(
             raise DataError(None, f"{len(arr)} {name} for {len(comp)} completed points")
     if len(obs) == 0:
         raise DataError(None, "the observed scan is empty: nothing to fuse with")
+    tree = cKDTree(obs) if len(comp) else None  # one tree for the snap and the near test
     snapped = np.zeros(len(comp), bool)
     if cfg.snap:
-        comp, snapped = snap_to_observed(comp, obs, cfg)
-    dist, nearest = cKDTree(obs).query(comp, k=1) if len(comp) else (np.zeros(0), np.zeros(0, np.int64))
+        comp, snapped = snap_to_observed(comp, obs, cfg, tree=tree)
+    dist, nearest = tree.query(comp, k=1) if len(comp) else (np.zeros(0), np.zeros(0, np.int64))
     near = dist <= cfg.near_radius
     beams = source_beams(obs, ring, sensor, cfg.min_range)
     free = free_space_mask(comp, scan_range_image(obs, beams, cfg.min_range), beams, cfg) & ~near
