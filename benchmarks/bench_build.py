@@ -72,21 +72,16 @@ def child_stage(args) -> dict:
 
 def child_map_prefix(args) -> dict:
     """The map graph over the first ``args.prefix`` scans, as the build makes it (nothing written)."""
-    from dask import delayed
-
     from lidpm_data.store.build_config import BuildConfig
-    from pipelines.build import map_graph, task_map_merge
+    from pipelines.build import map_graph, merge_graph
     from pipelines.runner import Runner
 
     base = _rss_mb()
     _, leaves = map_graph(args.store, "00", list(range(args.prefix)), BuildConfig(), raw_digest="")
-    level = [leaf for leaf, _ in leaves]  # the build's leaves, merged as it merges them; its write left out
-    while len(level) > 1:
-        nxt = [delayed(task_map_merge)(level[k], level[k + 1]) for k in range(0, len(level) - 1, 2)]
-        level = nxt + ([level[-1]] if len(level) % 2 else [])
+    merged = merge_graph([leaf for leaf, _ in leaves], "00")  # the build's leaves and merges; its write left out
     t0 = time.perf_counter()
     with Runner(args.scheduler, args.workers) as r:
-        part = r.run(level)[0]
+        part = r.run([merged])[0]
     return {"prefix": args.prefix, "wall": time.perf_counter() - t0, "rss_mb": _rss_mb(), "import_rss_mb": base,
             "map_points": len(part), "map_mb": part.nbytes / 2**20}
 

@@ -329,6 +329,26 @@ def raw_digest_of(st, seq: str) -> str:
     return digest_json([[i, st.scan_record(seq, i, "raw").get("digest")] for i in st.map_scans(seq)])
 
 
+def merge_graph(level: list, seq: str):
+    """The delayed merge of a sequence's partial maps ``level``, pairwise in a binary tree (an empty map when
+    there are none)."""
+    from dask import delayed
+
+    depth = 0
+    while len(level) > 1:
+        nxt = [delayed(task_map_merge, pure=True)(level[k], level[k + 1],
+                                                  dask_key_name=f"map-merge-{seq}-{depth}-{k}")
+               for k in range(0, len(level) - 1, 2)]
+        if len(level) % 2:
+            nxt.append(level[-1])
+        level, depth = nxt, depth + 1
+    if not level:
+        from lidpm_data.geometry import MapPart
+
+        return delayed(MapPart.empty)()
+    return level[0]
+
+
 def map_graph(store, seq: str, scans: list[int], cfg: BuildConfig, raw_digest: str,
               raw_counts: dict[int, dict] | None = None, how: dict | None = None):
     """Delayed map build of one sequence: (final delayed, [(leaf delayed, number of scans)]).
@@ -356,19 +376,7 @@ def map_graph(store, seq: str, scans: list[int], cfg: BuildConfig, raw_digest: s
                                                how["deskewed"], window(ch), dask_key_name=f"map-leaf-{seq}-{k}")
              for k, ch in enumerate(chunks)]
     leaves = [(d, len(ch)) for d, ch in zip(level, chunks, strict=True)]
-    depth = 0
-    while len(level) > 1:
-        nxt = [delayed(task_map_merge, pure=True)(level[k], level[k + 1],
-                                                  dask_key_name=f"map-merge-{seq}-{depth}-{k}")
-               for k in range(0, len(level) - 1, 2)]
-        if len(level) % 2:
-            nxt.append(level[-1])
-        level, depth = nxt, depth + 1
-    if not level:
-        from lidpm_data.geometry import MapPart
-
-        level = [delayed(MapPart.empty)()]
-    final = delayed(task_map_write, pure=True)(store, seq, level[0], cd, raw_digest, len(scans), how,
+    final = delayed(task_map_write, pure=True)(store, seq, merge_graph(level, seq), cd, raw_digest, len(scans), how,
                                                dask_key_name=f"map-write-{seq}")
     return final, leaves
 
