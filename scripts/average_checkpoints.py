@@ -65,7 +65,7 @@ def network(ckpt: dict):
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("checkpoints", nargs="+", help="A B (with --weight) or two or more (with --mean)")
     ap.add_argument("--weight", type=float, default=None, help="w, in [0, 1]: (1 - w) x A + w x B")
     ap.add_argument("--mean", action="store_true", help="the plain mean of every checkpoint given")
@@ -74,24 +74,24 @@ def main() -> None:
     args = ap.parse_args()
     paths = args.checkpoints
     if args.mean == (args.weight is not None):
-        raise SystemExit("give --weight (two checkpoints) or --mean (two or more)")
+        ap.error("give --weight (two checkpoints) or --mean (two or more)")
     if len(paths) < 2 or (args.weight is not None and len(paths) != 2):
-        raise SystemExit(f"{len(paths)} checkpoint(s): --weight takes two, --mean two or more")
+        ap.error(f"{len(paths)} checkpoint(s): --weight takes two, --mean two or more")
     if args.weight is not None and not 0.0 <= args.weight <= 1.0:
-        raise SystemExit(f"--weight {args.weight}: must lie in [0, 1]")
+        ap.error(f"--weight {args.weight}: must lie in [0, 1]")
     try:
         cks = [load_checkpoint(p, task=TASKS) for p in paths]
     except CheckpointError as exc:
-        raise SystemExit(str(exc)) from None
+        ap.error(str(exc))
     first = cks[0]
     for path, ck in zip(paths[1:], cks[1:], strict=True):
         if ck.get("task", "diffusion") != first.get("task", "diffusion") or network(ck) != network(first):
-            raise SystemExit(f"{paths[0]} and {path}: not the same task and network")
+            ap.error(f"{paths[0]} and {path}: not the same task and network")
     try:
         weights = (interpolate(first["model"], cks[1]["model"], args.weight) if args.weight is not None
                    else mean([ck["model"] for ck in cks]))
     except ValueError as exc:
-        raise SystemExit(f"{', '.join(paths)}: {exc}") from None
+        ap.error(f"{', '.join(paths)}: {exc}")
     last = cks[-1]
     out = {k: last[k] for k in KEEP if k in last} | {"model": weights}
     if "init_from" in out["config"]:

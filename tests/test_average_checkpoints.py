@@ -67,3 +67,10 @@ def test_weight_and_mean_are_one_or_the_other(tmp_path):
                  (BUNDLED, BUNDLED, BUNDLED, "--weight", "0.5"), (BUNDLED, "--mean")):
         res = run(*args, "-o", tmp_path / "x.pt")
         assert res.returncode != 0 and "--weight" in res.stderr and not (tmp_path / "x.pt").exists(), args
+
+
+def test_bad_input_exits_2_with_one_line(tmp_path):
+    (tmp_path / "bad.pt").write_bytes(b"not a checkpoint")
+    res = run(BUNDLED, tmp_path / "bad.pt", "--weight", "0.5", "-o", tmp_path / "x.pt")
+    assert res.returncode == 2 and "bad.pt" in res.stderr.splitlines()[-1] and not (tmp_path / "x.pt").exists()
+    assert "--mean" in run("--help").stdout  # the help shows the examples
