@@ -14,14 +14,19 @@ Each world: ``complete`` with the checkpoint and the refinement network (``--ref
 DPM-Solver, 20 steps, γ = 6, one sample per seed of ``--seeds``, default 0), then ``evaluate`` of the completion
 (the refined cloud) and, with ``--baselines``, of the raw scan. ``--scans all`` scores every scan of the synthetic
 worlds (12) and the drive's six held-out ones: two checkpoints compared on the same scans and seeds give paired
-differences whose spread says what a margin is worth. One JSON line per world and seed goes to stdout and to
-``--results`` (appended). Run::
+differences whose spread says what a margin is worth. ``--diffusion-from TAG`` scores a refinement checkpoint
+alone: the diffusion outputs of the stored run ``TAG`` (same worlds, scans and seeds, completed before) are refined
+again with ``--refine`` (:func:`refine_stored`, the same network call and post-processing as ``complete``; the
+bundled refiner on a bundled run reproduces its stored cloud exactly), so a refiner costs a second a scan instead of
+a sampling run. One JSON line per world and seed goes to stdout and to ``--results`` (appended). Run::
 
     OMP_NUM_THREADS=1 nice -n 10 .venv/bin/python benchmarks/bench_finetune.py --checkpoint bundled --tag bundled
     OMP_NUM_THREADS=1 nice -n 10 .venv/bin/python benchmarks/bench_finetune.py --tag s500 \\
         --checkpoint RUN/checkpoints/step_0000500.pt --worlds demo,sfnd,seed5
     OMP_NUM_THREADS=1 nice -n 10 .venv/bin/python benchmarks/bench_finetune.py --tag s500 \
         --checkpoint RUN/checkpoints/step_0000500.pt --worlds demo,sfnd,seed5 --scans all --seeds 0,1
+    OMP_NUM_THREADS=1 nice -n 10 .venv/bin/python benchmarks/bench_finetune.py --tag r1000 --diffusion-from bundled \
+        --refine REFINE_RUN/checkpoints/step_0001000.pt --worlds demo,sfnd,seed5 --scans all --seeds 0,1
 """
 
 from __future__ import annotations
@@ -72,6 +77,33 @@ def world_store(name: str, work: Path) -> Path:
     return store
 
 
+def refine_stored(store_path: Path, source: str, run: str, refine: str, scans: list[int]) -> float:
+    """Run ``run`` of the store: the diffusion outputs of run ``source`` (its scans among ``scans``) refined with
+    the checkpoint ``refine`` as ``complete`` refines (:func:`pipelines.complete.refine_clouds`: one network call,
+    then the post-processing against the scan's condition). Returns the seconds it took."""
+    from lidpm_data.store import open_store
+    from pipelines.complete import CompleteConfig, model_digests, refine_clouds, store_inputs
+
+    t = time.perf_counter()
+    store = open_store(store_path, mode="a")
+    stored = store.run_config(source)
+    if stored.get("refine") is None:
+        raise SystemExit(f"--diffusion-from {source}: that run of {store_path} was not refined")
+    cfg = CompleteConfig(**{k: v for k, v in stored.items() if k in CompleteConfig.model_fields}).model_copy(
+        update={"refine": refine})
+    keys = [k for k in store.run_keys(source) if k[1] in set(scans)]
+    if {i for _, i in keys} != set(scans):
+        raise SystemExit(f"--diffusion-from {source}: {store_path} lacks scans "
+                         f"{sorted(set(scans) - {i for _, i in keys})} of that run")
+    store.create_run(run, {**stored, "run": run, "refine": refine, "models": model_digests(cfg),
+                           "diffusion_from": source})
+    for s in store_inputs(store, keys, cfg, cfg.n_cond):
+        diffused = store.read_run(source, *s.key, stage="diffusion")
+        refined = refine_clouds([diffused], [s.cond], cfg)[0]
+        store.write_run(run, *s.key, refined, dict(store.run_attrs(source, *s.key)), diffusion=diffused)
+    return time.perf_counter() - t
+
+
 def main() -> None:
     from lidpm_data.drive.confidence import ConfidenceConfig
     from pipelines.complete import CompleteConfig, default_checkpoint, default_refine_checkpoint, run_completion
@@ -86,6 +118,8 @@ def main() -> None:
     ap.add_argument("--results", type=Path, default=None, help="append the JSON lines here")
     ap.add_argument("--baselines", action="store_true", help="also score the raw scan")
     ap.add_argument("--seeds", default="0", help="comma-separated sampling seeds, one completion each")
+    ap.add_argument("--diffusion-from", default=None, metavar="TAG",
+                    help="refine the stored diffusion outputs of run TAG with --refine (no sampling)")
     ap.add_argument("--scans", default="default", choices=("default", "all"),
                     help="default: the worlds' three (six) scans; all: every scan a world may be scored on")
     args = ap.parse_args()
@@ -93,6 +127,8 @@ def main() -> None:
 
     ckpt = default_checkpoint() if args.checkpoint == "bundled" else Path(args.checkpoint)
     refine = {"bundled": str(default_refine_checkpoint()), "none": None}.get(args.refine, args.refine)
+    if args.diffusion_from is not None and refine is None:
+        ap.error("--diffusion-from refines a stored run again: give a --refine checkpoint (or bundled)")
     args.work.mkdir(parents=True, exist_ok=True)
     for name in args.worlds.split(","):
         store = world_store(name, args.work)
@@ -100,13 +136,18 @@ def main() -> None:
         scans = default if args.scans == "default" else every
         for seed in seeds:
             run = args.tag if seed == 0 else f"{args.tag}-seed{seed}"  # seed 0 keeps the run name it always had
-            cfg = CompleteConfig(checkpoint=str(ckpt), refine=refine, seed=seed,
-                                 confidence=ConfidenceConfig(samples=1))
-            t = time.perf_counter()
-            run_completion(store, cfg, run_name=run, scans=set(scans), scheduler="synchronous", force=True)
-            seconds = time.perf_counter() - t
+            if args.diffusion_from is not None:
+                source = args.diffusion_from if seed == 0 else f"{args.diffusion_from}-seed{seed}"
+                seconds = refine_stored(store, source, run, refine, scans)
+            else:
+                cfg = CompleteConfig(checkpoint=str(ckpt), refine=refine, seed=seed,
+                                     confidence=ConfidenceConfig(samples=1))
+                t = time.perf_counter()
+                run_completion(store, cfg, run_name=run, scans=set(scans), scheduler="synchronous", force=True)
+                seconds = time.perf_counter() - t
             ev = evaluate_store(store, run, ["scan"] if args.baselines else [], max_images=0)
-            row = {"tag": args.tag, "world": name, "seed": seed, "checkpoint": str(ckpt), "refine": refine,
+            row = {"tag": args.tag, "world": name, "seed": seed, "refine": refine,
+                   "checkpoint": str(ckpt) if args.diffusion_from is None else f"run {args.diffusion_from}",
                    "scans": scans, "complete_s": round(seconds, 1)}
             for method, values in ev.summary().items():
                 row[method] = {k: round(float(values[k]), 4) for k in SHOWN if k in values}

@@ -119,3 +119,35 @@ def test_resolve_refine_defaults(checkpoints, tmp_path):
     assert resolve_refine(checkpoints["refine"], checkpoints["diffusion"]) == checkpoints["refine"]
     with pytest.raises(DataError, match="no such checkpoint"):
         resolve_refine(str(tmp_path / "nope.pt"), None)
+
+
+@pytest.mark.slow
+def test_bench_finetune_refines_a_stored_run_again_as_complete_does(small_store, checkpoints):
+    """bench_finetune --diffusion-from: a stored run's diffusion outputs refined again with the run's own refiner
+    give its refined clouds exactly; with the identity refiner, each diffusion point six times."""
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    import bench_finetune as bf
+
+    from lidpm_data.store import open_store
+
+    cfg = CompleteConfig(checkpoint=checkpoints["diffusion"], seed=2, steps=2, refine=checkpoints["refine"])
+    run_completion(small_store, cfg, run_name="source", scans={0, 2})
+    assert bf.refine_stored(small_store, "source", "again", checkpoints["refine"], [0, 2]) > 0
+    bf.refine_stored(small_store, "source", "ident2", checkpoints["identity"], [2])
+    st = open_store(small_store)
+    assert st.run_keys("again") == st.run_keys("source") and st.run_keys("ident2") == [("00", 2)]
+    for k in st.run_keys("source"):
+        np.testing.assert_array_equal(st.read_run("again", *k), st.read_run("source", *k))
+        np.testing.assert_array_equal(st.read_run("again", *k, stage="diffusion"),
+                                      st.read_run("source", *k, stage="diffusion"))
+    np.testing.assert_array_equal(st.read_run("ident2", "00", 2),
+                                  np.repeat(st.read_run("source", "00", 2, stage="diffusion"), 6, axis=0))
+    assert st.run_config("again")["diffusion_from"] == "source"
+    assert st.run_config("ident2")["refine"] == checkpoints["identity"]
+    with pytest.raises(SystemExit, match="lacks scans"):
+        bf.refine_stored(small_store, "source", "x", checkpoints["refine"], [0, 1])
+    run_completion(small_store, cfg.model_copy(update={"refine": None}), run_name="unrefined", scans={0})
+    with pytest.raises(SystemExit, match="was not refined"):
+        bf.refine_stored(small_store, "unrefined", "x", checkpoints["refine"], [0])
