@@ -43,6 +43,13 @@ scans, one seed, and the sets ``raw``, ``scene`` and ``target``. Run::
         --workers 2 --json downstream.json
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_downstream.py --quick --direction 32to64 --workers 2
 
+``--mount-offset X,Y,Z`` (metres, the source sensor's frame) mounts the target sensor elsewhere: every target
+scan (training target and test set) is cast from there and every set is resimulated for there
+(``--mount-offset`` of ``resample`` / ``complete``), so the new sensor looks into space the source never saw
+(over and behind the cars of a taller vehicle): where a completion can matter. The worlds, the store and the
+completions are the same-mount run's; the sets, the test set and the trained runs carry the offset in their
+names (:func:`mount_tag`); the real drive's proxy is skipped.
+
 ``--direction 32to64`` turns the transfer around (the nuScenes -> KITTI direction): the worlds are scanned by an
 HDL-32E, the sets are resimulated as HDL-64E scans and tested on true HDL-64E scans of the test streets.
 
@@ -82,6 +89,10 @@ QUICK_SETS = ("raw", "scene", "target")
 DIRECTIONS = {"64to32": ("hdl64e", "hdl32e"), "32to64": ("hdl32e", "hdl64e")}
 DIRECTION_ENV = "LIDPM_DOWNSTREAM_DIRECTION"
 SOURCE_SENSOR, TARGET_SENSOR = DIRECTIONS[os.environ.get(DIRECTION_ENV, "64to32")]
+#: the target sensor's origin in the source sensor's frame (``--mount-offset``; the environment carries it to the
+#: training processes, which score the field of view from the source's origin)
+MOUNT_ENV = "LIDPM_DOWNSTREAM_MOUNT"
+MOUNT = tuple(float(v) for v in os.environ[MOUNT_ENV].split(",")) if os.environ.get(MOUNT_ENV) else (0.0, 0.0, 0.0)
 RUN = "down"  # the completion run's name in the training store (``down-onepass`` for the one-pass completer)
 #: the sets made of completions: ``--model`` picks their completer (default: ``complete --resample``'s on a store,
 #: pipelines.complete.RESAMPLE_DEFAULT_MODEL) and their caches carry its name (:func:`set_file`)
@@ -89,9 +100,30 @@ COMPLETION_SETS = ("fused", "scene-comp")
 
 
 def set_file(name: str, model: str) -> str:
-    """The cache name of training set ``name``: a completion set completed by another model than the diffusion
-    one (earlier runs' caches) carries the model's name."""
-    return f"{name}-{model}" if name in COMPLETION_SETS and model != "diffusion" else name
+    """The cache name of training set ``name`` (or ``test``): a completion set completed by another model than the
+    diffusion one (earlier runs' caches) carries the model's name; every set but ``source`` (the source's own
+    scans) carries the target's mount (:func:`mount_tag`)."""
+    base = f"{name}-{model}" if name in COMPLETION_SETS and model != "diffusion" else name
+    return base if name == "source" else base + mount_tag(MOUNT)
+
+
+def mount_tag(offset: tuple[float, float, float]) -> str:
+    """``""`` for the source's own mount (the names every earlier run cached under), else ``_at`` and the offset."""
+    if not any(offset):
+        return ""
+    return "_at" + "_".join(f"{v:g}" for v in offset)
+
+
+def parse_mount(text: str) -> tuple[float, float, float]:
+    try:
+        values = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        values = ()
+    if len(values) != 3 or not all(np.isfinite(values)):
+        print(f"bench_downstream.py: --mount-offset: expected three numbers X,Y,Z in metres, got {text!r}",
+              file=sys.stderr)
+        raise SystemExit(2)
+    return values  # type: ignore[return-value]
 
 
 def completion_run_name(model: str) -> str:
@@ -148,16 +180,20 @@ def world(root: Path, seqs: tuple[str, ...], n_scans: int, seed: int, n_azimuth:
     return root
 
 
-def target_scan(truth, i: int, sensor, seed: int) -> tuple[np.ndarray, np.ndarray]:
-    """The scan the target sensor records at scan ``i``'s pose and time: the static mesh plus the moving objects
-    where they are then, the world's range noise and ray drop; (N, 4) points in its frame and raw labels."""
+def target_scan(truth, i: int, sensor, seed: int, offset: tuple[float, float, float] | None = None
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """The scan the target sensor records at scan ``i``'s pose and time, mounted at ``offset`` in the source
+    sensor's frame (None: :data:`MOUNT`): the static mesh plus the moving objects where they are then, the
+    world's range noise and ray drop; (N, 4) points in its frame and raw labels."""
     from lidpm_data.synth.mesh import LabelledMesh
     from lidpm_data.synth.scanner import scan_mesh
 
     cfg = truth.config
     v, f, lab, inst = truth.mesh_at(i, with_instances=True)
     seq = int(truth.meta["sequence"])
-    return scan_mesh(LabelledMesh(v, f, lab, inst), sensor, truth.lidar_poses[i],
+    mount = np.eye(4)
+    mount[:3, 3] = MOUNT if offset is None else offset
+    return scan_mesh(LabelledMesh(v, f, lab, inst), sensor, truth.lidar_poses[i] @ mount,
                      np.random.default_rng([seed, seq, 1000 + i]), None, cfg.range_noise, cfg.drop_prob)
 
 
@@ -211,7 +247,8 @@ def resampled(source, plans, keys: Keys, out: Path, workers: int) -> list[segnet
     for plan in plans:
         plan.scans = [r for r in plan.scans if (plan.sequence, r.scan_id) in want]
     plans = [p for p in plans if p.scans]
-    resample_to_kitti(source, plans, out, get_sensor(TARGET_SENSOR), ResampleConfig(), overwrite=True,
+    config = ResampleConfig(mount_offset=MOUNT if any(MOUNT) else None)
+    resample_to_kitti(source, plans, out, get_sensor(TARGET_SENSOR), config, overwrite=True,
                       workers=workers)
     return read_tree(out, keys)
 
@@ -273,7 +310,8 @@ def training_sets(work: Path, mode: Mode, world_seed: int, names: list[str], wor
             scans.append(segnet.Scan(pts[:, :3], learning(lab)))
         save_set(paths["target"], scans)
     if "raw" in names and not paths["raw"].is_file():
-        save_set(paths["raw"], resampled(train_root, plan_inputs(train_root), keys, work / "tree_raw", workers))
+        save_set(paths["raw"], resampled(train_root, plan_inputs(train_root), keys,
+                                         work / f"tree_{set_file('raw', model)}", workers))
     store = work / "store.zarr"
     if {"fused", "scene", "scene-comp"} & set(names) and not (store / ".built").is_file():
         b0 = time.perf_counter()
@@ -281,8 +319,8 @@ def training_sets(work: Path, mode: Mode, world_seed: int, names: list[str], wor
         (store / ".built").write_text("")
         log(f"built the training store in {time.perf_counter() - b0:.0f} s")
     if "scene" in names and not paths["scene"].is_file():
-        save_set(paths["scene"], resampled(store, plan_inputs(store, stage="scene"), keys, work / "tree_scene",
-                                           workers))
+        save_set(paths["scene"], resampled(store, plan_inputs(store, stage="scene"), keys,
+                                           work / f"tree_{set_file('scene', model)}", workers))
     for name, source in (("fused", "fused"), ("scene-comp", "scene")):
         if name in names and not paths[name].is_file():
             run = completion_run(store, keys, workers, model)
@@ -294,12 +332,14 @@ def training_sets(work: Path, mode: Mode, world_seed: int, names: list[str], wor
 
 # ----------------------------------------------------------------------------- training runs
 def in_source_fov(xyz: np.ndarray) -> np.ndarray:
-    """The points whose elevation from the sensor origin lies inside the source sensor's field of view (its top
-    and bottom beam plus half their outer gap, where :meth:`~lidpm_data.sensors.Sensor.nearest_row` finds a
-    row): the part of a target scan the source sensor could have seen."""
+    """The points (target frame) whose elevation from the source sensor's origin (``-MOUNT`` in that frame) lies
+    inside the source sensor's field of view (its top and bottom beam plus half their outer gap, where
+    :meth:`~lidpm_data.sensors.Sensor.nearest_row` finds a row): the part of a target scan the source sensor could
+    have seen."""
     from lidpm_data.sensors import get_sensor
 
-    return get_sensor(SOURCE_SENSOR).nearest_row(np.arctan2(xyz[:, 2], np.hypot(xyz[:, 0], xyz[:, 1]))) >= 0
+    p = np.asarray(xyz, np.float64)[:, :3] + np.asarray(MOUNT)
+    return get_sensor(SOURCE_SENSOR).nearest_row(np.arctan2(p[:, 2], np.hypot(p[:, 0], p[:, 1]))) >= 0
 
 
 def score(net, test: list[segnet.Scan]) -> dict:
@@ -648,7 +688,14 @@ def main() -> None:
     ap.add_argument("--direction", choices=sorted(DIRECTIONS), default="64to32",
                     help="64to32: HDL-64E drive -> HDL-32E sets (default); 32to64: HDL-32E drive -> HDL-64E sets "
                          "(the real-drive proxy, a 64-beam drive, is skipped)")
+    ap.add_argument("--mount-offset", default=None, metavar="X,Y,Z",
+                    help="the target sensor's origin in the source sensor's frame (m; default: the same mount)")
     args = ap.parse_args()
+    global MOUNT
+    if args.mount_offset is not None:
+        MOUNT = parse_mount(args.mount_offset)
+        os.environ[MOUNT_ENV] = ",".join(repr(v) for v in MOUNT)  # the training processes read it at import
+        args.real_frames = ""  # the real drive's odd rings share the even rings' origin
     if args.model is None:
         from pipelines.complete import RESAMPLE_DEFAULT_MODEL
 
@@ -671,7 +718,7 @@ def main() -> None:
     cfg = segnet.SegNetConfig(steps=args.steps or mode.steps, batch=mode.batch)
     work = mode_dir(args.work, mode_name, mode, args.world_seed, args.direction)
     log(f"{SOURCE_SENSOR} -> {TARGET_SENSOR}, {mode_name} mode, world seed {args.world_seed}, "
-        f"sets {', '.join(names)}, {seeds} seed(s), completions by {args.model}, "
+        f"sets {', '.join(names)}, {seeds} seed(s), completions by {args.model}, target mount {MOUNT}, "
         f"{cfg.steps} steps; work {work}")
     paths = training_sets(work, mode, args.world_seed, names, args.workers, args.model)
     t_data = time.perf_counter() - t_start
@@ -693,7 +740,7 @@ def main() -> None:
     if args.json:
         doc = {**summary, "runs": [{k: v for k, v in r.items() if not k.startswith("confusion")} for r in runs],
                "labelfree": proxy, "realdrive": real, "mode": mode_name, "world_seed": args.world_seed,
-               "direction": args.direction, "completion_model": args.model,
+               "direction": args.direction, "completion_model": args.model, "mount_offset": list(MOUNT),
                "source_sensor": SOURCE_SENSOR, "target_sensor": TARGET_SENSOR,
                "segnet": cfg.model_dump(), "mode_settings": mode.__dict__, "seconds": seconds,
                "seconds_data": t_data, "seconds_training": t_train, "report": lines}

@@ -143,3 +143,44 @@ def test_unknown_training_set_is_refused_before_anything_is_written(tmp_path):
         "bench_downstream.py: --sets: unknown training sets bogus; "
         "valid: source, raw, fused, scene, scene-comp, target"]
     assert not (tmp_path / "w").exists()
+
+
+def test_a_mounted_target_is_cast_from_its_mount_and_names_its_caches(tmp_path, monkeypatch):
+    """--mount-offset: the target scan is cast from the offset origin (the road 0.5 m farther below a sensor
+    mounted 0.5 m higher, the same labels), the source's field of view is measured from the source's origin, and
+    every cache but the source's own scans carries the mount in its name (the same-mount names stay)."""
+    import bench_downstream as bd
+
+    from lidpm_data.sensors import get_sensor
+    from lidpm_data.synth import load_truth
+
+    root = bd.world(tmp_path / "w", ("00",), 3, seed=5, n_azimuth=720)
+    truth = load_truth(root / "sequences" / "00")
+    sensor = get_sensor(bd.TARGET_SENSOR)
+    here, here_lab = bd.target_scan(truth, 1, sensor, seed=5, offset=(0.0, 0.0, 0.0))
+    up, up_lab = bd.target_scan(truth, 1, sensor, seed=5, offset=(0.0, 0.0, 0.5))
+    road = 40  # the SemanticKITTI raw label of road
+    near = lambda p, lab: (lab & 0xFFFF == road) & (np.hypot(p[:, 0], p[:, 1]) < 15)  # noqa: E731
+    dz = np.median(here[near(here, here_lab), 2]) - np.median(up[near(up, up_lab), 2])
+    assert dz == pytest.approx(0.5, abs=0.05)
+    assert bd.set_file("raw", "onepass") == "raw" and bd.mount_tag((0.0, 0.0, 0.0)) == ""
+    monkeypatch.setattr(bd, "MOUNT", (0.0, 0.0, 0.5))
+    assert [bd.set_file(n, "onepass") for n in ("source", "raw", "fused", "test")] == [
+        "source", "raw_at0_0_0.5", "fused-onepass_at0_0_0.5", "test_at0_0_0.5"]
+    # 20 m ahead: target-frame z -0.5 is the source's horizon (0 deg), z 0.5 its +2.9 deg (above the HDL-64E's top)
+    xyz = np.array([[20.0, 0.0, -0.5], [20.0, 0.0, 0.0], [20.0, 0.0, 0.5]])
+    assert bd.in_source_fov(xyz).tolist() == [True, True, False]
+    with pytest.raises(SystemExit):
+        bd.parse_mount("0,0")
+
+
+def test_a_bad_mount_offset_is_refused_before_anything_is_written(tmp_path):
+    import subprocess
+
+    bench = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_downstream.py"
+    r = subprocess.run([sys.executable, str(bench), "--quick", "--mount-offset", "0,up,1", "--work",
+                        str(tmp_path / "w")], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2
+    assert r.stderr.strip().splitlines() == [
+        "bench_downstream.py: --mount-offset: expected three numbers X,Y,Z in metres, got '0,up,1'"]
+    assert not (tmp_path / "w").exists()
