@@ -1,9 +1,12 @@
 """Benchmark of the confidence-gated fusion (issue 31): the fused scene against the raw scan on `evaluate`'s metrics.
 
 For one synthetic world (the demo's settings: sequence 00, 12 scans, ``--world-seed``) it builds the store,
-completes the chosen scans with the bundled models (20 DPM-Solver steps, γ = 6, refine-tiny) once per seed
-``--seed`` and ``--seed`` + 1 (the rule's two samples, drawn exactly as ``complete`` draws them) and caches them
-under ``--cache`` (npz per scan and seed: a rerun scores without completing again). Then it scores, with
+completes the chosen scans with the bundled models (20 DPM-Solver steps, γ = 6, refine-tiny; ``--checkpoint`` /
+``--refine`` for others) once per seed ``--seed`` and ``--seed`` + 1 (the rule's two samples, drawn exactly as
+``complete`` draws them) and caches them under ``--cache``: the diffusion output per scan, seed and diffusion
+checkpoint, the refined cloud per refinement checkpoint too (files named by the checkpoints' content digests, so
+a rerun scores without completing again, another refiner refines the cached diffusion outputs, and a changed
+model never reads a stale cache). Then it scores, with
 ``lidpm_data.metrics`` under LiDiff's protocol (what ``evaluate`` runs):
 
 - scan: the raw scan within the model's input range 3.5-50 m (``evaluate``'s ``scan`` baseline);
@@ -44,31 +47,45 @@ def build_world(root: Path, world_seed: int) -> Path:
     return store
 
 
-def completions(store_path: Path, root: Path, scans: list[int], seeds: list[int]) -> dict[tuple[int, int], np.ndarray]:
-    """{(scan, seed): refined, post-processed completion}, completed once and cached."""
+def completions(store_path: Path, root: Path, scans: list[int], seeds: list[int], checkpoint: str | None = None,
+                refine: str | None = None) -> dict[tuple[int, int], np.ndarray]:
+    """{(scan, seed): refined, post-processed completion} of the diffusion ``checkpoint`` and the refinement
+    network ``refine`` (None: the bundled ones); diffusion outputs and refined clouds cached apart."""
     from lidpm_data.store import open_store
+    from lidpm_model.checkpoint import file_digest
     from pipelines.complete import (
         CompleteConfig,
         complete_batch,
         completion_model,
         default_checkpoint,
         default_refine_checkpoint,
+        refine_clouds,
         store_inputs,
     )
 
     st = open_store(store_path)
+    checkpoint = checkpoint or str(default_checkpoint())
+    refine = refine or str(default_refine_checkpoint())
+    d_tag, r_tag = file_digest(checkpoint)[:10], file_digest(refine)[:10]
     out = {}
     for seed in seeds:
-        cfg = CompleteConfig(checkpoint=default_checkpoint(), refine=default_refine_checkpoint(), seed=seed)
+        cfg = CompleteConfig(checkpoint=checkpoint, refine=refine, seed=seed)
         card = completion_model(cfg).card
         cfg = cfg.model_copy(update={"n_cond": card.n_cond, "steps": card.default_steps,
                                      "confidence": cfg.confidence.model_copy(update={"keep": "all"})})
         for i in scans:
-            f = root / f"scan{i:02d}_seed{seed}.npz"
+            f_diff = root / f"scan{i:02d}_seed{seed}_diffusion_{d_tag}.npz"
+            f = root / f"scan{i:02d}_seed{seed}_{d_tag}_refined_{r_tag}.npz"
             if not f.exists():
-                c = complete_batch(store_inputs(st, [("00", i)], cfg, cfg.n_cond), cfg)[0]
-                np.savez(f, points=c.points)
-                print(f"completed scan {i} seed {seed} ({c.seconds:.1f} s)", flush=True)
+                scan = store_inputs(st, [("00", i)], cfg, cfg.n_cond)
+                if f_diff.exists():
+                    refined = refine_clouds([np.load(f_diff)["points"]], [scan[0].cond], cfg)[0]
+                else:
+                    c = complete_batch(scan, cfg)[0]
+                    np.savez(f_diff, points=c.diffusion_points)
+                    refined = c.points
+                    print(f"completed scan {i} seed {seed} ({c.seconds:.1f} s)", flush=True)
+                np.savez(f, points=refined)
             out[(i, seed)] = np.load(f)["points"]
     return out
 
@@ -104,12 +121,14 @@ def main() -> None:
     ap.add_argument("--surface-radius", type=float, default=None)
     ap.add_argument("--agree-radius", type=float, default=None)
     ap.add_argument("--grid", action="store_true")
+    ap.add_argument("--checkpoint", default=None, help="diffusion checkpoint (default: the bundled one)")
+    ap.add_argument("--refine", default=None, help="refinement checkpoint (default: the bundled one)")
     args = ap.parse_args()
     root = args.cache / f"world{args.world_seed}"
     root.mkdir(parents=True, exist_ok=True)
     store_path = build_world(root, args.world_seed)
     scans = [int(x) for x in args.scans.split(",")]
-    comp = completions(store_path, root, scans, [args.seed, args.seed + 1])
+    comp = completions(store_path, root, scans, [args.seed, args.seed + 1], args.checkpoint, args.refine)
     st = open_store(store_path)
     map_points = np.asarray(st.read_map("00")[0])
     cases = []
