@@ -93,17 +93,36 @@ SOURCE_SENSOR, TARGET_SENSOR = DIRECTIONS[os.environ.get(DIRECTION_ENV, "64to32"
 #: training processes, which score the field of view from the source's origin)
 MOUNT_ENV = "LIDPM_DOWNSTREAM_MOUNT"
 MOUNT = tuple(float(v) for v in os.environ[MOUNT_ENV].split(",")) if os.environ.get(MOUNT_ENV) else (0.0, 0.0, 0.0)
-RUN = "down"  # the completion run's name in the training store (``down-onepass`` for the one-pass completer)
+RUN = "down"  # the completion run's name in the training store: ``down-`` and the completer (:func:`completer_id`)
 #: the sets made of completions: ``--model`` picks their completer (default: ``complete --resample``'s on a store,
-#: pipelines.complete.RESAMPLE_DEFAULT_MODEL) and their caches carry its name (:func:`set_file`)
+#: pipelines.complete.RESAMPLE_DEFAULT_MODEL) and their caches carry its name and settings (:func:`completer_id`)
 COMPLETION_SETS = ("fused", "scene-comp")
 
 
-def set_file(name: str, model: str) -> str:
-    """The cache name of training set ``name`` (or ``test``): a completion set completed by another model than the
-    diffusion one (earlier runs' caches) carries the model's name; every set but ``source`` (the source's own
-    scans) carries the target's mount (:func:`mount_tag`)."""
-    base = f"{name}-{model}" if name in COMPLETION_SETS and model != "diffusion" else name
+def completion_config(model: str):
+    """The config ``complete`` gives the bundled ``model`` on a store (bundled refinement, confidence rule)."""
+    from pipelines.complete import CompleteConfig, default_model_checkpoint, resolve_refine
+
+    return CompleteConfig(checkpoint=default_model_checkpoint(model), model=model, refine=resolve_refine(None, None))
+
+
+def completer_id(model: str) -> str:
+    """``model`` and a digest of its completion settings and of its checkpoints' contents: the name under which
+    its completion run, sets and trained runs are cached, so that a changed model, refiner or fusion rule (a new
+    bundle, snapping) never reuses the sets of the old one. (A change of code that leaves every setting as it
+    was is not seen: use a new ``--work`` then.)"""
+    from pipelines.complete import model_digests
+
+    cfg = completion_config(model)
+    settings = {k: v for k, v in cfg.model_dump(mode="json").items() if k not in ("checkpoint", "refine")}
+    return f"{model}-{short_digest(json.dumps({**settings, **model_digests(cfg)}, sort_keys=True), 6)}"
+
+
+def set_file(name: str, completer: str) -> str:
+    """The cache name of training set ``name`` (or ``test``): a completion set carries its completer
+    (:func:`completer_id`); every set but ``source`` (the source's own scans) carries the target's mount
+    (:func:`mount_tag`)."""
+    base = f"{name}-{completer}" if name in COMPLETION_SETS else name
     return base if name == "source" else base + mount_tag(MOUNT)
 
 
@@ -126,8 +145,8 @@ def parse_mount(text: str) -> tuple[float, float, float]:
     return values  # type: ignore[return-value]
 
 
-def completion_run_name(model: str) -> str:
-    return RUN if model == "diffusion" else f"{RUN}-{model}"
+def completion_run_name(completer: str) -> str:
+    return f"{RUN}-{completer}"
 
 
 @dataclass(frozen=True)
@@ -253,17 +272,19 @@ def resampled(source, plans, keys: Keys, out: Path, workers: int) -> list[segnet
     return read_tree(out, keys)
 
 
-def completion_run(store: Path, keys: Keys, workers: int, model: str) -> str:
-    """The bundled ``model``'s completions of the training scans (with the bundled refinement and the confidence
-    rule, as ``complete`` defaults to), stored as a run with their fused scenes and scenes; the run's name."""
+def completion_run(store: Path, keys: Keys, workers: int, completer: str) -> str:
+    """The bundled completer's (:func:`completer_id`) completions of the training scans (with the bundled
+    refinement and the confidence rule, as ``complete`` defaults to), stored as a run with their fused scenes and
+    scenes; the run's name."""
     from lidpm_data.store import open_store
-    from pipelines.complete import CompleteConfig, default_model_checkpoint, resolve_refine, run_completion
+    from pipelines.complete import run_completion
 
     st = open_store(store)
-    run = completion_run_name(model)
+    run = completion_run_name(completer)
     if run in st.run_names() and set(keys) <= set(st.run_keys(run)):
         return run
-    cfg = CompleteConfig(checkpoint=default_model_checkpoint(model), model=model, refine=resolve_refine(None, None))
+    model = completer.split("-")[0]
+    cfg = completion_config(model)
     t0 = time.perf_counter()
     seqs = sorted({s for s, _ in keys})
     run_completion(store, cfg, run_name=run, sequences=seqs, scans={i for _, i in keys},
@@ -273,8 +294,9 @@ def completion_run(store: Path, keys: Keys, workers: int, model: str) -> str:
 
 
 def training_sets(work: Path, mode: Mode, world_seed: int, names: list[str], workers: int,
-                  model: str = "diffusion") -> dict[str, Path]:
-    """Every training set (cached as ``work/sets/NAME.npz``) and the test set; {name: path}."""
+                  completer: str = "onepass") -> dict[str, Path]:
+    """Every training set (cached as ``work/sets/NAME.npz``) and the test set; {name: path}. ``completer``: the
+    completion sets' (:func:`completer_id`)."""
     from lidpm_data.formats import kitti
     from lidpm_data.sensors import get_sensor
     from lidpm_data.synth import load_truth
@@ -283,7 +305,7 @@ def training_sets(work: Path, mode: Mode, world_seed: int, names: list[str], wor
 
     sets = work / "sets"
     sets.mkdir(parents=True, exist_ok=True)
-    paths = {n: sets / f"{set_file(n, model)}.npz" for n in [*names, "test"]}
+    paths = {n: sets / f"{set_file(n, completer)}.npz" for n in [*names, "test"]}
     train_root = world(work / "world_train", mode.train_seqs, mode.world_scans, world_seed)
     keys = [(s, i) for s in mode.train_seqs for i in range(0, mode.world_scans, mode.train_every)]
     sensor = get_sensor(TARGET_SENSOR)
@@ -311,7 +333,7 @@ def training_sets(work: Path, mode: Mode, world_seed: int, names: list[str], wor
         save_set(paths["target"], scans)
     if "raw" in names and not paths["raw"].is_file():
         save_set(paths["raw"], resampled(train_root, plan_inputs(train_root), keys,
-                                         work / f"tree_{set_file('raw', model)}", workers))
+                                         work / f"tree_{set_file('raw', completer)}", workers))
     store = work / "store.zarr"
     if {"fused", "scene", "scene-comp"} & set(names) and not (store / ".built").is_file():
         b0 = time.perf_counter()
@@ -320,12 +342,12 @@ def training_sets(work: Path, mode: Mode, world_seed: int, names: list[str], wor
         log(f"built the training store in {time.perf_counter() - b0:.0f} s")
     if "scene" in names and not paths["scene"].is_file():
         save_set(paths["scene"], resampled(store, plan_inputs(store, stage="scene"), keys,
-                                           work / f"tree_{set_file('scene', model)}", workers))
+                                           work / f"tree_{set_file('scene', completer)}", workers))
     for name, source in (("fused", "fused"), ("scene-comp", "scene")):
         if name in names and not paths[name].is_file():
-            run = completion_run(store, keys, workers, model)
+            run = completion_run(store, keys, workers, completer)
             plans = plan_inputs(store, stage=f"run:{run}", source=source)
-            save_set(paths[name], resampled(store, plans, keys, work / f"tree_{set_file(name, model)}", workers))
+            save_set(paths[name], resampled(store, plans, keys, work / f"tree_{set_file(name, completer)}", workers))
     log(f"training sets ready ({len(keys)} scans each) in {time.perf_counter() - t0:.0f} s")
     return paths
 
@@ -381,12 +403,12 @@ def run_job(args: tuple) -> dict:
 
 
 def train_all(work: Path, paths: dict[str, Path], names: list[str], seeds: int, cfg: segnet.SegNetConfig,
-              workers: int, model: str = "diffusion") -> list[dict]:
+              workers: int, completer: str = "onepass") -> list[dict]:
     runs = work / f"runs_{cfg_tag(cfg)}"
     runs.mkdir(parents=True, exist_ok=True)
     (runs / "segnet.json").write_text(cfg.model_dump_json(indent=1))
     jobs = [(n, s, str(paths[n]), str(paths["test"]), cfg.model_dump_json(),
-             str(runs / f"{set_file(n, model)}_s{s}.json")) for s in range(seeds) for n in names]
+             str(runs / f"{set_file(n, completer)}_s{s}.json")) for s in range(seeds) for n in names]
     if workers <= 1:
         return [run_job(j) for j in jobs]
     from pipelines.workers import process_pool
@@ -718,11 +740,12 @@ def main() -> None:
     cfg = segnet.SegNetConfig(steps=args.steps or mode.steps, batch=mode.batch)
     work = mode_dir(args.work, mode_name, mode, args.world_seed, args.direction)
     log(f"{SOURCE_SENSOR} -> {TARGET_SENSOR}, {mode_name} mode, world seed {args.world_seed}, "
-        f"sets {', '.join(names)}, {seeds} seed(s), completions by {args.model}, target mount {MOUNT}, "
+        f"sets {', '.join(names)}, {seeds} seed(s), completions by {completer_id(args.model)}, target mount {MOUNT}, "
         f"{cfg.steps} steps; work {work}")
-    paths = training_sets(work, mode, args.world_seed, names, args.workers, args.model)
+    completer = completer_id(args.model)
+    paths = training_sets(work, mode, args.world_seed, names, args.workers, completer)
     t_data = time.perf_counter() - t_start
-    runs = train_all(work, paths, names, seeds, cfg, args.workers, args.model)
+    runs = train_all(work, paths, names, seeds, cfg, args.workers, completer)
     t_train = time.perf_counter() - t_start - t_data
     summary = summarize(runs, names)
     net = None
@@ -740,7 +763,8 @@ def main() -> None:
     if args.json:
         doc = {**summary, "runs": [{k: v for k, v in r.items() if not k.startswith("confusion")} for r in runs],
                "labelfree": proxy, "realdrive": real, "mode": mode_name, "world_seed": args.world_seed,
-               "direction": args.direction, "completion_model": args.model, "mount_offset": list(MOUNT),
+               "direction": args.direction, "completion_model": args.model, "completer": completer,
+               "mount_offset": list(MOUNT),
                "source_sensor": SOURCE_SENSOR, "target_sensor": TARGET_SENSOR,
                "segnet": cfg.model_dump(), "mode_settings": mode.__dict__, "seconds": seconds,
                "seconds_data": t_data, "seconds_training": t_train, "report": lines}

@@ -184,3 +184,25 @@ def test_a_bad_mount_offset_is_refused_before_anything_is_written(tmp_path):
     assert r.stderr.strip().splitlines() == [
         "bench_downstream.py: --mount-offset: expected three numbers X,Y,Z in metres, got '0,up,1'"]
     assert not (tmp_path / "w").exists()
+
+
+def test_completion_caches_are_named_by_the_completers_content(tmp_path, monkeypatch):
+    """bench_downstream's completion run, sets and trained runs carry a digest of the completer's settings and
+    checkpoint contents: a copy of the bundled refiner names the same caches, a changed refiner other ones."""
+    import shutil
+
+    import bench_downstream as bd
+
+    import pipelines.complete as pc
+
+    bundled = bd.completer_id("onepass")
+    assert bundled.startswith("onepass-") and bd.completer_id("diffusion").startswith("diffusion-")
+    copy = tmp_path / "refine.pt"
+    shutil.copyfile(pc.default_refine_checkpoint(), copy)
+    monkeypatch.setattr(pc, "default_refine_checkpoint", lambda: str(copy))
+    assert bd.completer_id("onepass") == bundled
+    with open(copy, "ab") as f:
+        f.write(b"\0")
+    other = bd.completer_id("onepass")
+    assert other != bundled and bd.set_file("fused", other) == f"fused-{other}"
+    assert bd.completion_run_name(other) == f"down-{other}" and bd.set_file("scene", other) == "scene"
