@@ -18,7 +18,10 @@ differences whose spread says what a margin is worth. ``--diffusion-from TAG`` s
 alone: the diffusion outputs of the stored run ``TAG`` (same worlds, scans and seeds, completed before) are refined
 again with ``--refine`` (:func:`refine_stored`, the same network call and post-processing as ``complete``; the
 bundled refiner on a bundled run reproduces its stored cloud exactly), so a refiner costs a second a scan instead of
-a sampling run. One JSON line per world and seed goes to stdout and to ``--results`` (appended). Run::
+a sampling run. ``--fused`` also scores the fused scene that ``complete`` builds from the first two seeds' completions
+(the first gated by the second: the confidence rule's two samples, as ``complete --seed S`` draws them for S, S + 1)
+against the raw scan, on the same ground truth (:func:`fused_rows`). One JSON line per world and seed (and with
+``--fused`` one per world, ``"stage": "fused"``) goes to stdout and to ``--results`` (appended). Run::
 
     OMP_NUM_THREADS=1 nice -n 10 .venv/bin/python benchmarks/bench_finetune.py --checkpoint bundled --tag bundled
     OMP_NUM_THREADS=1 nice -n 10 .venv/bin/python benchmarks/bench_finetune.py --tag s500 \\
@@ -104,6 +107,37 @@ def refine_stored(store_path: Path, source: str, run: str, refine: str, scans: l
     return time.perf_counter() - t
 
 
+def fused_rows(store_path: Path, runs: tuple[str, str], scans: list[int]) -> dict:
+    """The fused scenes of run ``runs[0]``'s completions gated by run ``runs[1]``'s (``fuse`` with
+    ``confident_mask``'s defaults, as ``complete`` fuses) and the raw scan within 3.5-50 m (``evaluate``'s ``scan``
+    baseline), scored against each scan's ground truth under LiDiff's protocol: {fused, scan: summary, per_scan}."""
+    import numpy as np
+
+    from lidpm_data import metrics as M
+    from lidpm_data.drive.confidence import ConfidenceConfig, confident_mask
+    from lidpm_data.drive.fusion import fuse
+    from lidpm_data.geometry import range_mask
+    from lidpm_data.store import open_store
+
+    st = open_store(store_path)
+    acc = {"fused": M.MetricsAccumulator(), "scan": M.MetricsAccumulator()}
+    per_scan, kept = {}, []
+    for i in scans:
+        seq = st.run_keys(runs[0])[0][0]
+        raw = st.read_raw(seq, i)[0][:, :3]
+        gt = M.ground_truth_for_scan(np.asarray(st.read_map(seq)[0]), st.pose(seq, i), raw)
+        c0, c1 = (st.read_run(r, seq, i) for r in runs)
+        fz = fuse(raw, c0, confident=confident_mask(c0, raw, [c1], ConfidenceConfig()))
+        kept.append(fz.stats["kept_share"])
+        one = M.MetricsAccumulator()
+        for a in (acc["fused"], one):
+            a.update(M.crop_prediction(fz.xyz), gt)
+        acc["scan"].update(M.crop_prediction(raw[range_mask(raw, 3.5, 50.0)]), gt)
+        per_scan[str(i)] = {k: round(float(one.summary()[k]), 4) for k in ("cd", "iou_0.2")}
+    out = {k: {m: round(float(a.summary()[m]), 4) for m in SHOWN} for k, a in acc.items()}
+    return {**out, "kept_share": round(float(np.mean(kept)), 4), "per_scan": per_scan}
+
+
 def main() -> None:
     from lidpm_data.drive.confidence import ConfidenceConfig
     from pipelines.complete import CompleteConfig, default_checkpoint, default_refine_checkpoint, run_completion
@@ -120,6 +154,8 @@ def main() -> None:
     ap.add_argument("--seeds", default="0", help="comma-separated sampling seeds, one completion each")
     ap.add_argument("--diffusion-from", default=None, metavar="TAG",
                     help="refine the stored diffusion outputs of run TAG with --refine (no sampling)")
+    ap.add_argument("--fused", action="store_true", help="also score the fused scene of the first two seeds "
+                                                         "against the raw scan")
     ap.add_argument("--scans", default="default", choices=("default", "all"),
                     help="default: the worlds' three (six) scans; all: every scan a world may be scored on")
     args = ap.parse_args()
@@ -127,6 +163,8 @@ def main() -> None:
 
     ckpt = default_checkpoint() if args.checkpoint == "bundled" else Path(args.checkpoint)
     refine = {"bundled": str(default_refine_checkpoint()), "none": None}.get(args.refine, args.refine)
+    if args.fused and len(seeds) < 2:
+        ap.error("--fused gates the first seed's completion by the second's: give --seeds with two seeds")
     if args.diffusion_from is not None and refine is None:
         ap.error("--diffusion-from refines a stored run again: give a --refine checkpoint (or bundled)")
     args.work.mkdir(parents=True, exist_ok=True)
@@ -154,11 +192,20 @@ def main() -> None:
             # per scan, for paired differences between checkpoints
             row["per_scan"] = {str(r.index): {k: round(v, 4) for k, v in r.results[MODEL].metrics().items()
                                               if k in ("cd", "iou_0.2")} for r in ev.records}
-            line = json.dumps(row)
-            print(line, flush=True)
-            if args.results is not None:
-                with open(args.results, "a") as f:
-                    f.write(line + "\n")
+            emit(row, args.results)
+        if args.fused:
+            runs = tuple(args.tag if sd == 0 else f"{args.tag}-seed{sd}" for sd in seeds[:2])
+            emit({"tag": args.tag, "world": name, "stage": "fused", "seeds": seeds[:2], "refine": refine,
+                  "scans": scans, **fused_rows(store, runs, scans)}, args.results)
+
+
+def emit(row: dict, results: Path | None) -> None:
+    """One JSON line to stdout and, when given, appended to ``results``."""
+    line = json.dumps(row)
+    print(line, flush=True)
+    if results is not None:
+        with open(results, "a") as f:
+            f.write(line + "\n")
 
 
 if __name__ == "__main__":

@@ -145,6 +145,15 @@ def test_bench_finetune_refines_a_stored_run_again_as_complete_does(small_store,
     np.testing.assert_array_equal(st.read_run("ident2", "00", 2),
                                   np.repeat(st.read_run("source", "00", 2, stage="diffusion"), 6, axis=0))
     assert st.run_config("again")["diffusion_from"] == "source"
+    # --fused: the raw scan scored as evaluate's scan baseline scores it; the fused scene holds the whole scan
+    from pipelines.report import evaluate_store
+
+    fused = bf.fused_rows(small_store, ("source", "again"), [0, 2])
+    base = evaluate_store(small_store, "source", ["scan"], max_images=0).summary()["scan"]
+    for k in ("cd", "iou_0.2", "fscore"):
+        assert fused["scan"][k] == pytest.approx(float(base[k]), abs=1e-4)
+    assert set(fused["per_scan"]) == {"0", "2"} and 0 <= fused["kept_share"] <= 1
+    assert fused["fused"]["recall"] >= fused["scan"]["recall"] - 1e-6
     assert st.run_config("ident2")["refine"] == checkpoints["identity"]
     with pytest.raises(SystemExit, match="lacks scans"):
         bf.refine_stored(small_store, "source", "x", checkpoints["refine"], [0, 1])
