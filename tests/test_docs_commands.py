@@ -397,7 +397,8 @@ SCRIPT_OPTIONS = {"--quick": "benchmarks/bench_downstream.py", "--denoiser-check
                   "--direction": "benchmarks/bench_downstream.py", "--grid": "benchmarks/bench_labelfree_map.py",
                   "--onepass": "benchmarks/bench_complete.py", "--with-refine": "benchmarks/bench_complete.py",
                   "--sets": "benchmarks/bench_downstream.py", "--seeds": "benchmarks/bench_finetune.py",
-                  "--baselines": "benchmarks/bench_finetune.py", "--world-seed": "benchmarks/bench_confidence.py"}
+                  "--baselines": "benchmarks/bench_finetune.py", "--world-seed": "benchmarks/bench_confidence.py",
+                  "--diffusion-from": "benchmarks/bench_finetune.py", "--fused": "benchmarks/bench_finetune.py"}
 
 # ----------------------------------------------------------------------------- which test runs each command
 THIS = Path(__file__).name
@@ -532,6 +533,10 @@ RUNS: dict[str, str] = {
     "build drive015/ drive015.zarr --poses kiss-icp": "test_drives.py::test_build_a_folder_of_pcd_files",
     "train S.zarr drive015.zarr drive015.zarr drive015.zarr --scans all --scans 0-15 --scans 0-15 --scans 0-15 "
     "--out FT3 --init bundled --t-max 300 --lr 3e-4 --threads 1 --checkpoint-every 100 --keep-checkpoints":
+        "test_train_cli.py::test_train_on_several_stores_with_a_scan_selection",
+    "train S.zarr drive015.zarr drive015.zarr drive015.zarr --scans all --scans 0-15 --scans 0-15 --scans 0-15 "
+    "--out RT1 --task refine --init bundled --lr 1e-4 --threads 1 --checkpoint-every 250 --keep-checkpoints":
+        "test_refine_cli.py::test_train_refine_fine_tunes_the_bundled_refinement_model + "
         "test_train_cli.py::test_train_on_several_stores_with_a_scan_selection",
     "build W17 S17.zarr": "test_build.py::test_idempotent_and_force",
     "train S17.zarr S.zarr drive015.zarr drive015.zarr drive015.zarr drive015.zarr drive015.zarr --scans all "
