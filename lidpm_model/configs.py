@@ -161,6 +161,10 @@ class RefineTrainConfig(LoopConfig):
     amp: bool = False
     """Mixed precision on CUDA; off by default: the network outputs coordinates in metres, which bfloat16 would
     round to ~0.2 m at 50 m."""
+    input_run: str | None = None
+    """Train on what the network refines at inference: each sample's input is the stored completion of this run
+    (its diffusion output) of the training store, augmented with the pair and sampled to ``n_points``, instead of
+    LiDiff's jittered ``gt ∪ scan`` (samples are then (scan, gt, completion) triples)."""
 
     def check_task(self) -> None:
         if self.jitter_sigma < 0 or self.jitter_clip < 0 or self.dedup_voxel <= 0:

@@ -11,6 +11,9 @@ denoise and upsample a jittered copy of the ground truth.
   sampled to ``2·n_points`` (random subset, or random tiling when there are fewer points).
 * Loss: the Chamfer distance (:mod:`lidpm_model.chamfer`) between the ``k·n_points`` refined points and the
   target. Adam lr 1e-4, betas (0.9, 0.999), no schedule, no batch-size scaling (LiDiff).
+* ``input_run`` (``train --task refine --input-run RUN``): the input is instead the sample's stored completion
+  (a third array: the diffusion model's output for that scan, what the network refines at inference), augmented
+  with the pair, kept at d < 50 m and sampled to ``n_points``; the target is the same.
 * ``n_points`` is the size of the clouds the model refines: the diffusion output, 180 000 for the paper model
   and 20 000 for the ``tiny`` one (the ``refine-tiny`` default).
 * Checkpoints with ``task: "refine"``; exact resume, DDP under ``torchrun`` as the diffusion training; float32
@@ -62,11 +65,25 @@ def _in_range(points: np.ndarray, max_range: float) -> np.ndarray:
 
 def prepare_refine_sample(sample, i: int, rng: np.random.Generator, cfg: RefineTrainConfig
                           ) -> tuple[np.ndarray, np.ndarray]:
-    """(input (n_points, 3), target (target_factor·n_points, 3)) float32 for one (scan, gt) pair."""
-    scan, gt = check_sample(i, sample)
-    scan, gt = augment_pair(np.asarray(scan, np.float32), np.asarray(gt, np.float32), rng, cfg)
+    """(input (n_points, 3), target (target_factor·n_points, 3)) float32 for one (scan, gt) pair, or with
+    ``cfg.input_run`` one (scan, gt, completion) triple."""
+    if cfg.input_run is not None:
+        if not isinstance(sample, (tuple, list)) or len(sample) != 3:
+            raise TrainingDataError(f"sample {i}: input_run {cfg.input_run!r} needs (scan, gt, completion) samples")
+        scan, gt = check_sample(i, sample[:2])
+        comp = np.asarray(sample[2])
+        if comp.ndim != 2 or comp.shape[1] != 3 or comp.shape[0] == 0 or not np.isfinite(comp).all():
+            raise TrainingDataError(f"sample {i}: the completion must be a non-empty finite (N, 3) array, "
+                                    f"got {comp.dtype} {comp.shape}")
+        both, gt = augment_pair(np.concatenate([comp, scan]).astype(np.float32), np.asarray(gt, np.float32), rng,
+                                cfg)
+        noisy = _in_range(both[: len(comp)], cfg.max_range)
+    else:
+        scan, gt = check_sample(i, sample)
+        scan, gt = augment_pair(np.asarray(scan, np.float32), np.asarray(gt, np.float32), rng, cfg)
+        noisy = _in_range(jitter(np.concatenate([gt, scan]), cfg.jitter_sigma, cfg.jitter_clip, rng),
+                          cfg.max_range)
     target = _in_range(dedupe(gt, cfg.dedup_voxel), cfg.max_range)
-    noisy = _in_range(jitter(np.concatenate([gt, scan]), cfg.jitter_sigma, cfg.jitter_clip, rng), cfg.max_range)
     if len(target) == 0 or len(noisy) == 0:
         raise TrainingDataError(f"sample {i}: no ground-truth point within {cfg.max_range} m")
     return (resize(noisy, cfg.n_points, rng).astype(np.float32),

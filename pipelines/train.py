@@ -24,11 +24,13 @@ import numpy as np
 
 class StoreSamples(Sequence):
     """(scan, gt) pairs of the built ``sample`` stage of ``keys`` (``[(sequence, scan index)]``); with
-    ``cache`` (a folder), each pair is read from the store once and from the cache afterwards."""
+    ``cache`` (a folder), each pair is read from the store once and from the cache afterwards. With ``run``,
+    (scan, gt, completion) triples: the third the run's stored diffusion output of the scan (never cached)."""
 
-    def __init__(self, store, keys: list[tuple[str, int]], cache: str | Path | None = None):
+    def __init__(self, store, keys: list[tuple[str, int]], cache: str | Path | None = None, run: str | None = None):
         self.store = store
         self.keys = list(keys)
+        self.run = run
         self.cache = None
         if cache is not None:
             from lidpm_data.store import digest_json
@@ -39,7 +41,13 @@ class StoreSamples(Sequence):
     def __len__(self) -> int:
         return len(self.keys)
 
-    def __getitem__(self, i: int) -> tuple[np.ndarray, np.ndarray]:  # type: ignore[override]
+    def __getitem__(self, i: int) -> tuple[np.ndarray, ...]:  # type: ignore[override]
+        pair = self._pair(i)
+        if self.run is None:
+            return pair
+        return (*pair, self.store.read_run(self.run, *self.keys[i], stage="diffusion"))
+
+    def _pair(self, i: int) -> tuple[np.ndarray, np.ndarray]:
         seq, k = self.keys[i]
         if self.cache is None:
             s = self.store.read_samples(seq, k)
@@ -89,10 +97,12 @@ def default_sample_cache() -> Path:
 
 
 def store_samples(path: str | Path, sequences: list[str] | None = None, storage_options: dict | None = None,
-                  cache: str | Path | None = None, scans: set[int] | None = None) -> StoreSamples:
+                  cache: str | Path | None = None, scans: set[int] | None = None,
+                  run: str | None = None) -> StoreSamples:
     """The training pairs of a store (local path or URL), only the scan indices ``scans`` when given (in every
     selected sequence); :class:`~lidpm_data.errors.DataError` when it has none, or none of ``scans``. A remote
-    store gets the default local cache unless ``cache`` is given."""
+    store gets the default local cache unless ``cache`` is given. ``run``: triples with the run's completions,
+    which every selected scan must have."""
     from lidpm_data.errors import DataError
     from lidpm_data.formats.kitti import select_sequences
     from lidpm_data.storage import is_url
@@ -110,7 +120,16 @@ def store_samples(path: str | Path, sequences: list[str] | None = None, storage_
         keys = select_store_scans(st, sequences, scans)
     if cache is None and is_url(path):
         cache = default_sample_cache()
-    return StoreSamples(st, keys, cache)
+    if run is not None:
+        st.run_config(run)  # one line naming the store and its runs when there is no such run
+        done = set(st.run_keys(run))
+        missing = [k for k in keys if k not in done]
+        if missing:
+            seq, i = missing[0]
+            raise DataError(st.path, f"run {run!r} has no completion of {len(missing)} of the {len(keys)} training "
+                                     f"scans (the first: {seq}/{i:06d}); complete them first "
+                                     f"(lidpm-data complete STORE --run {run} --refine none)")
+    return StoreSamples(st, keys, cache, run)
 
 
 def training_task(name: str):
@@ -130,10 +149,10 @@ def training_task(name: str):
 
 def training_samples(stores: list[str | Path], sequences: list[str] | None = None,
                      scans: list[set[int] | None] | None = None, storage_options: dict | None = None,
-                     cache: str | Path | None = None) -> JoinedSamples:
+                     cache: str | Path | None = None, run: str | None = None) -> JoinedSamples:
     """The samples of every store in ``stores``, joined in that order; ``scans[i]`` selects the scan indices of
     store ``i`` (None: all of them; one selection for several stores applies to each); ``sequences`` applies to
-    every store."""
+    every store; ``run``: each store's run of that name adds its completions (:func:`store_samples`)."""
     from lidpm_data.errors import DataError
 
     if not stores:
@@ -145,7 +164,7 @@ def training_samples(stores: list[str | Path], sequences: list[str] | None = Non
     elif len(scans) != len(stores):
         raise DataError(None, f"--scans given {len(scans)} times for {len(stores)} stores: give it once (for "
                               "every store) or once per store, in the stores' order ('all' for every scan)")
-    return JoinedSamples([store_samples(s, sequences, storage_options, cache, sel)
+    return JoinedSamples([store_samples(s, sequences, storage_options, cache, sel, run)
                           for s, sel in zip(stores, scans, strict=True)])
 
 
@@ -201,7 +220,7 @@ def run_training(store: str | Path | list[str | Path], out_dir: str | Path, conf
     :func:`store_samples`); ``rerun`` records loss curves and previews to an .rrd file. The run folder's
     ``data.yaml`` lists the scans trained on."""
     stores = list(store) if isinstance(store, (list, tuple)) else [store]
-    samples = training_samples(stores, sequences, scans, storage_options, cache)
+    samples = training_samples(stores, sequences, scans, storage_options, cache, getattr(config, "input_run", None))
     if int(os.environ.get("RANK", "0")) == 0:
         write_data_record(out_dir, samples, resume)
     with _step_hook(rerun, callback) as on_step:

@@ -21,7 +21,7 @@ PRESETS = {"diffusion": {"tiny": "tiny", "paper": "paper"},
 #: the option of each task setting (named when the other task has no such setting)
 FLAGS = {"preset": "--preset", "formulation": "--formulation", "epochs": "--epochs", "max_steps": "--max-steps",
          "batch_size": "--batch-size", "lr": "--lr", "n_points": "--n-points", "n_cond": "--n-cond", "seed": "--seed",
-         "t_max": "--t-max", "init_from": "--init"}
+         "t_max": "--t-max", "init_from": "--init", "input_run": "--input-run"}
 
 
 def register(app: typer.Typer) -> None:
@@ -77,6 +77,9 @@ def register(app: typer.Typer) -> None:
                                   rich_help_panel=ADVANCED),
         threads: int = typer.Option(None, "--threads", help="[Optional] torch CPU threads (1 is steadier on a "
                                     "busy machine).", rich_help_panel=ADVANCED),
+        input_run: str = typer.Option(None, "--input-run", help="[Optional] --task refine: train on the stored "
+                                      "completions of this run of each store (what the network refines at "
+                                      "inference) instead of jittered ground truth; every training scan needs one."),
         cache: Path = typer.Option(None, "--cache", help="[Optional] local cache of a remote store's samples "
                                    "(default: $LIDPM_CACHE/samples or ~/.cache/lidpm/samples).",
                                    rich_help_panel="Storage"),
@@ -119,7 +122,7 @@ def register(app: typer.Typer) -> None:
             raise DataError(None, f"--task {task!r}: use diffusion, refine or onepass")
         given = {"preset": preset, "formulation": formulation, "epochs": epochs, "max_steps": max_steps,
                  "batch_size": batch_size, "lr": lr, "n_points": n_points, "n_cond": n_cond, "seed": seed,
-                 "t_max": t_max, "init_from": init}
+                 "t_max": t_max, "init_from": init, "input_run": input_run}
         trainer = training_task(task)
         foreign = [FLAGS[k] for k, v in given.items() if v is not None and k not in trainer.config_type.model_fields]
         if foreign:
