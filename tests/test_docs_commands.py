@@ -538,6 +538,14 @@ RUNS: dict[str, str] = {
     "--out RT1 --task refine --init bundled --lr 1e-4 --threads 1 --checkpoint-every 250 --keep-checkpoints":
         "test_refine_cli.py::test_train_refine_fine_tunes_the_bundled_refinement_model + "
         "test_train_cli.py::test_train_on_several_stores_with_a_scan_selection",
+    "complete S.zarr --run diff --refine none --keep all --scans 0,4,8,12,16,20,24,28,32,36,40,44,48":
+        "test_onepass.py::test_complete_model_onepass_on_a_store_and_a_file",
+    "complete drive015.zarr --run diff --refine none --keep all":
+        "test_onepass.py::test_complete_model_onepass_on_a_store_and_a_file",
+    "train S.zarr drive015.zarr --scans 0,4,8,12,16,20,24,28,32,36,40,44,48 --scans all --out RD1 --task refine "
+    "--init bundled --lr 1e-4 --threads 1 --checkpoint-every 200 --keep-checkpoints --input-run diff --max-steps 800":
+        "test_refine_cli.py::test_train_refine_on_a_runs_stored_completions + "
+        "test_train_cli.py::test_train_on_several_stores_with_a_scan_selection",
     "build W17 S17.zarr": "test_build.py::test_idempotent_and_force",
     "train S17.zarr S.zarr drive015.zarr drive015.zarr drive015.zarr drive015.zarr drive015.zarr --scans all "
     "--scans all --scans 0-15 --scans 0-15 --scans 0-15 --scans 0-15 --scans 0-15 --out FT4 --init bundled "
