@@ -32,7 +32,7 @@ from torch import nn
 from .chamfer import chamfer_distance
 from .checkpoint import load_checkpoint, load_net
 from .configs import RefineTrainConfig
-from .errors import TrainingDataError
+from .errors import CheckpointError, TrainingDataError
 from .refine import RefineNet, refine_config
 from .samples import augment_pair, check_sample, resize
 from .trainer import StepOutput, Task, TrainProgress, TrainResult
@@ -99,6 +99,11 @@ class RefineTask(Task):
     config_kind = "lidpm-train-refine"
     label = "refinement training config"
     rng_stream = 13
+
+    def check_resume(self, saved: RefineTrainConfig, given: RefineTrainConfig, path: Path) -> None:
+        if "input_run" in given.model_fields_set and saved.input_run != given.input_run:
+            raise CheckpointError(path, f"checkpoint was trained on the completions of run {saved.input_run!r}, "
+                                        f"not {given.input_run!r}")
 
     def build(self, cfg: RefineTrainConfig) -> nn.Module:
         return RefineNet(refine_config(cfg.preset))

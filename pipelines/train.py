@@ -220,11 +220,26 @@ def run_training(store: str | Path | list[str | Path], out_dir: str | Path, conf
     :func:`store_samples`); ``rerun`` records loss curves and previews to an .rrd file. The run folder's
     ``data.yaml`` lists the scans trained on."""
     stores = list(store) if isinstance(store, (list, tuple)) else [store]
-    samples = training_samples(stores, sequences, scans, storage_options, cache, getattr(config, "input_run", None))
+    samples = training_samples(stores, sequences, scans, storage_options, cache,
+                               input_run(config, out_dir, resume))
     if int(os.environ.get("RANK", "0")) == 0:
         write_data_record(out_dir, samples, resume)
     with _step_hook(rerun, callback) as on_step:
         return training_task(config.task).train(config, samples, out_dir, resume=resume, callback=on_step)
+
+
+def input_run(config, out_dir: str | Path, resume: bool | str | Path) -> str | None:
+    """The run whose completions the refinement network trains on: the config's ``input_run``, or a resumed run's
+    own (its checkpoint's config is the one the loop continues with; an explicit other one is refused there)."""
+    if "input_run" not in type(config).model_fields:
+        return None
+    if not resume or "input_run" in config.model_fields_set:
+        return config.input_run
+    from lidpm_model.checkpoint import load_checkpoint
+    from lidpm_model.trainer import run_checkpoint
+
+    path = Path(resume) if not isinstance(resume, bool) else run_checkpoint(Path(out_dir))
+    return load_checkpoint(path, task=config.task)["config"].get("input_run")
 
 
 @contextlib.contextmanager

@@ -81,6 +81,7 @@ def test_train_refine_on_a_runs_stored_completions(store, tmp_path):
     for k in keys:
         gt = st.read_samples(*k)["gt"]
         st.write_run("diff", *k, gt[:300] + np.float32(0.05))
+        st.write_run("diff2", *k, gt[:300])
     st.write_run("part", *keys[0], st.read_samples(*keys[0])["gt"][:300])
     out = tmp_path / "rd"
     res = run("train", st_path, "--out", out, "--task", "refine", "--input-run", "diff", "--max-steps", 2,
@@ -88,6 +89,12 @@ def test_train_refine_on_a_runs_stored_completions(store, tmp_path):
     assert res.exit_code == 0, res.output
     assert yaml.safe_load((out / "config.yaml").read_text())["input_run"] == "diff"
     assert torch.load(out / "checkpoints" / "last.pt", weights_only=True)["step"] == 2
+    # a resumed run trains on its own run's completions; another run given explicitly is refused
+    res = run("train", st_path, "--out", out, "--task", "refine", "--max-steps", 3, "--resume")
+    assert res.exit_code == 0, res.output
+    assert torch.load(out / "checkpoints" / "last.pt", weights_only=True)["step"] == 3
+    res = run("train", st_path, "--out", out, "--task", "refine", "--max-steps", 4, "--resume", "--input-run", "diff2")
+    assert res.exit_code == 2 and "trained on the completions of run 'diff', not 'diff2'" in res.output
     res = run("train", st_path, "--out", tmp_path / "x", "--task", "refine", "--input-run", "nope")
     assert res.exit_code == 2 and "no run named 'nope'" in res.output
     res = run("train", st_path, "--out", tmp_path / "x", "--task", "refine", "--input-run", "part")
