@@ -122,10 +122,11 @@ def fused_rows(store_path: Path, runs: tuple[str, str], scans: list[int]) -> dic
     st = open_store(store_path)
     acc = {"fused": M.MetricsAccumulator(), "scan": M.MetricsAccumulator()}
     per_scan, kept = {}, []
+    seq = st.run_keys(runs[0])[0][0]
+    map_points = np.asarray(st.read_map(seq)[0])  # the drive's map, read once for every scan's ground truth
     for i in scans:
-        seq = st.run_keys(runs[0])[0][0]
         raw = st.read_raw(seq, i)[0][:, :3]
-        gt = M.ground_truth_for_scan(np.asarray(st.read_map(seq)[0]), st.pose(seq, i), raw)
+        gt = M.ground_truth_for_scan(map_points, st.pose(seq, i), raw)
         c0, c1 = (st.read_run(r, seq, i) for r in runs)
         fz = fuse(raw, c0, confident=confident_mask(c0, raw, [c1], ConfidenceConfig()))
         kept.append(fz.stats["kept_share"])
@@ -133,7 +134,8 @@ def fused_rows(store_path: Path, runs: tuple[str, str], scans: list[int]) -> dic
         for a in (acc["fused"], one):
             a.update(M.crop_prediction(fz.xyz), gt)
         acc["scan"].update(M.crop_prediction(raw[range_mask(raw, 3.5, 50.0)]), gt)
-        per_scan[str(i)] = {k: round(float(one.summary()[k]), 4) for k in ("cd", "iou_0.2")}
+        scores = one.summary()
+        per_scan[str(i)] = {k: round(float(scores[k]), 4) for k in ("cd", "iou_0.2")}
     out = {k: {m: round(float(a.summary()[m]), 4) for m in SHOWN} for k, a in acc.items()}
     return {**out, "kept_share": round(float(np.mean(kept)), 4), "per_scan": per_scan}
 
