@@ -20,6 +20,7 @@ model never reads a stale cache). Then it scores, with
 margin over the scan across the seven target metrics (how the defaults were chosen, on the demo world only).
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_confidence.py --world-seed 0 --scans 0,3,6,11
+    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_confidence.py --world-seed 41 --refine RUN/checkpoints/last.pt
 """
 
 from __future__ import annotations
@@ -113,7 +114,7 @@ def main() -> None:
     from lidpm_data.geometry import range_mask
     from lidpm_data.store import open_store
 
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--world-seed", type=int, default=0)
     ap.add_argument("--scans", default="0,3,6,11")
     ap.add_argument("--seed", type=int, default=0)

@@ -42,6 +42,8 @@ scans, one seed, and the sets ``raw``, ``scene`` and ``target``. Run::
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_downstream.py --sets source,raw,scene,target \
         --workers 2 --json downstream.json
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_downstream.py --quick --direction 32to64 --workers 2
+    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_downstream.py --sets raw,fused,scene,target --workers 2 \
+        --real-frames '' --mount-offset 0,0,0.5
 
 ``--mount-offset X,Y,Z`` (metres, the source sensor's frame) mounts the target sensor elsewhere: every target
 scan (training target and test set) is cast from there and every set is resimulated for there

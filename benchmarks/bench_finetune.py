@@ -30,6 +30,8 @@ against the raw scan, on the same ground truth (:func:`fused_rows`). One JSON li
         --checkpoint RUN/checkpoints/step_0000500.pt --worlds demo,sfnd,seed5 --scans all --seeds 0,1
     OMP_NUM_THREADS=1 nice -n 10 .venv/bin/python benchmarks/bench_finetune.py --tag r1000 --diffusion-from bundled \
         --refine REFINE_RUN/checkpoints/step_0001000.pt --worlds demo,sfnd,seed5 --scans all --seeds 0,1
+    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_finetune.py --tag fz --diffusion-from bundled --refine bundled \
+        --worlds sfnd,demo --scans all --seeds 0,1 --fused
 """
 
 from __future__ import annotations

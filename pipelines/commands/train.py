@@ -99,12 +99,17 @@ def register(app: typer.Typer) -> None:
         from the bundled diffusion model) given the start cloud FPS(scan ∪ disc) x 10 noised to t = 299 once, its
         output read as the clean cloud, loss = Chamfer distance to the ground truth, Adam lr 1e-4.
 
+        --task refine --input-run RUN trains the refinement network on what it refines at inference: the stored
+        completions of run RUN (complete STORE --run RUN --refine none) as its input, instead of jittered ground
+        truth; every training scan needs one.
+
         [bold green]Examples:[/]
           $ lidpm-data train kitti.zarr --out runs/tiny --max-steps 2000
           $ lidpm-data train kitti.zarr --out runs/tiny --max-steps 4000 --resume
           $ lidpm-data train kitti.zarr -o runs/paper --preset paper --device cuda --epochs 40 --rerun train.rrd
           $ torchrun --nproc_per_node 4 -m pipelines train kitti.zarr -o runs/paper --preset paper --device cuda
           $ lidpm-data train kitti.zarr --out runs/refine --task refine --max-steps 2000
+          $ lidpm-data train kitti.zarr --out runs/refine --task refine --init bundled --input-run diff
           $ lidpm-data train kitti.zarr --out runs/onepass --task onepass --init bundled --max-steps 2000
           $ lidpm-data train s3://bucket/kitti.zarr --out runs/tiny --max-steps 2000
           $ lidpm-data train synth.zarr drive.zarr --scans all --scans 0-15 --out runs/tiny --init bundled
